@@ -1,0 +1,1 @@
+"""OpenUSD exchange for warpcage: the only part of the project that imports ``pxr``."""

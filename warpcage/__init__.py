@@ -1,0 +1,45 @@
+"""warpcage: sketch-guided cage-based deformation of 3D Gaussian splats on NVIDIA Warp.
+
+Pipeline, in module order: load (``scene_io``) → cage (``cage``) → coordinates (``coordinates``) → deform
+(``deform``) → render (``rasterize``) → loss and optimise (``optimize``) → export (``scene_io``, ``usd_io``).
+
+Conventions (stated once, used everywhere):
+
+* Letters: N splats, V cage vertices, F cage faces, H×W pixels, K = (d + 1)² SH coefficients per channel.
+* Quaternions are (w, x, y, z), real first, in every warpcage array and file. Warp's own ``wp.quat`` is
+  (x, y, z, w); kernels convert at their boundary.
+* ``GaussianSplats`` stores raw 3DGS values: ``log_scales`` (log standard deviations) and
+  ``opacity_logits``; ``scales`` / ``opacities`` are the activated views. Device arrays (``SplatArrays``)
+  hold activated values: covariances Σ = R diag(s²) Rᵀ and opacities in [0, 1].
+* SH coefficients are raw; colour = max(Σ_k c_k Y_k(dir) + 0.5, 0) with the 3DGS real basis.
+* Cameras are OpenCV pinholes: world-to-camera 4×4, x right, y down, z forward, pixel centres at +0.5.
+* Cage faces are counter-clockwise seen from outside (outward normals).
+* Device arguments: ``None`` means the device of the inputs (or Warp's default for host inputs).
+"""
+
+from .camera import Camera
+from .errors import (
+    CageError,
+    CameraError,
+    ModelError,
+    SceneFormatError,
+    SketchError,
+    SplatDataError,
+    WarpcageError,
+)
+from .splats import GaussianSplats, SplatArrays
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Camera",
+    "CageError",
+    "CameraError",
+    "GaussianSplats",
+    "ModelError",
+    "SceneFormatError",
+    "SketchError",
+    "SplatArrays",
+    "SplatDataError",
+    "WarpcageError",
+]

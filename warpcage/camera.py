@@ -1,0 +1,259 @@
+"""Pinhole cameras in the OpenCV convention.
+
+Camera frame: x right, y down, z forward (the camera looks along +z). ``world_to_camera`` is the 4×4 rigid
+transform taking world points to camera coordinates, ``x_cam = R x_world + t``. Pixel (i, j) covers
+[i, i+1) × [j, j+1) with its centre at (i + 0.5, j + 0.5); u = fx·x/z + cx, v = fy·y/z + cy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from typing import Sequence
+
+import numpy as np
+
+from .atomic_file import atomic_output
+from .errors import CameraError
+
+__all__ = ["Camera"]
+
+_JSON_KEYS = ("width", "height", "fx", "fy", "cx", "cy", "world_to_camera")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Camera:
+    """An OpenCV pinhole camera.
+
+    Attributes:
+        width: Image width in pixels.
+        height: Image height in pixels.
+        fx: Focal length along x, pixels.
+        fy: Focal length along y, pixels.
+        cx: Principal point x, pixels (image centre is width / 2).
+        cy: Principal point y, pixels.
+        world_to_camera: Rigid 4×4 world-to-camera transform (OpenCV camera frame), float64.
+    """
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    world_to_camera: np.ndarray
+
+    def __post_init__(self) -> None:
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value <= 0:
+                raise CameraError(f"{name} must be a positive integer, got {value!r}")
+            object.__setattr__(self, name, int(value))
+        for name in ("fx", "fy", "cx", "cy"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+                raise CameraError(f"{name} must be a number, got {value!r}")
+            if not math.isfinite(value):
+                raise CameraError(f"{name} must be finite, got {value!r}")
+            object.__setattr__(self, name, float(value))
+        if self.fx <= 0 or self.fy <= 0:
+            raise CameraError(f"focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
+        try:
+            matrix = np.array(self.world_to_camera, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise CameraError(f"world_to_camera is not a numeric 4x4 matrix: {exc}") from None
+        if matrix.shape != (4, 4):
+            raise CameraError(f"world_to_camera must be 4x4, got shape {matrix.shape}")
+        if not np.all(np.isfinite(matrix)):
+            raise CameraError("world_to_camera has non-finite entries")
+        if not np.allclose(matrix[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6):
+            raise CameraError(f"world_to_camera's last row must be [0, 0, 0, 1], got {matrix[3].tolist()}")
+        rot = matrix[:3, :3]
+        if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-4) or np.linalg.det(rot) < 0:
+            raise CameraError("world_to_camera's upper 3x3 block must be a rotation (orthonormal, det +1)")
+        matrix.setflags(write=False)
+        object.__setattr__(self, "world_to_camera", matrix)
+
+    # ---------------------------------------------------------------- derived quantities
+    @property
+    def rotation(self) -> np.ndarray:
+        """World-to-camera rotation R, (3, 3) float64."""
+        return self.world_to_camera[:3, :3]
+
+    @property
+    def translation(self) -> np.ndarray:
+        """World-to-camera translation t, (3,) float64."""
+        return self.world_to_camera[:3, 3]
+
+    @property
+    def position(self) -> np.ndarray:
+        """Camera centre in world space, -Rᵀ t, (3,) float64."""
+        return -self.rotation.T @ self.translation
+
+    @property
+    def camera_to_world(self) -> np.ndarray:
+        """Inverse of ``world_to_camera``, (4, 4) float64."""
+        inv = np.eye(4)
+        inv[:3, :3] = self.rotation.T
+        inv[:3, 3] = self.position
+        return inv
+
+    @property
+    def intrinsics(self) -> np.ndarray:
+        """K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], (3, 3) float64."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def fov_y_degrees(self) -> float:
+        """Vertical field of view in degrees, 2·atan(height / (2 fy))."""
+        return math.degrees(2.0 * math.atan(self.height / (2.0 * self.fy)))
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Project world points (P, 3) to pixels.
+
+        Returns:
+            (uv, depth): pixel coordinates (P, 2) in the +0.5-centred convention (u right, v down) and the
+            camera-space depth z (P,), both float64. Points with z <= 0 get NaN pixel coordinates.
+        """
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        cam = pts @ self.rotation.T + self.translation
+        z = cam[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.where(z > 0, self.fx * cam[:, 0] / z + self.cx, np.nan)
+            v = np.where(z > 0, self.fy * cam[:, 1] / z + self.cy, np.nan)
+        return np.stack([u, v], axis=1), z
+
+    def resized(self, width: int, height: int) -> "Camera":
+        """The same camera at another resolution (intrinsics scaled per axis)."""
+        sx, sy = width / self.width, height / self.height
+        return Camera(width, height, self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, self.world_to_camera)
+
+    # ---------------------------------------------------------------- constructors
+    @classmethod
+    def look_at(
+        cls,
+        eye: Sequence[float],
+        target: Sequence[float],
+        up: Sequence[float],
+        width: int,
+        height: int,
+        fov_y_degrees: float,
+    ) -> "Camera":
+        """A camera at ``eye`` looking at ``target``, with ``up`` pointing up in the image (−y of OpenCV).
+
+        Args:
+            eye: Camera centre, world space (3,).
+            target: Point the optical axis passes through, world space (3,).
+            up: World direction that appears upward in the image; must not be parallel to the view.
+            width: Image width, pixels.
+            height: Image height, pixels.
+            fov_y_degrees: Vertical field of view, degrees in (0, 180). Square pixels, centred principal point.
+        """
+        eye = np.asarray(eye, dtype=np.float64)
+        target = np.asarray(target, dtype=np.float64)
+        up = np.asarray(up, dtype=np.float64)
+        if eye.shape != (3,) or target.shape != (3,) or up.shape != (3,):
+            raise CameraError("eye, target and up must be 3-vectors")
+        if not (0.0 < fov_y_degrees < 180.0):
+            raise CameraError(f"fov_y_degrees must be in (0, 180), got {fov_y_degrees}")
+        forward = target - eye
+        if np.linalg.norm(forward) < 1e-12:
+            raise CameraError("eye and target coincide")
+        forward /= np.linalg.norm(forward)
+        right = np.cross(forward, up)
+        if np.linalg.norm(right) < 1e-9 * max(np.linalg.norm(up), 1e-300):
+            raise CameraError("up is parallel to the viewing direction")
+        right /= np.linalg.norm(right)
+        down = np.cross(forward, right)
+        rot = np.stack([right, down, forward])
+        w2c = np.eye(4)
+        w2c[:3, :3] = rot
+        w2c[:3, 3] = -rot @ eye
+        f = 0.5 * height / math.tan(math.radians(fov_y_degrees) / 2.0)
+        return cls(width, height, f, f, width / 2.0, height / 2.0, w2c)
+
+    @classmethod
+    def orbit(
+        cls,
+        count: int,
+        target: Sequence[float],
+        radius: float,
+        up: Sequence[float],
+        width: int,
+        height: int,
+        fov_y_degrees: float,
+        *,
+        elevation_degrees: float = 15.0,
+        start_azimuth_degrees: float = 0.0,
+    ) -> list["Camera"]:
+        """``count`` cameras evenly spaced in azimuth on a circle around ``target``, all looking at it.
+
+        The circle lies at ``elevation_degrees`` above the plane perpendicular to ``up`` through the target,
+        at distance ``radius``. Azimuth 0 looks along the world axis most perpendicular to ``up``.
+        """
+        if count < 1:
+            raise CameraError(f"orbit needs at least one camera, got {count}")
+        if radius <= 0:
+            raise CameraError(f"orbit radius must be positive, got {radius}")
+        up_v = np.asarray(up, dtype=np.float64)
+        if up_v.shape != (3,) or np.linalg.norm(up_v) == 0:
+            raise CameraError("up must be a non-zero 3-vector")
+        up_v = up_v / np.linalg.norm(up_v)
+        seed = np.eye(3)[int(np.argmin(np.abs(up_v)))]
+        a = seed - up_v * (seed @ up_v)
+        a /= np.linalg.norm(a)
+        b = np.cross(up_v, a)
+        target_v = np.asarray(target, dtype=np.float64)
+        elev = math.radians(elevation_degrees)
+        cams = []
+        for i in range(count):
+            az = math.radians(start_azimuth_degrees) + 2.0 * math.pi * i / count
+            direction = math.cos(elev) * (math.cos(az) * a + math.sin(az) * b) + math.sin(elev) * up_v
+            cams.append(cls.look_at(target_v + radius * direction, target_v, up_v, width, height, fov_y_degrees))
+        return cams
+
+    # ---------------------------------------------------------------- JSON
+    def to_dict(self) -> dict:
+        """JSON-ready dict with keys width, height, fx, fy, cx, cy, world_to_camera (row-major 4×4 list)."""
+        return {
+            "width": self.width,
+            "height": self.height,
+            "fx": self.fx,
+            "fy": self.fy,
+            "cx": self.cx,
+            "cy": self.cy,
+            "world_to_camera": self.world_to_camera.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict, *, path: str | os.PathLike | None = None) -> "Camera":
+        """Camera from a dict as written by :meth:`to_dict`; errors name ``path`` when given."""
+        if not isinstance(data, dict):
+            raise CameraError(f"camera JSON must be an object, got {type(data).__name__}", path=path)
+        missing = [key for key in _JSON_KEYS if key not in data]
+        if missing:
+            raise CameraError(f"camera JSON is missing key(s): {', '.join(missing)}", path=path)
+        try:
+            return cls(**{key: data[key] for key in _JSON_KEYS})
+        except CameraError as exc:
+            raise CameraError(exc.reason, path=path) from None
+
+    def to_json(self, path: str | os.PathLike) -> None:
+        """Write the camera as JSON (atomically)."""
+        with atomic_output(path, "w") as handle:
+            json.dump(self.to_dict(), handle, indent=2)
+            handle.write("\n")
+
+    @classmethod
+    def from_json(cls, path: str | os.PathLike) -> "Camera":
+        """Read a camera JSON file written by :meth:`to_json` (or by hand with the same keys)."""
+        try:
+            with open(path, encoding="utf-8") as handle:
+                data = json.load(handle)
+        except FileNotFoundError:
+            raise CameraError("camera file does not exist", path=path) from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise CameraError(f"not valid JSON: {exc}", path=path) from None
+        return cls.from_dict(data, path=path)
