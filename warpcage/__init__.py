@@ -27,6 +27,8 @@ from .errors import (
     SplatDataError,
     WarpcageError,
 )
+from .mesh_splats import demo_mesh, load_mesh, splats_from_mesh
+from .scene_io import SceneDataWarning, load_scene, read_ply, read_splat, save_scene, write_ply, write_splat
 from .splats import GaussianSplats, SplatArrays
 
 __version__ = "0.1.0"
@@ -37,9 +39,19 @@ __all__ = [
     "CameraError",
     "GaussianSplats",
     "ModelError",
+    "SceneDataWarning",
     "SceneFormatError",
     "SketchError",
     "SplatArrays",
     "SplatDataError",
     "WarpcageError",
+    "demo_mesh",
+    "load_mesh",
+    "load_scene",
+    "read_ply",
+    "read_splat",
+    "save_scene",
+    "splats_from_mesh",
+    "write_ply",
+    "write_splat",
 ]

@@ -1,0 +1,606 @@
+"""Scene files: the INRIA 3DGS PLY layout (binary and ASCII), antimatter15 ``.splat``, and extension dispatch.
+
+Letters: N splats, K = (d + 1)² SH coefficients per colour channel, P properties per PLY vertex.
+
+Reading rules shared by every reader (the same rule for every file, stated once here):
+
+* Splats whose position, log-scale or SH coefficients are non-finite (NaN or ±inf), or whose opacity logit is
+  NaN, are **dropped**; one :class:`SceneDataWarning` names the file, the count and the first file index.
+* Opacity logits of ``+inf`` / ``-inf`` are **clamped** to ``±OPACITY_LOGIT_LIMIT`` (±20, opacity 1 − 2e-9 and
+  2e-9); one warning gives the count.
+* Quaternions (w, x, y, z) whose norm differs from 1 by more than ``1e-6`` are divided by their norm (sign kept);
+  a zero or non-finite quaternion among the kept splats raises :class:`SceneFormatError` with the count and the
+  first file index. Quaternions already unit length to 1e-6 are kept bit for bit, so write → read is exact.
+* Extra properties are carried as they are (no finiteness rule).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import pathlib
+import re
+import warnings
+
+import numpy as np
+from numpy.lib.recfunctions import structured_to_unstructured
+
+from .atomic_file import atomic_output
+from .errors import SceneFormatError, SplatDataError
+from .splats import SH_C0, GaussianSplats
+
+__all__ = [
+    "OPACITY_LOGIT_LIMIT",
+    "SCENE_EXTENSIONS",
+    "SceneDataWarning",
+    "load_scene",
+    "read_ply",
+    "read_splat",
+    "save_scene",
+    "write_ply",
+    "write_splat",
+]
+
+#: Opacity logits of ±inf are clamped to ±this value on read (sigmoid(20) = 1 − 2.06e-9).
+OPACITY_LOGIT_LIMIT = 20.0
+
+#: File extensions :func:`load_scene` and :func:`save_scene` understand (lower case).
+SCENE_EXTENSIONS = (".ply", ".splat", ".usd", ".usda", ".usdc", ".usdz")
+
+#: Quaternions within this distance of unit norm are left untouched on read.
+_QUAT_NORM_TOLERANCE = 1e-6
+
+#: Smallest linear scale a ``.splat`` file may hold; zero scales are raised to it before the log.
+_MIN_SPLAT_SCALE = 1e-30
+
+_MAX_HEADER_BYTES = 1 << 20
+
+_PLY_TYPES = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
+    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
+    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+}  # fmt: skip
+_PLY_FORMATS = {"ascii": None, "binary_little_endian": "<", "binary_big_endian": ">"}
+
+_REQUIRED = ("x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity",
+             "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3")  # fmt: skip
+_NORMALS = ("nx", "ny", "nz")
+_F_REST = re.compile(r"f_rest_(\d+)\Z")
+_DEGREE_OF_REST_COUNT = {0: 0, 9: 1, 24: 2, 45: 3}  # number of f_rest_* properties -> SH degree
+
+# antimatter15 .splat record: 32 bytes, little-endian.
+_SPLAT_RECORD = np.dtype([("position", "<f4", (3,)), ("scale", "<f4", (3,)), ("rgba", "u1", (4,)),
+                          ("rot", "u1", (4,))])  # fmt: skip
+
+
+class SceneDataWarning(UserWarning):
+    """A scene file was readable but some values were dropped, clamped or could not be stored."""
+
+
+# ============================================================================ PLY header
+
+
+@dataclasses.dataclass
+class _Property:
+    name: str
+    type_name: str  # PLY type of a scalar property, or of the items of a list property
+    count_type: str | None = None  # PLY type of the length prefix of a list property; None for scalars
+
+
+@dataclasses.dataclass
+class _Element:
+    name: str
+    count: int
+    properties: list[_Property]
+
+    def record_size(self) -> int | None:
+        """Bytes per instance in a binary file, or None when a list property makes it variable."""
+        if any(p.count_type is not None for p in self.properties):
+            return None
+        return sum(np.dtype(_PLY_TYPES[p.type_name]).itemsize for p in self.properties)
+
+
+@dataclasses.dataclass
+class _PlyHeader:
+    format: str
+    elements: list[_Element]
+    size: int  # bytes up to and including the end_header line
+
+
+def _read_ply_header(handle, path: str) -> _PlyHeader:
+    first = handle.readline(64)
+    if not first:
+        raise SceneFormatError("empty file, expected a PLY file", path=path)
+    if first.rstrip(b"\r\n") != b"ply":
+        raise SceneFormatError(f"not a PLY file: first line is {first[:20]!r}, expected b'ply'", path=path)
+    size = len(first)
+    fmt = None
+    elements: list[_Element] = []
+    while True:
+        raw = handle.readline(_MAX_HEADER_BYTES)
+        size += len(raw)
+        if not raw:
+            raise SceneFormatError("PLY header has no end_header line", path=path)
+        if size > _MAX_HEADER_BYTES or not raw.endswith(b"\n"):
+            raise SceneFormatError(f"PLY header has no end_header line in its first {size} bytes", path=path)
+        line = raw.decode("latin-1").strip()
+        words = line.split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        keyword = words[0]
+        if keyword == "end_header":
+            break
+        if keyword == "format":
+            if len(words) != 3 or words[1] not in _PLY_FORMATS:
+                raise SceneFormatError(f"unsupported PLY format line {line!r} (expected ascii, "
+                                       "binary_little_endian or binary_big_endian)", path=path)
+            if fmt is not None:
+                raise SceneFormatError("PLY header has two format lines", path=path)
+            fmt = words[1]
+        elif keyword == "element":
+            if len(words) != 3 or not words[2].isdigit():
+                raise SceneFormatError(f"bad PLY element line {line!r} (expected 'element NAME COUNT')",
+                                       path=path)
+            elements.append(_Element(words[1], int(words[2]), []))
+        elif keyword == "property":
+            if not elements:
+                raise SceneFormatError(f"PLY property line {line!r} comes before any element", path=path)
+            elements[-1].properties.append(_parse_property(words, line, path))
+            names = [p.name for p in elements[-1].properties]
+            if names.count(names[-1]) > 1:
+                raise SceneFormatError(f"element {elements[-1].name!r} has property {names[-1]!r} twice",
+                                       path=path)
+        else:
+            raise SceneFormatError(f"unknown PLY header line {line[:60]!r}", path=path)
+    if fmt is None:
+        raise SceneFormatError("PLY header has no format line", path=path)
+    return _PlyHeader(fmt, elements, size)
+
+
+def _parse_property(words: list[str], line: str, path: str) -> _Property:
+    if len(words) == 3 and words[1] in _PLY_TYPES:
+        return _Property(words[2], words[1])
+    if len(words) == 5 and words[1] == "list" and words[2] in _PLY_TYPES and words[3] in _PLY_TYPES:
+        return _Property(words[4], words[3], count_type=words[2])
+    raise SceneFormatError(f"bad PLY property line {line!r}", path=path)
+
+
+@dataclasses.dataclass
+class _VertexLayout:
+    """Which vertex properties feed which splat fields."""
+
+    rest: list[str]  # f_rest_0 .. f_rest_{3(K-1)-1}
+    extra: list[str]  # further float properties, in file order
+    dropped: list[str]  # further non-float properties (not kept)
+
+
+def _vertex_layout(element: _Element, path: str) -> _VertexLayout:
+    by_name = {p.name: p for p in element.properties}
+    lists = [p.name for p in element.properties if p.count_type is not None]
+    if lists:
+        raise SceneFormatError(f"vertex element has list properties {lists}; the 3DGS layout has scalars only",
+                               path=path)
+    missing = [name for name in _REQUIRED if name not in by_name]
+    if missing:
+        raise SceneFormatError(f"vertex element lacks required 3DGS properties: {' '.join(missing)}", path=path)
+    rest_index = {int(m.group(1)): p.name for p in element.properties if (m := _F_REST.match(p.name))}
+    if len(rest_index) not in _DEGREE_OF_REST_COUNT or sorted(rest_index) != list(range(len(rest_index))):
+        raise SceneFormatError(f"vertex element has {len(rest_index)} f_rest_* properties; expected "
+                               "f_rest_0.. with 0, 9, 24 or 45 of them (SH degree 0..3)", path=path)
+    rest = [rest_index[i] for i in range(len(rest_index))]
+    for name in (*_REQUIRED, *rest):
+        if _PLY_TYPES[by_name[name].type_name][0] != "f":
+            raise SceneFormatError(f"property {name} has type {by_name[name].type_name}, expected float "
+                                   "(float, float32, double or float64)", path=path)
+    known = set(_REQUIRED) | set(rest) | set(_NORMALS)
+    others = [p for p in element.properties if p.name not in known]
+    return _VertexLayout(rest=rest,
+                         extra=[p.name for p in others if _PLY_TYPES[p.type_name][0] == "f"],
+                         dropped=[p.name for p in others if _PLY_TYPES[p.type_name][0] != "f"])
+
+
+# ============================================================================ PLY data
+
+
+def _open_for_read(path: str):
+    try:
+        return open(path, "rb")
+    except OSError as error:
+        raise SceneFormatError(f"cannot open: {error.strerror}", path=path) from None
+
+
+def _binary_vertex_table(handle, header: _PlyHeader, vertex_at: int, path: str) -> np.ndarray:
+    """Read the vertex element of a binary PLY: shape [N, P] float32, columns in property order."""
+    endian = _PLY_FORMATS[header.format]
+    offset = header.size
+    for element in header.elements[:vertex_at]:
+        size = element.record_size()
+        if size is None:
+            lists = [p.name for p in element.properties if p.count_type is not None]
+            raise SceneFormatError(f"cannot skip element {element.name!r} before 'vertex': its list properties "
+                                   f"{lists} make its size unknown", path=path)
+        offset += size * element.count
+    vertex = header.elements[vertex_at]
+    dtype = np.dtype([(p.name, endian + _PLY_TYPES[p.type_name]) for p in vertex.properties])
+    vertex_end = offset + dtype.itemsize * vertex.count
+    file_size = os.fstat(handle.fileno()).st_size
+    if file_size < vertex_end:
+        raise SceneFormatError(f"truncated: the header promises {vertex.count} vertices ({dtype.itemsize} bytes "
+                               f"each) ending at byte {vertex_end}, but the file has {file_size} bytes", path=path)
+    sizes = [element.record_size() for element in header.elements[vertex_at + 1:]]
+    if all(size is not None for size in sizes):
+        expected = vertex_end + sum(s * e.count for s, e in zip(sizes, header.elements[vertex_at + 1:]))
+        if file_size < expected:
+            raise SceneFormatError(f"truncated: the header describes {expected} bytes, the file has {file_size}",
+                                   path=path)
+        trailing = file_size - expected
+        if trailing >= dtype.itemsize:
+            raise SceneFormatError(f"{trailing} bytes follow the data the header describes (at least one more "
+                                   f"vertex record of {dtype.itemsize} bytes): the element counts are wrong",
+                                   path=path)
+        if trailing:
+            handle.seek(expected)
+            if handle.read(trailing).strip(b" \t\r\n"):
+                warnings.warn(f"{path}: ignored {trailing} trailing bytes after the PLY data", SceneDataWarning,
+                              stacklevel=3)
+    handle.seek(offset)
+    records = np.frombuffer(handle.read(dtype.itemsize * vertex.count), dtype=dtype, count=vertex.count)
+    # One pass over the records (a view when every property is little-endian float32, the usual case).
+    table = structured_to_unstructured(records, dtype=np.float32)
+    return table.reshape(vertex.count, len(vertex.properties))
+
+
+def _ascii_vertex_table(handle, header: _PlyHeader, vertex_at: int, path: str) -> np.ndarray:
+    """Read the vertex element of an ASCII PLY (one instance per line): shape [N, P] float64."""
+    lines = [line for line in handle.read().splitlines() if line.strip()]
+    total = sum(element.count for element in header.elements)
+    if len(lines) < total:
+        raise SceneFormatError(f"truncated: the header promises {total} element lines, the file has {len(lines)}",
+                               path=path)
+    if len(lines) > total:
+        raise SceneFormatError(f"{len(lines) - total} non-empty lines follow the data the header describes: "
+                               "the element counts are wrong", path=path)
+    start = sum(element.count for element in header.elements[:vertex_at])
+    vertex = header.elements[vertex_at]
+    width = len(vertex.properties)
+    rows = [line.split() for line in lines[start:start + vertex.count]]
+    counts = np.fromiter(map(len, rows), dtype=np.int64, count=len(rows))
+    bad = np.nonzero(counts != width)[0]
+    if bad.size:
+        raise SceneFormatError(f"{bad.size} vertex row(s) have the wrong number of values; row {int(bad[0])} has "
+                               f"{int(counts[bad[0]])}, expected {width}", path=path)
+    flat = [token for row in rows for token in row]
+    try:
+        table = np.array(flat, dtype=np.bytes_).astype(np.float64).reshape(vertex.count, width)
+    except ValueError as error:
+        raise SceneFormatError(f"vertex data has a value that is not a number ({error})", path=path) from None
+    return table
+
+
+def read_ply(path: str | os.PathLike) -> GaussianSplats:
+    """Read a 3D Gaussian splat scene in the INRIA 3DGS PLY layout.
+
+    Accepts ``binary_little_endian``, ``binary_big_endian`` and ``ascii`` PLY with one ``vertex`` element holding
+    ``x y z f_dc_0..2 opacity scale_0..2 rot_0..3`` and optionally ``nx ny nz`` (ignored) and ``f_rest_*`` (0, 9,
+    24 or 45 of them: SH degree 0..3, channel-major, ``f_rest[c*(K-1) + j]`` = channel c of coefficient j+1).
+    Those properties may be ``float``/``float32``/``double``/``float64`` and are converted to float32. Further
+    float properties go to ``extra``; further non-float ones are dropped with a :class:`SceneDataWarning`.
+    Other elements before the vertex element are skipped (in a binary file only when they have no list
+    properties); elements after it are ignored, but must be complete when their size is known.
+
+    Counts: fewer bytes or lines than the header promises is an error. Binary bytes after the described data:
+    whitespace shorter than one vertex record (a stray newline) is ignored, other bytes shorter than a record give
+    a warning, a record or more is an error (the element counts are wrong). ASCII: one element instance per line,
+    blank lines ignored, any further non-empty line is an error.
+
+    Non-finite values follow the module rule (drop / clamp / normalise, see the module docstring).
+
+    Args:
+        path: The ``.ply`` file.
+
+    Returns:
+        The splats: ``means`` (N, 3), ``quats`` (N, 4) wxyz unit, ``log_scales`` (N, 3) log σ, ``opacity_logits``
+        (N,), ``sh`` (N, K, 3) raw with ``sh[:, 0] = f_dc``, ``extra`` name -> (N,); all float32, world units
+        of the file.
+
+    Raises:
+        SceneFormatError: not a PLY file, empty, truncated, inconsistent counts, missing or non-float required
+            properties, an unskippable element, ASCII rows of the wrong width, zero or non-finite quaternions.
+    """
+    path = os.fspath(path)
+    with _open_for_read(path) as handle:
+        header = _read_ply_header(handle, path)
+        vertex_at = [i for i, element in enumerate(header.elements) if element.name == "vertex"]
+        if len(vertex_at) != 1:
+            raise SceneFormatError(f"expected one 'vertex' element, found {len(vertex_at)} (elements: "
+                                   f"{[e.name for e in header.elements]})", path=path)
+        layout = _vertex_layout(header.elements[vertex_at[0]], path)
+        read = _ascii_vertex_table if header.format == "ascii" else _binary_vertex_table
+        table = read(handle, header, vertex_at[0], path)
+    if layout.dropped:
+        warnings.warn(f"{path}: dropped non-float vertex properties {layout.dropped}", SceneDataWarning,
+                      stacklevel=2)
+    n = header.elements[vertex_at[0]].count
+    column_of = {p.name: i for i, p in enumerate(header.elements[vertex_at[0]].properties)}
+
+    def gather(names) -> np.ndarray:
+        columns = [column_of[name] for name in names]
+        if columns and columns == list(range(columns[0], columns[0] + len(columns))):  # a run: slice (fast)
+            return np.array(table[:, columns[0]:columns[0] + len(columns)], dtype=np.float32)
+        return table[:, columns].astype(np.float32)
+
+    k = (_DEGREE_OF_REST_COUNT[len(layout.rest)] + 1) ** 2
+    sh = np.empty((n, k, 3), dtype=np.float32)
+    sh[:, 0] = gather(("f_dc_0", "f_dc_1", "f_dc_2"))
+    sh[:, 1:] = gather(layout.rest).reshape(n, 3, k - 1).transpose(0, 2, 1)
+    return _clean_splats(
+        path,
+        means=gather(("x", "y", "z")),
+        quats=gather(("rot_0", "rot_1", "rot_2", "rot_3")),
+        log_scales=gather(("scale_0", "scale_1", "scale_2")),
+        opacity_logits=gather(("opacity",))[:, 0],
+        sh=sh,
+        extra={name: gather((name,))[:, 0] for name in layout.extra},
+    )
+
+
+def _clean_splats(path: str, *, means, quats, log_scales, opacity_logits, sh, extra) -> GaussianSplats:
+    """Apply the module's reading rules (drop non-finite, clamp ±inf logits, normalise quaternions)."""
+    n = means.shape[0]
+    keep = (np.isfinite(means).all(axis=1) & np.isfinite(log_scales).all(axis=1)
+            & np.isfinite(sh).all(axis=(1, 2)) & ~np.isnan(opacity_logits))  # fmt: skip
+    file_index = np.arange(n)
+    if not keep.all():
+        first = int(np.argmin(keep))
+        warnings.warn(f"{path}: dropped {int((~keep).sum())} of {n} splats with non-finite position, scale or SH, "
+                      f"or NaN opacity (first at index {first})", SceneDataWarning, stacklevel=3)
+        means, quats, log_scales = means[keep], quats[keep], log_scales[keep]
+        opacity_logits, sh, file_index = opacity_logits[keep], sh[keep], file_index[keep]
+        extra = {name: value[keep] for name, value in extra.items()}
+    infinite = np.isinf(opacity_logits)
+    if infinite.any():
+        first = int(file_index[np.argmax(infinite)])
+        warnings.warn(f"{path}: clamped {int(infinite.sum())} infinite opacity logit(s) to ±{OPACITY_LOGIT_LIMIT:g} "
+                      f"(first at index {first})", SceneDataWarning, stacklevel=3)
+        limit = np.float32(OPACITY_LOGIT_LIMIT)
+        opacity_logits = np.where(infinite, np.copysign(limit, opacity_logits), opacity_logits).astype(np.float32)
+    norms = np.linalg.norm(quats.astype(np.float64), axis=1)
+    bad = ~np.isfinite(norms) | (norms == 0.0)
+    if bad.any():
+        raise SceneFormatError(f"{int(bad.sum())} quaternion(s) are zero or non-finite (first at splat index "
+                               f"{int(file_index[np.argmax(bad)])})", path=path)
+    off = np.abs(norms - 1.0) > _QUAT_NORM_TOLERANCE
+    if off.any():
+        quats = quats.copy()
+        quats[off] = (quats[off] / norms[off, None]).astype(np.float32)
+    return GaussianSplats(means, quats, log_scales, opacity_logits, sh, extra)
+
+
+# ============================================================================ PLY writing
+
+
+def _ply_property_names(splats: GaussianSplats, normals: bool, path: str) -> list[str]:
+    k = splats.sh.shape[1]
+    standard = ["x", "y", "z", *(_NORMALS if normals else ()), "f_dc_0", "f_dc_1", "f_dc_2",
+                *(f"f_rest_{i}" for i in range(3 * (k - 1))), "opacity", "scale_0", "scale_1", "scale_2",
+                "rot_0", "rot_1", "rot_2", "rot_3"]  # fmt: skip
+    reserved = set(_REQUIRED) | set(_NORMALS)
+    for name in splats.extra:
+        if not re.fullmatch(r"[!-~]+", name):
+            raise SplatDataError(f"extra property name {name!r} is not a PLY token (printable ASCII, no spaces)",
+                                 path=path)
+        if name in reserved or _F_REST.match(name):
+            raise SplatDataError(f"extra property name {name!r} collides with a 3DGS property", path=path)
+    return standard + list(splats.extra)
+
+
+def write_ply(splats: GaussianSplats, path: str | os.PathLike, *, binary: bool = True, normals: bool = True) -> None:
+    """Write splats as an INRIA 3DGS PLY file, atomically.
+
+    Property order is the reference trainer's: ``x y z nx ny nz f_dc_0..2 f_rest_* opacity scale_0..2 rot_0..3``,
+    then ``extra`` in its dict order; all ``float`` (float32). Normals are written as zeros (tools expect them).
+    Values are written as stored (raw log scales, logits, wxyz quaternions); :func:`read_ply` of the result gives
+    every value back bit for bit (ASCII uses 9 significant digits, which round-trips float32), provided the
+    quaternions are unit length to 1e-6 and the values are finite.
+
+    Args:
+        splats: The splats to write.
+        path: Destination ``.ply`` file; its folder is created if missing.
+        binary: ``binary_little_endian`` when True, ``ascii`` otherwise.
+        normals: Write the ``nx ny nz`` properties (zeros).
+
+    Raises:
+        SplatDataError: ``splats`` is not a :class:`GaussianSplats`, or an extra property name is not a PLY token
+            or collides with a 3DGS property.
+    """
+    path = os.fspath(path)
+    if not isinstance(splats, GaussianSplats):
+        raise SplatDataError(f"write_ply needs GaussianSplats, got {type(splats).__name__}", path=path)
+    names = _ply_property_names(splats, normals, path)
+    n = len(splats)
+    table = np.zeros((n, len(names)), dtype="<f4")
+    column = 0
+
+    def put(values: np.ndarray) -> None:
+        nonlocal column
+        values = values.reshape(n, int(np.prod(values.shape[1:])))
+        table[:, column:column + values.shape[1]] = values
+        column += values.shape[1]
+
+    put(splats.means)
+    column += 3 if normals else 0
+    put(splats.sh[:, 0])
+    put(splats.sh[:, 1:].transpose(0, 2, 1))  # channel-major f_rest
+    put(splats.opacity_logits)
+    put(splats.log_scales)
+    put(splats.quats)
+    for value in splats.extra.values():
+        put(value)
+    header = ["ply", f"format {'binary_little_endian' if binary else 'ascii'} 1.0",
+              "comment 3D Gaussian splats (INRIA 3DGS layout) written by warpcage", f"element vertex {n}",
+              *(f"property float {name}" for name in names), "end_header"]  # fmt: skip
+    with atomic_output(path, "wb") as handle:
+        handle.write(("\n".join(header) + "\n").encode("ascii"))
+        if binary:
+            handle.write(table.tobytes())
+        else:
+            np.savetxt(handle, table, fmt="%.9g")
+
+
+# ============================================================================ .splat (antimatter15)
+
+
+def read_splat(path: str | os.PathLike) -> GaussianSplats:
+    """Read an antimatter15 ``.splat`` file (32-byte records, no header).
+
+    Each record: float32 position ×3, float32 **linear** scale ×3, RGBA uint8, quaternion uint8 ×4 (w first,
+    ``q = (byte - 128) / 128``). Decoding: ``f_dc = (rgb/255 - 0.5) / SH_C0`` (SH degree 0), alpha is clamped to
+    [0.5/255, 1 - 0.5/255] before ``logit`` so opacity logits are finite (|logit| ≤ 6.24), scales of exactly 0
+    are raised to 1e-30 before ``log``; negative or non-finite scales give NaN log-scales and those splats are
+    dropped by the module rule, which also normalises the quaternions.
+
+    Args:
+        path: The ``.splat`` file. A zero-byte file is a valid scene of zero splats.
+
+    Returns:
+        The splats (SH degree 0, no ``extra``), float32, in the file's order.
+
+    Raises:
+        SceneFormatError: the size is not a multiple of 32 bytes, or a quaternion is all zero (bytes 128).
+    """
+    path = os.fspath(path)
+    with _open_for_read(path) as handle:
+        data = handle.read()
+    if len(data) % _SPLAT_RECORD.itemsize:
+        raise SceneFormatError(f"file size {len(data)} is not a multiple of {_SPLAT_RECORD.itemsize} bytes "
+                               "(antimatter15 .splat records)", path=path)
+    records = np.frombuffer(data, dtype=_SPLAT_RECORD)
+    scales = records["scale"].astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        log_scales = np.log(np.where(scales == 0.0, _MIN_SPLAT_SCALE, scales))
+    rgba = records["rgba"].astype(np.float64) / 255.0
+    alpha = np.clip(rgba[:, 3], 0.5 / 255.0, 1.0 - 0.5 / 255.0)
+    sh = ((rgba[:, :3] - 0.5) / SH_C0)[:, None, :]
+    return _clean_splats(
+        path,
+        means=records["position"].astype(np.float32),
+        quats=((records["rot"].astype(np.float64) - 128.0) / 128.0).astype(np.float32),
+        log_scales=log_scales.astype(np.float32),
+        opacity_logits=np.log(alpha / (1.0 - alpha)).astype(np.float32),
+        sh=sh.astype(np.float32),
+        extra={},
+    )
+
+
+def write_splat(splats: GaussianSplats, path: str | os.PathLike) -> None:
+    """Write splats as an antimatter15 ``.splat`` file (32-byte records), atomically, in the splats' order.
+
+    Encoding: position float32; scale ``exp(log_scales)`` float32; ``rgb = round(255·clip(SH_C0·f_dc + 0.5,
+    0, 1))``; ``alpha = round(255·sigmoid(opacity_logit))``; quaternion normalised then
+    ``round(clip(q·128 + 128, 0, 255))``, w first. Quantisation error on read-back: |Δ f_dc| ≤ 0.5/255/SH_C0
+    ≈ 0.007 inside the representable colour range, |Δ opacity| ≤ 0.5/255 (opacities below 0.5/255 or above
+    1 − 0.5/255 come back clamped there), rotations to about 1/128 per quaternion component. The format keeps
+    only degree-0 colour and no extra properties: when higher SH or ``extra`` would be lost, a
+    :class:`SceneDataWarning` says so.
+
+    Args:
+        splats: The splats to write.
+        path: Destination ``.splat`` file; its folder is created if missing.
+
+    Raises:
+        SplatDataError: ``splats`` is not a :class:`GaussianSplats`; non-finite DC colours, quaternions or NaN
+            opacities (they have no 8-bit code); a zero quaternion.
+    """
+    path = os.fspath(path)
+    if not isinstance(splats, GaussianSplats):
+        raise SplatDataError(f"write_splat needs GaussianSplats, got {type(splats).__name__}", path=path)
+    dc = splats.sh[:, 0].astype(np.float64)
+    quats = splats.quats.astype(np.float64)
+    norms = np.linalg.norm(quats, axis=1)
+    bad = ~np.isfinite(dc).all(axis=1) | ~np.isfinite(norms) | (norms == 0.0) | np.isnan(splats.opacity_logits)
+    if bad.any():
+        raise SplatDataError(f"{int(bad.sum())} splat(s) have non-finite DC colour, opacity or quaternion, or a "
+                             f"zero quaternion (first at index {int(np.argmax(bad))}); .splat cannot store them",
+                             path=path)
+    lost = []
+    if splats.sh_degree > 0:
+        lost.append(f"SH degree {splats.sh_degree} (kept degree 0)")
+    if splats.extra:
+        lost.append(f"extra properties {sorted(splats.extra)}")
+    if lost:
+        warnings.warn(f"{path}: the .splat format cannot store {' and '.join(lost)}", SceneDataWarning,
+                      stacklevel=2)
+    records = np.zeros(len(splats), dtype=_SPLAT_RECORD)
+    records["position"] = splats.means
+    with np.errstate(over="ignore"):
+        records["scale"] = np.exp(splats.log_scales.astype(np.float64)).astype(np.float32)
+        alpha = 1.0 / (1.0 + np.exp(-splats.opacity_logits.astype(np.float64)))
+    records["rgba"][:, :3] = np.rint(np.clip(SH_C0 * dc + 0.5, 0.0, 1.0) * 255.0)
+    records["rgba"][:, 3] = np.rint(alpha * 255.0)
+    records["rot"] = np.rint(np.clip(quats / norms[:, None] * 128.0 + 128.0, 0.0, 255.0))
+    with atomic_output(path, "wb") as handle:
+        handle.write(records.tobytes())
+
+
+# ============================================================================ dispatch
+
+
+def _extension(path: str) -> str:
+    ext = pathlib.Path(path).suffix.lower()
+    if ext not in SCENE_EXTENSIONS:
+        raise SceneFormatError(f"unknown scene file extension {ext or '(none)'!r}; supported: "
+                               f"{', '.join(SCENE_EXTENSIONS)}", path=path)
+    return ext
+
+
+def load_scene(path: str | os.PathLike) -> GaussianSplats:
+    """Read splats from a scene file, choosing the reader from the extension (case-insensitive).
+
+    ``.ply`` → :func:`read_ply`, ``.splat`` → :func:`read_splat`, ``.usd``/``.usda``/``.usdc``/``.usdz`` →
+    :func:`warpcage.usd_io.read_usd_splats`.
+
+    Args:
+        path: The scene file.
+
+    Returns:
+        The splats, float32, raw 3DGS parametrisation (see :class:`GaussianSplats`).
+
+    Raises:
+        SceneFormatError: an unknown extension (the message lists the supported ones) or an unreadable file.
+    """
+    path = os.fspath(path)
+    ext = _extension(path)
+    if ext == ".ply":
+        return read_ply(path)
+    if ext == ".splat":
+        return read_splat(path)
+    from warpcage.usd_io import read_usd_splats
+
+    return read_usd_splats(path)
+
+
+def save_scene(splats: GaussianSplats, path: str | os.PathLike) -> None:
+    """Write splats to a scene file, choosing the writer from the extension (case-insensitive), atomically.
+
+    ``.ply`` → :func:`write_ply` (binary, with zero normals), ``.splat`` → :func:`write_splat` (lossy: degree-0
+    colour, 8-bit colour/opacity/rotation), ``.usd``/``.usda``/``.usdc``/``.usdz`` →
+    :func:`warpcage.usd_io.write_usd_splats`.
+
+    Args:
+        splats: The splats to write.
+        path: Destination file.
+
+    Raises:
+        SceneFormatError: an unknown extension (the message lists the supported ones).
+    """
+    path = os.fspath(path)
+    ext = _extension(path)
+    if ext == ".ply":
+        write_ply(splats, path)
+    elif ext == ".splat":
+        write_splat(splats, path)
+    else:
+        from warpcage.usd_io import write_usd_splats
+
+        write_usd_splats(splats, path)
