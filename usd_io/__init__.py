@@ -1,1 +1,53 @@
-"""OpenUSD exchange for warpcage: the only part of the project that imports ``pxr``."""
+"""OpenUSD exchange for warpcage: the only part of the project that imports ``pxr``.
+
+* Splats ↔ ``UsdVol.ParticleField3DGaussianSplat`` (:mod:`.splats`), with ancestor transforms applied on read
+  (:mod:`.transform`, SH rotated too).
+* Cages ↔ guide ``UsdGeom.Mesh`` (:mod:`.cage`); OpenCV cameras ↔ ``UsdGeom.Camera`` (:mod:`.camera`).
+* Time-sampled animation of splats, cage and cameras (:mod:`.animation`).
+* Validation with ``pxr.UsdValidation`` plus warpcage's registered particle-field validator (:mod:`.validate`).
+
+Writers save atomically (temporary file beside the target, then rename; ``.usdz`` via
+``UsdUtils.CreateNewUsdzPackage``). Readers raise :class:`warpcage.SceneFormatError` naming the file.
+"""
+
+from .animation import iter_usd_frames, read_usd_time_codes, write_usd_animation
+from .cage import add_usd_cage, read_usd_cage
+from .camera import (
+    UsdCameraParameters,
+    add_usd_camera,
+    opencv_to_usd_camera,
+    read_usd_camera,
+    read_usd_cameras,
+    usd_to_opencv_camera,
+)
+from .splats import OPACITY_EPS, add_usd_splats, find_usd_splat_prims, read_usd_splats, write_usd_splats
+from .stage import create_usd_stage, open_usd_stage, save_usd_stage
+from .transform import rotate_sh, transform_splats
+from .validate import ValidationIssue, ValidationReport, validate_usd
+
+__all__ = [
+    "OPACITY_EPS",
+    "UsdCameraParameters",
+    "ValidationIssue",
+    "ValidationReport",
+    "add_usd_cage",
+    "add_usd_camera",
+    "add_usd_splats",
+    "create_usd_stage",
+    "find_usd_splat_prims",
+    "iter_usd_frames",
+    "open_usd_stage",
+    "opencv_to_usd_camera",
+    "read_usd_cage",
+    "read_usd_camera",
+    "read_usd_cameras",
+    "read_usd_splats",
+    "read_usd_time_codes",
+    "rotate_sh",
+    "save_usd_stage",
+    "transform_splats",
+    "usd_to_opencv_camera",
+    "validate_usd",
+    "write_usd_animation",
+    "write_usd_splats",
+]
