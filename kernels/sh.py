@@ -1,0 +1,93 @@
+"""Real spherical harmonics of the 3DGS renderer, degrees 0–3, and the view-dependent colour kernel.
+
+Basis and band order are those of the reference 3DGS code (Kerbl et al. 2023, ``forward.cu``
+``computeColorFromSH``): index 0 is the DC term, band 1 is ordered (−y, +z, −x), bands 2 and 3 follow the
+same real-SH convention. Coefficients are raw: colour = max(Σ_k c_k Y_k(dir) + 0.5, 0).
+
+The kernel here is loop-free, so ``wp.Tape`` differentiates it (gradients flow to the coefficients and, through
+the view direction, to the splat centres).
+"""
+
+import warp as wp
+
+SH_C0 = wp.constant(0.28209479177387814)
+SH_C1 = wp.constant(0.4886025119029199)
+SH_C2_0 = wp.constant(1.0925484305920792)
+SH_C2_1 = wp.constant(-1.0925484305920792)
+SH_C2_2 = wp.constant(0.31539156525252005)
+SH_C2_3 = wp.constant(-1.0925484305920792)
+SH_C2_4 = wp.constant(0.5462742152960396)
+SH_C3_0 = wp.constant(-0.5900435899266435)
+SH_C3_1 = wp.constant(2.890611442640554)
+SH_C3_2 = wp.constant(-0.4570457994644658)
+SH_C3_3 = wp.constant(0.3731763325901154)
+SH_C3_4 = wp.constant(-0.4570457994644658)
+SH_C3_5 = wp.constant(1.445305721320277)
+SH_C3_6 = wp.constant(-0.5900435899266435)
+
+
+@wp.func
+def sh_radiance(coeffs: wp.array2d[wp.vec3], i: int, degree: int, d: wp.vec3) -> wp.vec3:
+    """Σ_k c_k Y_k(d) for splat ``i`` (without the +0.5 offset and clamp).
+
+    Args:
+        coeffs: Raw SH coefficients, shape [N, K], vec3 (RGB), K >= (degree + 1)².
+        i: Splat index.
+        degree: SH degree in 0..3.
+        d: Unit view direction (splat centre minus camera centre, normalised), world space.
+    """
+    result = SH_C0 * coeffs[i, 0]
+    if degree > 0:
+        x = d[0]
+        y = d[1]
+        z = d[2]
+        result = result - SH_C1 * y * coeffs[i, 1] + SH_C1 * z * coeffs[i, 2] - SH_C1 * x * coeffs[i, 3]
+        if degree > 1:
+            xx = x * x
+            yy = y * y
+            zz = z * z
+            xy = x * y
+            yz = y * z
+            xz = x * z
+            result = (
+                result
+                + SH_C2_0 * xy * coeffs[i, 4]
+                + SH_C2_1 * yz * coeffs[i, 5]
+                + SH_C2_2 * (2.0 * zz - xx - yy) * coeffs[i, 6]
+                + SH_C2_3 * xz * coeffs[i, 7]
+                + SH_C2_4 * (xx - yy) * coeffs[i, 8]
+            )
+            if degree > 2:
+                result = (
+                    result
+                    + SH_C3_0 * y * (3.0 * xx - yy) * coeffs[i, 9]
+                    + SH_C3_1 * xy * z * coeffs[i, 10]
+                    + SH_C3_2 * y * (4.0 * zz - xx - yy) * coeffs[i, 11]
+                    + SH_C3_3 * z * (2.0 * zz - 3.0 * xx - 3.0 * yy) * coeffs[i, 12]
+                    + SH_C3_4 * x * (4.0 * zz - xx - yy) * coeffs[i, 13]
+                    + SH_C3_5 * z * (xx - yy) * coeffs[i, 14]
+                    + SH_C3_6 * x * (xx - 3.0 * yy) * coeffs[i, 15]
+                )
+    return result
+
+
+@wp.kernel
+def evaluate_sh_colors_kernel(
+    means: wp.array[wp.vec3],
+    coeffs: wp.array2d[wp.vec3],
+    degree: int,
+    camera_position: wp.vec3,
+    colors: wp.array[wp.vec3],
+):
+    """colors[i] = max(Σ_k c_k Y_k(normalise(means[i] − camera_position)) + 0.5, 0), shape [N], vec3.
+
+    A splat exactly at the camera centre uses the direction +z (its colour is never seen: it is culled).
+    """
+    i = wp.tid()
+    offset = means[i] - camera_position
+    distance = wp.length(offset)
+    direction = wp.vec3(0.0, 0.0, 1.0)
+    if distance > 1.0e-20:
+        direction = offset / distance
+    rgb = sh_radiance(coeffs, i, degree, direction) + wp.vec3(0.5, 0.5, 0.5)
+    colors[i] = wp.vec3(wp.max(rgb[0], 0.0), wp.max(rgb[1], 0.0), wp.max(rgb[2], 0.0))

@@ -1,0 +1,455 @@
+"""Tests of the differentiable splat rasterizer against the float64 dense reference in ``ref_raster.py``."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import warp as wp
+from PIL import Image
+from ref_raster import min_threshold_margin, rasterize_ref
+
+from warpcage import Camera, GaussianSplats, SplatDataError, WarpcageError
+from warpcage.rasterize import Rasterizer, depth_to_unit, rasterize, render, save_png
+from warpcage.rotation import quat_wxyz_to_matrix
+
+BACKGROUND = (0.1, 0.25, 0.4)
+
+
+def random_splats(rng, n, *, degree=3, k=None, spread=1.0, scale=(0.08, 0.25), logit=(-1.5, 0.8), sh_std=0.2):
+    """Random splats in a cube of half-side ``spread`` around the origin."""
+    k = (degree + 1) ** 2 if k is None else k
+    quats = rng.normal(size=(n, 4))
+    quats /= np.linalg.norm(quats, axis=1, keepdims=True)
+    sh = rng.normal(size=(n, k, 3)) * sh_std
+    return GaussianSplats(
+        rng.uniform(-spread, spread, (n, 3)),
+        quats,
+        np.log(rng.uniform(scale[0], scale[1], (n, 3))),
+        rng.uniform(logit[0], logit[1], n),
+        sh,
+    )
+
+
+def camera(width=40, height=32, eye=(0.3, 0.2, -4.0)) -> Camera:
+    return Camera.look_at(eye, [0.0, 0.0, 0.0], [0.0, -1.0, 0.0], width, height, 50.0)
+
+
+def host_inputs(splats: GaussianSplats) -> dict:
+    """The exact float32 values the device sees, as float64 reference inputs."""
+    return {
+        "means": splats.means.astype(np.float64),
+        "covs": splats.covariances().astype(np.float32).astype(np.float64),
+        "opacities": splats.opacities.astype(np.float64),
+        "sh": splats.sh.astype(np.float64),
+    }
+
+
+def device_inputs(host: dict, device, requires_grad=False):
+    kw = {"device": device, "requires_grad": requires_grad}
+    return (
+        wp.array(host["means"].astype(np.float32), dtype=wp.vec3, **kw),
+        wp.array(host["covs"].astype(np.float32), dtype=wp.mat33, **kw),
+        wp.array(host["opacities"].astype(np.float32), dtype=wp.float32, **kw),
+        wp.array(host["sh"].astype(np.float32), dtype=wp.vec3, **kw),
+    )
+
+
+def reference(host: dict, cam: Camera, degree: int, background=BACKGROUND, decisions=None):
+    return rasterize_ref(host["means"], host["covs"], host["opacities"], host["sh"], cam, degree, background,
+                         decisions=decisions)
+
+
+def assert_images_close(out, ref, atol=2e-5):
+    img = out.numpy()
+    np.testing.assert_allclose(img.rgb, ref["rgb"], atol=atol, rtol=0)
+    np.testing.assert_allclose(img.alpha, ref["alpha"], atol=atol, rtol=0)
+    np.testing.assert_allclose(img.depth, ref["depth"], atol=atol * max(1.0, np.abs(ref["depth"]).max()), rtol=0)
+
+
+# ---------------------------------------------------------------- forward
+@pytest.mark.parametrize("n, width, height, seed", [(30, 40, 32, 0), (200, 37, 29, 1), (120, 24, 48, 2)])
+def test_forward_matches_dense_reference(device, n, width, height, seed):
+    rng = np.random.default_rng(seed)
+    splats = random_splats(rng, n)
+    cam = camera(width, height)
+    host = host_inputs(splats)
+    # the scene's α values keep clear of the 1/255 cut by far more than float32 rounding
+    assert min_threshold_margin(host["means"], host["covs"], host["opacities"], cam) > 1e-6
+    out = rasterize(*device_inputs(host, device), cam, sh_degree=3, background=BACKGROUND)
+    ref, _ = reference(host, cam, 3)
+    assert ref["alpha"].max() > 0.5  # the scene really covers the image
+    assert_images_close(out, ref)
+    assert out.num_intersections == int(out.tile_counts.numpy().sum())
+
+
+@pytest.mark.parametrize("degree, k", [(0, 1), (1, 4), (2, 9), (3, 16), (0, 16), (1, 9), (2, 16)])
+def test_sh_degrees(device, degree, k):
+    rng = np.random.default_rng(10 + degree)
+    splats = random_splats(rng, 40, k=k, sh_std=0.4)
+    cam = camera(32, 24, eye=(1.5, -0.5, -3.5))
+    host = host_inputs(splats)
+    out = rasterize(*device_inputs(host, device), cam, sh_degree=degree, background=BACKGROUND)
+    ref, _ = reference(host, cam, degree)
+    assert_images_close(out, ref)
+    # colours from SH before compositing, including the clamp at zero
+    from ref_raster import sh_colors_ref
+
+    raw = sh_colors_ref(host["means"], host["sh"], degree, cam.position)
+    np.testing.assert_allclose(out.colors.numpy(), np.maximum(raw, 0.0), atol=2e-6)
+
+
+def test_empty_scene_gives_background(device):
+    cam = camera(20, 18)
+    empty = {"means": np.zeros((0, 3)), "covs": np.zeros((0, 3, 3)), "opacities": np.zeros(0),
+             "sh": np.zeros((0, 4, 3))}
+    arrays = device_inputs(empty, device, requires_grad=True)
+    tape = wp.Tape()
+    with tape:
+        out = rasterize(*arrays, cam, sh_degree=1, background=BACKGROUND)
+    tape.backward(grads={out.rgb: wp.ones((18, 20), dtype=wp.vec3, device=device)})
+    img = out.numpy()
+    np.testing.assert_array_equal(img.rgb, np.broadcast_to(np.float32(BACKGROUND), (18, 20, 3)))
+    np.testing.assert_array_equal(img.alpha, 0.0)
+    np.testing.assert_array_equal(img.depth, 0.0)
+    assert out.num_intersections == 0
+
+
+def test_single_splat(device):
+    host = {"means": np.array([[0.05, -0.1, 0.3]]), "covs": np.diag([0.04, 0.01, 0.02])[None],
+            "opacities": np.array([0.8]), "sh": np.array([[[0.3, -0.2, 0.1]]])}
+    cam = camera(33, 27)
+    out = rasterize(*device_inputs(host, device), cam, sh_degree=0, background=BACKGROUND)
+    ref, _ = reference(host, cam, 0)
+    assert_images_close(out, ref)
+    assert ref["alpha"].max() > 0.6
+
+
+def test_background_fills_uncovered_pixels(device):
+    host = {"means": np.array([[0.0, 0.0, 0.0]]), "covs": (np.eye(3) * 1e-4)[None],
+            "opacities": np.array([0.9]), "sh": np.zeros((1, 1, 3))}
+    cam = camera(48, 20)
+    img = rasterize(*device_inputs(host, device), cam, sh_degree=0, background=(0.2, 0.5, 0.7)).numpy()
+    far = img.alpha == 0.0
+    assert far.sum() > 0.9 * far.size
+    np.testing.assert_array_equal(img.rgb[far], np.broadcast_to(np.float32([0.2, 0.5, 0.7]), (far.sum(), 3)))
+    assert img.depth[far].max() == 0.0
+
+
+def test_opaque_stack_clamps_alpha_and_stops_early(device):
+    """Opaque splats piled along the view axis: α clamps at 0.999 and T drops below 1e-4."""
+    n = 8
+    host = {"means": np.stack([np.zeros(n), np.zeros(n), np.linspace(-1.0, 1.0, n)], axis=1),
+            "covs": np.repeat((np.eye(3) * 0.3**2)[None], n, axis=0),
+            "opacities": np.full(n, 0.9999), "sh": np.random.default_rng(3).normal(size=(n, 1, 3)) * 0.3}
+    cam = camera(25, 25, eye=(0.0, 0.0, -4.0))  # odd size: the splats' centres fall on a pixel centre
+    out = rasterize(*device_inputs(host, device), cam, sh_degree=0, background=BACKGROUND)
+    ref, decisions = reference(host, cam, 0)
+    assert decisions.alpha_clamped.any()
+    assert (decisions.included.sum(axis=1) < n).any()  # some pixels stopped before the last splat
+    assert_images_close(out, ref)
+    # T stops just above 1e-4: coverage exceeds one splat's 0.999 but never reaches 1 − 1e-4
+    assert 0.999 < out.numpy().alpha.max() <= 1.0 - 1e-4 + 1e-7
+
+
+# ---------------------------------------------------------------- edge cases
+def test_degenerate_and_out_of_view_splats_are_safe(device):
+    rng = np.random.default_rng(4)
+    normal = host_inputs(random_splats(rng, 12, degree=1))
+    cam = camera(40, 32, eye=(0.0, 0.0, -4.0))
+    rot = cam.rotation
+    eye = cam.position
+
+    def world(cam_point):  # camera-space point -> world
+        return rot.T @ np.asarray(cam_point, float) + eye
+
+    special_means = [
+        world([0.0, 0.0, -1.0]),   # behind the camera
+        world([0.0, 0.0, 0.005]),  # in front of the camera but before the near plane
+        world([0.01, 0.0, 0.03]),  # just past the near plane: enormous footprint, larger than the image
+        world([50.0, 0.0, 3.0]),   # far outside the image
+        world([0.0, 0.0, 2.0]),    # zero opacity
+        world([0.2, 0.1, 3.5]),    # zero covariance (becomes the 0.3 px² low-pass blob)
+        world([-0.3, 0.2, 3.8]),   # rank-1 covariance
+        world([0.1, -0.1, 4.0]),   # NaN covariance
+        world([0.0, 0.3, 3.0]),    # negative definite covariance
+        eye,                       # at the camera centre
+        world([0.0, 0.0, 6.0]),    # huge splat, covers every tile
+    ]
+    m = len(special_means)
+    covs = np.repeat((np.eye(3) * 0.05**2)[None], m, axis=0)
+    covs[2] = np.eye(3) * 0.01**2
+    covs[5] = 0.0
+    covs[6] = np.outer([1.0, 2.0, 0.5], [1.0, 2.0, 0.5]) * 0.01
+    covs[7] = np.nan
+    covs[8] = -np.eye(3) * 0.04
+    covs[10] = np.eye(3) * 3.0**2
+    opac = np.full(m, 0.6)
+    opac[4] = 0.0
+    opac[10] = 0.3
+    host = {
+        "means": np.concatenate([normal["means"], np.array(special_means)]),
+        "covs": np.concatenate([normal["covs"], covs]),
+        "opacities": np.concatenate([normal["opacities"], opac]),
+        "sh": np.concatenate([normal["sh"], rng.normal(size=(m, 4, 3)) * 0.2]),
+    }
+    arrays = device_inputs(host, device, requires_grad=True)
+    h, w = cam.height, cam.width
+    tape = wp.Tape()
+    with tape:
+        out = rasterize(*arrays, cam, sh_degree=1, background=BACKGROUND)
+    tape.backward(grads={out.rgb: wp.ones((h, w), dtype=wp.vec3, device=device),
+                         out.alpha: wp.ones((h, w), dtype=float, device=device),
+                         out.depth: wp.ones((h, w), dtype=float, device=device)})
+    img = out.numpy()
+    for image in (img.rgb, img.alpha, img.depth):
+        assert np.all(np.isfinite(image))
+    ref, _ = reference(host, cam, 1)
+    assert_images_close(out, ref, atol=5e-5)
+    base = len(normal["means"])
+    counts = out.tile_counts.numpy()[base:]
+    num_tiles = ((w + 15) // 16) * ((h + 15) // 16)
+    assert list(counts[[0, 1, 3, 4, 7, 9]]) == [0] * 6
+    assert counts[2] == num_tiles and counts[10] == num_tiles
+    assert counts[5] > 0 and counts[6] > 0
+    grads = [arrays[0].grad.numpy(), arrays[1].grad.numpy(), arrays[2].grad.numpy(), arrays[3].grad.numpy()]
+    for g in grads:
+        assert np.all(np.isfinite(g))
+    for culled in (0, 1, 3, 4, 7, 9):
+        for g in grads:
+            assert not np.any(g[base + culled]), f"culled splat {culled} got a gradient"
+    assert np.any(grads[0][base + 10])  # the huge splat is differentiable
+
+
+# ---------------------------------------------------------------- gradients
+def _frozen_loss(host, cam, degree, decisions, weights, background=BACKGROUND):
+    ref, _ = reference(host, cam, degree, background, decisions=decisions)
+    return sum(float((ref[key] * weights[key]).sum()) for key in weights)
+
+
+def _check_gradients(host, grads, cam, degree, weights, rng, *, directions=3, entries=4, rtol=1e-4):
+    """Directional and per-entry central differences of the frozen-decision float64 loss vs ``grads``."""
+    _, decisions = reference(host, cam, degree)
+    step = 1e-6
+    for name in ("means", "covs", "opacities", "sh"):
+        value, grad = host[name], grads[name]
+        probes = [rng.normal(size=value.shape) for _ in range(directions)]
+        for flat in rng.choice(value.size, size=min(entries, value.size), replace=False):
+            probe = np.zeros(value.size)
+            probe[flat] = 1.0
+            probes.append(probe.reshape(value.shape))
+        for probe in probes:
+            plus = dict(host, **{name: value + step * probe})
+            minus = dict(host, **{name: value - step * probe})
+            fd = (_frozen_loss(plus, cam, degree, decisions, weights)
+                  - _frozen_loss(minus, cam, degree, decisions, weights)) / (2 * step)
+            analytic = float((grad * probe).sum())
+            scale = np.abs(grad).max() * np.abs(probe).sum() + 1e-12
+            # float32 accumulation error scales with the largest gradient entries, hence the absolute term
+            assert abs(analytic - fd) <= rtol * abs(fd) + 1e-5 * scale, (name, analytic, fd)
+
+
+@pytest.mark.parametrize("outputs", [("rgb",), ("alpha",), ("depth",), ("rgb", "alpha", "depth")])
+def test_gradients_match_finite_differences(device, outputs):
+    rng = np.random.default_rng(5)
+    splats = random_splats(rng, 30)
+    cam = camera(40, 32)
+    host = host_inputs(splats)
+    h, w = cam.height, cam.width
+    weights = {"rgb": rng.normal(size=(h, w, 3)), "alpha": rng.normal(size=(h, w)), "depth": rng.normal(size=(h, w))}
+    weights = {key: weights[key] for key in outputs}
+    arrays = device_inputs(host, device, requires_grad=True)
+    tape = wp.Tape()
+    with tape:
+        out = rasterize(*arrays, cam, sh_degree=3, background=BACKGROUND)
+    dtype = {"rgb": wp.vec3, "alpha": wp.float32, "depth": wp.float32}
+    tape.backward(grads={getattr(out, key): wp.array(weights[key].astype(np.float32), dtype=dtype[key], device=device)
+                         for key in outputs})
+    grads = {"means": arrays[0].grad.numpy().astype(np.float64), "covs": arrays[1].grad.numpy().astype(np.float64),
+             "opacities": arrays[2].grad.numpy().astype(np.float64), "sh": arrays[3].grad.numpy().astype(np.float64)}
+    for key in ("means", "covs", "opacities"):
+        assert np.abs(grads[key]).max() > 0.0
+    _check_gradients(host, grads, cam, 3, weights, rng)
+
+
+def test_gradients_with_clamped_alpha_and_early_stop(device):
+    n = 6
+    rng = np.random.default_rng(6)
+    lateral = rng.uniform(-0.2, 0.2, (n, 2))
+    lateral[::2] = 0.0  # on the optical axis, which hits a pixel centre of the odd-sized image: α clamps
+    host = {"means": np.concatenate([lateral, np.linspace(-1.0, 1.0, n)[:, None]], axis=1),
+            "covs": np.repeat((np.eye(3) * 0.35**2)[None], n, axis=0) + np.diag([0.01, -0.005, 0.0])[None],
+            "opacities": np.array([0.9999, 0.99, 0.9995, 0.98, 0.9999, 0.97]),
+            "sh": rng.normal(size=(n, 4, 3)) * 0.3}
+    cam = camera(25, 21, eye=(0.0, 0.0, -4.0))
+    weights = {"rgb": rng.normal(size=(21, 25, 3)), "alpha": rng.normal(size=(21, 25)),
+               "depth": rng.normal(size=(21, 25))}
+    _, decisions = reference(host, cam, 1)
+    assert decisions.alpha_clamped.any() and (decisions.included.sum(axis=1) < n).any()
+    arrays = device_inputs(host, device, requires_grad=True)
+    tape = wp.Tape()
+    with tape:
+        out = rasterize(*arrays, cam, sh_degree=1, background=BACKGROUND)
+    tape.backward(grads={out.rgb: wp.array(weights["rgb"].astype(np.float32), dtype=wp.vec3, device=device),
+                         out.alpha: wp.array(weights["alpha"].astype(np.float32), device=device),
+                         out.depth: wp.array(weights["depth"].astype(np.float32), device=device)})
+    grads = {"means": arrays[0].grad.numpy(), "covs": arrays[1].grad.numpy(), "opacities": arrays[2].grad.numpy(),
+             "sh": arrays[3].grad.numpy()}
+    _check_gradients(host, {k: v.astype(np.float64) for k, v in grads.items()}, cam, 1, weights, rng,
+                     rtol=3e-4)
+
+
+@wp.kernel
+def weighted_sum_kernel(rgb: wp.array2d[wp.vec3], weights: wp.array2d[wp.vec3], loss: wp.array[float]):
+    i, j = wp.tid()
+    wp.atomic_add(loss, 0, wp.dot(rgb[i, j], weights[i, j]))
+
+
+def test_scalar_loss_from_taped_kernel(device):
+    """tape.backward(loss) through a further Warp kernel equals tape.backward(grads=...)."""
+    rng = np.random.default_rng(7)
+    host = host_inputs(random_splats(rng, 25, degree=2))
+    cam = camera(30, 22)
+    weights = rng.normal(size=(22, 30, 3)).astype(np.float32)
+    weights_wp = wp.array(weights, dtype=wp.vec3, device=device)
+    results = []
+    for use_loss_kernel in (True, False):
+        arrays = device_inputs(host, device, requires_grad=True)
+        tape = wp.Tape()
+        with tape:
+            out = rasterize(*arrays, cam, sh_degree=2)
+            if use_loss_kernel:
+                loss = wp.zeros(1, dtype=float, device=device, requires_grad=True)
+                wp.launch(weighted_sum_kernel, dim=(22, 30), inputs=[out.rgb, weights_wp], outputs=[loss],
+                          device=device)
+        if use_loss_kernel:
+            tape.backward(loss)
+            np.testing.assert_allclose(loss.numpy()[0], (out.numpy().rgb * weights).sum(), rtol=1e-4)
+        else:
+            tape.backward(grads={out.rgb: weights_wp})
+        results.append([a.grad.numpy() for a in arrays])
+    for with_kernel, direct in zip(*results):
+        np.testing.assert_allclose(with_kernel, direct, rtol=1e-4, atol=1e-6 * np.abs(direct).max())
+
+
+# ---------------------------------------------------------------- invariance
+def test_rigid_motion_of_scene_and_camera_leaves_image_unchanged(device):
+    rng = np.random.default_rng(8)
+    host = host_inputs(random_splats(rng, 60, degree=0))
+    cam = camera(36, 28)
+    axis_angle = rng.normal(size=4)
+    rot = quat_wxyz_to_matrix((axis_angle / np.linalg.norm(axis_angle))[None])[0]
+    shift = np.array([0.7, -1.2, 2.5])
+    moved = dict(host, means=host["means"] @ rot.T + shift,
+                 covs=np.einsum("ij,njk,lk->nil", rot, host["covs"], rot))
+    motion = np.eye(4)
+    motion[:3, :3] = rot
+    motion[:3, 3] = shift
+    moved_cam = Camera(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy,
+                       cam.world_to_camera @ np.linalg.inv(motion))
+    a = rasterize(*device_inputs(host, device), cam, sh_degree=0, background=BACKGROUND).numpy()
+    b = rasterize(*device_inputs(moved, device), moved_cam, sh_degree=0, background=BACKGROUND).numpy()
+    assert a.alpha.max() > 0.5
+    np.testing.assert_allclose(b.rgb, a.rgb, atol=2e-4)
+    np.testing.assert_allclose(b.alpha, a.alpha, atol=2e-4)
+    np.testing.assert_allclose(b.depth, a.depth, atol=2e-4 * a.depth.max())
+
+
+# ---------------------------------------------------------------- the reusable plan
+def test_rasterizer_grows_and_reuses_buffers(device):
+    rng = np.random.default_rng(9)
+    host = host_inputs(random_splats(rng, 50))
+    cam = camera(40, 32)
+    arrays = device_inputs(host, device)
+    plan = Rasterizer(capacity=1)
+    first = plan(*arrays, cam, sh_degree=3).numpy()
+    assert plan.capacity >= 50
+    grown = plan.capacity
+    again = plan(*arrays, cam, sh_degree=3)
+    assert plan.capacity == grown
+    np.testing.assert_array_equal(again.numpy().rgb, first.rgb)
+    ref, _ = reference(host, cam, 3, (0.0, 0.0, 0.0))
+    np.testing.assert_allclose(first.rgb, ref["rgb"], atol=2e-5)
+
+
+def test_sync_free_mode_reports_overflow_and_recovers(device):
+    rng = np.random.default_rng(11)
+    host = host_inputs(random_splats(rng, 50))
+    cam = camera(40, 32)
+    arrays = device_inputs(host, device)
+    plan = Rasterizer(capacity=8, sync_free=True)
+    out = plan(*arrays, cam, sh_degree=3, background=BACKGROUND)
+    assert out.num_intersections is None
+    assert plan.overflowed()
+    for _ in range(20):
+        out = plan(*arrays, cam, sh_degree=3, background=BACKGROUND)
+        if not plan.overflowed():
+            break
+    assert not plan.overflowed()
+    ref, _ = reference(host, cam, 3)
+    assert_images_close(out, ref)
+    # gradients of the sync-free path equal those of the default path
+    grads = []
+    for render_fn in (plan, rasterize):
+        arrays = device_inputs(host, device, requires_grad=True)
+        tape = wp.Tape()
+        with tape:
+            out = render_fn(*arrays, cam, sh_degree=3, background=BACKGROUND)
+        tape.backward(grads={out.alpha: wp.ones((32, 40), dtype=float, device=device),
+                             out.rgb: wp.ones((32, 40), dtype=wp.vec3, device=device)})
+        grads.append([a.grad.numpy() for a in arrays])
+    for sync_free_grad, default_grad in zip(*grads):
+        assert np.abs(default_grad).max() > 0.0
+        np.testing.assert_allclose(sync_free_grad, default_grad, rtol=1e-5, atol=1e-6 * np.abs(default_grad).max())
+
+
+def test_reusing_a_rasterizer_before_backward_raises(device):
+    rng = np.random.default_rng(12)
+    host = host_inputs(random_splats(rng, 10, degree=0))
+    arrays = device_inputs(host, device, requires_grad=True)
+    plan = Rasterizer()
+    tape = wp.Tape()
+    with tape:
+        out = plan(*arrays, camera(16, 16), sh_degree=0)
+        plan(*arrays, camera(16, 16, eye=(1.0, 0.0, -4.0)), sh_degree=0)
+    with pytest.raises(WarpcageError, match="called again"):
+        tape.backward(grads={out.rgb: wp.ones((16, 16), dtype=wp.vec3, device=device)})
+
+
+# ---------------------------------------------------------------- validation and host helpers
+def test_bad_inputs_raise_clear_errors():
+    host = host_inputs(random_splats(np.random.default_rng(13), 4, degree=1))
+    means, covs, opac, sh = device_inputs(host, "cpu")
+    cam = camera(16, 16)
+    with pytest.raises(SplatDataError, match="sh_degree"):
+        rasterize(means, covs, opac, sh, cam, sh_degree=4)
+    with pytest.raises(SplatDataError, match="needs 9"):
+        rasterize(means, covs, opac, sh, cam, sh_degree=2)
+    with pytest.raises(SplatDataError, match="opacities has 3 rows"):
+        rasterize(means, covs, opac[:3], sh, cam, sh_degree=1)
+    with pytest.raises(SplatDataError, match="means must be"):
+        rasterize(wp.zeros(4, dtype=wp.vec4), covs, opac, sh, cam, sh_degree=1)
+    with pytest.raises(WarpcageError, match="background"):
+        rasterize(means, covs, opac, sh, cam, sh_degree=1, background=(0.0, np.nan, 0.0))
+    with pytest.raises(WarpcageError, match="camera"):
+        rasterize(means, covs, opac, sh, "camera.json", sh_degree=1)
+
+
+def test_render_and_png_helpers(tmp_path):
+    splats = random_splats(np.random.default_rng(14), 40, degree=1)
+    cam = camera(30, 20)
+    img = render(splats, cam, device="cpu", background=(1.0, 1.0, 1.0))
+    assert img.rgb.shape == (20, 30, 3) and img.alpha.shape == (20, 30) and img.depth.shape == (20, 30)
+    save_png(img.rgb, tmp_path / "rgb.png")
+    unit = depth_to_unit(img.depth, img.alpha)
+    covered = img.alpha >= 0.05
+    assert unit[~covered].max(initial=0.0) == 0.0
+    assert np.isclose(unit[covered].max(), 1.0) and np.isclose(unit[covered].min(), 0.1)
+    save_png(unit, tmp_path / "depth.png", bit_depth=16)
+    with Image.open(tmp_path / "rgb.png") as picture:
+        assert picture.size == (30, 20) and picture.mode == "RGB"
+        np.testing.assert_allclose(np.asarray(picture) / 255.0, np.clip(img.rgb, 0, 1), atol=0.5 / 255 + 1e-6)
+    with Image.open(tmp_path / "depth.png") as picture:
+        assert picture.size == (30, 20)
+        np.testing.assert_allclose(np.asarray(picture) / 65535.0, unit, atol=0.5 / 65535 + 1e-6)
+    with pytest.raises(WarpcageError):
+        save_png(np.zeros((4, 4, 3)), tmp_path / "bad.png", bit_depth=16)

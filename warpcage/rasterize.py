@@ -1,0 +1,536 @@
+"""Differentiable tile-based rasterization of 3D Gaussian splats (3DGS / gsplat conventions) on Warp.
+
+Stages, each a kernel in ``warpcage.kernels``:
+
+1. ``projection.project_gaussians_kernel``: EWA projection, culling and tile footprint (taped: Warp's
+   autodiff differentiates it).
+2. ``sh.evaluate_sh_colors_kernel``: view-dependent colour from SH (taped).
+3. Binning: prefix sum of tile counts, one (tile|depth, splat) pair per touched tile, radix sort, tile ranges,
+   and a gather of the projected splats into sorted order.
+4. ``raster.composite_tiles_forward_kernel``: per-pixel front-to-back compositing.
+5. Backward: ``raster.composite_tiles_backward_kernel`` is inserted on the active ``wp.Tape`` with
+   ``Tape.record_func``; the Tape then runs the adjoints of stages 2 and 1.
+
+Inside ``with wp.Tape() as tape:``, ``tape.backward(grads={out.rgb: ..., out.alpha: ..., out.depth: ...})`` (or
+the backward of any further taped Warp kernels that read the outputs) accumulates into ``.grad`` of the means,
+covariances, opacities and SH arrays that have ``requires_grad``. As with every Warp array, gradients
+accumulate: zero them between iterations (``tape.zero()``).
+
+Memory is O(N + intersections + pixels). With ``sync_free=False`` (the default) each call reads one int32
+(the intersection count) back to the host, like gsplat does; ``sync_free=True`` never syncs and sorts a
+fixed-capacity buffer instead (check :meth:`Rasterizer.overflowed` from time to time).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from collections.abc import Sequence
+
+import numpy as np
+import warp as wp
+
+from warpcage.kernels import projection as projection_kernels
+from warpcage.kernels import raster as raster_kernels
+from warpcage.kernels import sh as sh_kernels
+
+from .atomic_file import atomic_output
+from .camera import Camera
+from .errors import CameraError, SplatDataError, WarpcageError
+from .splats import GaussianSplats
+
+__all__ = [
+    "RasterOutput",
+    "Rasterizer",
+    "RenderedImage",
+    "depth_to_unit",
+    "rasterize",
+    "render",
+    "save_png",
+]
+
+#: Splats closer to the camera than this (camera-space z) are culled.
+NEAR_PLANE = 0.01
+#: Splats farther than this are culled.
+FAR_PLANE = 1.0e10
+TILE_SIZE = 16
+_PIXELS_PER_TILE = TILE_SIZE * TILE_SIZE
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderedImage:
+    """A rendered image on the host.
+
+    Attributes:
+        rgb: Composited colour plus T_final·background, shape (H, W, 3), float32 (not clamped).
+        alpha: Coverage 1 − T_final in [0, 1], shape (H, W), float32.
+        depth: Alpha-weighted camera-space depth Σ α_i T_i z_i (not divided by alpha), shape (H, W), float32.
+    """
+
+    rgb: np.ndarray
+    alpha: np.ndarray
+    depth: np.ndarray
+
+
+@dataclasses.dataclass(eq=False)
+class RasterOutput:
+    """Device outputs of :func:`rasterize` (views of the owning :class:`Rasterizer`'s buffers).
+
+    Attributes:
+        rgb: Colour, shape (H, W), vec3.
+        alpha: 1 − T_final, shape (H, W), float32.
+        depth: Alpha-weighted camera-space z (not normalised by alpha), shape (H, W), float32.
+        means2d: Projected centres (u, v) in pixels, shape [N], vec2 (zero for culled splats).
+        conics: Inverse 2D covariances (xx, xy, yy), shape [N], vec3 (zero for culled splats).
+        depths: Camera-space z of the centres, shape [N], float32 (zero for culled splats).
+        colors: View-dependent RGB from SH, shape [N], vec3.
+        tile_counts: Number of 16×16 tiles each splat touches, shape [N], int32 (0 = culled).
+        num_intersections: Total (tile, splat) pairs, or None in sync-free mode (not read back).
+    """
+
+    rgb: wp.array
+    alpha: wp.array
+    depth: wp.array
+    means2d: wp.array
+    conics: wp.array
+    depths: wp.array
+    colors: wp.array
+    tile_counts: wp.array
+    num_intersections: int | None
+
+    def numpy(self) -> RenderedImage:
+        """Copy the images to the host (synchronises)."""
+        return RenderedImage(
+            rgb=self.rgb.numpy().reshape(self.rgb.shape + (3,)),
+            alpha=self.alpha.numpy(),
+            depth=self.depth.numpy(),
+        )
+
+
+def _camera_struct(camera: Camera) -> projection_kernels.PinholeCamera:
+    cam = projection_kernels.PinholeCamera()
+    cam.rotation = wp.mat33(*camera.rotation.astype(np.float32).ravel())
+    cam.translation = wp.vec3(*camera.translation.astype(np.float32))
+    cam.position = wp.vec3(*camera.position.astype(np.float32))
+    cam.fx = float(camera.fx)
+    cam.fy = float(camera.fy)
+    cam.cx = float(camera.cx)
+    cam.cy = float(camera.cy)
+    cam.width = int(camera.width)
+    cam.height = int(camera.height)
+    cam.near = NEAR_PLANE
+    cam.far = FAR_PLANE
+    return cam
+
+
+def _active_tape() -> wp.Tape | None:
+    """The ``wp.Tape`` currently recording, if any (Warp keeps it on its runtime object)."""
+    context = getattr(getattr(wp, "_src", None), "context", None)
+    runtime = getattr(context, "runtime", None)
+    return getattr(runtime, "tape", None)
+
+
+def _check_array(name: str, array, dtype, ndim: int) -> None:
+    if not isinstance(array, wp.array):
+        raise SplatDataError(f"{name} must be a warp array, got {type(array).__name__}")
+    if array.dtype != dtype or array.ndim != ndim:
+        raise SplatDataError(
+            f"{name} must be a {ndim}-D warp array of {wp.types.type_repr(dtype)}, "
+            f"got {array.ndim}-D {wp.types.type_repr(array.dtype)}"
+        )
+
+
+def _check_inputs(means, covariances, opacities, sh, camera, sh_degree, background) -> tuple[int, wp.vec3]:
+    _check_array("means", means, wp.vec3, 1)
+    _check_array("covariances", covariances, wp.mat33, 1)
+    _check_array("opacities", opacities, wp.float32, 1)
+    _check_array("sh", sh, wp.vec3, 2)
+    n = means.shape[0]
+    for name, array in (("covariances", covariances), ("opacities", opacities), ("sh", sh)):
+        if array.shape[0] != n:
+            raise SplatDataError(f"{name} has {array.shape[0]} rows but means has {n}")
+        if array.device != means.device:
+            raise SplatDataError(f"{name} is on {array.device} but means is on {means.device}")
+    if isinstance(sh_degree, bool) or not isinstance(sh_degree, (int, np.integer)) or not 0 <= sh_degree <= 3:
+        raise SplatDataError(f"sh_degree must be an integer in 0..3, got {sh_degree!r}")
+    if sh.shape[1] < (sh_degree + 1) ** 2:
+        raise SplatDataError(
+            f"sh has {sh.shape[1]} coefficients per splat but degree {sh_degree} needs {(sh_degree + 1) ** 2}"
+        )
+    if not isinstance(camera, Camera):
+        raise CameraError(f"camera must be a warpcage Camera, got {type(camera).__name__}")
+    try:
+        bg = np.asarray(background, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise WarpcageError(f"background must be three numbers, got {background!r}") from None
+    if bg.shape != (3,) or not np.all(np.isfinite(bg)):
+        raise WarpcageError(f"background must be three finite numbers, got {background!r}")
+    return n, wp.vec3(*bg.astype(np.float32))
+
+
+class Rasterizer:
+    """Owns the buffers of one differentiable render and reuses them across calls.
+
+    A call overwrites the previous call's outputs and internals, so a Rasterizer holds ONE image at a time:
+    render several views on one tape with one Rasterizer per view (the backward of a render whose
+    Rasterizer has been called again raises :class:`WarpcageError`). Buffers are reallocated only when N,
+    the image size or the intersection count outgrow them.
+
+    Args:
+        capacity: Initial capacity for (tile, splat) pairs; grows by ``growth`` when exceeded.
+        growth: Factor by which the pair buffers grow past the needed size.
+        sync_free: If False (default), each call reads the pair count back to the host (one int32, one
+            synchronisation), grows the buffers when needed and sorts exactly that many pairs. If True, it never
+            synchronises: it sorts ``capacity`` pairs (padding keys fill the rest) and drops pairs past the
+            capacity, raising a device flag that :meth:`overflowed` reads; call :meth:`reserve` then (and
+            re-render) — this mode is what CUDA graph capture needs.
+    """
+
+    def __init__(self, *, capacity: int = 1 << 16, growth: float = 1.5, sync_free: bool = False):
+        if capacity < 1:
+            raise WarpcageError(f"capacity must be positive, got {capacity}")
+        if growth < 1.0:
+            raise WarpcageError(f"growth must be >= 1, got {growth}")
+        self._capacity = int(capacity)
+        self._growth = float(growth)
+        self._sync_free = bool(sync_free)
+        self._device = None
+        self._n = -1
+        self._image_size = None
+        self._pair_buffers_size = 0
+        self._generation = 0
+        self._overflow = None
+        self._camera = None
+        self._camera_kernel = None
+
+    # ---------------------------------------------------------------- capacity
+    @property
+    def capacity(self) -> int:
+        """Number of (tile, splat) pairs the buffers hold."""
+        return self._capacity
+
+    def reserve(self, capacity: int) -> None:
+        """Make room for at least ``capacity`` (tile, splat) pairs (reallocated at the next call)."""
+        self._capacity = max(self._capacity, int(capacity))
+
+    def overflowed(self) -> bool:
+        """True if a sync-free call since the last check dropped pairs (synchronises). When it did, the
+        capacity is grown to ``growth`` × the last call's pair count, so one re-render gives the correct
+        image."""
+        if self._overflow is None:
+            return False
+        flag = bool(self._overflow.numpy()[0])
+        if flag:
+            needed = int(self._tile_offsets[self._n - 1 : self._n].numpy()[0]) if self._n > 0 else 0
+            self._capacity = max(self._capacity, int(math.ceil(max(needed, 1) * self._growth)))
+            self._overflow.zero_()
+        return flag
+
+    # ---------------------------------------------------------------- buffers
+    def _allocate(self, n: int, width: int, height: int, device) -> None:
+        device = wp.get_device(device)
+        if device != self._device:
+            self._device = device
+            self._n = -1
+            self._image_size = None
+            self._pair_buffers_size = 0
+            self._overflow = wp.zeros(1, dtype=wp.int32, device=device)
+        if n != self._n:
+            self._n = n
+            grad = {"device": device, "requires_grad": True}
+            self._means2d = wp.zeros(n, dtype=wp.vec2, **grad)
+            self._conics = wp.zeros(n, dtype=wp.vec3, **grad)
+            self._depths = wp.zeros(n, dtype=wp.float32, **grad)
+            self._opacities = wp.zeros(n, dtype=wp.float32, **grad)
+            self._colors = wp.zeros(n, dtype=wp.vec3, **grad)
+            self._tile_rects = wp.zeros(n, dtype=wp.vec4i, device=device)
+            self._tile_counts = wp.zeros(n, dtype=wp.int32, device=device)
+            self._tile_offsets = wp.zeros(n, dtype=wp.int32, device=device)
+        if (width, height) != self._image_size:
+            self._image_size = (width, height)
+            self._tiles_x = (width + TILE_SIZE - 1) // TILE_SIZE
+            self._tiles_y = (height + TILE_SIZE - 1) // TILE_SIZE
+            num_tiles = self._tiles_x * self._tiles_y
+            self._tile_starts = wp.zeros(num_tiles, dtype=wp.int32, device=device)
+            self._tile_ends = wp.zeros(num_tiles, dtype=wp.int32, device=device)
+            grad = {"device": device, "requires_grad": True}
+            self._rgb = wp.zeros((height, width), dtype=wp.vec3, **grad)
+            self._alpha = wp.zeros((height, width), dtype=wp.float32, **grad)
+            self._depth = wp.zeros((height, width), dtype=wp.float32, **grad)
+            self._final_transmittance = wp.zeros((height, width), dtype=wp.float32, device=device)
+            self._contributor_end = wp.zeros((height, width), dtype=wp.int32, device=device)
+        if self._pair_buffers_size < self._capacity:
+            self._pair_buffers_size = self._capacity
+            self._keys = wp.zeros(2 * self._capacity, dtype=wp.int64, device=device)
+            self._splat_ids = wp.zeros(2 * self._capacity, dtype=wp.int32, device=device)
+            self._sorted_splats = wp.zeros(self._capacity, dtype=raster_kernels.Splat2D, device=device)
+
+    def _bin(self, n: int, width: int, height: int, device) -> int:
+        """Prefix-sum the tile counts, emit (tile|depth, splat) pairs, sort them, find each tile's range and
+        gather the projected splats in sorted order. Returns the number of sorted entries."""
+        num_tiles = self._tiles_x * self._tiles_y
+        self._tile_starts.zero_()
+        self._tile_ends.zero_()
+        if self._sync_free:
+            count = self._capacity
+            self._keys[:count].fill_(num_tiles << 32)  # padding keys sort last and are skipped
+            if n > 0:
+                wp.utils.array_scan(self._tile_counts, self._tile_offsets, inclusive=True)
+        else:
+            count = 0
+            if n > 0:
+                wp.utils.array_scan(self._tile_counts, self._tile_offsets, inclusive=True)
+                count = int(self._tile_offsets[n - 1 : n].numpy()[0])  # the one host synchronisation
+            if count < 0:
+                raise WarpcageError("more than 2^31 tile intersections: render at a lower resolution or fewer splats")
+            if count > self._capacity:
+                self._capacity = int(math.ceil(count * self._growth))
+                self._allocate(n, width, height, device)
+        if n > 0:
+            wp.launch(
+                raster_kernels.emit_tile_keys_kernel,
+                dim=n,
+                inputs=[self._tile_rects, self._tile_offsets, self._depths, self._tiles_x, self._capacity],
+                outputs=[self._keys, self._splat_ids, self._overflow],
+                device=device,
+                record_tape=False,
+            )
+        if count > 0:
+            # keys hold tile ids < 2^(tile_bits) above 32 bits of depth: sort only those bits
+            tile_bits = max(1, int(num_tiles).bit_length())
+            wp.utils.radix_sort_pairs(self._keys, self._splat_ids, count, 0, 32 + tile_bits)
+            wp.launch(
+                raster_kernels.find_tile_ranges_kernel,
+                dim=count,
+                inputs=[self._keys, count, num_tiles],
+                outputs=[self._tile_starts, self._tile_ends],
+                device=device,
+                record_tape=False,
+            )
+            wp.launch(
+                raster_kernels.gather_sorted_splats_kernel,
+                dim=count,
+                inputs=[self._keys, self._splat_ids, num_tiles, self._means2d, self._conics, self._opacities,
+                        self._colors, self._depths],
+                outputs=[self._sorted_splats],
+                device=device,
+                record_tape=False,
+            )
+        return count
+
+    def _record_backward(self, tape: wp.Tape, background: wp.vec3, device) -> None:
+        """Put the compositing backward on ``tape``; it refuses to run once this Rasterizer rendered again."""
+        generation = self._generation
+        width, height = self._image_size
+        num_threads = self._tiles_x * self._tiles_y * _PIXELS_PER_TILE
+
+        def backward() -> None:
+            if generation != self._generation:
+                raise WarpcageError(
+                    "this render's Rasterizer was called again before tape.backward(); "
+                    "use one Rasterizer (or rasterize() call) per image on a tape"
+                )
+            wp.launch(
+                raster_kernels.composite_tiles_backward_kernel,
+                dim=num_threads,
+                inputs=[self._tile_starts, self._sorted_splats, self._splat_ids, background, width, height,
+                        self._tiles_x, self._final_transmittance, self._contributor_end,
+                        self._rgb.grad, self._alpha.grad, self._depth.grad],
+                outputs=[self._means2d.grad, self._conics.grad, self._opacities.grad, self._colors.grad,
+                         self._depths.grad],
+                device=device,
+                block_dim=_PIXELS_PER_TILE,
+                record_tape=False,
+            )
+
+        tape.record_func(
+            backward,
+            [self._rgb, self._alpha, self._depth, self._means2d, self._conics, self._depths, self._opacities,
+             self._colors],
+        )
+
+    # ---------------------------------------------------------------- render
+    def __call__(
+        self,
+        means: wp.array,
+        covariances: wp.array,
+        opacities: wp.array,
+        sh: wp.array,
+        camera: Camera,
+        *,
+        sh_degree: int,
+        background: Sequence[float] = (0.0, 0.0, 0.0),
+    ) -> RasterOutput:
+        """Render; same arguments and result as :func:`rasterize`."""
+        n, bg = _check_inputs(means, covariances, opacities, sh, camera, sh_degree, background)
+        device = means.device
+        width, height = camera.width, camera.height
+        self._allocate(n, width, height, device)
+        self._generation += 1
+        tape = _active_tape()
+        wants_grad = n > 0 and tape is not None and any(
+            a.requires_grad for a in (means, covariances, opacities, sh)
+        )
+        if camera is not self._camera:  # Camera is immutable: convert once per camera object
+            self._camera, self._camera_kernel = camera, _camera_struct(camera)
+        cam = self._camera_kernel
+        num_tiles = self._tiles_x * self._tiles_y
+
+        if wants_grad:
+            for array in (self._means2d, self._conics, self._depths, self._opacities, self._colors,
+                          self._rgb, self._alpha, self._depth):
+                array.grad.zero_()
+
+        # 1–2: projection and colour (recorded on the tape, differentiated by Warp)
+        wp.launch(
+            projection_kernels.project_gaussians_kernel,
+            dim=n,
+            inputs=[means, covariances, opacities, cam],
+            outputs=[self._means2d, self._conics, self._depths, self._opacities, self._tile_rects, self._tile_counts],
+            device=device,
+        )
+        wp.launch(
+            sh_kernels.evaluate_sh_colors_kernel,
+            dim=n,
+            inputs=[means, sh, int(sh_degree), cam.position],
+            outputs=[self._colors],
+            device=device,
+        )
+
+        # 3: binning
+        count = self._bin(n, width, height, device)
+        num_intersections = None if self._sync_free else count
+
+        # 4: compositing
+        wp.launch(
+            raster_kernels.composite_tiles_forward_kernel,
+            dim=num_tiles * _PIXELS_PER_TILE,
+            inputs=[self._tile_starts, self._tile_ends, self._sorted_splats, bg, width, height, self._tiles_x],
+            outputs=[self._rgb, self._alpha, self._depth, self._final_transmittance, self._contributor_end],
+            device=device,
+            block_dim=_PIXELS_PER_TILE,
+            record_tape=False,
+        )
+
+        # 5: hand-written compositing backward on the tape
+        if wants_grad:
+            self._record_backward(tape, bg, device)
+
+        return RasterOutput(
+            rgb=self._rgb,
+            alpha=self._alpha,
+            depth=self._depth,
+            means2d=self._means2d,
+            conics=self._conics,
+            depths=self._depths,
+            colors=self._colors,
+            tile_counts=self._tile_counts,
+            num_intersections=num_intersections,
+        )
+
+
+def rasterize(
+    means: wp.array,
+    covariances: wp.array,
+    opacities: wp.array,
+    sh: wp.array,
+    camera: Camera,
+    *,
+    sh_degree: int,
+    background: Sequence[float] = (0.0, 0.0, 0.0),
+    device=None,
+) -> RasterOutput:
+    """Render splats into ``camera`` with differentiable front-to-back alpha compositing.
+
+    Conventions are gsplat's / 3DGS's: OpenCV pinhole, pixel centres at +0.5, EWA projection with the Jacobian
+    clamped to 1.3× the half-FOV and +0.3 on the 2D covariance diagonal, α = min(0.999, o·exp(−½dᵀΣ2D⁻¹d)),
+    α < 1/255 skipped, compositing stops before T < 1e-4, 16×16 tiles. Splats with z < 0.01, non-finite data,
+    det Σ2D <= 0, opacity < 1/255, or no pixel in reach are culled (they get zero gradients).
+
+    Args:
+        means: Splat centres in world space, shape [N], vec3.
+        covariances: World-space covariances (full symmetric 3×3, world units²), shape [N], mat33.
+        opacities: Activated opacities in [0, 1], shape [N], float32.
+        sh: Raw SH coefficients, shape [N, K], vec3, K >= (sh_degree + 1)² (extra coefficients ignored);
+            colour = max(Σ_k c_k Y_k(dir) + 0.5, 0), dir = normalise(mean − camera centre), 3DGS basis.
+        camera: OpenCV pinhole camera (its width × height is the image size).
+        sh_degree: SH degree used, 0..3.
+        background: RGB added with weight T_final.
+        device: Must be None or the inputs' device (kept for API symmetry; the inputs' device is used).
+
+    Returns:
+        A :class:`RasterOutput` with ``rgb`` (H, W) vec3, ``alpha`` (H, W) and ``depth`` (H, W) float32 (the
+        alpha-weighted camera-space z, not normalised by alpha), plus the projected splats. Under an active
+        ``wp.Tape`` whose inputs require grad, ``tape.backward`` fills their ``.grad`` from the gradients of all
+        three images.
+    """
+    if device is not None and isinstance(means, wp.array) and wp.get_device(device) != means.device:
+        raise SplatDataError(f"device {device} differs from the inputs' device {means.device}")
+    return Rasterizer()(means, covariances, opacities, sh, camera, sh_degree=sh_degree, background=background)
+
+
+def render(
+    splats: GaussianSplats,
+    camera: Camera,
+    *,
+    device=None,
+    background: Sequence[float] = (0.0, 0.0, 0.0),
+) -> RenderedImage:
+    """Render a host splat set (no gradients) and return the images as numpy arrays.
+
+    Args:
+        splats: Splats in the 3DGS parametrisation; validated (finite values, unit quaternions) first.
+        camera: OpenCV pinhole camera.
+        device: Warp device to render on; None means Warp's default device.
+        background: RGB behind the splats.
+
+    Returns:
+        :class:`RenderedImage` with rgb (H, W, 3), alpha (H, W) and alpha-weighted depth (H, W), float32.
+    """
+    splats.validate()
+    arrays = splats.to_warp(device)
+    out = rasterize(arrays.means, arrays.covariances, arrays.opacities, arrays.sh, camera,
+                    sh_degree=arrays.sh_degree, background=background)
+    return out.numpy()
+
+
+def depth_to_unit(depth: np.ndarray, alpha: np.ndarray, *, min_alpha: float = 0.05) -> np.ndarray:
+    """Depth image for viewing: expected depth depth/alpha mapped linearly to [0.1, 1] (near = 1, far = 0.1)
+    over the pixels with alpha >= ``min_alpha``; other pixels are 0. Shape (H, W), float32."""
+    depth = np.asarray(depth, dtype=np.float64)
+    alpha = np.asarray(alpha, dtype=np.float64)
+    if depth.shape != alpha.shape or depth.ndim != 2:
+        raise WarpcageError(f"depth and alpha must be (H, W) arrays of one shape, got {depth.shape}, {alpha.shape}")
+    covered = alpha >= min_alpha
+    out = np.zeros(depth.shape, dtype=np.float32)
+    if covered.any():
+        expected = depth[covered] / alpha[covered]
+        lo, hi = expected.min(), expected.max()
+        t = (expected - lo) / (hi - lo) if hi > lo else np.zeros_like(expected)
+        out[covered] = (1.0 - 0.9 * t).astype(np.float32)
+    return out
+
+
+def save_png(image: np.ndarray, path: str | os.PathLike, *, bit_depth: int = 8) -> None:
+    """Write an image with values in [0, 1] (clipped) as a PNG, atomically.
+
+    Args:
+        image: (H, W, 3) RGB or (H, W) grayscale, float.
+        path: Destination ``.png`` file.
+        bit_depth: 8, or 16 (grayscale only, e.g. for depth).
+    """
+    from PIL import Image
+
+    array = np.asarray(image, dtype=np.float64)
+    if not (array.ndim == 2 or (array.ndim == 3 and array.shape[2] == 3)):
+        raise WarpcageError(f"image must be (H, W) or (H, W, 3), got shape {array.shape}", path=path)
+    if bit_depth not in (8, 16) or (bit_depth == 16 and array.ndim != 2):
+        raise WarpcageError("bit_depth must be 8, or 16 for a grayscale image", path=path)
+    array = np.nan_to_num(np.clip(array, 0.0, 1.0))
+    if bit_depth == 8:
+        picture = Image.fromarray(np.round(array * 255.0).astype(np.uint8))
+    else:
+        picture = Image.fromarray(np.round(array * 65535.0).astype(np.uint16))
+    with atomic_output(path, "wb") as handle:
+        picture.save(handle, format="PNG")
