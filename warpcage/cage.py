@@ -1,0 +1,896 @@
+"""Cages: closed triangle meshes around a splat scene, built automatically and validated.
+
+Letters: N splats, V cage vertices, F cage faces. Faces are counter-clockwise seen from outside (outward
+normals, positive signed volume), as everywhere in warpcage.
+
+The builder (:func:`build_cage`) follows the paper's recipe (§ implementation: "a triangulated offset surface
+using a function from Libigl that applies marching cubes on a grid of signed distance values"), with the
+SuGaR mesh replaced by a surface of the splats' own density:
+
+1. **Density field.** On a grid whose cell h is the longest side of the centres' quantile box over
+   ``resolution``, every Gaussian with opacity ≥ ``opacity_threshold`` adds ``o·exp(-½ dᵀ Σ'⁻¹ d)``
+   truncated at 3σ (Mahalanobis distance 3), where Σ' = Σ + (h/2)² I is the covariance low-passed by half
+   a cell so that splats thinner than a cell still register (the peak ``o`` is kept, so the field can
+   only grow). Splats with σ above 8 cells (haze, background) are left out.
+2. **Core surface.** ``igl.marching_cubes`` at ``density_threshold`` (the field is negated so faces come
+   out outward). Floaters are removed: connected components with non-positive volume (cavities, which
+   are filled, as are shells nested in others) or a volume below ``min_component_fraction`` of the largest
+   are dropped, and splats whose centres lie outside the grid box (the 0.1 %..99.9 % quantile box of the
+   centres, widened by a quarter of its size) are ignored.
+3. **Offset.** ``igl.offset_surface`` at ``margin`` (default ``DEFAULT_MARGIN_FRACTION`` of the core's
+   bounding-box diagonal): marching cubes on the winding-number signed distance, watertight and outward.
+4. **Decimation** to ``target_faces`` with ``igl.decimate`` (shortest edge first, midpoint placement) with
+   intersection blocking. On the fox scene it gives a smallest angle of ~18° and aspect ratio ~5 at 1000
+   faces, where ``igl.qslim`` (Garland & Heckbert 1997) keeps 3 % more volume but leaves 2–3° slivers that
+   condition Green coordinates and Jacobian fields badly; the volume lost is checked by the enclosure test.
+5. **Validation and repair** (:meth:`Cage.validate`): closed, edge- and vertex-manifold, consistently
+   outward, no self-intersections (``igl.predicates.find_self_intersections``, exact predicates), no
+   degenerate faces, every *required* splat centre inside (generalised winding number > ½, Jacobson et al.
+   2013) and at least ``min_clearance`` from the surface. Enclosure failures retry with the margin ×1.5;
+   surface failures retry with a shifted grid and, when ``robust`` allows, wrap the cage in a fTetWild
+   envelope (``pytetwild``; Hu et al. 2020): tetrahedralise, take the boundary, orient it outward.
+
+Required splats (unless the caller passes its own mask): opacity ≥ ``opacity_threshold`` and centre no
+farther than ``margin / 2`` outside the core surface. Every other splat is an outlier; the builder's final
+report (``cage.build_report``) still says, for *every* splat, whether its centre is inside
+(``report.inside``), so a caller can keep exactly the splats the cage can deform:
+``splats.subset(cage.build_report.inside)``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import os
+import pathlib
+import tempfile
+import time
+from typing import Literal
+
+import igl
+import igl.predicates
+import numpy as np
+
+from .atomic_file import atomic_output
+from .errors import CageError, SplatDataError
+from .splats import GaussianSplats
+
+__all__ = [
+    "DEFAULT_DENSITY_THRESHOLD",
+    "DEFAULT_MARGIN_FRACTION",
+    "DEFAULT_MIN_COMPONENT_FRACTION",
+    "DEFAULT_OPACITY_THRESHOLD",
+    "DEFAULT_RESOLUTION",
+    "DEFAULT_TARGET_FACES",
+    "Cage",
+    "CageReport",
+    "build_cage",
+    "envelope_cage",
+]
+
+#: Default face count of a built cage (the paper's cages have 376–1343 vertices, i.e. ~750–2700 faces).
+DEFAULT_TARGET_FACES = 1000
+#: Default offset margin as a fraction of the core surface's bounding-box diagonal.
+DEFAULT_MARGIN_FRACTION = 0.03
+#: Default grid cells along the longest side, for both the density field and the offset surface.
+DEFAULT_RESOLUTION = 64
+#: Default iso level of the density field Σ o·exp(-½ dᵀΣ'⁻¹d) (activated opacity units).
+DEFAULT_DENSITY_THRESHOLD = 0.3
+#: Default smallest activated opacity of a splat that contributes to the field (and may be required).
+DEFAULT_OPACITY_THRESHOLD = 0.05
+#: Default smallest component volume kept, as a fraction of the largest component's volume.
+DEFAULT_MIN_COMPONENT_FRACTION = 0.02
+
+_LOWPASS_CELLS = 0.5            # Σ' = Σ + (0.5 h)² I
+_STENCIL_RADII = (1, 2, 3, 4, 6, 8, 12, 16, 24)   # cube stencil half-widths in cells; larger Gaussians are cut
+_CHUNK_ENTRIES = 2_000_000      # splat × stencil entries evaluated per numpy batch
+_OVERSIZED_CELLS = 8.0          # splats with σ above this many cells (1/8 of the scene at 64) are ignored
+_QUANTILE = 1e-3                # grid box: quantile box of the centres …
+_BOX_WIDEN = 0.25               # … widened by this fraction of its size on each side
+_MIN_ANGLE_WARN_DEG = 2.0
+_ASPECT_WARN = 30.0
+
+
+# ====================================================================================== report
+@dataclasses.dataclass(eq=False)
+class CageReport:
+    """What :meth:`Cage.validate` found. ``ok`` is True exactly when ``problems`` is empty.
+
+    Attributes:
+        num_vertices, num_faces: Sizes V and F.
+        num_components: Connected components (by shared edges).
+        boundary_edges: Edges used by one face (0 for a closed mesh).
+        nonmanifold_edges: Edges used by more than two faces.
+        nonmanifold_vertices: Referenced vertices whose faces do not form a single fan.
+        misoriented_edges: Edges shared by two faces that traverse them in the same direction.
+        unreferenced_vertices: Vertices used by no face (they would make the NJF Laplacian singular).
+        degenerate_faces: Faces with (near) zero area (below 1e-12 of the squared bbox diagonal).
+        self_intersections: Pairs of faces that intersect other than at shared vertices or edges.
+        volume: Signed enclosed volume, world units³ (positive when outward).
+        inward_components: Components with non-positive signed volume.
+        min_angle_deg: Smallest interior angle over all faces, degrees.
+        max_aspect_ratio: Largest circumradius / (2 · inradius) over non-degenerate faces (1 = equilateral).
+        num_splats: N (0 when validated without splats).
+        num_required: Splats that must be inside.
+        num_inside: Splats whose centre is inside (winding number > ½).
+        required_outside: Required splats whose centre is outside.
+        min_clearance: Smallest distance from a required, inside centre to the cage surface, world units
+            (``inf`` without such centres).
+        required_clearance: The clearance the check demanded, world units.
+        too_close: Required, inside centres nearer the surface than ``required_clearance``.
+        inside: Per-splat mask of centres inside, shape (N,), bool; None without splats.
+        required: Per-splat mask of the splats that had to be inside, shape (N,), bool; None without splats.
+            For a built cage, ``~required`` marks the outliers the builder left out.
+        problems: One line per failed check.
+        warnings: One line per soft finding (poor triangles, several components).
+    """
+
+    num_vertices: int
+    num_faces: int
+    num_components: int
+    boundary_edges: int
+    nonmanifold_edges: int
+    nonmanifold_vertices: int
+    misoriented_edges: int
+    unreferenced_vertices: int
+    degenerate_faces: int
+    self_intersections: int
+    volume: float
+    inward_components: int
+    min_angle_deg: float
+    max_aspect_ratio: float
+    num_splats: int = 0
+    num_required: int = 0
+    num_inside: int = 0
+    required_outside: int = 0
+    min_clearance: float = math.inf
+    required_clearance: float = 0.0
+    too_close: int = 0
+    inside: np.ndarray | None = None
+    required: np.ndarray | None = None
+    problems: list[str] = dataclasses.field(default_factory=list)
+    warnings: list[str] = dataclasses.field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        """True when the cage is usable: a valid outward surface enclosing every required splat."""
+        return not self.problems
+
+    @property
+    def closed(self) -> bool:
+        """No boundary edges."""
+        return self.boundary_edges == 0
+
+    @property
+    def manifold(self) -> bool:
+        """Edge- and vertex-manifold."""
+        return self.nonmanifold_edges == 0 and self.nonmanifold_vertices == 0
+
+    @property
+    def oriented_outward(self) -> bool:
+        """Consistently oriented, and every component has positive volume."""
+        return self.misoriented_edges == 0 and self.inward_components == 0
+
+    @property
+    def surface_ok(self) -> bool:
+        """The mesh alone is a valid cage (ignoring the splats)."""
+        return (self.num_faces > 0 and self.closed and self.manifold and self.oriented_outward
+                and self.self_intersections == 0 and self.degenerate_faces == 0
+                and self.unreferenced_vertices == 0)
+
+    @property
+    def encloses_required(self) -> bool:
+        """Every required centre is inside with the demanded clearance."""
+        return self.required_outside == 0 and self.too_close == 0
+
+    @property
+    def inside_fraction(self) -> float:
+        """Fraction of all splat centres inside (1.0 without splats)."""
+        return self.num_inside / self.num_splats if self.num_splats else 1.0
+
+    def summary(self) -> str:
+        """A multi-line human-readable account of every check, ending with OK or the problems."""
+        yes = {True: "yes", False: "NO"}
+        lines = [
+            (f"cage: {self.num_vertices} vertices, {self.num_faces} faces, {self.num_components} component(s), "
+             f"volume {self.volume:.6g}"),
+            (f"  closed: {yes[self.closed]} ({self.boundary_edges} boundary edges)   "
+             f"manifold: {yes[self.manifold]} ({self.nonmanifold_edges} edges, {self.nonmanifold_vertices} "
+             f"vertices)   outward: {yes[self.oriented_outward]}"),
+            (f"  self-intersecting face pairs: {self.self_intersections}   degenerate faces: "
+             f"{self.degenerate_faces}   unreferenced vertices: {self.unreferenced_vertices}"),
+            f"  triangles: min angle {self.min_angle_deg:.2f} deg, max aspect ratio {self.max_aspect_ratio:.2f}",
+        ]
+        if self.num_splats:
+            lines.append(
+                f"  splats: {self.num_inside} of {self.num_splats} centres inside "
+                f"({100 * self.inside_fraction:.2f} %); required {self.num_required}, of which "
+                f"{self.required_outside} outside"
+            )
+            lines.append(f"  clearance of required centres: min {self.min_clearance:.6g} "
+                         f"(demanded {self.required_clearance:.6g}, {self.too_close} too close)")
+        for warning in self.warnings:
+            lines.append(f"  warning: {warning}")
+        if self.ok:
+            lines.append("OK")
+        else:
+            lines.append("NOT OK:")
+            lines.extend(f"  - {problem}" for problem in self.problems)
+        return "\n".join(lines)
+
+
+# ====================================================================================== cage
+@dataclasses.dataclass(eq=False)
+class Cage:
+    """A triangle cage mesh.
+
+    Attributes:
+        vertices: Vertex positions, world units, shape (V, 3), float64.
+        faces: Vertex indices of each triangle, counter-clockwise seen from outside, shape (F, 3), int32.
+        build_log: What produced this cage, one line a step (builder stages, repairs, the file it came from).
+        build_report: The builder's final :class:`CageReport` against the splats it was built for, or None.
+            It describes the cage as built; re-run :meth:`validate` after editing ``vertices``.
+
+    Construction checks shapes, finiteness and index range (raising :class:`CageError`), not topology:
+    purpose-built invalid meshes can be held and validated.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    build_log: list[str] = dataclasses.field(default_factory=list)
+    build_report: CageReport | None = None
+
+    def __post_init__(self) -> None:
+        vertices = np.asarray(self.vertices)
+        faces = np.asarray(self.faces)
+        if vertices.ndim != 2 or vertices.shape[1] != 3 or vertices.dtype.kind not in "fiu":
+            raise CageError(f"cage vertices must be a numeric (V, 3) array, got shape {vertices.shape}, "
+                            f"dtype {vertices.dtype}")
+        if faces.ndim != 2 or faces.shape[1] != 3 or (faces.size and faces.dtype.kind not in "iu"):
+            raise CageError(f"cage faces must be an integer (F, 3) array, got shape {faces.shape}, dtype {faces.dtype}")
+        if faces.shape[0] == 0:
+            raise CageError("cage has no faces")
+        if not np.all(np.isfinite(vertices)):
+            raise CageError(f"cage has {int((~np.isfinite(vertices)).any(axis=1).sum())} non-finite vertices")
+        if faces.min() < 0 or faces.max() >= vertices.shape[0]:
+            raise CageError(f"cage face indices must lie in [0, {vertices.shape[0]}), got range "
+                            f"[{int(faces.min())}, {int(faces.max())}]")
+        self.vertices = np.ascontiguousarray(vertices, dtype=np.float64)
+        self.faces = np.ascontiguousarray(faces, dtype=np.int32)
+        self.build_log = list(self.build_log)
+
+    def __repr__(self) -> str:
+        return f"Cage(V={len(self.vertices)}, F={len(self.faces)})"
+
+    # ------------------------------------------------------------------ geometry
+    def face_normals(self) -> np.ndarray:
+        """Unit outward face normals, shape (F, 3), float64 (zero for degenerate faces)."""
+        cross = _face_cross(self.vertices, self.faces)
+        norm = np.linalg.norm(cross, axis=1, keepdims=True)
+        return np.divide(cross, norm, out=np.zeros_like(cross), where=norm > 0.0)
+
+    def face_areas(self) -> np.ndarray:
+        """Triangle areas, world units², shape (F,), float64."""
+        return 0.5 * np.linalg.norm(_face_cross(self.vertices, self.faces), axis=1)
+
+    def volume(self) -> float:
+        """Signed enclosed volume Σ_f p0·(p1×p2)/6, world units³ (positive for an outward closed cage)."""
+        return float(_signed_volumes(self.vertices, self.faces).sum())
+
+    def with_vertices(self, vertices: np.ndarray) -> Cage:
+        """The same topology with new positions (e.g. a deformed cage), shape (V, 3); ``build_log`` is kept."""
+        vertices = np.asarray(vertices, dtype=np.float64)
+        if vertices.shape != self.vertices.shape:
+            raise CageError(f"new cage vertices must have shape {self.vertices.shape}, got {vertices.shape}")
+        return Cage(vertices, self.faces.copy(), list(self.build_log))
+
+    # ------------------------------------------------------------------ validation
+    def validate(self, splats: GaussianSplats | None = None, *, required: np.ndarray | None = None,
+                 min_clearance: float = 0.0) -> CageReport:
+        """Check that this cage can deform ``splats``: see :class:`CageReport` for every quantity.
+
+        Args:
+            splats: Scene whose Gaussian centres must be enclosed; None checks the mesh alone.
+            required: Boolean mask, shape (N,), of the splats that must be inside; None means all of them.
+            min_clearance: Smallest allowed distance from a required centre to the surface, world units.
+
+        Returns:
+            The report; ``report.ok`` tells whether the cage is usable, ``report.summary()`` explains.
+        """
+        return _validate(self.vertices, self.faces, splats, required, float(min_clearance))
+
+    # ------------------------------------------------------------------ files
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> Cage:
+        """Read a triangle cage from OBJ, OFF (own parsers), PLY or STL (trimesh, ``process=False``).
+
+        Vertex order is kept exactly as in the file (unreferenced vertices included), so a rest cage and a
+        deformed cage written by :meth:`save` keep their vertex correspondence. Polygons are split into
+        triangle fans (which adds faces but never moves vertices) and logged; STL, a triangle soup, has its
+        bit-identical corner positions merged in order of first appearance.
+
+        Raises:
+            CageError: unreadable file, unknown extension, no faces, bad indices or non-finite positions.
+        """
+        path = pathlib.Path(path)
+        ext = path.suffix.lower()
+        if ext not in (".obj", ".off", ".ply", ".stl"):
+            raise CageError("unknown cage file extension (want .obj, .off, .ply or .stl)", path=path)
+        if not path.is_file():
+            raise CageError("cage file does not exist", path=path)
+        try:
+            if ext == ".obj":
+                vertices, faces, note = _read_obj(path)
+            elif ext == ".off":
+                vertices, faces, note = _read_off(path)
+            else:
+                vertices, faces, note = _read_with_trimesh(path, ext)
+        except CageError:
+            raise
+        except Exception as exc:       # parsers and trimesh raise many types on malformed files
+            raise CageError(f"unreadable cage file: {type(exc).__name__}: {exc}", path=path) from exc
+        if len(faces) == 0:
+            raise CageError("cage file has no triangle faces", path=path)
+        try:
+            line = f"loaded {ext[1:].upper()} {path} ({len(vertices)} vertices, {len(faces)} faces){note}"
+            cage = cls(vertices, faces, [line])
+        except CageError as exc:
+            raise CageError(exc.reason, path=path) from exc
+        return cage
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the cage atomically as OBJ or OFF (text, 17 significant digits: exact round trip) or
+        binary little-endian PLY (float64 positions). Vertex order and face winding are kept."""
+        path = pathlib.Path(path)
+        ext = path.suffix.lower()
+        if ext == ".ply":
+            header = (f"ply\nformat binary_little_endian 1.0\ncomment warpcage cage\nelement vertex "
+                      f"{len(self.vertices)}\nproperty double x\nproperty double y\nproperty double z\n"
+                      f"element face {len(self.faces)}\nproperty list uchar int vertex_indices\nend_header\n")
+            face_rows = np.zeros(len(self.faces), dtype=[("n", "u1"), ("idx", "<i4", (3,))])
+            face_rows["n"] = 3
+            face_rows["idx"] = self.faces
+            with atomic_output(path, "wb") as handle:
+                handle.write(header.encode("ascii"))
+                handle.write(self.vertices.astype("<f8").tobytes())
+                handle.write(face_rows.tobytes())
+        elif ext in (".obj", ".off"):
+            verts = "\n".join(f"{x!r} {y!r} {z!r}" for x, y, z in self.vertices.tolist())
+            if ext == ".obj":
+                text = ("# warpcage cage\n" + "\n".join("v " + line for line in verts.split("\n")) + "\n"
+                        + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in self.faces.tolist()))
+            else:
+                text = (f"OFF\n{len(self.vertices)} {len(self.faces)} 0\n{verts}\n"
+                        + "".join(f"3 {a} {b} {c}\n" for a, b, c in self.faces.tolist()))
+            with atomic_output(path, "w") as handle:
+                handle.write(text)
+        else:
+            raise CageError("cannot write this cage format (want .obj, .off or .ply)", path=path)
+
+
+# ====================================================================================== file readers
+def _fan(polygon: list[int]) -> list[tuple[int, int, int]]:
+    return [(polygon[0], polygon[k], polygon[k + 1]) for k in range(1, len(polygon) - 1)]
+
+
+def _read_obj(path: pathlib.Path) -> tuple[np.ndarray, np.ndarray, str]:
+    vertices: list[list[float]] = []
+    faces: list[tuple[int, int, int]] = []
+    polygons = 0
+    with open(path, encoding="utf-8", errors="strict") as handle:
+        for number, line in enumerate(handle, 1):
+            words = line.split()
+            if not words or words[0].startswith("#"):
+                continue
+            if words[0] == "v":
+                if len(words) < 4:
+                    raise CageError(f"line {number}: vertex needs 3 coordinates", path=path)
+                vertices.append([float(w) for w in words[1:4]])
+            elif words[0] == "f":
+                if len(words) < 4:
+                    raise CageError(f"line {number}: face needs at least 3 vertices", path=path)
+                corners = []
+                for word in words[1:]:
+                    index = int(word.split("/")[0])
+                    corners.append(index - 1 if index > 0 else len(vertices) + index)
+                polygons += len(corners) > 3
+                faces.extend(_fan(corners))
+    note = f", {polygons} polygon(s) split into triangles" if polygons else ""
+    return np.array(vertices, dtype=np.float64).reshape(-1, 3), np.array(faces, dtype=np.int64).reshape(-1, 3), note
+
+
+def _read_off(path: pathlib.Path) -> tuple[np.ndarray, np.ndarray, str]:
+    with open(path, encoding="utf-8", errors="strict") as handle:
+        lines = [line.split("#", 1)[0].split() for line in handle]
+    lines = [words for words in lines if words]
+    if not lines or lines[0][0] != "OFF":
+        raise CageError("not a plain OFF file (first word must be OFF)", path=path)
+    counts = lines[0][1:] or (lines[1] if len(lines) > 1 else [])
+    body = lines[1:] if lines[0][1:] else lines[2:]
+    if len(counts) < 2:
+        raise CageError("OFF header lacks the vertex and face counts", path=path)
+    nv, nf = int(counts[0]), int(counts[1])
+    if len(body) < nv + nf:
+        raise CageError(f"OFF file is truncated: {nv} vertices and {nf} faces announced, {len(body)} lines "
+                        "follow", path=path)
+    vertices = np.array([[float(w) for w in words[:3]] for words in body[:nv]], dtype=np.float64).reshape(-1, 3)
+    faces: list[tuple[int, int, int]] = []
+    polygons = 0
+    for number, words in enumerate(body[nv:nv + nf]):
+        count = int(words[0])
+        if count < 3 or len(words) < 1 + count:
+            raise CageError(f"OFF face {number} has {count} corners", path=path)
+        polygons += count > 3
+        faces.extend(_fan([int(w) for w in words[1:1 + count]]))   # trailing words are a face colour
+    note = f", {polygons} polygon(s) split into triangles" if polygons else ""
+    return vertices, np.array(faces, dtype=np.int64).reshape(-1, 3), note
+
+
+def _read_with_trimesh(path: pathlib.Path, ext: str) -> tuple[np.ndarray, np.ndarray, str]:
+    import trimesh
+
+    mesh = trimesh.load(str(path), process=False, force="mesh")
+    if not isinstance(mesh, trimesh.Trimesh):
+        raise CageError("file holds no triangle mesh", path=path)
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    faces = np.asarray(mesh.faces, dtype=np.int64).reshape(-1, 3)
+    if ext != ".stl" or len(faces) == 0:
+        return vertices, faces, ""
+    _, first, inverse = np.unique(vertices, axis=0, return_index=True, return_inverse=True)
+    order = np.argsort(first)                   # unique rows in order of first appearance
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    return (vertices[first[order]], rank[inverse.reshape(-1)][faces],
+            f", STL corners merged {len(vertices)} -> {order.size}")
+
+
+# ====================================================================================== validation
+def _face_cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    p0, p1, p2 = (vertices[faces[:, k]] for k in range(3))
+    return np.cross(p1 - p0, p2 - p0)
+
+
+def _signed_volumes(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    p0, p1, p2 = (vertices[faces[:, k]] for k in range(3))
+    return np.einsum("ij,ij->i", p0, np.cross(p1, p2)) / 6.0
+
+
+def _edge_counts(faces: np.ndarray, num_vertices: int) -> tuple[int, int, int]:
+    """(boundary, non-manifold, misoriented) undirected edge counts of a triangle list."""
+    tail = faces.reshape(-1)
+    head = faces[:, [1, 2, 0]].reshape(-1)
+    lo, hi = np.minimum(tail, head).astype(np.int64), np.maximum(tail, head).astype(np.int64)
+    _, edge_of, uses = np.unique(lo * num_vertices + hi, return_inverse=True, return_counts=True)
+    direction = np.bincount(edge_of.reshape(-1), weights=np.where(tail < head, 1.0, -1.0))
+    return int((uses == 1).sum()), int((uses > 2).sum()), int(((uses == 2) & (direction != 0.0)).sum())
+
+
+def _triangle_quality(vertices: np.ndarray, faces: np.ndarray, degenerate: np.ndarray) -> tuple[float, float]:
+    good = faces[~degenerate]
+    if len(good) == 0:
+        return 0.0, math.inf
+    p0, p1, p2 = (vertices[good[:, k]] for k in range(3))
+    a, b, c = (np.linalg.norm(p1 - p2, axis=1), np.linalg.norm(p2 - p0, axis=1), np.linalg.norm(p0 - p1, axis=1))
+    area = 0.5 * np.linalg.norm(np.cross(p1 - p0, p2 - p0), axis=1)
+    angles = igl.internal_angles(vertices, good.astype(np.int64))
+    circumradius = a * b * c / (4.0 * area)
+    inradius = 2.0 * area / (a + b + c)
+    return float(np.degrees(angles.min())), float((circumradius / (2.0 * inradius)).max())
+
+
+def _validate(vertices: np.ndarray, faces: np.ndarray, splats: GaussianSplats | None,
+              required: np.ndarray | None, min_clearance: float) -> CageReport:
+    faces64 = faces.astype(np.int64)
+    nv, nf = len(vertices), len(faces)
+    boundary, nonmanifold, misoriented = _edge_counts(faces64, nv)
+    referenced = np.zeros(nv, dtype=bool)
+    referenced[faces64.reshape(-1)] = True
+    vertex_ok = igl.is_vertex_manifold(faces64)
+    nonmanifold_vertices = int((~vertex_ok[:nv] & referenced[:len(vertex_ok)]).sum()) if len(vertex_ok) else 0
+    diag = float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
+    area2 = np.linalg.norm(_face_cross(vertices, faces64), axis=1)
+    degenerate = area2 <= 1e-12 * max(diag, 1e-30) ** 2
+    num_components, component = igl.facet_components(faces64)
+    volumes = np.bincount(component, weights=_signed_volumes(vertices, faces64), minlength=num_components)
+    found, pairs, _ = igl.predicates.find_self_intersections(vertices, faces64, False)
+    min_angle, max_aspect = _triangle_quality(vertices, faces64, degenerate)
+    report = CageReport(
+        num_vertices=nv, num_faces=nf, num_components=int(num_components), boundary_edges=boundary,
+        nonmanifold_edges=nonmanifold, nonmanifold_vertices=nonmanifold_vertices, misoriented_edges=misoriented,
+        unreferenced_vertices=int((~referenced).sum()), degenerate_faces=int(degenerate.sum()),
+        self_intersections=len(pairs) if found else 0, volume=float(volumes.sum()),
+        inward_components=int((volumes <= 0.0).sum()), min_angle_deg=min_angle, max_aspect_ratio=max_aspect,
+        required_clearance=min_clearance,
+    )
+    checks = [
+        (report.boundary_edges, "edges on a boundary: the cage is not closed"),
+        (report.nonmanifold_edges, "non-manifold edges (shared by more than two faces)"),
+        (report.nonmanifold_vertices, "non-manifold vertices"),
+        (report.misoriented_edges, "edges with inconsistent face orientation"),
+        (report.inward_components, "component(s) with non-positive volume: faces point inward"),
+        (report.self_intersections, "self-intersecting face pairs"),
+        (report.degenerate_faces, "degenerate (zero-area) faces"),
+        (report.unreferenced_vertices, "unreferenced vertices"),
+    ]
+    report.problems.extend(f"{count} {what}" for count, what in checks if count)
+    if report.min_angle_deg < _MIN_ANGLE_WARN_DEG or report.max_aspect_ratio > _ASPECT_WARN:
+        report.warnings.append(f"poor triangles: min angle {report.min_angle_deg:.2f} deg, max aspect ratio "
+                               f"{report.max_aspect_ratio:.1f}")
+    if report.num_components > 1:
+        report.warnings.append(f"{report.num_components} components: a Jacobian-field solve needs one pinned "
+                               "vertex per component")
+    if splats is not None:
+        _check_enclosure(report, vertices, faces64, splats, required, min_clearance)
+    return report
+
+
+def _check_enclosure(report: CageReport, vertices: np.ndarray, faces: np.ndarray, splats: GaussianSplats,
+                     required: np.ndarray | None, min_clearance: float) -> None:
+    n = len(splats)
+    if required is None:
+        required = np.ones(n, dtype=bool)
+    required = np.asarray(required)
+    if required.dtype != bool or required.shape != (n,):
+        raise CageError(f"required must be a boolean mask of shape ({n},), got {required.dtype} {required.shape}")
+    means = splats.means.astype(np.float64)
+    if not np.all(np.isfinite(means)):
+        raise SplatDataError("splat centres have non-finite values")
+    inside = np.zeros(n, dtype=bool)
+    if n:
+        inside = igl.winding_number(vertices, faces, means) > 0.5
+    report.num_splats, report.num_required, report.num_inside = n, int(required.sum()), int(inside.sum())
+    report.inside, report.required = inside, required.copy()
+    report.required_outside = int((required & ~inside).sum())
+    near = required & inside
+    if near.any():
+        squared, _, _ = igl.point_mesh_squared_distance(means[near], vertices, faces)
+        distance = np.sqrt(squared)
+        report.min_clearance = float(distance.min())
+        report.too_close = int((distance < min_clearance).sum())
+    if report.required_outside:
+        report.problems.append(f"{report.required_outside} of {report.num_required} required splat centres "
+                               "are outside the cage")
+    if report.too_close:
+        report.problems.append(f"{report.too_close} required splat centres are closer than {min_clearance:.4g} "
+                               f"to the cage surface (min {report.min_clearance:.4g})")
+
+
+# ====================================================================================== density field
+def _splat_covariances(splats: GaussianSplats) -> np.ndarray:
+    try:
+        covariances = splats.covariances()
+    except ValueError as exc:                       # zero or non-finite quaternions
+        raise SplatDataError(f"cannot build covariances: {exc}") from exc
+    if not np.all(np.isfinite(covariances)):
+        raise SplatDataError("splat scales give non-finite covariances")
+    return covariances
+
+
+def _density_field(means: np.ndarray, covariances: np.ndarray, opacities: np.ndarray, lo: np.ndarray,
+                   hi: np.ndarray, h: float, lowpass: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Σ_i o_i exp(-½ dᵀ Σ_i'⁻¹ d) truncated at 3σ on the nodes of a grid of cell ``h`` covering [lo, hi].
+
+    Σ_i' = Σ_i + (lowpass_i)² I, with ``lowpass`` (N,) in world units defaulting to half a cell.
+    Returns (field of shape (nx, ny, nz) indexed [i, j, k], origin (3,) of node [0, 0, 0]).
+    """
+    if lowpass is None:
+        lowpass = np.full(len(means), _LOWPASS_CELLS * h)
+    low_passed = covariances + (lowpass ** 2)[:, None, None] * np.eye(3)
+    precision = np.linalg.inv(low_passed)
+    reach = np.ceil(3.0 * np.sqrt(np.diagonal(low_passed, axis1=1, axis2=2)).max(axis=1) / h + 0.5)
+    bucket = np.searchsorted(_STENCIL_RADII, np.minimum(reach, _STENCIL_RADII[-1]))
+    pad = 2                                                    # empty cells around [lo, hi]: closed surface
+    origin = lo - pad * h
+    shape = np.ceil((hi - lo) / h).astype(np.int64) + 2 * pad + 1
+    centre_cell = np.rint((means - origin) / h).astype(np.int64)
+    centre_offset = origin + centre_cell * h - means          # node minus centre, shape (N, 3)
+    centre_flat = centre_cell[:, 0] + shape[0] * (centre_cell[:, 1] + shape[1] * centre_cell[:, 2])
+    field = np.zeros(int(shape.prod()))
+    for b, radius in enumerate(_STENCIL_RADII):
+        members = np.nonzero(bucket == b)[0]
+        if members.size == 0:
+            continue
+        steps = np.arange(-radius, radius + 1)
+        ox, oy, oz = (g.reshape(-1) for g in np.meshgrid(steps, steps, steps, indexing="ij"))
+        stencil_flat = ox + shape[0] * (oy + shape[1] * oz)
+        chunk = max(1, _CHUNK_ENTRIES // ox.size)
+        for start in range(0, members.size, chunk):
+            ids = members[start:start + chunk]
+            dx = centre_offset[ids, 0:1] + h * ox
+            dy = centre_offset[ids, 1:2] + h * oy
+            dz = centre_offset[ids, 2:3] + h * oz
+            p = precision[ids]
+            mahalanobis2 = (p[:, 0, 0:1] * dx * dx + p[:, 1, 1:2] * dy * dy + p[:, 2, 2:3] * dz * dz
+                            + 2.0 * (p[:, 0, 1:2] * dx * dy + p[:, 0, 2:3] * dx * dz + p[:, 1, 2:3] * dy * dz))
+            within = mahalanobis2 < 9.0
+            cells = centre_cell[ids]
+            if np.any(cells - radius < 0) or np.any(cells + radius >= shape):   # stencils leaving the grid
+                for axis, offsets in enumerate((ox, oy, oz)):
+                    index = cells[:, axis:axis + 1] + offsets
+                    within &= (index >= 0) & (index < shape[axis])
+            weight = opacities[ids, None] * np.exp(-0.5 * mahalanobis2)
+            nodes = centre_flat[ids, None] + stencil_flat
+            field += np.bincount(nodes[within], weights=weight[within], minlength=field.size)
+    return field.reshape(shape[::-1]).transpose(2, 1, 0), origin
+
+
+def _grid_box(means: np.ndarray, required: np.ndarray | None, resolution: int,
+              typical_sigma: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """(lo, hi, cell size h) of the density grid.
+
+    The box is the quantile box of the centres widened by ``_BOX_WIDEN`` of its size on each side (every
+    side at least as long as the longest quantile side, or 6 typical σ for a single splat) and grown to
+    hold every required centre; h is that longest quantile side over ``resolution``.
+    """
+    lo, hi = np.quantile(means, [_QUANTILE, 1.0 - _QUANTILE], axis=0)
+    extent = max(float((hi - lo).max()), 6.0 * typical_sigma)
+    widen = np.maximum(_BOX_WIDEN * (hi - lo), 0.5 * (extent - (hi - lo)))
+    lo, hi = lo - widen, hi + widen
+    if required is not None and required.any():
+        lo = np.minimum(lo, means[required].min(axis=0))
+        hi = np.maximum(hi, means[required].max(axis=0))
+    return lo, hi, extent / resolution
+
+
+def _marching_cubes(field: np.ndarray, origin: np.ndarray, h: float, iso: float) -> tuple[np.ndarray, np.ndarray]:
+    nx, ny, nz = field.shape
+    ii, jj, kk = np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij")
+    nodes = np.stack([g.reshape(-1, order="F") for g in (ii, jj, kk)], axis=1) * h + origin   # x fastest
+    # Negated field: igl orients faces toward increasing values, so -density gives outward faces.
+    vertices, faces, _ = igl.marching_cubes(-field.reshape(-1, order="F"), nodes, nx, ny, nz, -iso)
+    return vertices, faces
+
+
+# ====================================================================================== builder
+def _components(vertices: np.ndarray, faces: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
+    """(count, component id per face (F,), signed volume per component) of a triangle mesh."""
+    count, component = igl.facet_components(faces)
+    return int(count), component, np.bincount(component, weights=_signed_volumes(vertices, faces), minlength=count)
+
+
+def _outer_shells(vertices: np.ndarray, faces: np.ndarray, component: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """``keep`` (per component) without cavities (non-positive volume) and shells nested inside another
+    kept component, so the kept shells bound the filled solid."""
+    volumes = np.bincount(component, weights=_signed_volumes(vertices, faces), minlength=len(keep))
+    keep = keep & (volumes > 0.0)
+    if keep.sum() > 1:
+        largest = int(np.argmax(np.where(keep, volumes, -np.inf)))
+        for c in np.nonzero(keep)[0]:
+            if c == largest:
+                continue
+            probe = vertices[faces[component == c][0, 0]][None]
+            others = faces[(component != c) & keep[component]]
+            if igl.winding_number(vertices, others, probe)[0] > 0.5:
+                keep[c] = False
+    return keep
+
+
+def _core_surface(splats: GaussianSplats, *, resolution: int, density_threshold: float, opacity_threshold: float,
+                  min_component_fraction: float, required: np.ndarray | None, log: list[str]
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """The density iso-surface (outward) with cavities and floaters dropped."""
+    means = splats.means.astype(np.float64)
+    opacities = splats.opacities.astype(np.float64)
+    candidate = opacities >= opacity_threshold
+    if required is not None:
+        candidate |= required
+        opacities = np.where(required, np.maximum(opacities, 2.0 * density_threshold), opacities)
+    if not candidate.any():
+        raise CageError(f"no splat has opacity >= {opacity_threshold} (highest {opacities.max():.3g}); "
+                        "lower opacity_threshold")
+    sigma = np.exp(splats.log_scales.astype(np.float64).max(axis=1))
+    lo, hi, h = _grid_box(means[candidate], None if required is None else required[candidate], resolution,
+                          float(np.median(sigma[candidate])))
+    in_box = candidate & np.all((means >= lo) & (means <= hi), axis=1)
+    oversized = in_box & (sigma > _OVERSIZED_CELLS * h)
+    if required is not None:
+        oversized &= ~required
+    if oversized.sum() < in_box.sum():     # haze and background splats would fill the grid with boxes
+        in_box &= ~oversized
+    else:
+        oversized[:] = False
+    log.append(f"density field: {int(in_box.sum())} of {len(splats)} splats ({int((~candidate).sum())} below "
+               f"opacity {opacity_threshold}, {int((candidate & ~in_box & ~oversized).sum())} far outside the "
+               f"quantile box, {int(oversized.sum())} with sigma > {_OVERSIZED_CELLS} cells)")
+    covariances = _splat_covariances(splats.subset(in_box))
+    lowpass = np.full(int(in_box.sum()), _LOWPASS_CELLS * h)
+    if required is not None:      # required splats, however small or faint, must occupy their nearest nodes
+        lowpass[required[in_box]] = h
+    field, origin = _density_field(means[in_box], covariances, opacities[in_box], lo, hi, h, lowpass)
+    iso = density_threshold
+    if field.max() <= iso:
+        iso = 0.5 * float(field.max())
+        log.append(f"peak density {field.max():.3g} is below the threshold {density_threshold}; using {iso:.3g}")
+    vertices, faces = _marching_cubes(field, origin, h, iso)
+    if len(faces) == 0:
+        raise CageError("the density field has no iso-surface (no splat is visible enough)")
+    num_components, component, volumes = _components(vertices, faces)
+    floater = (volumes > 0.0) & (volumes < min_component_fraction * volumes.max())
+    if required is not None and required.any():      # a component around a required centre is no floater
+        _, nearest, _ = igl.point_mesh_squared_distance(means[required], vertices, faces)
+        floater[component[nearest]] = False
+    keep = _outer_shells(vertices, faces, component, ~floater)
+    log.append(f"core surface: grid {field.shape} (cell {h:.4g}), iso {iso:.3g}, {num_components} component(s): "
+               f"kept {int(keep.sum())}, dropped {int(floater.sum())} floaters, filled "
+               f"{int((~keep & ~floater).sum())} cavities or nested shells")
+    vertices, faces, _, _ = igl.remove_unreferenced(vertices, faces[keep[component]])
+    return vertices, faces
+
+
+def _offset_and_decimate(core_v: np.ndarray, core_f: np.ndarray, margin: float, resolution: int,
+                         target_faces: int, log: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    vertices, faces, _, side, _ = igl.offset_surface(core_v, core_f, margin, resolution,
+                                                     igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)
+    if len(faces) == 0:
+        raise CageError(f"offset surface at margin {margin:.4g} is empty")
+    message = f"offset surface: margin {margin:.4g}, grid {tuple(int(s) for s in side)}, {len(faces)} faces"
+    count, component, _ = _components(vertices, faces)
+    keep = _outer_shells(vertices, faces, component, np.ones(count, dtype=bool))
+    if not keep.all():
+        vertices, faces, _, _ = igl.remove_unreferenced(vertices, faces[keep[component]])
+        message += f" (filled {int((~keep).sum())} cavities)"
+    if len(faces) > target_faces:
+        vertices, faces, _, _ = igl.decimate(np.asfortranarray(vertices), np.asfortranarray(faces, dtype=np.int32),
+                                             target_faces, True)
+        vertices, faces, _, _ = igl.remove_unreferenced(np.ascontiguousarray(vertices), np.ascontiguousarray(faces))
+        message += f" -> decimated to {len(faces)} faces"
+    log.append(message)
+    return vertices, faces
+
+
+def envelope_cage(cage: Cage, *, edge_length: float | None = None, epsilon: float = 1e-3) -> Cage:
+    """Wrap a (possibly broken) cage in the boundary of a fTetWild tetrahedralisation (``pytetwild``).
+
+    The result is the surface of the solid fTetWild recovers from the input's generalised winding number,
+    within ``epsilon`` of it: closed, free of self-intersections, oriented outward here (fTetWild's boundary
+    faces point inward). Its face count follows ``edge_length``, not the input's. fTetWild writes a scratch
+    file into the working directory, so the call briefly changes the process's directory to a temporary one.
+
+    Args:
+        cage: Input mesh; self-intersecting or open meshes are fine.
+        edge_length: Target tetrahedron edge length, world units; None uses the input's mean edge length.
+        epsilon: Envelope size relative to the bounding-box diagonal.
+
+    Raises:
+        CageError: when fTetWild returns no tetrahedra.
+    """
+    import pytetwild  # imports pyvista: kept out of module import
+
+    faces = cage.faces.astype(np.int64)
+    if edge_length is None:
+        edges = cage.vertices[faces[:, [1, 2, 0]]] - cage.vertices[faces]
+        edge_length = float(np.linalg.norm(edges, axis=2).mean())
+    # fTetWild writes "__tracked_surface.stl" into the working directory: run it in a scratch folder.
+    with tempfile.TemporaryDirectory(prefix="warpcage_tetwild_") as scratch, contextlib.chdir(scratch):
+        tet_vertices, tets = pytetwild.tetrahedralize(cage.vertices, cage.faces.astype(np.int32),
+                                                      edge_length_abs=edge_length, epsilon=epsilon, coarsen=True,
+                                                      quiet=True)
+    if len(tets) == 0:
+        raise CageError("fTetWild envelope produced no tetrahedra")
+    boundary, _, _ = igl.boundary_facets(np.asarray(tets, dtype=np.int64))
+    vertices, boundary, _, _ = igl.remove_unreferenced(np.asarray(tet_vertices, dtype=np.float64), boundary)
+    if _signed_volumes(vertices, boundary).sum() < 0.0:
+        boundary = boundary[:, [0, 2, 1]]
+    line = (f"fTetWild envelope: edge length {edge_length:.4g}, epsilon {epsilon:g}, {len(tets)} tets -> "
+            f"{len(boundary)} boundary faces")
+    log = [*cage.build_log, line]
+    return Cage(vertices, boundary, log)
+
+
+def build_cage(
+    splats: GaussianSplats,
+    *,
+    target_faces: int = DEFAULT_TARGET_FACES,
+    margin: float | None = None,
+    resolution: int = DEFAULT_RESOLUTION,
+    density_threshold: float = DEFAULT_DENSITY_THRESHOLD,
+    opacity_threshold: float = DEFAULT_OPACITY_THRESHOLD,
+    min_component_fraction: float = DEFAULT_MIN_COMPONENT_FRACTION,
+    required: np.ndarray | None = None,
+    min_clearance: float | None = None,
+    robust: bool | Literal["auto"] = "auto",
+    max_retries: int = 3,
+    on_failure: Literal["raise", "return"] = "raise",
+) -> Cage:
+    """Build a closed, outward, intersection-free cage around a splat scene (pipeline: module docstring).
+
+    Args:
+        splats: The scene (host container; activated opacities and covariances are derived from it).
+        target_faces: Face count the decimation aims at (the result has at most this many unless the
+            fTetWild envelope ran, which follows an edge length instead).
+        margin: Offset distance of the cage from the density surface, world units; None means
+            ``DEFAULT_MARGIN_FRACTION`` × the core surface's bounding-box diagonal.
+        resolution: Grid cells along the longest side, for the density field and the offset surface.
+        density_threshold: Iso level of Σ o·exp(-½ dᵀΣ'⁻¹d), activated opacity units.
+        opacity_threshold: Splats with a lower activated opacity neither feed the field nor are required.
+        min_component_fraction: Density components smaller than this fraction of the largest (by volume)
+            are floaters and are dropped.
+        required: Boolean mask, shape (N,), of splats the cage must enclose whatever their opacity or
+            isolation; None selects them automatically (module docstring).
+        min_clearance: Smallest distance from a required centre to the cage, world units; None means
+            a fifth of the margin.
+        robust: ``"auto"`` wraps the cage in a fTetWild envelope when a surface check still fails after
+            a retry; True always does; False never does.
+        max_retries: Rebuilds allowed after the first attempt (margin ×1.5 for enclosure failures, a
+            shifted offset grid for surface failures).
+        on_failure: ``"raise"`` raises :class:`CageError` with the report when no attempt is valid;
+            ``"return"`` returns the last cage anyway (check ``cage.build_report.ok``).
+
+    Returns:
+        The cage; ``cage.build_report`` validates it against ``splats`` (``inside`` is the mask of enclosed
+        splats) and ``cage.build_log`` says what each stage did.
+
+    Raises:
+        CageError: bad arguments, no usable splats, or (with ``on_failure="raise"``) no valid cage.
+        SplatDataError: non-finite centres or covariances.
+    """
+    n = len(splats)
+    if n == 0:
+        raise CageError("cannot build a cage around zero splats")
+    if not isinstance(target_faces, (int, np.integer)) or target_faces < 20:
+        raise CageError(f"target_faces must be an integer >= 20, got {target_faces!r}")
+    if not isinstance(resolution, (int, np.integer)) or resolution < 8:
+        raise CageError(f"resolution must be an integer >= 8, got {resolution!r}")
+    if margin is not None and not (np.isfinite(margin) and margin > 0.0):
+        raise CageError(f"margin must be a positive finite distance, got {margin!r}")
+    if not density_threshold > 0.0 or not 0.0 <= opacity_threshold < 1.0 or not 0.0 <= min_component_fraction <= 1.0:
+        raise CageError("density_threshold must be > 0, opacity_threshold in [0, 1), min_component_fraction in [0, 1]")
+    if robust not in (True, False, "auto") or on_failure not in ("raise", "return"):
+        raise CageError(f"robust must be True, False or 'auto' and on_failure 'raise' or 'return'; got "
+                        f"{robust!r}, {on_failure!r}")
+    if required is not None:
+        required = np.asarray(required)
+        if required.dtype != bool or required.shape != (n,):
+            raise CageError(f"required must be a boolean mask of shape ({n},), got {required.dtype} {required.shape}")
+    means = splats.means.astype(np.float64)
+    if not np.all(np.isfinite(means)):
+        raise SplatDataError("splat centres have non-finite values")
+
+    log: list[str] = []
+    started = time.perf_counter()
+    core_v, core_f = _core_surface(splats, resolution=resolution, density_threshold=density_threshold,
+                                        opacity_threshold=opacity_threshold,
+                                        min_component_fraction=min_component_fraction, required=required, log=log)
+    if margin is None:
+        margin = DEFAULT_MARGIN_FRACTION * float(np.linalg.norm(core_v.max(axis=0) - core_v.min(axis=0)))
+        log.append(f"margin {margin:.4g} = {DEFAULT_MARGIN_FRACTION} x core bounding-box diagonal")
+    if required is None:
+        required = splats.opacities >= opacity_threshold
+        distance, _, _, _ = igl.signed_distance(means[required], core_v, core_f,
+                                                igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)
+        required[np.nonzero(required)[0][distance > 0.5 * margin]] = False
+        log.append(f"required splats: {int(required.sum())} of {n} (the rest: opacity below {opacity_threshold} "
+                   f"or centre more than margin/2 outside the core surface)")
+    clearance = 0.2 * margin if min_clearance is None else float(min_clearance)
+    log.append(f"field, core surface and required splats took {time.perf_counter() - started:.2f} s")
+
+    offset_margin, offset_resolution = margin, int(resolution)
+    cage = report = None
+    for attempt in range(max_retries + 1):
+        started = time.perf_counter()
+        vertices, faces = _offset_and_decimate(core_v, core_f, offset_margin, offset_resolution, target_faces, log)
+        cage = Cage(vertices, faces)
+        report = cage.validate(splats, required=required, min_clearance=clearance)
+        log[-1] += f" ({time.perf_counter() - started:.2f} s with validation)"
+        last = attempt == max_retries
+        if robust is True or (robust == "auto" and not report.surface_ok and (attempt > 0 or last)):
+            wrapped = envelope_cage(cage)
+            log.append(wrapped.build_log[-1])
+            wrapped_report = wrapped.validate(splats, required=required, min_clearance=clearance)
+            if wrapped_report.ok or robust is True:
+                cage, report = wrapped, wrapped_report
+        if report.ok:
+            break
+        log.append(f"attempt {attempt + 1} failed: " + "; ".join(report.problems))
+        if not report.encloses_required:
+            offset_margin *= 1.5
+        if not report.surface_ok:
+            offset_resolution += 5
+    log.append(f"cage: {len(cage.vertices)} vertices, {len(cage.faces)} faces, "
+               f"{'valid' if report.ok else 'INVALID'}")
+    cage.build_log = log
+    cage.build_report = report
+    if not report.ok and on_failure == "raise":
+        raise CageError("could not build a valid cage:\n" + report.summary())
+    return cage
