@@ -95,6 +95,17 @@ def offset_vertices_kernel(
     vertices[v] = rest_vertices[v] + offsets[v]
 
 
+@wp.kernel
+def translate_vertices_kernel(
+    vertices: wp.array(dtype=wp.vec3),
+    translation: wp.array(dtype=wp.vec3),
+    moved: wp.array(dtype=wp.vec3),
+):
+    """moved_i = vertices_i + translation[0]: one rigid translation of the whole cage."""
+    i = wp.tid()
+    moved[i] = vertices[i] + translation[0]
+
+
 @wp.kernel(enable_backward=False)
 def assemble_poisson_rhs_kernel(
     targets: wp.array(dtype=wp.mat33),

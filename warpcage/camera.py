@@ -214,6 +214,48 @@ class Camera:
             cams.append(cls.look_at(target_v + radius * direction, target_v, up_v, width, height, fov_y_degrees))
         return cams
 
+    @classmethod
+    def framing(
+        cls,
+        points: np.ndarray,
+        up: Sequence[float],
+        width: int,
+        height: int,
+        fov_y_degrees: float,
+        *,
+        azimuth_degrees: float = 0.0,
+        elevation_degrees: float = 15.0,
+        fill: float = 0.8,
+    ) -> "Camera":
+        """A camera on the orbit of :meth:`orbit` (same azimuth convention) that frames ``points``.
+
+        The target is the centre of the points' bounding box; the distance is chosen so the bounding sphere
+        spans ``fill`` of the smaller image side.
+
+        Args:
+            points: World points to frame (e.g. splat centres or cage vertices), shape (P, 3).
+            up: World up direction.
+            width: Image width, pixels.
+            height: Image height, pixels.
+            fov_y_degrees: Vertical field of view, degrees.
+            azimuth_degrees: Position on the orbit around ``up``.
+            elevation_degrees: Height above the plane perpendicular to ``up``.
+            fill: Fraction (0, 1] of the smaller image side the bounding sphere covers.
+        """
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        if len(pts) == 0 or not np.all(np.isfinite(pts)):
+            raise CameraError("framing needs at least one finite point")
+        if not (0.0 < fill <= 1.0):
+            raise CameraError(f"fill must be in (0, 1], got {fill}")
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        centre = 0.5 * (lo + hi)
+        radius = max(float(np.linalg.norm(pts - centre, axis=1).max()), 1e-9)
+        fov_y = math.radians(fov_y_degrees)
+        fov_min = min(fov_y, 2.0 * math.atan(math.tan(fov_y / 2.0) * width / height))
+        distance = radius / math.sin(fill * fov_min / 2.0)
+        return cls.orbit(1, centre, distance, up, width, height, fov_y_degrees,
+                         elevation_degrees=elevation_degrees, start_azimuth_degrees=azimuth_degrees)[0]
+
     # ---------------------------------------------------------------- JSON
     def to_dict(self) -> dict:
         """JSON-ready dict with keys width, height, fx, fy, cx, cy, world_to_camera (row-major 4×4 list)."""

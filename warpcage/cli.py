@@ -8,7 +8,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 import warnings
 from typing import Callable, Sequence
 
@@ -101,19 +100,142 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------------------------- camera
+_UP_AXES = {"x": (1, 0, 0), "y": (0, 1, 0), "z": (0, 0, 1), "-x": (-1, 0, 0), "-y": (0, -1, 0), "-z": (0, 0, -1)}
+
+
+def _cmd_camera(args: argparse.Namespace) -> int:
+    from .camera import Camera
+
+    splats = _load_scene(args.scene)
+    camera = Camera.framing(splats.means, _UP_AXES[args.up], args.width, args.height, args.fov,
+                            azimuth_degrees=args.azimuth, elevation_degrees=args.elevation, fill=args.fill)
+    camera.to_json(args.out)
+    _say(f"wrote camera {args.width}x{args.height} at {np.array2string(camera.position, precision=4)} "
+         f"to {args.out}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- render
+def _parse_rgb(text: str) -> tuple[float, float, float]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected R,G,B floats, got {text!r}") from None
+    if len(values) != 3:
+        raise argparse.ArgumentTypeError(f"expected three comma-separated values, got {text!r}")
+    return values  # type: ignore[return-value]
+
+
+def _cmd_render(args: argparse.Namespace) -> int:
+    from .camera import Camera
+    from .rasterize import depth_to_unit, render, save_png
+
+    splats = _load_scene(args.scene)
+    camera = Camera.from_json(args.camera)
+    image = render(splats, camera, device=args.device, background=args.background)
+    save_png(image.rgb, args.out)
+    _say(f"wrote {args.out} ({camera.width}x{camera.height}, coverage {image.alpha.mean():.3f})")
+    if args.alpha:
+        save_png(image.alpha, args.alpha)
+        _say(f"wrote {args.alpha}")
+    if args.depth:
+        save_png(depth_to_unit(image.depth, image.alpha), args.depth, bit_depth=16)
+        _say(f"wrote {args.depth} (16-bit; near = bright, uncovered = 0)")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- cage
+def _cmd_cage(args: argparse.Namespace) -> int:
+    from .cage import build_cage
+
+    splats = _load_scene(args.scene)
+    kwargs = {"target_faces": args.faces, "margin": args.margin, "on_failure": "return"}
+    if args.resolution:
+        kwargs["resolution"] = args.resolution
+    cage = build_cage(splats, **kwargs)
+    for line in cage.build_log:
+        _say(f"  {line}")
+    report = cage.build_report if cage.build_report is not None else cage.validate(splats)
+    _say(report.summary())
+    if not report.ok:
+        print(f"warpcage: error: the cage is not usable (see the report above); {args.out} not written",
+              file=sys.stderr)
+        return 1
+    cage.save(args.out)
+    _say(f"wrote cage V={len(cage.vertices)} F={len(cage.faces)} to {args.out}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- silhouette
+def _cmd_silhouette(args: argparse.Namespace) -> int:
+    from .camera import Camera
+    from .rasterize import render
+    from .sketch import mask_outline_loops, write_mask_png, write_outline_svg, write_polyline_json
+
+    splats = _load_scene(args.scene)
+    camera = Camera.from_json(args.camera)
+    alpha = render(splats, camera, device=args.device).alpha
+    write_mask_png(alpha, args.out)
+    _say(f"wrote silhouette mask {args.out} ({camera.width}x{camera.height})")
+    if args.svg or args.json:
+        loops = mask_outline_loops(alpha, 0.5, tolerance=args.tolerance)
+        if args.svg:
+            write_outline_svg(loops, camera.width, camera.height, args.svg, reference_image=args.out)
+            _say(f"wrote outline {args.svg} ({len(loops)} loop(s)); edit it and pass it to `warpcage deform --sketch`")
+        if args.json:
+            write_polyline_json(loops, camera.width, camera.height, args.json)
+            _say(f"wrote outline {args.json}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- deform
+def _cmd_deform(args: argparse.Namespace) -> int:
+    from .cage import Cage, build_cage
+    from .camera import Camera
+    from .optimize import Deformer
+    from .outputs import write_deformation_outputs
+    from .sketch import load_sketch
+
+    splats = _load_scene(args.scene)
+    camera = Camera.from_json(args.camera)
+    target = load_sketch(args.sketch, camera.width, camera.height)
+    if args.cage:
+        cage = Cage.load(args.cage)
+        _say(f"cage {args.cage}: V={len(cage.vertices)} F={len(cage.faces)}")
+    else:
+        _say(f"building a cage around {len(splats)} splats (target {args.faces} faces) ...")
+        cage = build_cage(splats, target_faces=args.faces)
+        _say(f"cage: V={len(cage.vertices)} F={len(cage.faces)}")
+    deformer = Deformer(splats, cage, camera, target, mode=args.mode, kind=args.kind, lr=args.lr,
+                        outside=args.outside, device=args.device)
+    _say(f"optimising {args.mode} for up to {args.iterations} iterations on {deformer.device.alias} "
+         f"({deformer.cage_map.report.summary()})")
+    result = deformer.run(args.iterations, patience=args.patience, progress=not args.quiet)
+    paths = write_deformation_outputs(args.out, result, splats, camera, target, device=args.device)
+    m = result.metrics
+    _say(f"IoU {m['iou_before']:.4f} -> {m['iou_after']:.4f}, silhouette loss {m['sil_loss_before']:.4g} -> "
+         f"{m['sil_loss_after']:.4g}, {m['iterations']} iterations in {m['seconds']:.1f} s")
+    _say(f"wrote {len(paths)} files to {os.path.abspath(args.out)}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- validate
+def _cmd_validate(args: argparse.Namespace) -> int:
+    from .usd_io import validate_usd
+
+    report = validate_usd(args.file, builtin=not args.no_builtin)
+    _say(report.format())
+    return 0 if report.ok else 1
+
+
 # ---------------------------------------------------------------------------------------------- demo
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from .mesh_splats import demo_mesh, splats_from_mesh
-    from .scene_io import save_scene
+    from .demo import run_demo
 
-    start = time.perf_counter()
-    os.makedirs(args.out, exist_ok=True)
-    vertices, faces, colors = demo_mesh()
-    splats = splats_from_mesh(vertices, faces, n=args.n, colors=colors, seed=0)
-    scene_path = os.path.join(args.out, "scene.ply")
-    save_scene(splats, scene_path)
-    _say(f"demo scene: {len(splats)} splats from pyvista's bundled ant mesh -> {scene_path}")
-    _say(f"done in {time.perf_counter() - start:.1f} s; outputs are in {os.path.abspath(args.out)}")
+    run_demo(args.out, n_splats=args.n, iterations=args.iterations, resolution=args.resolution,
+             mode=args.mode, device=args.device)
+    _say(f"open {os.path.join(os.path.abspath(args.out), 'overlay.png')} to compare before | after with the target")
     return 0
 
 
@@ -146,9 +268,72 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scene", help="input scene")
     p.add_argument("--out", required=True, help="output scene (.ply, .splat, .usd/.usda/.usdc/.usdz)")
 
+    p = add("camera", _cmd_camera, "write a camera JSON that frames a scene from a chosen direction")
+    p.add_argument("scene", help="scene file")
+    p.add_argument("--out", required=True, help="camera JSON to write")
+    p.add_argument("--up", choices=sorted(_UP_AXES), default="z", help="world up axis of the scene (default z)")
+    p.add_argument("--azimuth", type=float, default=0.0, help="degrees around the up axis (default 0)")
+    p.add_argument("--elevation", type=float, default=15.0, help="degrees above the horizontal (default 15)")
+    p.add_argument("--width", type=int, default=512, help="image width in pixels (default 512)")
+    p.add_argument("--height", type=int, default=512, help="image height in pixels (default 512)")
+    p.add_argument("--fov", type=float, default=45.0, help="vertical field of view in degrees (default 45)")
+    p.add_argument("--fill", type=float, default=0.8, help="fraction of the image the scene spans (default 0.8)")
+
+    p = add("render", _cmd_render, "render a scene from a camera to PNG (colour, and optionally alpha and depth)")
+    p.add_argument("scene", help="scene file")
+    p.add_argument("--camera", required=True, help="camera JSON (OpenCV convention)")
+    p.add_argument("--out", required=True, help="colour PNG to write")
+    p.add_argument("--alpha", help="also write the coverage as a grey PNG")
+    p.add_argument("--depth", help="also write depth as a 16-bit PNG (near = bright)")
+    p.add_argument("--background", type=_parse_rgb, default=(0.0, 0.0, 0.0), help="R,G,B in [0,1] (default 0,0,0)")
+    p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: Warp's default)")
+
+    p = add("cage", _cmd_cage, "build a watertight cage around a scene, print its report, write it")
+    p.add_argument("scene", help="scene file")
+    p.add_argument("--out", required=True, help="cage mesh to write (.obj, .ply, .off)")
+    p.add_argument("--faces", type=int, default=1000, help="target face count (default 1000)")
+    p.add_argument("--margin", type=float, default=None, help="offset from the splats, world units (default: auto)")
+    p.add_argument("--resolution", type=int, default=None, help="grid cells along the longest side")
+
+    p = add("silhouette", _cmd_silhouette,
+            "write a scene's current silhouette from a camera as a mask PNG (and an editable SVG / JSON outline)")
+    p.add_argument("scene", help="scene file")
+    p.add_argument("--camera", required=True, help="camera JSON")
+    p.add_argument("--out", required=True, help="mask PNG to write")
+    p.add_argument("--svg", help="also write the outline as SVG paths (edit in Inkscape, Illustrator, ...)")
+    p.add_argument("--json", help="also write the outline as polyline JSON")
+    p.add_argument("--tolerance", type=float, default=0.25, help="outline simplification in pixels (default 0.25)")
+    p.add_argument("--device", default=None, help="Warp device")
+
+    p = add("deform", _cmd_deform, "deform a scene so its silhouette from a camera matches a sketch")
+    p.add_argument("scene", help="scene file")
+    p.add_argument("--camera", required=True, help="camera JSON of the sketch view")
+    p.add_argument("--sketch", required=True, help="target silhouette: mask PNG, outline drawing, polyline JSON or SVG")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--cage", help="cage mesh (default: built automatically)")
+    p.add_argument("--faces", type=int, default=1000, help="target faces of an automatic cage (default 1000)")
+    p.add_argument("--mode", choices=["dnjf", "njf", "vertices"], default="dnjf",
+                   help="cage parametrisation (default dnjf, the paper's decomposed NJF)")
+    p.add_argument("--kind", choices=["green", "mvc"], default="green", help="cage coordinates (default green)")
+    p.add_argument("--iterations", type=int, default=2000, help="most Adam iterations (default 2000)")
+    p.add_argument("--patience", type=int, default=200, help="stop after this many iterations without progress")
+    p.add_argument("--lr", type=float, default=0.002, help="Adam learning rate (default 0.002)")
+    p.add_argument("--outside", choices=["error", "rigid", "drop"], default="rigid",
+                   help="splats outside the cage: error, follow the nearest face rigidly, or drop (default rigid)")
+    p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+
+    p = add("validate", _cmd_validate, "validate a USD file: OpenUSD's validators plus warpcage's particle-field checks")
+    p.add_argument("file", help="USD file (.usd, .usda, .usdc, .usdz)")
+    p.add_argument("--no-builtin", action="store_true", help="run only warpcage's own checks")
+
     p = add("demo", _cmd_demo, "run warpcage on the embedded default scene (pyvista's ant) and write the results")
     p.add_argument("--out", default="warpcage_demo", help="output folder (default ./warpcage_demo)")
-    p.add_argument("-n", type=int, default=12000, help="number of splats in the demo scene (default 12000)")
+    p.add_argument("-n", type=int, default=8000, help="number of splats in the demo scene (default 8000)")
+    p.add_argument("--iterations", type=int, default=250, help="most Adam iterations (default 250)")
+    p.add_argument("--resolution", type=int, default=128, help="sketch image size in pixels (default 128)")
+    p.add_argument("--mode", choices=["dnjf", "njf", "vertices"], default="dnjf", help="cage parametrisation")
+    p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
     return parser
 
 

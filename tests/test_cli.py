@@ -1,0 +1,123 @@
+"""The command line, run as a subprocess the way users run it: every command, its outputs and its errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from warpcage import read_ply
+from warpcage.mesh_splats import demo_mesh
+
+COMMANDS = ["info", "from-mesh", "convert", "camera", "render", "cage", "silhouette", "deform", "validate", "demo"]
+
+
+def run_cli(*args: str, cwd=None, check: bool = True) -> subprocess.CompletedProcess:
+    env = dict(os.environ, WARP_QUIET="1", PYTHONWARNINGS="ignore")
+    proc = subprocess.run([sys.executable, "-m", "warpcage", *args], capture_output=True, text=True, cwd=cwd,
+                          env=env, timeout=600)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"warpcage {' '.join(args)} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+    """A small scene from the bundled ant, its camera and cage, shared by the tests of this module."""
+    folder = tmp_path_factory.mktemp("cli")
+    import trimesh
+
+    v, f, c = demo_mesh()
+    mesh = trimesh.Trimesh(v, f, vertex_colors=(np.c_[c, np.ones(len(c))] * 255).astype(np.uint8), process=False)
+    mesh.export(folder / "ant.ply")
+    run_cli("from-mesh", str(folder / "ant.ply"), "--out", str(folder / "scene.ply"), "-n", "1500")
+    run_cli("camera", str(folder / "scene.ply"), "--out", str(folder / "cam.json"), "--up", "y", "--width", "48",
+            "--height", "40", "--elevation", "0")
+    return folder
+
+
+def test_help_for_every_command():
+    out = run_cli("--help").stdout
+    for command in COMMANDS:
+        assert command in out
+        assert "usage: warpcage " + command in run_cli(command, "--help").stdout
+
+
+def test_info_and_convert_round_trip(workdir):
+    out = run_cli("info", str(workdir / "scene.ply")).stdout
+    assert "splats:       1500" in out and "SH degree:    0" in out and "problems:     none found" in out
+    for ext in (".splat", ".usda"):
+        run_cli("convert", str(workdir / "scene.ply"), "--out", str(workdir / f"scene{ext}"))
+        assert "splats:       1500" in run_cli("info", str(workdir / f"scene{ext}")).stdout
+    assert "0 error" in run_cli("validate", str(workdir / "scene.usda")).stdout.lower() or \
+        run_cli("validate", str(workdir / "scene.usda")).returncode == 0
+
+
+def test_from_mesh_keeps_vertex_colours(workdir):
+    splats = read_ply(workdir / "scene.ply")
+    assert len(splats) == 1500
+    rgb = splats.sh[:, 0] * 0.28209479177387814 + 0.5
+    assert rgb.min() >= 0.0 and rgb.max() <= 1.0 and np.ptp(rgb[:, 1]) > 0.2  # the gradient colours survived
+
+
+def test_render_and_silhouette(workdir):
+    from PIL import Image
+
+    run_cli("render", str(workdir / "scene.ply"), "--camera", str(workdir / "cam.json"), "--out",
+            str(workdir / "r.png"), "--alpha", str(workdir / "a.png"), "--depth", str(workdir / "d.png"))
+    assert Image.open(workdir / "r.png").size == (48, 40)
+    alpha = np.asarray(Image.open(workdir / "a.png"))
+    assert 0.05 < (alpha > 127).mean() < 0.9
+    assert Image.open(workdir / "d.png").mode.startswith("I")  # 16-bit depth
+    run_cli("silhouette", str(workdir / "scene.ply"), "--camera", str(workdir / "cam.json"), "--out",
+            str(workdir / "sil.png"), "--svg", str(workdir / "sil.svg"), "--json", str(workdir / "sil.json"))
+    assert json.loads((workdir / "sil.json").read_text())["width"] == 48
+    assert "<path" in (workdir / "sil.svg").read_text()
+
+
+def test_cage_and_deform(workdir):
+    out = run_cli("cage", str(workdir / "scene.ply"), "--out", str(workdir / "cage.obj"), "--faces", "300").stdout
+    assert "wrote cage" in out
+    out_dir = workdir / "deform"
+    run_cli("deform", str(workdir / "scene.ply"), "--camera", str(workdir / "cam.json"), "--sketch",
+            str(workdir / "sil.svg"), "--cage", str(workdir / "cage.obj"), "--out", str(out_dir), "--iterations",
+            "3", "--quiet")
+    for name in ("deformed.ply", "deformed.usda", "cage_rest.obj", "cage_deformed.obj", "before.png", "after.png",
+                 "overlay.png", "loss.png", "metrics.json", "target.png"):
+        assert (out_dir / name).is_file(), name
+    metrics = json.loads((out_dir / "metrics.json").read_text())
+    for key in ("iou_before", "iou_after", "sil_loss_before", "sil_loss_after", "iterations", "seconds", "device",
+                "mode", "n_gaussians", "cage_vertices", "flipped_cage_faces", "needle_splats"):
+        assert key in metrics, key
+    assert metrics["iou_before"] > 0.9  # the sketch is the scene's own silhouette
+    assert run_cli("validate", str(out_dir / "deformed.usda"), check=False).returncode == 0
+
+
+def test_demo_small(tmp_path):
+    out = run_cli("demo", "--out", str(tmp_path / "demo"), "-n", "1500", "--iterations", "8", "--resolution",
+                  "48").stdout
+    assert "IoU" in out and "overlay.png" in out
+    metrics = json.loads((tmp_path / "demo" / "metrics.json").read_text())
+    assert metrics["iterations"] == 8 and metrics["iou_after"] >= metrics["iou_before"] - 0.02
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["info", "missing.ply"], "cannot open"),
+        (["render", "{scene}", "--camera", "missing.json", "--out", "x.png"], "camera file does not exist"),
+        (["deform", "{scene}", "--camera", "{cam}", "--sketch", "nope.png", "--out", "o"], "nope.png"),
+        (["convert", "{scene}", "--out", "x.abc"], "extension"),
+    ],
+)
+def test_errors_are_one_line_without_traceback(workdir, args, message):
+    args = [a.format(scene=workdir / "scene.ply", cam=workdir / "cam.json") for a in args]
+    proc = run_cli(*args, cwd=workdir, check=False)
+    assert proc.returncode == 1
+    assert "Traceback" not in proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.startswith("warpcage: error:")]
+    assert len(lines) == 1 and message in lines[0], proc.stderr

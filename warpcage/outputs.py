@@ -1,0 +1,156 @@
+"""The files a deformation run leaves behind: scenes, cages, renders, overlay, loss plot, metrics, USD stage.
+
+``write_deformation_outputs`` is what ``warpcage deform`` and ``warpcage demo`` call; every file is written
+atomically.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Sequence
+
+import numpy as np
+
+from .atomic_file import atomic_output, atomic_output_path
+from .cage import Cage
+from .camera import Camera
+from .optimize import DeformResult
+from .rasterize import render, save_png
+from .sketch import mask_outline_loops, write_mask_png
+from .splats import GaussianSplats
+
+__all__ = ["write_deformation_outputs", "overlay_image", "write_loss_plot", "OUTPUT_FILES"]
+
+#: Files :func:`write_deformation_outputs` writes into its folder, with what each holds.
+OUTPUT_FILES = {
+    "deformed.ply": "the deformed splats (INRIA 3DGS PLY, SH rotated)",
+    "deformed.usda": "OpenUSD stage: deformed splats, rest and deformed cages (guides), the sketch camera",
+    "cage_rest.obj": "the rest cage",
+    "cage_deformed.obj": "the optimised cage (same vertex order as cage_rest.obj)",
+    "before.png": "render of the rest splats from the sketch camera",
+    "after.png": "render of the deformed splats from the sketch camera",
+    "target.png": "the target silhouette (coverage mask)",
+    "overlay.png": "target outline (blue) over before | after, silhouette mismatch in red",
+    "loss.png": "loss and IoU per iteration",
+    "metrics.json": "IoU and silhouette loss before/after, timings, cage and splat quality counts",
+}
+
+
+def _draw_outline(rgb: np.ndarray, loops: Sequence[np.ndarray], color: tuple[int, int, int]) -> np.ndarray:
+    from PIL import Image, ImageDraw
+
+    image = Image.fromarray(rgb)
+    draw = ImageDraw.Draw(image)
+    for loop in loops:
+        if len(loop) >= 2:
+            points = [tuple(p) for p in np.asarray(loop, dtype=np.float64)]
+            draw.line(points + [points[0]], fill=color, width=max(1, rgb.shape[0] // 256))
+    return np.asarray(image)
+
+
+def _to_uint8(rgb: np.ndarray) -> np.ndarray:
+    return (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+def overlay_image(before_rgb: np.ndarray, before_alpha: np.ndarray, after_rgb: np.ndarray,
+                  after_alpha: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Side-by-side before | after renders with the target outline drawn over both.
+
+    Pixels where the rendered silhouette (alpha > 0.5) and the target disagree are tinted red.
+
+    Args:
+        before_rgb: Rest render, (H, W, 3) float in [0, 1].
+        before_alpha: Rest coverage, (H, W).
+        after_rgb: Deformed render, (H, W, 3).
+        after_alpha: Deformed coverage, (H, W).
+        target: Target silhouette, (H, W) in [0, 1].
+
+    Returns:
+        (H, 2W, 3) float image in [0, 1].
+    """
+    loops = mask_outline_loops(np.asarray(target, dtype=np.float64), 0.5)
+    panels = []
+    for rgb, alpha in ((before_rgb, before_alpha), (after_rgb, after_alpha)):
+        img = np.asarray(rgb, dtype=np.float64).copy()
+        mismatch = (np.asarray(alpha) > 0.5) != (np.asarray(target) > 0.5)
+        img[mismatch] = 0.5 * img[mismatch] + 0.5 * np.array([1.0, 0.1, 0.1])
+        panels.append(_draw_outline(_to_uint8(img), loops, (40, 120, 255)))
+    return np.concatenate(panels, axis=1).astype(np.float64) / 255.0
+
+
+def write_loss_plot(result: DeformResult, path: str | os.PathLike) -> None:
+    """Plot total loss, silhouette term (log scale) and IoU per iteration into a PNG, atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax_loss = plt.subplots(figsize=(6.4, 3.6), dpi=100)
+    it = np.arange(1, len(result.loss_history) + 1)
+    ax_loss.semilogy(it, np.maximum(result.loss_history, 1e-12), label="total loss", color="tab:blue")
+    ax_loss.semilogy(it, np.maximum(result.silhouette_loss_history, 1e-12), label="silhouette term",
+                     color="tab:cyan", linestyle="--")
+    ax_loss.set_xlabel("iteration")
+    ax_loss.set_ylabel("loss")
+    ax_iou = ax_loss.twinx()
+    ax_iou.plot(it, result.iou_history, color="tab:orange", label="IoU")
+    ax_iou.set_ylabel("silhouette IoU")
+    ax_iou.set_ylim(min(0.5, float(result.iou_history.min(initial=1.0))), 1.0)
+    lines = ax_loss.get_legend_handles_labels()
+    lines2 = ax_iou.get_legend_handles_labels()
+    ax_loss.legend(lines[0] + lines2[0], lines[1] + lines2[1], loc="center right")
+    ax_loss.set_title(f"{result.metrics['mode']}: IoU {result.metrics['iou_before']:.3f} → "
+                      f"{result.metrics['iou_after']:.3f}")
+    fig.tight_layout()
+    with atomic_output_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+
+
+def write_deformation_outputs(out_dir: str | os.PathLike, result: DeformResult, rest_splats: GaussianSplats,
+                              camera: Camera, target: np.ndarray, *, device=None, usd: bool = True) -> dict:
+    """Write every file of :data:`OUTPUT_FILES` into ``out_dir`` and return their paths.
+
+    Args:
+        out_dir: Output folder (created if missing).
+        result: The optimisation result.
+        rest_splats: The undeformed splats (for ``before.png``).
+        camera: The sketch camera.
+        target: Target silhouette, (H, W) in [0, 1].
+        device: Warp device for the renders.
+        usd: Also write ``deformed.usda`` (needs usd-core).
+    """
+    from .scene_io import write_ply
+
+    out_dir = os.fspath(out_dir)
+    os.makedirs(out_dir, exist_ok=True)
+    path = {name: os.path.join(out_dir, name) for name in OUTPUT_FILES}
+    write_ply(result.splats, path["deformed.ply"])
+    rest_cage = Cage(result.rest_cage_vertices, result.faces)
+    deformed_cage = Cage(result.cage_vertices, result.faces)
+    rest_cage.save(path["cage_rest.obj"])
+    deformed_cage.save(path["cage_deformed.obj"])
+    before = render(rest_splats, camera, device=device)
+    after = render(result.splats, camera, device=device)
+    save_png(before.rgb, path["before.png"])
+    save_png(after.rgb, path["after.png"])
+    write_mask_png(target, path["target.png"])
+    save_png(overlay_image(before.rgb, before.alpha, after.rgb, after.alpha, target), path["overlay.png"])
+    write_loss_plot(result, path["loss.png"])
+    with atomic_output(path["metrics.json"], "w") as handle:
+        json.dump({k: (v.item() if isinstance(v, np.generic) else v) for k, v in result.metrics.items()},
+                  handle, indent=2)
+        handle.write("\n")
+    if usd:
+        from .usd_io import add_usd_cage, add_usd_camera, add_usd_splats, create_usd_stage, save_usd_stage
+
+        stage = create_usd_stage()
+        add_usd_splats(stage, result.splats, "/Scene/Splats")
+        add_usd_cage(stage, rest_cage, "/Scene/CageRest")
+        add_usd_cage(stage, deformed_cage, "/Scene/CageDeformed")
+        add_usd_camera(stage, camera, "/Scene/Cameras/SketchCamera")
+        save_usd_stage(stage, path["deformed.usda"])
+    else:
+        del path["deformed.usda"]
+    return path
