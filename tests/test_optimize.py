@@ -7,12 +7,12 @@ import pytest
 import trimesh
 import warp as wp
 
-from warpcage import Camera, SketchError
+from warpcage import Camera, GaussianSplats, SketchError
 from warpcage.cage import Cage
 from warpcage.deform import deform
 from warpcage.mesh_splats import splats_from_mesh
 from warpcage.optimize import Adam, Deformer, LossWeights, count_needle_splats
-from warpcage.rasterize import render
+from warpcage.rasterize import Rasterizer, render
 
 
 def adam_reference(x0, grads, lr, b1, b2, eps):
@@ -61,31 +61,62 @@ def test_bad_targets_raise(scene):
         Deformer(splats, cage, camera, np.full((40, 40), 2.0), device="cpu")
 
 
-def test_silhouette_gradient_matches_finite_differences(scene):
-    """d(total loss)/d(global translation) through control → cage map → covariances → rasterizer."""
-    splats, cage, camera = scene
-    shifted = deform(splats, cage, cage.vertices + [0.15, -0.1, 0.0])[0]
-    target = render(shifted, camera).alpha
-    weights = LossWeights(silhouette=1.0, rotation_smoothness=0.0, stretch=0.0, laplacian=0.0)
-    d = Deformer(splats, cage, camera, target, weights=weights, device="cpu")
+def _few_splat_scene():
+    """Eight large, fairly opaque splats inside a coarse sphere cage, and a smooth target blob: the loss is
+    smooth at small steps (few alpha-cutoff crossings), so plain central differences are meaningful."""
+    rng = np.random.default_rng(5)
+    n = 8
+    splats = GaussianSplats(rng.uniform(-0.5, 0.5, (n, 3)), np.tile([1.0, 0, 0, 0], (n, 1)),
+                            np.log(rng.uniform(0.15, 0.3, (n, 3))), np.full(n, 1.0), np.zeros((n, 1, 3)))
+    cage_mesh = trimesh.creation.icosphere(subdivisions=1, radius=1.6)
+    camera = Camera.look_at([0, 0, -4], [0, 0, 0], [0, 1, 0], 32, 32, 45.0)
+    y, x = np.mgrid[0:32, 0:32] + 0.5
+    target = 0.9 * np.exp(-((x - 18) ** 2 + (y - 14) ** 2) / (2 * 7.0**2))
+    return splats, Cage(cage_mesh.vertices, cage_mesh.faces), camera, target
 
-    def loss_at(t):
-        d.translation.assign(np.array([t], np.float32))
-        tape = wp.Tape()
-        with tape:
-            d._forward()
-        value = float(d.loss.numpy()[0])
-        return tape, value
 
-    t0 = np.array([0.03, -0.02, 0.01])
-    tape, _ = loss_at(t0)
+@pytest.mark.parametrize("mode", ["dnjf", "njf", "vertices"])
+def test_loss_gradient_matches_finite_differences(mode):
+    """d(loss)/d(cage parameters) through control → cage map → J Σ Jᵀ → rasterizer → silhouette loss."""
+    splats, cage, camera, target = _few_splat_scene()
+    weights = LossWeights(silhouette=1.0, rotation_smoothness=0.0, stretch=0.0, jacobian=0.0, laplacian=0.0)
+    d = Deformer(splats, cage, camera, target, mode=mode, weights=weights, device="cpu")
+    rng = np.random.default_rng(0)
+    params = list(d.control.parameters) + ([d.translation] if mode != "vertices" else [])
+    for p in params:  # a generic point, not the rest pose
+        p.assign(p.numpy() + rng.normal(0, 0.02, p.numpy().shape).astype(np.float32))
+
+    def loss() -> float:  # the same loss, summed in float64 on the host (float32 atomics are too coarse for FD)
+        alpha = d.render_deformed(Rasterizer()).alpha.numpy().astype(np.float64)
+        return float(np.mean((alpha - target) ** 2))
+
+    tape = wp.Tape()
+    with tape:
+        d._forward()
+    np.testing.assert_allclose(d.loss.numpy()[0], loss(), rtol=1e-4)
     tape.backward(d.loss)
-    analytic = d.translation.grad.numpy()[0].astype(np.float64)
+    analytic = [p.grad.numpy().astype(np.float64).copy() for p in params]
     tape.zero()
-    h = 2e-3
-    numeric = np.array([(loss_at(t0 + h * e)[1] - loss_at(t0 - h * e)[1]) / (2 * h) for e in np.eye(3)])
-    np.testing.assert_allclose(analytic, numeric, rtol=0.05, atol=1e-3 * np.abs(numeric).max())
-    assert np.abs(numeric[:2]).min() > 1e-3  # the check is not vacuous
+    checked = 0
+    for p, grad in zip(params, analytic):
+        base = p.numpy().copy()
+        flat_grad = grad.reshape(-1)
+        for index in np.argsort(-np.abs(flat_grad))[:3]:  # the three largest entries of each parameter
+            estimates = []
+            for h in (1e-3, 5e-4, 2.5e-4):  # median over steps: a step may straddle an alpha-cutoff jump
+                bumped = base.reshape(-1).copy()
+                bumped[index] += h
+                p.assign(bumped.reshape(base.shape))
+                plus = loss()
+                bumped[index] -= 2 * h
+                p.assign(bumped.reshape(base.shape))
+                minus = loss()
+                estimates.append((plus - minus) / (2 * h))
+            p.assign(base)
+            np.testing.assert_allclose(flat_grad[index], np.median(estimates), rtol=0.05,
+                                       atol=0.02 * np.abs(flat_grad).max())
+            checked += 1
+    assert checked >= 3 and max(np.abs(g).max() for g in analytic) > 1e-3
 
 
 @pytest.mark.parametrize("mode", ["dnjf", "njf", "vertices"])

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import warp as wp
 from PIL import Image
-from ref_raster import min_threshold_margin, rasterize_ref
+from ref_raster import min_threshold_margin, project_ref, rasterize_ref
 
 from warpcage import Camera, GaussianSplats, SplatDataError, WarpcageError
 from warpcage.rasterize import Rasterizer, depth_to_unit, rasterize, render, save_png
@@ -329,6 +329,140 @@ def test_scalar_loss_from_taped_kernel(device):
         results.append([a.grad.numpy() for a in arrays])
     for with_kernel, direct in zip(*results):
         np.testing.assert_allclose(with_kernel, direct, rtol=1e-4, atol=1e-6 * np.abs(direct).max())
+
+
+# ---------------------------------------------------------------- gradients of the float32 forward itself
+# The tests above differentiate the float64 reference with its discrete decisions frozen. These take central
+# differences of the Warp forward itself, nothing frozen. A pixel-sampled image is piecewise smooth in the
+# inputs: it jumps where a pixel's α crosses the 1/255 cut (or the T < 1e-4 early stop). The true derivative
+# almost everywhere is the frozen one, but a central difference whose ±h straddles a jump picks up
+# jump / (2h) on top. So each step is checked to cross no decision (float64 reference, non-frozen) before
+# the comparison is made.
+def _smooth_targets(height: int, width: int) -> dict:
+    """Low-frequency target images (not renders, not binary) for a smooth loss."""
+    y, x = np.meshgrid((np.arange(height) + 0.5) / height, (np.arange(width) + 0.5) / width, indexing="ij")
+    rgb = np.stack([0.5 + 0.3 * np.sin(2 * np.pi * x + c) * np.cos(np.pi * y + 2 * c) for c in (0.0, 1.0, 2.0)],
+                   axis=-1)
+    alpha = 0.4 + 0.3 * np.cos(2 * np.pi * (x - 0.3)) * np.sin(np.pi * y + 0.5)
+    return {"rgb": rgb, "alpha": alpha, "depth": 4.0 * alpha}
+
+
+def _smooth_loss(img, targets) -> tuple[float, dict]:
+    """L = mean_p(½‖rgb − t‖² + (alpha − t)² + 0.05 (depth − t)²) in float64, and ∂L/∂(rgb, alpha, depth)."""
+    count = img.alpha.size
+    d_rgb = img.rgb.astype(np.float64) - targets["rgb"]
+    d_alpha = img.alpha.astype(np.float64) - targets["alpha"]
+    d_depth = img.depth.astype(np.float64) - targets["depth"]
+    loss = (0.5 * (d_rgb**2).sum() + (d_alpha**2).sum() + 0.05 * (d_depth**2).sum()) / count
+    return loss, {"rgb": d_rgb / count, "alpha": 2.0 * d_alpha / count, "depth": 0.1 * d_depth / count}
+
+
+def _same_decisions(a, b) -> bool:
+    return (np.array_equal(a.visible, b.visible) and np.array_equal(a.order, b.order)
+            and np.array_equal(a.included, b.included) and np.array_equal(a.alpha_clamped, b.alpha_clamped)
+            and np.array_equal(a.color_clamped, b.color_clamped))
+
+
+def _smooth_scene() -> dict:
+    """Four overlapping splats well inside the image (opacity 0.62–0.82, so no α clamp and T stays > 1e-3),
+    plus a wide one centred outside the 1.3× FOV limit whose tail covers the right of the image (its
+    Jacobian is clamped)."""
+    rng = np.random.default_rng(21)
+    host = host_inputs(random_splats(rng, 4, degree=1, spread=0.45, scale=(0.12, 0.25), logit=(0.5, 1.5)))
+    scene = {"means": np.concatenate([host["means"], [[3.6, 0.3, 0.5]]]),
+             "covs": np.concatenate([host["covs"], (np.eye(3) * 0.9**2 + np.diag([0.0, 0.1, -0.2]))[None]]),
+             "opacities": np.concatenate([host["opacities"], [0.8]]),
+             "sh": np.concatenate([host["sh"], rng.normal(size=(1, 4, 3)) * 0.2])}
+    return {key: value.astype(np.float32).astype(np.float64) for key, value in scene.items()}
+
+
+def test_gradients_match_finite_differences_of_the_forward(device):
+    """∂L/∂(means, covariances, opacities, SH) from the tape equal central differences of the float32 Warp
+    forward, entry by entry and along random directions."""
+    host = _smooth_scene()
+    cam = camera(40, 32)
+    degree = 1
+    targets = _smooth_targets(cam.height, cam.width)
+    proj = project_ref(host["means"], host["covs"], cam)
+    cam_x = (host["means"] @ cam.rotation.T + cam.translation)
+    assert cam_x[4, 0] / cam_x[4, 2] > 0.65 * cam.width / cam.fx and proj["mean2d"][4, 0] > cam.width  # clamped
+    assert min_threshold_margin(host["means"], host["covs"], host["opacities"], cam) > 1e-3
+
+    arrays = device_inputs(host, device, requires_grad=True)
+    tape = wp.Tape()
+    with tape:
+        out = rasterize(*arrays, cam, sh_degree=degree, background=BACKGROUND)
+    assert (out.tile_counts.numpy() > 0).all()
+    _, adjoints = _smooth_loss(out.numpy(), targets)
+    dtype = {"rgb": wp.vec3, "alpha": wp.float32, "depth": wp.float32}
+    tape.backward(grads={getattr(out, key): wp.array(adjoints[key].astype(np.float32), dtype=dtype[key],
+                                                     device=device) for key in adjoints})
+    grads = dict(zip(("means", "covs", "opacities", "sh"), (a.grad.numpy().astype(np.float64) for a in arrays)))
+    _, decisions = reference(host, cam, degree)
+    assert 1.0 - out.numpy().alpha.max() > 1e-3 and not decisions.alpha_clamped.any()
+
+    rasterizer = Rasterizer()
+
+    def loss_at(values: dict) -> float:
+        image = rasterizer(*device_inputs(values, device), cam, sh_degree=degree, background=BACKGROUND)
+        return _smooth_loss(image.numpy(), targets)[0]
+
+    rng = np.random.default_rng(22)
+    steps = {"means": 3e-4, "covs": 3e-5, "opacities": 3e-4, "sh": 1e-3}
+    for name, step in steps.items():
+        value, grad = host[name], grads[name].reshape(host[name].shape)
+        assert np.abs(grad).max() > 0.0
+        probes = [np.eye(value.size)[flat].reshape(value.shape) for flat in range(value.size)]
+        probes += [unit / np.linalg.norm(unit) for unit in rng.normal(size=(3,) + value.shape)]
+        for probe in probes:
+            # the values the device really sees, so the step is exact
+            plus = dict(host, **{name: (value + step * probe).astype(np.float32).astype(np.float64)})
+            minus = dict(host, **{name: (value - step * probe).astype(np.float32).astype(np.float64)})
+            for moved in (plus, minus):  # no pixel crosses the α cut between the two sides
+                assert _same_decisions(reference(moved, cam, degree)[1], decisions), (name, "step crosses a cut")
+            fd = (loss_at(plus) - loss_at(minus)) / (2.0 * step)
+            analytic = float((grad * (plus[name] - minus[name])).sum()) / (2.0 * step)
+            # a 10 % error in any sizeable entry fails; the absolute term is float32 noise on tiny entries
+            scale = np.abs(grad).max() * np.abs(probe).max()
+            assert abs(analytic - fd) <= 1e-2 * abs(fd) + 2e-3 * scale, (name, np.abs(probe).argmax(), analytic, fd)
+
+
+def test_silhouette_gradient_of_one_splat_matches_forward_differences(device):
+    """One splat, binary target, silhouette loss taped through ``losses.silhouette_loss_kernel``: the gradient
+    w.r.t. the mean equals central differences of the Warp forward with steps that cross no α cut. (A step of
+    1e-3 here moves one pixel across α = 1/255 and its central difference is off by ~20 %: that is the jump,
+    not a gradient error.)"""
+    from warpcage.kernels import losses
+
+    cam = Camera.look_at([0.0, 0.0, -4.0], [0.0, 0.0, 0.0], [0.0, 1.0, 0.0], 40, 40, 45.0)
+    rng = np.random.default_rng(0)
+    mean = rng.normal(size=(1, 3)) * 0.1
+    factor = rng.normal(size=(1, 3, 3)) * 0.15
+    host = {"means": mean, "covs": (factor @ factor.transpose(0, 2, 1) + 1e-4 * np.eye(3)).astype(np.float32)
+            .astype(np.float64), "opacities": np.array([0.9]), "sh": np.full((1, 1, 3), 0.5)}
+    target = (rng.random((40, 40)) > 0.5).astype(np.float32)
+    target_wp = wp.array(target, device=device)
+    arrays = device_inputs(host, device, requires_grad=True)
+    loss = wp.zeros(1, dtype=float, device=device, requires_grad=True)
+    tape = wp.Tape()
+    with tape:
+        out = rasterize(*arrays, cam, sh_degree=0)
+        wp.launch(losses.silhouette_loss_kernel, dim=out.alpha.shape, inputs=[out.alpha, target_wp, 1.0],
+                  outputs=[loss], device=device)
+    tape.backward(loss)
+    grad = arrays[0].grad.numpy()[0].astype(np.float64)
+    _, decisions = reference(host, cam, 0)
+    rasterizer = Rasterizer()
+    step = 2e-4
+    for axis in range(3):
+        fds = []
+        for sign in (1.0, -1.0):
+            moved = dict(host, means=host["means"] + sign * step * np.eye(3)[axis])
+            assert _same_decisions(reference(moved, cam, 0)[1], decisions)
+            alpha = rasterizer(*device_inputs(moved, device), cam, sh_degree=0).alpha.numpy().astype(np.float64)
+            fds.append(((alpha - target) ** 2).mean())
+        fd = (fds[0] - fds[1]) / (2.0 * step)
+        assert abs(grad[axis] - fd) <= 1e-2 * abs(fd) + 1e-3 * np.abs(grad).max(), (axis, grad[axis], fd)
 
 
 # ---------------------------------------------------------------- invariance

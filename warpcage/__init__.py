@@ -17,7 +17,11 @@ Conventions (stated once, used everywhere):
 * Device arguments: ``None`` means the device of the inputs (or Warp's default for host inputs).
 """
 
+from .cage import Cage, CageReport, build_cage, envelope_cage
+from .cage_control import CageControl, PoissonSolver, face_jacobians, polar_decompose
 from .camera import Camera
+from .coordinates import CageCoordinates, CageMap, cage_coordinates
+from .deform import DeformReport, deform
 from .errors import (
     CageError,
     CameraError,
@@ -28,30 +32,63 @@ from .errors import (
     WarpcageError,
 )
 from .mesh_splats import demo_mesh, load_mesh, splats_from_mesh
+from .optimize import Adam, Deformer, DeformResult, LossWeights
+from .outputs import write_deformation_outputs
+from .rasterize import Rasterizer, RasterOutput, RenderedImage, rasterize, render, save_png
 from .scene_io import SceneDataWarning, load_scene, read_ply, read_splat, save_scene, write_ply, write_splat
+from .sketch import load_sketch, mask_outline_loops, silhouette_iou, write_mask_png, write_outline_svg
 from .splats import GaussianSplats, SplatArrays
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "Camera",
+    "Adam",
+    "Cage",
+    "CageControl",
+    "CageCoordinates",
     "CageError",
+    "CageMap",
+    "CageReport",
+    "Camera",
     "CameraError",
+    "DeformReport",
+    "DeformResult",
+    "Deformer",
     "GaussianSplats",
+    "LossWeights",
     "ModelError",
+    "PoissonSolver",
+    "RasterOutput",
+    "Rasterizer",
+    "RenderedImage",
     "SceneDataWarning",
     "SceneFormatError",
     "SketchError",
     "SplatArrays",
     "SplatDataError",
     "WarpcageError",
+    "build_cage",
+    "cage_coordinates",
+    "deform",
     "demo_mesh",
+    "envelope_cage",
+    "face_jacobians",
     "load_mesh",
     "load_scene",
+    "load_sketch",
+    "mask_outline_loops",
+    "polar_decompose",
+    "rasterize",
     "read_ply",
     "read_splat",
+    "render",
+    "save_png",
     "save_scene",
+    "silhouette_iou",
     "splats_from_mesh",
+    "write_deformation_outputs",
+    "write_mask_png",
+    "write_outline_svg",
     "write_ply",
     "write_splat",
 ]

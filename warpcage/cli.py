@@ -220,6 +220,28 @@ def _cmd_deform(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------------------------- animate
+def _cmd_animate(args: argparse.Namespace) -> int:
+    from .animation import Animation, load_keyframes
+    from .cage import Cage, build_cage
+
+    splats = _load_scene(args.scene)
+    keys, settings = load_keyframes(args.keyframes)
+    fps = args.fps if args.fps is not None else settings["fps"]
+    rest_frame = None if args.no_rest_frame else settings["rest_frame"]
+    cage = Cage.load(args.cage) if args.cage else build_cage(splats, target_faces=args.faces)
+    _say(f"{len(keys)} keyframe(s) at {[k.frame for k in keys]}, rest frame {rest_frame}, cage V={len(cage.vertices)}")
+    animation = Animation.from_keyframes(splats, cage, keys, rest_frame=rest_frame, warm_start=not args.from_rest,
+                                         mode=args.mode, iterations=args.iterations, device=args.device,
+                                         progress=not args.quiet)
+    for frame, result in sorted(animation.results.items()):
+        _say(f"key {frame:g}: IoU {result.metrics['iou_before']:.4f} -> {result.metrics['iou_after']:.4f}")
+    codes = animation.export_usd(args.out, fps=fps, interpolation=args.interp, ply_sequence=args.ply_sequence)
+    _say(f"wrote {len(codes)} frames ({codes[0]:g}..{codes[-1]:g} at {fps:g} fps, {args.interp} in-betweens) to "
+         f"{args.out}" + (f" and PLY frames to {args.ply_sequence}" if args.ply_sequence else ""))
+    return 0
+
+
 # ---------------------------------------------------------------------------------------------- validate
 def _cmd_validate(args: argparse.Namespace) -> int:
     from .usd_io import validate_usd
@@ -246,7 +268,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="warpcage",
         description="Sketch-guided cage-based deformation of 3D Gaussian splats (NVIDIA Warp, OpenUSD).",
     )
-    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors and Warp's log")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
@@ -323,6 +345,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
+    p = add("animate", _cmd_animate, "optimise keyframe sketches and export the interpolated animation as USD")
+    p.add_argument("scene", help="scene file")
+    p.add_argument("--keyframes", required=True, help='keyframe JSON: {"fps", "rest_frame", "keys": [{"frame", '
+                   '"camera", "sketch"}]}')
+    p.add_argument("--out", required=True, help="animated USD stage (.usda, .usdc, .usdz)")
+    p.add_argument("--fps", type=float, default=None, help="time codes per second (default: the JSON's, else 24)")
+    p.add_argument("--interp", choices=["jacobian", "linear"], default="jacobian",
+                   help="in-betweens: per-face rotation/stretch + Poisson solve, or linear vertices")
+    p.add_argument("--ply-sequence", help="also write one PLY per frame into this folder")
+    p.add_argument("--cage", help="cage mesh (default: built automatically)")
+    p.add_argument("--faces", type=int, default=1000, help="target faces of an automatic cage (default 1000)")
+    p.add_argument("--mode", choices=["dnjf", "njf", "vertices"], default="dnjf", help="cage parametrisation")
+    p.add_argument("--iterations", type=int, default=2000, help="most Adam iterations per key (default 2000)")
+    p.add_argument("--from-rest", action="store_true", help="optimise every key from the rest cage (no warm start)")
+    p.add_argument("--no-rest-frame", action="store_true", help="do not hold the JSON's rest frame at the rest pose")
+    p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+
     p = add("validate", _cmd_validate, "validate a USD file: OpenUSD's validators plus warpcage's particle-field checks")
     p.add_argument("file", help="USD file (.usd, .usda, .usdc, .usdz)")
     p.add_argument("--no-builtin", action="store_true", help="run only warpcage's own checks")
@@ -341,6 +381,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``warpcage`` console script; returns the process exit status."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    import warp as wp
+
+    if not args.debug:
+        wp.config.quiet = True  # no kernel-cache chatter on the command line; --debug shows it
     try:
         return int(args.handler(args) or 0)
     except BrokenPipeError:  # output piped into `head` and closed early: not an error of ours

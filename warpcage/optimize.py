@@ -21,6 +21,7 @@ from typing import Callable, Literal, Sequence
 import numpy as np
 import warp as wp
 
+from .cage import Cage
 from .cage_control import CageControl, count_flipped_faces
 from .camera import Camera
 from .coordinates import CageMap
@@ -118,7 +119,7 @@ class DeformResult:
         faces: Cage triangles (F, 3) int32.
         metrics: Scalar results (``iou_before``, ``iou_after``, ``sil_loss_before``, ``sil_loss_after``,
             ``iterations``, ``seconds``, ``seconds_per_iteration``, ``device``, ``mode``, ``n_gaussians``,
-            ``cage_vertices``, ``flipped_cage_faces``, ``needle_splats``, ...).
+            ``cage_vertices``, ``cage_self_intersections``, ``flipped_cage_faces``, ``needle_splats``, ...).
         loss_history: Total loss per iteration, shape (iterations,).
         silhouette_loss_history: Weighted silhouette term per iteration, shape (iterations,).
         iou_history: Silhouette IoU (threshold 0.5) per iteration, shape (iterations,).
@@ -227,6 +228,17 @@ class Deformer:
         self._iou_history = None
 
     # ------------------------------------------------------------------------------------------ pieces
+    def start_from(self, cage_vertices: np.ndarray) -> None:
+        """Warm start: set the parameters so the cage starts at ``cage_vertices`` (V, 3) (e.g. the previous
+        keyframe's result); the optimiser's moments are reset."""
+        vertices = np.asarray(cage_vertices, dtype=np.float64)
+        self.control.set_from_vertices(vertices)
+        if self.mode != "vertices":
+            offset = (vertices - self.control.deformed_vertices_numpy()).mean(axis=0)
+            self.translation.assign(np.array([offset], dtype=np.float32))
+            self.translation_optimizer.reset()
+        self.optimizer.reset()
+
     def deformed_cage(self) -> wp.array:
         """Deformed cage vertices of the current parameters, shape [V], vec3 (recorded on an active tape)."""
         vertices = self.control.deformed_vertices()
@@ -238,7 +250,8 @@ class Deformer:
         return moved
 
     def render_deformed(self, rasterizer: Rasterizer | None = None, camera: Camera | None = None,
-                        cage_vertices: wp.array | None = None):
+                        cage_vertices: wp.array | None = None,
+                        background: tuple[float, float, float] = (0.0, 0.0, 0.0)):
         """Deform and render the bound splats (recorded on an active tape).
 
         Args:
@@ -246,6 +259,7 @@ class Deformer:
             camera: View (default: the sketch camera).
             cage_vertices: Deformed cage, shape [V] vec3 (default: :meth:`deformed_cage` of the current
                 parameters).
+            background: RGB composited behind the splats (guidance models expect white).
 
         Returns:
             The :class:`warpcage.rasterize.RasterOutput`. SH are not rotated here (the silhouette does not
@@ -256,7 +270,8 @@ class Deformer:
         means, jacobians = self.cage_map.apply(cage_vertices)
         covariances = deform_covariances(self._rest_covariances, jacobians)
         return (rasterizer or self.rasterizer)(means, covariances, self._opacities, self._sh,
-                                               camera or self.camera, sh_degree=self._sh_degree)
+                                               camera or self.camera, sh_degree=self._sh_degree,
+                                               background=background)
 
     def _forward(self) -> None:
         self.loss.zero_()
@@ -380,6 +395,7 @@ class Deformer:
             "cage_vertices": int(len(self.rest_cage_vertices)),
             "cage_faces": int(len(self.faces)),
             "flipped_cage_faces": int(count_flipped_faces(self.rest_cage_vertices, self.faces, cage_vertices)),
+            "cage_self_intersections": int(Cage(cage_vertices, self.faces).validate().self_intersections),
             "needle_splats": count_needle_splats(self.bound_splats, deformed)
             if len(self.bound_splats) == len(deformed) else -1,
             "splats_outside_cage": int(report.binding.num_outside + report.binding.num_near),

@@ -16,6 +16,12 @@ the backward of any further taped Warp kernels that read the outputs) accumulate
 covariances, opacities and SH arrays that have ``requires_grad``. As with every Warp array, gradients
 accumulate: zero them between iterations (``tape.zero()``).
 
+The images are piecewise smooth in the inputs: a pixel jumps by ~T/255 where a splat's α there crosses the
+1/255 cut (and by less at the T < 1e-4 early stop). The gradients are the exact derivative between those
+jumps (which is the true derivative almost everywhere). A central finite difference whose ±h straddles a
+jump adds jump/(2h) on top, so check gradients with steps that cross no cut: for one 10-pixel splat at
+40×40, h = 1e-3 world units (0.012 px) already moves a pixel across it and reads 15–20 % off.
+
 Memory is O(N + intersections + pixels). With ``sync_free=False`` (the default) each call reads one int32
 (the intersection count) back to the host, like gsplat does; ``sync_free=True`` never syncs and sorts a
 fixed-capacity buffer instead (check :meth:`Rasterizer.overflowed` from time to time).

@@ -1,0 +1,150 @@
+"""Applying a cage map to splats: dense map application (and its adjoint), the rigid fallback for points
+outside the cage, deformed covariances Σ' = J Σ Jᵀ and the rotation part of J by polar decomposition.
+
+Letters: P bound points (rows of the coordinate tables), V cage vertices, F cage faces.
+"""
+
+import warp as wp
+
+
+@wp.func
+def triangle_frame(a: wp.vec3, b: wp.vec3, c: wp.vec3) -> wp.mat33:
+    """Orthonormal frame of a triangle as columns (t̂, n × t̂, n): first edge direction, in-plane normal, normal."""
+    t = wp.normalize(b - a)
+    n = wp.normalize(wp.cross(b - a, c - a))
+    return wp.matrix_from_cols(t, wp.cross(n, t), n)
+
+
+@wp.func
+def polar_rotation(m: wp.mat33) -> wp.mat33:
+    """Rotation factor R (det +1) of the polar decomposition m = R S, the rotation closest to m.
+
+    From ``wp.svd3`` (m = U Σ Vᵀ): R = U Vᵀ; should U Vᵀ be a reflection (det m < 0), the axis of the
+    smallest singular value (last column, ``svd3`` sorts descending) is flipped.
+    """
+    u = wp.mat33()
+    sigma = wp.vec3()
+    v = wp.mat33()
+    wp.svd3(m, u, sigma, v)
+    r = u @ wp.transpose(v)
+    if wp.determinant(r) < 0.0:
+        r = u @ wp.diag(wp.vec3(1.0, 1.0, -1.0)) @ wp.transpose(v)
+    return r
+
+
+# ------------------------------------------------------------------------------------------------ kernels
+@wp.kernel(enable_backward=False)
+def apply_dense_map_kernel(
+    phi: wp.array2d(dtype=float),
+    psi: wp.array2d(dtype=float),
+    grad_phi: wp.array2d(dtype=wp.vec3),
+    grad_psi: wp.array2d(dtype=wp.vec3),
+    target_index: wp.array(dtype=wp.int32),
+    deformed_vertices: wp.array(dtype=wp.vec3),
+    face_vectors: wp.array(dtype=wp.vec3),
+    means: wp.array(dtype=wp.vec3),
+    jacobians: wp.array(dtype=wp.mat33),
+):
+    """Dense mode: f = Σ_i φ_i v'_i + Σ_j ψ_j b_j and J = Σ_i v'_i ∇φ_iᵀ + Σ_j b_j ∇ψ_jᵀ per point.
+
+    ``phi`` (P, V), ``psi`` (P, F) (F = 0 for MVC), gradients alike; ``face_vectors`` b_j (F,) (Green: s_j n'_j).
+    Point r is written to row ``target_index[r]``.
+    """
+    r = wp.tid()
+    f_x = wp.vec3()
+    jac = wp.mat33()
+    for i in range(phi.shape[1]):
+        v = deformed_vertices[i]
+        f_x += phi[r, i] * v
+        jac += wp.outer(v, grad_phi[r, i])
+    for j in range(psi.shape[1]):
+        b = face_vectors[j]
+        f_x += psi[r, j] * b
+        jac += wp.outer(b, grad_psi[r, j])
+    means[target_index[r]] = f_x
+    jacobians[target_index[r]] = jac
+
+
+@wp.kernel(enable_backward=False)
+def apply_dense_map_backward_kernel(
+    phi: wp.array2d(dtype=float),
+    psi: wp.array2d(dtype=float),
+    grad_phi: wp.array2d(dtype=wp.vec3),
+    grad_psi: wp.array2d(dtype=wp.vec3),
+    target_index: wp.array(dtype=wp.int32),
+    adj_means: wp.array(dtype=wp.vec3),
+    adj_jacobians: wp.array(dtype=wp.mat33),
+    chunk_size: int,
+    adj_deformed_vertices: wp.array(dtype=wp.vec3),
+    adj_face_vectors: wp.array(dtype=wp.vec3),
+):
+    """Adjoint of :func:`apply_dense_map_kernel`: adj v'_i += Σ_p φ_pi adj_f_p + adj_J_p ∇φ_pi, likewise b_j.
+
+    Launched over (point chunks, V + F): thread (c, k) sums column k over the points of chunk c (adjacent
+    threads read adjacent columns) and adds the sum with one atomic.
+    """
+    c, k = wp.tid()
+    num_vertices = phi.shape[1]
+    start = c * chunk_size
+    stop = wp.min(start + chunk_size, phi.shape[0])
+    acc = wp.vec3()
+    if k < num_vertices:
+        for r in range(start, stop):
+            row = target_index[r]
+            acc += phi[r, k] * adj_means[row] + adj_jacobians[row] @ grad_phi[r, k]
+        wp.atomic_add(adj_deformed_vertices, k, acc)
+    else:
+        j = k - num_vertices
+        for r in range(start, stop):
+            row = target_index[r]
+            acc += psi[r, j] * adj_means[row] + adj_jacobians[row] @ grad_psi[r, j]
+        wp.atomic_add(adj_face_vectors, j, acc)
+
+
+@wp.kernel
+def apply_rigid_face_map_kernel(
+    points: wp.array(dtype=wp.vec3),
+    target_index: wp.array(dtype=wp.int32),
+    face_index: wp.array(dtype=wp.int32),
+    rest_vertices: wp.array(dtype=wp.vec3),
+    faces: wp.array(dtype=wp.vec3i),
+    deformed_vertices: wp.array(dtype=wp.vec3),
+    means: wp.array(dtype=wp.vec3),
+    jacobians: wp.array(dtype=wp.mat33),
+):
+    """Points outside the cage follow face ``face_index[r]`` rigidly: x' = R (x - c) + c', J = R.
+
+    R maps the rest face frame onto the deformed one (:func:`triangle_frame`), c / c' are the face centroids.
+    Loop-free, so the Tape differentiates it w.r.t. ``deformed_vertices``.
+    """
+    r = wp.tid()
+    f = faces[face_index[r]]
+    a = rest_vertices[f[0]]
+    b = rest_vertices[f[1]]
+    c = rest_vertices[f[2]]
+    a2 = deformed_vertices[f[0]]
+    b2 = deformed_vertices[f[1]]
+    c2 = deformed_vertices[f[2]]
+    rot = triangle_frame(a2, b2, c2) @ wp.transpose(triangle_frame(a, b, c))
+    third = 1.0 / 3.0
+    means[target_index[r]] = rot @ (points[r] - (a + b + c) * third) + (a2 + b2 + c2) * third
+    jacobians[target_index[r]] = rot
+
+
+@wp.kernel
+def deform_covariances_kernel(
+    covariances: wp.array(dtype=wp.mat33),
+    jacobians: wp.array(dtype=wp.mat33),
+    deformed_covariances: wp.array(dtype=wp.mat33),
+):
+    """Σ'_n = J_n Σ_n J_nᵀ (loop-free: the Tape differentiates it w.r.t. Σ and J)."""
+    n = wp.tid()
+    jac = jacobians[n]
+    deformed_covariances[n] = jac @ covariances[n] @ wp.transpose(jac)
+
+
+@wp.kernel(enable_backward=False)
+def polar_rotations_kernel(jacobians: wp.array(dtype=wp.mat33), rotations: wp.array(dtype=wp.mat33)):
+    """Rotation factor of each Jacobian's polar decomposition (:func:`polar_rotation`)."""
+    n = wp.tid()
+    rotations[n] = polar_rotation(jacobians[n])

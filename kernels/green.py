@@ -1,0 +1,381 @@
+"""Green coordinates of a closed triangle cage: per-face closed forms, precomputation and the cage map.
+
+Lipman, Levin, Cohen-Or, "Green Coordinates", SIGGRAPH 2008; closed forms and gradients as in REFERENCE §3.
+For a query x and a face (P0, P1, P2) counter-clockwise about its outward unit normal n, R_k = P_k - x,
+d_k = |R_k|, u_k = R_k / d_k, h = n·R_0, ℓ_k = |P_{k+1} - P_k|, m_k = t̂_k × n:
+
+    Ω   = signed solid angle of the face seen from x (Σ_faces Ω = 4π inside, 0 outside)
+    γ_k = ln((d_k + d_{k+1} + ℓ_k) / (d_k + d_{k+1} - ℓ_k))
+    ψ   = (Σ_k (m_k·R_k) γ_k - h Ω) / 4π                      (face coordinate)
+    φ_i = (N_i Ω - h g_i·Σ_k m_k γ_k) / 4π                    (this face's part of vertex i's coordinate)
+
+with g_i = n × (P_{i+2} - P_{i+1}) / 2A the gradient of barycentric i and N_i = 1 + g_i·(x - P_i).
+The cage map is f(x) = Σ_i φ_i(x) v'_i + Σ_j ψ_j(x) s_j n'_j with Jacobian
+J = Σ v'_i ∇φ_iᵀ + Σ s_j n'_j ∇ψ_jᵀ.
+
+Robust forms: with q_k = |u_k + u_{k+1}|² = 2(1 + cos∠(R_k, R_{k+1})), the edge denominators are rewritten
+without cancellation: d_k + d_{k+1} - ℓ_k = d_k d_{k+1} q_k / (d_k + d_{k+1} + ℓ_k) and
+d_k d_{k+1} + R_k·R_{k+1} = d_k d_{k+1} q_k / 2, so the only small quantity is q_k itself (zero exactly on
+the edge segment; such points are rejected by the orchestration before these kernels run).
+"""
+
+import warp as wp
+
+INV_FOUR_PI = wp.constant(0.07957747154594767)
+#: Floor of q_k = |u_k + u_{k+1}|² (zero only on an edge segment) so that no log/division produces inf.
+EDGE_Q_FLOOR = wp.constant(1.0e-24)
+
+
+@wp.struct
+class GreenFaceTerms:
+    """One face's contributions at a query point.
+
+    Attributes:
+        phi: Contributions to φ of the face's vertices 0, 1, 2 (vec3 of three scalars).
+        psi: The face coordinate ψ_j.
+        grad_phi: Row i is ∇_x of ``phi[i]`` (world units⁻¹).
+        grad_psi: ∇_x ψ_j.
+        omega: Signed solid angle Ω of the face (steradians).
+    """
+
+    phi: wp.vec3
+    psi: float
+    grad_phi: wp.mat33
+    grad_psi: wp.vec3
+    omega: float
+
+
+@wp.func
+def signed_solid_angle(r0: wp.vec3, r1: wp.vec3, r2: wp.vec3) -> float:
+    """Signed solid angle of the triangle (x + r0, x + r1, x + r2) seen from x (Van Oosterom–Strackee).
+
+    Positive when x lies on the side opposite to the counter-clockwise normal (inside a closed outward cage).
+    """
+    d0 = wp.length(r0)
+    d1 = wp.length(r1)
+    d2 = wp.length(r2)
+    numer = wp.dot(r0, wp.cross(r1, r2))
+    denom = d0 * d1 * d2 + wp.dot(r0, r1) * d2 + wp.dot(r1, r2) * d0 + wp.dot(r2, r0) * d1
+    return 2.0 * wp.atan2(numer, denom)
+
+
+@wp.struct
+class GreenFace:
+    """Constants of one rest face (p0, p1, p2), shared by every query point.
+
+    Attributes:
+        normal: Outward unit normal n.
+        edge_normals: Row k is m_k = t̂_k × n, the outward in-plane normal of edge P_k → P_{k+1}.
+        edge_lengths: ℓ_k = |P_{k+1} - P_k|.
+        bary_grads: Row i is g_i = n × (P_{i+2} - P_{i+1}) / 2A, the gradient of barycentric coordinate i.
+    """
+
+    normal: wp.vec3
+    edge_normals: wp.mat33
+    edge_lengths: wp.vec3
+    bary_grads: wp.mat33
+
+
+@wp.func
+def green_face_constants(p0: wp.vec3, p1: wp.vec3, p2: wp.vec3) -> GreenFace:
+    """The :class:`GreenFace` constants of the face (p0, p1, p2)."""
+    cross = wp.cross(p1 - p0, p2 - p0)
+    inv_twice_area = 1.0 / wp.length(cross)
+    n = cross * inv_twice_area
+    e0 = p1 - p0
+    e1 = p2 - p1
+    e2 = p0 - p2
+    face = GreenFace()
+    face.normal = n
+    face.edge_lengths = wp.vec3(wp.length(e0), wp.length(e1), wp.length(e2))
+    face.edge_normals = wp.matrix_from_rows(wp.cross(e0, n) / face.edge_lengths[0],
+                                            wp.cross(e1, n) / face.edge_lengths[1],
+                                            wp.cross(e2, n) / face.edge_lengths[2])
+    face.bary_grads = wp.matrix_from_rows(wp.cross(n, e1), wp.cross(n, e2), wp.cross(n, e0)) * inv_twice_area
+    return face
+
+
+@wp.func
+def green_edge_terms(u_a: wp.vec3, u_b: wp.vec3, d_a: float, d_b: float, length: float):
+    """Edge terms of Green coordinates for an edge P_a → P_b of length ℓ, seen from x.
+
+    Args:
+        u_a, u_b: Unit directions from x to P_a and P_b; d_a, d_b: the distances.
+
+    Returns:
+        gamma: γ = ln((d_a + d_b + ℓ)/(d_a + d_b - ℓ)).
+        grad_gamma: ∇_x γ.
+        grad_omega_part: This edge's term of ∇_x Ω.
+    """
+    unit_sum = u_a + u_b
+    inv_dd_q = 1.0 / (d_a * d_b * wp.max(wp.dot(unit_sum, unit_sum), EDGE_Q_FLOOR))
+    d_sum = d_a + d_b
+    outer_sum = d_sum + length
+    gamma = wp.log(outer_sum * outer_sum * inv_dd_q)
+    grad_gamma = (2.0 * length * inv_dd_q) * unit_sum
+    grad_omega_part = (2.0 * d_sum * inv_dd_q) * wp.cross(u_a, u_b)
+    return gamma, grad_gamma, grad_omega_part
+
+
+@wp.func
+def green_face_terms(x: wp.vec3, p0: wp.vec3, p1: wp.vec3, p2: wp.vec3, face: GreenFace) -> GreenFaceTerms:
+    """Green coordinate contributions of the face (p0, p1, p2) at x, with their gradients (see module doc).
+
+    ``face`` holds the face's constants (:func:`green_face_constants`).
+    """
+    n = face.normal
+    r0 = p0 - x
+    r1 = p1 - x
+    r2 = p2 - x
+    d0 = wp.length(r0)
+    d1 = wp.length(r1)
+    d2 = wp.length(r2)
+    u0 = r0 / d0
+    u1 = r1 / d1
+    u2 = r2 / d2
+    h = wp.dot(n, r0)
+    # Van Oosterom–Strackee in unit vectors (numerator and denominator divided by d0 d1 d2 > 0).
+    omega = 2.0 * wp.atan2(wp.dot(u0, wp.cross(u1, u2)), 1.0 + wp.dot(u0, u1) + wp.dot(u1, u2) + wp.dot(u2, u0))
+
+    gamma0, grad_gamma0, grad_omega0 = green_edge_terms(u0, u1, d0, d1, face.edge_lengths[0])
+    gamma1, grad_gamma1, grad_omega1 = green_edge_terms(u1, u2, d1, d2, face.edge_lengths[1])
+    gamma2, grad_gamma2, grad_omega2 = green_edge_terms(u2, u0, d2, d0, face.edge_lengths[2])
+    grad_omega = grad_omega0 + grad_omega1 + grad_omega2
+    m = face.edge_normals
+    gamma = wp.vec3(gamma0, gamma1, gamma2)
+    sum_m_gamma = wp.transpose(m) @ gamma  # Σ_k γ_k m_k
+
+    terms = GreenFaceTerms()
+    terms.omega = omega
+    terms.psi = (wp.dot(m[0], r0) * gamma0 + wp.dot(m[1], r1) * gamma1 + wp.dot(m[2], r2) * gamma2
+                 - h * omega) * INV_FOUR_PI
+    terms.grad_psi = (omega * n - sum_m_gamma) * INV_FOUR_PI
+
+    g = face.bary_grads
+    bary = wp.vec3(1.0 - wp.dot(g[0], r0), 1.0 - wp.dot(g[1], r1), 1.0 - wp.dot(g[2], r2))  # N_i(x)
+    gs = g @ sum_m_gamma  # g_i · Σ_k γ_k m_k
+    terms.phi = (omega * bary - h * gs) * INV_FOUR_PI
+    gm = g @ wp.transpose(m)  # gm[i, k] = g_i · m_k
+    grad_gamma = wp.matrix_from_rows(grad_gamma0, grad_gamma1, grad_gamma2)
+    # Row i: Ω g_i + N_i ∇Ω + (g_i·Σ m γ) n - h Σ_k (g_i·m_k) ∇γ_k.
+    grad_phi = omega * g + wp.outer(bary, grad_omega) + wp.outer(gs, n) - h * (gm @ grad_gamma)
+    terms.grad_phi = grad_phi * INV_FOUR_PI
+    return terms
+
+
+@wp.func
+def face_stretch_normal(p0: wp.vec3, p1: wp.vec3, p2: wp.vec3, q0: wp.vec3, q1: wp.vec3, q2: wp.vec3) -> wp.vec3:
+    """Green face term s_j n'_j: stretch factor of rest face (p0, p1, p2) → deformed face (q0, q1, q2) times
+    the deformed unit normal. s = sqrt(|u'|²|v|² - 2(u'·v')(u·v) + |v'|²|u|²) / (sqrt(8) A) with edge
+    vectors u = p1 - p0, v = p2 - p0 (Lipman et al. 2008, eq. 14); s = 1 for a rigid motion."""
+    u = p1 - p0
+    v = p2 - p0
+    du = q1 - q0
+    dv = q2 - q0
+    area = 0.5 * wp.length(wp.cross(u, v))
+    s2 = wp.dot(du, du) * wp.dot(v, v) - 2.0 * wp.dot(du, dv) * wp.dot(u, v) + wp.dot(dv, dv) * wp.dot(u, u)
+    s = wp.sqrt(wp.max(s2, 0.0)) / (2.8284271247461903 * area)
+    return s * wp.normalize(wp.cross(du, dv))
+
+
+@wp.func
+def closest_point_on_triangle(x: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3) -> wp.vec3:
+    """Point of triangle (a, b, c) nearest to x (Ericson, Real-Time Collision Detection, §5.1.5)."""
+    ab = b - a
+    ac = c - a
+    ap = x - a
+    d1 = wp.dot(ab, ap)
+    d2 = wp.dot(ac, ap)
+    if d1 <= 0.0 and d2 <= 0.0:
+        return a
+    bp = x - b
+    d3 = wp.dot(ab, bp)
+    d4 = wp.dot(ac, bp)
+    if d3 >= 0.0 and d4 <= d3:
+        return b
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        return a + (d1 / (d1 - d3)) * ab
+    cp = x - c
+    d5 = wp.dot(ab, cp)
+    d6 = wp.dot(ac, cp)
+    if d6 >= 0.0 and d5 <= d6:
+        return c
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        return a + (d2 / (d2 - d6)) * ac
+    va = d3 * d6 - d5 * d4
+    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+        return b + ((d4 - d3) / ((d4 - d3) + (d5 - d6))) * (c - b)
+    denom = 1.0 / (va + vb + vc)
+    return a + (vb * denom) * ab + (vc * denom) * ac
+
+
+# ------------------------------------------------------------------------------------------------ kernels
+@wp.kernel(enable_backward=False)
+def classify_points_kernel(
+    points: wp.array(dtype=wp.vec3),
+    vertices: wp.array(dtype=wp.vec3),
+    faces: wp.array(dtype=wp.vec3i),
+    winding: wp.array(dtype=float),
+    distance: wp.array(dtype=float),
+    nearest_face: wp.array(dtype=wp.int32),
+):
+    """Per point: generalised winding number Σ Ω/4π, distance to the cage surface and the nearest face."""
+    p = wp.tid()
+    x = points[p]
+    omega_sum = float(0.0)
+    best = float(1.0e30)
+    best_face = int(-1)
+    for j in range(faces.shape[0]):
+        f = faces[j]
+        a = vertices[f[0]]
+        b = vertices[f[1]]
+        c = vertices[f[2]]
+        omega_sum += signed_solid_angle(a - x, b - x, c - x)
+        dist = wp.length(closest_point_on_triangle(x, a, b, c) - x)
+        if dist < best:
+            best = dist
+            best_face = j
+    winding[p] = omega_sum * INV_FOUR_PI
+    distance[p] = best
+    nearest_face[p] = best_face
+
+
+@wp.kernel(enable_backward=False)
+def compute_green_faces_kernel(
+    vertices: wp.array(dtype=wp.vec3),
+    faces: wp.array(dtype=wp.vec3i),
+    green_faces: wp.array(dtype=GreenFace),
+):
+    """Per-face constants (:class:`GreenFace`) of the rest cage."""
+    j = wp.tid()
+    f = faces[j]
+    green_faces[j] = green_face_constants(vertices[f[0]], vertices[f[1]], vertices[f[2]])
+
+
+@wp.kernel(enable_backward=False)
+def compute_green_coordinates_kernel(
+    points: wp.array(dtype=wp.vec3),
+    vertices: wp.array(dtype=wp.vec3),
+    faces: wp.array(dtype=wp.vec3i),
+    green_faces: wp.array(dtype=GreenFace),
+    store_gradients: int,
+    phi: wp.array2d(dtype=float),
+    psi: wp.array2d(dtype=float),
+    grad_phi: wp.array2d(dtype=wp.vec3),
+    grad_psi: wp.array2d(dtype=wp.vec3),
+):
+    """Dense Green coordinates: one thread per point accumulates its own rows (zero-initialised, no atomics).
+
+    ``phi`` (P, V), ``psi`` (P, F); with ``store_gradients`` != 0 also ``grad_phi`` (P, V), ``grad_psi`` (P, F).
+    """
+    p = wp.tid()
+    x = points[p]
+    for j in range(faces.shape[0]):
+        f = faces[j]
+        t = green_face_terms(x, vertices[f[0]], vertices[f[1]], vertices[f[2]], green_faces[j])
+        psi[p, j] = t.psi
+        phi[p, f[0]] = phi[p, f[0]] + t.phi[0]
+        phi[p, f[1]] = phi[p, f[1]] + t.phi[1]
+        phi[p, f[2]] = phi[p, f[2]] + t.phi[2]
+        if store_gradients != 0:
+            grad_psi[p, j] = t.grad_psi
+            grad_phi[p, f[0]] = grad_phi[p, f[0]] + t.grad_phi[0]
+            grad_phi[p, f[1]] = grad_phi[p, f[1]] + t.grad_phi[1]
+            grad_phi[p, f[2]] = grad_phi[p, f[2]] + t.grad_phi[2]
+
+
+@wp.kernel
+def compute_face_stretch_normals_kernel(
+    rest_vertices: wp.array(dtype=wp.vec3),
+    faces: wp.array(dtype=wp.vec3i),
+    deformed_vertices: wp.array(dtype=wp.vec3),
+    stretch_normals: wp.array(dtype=wp.vec3),
+):
+    """b_j = s_j n'_j per face (loop-free: differentiated by the Tape w.r.t. ``deformed_vertices``)."""
+    j = wp.tid()
+    f = faces[j]
+    stretch_normals[j] = face_stretch_normal(
+        rest_vertices[f[0]], rest_vertices[f[1]], rest_vertices[f[2]],
+        deformed_vertices[f[0]], deformed_vertices[f[1]], deformed_vertices[f[2]],
+    )
+
+
+@wp.kernel(enable_backward=False)
+def apply_green_map_kernel(
+    points: wp.array(dtype=wp.vec3),
+    target_index: wp.array(dtype=wp.int32),
+    rest_vertices: wp.array(dtype=wp.vec3),
+    faces: wp.array(dtype=wp.vec3i),
+    green_faces: wp.array(dtype=GreenFace),
+    deformed_vertices: wp.array(dtype=wp.vec3),
+    stretch_normals: wp.array(dtype=wp.vec3),
+    means: wp.array(dtype=wp.vec3),
+    jacobians: wp.array(dtype=wp.mat33),
+):
+    """Recompute mode: f(x) and J(x) straight from the rest cage, per point, without stored coordinates.
+
+    Point r is written to row ``target_index[r]`` of ``means`` / ``jacobians``.
+    """
+    r = wp.tid()
+    x = points[r]
+    f_x = wp.vec3()
+    jac = wp.mat33()
+    for j in range(faces.shape[0]):
+        f = faces[j]
+        t = green_face_terms(x, rest_vertices[f[0]], rest_vertices[f[1]], rest_vertices[f[2]], green_faces[j])
+        v0 = deformed_vertices[f[0]]
+        v1 = deformed_vertices[f[1]]
+        v2 = deformed_vertices[f[2]]
+        b = stretch_normals[j]
+        f_x += t.phi[0] * v0 + t.phi[1] * v1 + t.phi[2] * v2 + t.psi * b
+        jac += wp.outer(v0, t.grad_phi[0]) + wp.outer(v1, t.grad_phi[1]) + wp.outer(v2, t.grad_phi[2])
+        jac += wp.outer(b, t.grad_psi)
+    means[target_index[r]] = f_x
+    jacobians[target_index[r]] = jac
+
+
+@wp.kernel(enable_backward=False)
+def apply_green_map_backward_kernel(
+    points: wp.array(dtype=wp.vec3),
+    target_index: wp.array(dtype=wp.int32),
+    rest_vertices: wp.array(dtype=wp.vec3),
+    faces: wp.array(dtype=wp.vec3i),
+    green_faces: wp.array(dtype=GreenFace),
+    adj_means: wp.array(dtype=wp.vec3),
+    adj_jacobians: wp.array(dtype=wp.mat33),
+    chunk_size: int,
+    adj_deformed_vertices: wp.array(dtype=wp.vec3),
+    adj_stretch_normals: wp.array(dtype=wp.vec3),
+):
+    """Hand-written adjoint of :func:`apply_green_map_kernel` (f and J are linear in v' and b).
+
+    Launched over (point chunks, F): thread (c, j) sums face j's terms over the points of chunk c, then adds
+    them with four atomics: adj v'_i += Σ_p φ_i adj_f + adj_J ∇φ_i, adj b_j += Σ_p ψ_j adj_f + adj_J ∇ψ_j.
+    """
+    c, j = wp.tid()
+    f = faces[j]
+    p0 = rest_vertices[f[0]]
+    p1 = rest_vertices[f[1]]
+    p2 = rest_vertices[f[2]]
+    face = green_faces[j]
+    acc0 = wp.vec3()
+    acc1 = wp.vec3()
+    acc2 = wp.vec3()
+    acc_b = wp.vec3()
+    start = c * chunk_size
+    stop = wp.min(start + chunk_size, points.shape[0])
+    for r in range(start, stop):
+        t = green_face_terms(points[r], p0, p1, p2, face)
+        row = target_index[r]
+        g_f = adj_means[row]
+        g_j = adj_jacobians[row]
+        acc0 += t.phi[0] * g_f + g_j * t.grad_phi[0]
+        acc1 += t.phi[1] * g_f + g_j * t.grad_phi[1]
+        acc2 += t.phi[2] * g_f + g_j * t.grad_phi[2]
+        acc_b += t.psi * g_f + g_j * t.grad_psi
+    wp.atomic_add(adj_deformed_vertices, f[0], acc0)
+    wp.atomic_add(adj_deformed_vertices, f[1], acc1)
+    wp.atomic_add(adj_deformed_vertices, f[2], acc2)
+    wp.atomic_add(adj_stretch_normals, j, acc_b)

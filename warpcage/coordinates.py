@@ -1,0 +1,584 @@
+"""Cage coordinates (Green, 3D mean value) and the cage map x ↦ (f(x), J(x)) from a rest to a deformed cage.
+
+Letters: P query points, V cage vertices, F cage faces (counter-clockwise seen from outside).
+
+Two coordinate kinds, both with closed-form gradients evaluated in Warp kernels:
+
+* ``"green"``: Green coordinates (Lipman, Levin, Cohen-Or 2008), the Variational Harmonic Maps member the
+  paper uses: f(x) = Σ_i φ_i(x) v'_i + Σ_j ψ_j(x) s_j n'_j, with s_j n'_j the deformed face normal times the
+  face's stretch factor (it depends on the deformed cage, and the gradient flows through it).
+  Quasi-conformal; a similarity of the cage maps every interior point by exactly that similarity.
+* ``"mvc"``: 3D mean value coordinates (Ju, Schaefer, Warren 2005): f(x) = Σ_i w_i(x) v'_i, affine-exact.
+
+Both are defined for points strictly inside the cage (Σφ = 1 inside; Σφ = 0 outside for Green). Points
+outside, or closer to the cage surface than a margin, follow an explicit policy (:class:`CageMap`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal, NamedTuple
+
+import numpy as np
+import warp as wp
+import warp._src.context as _warp_context
+
+from warpcage.kernels import deform as deform_kernels
+from warpcage.kernels import green as green_kernels
+from warpcage.kernels import mvc as mvc_kernels
+
+from .errors import CageError, SplatDataError
+
+__all__ = [
+    "DEFAULT_MARGIN",
+    "DEFAULT_MEMORY_BUDGET_BYTES",
+    "CageBindingReport",
+    "CageCoordinates",
+    "CageMap",
+    "CoordinateKind",
+    "HostCageCoordinates",
+    "MapMode",
+    "OutsidePolicy",
+    "cage_coordinates",
+    "classify_points",
+    "dense_coordinate_bytes",
+    "validate_cage_arrays",
+]
+
+CoordinateKind = Literal["green", "mvc"]
+OutsidePolicy = Literal["error", "rigid", "drop"]
+MapMode = Literal["auto", "dense", "recompute"]
+
+#: Default memory budget of the dense (precomputed) coordinate tables, bytes.
+DEFAULT_MEMORY_BUDGET_BYTES = 2 * 1024**3
+#: Default inside margin, as a fraction of the cage's bounding-box diagonal.
+DEFAULT_MARGIN = 1.0e-3
+#: Points closer than this fraction of the bounding-box diagonal are "on the cage" for cage_coordinates().
+ON_CAGE_TOLERANCE = 1.0e-6
+#: Points per thread in the chunked adjoint kernels (one atomic per chunk and cage element).
+BACKWARD_CHUNK = 256
+
+
+# ---------------------------------------------------------------------------------------------- inputs
+def _resolve_device(device, *arrays):
+    if device is not None:
+        return wp.get_device(device)
+    for array in arrays:
+        if isinstance(array, wp.array):
+            return array.device
+    return wp.get_device()
+
+
+def _points_to_host(points, name: str = "points") -> np.ndarray:
+    """Query points as a float32 (P, 3) host array; accepts numpy (P, 3) or a Warp vec3 array."""
+    if isinstance(points, wp.array):
+        if points.dtype == wp.vec3:
+            array = points.numpy().reshape(-1, 3)
+        elif points.ndim == 2 and points.shape[1] == 3:
+            array = points.numpy()
+        else:
+            raise SplatDataError(f"{name} must be a Warp vec3 array of shape (P,), got {points.dtype} {points.shape}")
+    else:
+        array = np.asarray(points)
+        if array.dtype.kind not in "fiu":
+            raise SplatDataError(f"{name} must be a numeric array, got dtype {array.dtype}")
+        if array.ndim != 2 or array.shape[1] != 3:
+            raise SplatDataError(f"{name} must have shape (P, 3), got {array.shape}")
+    array = np.ascontiguousarray(array, dtype=np.float32)
+    bad = ~np.isfinite(array).all(axis=1)
+    if bad.any():
+        raise SplatDataError(f"{name} has {int(bad.sum())} non-finite row(s), first at index {int(np.argmax(bad))}")
+    return array
+
+
+def validate_cage_arrays(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
+    """Check a cage and return it as (float64 (V, 3), int32 (F, 3)) host arrays.
+
+    Requires finite vertices, indices in range, non-degenerate faces, and a closed, consistently oriented
+    surface (every directed edge once, its reverse once) with outward faces (positive signed volume).
+
+    Raises:
+        CageError: naming what is wrong.
+    """
+    v = np.asarray(vertices.numpy() if isinstance(vertices, wp.array) else vertices)
+    f = np.asarray(faces.numpy() if isinstance(faces, wp.array) else faces)
+    if v.dtype.kind not in "fiu" or v.ndim != 2 or v.shape[1] != 3:
+        raise CageError(f"cage vertices must be a numeric (V, 3) array, got {v.dtype} {v.shape}")
+    if f.dtype.kind not in "iu" or f.ndim != 2 or f.shape[1] != 3:
+        raise CageError(f"cage faces must be an integer (F, 3) array, got {f.dtype} {f.shape}")
+    v = np.ascontiguousarray(v, dtype=np.float64)
+    if len(v) < 4 or len(f) < 4:
+        raise CageError(f"a closed cage needs at least 4 vertices and 4 faces, got {len(v)} and {len(f)}")
+    if not np.isfinite(v).all():
+        raise CageError("cage vertices have non-finite values")
+    if f.min() < 0 or f.max() >= len(v):
+        raise CageError(f"cage face indices must lie in [0, {len(v)}), got [{int(f.min())}, {int(f.max())}]")
+    f = np.ascontiguousarray(f, dtype=np.int32)
+    p0, p1, p2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    cross = np.cross(p1 - p0, p2 - p0)
+    double_area = np.linalg.norm(cross, axis=1)
+    scale = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
+    degenerate = double_area <= 1e-12 * scale * scale
+    if degenerate.any():
+        raise CageError(f"cage has {int(degenerate.sum())} degenerate (zero-area) face(s), "
+                        f"first face {int(np.argmax(degenerate))}")
+    n = np.int64(len(v))
+    directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]).astype(np.int64)
+    keys = directed[:, 0] * n + directed[:, 1]
+    unique, counts = np.unique(keys, return_counts=True)
+    if (counts > 1).any():
+        a, b = divmod(int(unique[np.argmax(counts > 1)]), int(n))
+        raise CageError(f"cage is not consistently oriented or not manifold: directed edge ({a}, {b}) "
+                        f"appears in {int(counts.max())} faces")
+    reverse = directed[:, 1] * n + directed[:, 0]
+    missing = ~np.isin(reverse, unique)
+    if missing.any():
+        a, b = directed[np.argmax(missing)]
+        raise CageError(f"cage is not closed: edge ({int(a)}, {int(b)}) has no opposite face "
+                        f"({int(missing.sum())} boundary or inconsistently oriented edge(s))")
+    volume = float(np.einsum("ij,ij->i", p0, np.cross(p1, p2)).sum()) / 6.0
+    if volume <= 0.0:
+        raise CageError(f"cage faces point inward (signed volume {volume:.6g} ≤ 0); "
+                        "faces must be counter-clockwise seen from outside")
+    return v, f
+
+
+def _cage_arrays(cage) -> tuple[np.ndarray, np.ndarray]:
+    if not (hasattr(cage, "vertices") and hasattr(cage, "faces")):
+        raise CageError(f"cage must have .vertices (V, 3) and .faces (F, 3), got {type(cage).__name__}")
+    return validate_cage_arrays(cage.vertices, cage.faces)
+
+
+def _bbox_diagonal(vertices: np.ndarray) -> float:
+    return float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
+
+
+def _active_tape() -> wp.Tape | None:
+    """The ``wp.Tape`` currently recording, if any.
+
+    Warp records launches on ``runtime.tape`` (warp/_src/context.py) and has no public accessor in 1.19;
+    this is the one place that reads it, to attach hand-written adjoints with ``Tape.record_func``.
+    """
+    return getattr(_warp_context.runtime, "tape", None)
+
+
+def dense_coordinate_bytes(num_points: int, num_vertices: int, num_faces: int, kind: CoordinateKind = "green",
+                           *, gradients: bool = True) -> int:
+    """Bytes of dense coordinate tables: P·(V + F)·4 floats (×4 with gradients); F counts only for Green."""
+    columns = num_vertices + (num_faces if kind == "green" else 0)
+    return 4 * num_points * columns * (4 if gradients else 1)
+
+
+def _check_kind(kind: str) -> None:
+    if kind not in ("green", "mvc"):
+        raise CageError(f"kind must be 'green' or 'mvc', got {kind!r}")
+
+
+# ---------------------------------------------------------------------------------------------- classify
+def classify_points(points, vertices, faces, *, device=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Generalised winding number, distance to the cage surface and nearest face of every point.
+
+    Args:
+        points: Query points, world space, shape (P, 3) numpy or (P,) Warp vec3.
+        vertices: Cage vertices, shape (V, 3).
+        faces: Cage faces, shape (F, 3), counter-clockwise seen from outside.
+        device: Warp device; ``None`` means the device of ``points`` (Warp's default for host arrays).
+
+    Returns:
+        winding (P,) float32 (Σ_faces Ω/4π: 1 inside, 0 outside), distance (P,) float32 (world units),
+        nearest_face (P,) int32.
+    """
+    device = _resolve_device(device, points)
+    host = _points_to_host(points)
+    v, f = validate_cage_arrays(vertices, faces)
+    return _classify(host, v, f, device)
+
+
+def _classify(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, device) -> tuple:
+    count = len(points)
+    winding = wp.empty(count, dtype=float, device=device)
+    distance = wp.empty(count, dtype=float, device=device)
+    nearest = wp.empty(count, dtype=wp.int32, device=device)
+    wp.launch(
+        green_kernels.classify_points_kernel,
+        dim=count,
+        inputs=[
+            wp.array(points, dtype=wp.vec3, device=device),
+            wp.array(vertices.astype(np.float32), dtype=wp.vec3, device=device),
+            wp.array(faces, dtype=wp.vec3i, device=device),
+        ],
+        outputs=[winding, distance, nearest],
+        device=device,
+        record_tape=False,
+    )
+    return winding.numpy(), distance.numpy(), nearest.numpy()
+
+
+# ---------------------------------------------------------------------------------------------- coordinates
+class HostCageCoordinates(NamedTuple):
+    """Host (numpy float32) copies of :class:`CageCoordinates`; gradients are None when not computed."""
+
+    phi: np.ndarray  # (P, V)
+    psi: np.ndarray  # (P, F); (P, 0) for MVC
+    grad_phi: np.ndarray | None  # (P, V, 3)
+    grad_psi: np.ndarray | None  # (P, F, 3)
+    winding: np.ndarray  # (P,)
+
+
+@dataclasses.dataclass(frozen=True)
+class CageCoordinates:
+    """Dense cage coordinates of P points on a Warp device (rest cage only; no deformed cage involved).
+
+    Attributes:
+        kind: ``"green"`` or ``"mvc"``.
+        phi: Vertex coordinates φ_i(x_p), shape (P, V), float32 (MVC: normalised weights w_i).
+        psi: Face coordinates ψ_j(x_p), shape (P, F), float32; shape (P, 0) for MVC.
+        grad_phi: ∇_x φ_i (world units⁻¹), shape (P, V), vec3; None without gradients.
+        grad_psi: ∇_x ψ_j, shape (P, F), vec3 ((P, 0) for MVC); None without gradients.
+        winding: Generalised winding number of each point (1 inside, 0 outside), shape (P,), float32
+            (for Green Σ_i φ_i equals it).
+    """
+
+    kind: str
+    phi: wp.array
+    psi: wp.array
+    grad_phi: wp.array | None
+    grad_psi: wp.array | None
+    winding: wp.array
+
+    @property
+    def num_points(self) -> int:
+        return self.phi.shape[0]
+
+    @property
+    def nbytes(self) -> int:
+        """Device memory held by the coordinate tables, bytes."""
+        arrays = [self.phi, self.psi, self.grad_phi, self.grad_psi]
+        return sum(a.capacity for a in arrays if a is not None)
+
+    def numpy(self) -> HostCageCoordinates:
+        """Host copies: phi (P, V), psi (P, F), grad_phi (P, V, 3), grad_psi (P, F, 3), winding (P,)."""
+        p = self.num_points
+
+        def grads(a):
+            return None if a is None else a.numpy().reshape(p, a.shape[1], 3)
+
+        return HostCageCoordinates(self.phi.numpy(), self.psi.numpy(), grads(self.grad_phi), grads(self.grad_psi),
+                                   self.winding.numpy())
+
+
+def _green_faces(vertices: wp.array, faces: wp.array) -> wp.array:
+    """Per-face constants of the rest cage for the Green kernels, shape (F,), GreenFace."""
+    green_faces = wp.empty(faces.shape[0], dtype=green_kernels.GreenFace, device=faces.device)
+    wp.launch(green_kernels.compute_green_faces_kernel, dim=faces.shape[0], inputs=[vertices, faces],
+              outputs=[green_faces], device=faces.device, record_tape=False)
+    return green_faces
+
+
+def _compute_coordinates(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, kind: str, gradients: bool,
+                         device, winding: np.ndarray) -> CageCoordinates:
+    count, num_vertices = len(points), len(vertices)
+    num_faces = len(faces) if kind == "green" else 0
+    phi = wp.zeros((count, num_vertices), dtype=float, device=device)
+    psi = wp.zeros((count, num_faces), dtype=float, device=device)
+    grad_shape = (count, num_vertices) if gradients else (0, 0)
+    grad_phi = wp.zeros(grad_shape, dtype=wp.vec3, device=device)
+    grad_psi = wp.zeros((count, num_faces) if gradients else (0, 0), dtype=wp.vec3, device=device)
+    cage = [wp.array(vertices.astype(np.float32), dtype=wp.vec3, device=device),
+            wp.array(faces, dtype=wp.vec3i, device=device)]
+    points_wp = wp.array(points, dtype=wp.vec3, device=device)
+    if kind == "green":
+        wp.launch(green_kernels.compute_green_coordinates_kernel, dim=count,
+                  inputs=[points_wp, *cage, _green_faces(*cage), int(gradients)],
+                  outputs=[phi, psi, grad_phi, grad_psi], device=device, record_tape=False)
+    else:
+        wp.launch(mvc_kernels.compute_mvc_coordinates_kernel, dim=count, inputs=[points_wp, *cage, int(gradients)],
+                  outputs=[phi, grad_phi], device=device, record_tape=False)
+    return CageCoordinates(kind, phi, psi, grad_phi if gradients else None, grad_psi if gradients else None,
+                           wp.array(winding, dtype=float, device=device))
+
+
+def cage_coordinates(points, vertices, faces, *, kind: CoordinateKind = "green", gradients: bool = True,
+                     device=None) -> CageCoordinates:
+    """Dense cage coordinates of points w.r.t. a rest cage, with their gradients, on a Warp device.
+
+    One thread per point loops over the faces and accumulates its own row (no atomics). Green coordinates
+    are evaluated in float32 with cancellation-free edge terms; MVC per-face terms in float64.
+
+    Args:
+        points: Query points, world space, shape (P, 3) numpy or (P,) Warp vec3. Points outside the cage get
+            well-defined values (Green: Σφ = 0 there), but only interior points reproduce the map.
+        vertices: Rest cage vertices, world space, shape (V, 3).
+        faces: Cage faces, shape (F, 3) int, counter-clockwise seen from outside; closed and manifold.
+        kind: ``"green"`` (φ and ψ) or ``"mvc"`` (normalised mean value weights in ``phi``, ``psi`` empty).
+        gradients: Also compute ∇φ and ∇ψ (4× the memory).
+        device: Warp device; ``None`` means the device of ``points`` (Warp's default for host arrays).
+
+    Returns:
+        CageCoordinates with float32 tables phi (P, V), psi (P, F) and, with gradients, vec3 tables.
+
+    Raises:
+        CageError: for a malformed cage, or when a point lies on the cage surface (closer than 1e-6 of the
+            bounding-box diagonal), where the coordinates are singular; :class:`CageMap` handles such
+            points with an explicit policy.
+        SplatDataError: for malformed or non-finite points.
+    """
+    _check_kind(kind)
+    device = _resolve_device(device, points, vertices)
+    host = _points_to_host(points)
+    v, f = validate_cage_arrays(vertices, faces)
+    winding, distance, _ = _classify(host, v, f, device)
+    tolerance = ON_CAGE_TOLERANCE * _bbox_diagonal(v)
+    on_cage = distance <= tolerance
+    if on_cage.any():
+        raise CageError(f"{int(on_cage.sum())} point(s) lie on the cage surface (within {tolerance:.3g}), first "
+                        f"at index {int(np.argmax(on_cage))}: cage coordinates are singular there; move them off "
+                        "the cage or use CageMap(..., outside='rigid' or 'drop')")
+    return _compute_coordinates(host, v, f, kind, gradients, device, winding)
+
+
+# ---------------------------------------------------------------------------------------------- the map
+@dataclasses.dataclass(frozen=True)
+class CageBindingReport:
+    """How the points of a :class:`CageMap` were bound to the cage.
+
+    Attributes:
+        policy: The outside policy (``"error"``, ``"rigid"`` or ``"drop"``).
+        margin: Inside margin in world units (points closer to the cage surface count as outside).
+        num_points: Points given.
+        num_inside: Points bound by cage coordinates (winding number > ½ and farther than ``margin``).
+        num_outside: Points with winding number ≤ ½.
+        num_near: Points inside but within ``margin`` of the cage surface.
+        num_rigid: Points that follow their nearest cage face rigidly (policy ``"rigid"``).
+        num_dropped: Points removed (policy ``"drop"``).
+        kept_index: Indices (into the given points) of the map's output rows, shape (P_out,), int64.
+    """
+
+    policy: str
+    margin: float
+    num_points: int
+    num_inside: int
+    num_outside: int
+    num_near: int
+    num_rigid: int
+    num_dropped: int
+    kept_index: np.ndarray
+
+    def summary(self) -> str:
+        """One line for logs and the CLI."""
+        return (f"{self.num_points} point(s): {self.num_inside} inside, {self.num_outside} outside, "
+                f"{self.num_near} within {self.margin:.3g} of the cage; policy {self.policy!r}: "
+                f"{self.num_rigid} rigid, {self.num_dropped} dropped")
+
+
+class CageMap:
+    """The cage map x ↦ f(x) with Jacobian J(x) for fixed rest points, as a function of the deformed cage.
+
+    Construction binds the points to the rest cage (classification, outside policy, and in dense mode the
+    coordinate tables); :meth:`apply` then evaluates the deformed means and Jacobians for any deformed
+    vertices, on the device, differentiably under ``wp.Tape``.
+
+    Modes: ``"dense"`` precomputes φ, ψ and gradients (P·(V+F)·16 bytes; MVC P·V·16) and applies them as
+    sums; ``"recompute"`` evaluates f and J straight from the rest cage on every call (no memory, more
+    arithmetic); ``"auto"`` picks dense when its tables fit ``memory_budget_bytes``. Both give the same
+    results to float32 rounding.
+
+    Outside policy, for points with winding number ≤ ½ or closer than ``margin`` to the cage surface:
+    ``"error"`` raises :class:`CageError`; ``"rigid"`` makes them follow their nearest cage face by its
+    rotation + translation from rest to deformed (J = that rotation); ``"drop"`` leaves them out of the
+    output (``report.kept_index`` says which points remain).
+
+    Args:
+        points: Rest points (splat centres), world space, shape (P, 3) numpy or (P,) Warp vec3. Constant.
+        cage: Rest cage: any object with ``vertices`` (V, 3) and ``faces`` (F, 3), faces counter-clockwise
+            seen from outside. Constant.
+        kind: ``"green"`` or ``"mvc"``.
+        outside: Policy for points outside or too close to the cage.
+        margin: Inside margin as a fraction of the cage's bounding-box diagonal.
+        mode: ``"auto"``, ``"dense"`` or ``"recompute"``.
+        memory_budget_bytes: Budget for the dense tables in ``"auto"`` mode.
+        device: Warp device; ``None`` means the device of ``points`` (Warp's default for host arrays).
+
+    Attributes:
+        kind: Coordinate kind.
+        mode: Resolved mode, ``"dense"`` or ``"recompute"``.
+        device: The Warp device everything lives on.
+        report: :class:`CageBindingReport` (counts, kept indices).
+        num_points: Output rows P_out (all points, or the kept ones with ``outside="drop"``).
+        num_vertices, num_faces: V and F of the cage.
+        coordinates: :class:`CageCoordinates` of the bound (inside) points in dense mode, else None.
+
+    Points just inside the margin use coordinates and points within it the policy, so with ``"rigid"`` the
+    map is discontinuous across that thin shell (keep the margin small; the cage builder keeps splats well
+    inside).
+    """
+
+    def __init__(self, points, cage, *, kind: CoordinateKind = "green", outside: OutsidePolicy = "error",
+                 margin: float = DEFAULT_MARGIN, mode: MapMode = "auto",
+                 memory_budget_bytes: int = DEFAULT_MEMORY_BUDGET_BYTES, device=None):
+        _check_kind(kind)
+        if outside not in ("error", "rigid", "drop"):
+            raise CageError(f"outside must be 'error', 'rigid' or 'drop', got {outside!r}")
+        if mode not in ("auto", "dense", "recompute"):
+            raise CageError(f"mode must be 'auto', 'dense' or 'recompute', got {mode!r}")
+        if not (math.isfinite(margin) and margin >= 0.0):
+            raise CageError(f"margin must be a finite non-negative fraction, got {margin!r}")
+        self.kind = kind
+        self.device = _resolve_device(device, points)
+        host = _points_to_host(points)
+        vertices, faces = _cage_arrays(cage)
+        self.num_vertices, self.num_faces = len(vertices), len(faces)
+
+        winding, distance, nearest = _classify(host, vertices, faces, self.device)
+        margin_abs = max(margin, ON_CAGE_TOLERANCE) * _bbox_diagonal(vertices)
+        is_out = ~(winding > 0.5)
+        is_near = ~is_out & (distance <= margin_abs)
+        inside = ~is_out & ~is_near
+        num_bad = int((~inside).sum())
+        if outside == "error" and num_bad:
+            first = int(np.argmax(~inside))
+            raise CageError(f"{int(is_out.sum())} point(s) outside the cage and {int(is_near.sum())} within "
+                            f"{margin_abs:.3g} of it (first at index {first}, winding number {winding[first]:.3g},"
+                            f" distance {distance[first]:.3g}); use outside='rigid' or 'drop', or a larger cage")
+        bound = np.nonzero(inside)[0]
+        others = np.nonzero(~inside)[0]
+        if outside == "drop":
+            kept = bound
+            bound_target = np.arange(len(bound))
+            others = others[:0]
+        else:
+            kept = np.arange(len(host))
+            bound_target = bound
+        self.report = CageBindingReport(
+            policy=outside, margin=margin_abs, num_points=len(host), num_inside=len(bound),
+            num_outside=int(is_out.sum()), num_near=int(is_near.sum()),
+            num_rigid=len(others), num_dropped=len(host) - len(kept), kept_index=kept.astype(np.int64),
+        )
+        self.num_points = len(kept)
+
+        dev = self.device
+        self._rest_vertices = wp.array(vertices.astype(np.float32), dtype=wp.vec3, device=dev)
+        self._faces = wp.array(faces, dtype=wp.vec3i, device=dev)
+        self._green_faces = _green_faces(self._rest_vertices, self._faces) if kind == "green" else None
+        self._bound_points = wp.array(host[bound], dtype=wp.vec3, device=dev)
+        self._bound_target = wp.array(bound_target.astype(np.int32), dtype=wp.int32, device=dev)
+        self._rigid_points = wp.array(host[others], dtype=wp.vec3, device=dev)
+        self._rigid_target = wp.array(others.astype(np.int32), dtype=wp.int32, device=dev)
+        self._rigid_face = wp.array(nearest[others].astype(np.int32), dtype=wp.int32, device=dev)
+
+        dense_bytes = dense_coordinate_bytes(len(bound), len(vertices), len(faces), kind)
+        if mode == "auto":
+            mode = "dense" if dense_bytes <= memory_budget_bytes else "recompute"
+        self.mode = mode
+        self.coordinates = (
+            _compute_coordinates(host[bound], vertices, faces, kind, True, dev, winding[bound])
+            if mode == "dense" else None
+        )
+
+    def __repr__(self) -> str:
+        return (f"CageMap(kind={self.kind!r}, mode={self.mode!r}, points={self.num_points}, V={self.num_vertices}, "
+                f"F={self.num_faces}, device={self.device.alias!r})")
+
+    # ------------------------------------------------------------------------------------------ apply
+    def _vertex_array(self, deformed_vertices) -> wp.array:
+        if isinstance(deformed_vertices, wp.array):
+            if deformed_vertices.dtype != wp.vec3 or deformed_vertices.shape != (self.num_vertices,):
+                raise CageError(f"deformed vertices must be a vec3 array of shape ({self.num_vertices},), got "
+                                f"{deformed_vertices.dtype.__name__} {deformed_vertices.shape}")
+            if deformed_vertices.device != self.device:
+                raise CageError(f"deformed vertices are on {deformed_vertices.device}, the map on {self.device}")
+            return deformed_vertices
+        array = np.asarray(deformed_vertices, dtype=np.float64)
+        if array.shape != (self.num_vertices, 3):
+            raise CageError(f"deformed vertices must have shape ({self.num_vertices}, 3), got {array.shape}")
+        if not np.isfinite(array).all():
+            raise CageError("deformed vertices have non-finite values")
+        return wp.array(array.astype(np.float32), dtype=wp.vec3, device=self.device)
+
+    def apply(self, deformed_vertices) -> tuple[wp.array, wp.array]:
+        """Deformed points f(x) and Jacobians J(x) for a deformed cage.
+
+        Works inside a ``wp.Tape``: when ``deformed_vertices.requires_grad``, the outputs require grad and
+        ``tape.backward`` accumulates ∂L/∂v' into ``deformed_vertices.grad`` through both outputs (for
+        Green including the deformed face normals and stretch factors). The coordinate sums have
+        hand-written adjoints (``Tape.record_func``); the rest is differentiated by the Tape.
+
+        Args:
+            deformed_vertices: Deformed cage vertices, world space, shape (V,) Warp vec3 on this map's device
+                (same vertex order as the rest cage), or a (V, 3) numpy array (then not differentiable).
+
+        Returns:
+            means: Deformed points, shape (P_out,), vec3 (rows follow ``report.kept_index``).
+            jacobians: ∂f/∂x at each rest point, shape (P_out,), mat33 (rows: output axes).
+        """
+        dv = self._vertex_array(deformed_vertices)
+        requires_grad = dv.requires_grad
+        dev = self.device
+        means = wp.zeros(self.num_points, dtype=wp.vec3, device=dev, requires_grad=requires_grad)
+        jacobians = wp.zeros(self.num_points, dtype=wp.mat33, device=dev, requires_grad=requires_grad)
+        face_vectors = wp.zeros(self.num_faces if self.kind == "green" else 0, dtype=wp.vec3, device=dev,
+                                requires_grad=requires_grad)
+        if self.kind == "green":
+            wp.launch(green_kernels.compute_face_stretch_normals_kernel, dim=self.num_faces,
+                      inputs=[self._rest_vertices, self._faces, dv], outputs=[face_vectors], device=dev,
+                      record_tape=requires_grad)
+        backward = self._launch_forward(dv, face_vectors, means, jacobians)
+        tape = _active_tape()
+        if tape is not None and requires_grad and len(self._bound_points):
+            arrays = [dv, means, jacobians] + ([face_vectors] if self.kind == "green" else [])
+            tape.record_func(backward=backward, arrays=arrays)
+        if len(self._rigid_points):
+            wp.launch(deform_kernels.apply_rigid_face_map_kernel, dim=len(self._rigid_points),
+                      inputs=[self._rigid_points, self._rigid_target, self._rigid_face, self._rest_vertices,
+                              self._faces, dv],
+                      outputs=[means, jacobians], device=dev, record_tape=requires_grad)
+        return means, jacobians
+
+    def _launch_forward(self, dv, face_vectors, means, jacobians):
+        """Launch the coordinate part of the map (not recorded); return its adjoint as a closure."""
+        dev, count = self.device, len(self._bound_points)
+        chunks = -(-count // BACKWARD_CHUNK)
+        if self.mode == "dense":
+            c = self.coordinates
+            tables = [c.phi, c.psi, c.grad_phi, c.grad_psi, self._bound_target]
+            wp.launch(deform_kernels.apply_dense_map_kernel, dim=count, inputs=tables + [dv, face_vectors],
+                      outputs=[means, jacobians], device=dev, record_tape=False)
+            columns = self.num_vertices + c.psi.shape[1]
+
+            def backward():
+                wp.launch(deform_kernels.apply_dense_map_backward_kernel, dim=(chunks, columns),
+                          inputs=tables + [means.grad, jacobians.grad, BACKWARD_CHUNK],
+                          outputs=[dv.grad, face_vectors.grad if self.kind == "green" else face_vectors],
+                          device=dev, record_tape=False)
+
+            return backward
+        cage = [self._bound_points, self._bound_target, self._rest_vertices, self._faces]
+        if self.kind == "green":
+            cage.append(self._green_faces)
+            wp.launch(green_kernels.apply_green_map_kernel, dim=count, inputs=cage + [dv, face_vectors],
+                      outputs=[means, jacobians], device=dev, record_tape=False)
+
+            def backward():
+                wp.launch(green_kernels.apply_green_map_backward_kernel, dim=(chunks, self.num_faces),
+                          inputs=cage + [means.grad, jacobians.grad, BACKWARD_CHUNK],
+                          outputs=[dv.grad, face_vectors.grad], device=dev, record_tape=False)
+
+            return backward
+        weight_sums = wp.empty(count, dtype=float, device=dev)
+        weight_sum_grads = wp.empty(count, dtype=wp.vec3, device=dev)
+        wp.launch(mvc_kernels.apply_mvc_map_kernel, dim=count, inputs=cage + [dv],
+                  outputs=[means, jacobians, weight_sums, weight_sum_grads], device=dev, record_tape=False)
+
+        def backward():
+            adj_vector = wp.empty(count, dtype=wp.vec3, device=dev)
+            adj_matrix = wp.empty(count, dtype=wp.mat33, device=dev)
+            wp.launch(mvc_kernels.seed_mvc_map_adjoint_kernel, dim=count,
+                      inputs=[self._bound_target, weight_sums, weight_sum_grads, means.grad, jacobians.grad],
+                      outputs=[adj_vector, adj_matrix], device=dev, record_tape=False)
+            wp.launch(mvc_kernels.apply_mvc_map_backward_kernel, dim=(chunks, self.num_faces),
+                      inputs=[self._bound_points, self._rest_vertices, self._faces, adj_vector, adj_matrix,
+                              BACKWARD_CHUNK],
+                      outputs=[dv.grad], device=dev, record_tape=False)
+
+        return backward
