@@ -1,0 +1,80 @@
+"""Benchmark of one full optimisation iteration (``Deformer.step``): cage control → cage map → JΣJᵀ → render →
+silhouette loss → backward → Adam, the per-iteration cost of ``warpcage deform`` without diffusion guidance.
+
+Scene: N flat splats sampled on a sphere of radius 1 (``splats_from_mesh``), an automatic cage of about F faces
+(``build_cage``; F = 748 gives the paper's 376-vertex cage), a camera 3.2 units away, and the target silhouette
+of the sphere stretched 1.3× along x. Times are medians between device synchronisations of warm iterations;
+the first iteration (module load / compile, allocations) is reported apart.
+
+Run:  python bench/bench_iteration.py --device cuda:0                        (GPU: 268k splats, 512²)
+      python bench/bench_iteration.py --device cpu --splats 8000 --resolution 128
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import warp as wp
+
+wp.config.quiet = True
+
+from common import report, time_call  # noqa: E402
+from warpcage import Camera, Deformer, build_cage, deform, render, splats_from_mesh  # noqa: E402
+
+
+def make_problem(n: int, faces: int, resolution: int, device: str):
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
+    splats = splats_from_mesh(sphere.vertices, sphere.faces, n=n, seed=0)
+    start = time.perf_counter()
+    cage = build_cage(splats, target_faces=faces)
+    cage_seconds = time.perf_counter() - start
+    camera = Camera.look_at([0.0, 0.0, -3.2], [0.0, 0.0, 0.0], [0.0, 1.0, 0.0], resolution, resolution, 45.0)
+    goal, _ = deform(splats, cage, cage.vertices * np.array([1.3, 1.0, 1.0]), outside="rigid", device=device)
+    target = render(goal, camera, device=device).alpha
+    return splats, cage, camera, target, cage_seconds
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--splats", type=int, default=None, help="default 268000 on CUDA, 8000 on CPU")
+    parser.add_argument("--faces", type=int, default=748, help="cage target faces (748 → ~376 vertices)")
+    parser.add_argument("--resolution", type=int, default=None, help="default 512 on CUDA, 128 on CPU")
+    parser.add_argument("--modes", default="dnjf,njf,vertices")
+    parser.add_argument("--coordinates", default="dense,recompute", help="cage map modes to time")
+    parser.add_argument("--repeats", type=int, default=None)
+    parser.add_argument("--no-record", action="store_true", help="print only, do not append to RESULTS.md")
+    args = parser.parse_args()
+    cuda = wp.get_device(args.device).is_cuda
+    n = args.splats or (268_000 if cuda else 8000)
+    resolution = args.resolution or (512 if cuda else 128)
+    repeats = args.repeats or (30 if cuda else 5)
+
+    splats, cage, camera, target, cage_seconds = make_problem(n, args.faces, resolution, args.device)
+    rows = []
+    for coordinates in args.coordinates.split(","):
+        for mode in args.modes.split(","):
+            start = time.perf_counter()
+            deformer = Deformer(splats, cage, camera, target, mode=mode, outside="rigid", coordinates=coordinates,
+                                device=args.device)
+            setup = time.perf_counter() - start
+            start = time.perf_counter()
+            deformer.step()
+            wp.synchronize_device(args.device)
+            first = time.perf_counter() - start
+            ms = time_call(deformer.step, args.device, warmup=2, repeats=repeats)
+            rows.append((n, f"{resolution}²", len(cage.vertices), mode, coordinates, round(setup, 2),
+                         round(first, 2), round(ms, 3)))
+            print(rows[-1], flush=True)
+    report("Full optimisation iteration (Deformer.step, no guidance)",
+           ["splats", "image", "cage V", "mode", "cage map", "setup s", "first iter s", "ms / iter"], rows,
+           args.device, notes=f"Cage built in {cage_seconds:.1f} s (host). Target ≤ 10 ms/iter at 268k / 376 V / "
+                              "512² on an H100.", append=not args.no_record)
+
+
+if __name__ == "__main__":
+    main()
