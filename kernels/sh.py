@@ -26,6 +26,46 @@ SH_C3_5 = wp.constant(1.445305721320277)
 SH_C3_6 = wp.constant(-0.5900435899266435)
 
 
+vec5 = wp.types.vector(length=5, dtype=wp.float32)
+vec7 = wp.types.vector(length=7, dtype=wp.float32)
+
+
+@wp.func
+def sh_band1(d: wp.vec3) -> wp.vec3:
+    """Band-1 basis values (Y_1, Y_2, Y_3) of the 3DGS real SH at unit direction d."""
+    return wp.vec3(-SH_C1 * d[1], SH_C1 * d[2], -SH_C1 * d[0])
+
+
+@wp.func
+def sh_band2(d: wp.vec3) -> vec5:
+    """Band-2 basis values (Y_4 … Y_8) at unit direction d."""
+    x = d[0]
+    y = d[1]
+    z = d[2]
+    return vec5(SH_C2_0 * x * y, SH_C2_1 * y * z, SH_C2_2 * (2.0 * z * z - x * x - y * y), SH_C2_3 * x * z,
+                SH_C2_4 * (x * x - y * y))
+
+
+@wp.func
+def sh_band3(d: wp.vec3) -> vec7:
+    """Band-3 basis values (Y_9 … Y_15) at unit direction d."""
+    x = d[0]
+    y = d[1]
+    z = d[2]
+    xx = x * x
+    yy = y * y
+    zz = z * z
+    return vec7(
+        SH_C3_0 * y * (3.0 * xx - yy),
+        SH_C3_1 * x * y * z,
+        SH_C3_2 * y * (4.0 * zz - xx - yy),
+        SH_C3_3 * z * (2.0 * zz - 3.0 * xx - 3.0 * yy),
+        SH_C3_4 * x * (4.0 * zz - xx - yy),
+        SH_C3_5 * z * (xx - yy),
+        SH_C3_6 * x * (xx - 3.0 * yy),
+    )
+
+
 @wp.func
 def sh_radiance(coeffs: wp.array2d[wp.vec3], i: int, degree: int, d: wp.vec3) -> wp.vec3:
     """Σ_k c_k Y_k(d) for splat ``i`` (without the +0.5 offset and clamp).
@@ -38,36 +78,17 @@ def sh_radiance(coeffs: wp.array2d[wp.vec3], i: int, degree: int, d: wp.vec3) ->
     """
     result = SH_C0 * coeffs[i, 0]
     if degree > 0:
-        x = d[0]
-        y = d[1]
-        z = d[2]
-        result = result - SH_C1 * y * coeffs[i, 1] + SH_C1 * z * coeffs[i, 2] - SH_C1 * x * coeffs[i, 3]
+        band1 = sh_band1(d)
+        for k in range(3):
+            result = result + band1[k] * coeffs[i, 1 + k]
         if degree > 1:
-            xx = x * x
-            yy = y * y
-            zz = z * z
-            xy = x * y
-            yz = y * z
-            xz = x * z
-            result = (
-                result
-                + SH_C2_0 * xy * coeffs[i, 4]
-                + SH_C2_1 * yz * coeffs[i, 5]
-                + SH_C2_2 * (2.0 * zz - xx - yy) * coeffs[i, 6]
-                + SH_C2_3 * xz * coeffs[i, 7]
-                + SH_C2_4 * (xx - yy) * coeffs[i, 8]
-            )
+            band2 = sh_band2(d)
+            for k in range(5):
+                result = result + band2[k] * coeffs[i, 4 + k]
             if degree > 2:
-                result = (
-                    result
-                    + SH_C3_0 * y * (3.0 * xx - yy) * coeffs[i, 9]
-                    + SH_C3_1 * xy * z * coeffs[i, 10]
-                    + SH_C3_2 * y * (4.0 * zz - xx - yy) * coeffs[i, 11]
-                    + SH_C3_3 * z * (2.0 * zz - 3.0 * xx - 3.0 * yy) * coeffs[i, 12]
-                    + SH_C3_4 * x * (4.0 * zz - xx - yy) * coeffs[i, 13]
-                    + SH_C3_5 * z * (xx - yy) * coeffs[i, 14]
-                    + SH_C3_6 * x * (xx - 3.0 * yy) * coeffs[i, 15]
-                )
+                band3 = sh_band3(d)
+                for k in range(7):
+                    result = result + band3[k] * coeffs[i, 9 + k]
     return result
 
 

@@ -16,60 +16,10 @@ host-precomputed constants (``warpcage.deform``), stacked as the rows 1..15 of o
 
 import warp as wp
 
-SH_C1 = wp.constant(0.4886025119029199)
-SH_C2_0 = wp.constant(1.0925484305920792)
-SH_C2_1 = wp.constant(-1.0925484305920792)
-SH_C2_2 = wp.constant(0.31539156525252005)
-SH_C2_3 = wp.constant(-1.0925484305920792)
-SH_C2_4 = wp.constant(0.5462742152960396)
-SH_C3_0 = wp.constant(-0.5900435899266435)
-SH_C3_1 = wp.constant(2.890611442640554)
-SH_C3_2 = wp.constant(-0.4570457994644658)
-SH_C3_3 = wp.constant(0.3731763325901154)
-SH_C3_4 = wp.constant(-0.4570457994644658)
-SH_C3_5 = wp.constant(1.445305721320277)
-SH_C3_6 = wp.constant(-0.5900435899266435)
+from warpcage.kernels.sh import sh_band1, sh_band2, sh_band3
 
-vec5 = wp.types.vector(length=5, dtype=wp.float32)
-vec7 = wp.types.vector(length=7, dtype=wp.float32)
 mat53 = wp.types.matrix(shape=(5, 3), dtype=wp.float32)
 mat73 = wp.types.matrix(shape=(7, 3), dtype=wp.float32)
-
-
-@wp.func
-def sh_band1(d: wp.vec3) -> wp.vec3:
-    """Band-1 basis values (Y_1, Y_2, Y_3) of the 3DGS real SH at unit direction d."""
-    return wp.vec3(-SH_C1 * d[1], SH_C1 * d[2], -SH_C1 * d[0])
-
-
-@wp.func
-def sh_band2(d: wp.vec3) -> vec5:
-    """Band-2 basis values (Y_4 … Y_8) at unit direction d."""
-    x = d[0]
-    y = d[1]
-    z = d[2]
-    return vec5(SH_C2_0 * x * y, SH_C2_1 * y * z, SH_C2_2 * (2.0 * z * z - x * x - y * y), SH_C2_3 * x * z,
-                SH_C2_4 * (x * x - y * y))
-
-
-@wp.func
-def sh_band3(d: wp.vec3) -> vec7:
-    """Band-3 basis values (Y_9 … Y_15) at unit direction d."""
-    x = d[0]
-    y = d[1]
-    z = d[2]
-    xx = x * x
-    yy = y * y
-    zz = z * z
-    return vec7(
-        SH_C3_0 * y * (3.0 * xx - yy),
-        SH_C3_1 * x * y * z,
-        SH_C3_2 * y * (4.0 * zz - xx - yy),
-        SH_C3_3 * z * (2.0 * zz - 3.0 * xx - 3.0 * yy),
-        SH_C3_4 * x * (4.0 * zz - xx - yy),
-        SH_C3_5 * z * (xx - yy),
-        SH_C3_6 * x * (xx - 3.0 * yy),
-    )
 
 
 @wp.kernel(enable_backward=False)

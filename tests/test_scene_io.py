@@ -7,7 +7,6 @@ the reader is never checked only against its own writer.
 from __future__ import annotations
 
 import contextlib
-import os
 import re
 import warnings
 

@@ -40,6 +40,7 @@ import warp as wp
 
 from warpcage.kernels import njf
 
+from .tape import active_tape
 from .errors import CageError, WarpcageError
 from .rotation import matrix_to_quat_wxyz, quat_wxyz_to_matrix
 
@@ -165,11 +166,6 @@ def _component_means(points: np.ndarray, labels: np.ndarray, count: int) -> np.n
     sums = np.zeros((count, 3))
     np.add.at(sums, labels, points)
     return (sums / np.bincount(labels, minlength=count)[:, None])[labels]
-
-
-def _active_tape() -> wp.Tape | None:
-    # Warp 1.19 exposes the tape entered by ``with wp.Tape()`` only as ``warp._src.context.runtime.tape``.
-    return wp._src.context.runtime.tape
 
 
 def _check_device_array(name: str, array, dtype, shape: tuple[int, ...], device) -> None:
@@ -354,7 +350,7 @@ class PoissonSolver:
                           self._corner_offsets, self._corner_faces, self._corner_slots],
                   outputs=[self._rhs], device=self.device, record_tape=False)
         self._multiply_inverse(self._rhs, self.rest_vertices_device, vertices)
-        tape = _active_tape()
+        tape = active_tape()
         if tape is not None and targets.requires_grad:
             tape.record_func(backward=lambda: self._solve_adjoint(targets, vertices), arrays=[targets, vertices])
         return vertices

@@ -22,12 +22,12 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 import warp as wp
-import warp._src.context as _warp_context
 
 from warpcage.kernels import deform as deform_kernels
 from warpcage.kernels import green as green_kernels
 from warpcage.kernels import mvc as mvc_kernels
 
+from .tape import active_tape
 from .errors import CageError, SplatDataError
 
 __all__ = [
@@ -152,15 +152,6 @@ def _cage_arrays(cage) -> tuple[np.ndarray, np.ndarray]:
 
 def _bbox_diagonal(vertices: np.ndarray) -> float:
     return float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
-
-
-def _active_tape() -> wp.Tape | None:
-    """The ``wp.Tape`` currently recording, if any.
-
-    Warp records launches on ``runtime.tape`` (warp/_src/context.py) and has no public accessor in 1.19;
-    this is the one place that reads it, to attach hand-written adjoints with ``Tape.record_func``.
-    """
-    return getattr(_warp_context.runtime, "tape", None)
 
 
 def dense_coordinate_bytes(num_points: int, num_vertices: int, num_faces: int, kind: CoordinateKind = "green",
@@ -524,7 +515,7 @@ class CageMap:
                       inputs=[self._rest_vertices, self._faces, dv], outputs=[face_vectors], device=dev,
                       record_tape=requires_grad)
         backward = self._launch_forward(dv, face_vectors, means, jacobians)
-        tape = _active_tape()
+        tape = active_tape()
         if tape is not None and requires_grad and len(self._bound_points):
             arrays = [dv, means, jacobians] + ([face_vectors] if self.kind == "green" else [])
             tape.record_func(backward=backward, arrays=arrays)

@@ -41,6 +41,7 @@ from warpcage.kernels import projection as projection_kernels
 from warpcage.kernels import raster as raster_kernels
 from warpcage.kernels import sh as sh_kernels
 
+from .tape import active_tape
 from .atomic_file import atomic_output
 from .camera import Camera
 from .errors import CameraError, SplatDataError, WarpcageError
@@ -128,13 +129,6 @@ def _camera_struct(camera: Camera) -> projection_kernels.PinholeCamera:
     cam.near = NEAR_PLANE
     cam.far = FAR_PLANE
     return cam
-
-
-def _active_tape() -> wp.Tape | None:
-    """The ``wp.Tape`` currently recording, if any (Warp keeps it on its runtime object)."""
-    context = getattr(getattr(wp, "_src", None), "context", None)
-    runtime = getattr(context, "runtime", None)
-    return getattr(runtime, "tape", None)
 
 
 def _check_array(name: str, array, dtype, ndim: int) -> None:
@@ -374,7 +368,7 @@ class Rasterizer:
         width, height = camera.width, camera.height
         self._allocate(n, width, height, device)
         self._generation += 1
-        tape = _active_tape()
+        tape = active_tape()
         wants_grad = n > 0 and tape is not None and any(
             a.requires_grad for a in (means, covariances, opacities, sh)
         )
