@@ -20,13 +20,13 @@ import warnings
 import numpy as np
 from common import report
 
-from warpcage.cage import (
+from warpcage.cage import Cage
+from warpcage.cage_build import (
     DEFAULT_DENSITY_THRESHOLD,
     DEFAULT_MARGIN_FRACTION,
     DEFAULT_MIN_COMPONENT_FRACTION,
     DEFAULT_OPACITY_THRESHOLD,
     DEFAULT_RESOLUTION,
-    Cage,
     _core_surface,
     _offset_and_decimate,
     build_cage,

@@ -8,9 +8,8 @@ import numpy as np
 import pytest
 from conftest import shared_file
 
-from warpcage.cage import (
-    Cage,
-    CageReport,
+from warpcage.cage import Cage, CageReport
+from warpcage.cage_build import (
     _density_field,  # the field is checked against a brute-force float64 twin
     build_cage,
     envelope_cage,
@@ -239,7 +238,7 @@ def test_enclosure_failure_retries_with_a_larger_margin(sphere_cage):
 
 def test_surface_failure_is_repaired_by_the_envelope_or_reported(monkeypatch, tmp_path):
     """A decimation that returns two interpenetrating boxes: "auto" repairs it, False reports it."""
-    import warpcage.cage as cage_module
+    import warpcage.cage_build as cage_module
 
     monkeypatch.chdir(tmp_path)
     import igl

@@ -17,7 +17,8 @@ Conventions (stated once, used everywhere):
 * Device arguments: ``None`` means the device of the inputs (or Warp's default for host inputs).
 """
 
-from .cage import Cage, CageReport, build_cage, envelope_cage
+from .cage import Cage, CageReport
+from .cage_build import build_cage, envelope_cage
 from .cage_control import CageControl, PoissonSolver, face_jacobians, polar_decompose
 from .camera import Camera
 from .coordinates import CageCoordinates, CageMap, cage_coordinates

@@ -147,7 +147,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------------------------- cage
 def _cmd_cage(args: argparse.Namespace) -> int:
-    from .cage import build_cage
+    from .cage_build import build_cage
 
     splats = _load_scene(args.scene)
     kwargs = {"target_faces": args.faces, "margin": args.margin, "on_failure": "return"}
@@ -191,7 +191,8 @@ def _cmd_silhouette(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------------------------- deform
 def _cmd_deform(args: argparse.Namespace) -> int:
-    from .cage import Cage, build_cage
+    from .cage import Cage
+    from .cage_build import build_cage
     from .camera import Camera
     from .optimize import Deformer
     from .outputs import write_deformation_outputs
@@ -223,7 +224,8 @@ def _cmd_deform(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------------------------------------- animate
 def _cmd_animate(args: argparse.Namespace) -> int:
     from .animation import Animation, load_keyframes
-    from .cage import Cage, build_cage
+    from .cage import Cage
+    from .cage_build import build_cage
 
     splats = _load_scene(args.scene)
     keys, settings = load_keyframes(args.keyframes)

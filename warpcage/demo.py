@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from .atomic_file import atomic_output
-from .cage import build_cage
+from .cage_build import build_cage
 from .camera import Camera
 from .deform import deform
 from .mesh_splats import demo_mesh, splats_from_mesh
