@@ -10,6 +10,7 @@ import warp as wp
 from ref_cage import (
     SH_C1,
     green_map_ref,
+    icosphere_cage,
     interior_points,
     make_cage,
     polar_rotation_ref,
@@ -259,3 +260,46 @@ def test_deform_rejects_bad_arguments(rng):
     bad.quats[0] = [2.0, 0.0, 0.0, 0.0]
     with pytest.raises(SplatDataError, match="unit length"):
         deform(bad, cage, cage.vertices, device="cpu")
+
+
+def test_rigidly_rotated_cage_renders_like_a_rotated_camera():
+    """End to end: rotate the cage rigidly, render from the camera rotated with it: the image is unchanged.
+
+    View-dependent colour (SH degree 3) only matches if the deformer rotated the SH bands; the same render with
+    the unrotated SH differs, which shows the check is not vacuous.
+    """
+    import dataclasses
+
+    from warpcage import Camera, GaussianSplats, render
+    from warpcage.rotation import normalize_quats_wxyz
+
+    rng = np.random.default_rng(11)
+    n = 400
+    directions = rng.normal(size=(n, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    means = directions * rng.uniform(0.2, 0.8, (n, 1))
+    sh = rng.normal(0.0, 0.35, (n, 16, 3))
+    sh[:, 0] = rng.normal(0.0, 0.5, (n, 3))
+    splats = GaussianSplats(means, normalize_quats_wxyz(rng.normal(size=(n, 4))),
+                            np.log(rng.uniform(0.05, 0.12, (n, 3))), rng.normal(1.0, 0.5, n), sh)
+    cage = icosphere_cage(subdivisions=2, radius=1.2)
+
+    angle = np.radians(50.0)
+    axis = np.array([1.0, 2.0, -0.5]) / np.linalg.norm([1.0, 2.0, -0.5])
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    rotation = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+    translation = np.array([0.3, -0.2, 0.1])
+    moved, _ = deform(splats, cage, cage.vertices @ rotation.T + translation)
+
+    camera = Camera.look_at([0.4, 0.3, -3.5], [0, 0, 0], [0, 1, 0], 48, 40, 45.0)
+    rigid = np.eye(4)
+    rigid[:3, :3], rigid[:3, 3] = rotation, translation
+    moved_camera = Camera(48, 40, camera.fx, camera.fy, camera.cx, camera.cy,
+                          camera.world_to_camera @ np.linalg.inv(rigid))
+
+    reference = render(splats, camera)
+    image = render(moved, moved_camera)
+    np.testing.assert_allclose(image.alpha, reference.alpha, atol=2e-4)
+    np.testing.assert_allclose(image.rgb, reference.rgb, atol=2e-3)
+    unrotated = render(dataclasses.replace(moved, sh=splats.sh.copy()), moved_camera)
+    assert np.abs(unrotated.rgb - reference.rgb).max() > 0.05

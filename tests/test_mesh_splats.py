@@ -73,3 +73,19 @@ def test_same_seed_same_splats():
 def test_bad_meshes_raise(vertices, faces, kwargs):
     with pytest.raises(SplatDataError):
         splats_from_mesh(vertices, faces, **kwargs)
+
+
+def test_sampled_surface_renders_closed():
+    """Splats on a sphere render as a closed surface: full coverage inside the silhouette, none outside."""
+    from warpcage import Camera, render
+
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
+    s = splats_from_mesh(sphere.vertices, sphere.faces, n=4000, seed=0)
+    camera = Camera.look_at([0, 0, -4], [0, 0, 0], [0, 1, 0], 64, 64, 40.0)
+    alpha = render(s, camera).alpha
+    v, u = np.mgrid[0:64, 0:64] + 0.5
+    # the sphere's silhouette radius in pixels: tangent cone from distance 4
+    radius_px = camera.fy * np.tan(np.arcsin(1.0 / 4.0))
+    r = np.hypot(u - camera.cx, v - camera.cy)
+    assert alpha[r < 0.92 * radius_px].min() > 0.99  # no holes
+    assert alpha[r > 1.1 * radius_px].max() < 0.05  # nothing outside
