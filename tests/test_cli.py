@@ -13,7 +13,8 @@ import pytest
 from warpcage import read_ply
 from warpcage.mesh_splats import demo_mesh
 
-COMMANDS = ["info", "from-mesh", "convert", "camera", "render", "cage", "silhouette", "deform", "validate", "demo"]
+COMMANDS = ["info", "from-mesh", "convert", "camera", "render", "cage", "silhouette", "deform", "animate", "validate",
+            "demo"]
 
 
 def run_cli(*args: str, cwd=None, check: bool = True) -> subprocess.CompletedProcess:
@@ -121,3 +122,17 @@ def test_errors_are_one_line_without_traceback(workdir, args, message):
     assert "Traceback" not in proc.stderr
     lines = [line for line in proc.stderr.splitlines() if line.startswith("warpcage: error:")]
     assert len(lines) == 1 and message in lines[0], proc.stderr
+
+
+def test_animate(workdir):
+    from warpcage.usd_io import read_usd_time_codes
+
+    keys = {"fps": 12, "rest_frame": 0, "keys": [{"frame": 3, "camera": "cam.json", "sketch": "sil.svg"}]}
+    (workdir / "keys.json").write_text(json.dumps(keys))
+    out = run_cli("animate", str(workdir / "scene.ply"), "--keyframes", str(workdir / "keys.json"), "--out",
+                  str(workdir / "anim.usda"), "--cage", str(workdir / "cage.obj"), "--iterations", "3",
+                  "--ply-sequence", str(workdir / "frames"), "--quiet").stdout
+    assert "wrote 4 frames" in out
+    np.testing.assert_array_equal(read_usd_time_codes(workdir / "anim.usda"), [0, 1, 2, 3])
+    assert len(list((workdir / "frames").glob("frame_*.ply"))) == 4
+    assert run_cli("validate", str(workdir / "anim.usda"), check=False).returncode == 0
