@@ -11,7 +11,8 @@ step raster 210 python3 bench_rasterize.py --device cuda:0 ${GSPLAT:+--gsplat}
 step iteration 160 python3 bench_iteration.py --device cuda:0
 step coordinates 80 python3 bench_coordinates.py --device cuda:0
 step control 40 python3 bench_cage_control.py --device cuda:0
+step guidance 60 python3 bench_guidance.py --device cuda:0
 (cd ../tests && step pytest 90 python3 -m pytest -q -x -k cuda test_rasterize.py test_coordinates.py test_deform.py \
-    test_cage_control.py test_optimize.py test_splats.py)
+    test_cage_control.py test_optimize.py test_splats.py test_guidance.py)
 cp RESULTS.md "$out/RESULTS.md"
 for f in "$out"/*.txt; do echo "=== $f"; tail -n 25 "$f"; done

@@ -15,6 +15,9 @@ Conventions (stated once, used everywhere):
 * Cameras are OpenCV pinholes: world-to-camera 4×4, x right, y down, z forward, pixel centres at +0.5.
 * Cage faces are counter-clockwise seen from outside (outward normals).
 * Device arguments: ``None`` means the device of the inputs (or Warp's default for host inputs).
+
+Diffusion guidance (ControlNet reference images, Zero123 score distillation) lives in ``warpcage.guidance``;
+OpenUSD exchange in ``warpcage.usd_io`` (the only module that imports ``pxr``).
 """
 
 from .cage import Cage, CageReport

@@ -208,8 +208,23 @@ def _cmd_deform(args: argparse.Namespace) -> int:
         _say(f"building a cage around {len(splats)} splats (target {args.faces} faces) ...")
         cage = build_cage(splats, target_faces=args.faces)
         _say(f"cage: V={len(cage.vertices)} F={len(cage.faces)}")
+    extra_loss = None
+    if args.reference_model or args.sds_model:
+        from .guidance import prepare_guidance
+        from .rasterize import save_png
+
+        guidance = prepare_guidance(splats, cage, camera, target, reference_model=args.reference_model,
+                                    sds_model=args.sds_model, sds_views=args.sds_views, sds_weight=args.sds_weight,
+                                    iterations=args.iterations, device=args.device)
+        for message in guidance.messages:
+            _say(message)
+        target, extra_loss = guidance.target, guidance.extra_loss
+        if guidance.reference is not None and guidance.reference.generated:
+            save_png(guidance.reference.image, os.path.join(args.out, "reference.png"))
+    else:
+        _say("diffusion guidance off (no --reference-model / --sds-model): the sketch is the target")
     deformer = Deformer(splats, cage, camera, target, mode=args.mode, kind=args.kind, lr=args.lr,
-                        outside=args.outside, device=args.device)
+                        outside=args.outside, device=args.device, extra_loss=extra_loss)
     _say(f"optimising {args.mode} for up to {args.iterations} iterations on {deformer.device.alias} "
          f"({deformer.cage_map.report.summary()})")
     result = deformer.run(args.iterations, patience=args.patience, progress=not args.quiet)
@@ -344,6 +359,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=0.002, help="Adam learning rate (default 0.002)")
     p.add_argument("--outside", choices=["error", "rigid", "drop"], default="rigid",
                    help="splats outside the cage: error, follow the nearest face rigidly, or drop (default rigid)")
+    p.add_argument("--reference-model", help="ControlNet img2img model directory (docs/GUIDANCE.md): its deformed "
+                   "reference image's silhouette becomes the target")
+    p.add_argument("--sds-model", help="Zero123 model directory for 3D-aware score distillation on random views")
+    p.add_argument("--sds-views", type=int, default=4, help="random SDS views per iteration (default 4, as the paper)")
+    p.add_argument("--sds-weight", type=float, default=10000.0, help="weight of the SDS term (default 10000)")
     p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 

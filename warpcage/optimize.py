@@ -217,12 +217,19 @@ class Deformer:
         self.optimizer = Adam(list(self.control.parameters), lr=lr * (diagonal if mode == "vertices" else 1.0))
         self.translation_optimizer = Adam([self.translation], lr=lr * diagonal) if mode != "vertices" else None
 
+        # On CUDA the loop's rasterizer never synchronises (fixed pair capacity, overflow flag checked every
+        # ``check_every`` iterations); size it from one counted render of the rest pose, with headroom.
         self.rasterizer = Rasterizer(sync_free=self.device.is_cuda)
+        if self.device.is_cuda:
+            probe = self.render_deformed(Rasterizer())
+            self.rasterizer.reserve(int(1.5 * probe.num_intersections) + 4096)
         self.loss = wp.zeros(1, dtype=wp.float32, device=self.device, requires_grad=True)
         self.silhouette_loss = wp.zeros(1, dtype=wp.float32, device=self.device, requires_grad=True)
         self._counts = wp.zeros(2, dtype=wp.int32, device=self.device)
         self._iteration = wp.zeros(1, dtype=wp.int32, device=self.device)
         self._alpha = None
+        #: (means, covariances) of the iteration being recorded, for ``extra_loss`` hooks to render more views.
+        self.current_deformed: tuple[wp.array, wp.array] | None = None
         self._loss_history = None
         self._sil_history = None
         self._iou_history = None
@@ -249,26 +256,40 @@ class Deformer:
                   inputs=[vertices, self.translation], outputs=[moved], device=self.device)
         return moved
 
+    def deformed_gaussians(self, cage_vertices: wp.array | None = None) -> tuple[wp.array, wp.array]:
+        """Deformed means μ' = f(μ) and covariances Σ' = J Σ Jᵀ of the bound splats (recorded on an active tape).
+
+        Args:
+            cage_vertices: Deformed cage, shape [V] vec3 (default: :meth:`deformed_cage` of the current parameters).
+
+        Returns:
+            (means [N] vec3, covariances [N] mat33), world space.
+        """
+        if cage_vertices is None:
+            cage_vertices = self.deformed_cage()
+        means, jacobians = self.cage_map.apply(cage_vertices)
+        return means, deform_covariances(self._rest_covariances, jacobians)
+
     def render_deformed(self, rasterizer: Rasterizer | None = None, camera: Camera | None = None,
                         cage_vertices: wp.array | None = None,
-                        background: tuple[float, float, float] = (0.0, 0.0, 0.0)):
+                        background: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                        deformed: tuple[wp.array, wp.array] | None = None):
         """Deform and render the bound splats (recorded on an active tape).
 
         Args:
             rasterizer: Buffers to render into (default: the deformer's own, reused every iteration).
             camera: View (default: the sketch camera).
             cage_vertices: Deformed cage, shape [V] vec3 (default: :meth:`deformed_cage` of the current
-                parameters).
+                parameters); ignored when ``deformed`` is given.
             background: RGB composited behind the splats (guidance models expect white).
+            deformed: (means, covariances) from :meth:`deformed_gaussians` to render again from another view
+                (inside an iteration: :attr:`current_deformed`), skipping the cage map.
 
         Returns:
             The :class:`warpcage.rasterize.RasterOutput`. SH are not rotated here (the silhouette does not
             depend on colour); :meth:`result` rotates them exactly.
         """
-        if cage_vertices is None:
-            cage_vertices = self.deformed_cage()
-        means, jacobians = self.cage_map.apply(cage_vertices)
-        covariances = deform_covariances(self._rest_covariances, jacobians)
+        means, covariances = deformed if deformed is not None else self.deformed_gaussians(cage_vertices)
         return (rasterizer or self.rasterizer)(means, covariances, self._opacities, self._sh,
                                                camera or self.camera, sh_degree=self._sh_degree,
                                                background=background)
@@ -277,7 +298,8 @@ class Deformer:
         self.loss.zero_()
         self.silhouette_loss.zero_()
         cage_vertices = self.deformed_cage()
-        out = self.render_deformed(cage_vertices=cage_vertices)
+        self.current_deformed = self.deformed_gaussians(cage_vertices)
+        out = self.render_deformed(deformed=self.current_deformed)
         self._alpha = out.alpha
         wp.launch(loss_kernels.silhouette_loss_kernel, dim=out.alpha.shape,
                   inputs=[out.alpha, self.target, self.weights.silhouette], outputs=[self.silhouette_loss],

@@ -1,0 +1,90 @@
+"""One call that prepares a Deformer's guidance: the target silhouette and the SDS ``extra_loss`` (paper Fig. 2).
+
+    rest rendering of the sketch view (white) ─ReferenceGenerator(sketch)─▶ reference image, target silhouette
+    reference image + sketch camera ─ScoreDistillation─▶ SDSLoss  (Deformer(..., target, extra_loss=...))
+
+This is what ``warpcage deform --reference-model DIR --sds-model DIR --sds-views N --sds-weight W`` runs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import numpy as np
+
+from ..camera import Camera
+from ..errors import SketchError
+from ..rasterize import render
+from ..splats import GaussianSplats
+from .reference import ReferenceGenerator, ReferenceResult
+from .sds import SDSLoss, ScoreDistillation
+
+__all__ = ["GuidanceSetup", "prepare_guidance"]
+
+
+@dataclasses.dataclass
+class GuidanceSetup:
+    """What :func:`prepare_guidance` built.
+
+    Attributes:
+        target: Target silhouette for the Deformer, (H, W) float32 in [0, 1] (the sketch without a reference
+            model).
+        reference: The reference-generation result (``generated`` False without a reference model).
+        extra_loss: The :class:`SDSLoss` hook, or None without an SDS model.
+        messages: One line per step taken, for the user.
+    """
+
+    target: np.ndarray
+    reference: ReferenceResult
+    extra_loss: SDSLoss | None
+    messages: list[str]
+
+
+def prepare_guidance(splats: GaussianSplats, cage, camera: Camera, sketch: np.ndarray, *,
+                     reference_model: str | os.PathLike | None = None, sds_model: str | os.PathLike | None = None,
+                     sds_views: int = 4, sds_weight: float = 10000.0, iterations: int = 2000, seed: int = 0,
+                     device=None) -> GuidanceSetup:
+    """Build the target silhouette and the score-distillation hook of a sketch-guided deformation.
+
+    Args:
+        splats: Rest splats, world space.
+        cage: Rest cage (``vertices`` (V, 3)); its bounding-box centre is the SDS orbit centre.
+        camera: The sketch view.
+        sketch: The user's silhouette at the camera's resolution, (H, W) float in [0, 1].
+        reference_model: ``controlnet_img2img`` model directory, or None (the sketch is the target).
+        sds_model: ``zero123`` model directory, or None (no SDS term).
+        sds_views: Random SDS views per iteration (paper: 4).
+        sds_weight: Weight of the SDS term (the Deformer's silhouette weight is 10000 × a per-pixel mean).
+        iterations: Planned optimisation length (for annealed timestep schedules).
+        seed: Seeds the reference generation, the SDS noise/timesteps and the SDS cameras.
+        device: Warp device of the rest rendering.
+
+    Returns:
+        :class:`GuidanceSetup`; pass ``target`` and ``extra_loss`` to :class:`warpcage.optimize.Deformer`.
+
+    Raises:
+        SketchError: the generated reference image has no foreground.
+        ModelError: a model directory is invalid.
+    """
+    messages = []
+    needs_render = reference_model is not None or sds_model is not None
+    rest = render(splats, camera, device=device, background=(1.0, 1.0, 1.0)).rgb if needs_render else None
+    if reference_model is not None:
+        reference = ReferenceGenerator(reference_model, seed=seed).generate(rest, sketch)
+        if reference.silhouette.max() < 0.5:
+            raise SketchError(f"the reference image has no foreground ({reference.message})")
+    else:
+        image = rest if rest is not None else np.ones(np.shape(sketch) + (3,), np.float32)
+        reference = ReferenceGenerator().generate(image, sketch)
+    messages.append(reference.message)
+    extra_loss = None
+    if sds_model is not None:
+        vertices = np.asarray(cage.vertices, dtype=np.float64)
+        center = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
+        sd = ScoreDistillation(sds_model, reference_image=reference.image, reference_camera=camera, center=center,
+                               views_per_iteration=sds_views, total_iterations=iterations, seed=seed)
+        extra_loss = SDSLoss(sd, weight=sds_weight, seed=seed)
+        messages.append(f"score distillation with {sd.manifest.directory.name}: {sds_views} views per iteration "
+                        f"at {extra_loss.image_size[1]}x{extra_loss.image_size[0]}, weight {sds_weight:g}")
+    return GuidanceSetup(reference.silhouette, reference, extra_loss, messages)
