@@ -38,6 +38,10 @@ def workdir(tmp_path_factory):
     run_cli("from-mesh", str(folder / "ant.ply"), "--out", str(folder / "scene.ply"), "-n", "1500")
     run_cli("camera", str(folder / "scene.ply"), "--out", str(folder / "cam.json"), "--up", "y", "--width", "48",
             "--height", "40", "--elevation", "0")
+    run_cli("silhouette", str(folder / "scene.ply"), "--camera", str(folder / "cam.json"), "--out",
+            str(folder / "sil.png"), "--svg", str(folder / "sil.svg"), "--json", str(folder / "sil.json"))
+    out = run_cli("cage", str(folder / "scene.ply"), "--out", str(folder / "cage.obj"), "--faces", "300").stdout
+    assert "wrote cage" in out and "ok" in out.lower()
     return folder
 
 
@@ -74,15 +78,11 @@ def test_render_and_silhouette(workdir):
     alpha = np.asarray(Image.open(workdir / "a.png"))
     assert 0.05 < (alpha > 127).mean() < 0.9
     assert Image.open(workdir / "d.png").mode.startswith("I")  # 16-bit depth
-    run_cli("silhouette", str(workdir / "scene.ply"), "--camera", str(workdir / "cam.json"), "--out",
-            str(workdir / "sil.png"), "--svg", str(workdir / "sil.svg"), "--json", str(workdir / "sil.json"))
     assert json.loads((workdir / "sil.json").read_text())["width"] == 48
     assert "<path" in (workdir / "sil.svg").read_text()
 
 
 def test_cage_and_deform(workdir):
-    out = run_cli("cage", str(workdir / "scene.ply"), "--out", str(workdir / "cage.obj"), "--faces", "300").stdout
-    assert "wrote cage" in out
     out_dir = workdir / "deform"
     run_cli("deform", str(workdir / "scene.ply"), "--camera", str(workdir / "cam.json"), "--sketch",
             str(workdir / "sil.svg"), "--cage", str(workdir / "cage.obj"), "--out", str(out_dir), "--iterations",
