@@ -25,7 +25,7 @@ from .cage import Cage
 from .cage_control import CageControl, count_flipped_faces
 from .camera import Camera
 from .coordinates import CageMap
-from .deform import deform, deform_covariances
+from .deform import deform_covariances, deform_with_map
 from .errors import SketchError, WarpcageError
 from .kernels import adam as adam_kernels
 from .kernels import losses as loss_kernels
@@ -396,8 +396,7 @@ class Deformer:
     def result(self, iterations: int, seconds: float, sil_before: float, iou_before: float) -> DeformResult:
         """Assemble the :class:`DeformResult` of the current cage (exact host deformation, metrics)."""
         cage_vertices = self.deformed_cage().numpy().astype(np.float64)
-        deformed, report = deform(self.rest_splats, self.cage, cage_vertices, kind=self.kind,
-                                  outside=self.outside, device=self.device)
+        deformed, report = deform_with_map(self.rest_splats, self.cage_map, cage_vertices)
         alpha_after = render(deformed, self.camera, device=self.device).alpha
         target = self.target.numpy()
         metrics = {
