@@ -7,11 +7,11 @@ cd "$(dirname "$0")"
 out=${OUT:-/tmp/out}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$out/gpu.txt" 2>&1
 step() { local name=$1 limit=$2; shift 2; echo "== $name" >&2; timeout "$limit" "$@" > "$out/$name.txt" 2>&1; echo "rc=$?" >> "$out/$name.txt"; }
-step raster 210 python3 bench_rasterize.py --device cuda:0 ${GSPLAT:+--gsplat}
-step iteration 160 python3 bench_iteration.py --device cuda:0
-step coordinates 80 python3 bench_coordinates.py --device cuda:0
-step control 40 python3 bench_cage_control.py --device cuda:0
-step guidance 60 python3 bench_guidance.py --device cuda:0
+step raster 180 python3 bench_rasterize.py --device cuda:0 ${GSPLAT:+--gsplat}
+step iteration 140 python3 bench_iteration.py --device cuda:0
+step coordinates 70 python3 bench_coordinates.py --device cuda:0
+step control 30 python3 bench_cage_control.py --device cuda:0
+step guidance 40 python3 bench_guidance.py --device cuda:0
 (cd ../tests && step pytest 90 python3 -m pytest -q -x -k cuda test_rasterize.py test_coordinates.py test_deform.py \
     test_cage_control.py test_optimize.py test_splats.py test_guidance.py)
 cp RESULTS.md "$out/RESULTS.md"
