@@ -6,6 +6,8 @@ Letters: P bound points (rows of the coordinate tables), V cage vertices, F cage
 
 import warp as wp
 
+from warpcage.kernels.lanes import warp_sum
+
 
 @wp.func
 def triangle_frame(a: wp.vec3, b: wp.vec3, c: wp.vec3) -> wp.mat33:
@@ -42,27 +44,37 @@ def apply_dense_map_kernel(
     target_index: wp.array(dtype=wp.int32),
     deformed_vertices: wp.array(dtype=wp.vec3),
     face_vectors: wp.array(dtype=wp.vec3),
+    lanes: int,
     means: wp.array(dtype=wp.vec3),
     jacobians: wp.array(dtype=wp.mat33),
 ):
     """Dense mode: f = Σ_i φ_i v'_i + Σ_j ψ_j b_j and J = Σ_i v'_i ∇φ_iᵀ + Σ_j b_j ∇ψ_jᵀ per point.
 
     ``phi`` (P, V), ``psi`` (P, F) (F = 0 for MVC), gradients alike; ``face_vectors`` b_j (F,) (Green: s_j n'_j).
-    Point r is written to row ``target_index[r]``.
+    Point r is written to row ``target_index[r]``. Launched over (P, lanes): on CUDA lanes = 32, one warp per
+    point, lane l summing columns l, l + 32, … so the warp reads each table row coalesced, then a shuffle
+    reduction; on the CPU lanes = 1 (the reductions are the identity there).
     """
-    r = wp.tid()
+    r, lane = wp.tid()
     f_x = wp.vec3()
     jac = wp.mat33()
-    for i in range(phi.shape[1]):
+    for i in range(lane, phi.shape[1], lanes):
         v = deformed_vertices[i]
         f_x += phi[r, i] * v
         jac += wp.outer(v, grad_phi[r, i])
-    for j in range(psi.shape[1]):
+    for j in range(lane, psi.shape[1], lanes):
         b = face_vectors[j]
         f_x += psi[r, j] * b
         jac += wp.outer(b, grad_psi[r, j])
-    means[target_index[r]] = f_x
-    jacobians[target_index[r]] = jac
+    f_x = wp.vec3(warp_sum(f_x[0]), warp_sum(f_x[1]), warp_sum(f_x[2]))
+    jac = wp.mat33(
+        warp_sum(jac[0, 0]), warp_sum(jac[0, 1]), warp_sum(jac[0, 2]),
+        warp_sum(jac[1, 0]), warp_sum(jac[1, 1]), warp_sum(jac[1, 2]),
+        warp_sum(jac[2, 0]), warp_sum(jac[2, 1]), warp_sum(jac[2, 2]),
+    )
+    if lane == 0:
+        means[target_index[r]] = f_x
+        jacobians[target_index[r]] = jac
 
 
 @wp.kernel(enable_backward=False)

@@ -19,6 +19,8 @@ its own lane 0.
 
 import warp as wp
 
+from warpcage.kernels.lanes import lane_index, warp_any, warp_max, warp_sum
+
 from .projection import ALPHA_MIN, TILE_SIZE
 
 #: Threads per tile (= per block) of the compositing kernels.
@@ -58,67 +60,6 @@ class Splat2D:
 )
 def float_bits(x: float) -> int:
     """The IEEE-754 bit pattern of ``x`` as an int32 (monotonic in x for x >= 0)."""
-
-
-@wp.func_native(
-    """
-#if defined(__CUDA_ARCH__)
-    return (int)(threadIdx.x & 31u);
-#else
-    return 0;
-#endif
-"""
-)
-def lane_index() -> int:
-    """Index of this thread in its 32-wide CUDA warp; 0 on the CPU (each CPU thread is a warp of one)."""
-
-
-@wp.func_native(
-    """
-#if defined(__CUDA_ARCH__)
-    float v = x;
-    for (int offset = 16; offset > 0; offset >>= 1)
-        v += __shfl_xor_sync(0xffffffffu, v, offset);
-    return v;
-#else
-    return x;
-#endif
-"""
-)
-def warp_sum(x: float) -> float:
-    """Sum of ``x`` over the 32 lanes of the warp, returned to every lane (identity on the CPU).
-    Every lane of the warp must call it."""
-
-
-@wp.func_native(
-    """
-#if defined(__CUDA_ARCH__)
-    int v = x;
-    for (int offset = 16; offset > 0; offset >>= 1) {
-        int other = __shfl_xor_sync(0xffffffffu, v, offset);
-        v = other > v ? other : v;
-    }
-    return v;
-#else
-    return x;
-#endif
-"""
-)
-def warp_max(x: int) -> int:
-    """Maximum of ``x`` over the warp, returned to every lane (identity on the CPU)."""
-
-
-@wp.func_native(
-    """
-#if defined(__CUDA_ARCH__)
-    return __ballot_sync(0xffffffffu, flag ? 1 : 0) != 0u;
-#else
-    return flag;
-#endif
-"""
-)
-def warp_any(flag: bool) -> bool:
-    """True on every lane when ``flag`` is true on any lane of the warp (identity on the CPU)."""
 
 
 # ---------------------------------------------------------------- math blocks

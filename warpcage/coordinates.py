@@ -533,8 +533,10 @@ class CageMap:
         if self.mode == "dense":
             c = self.coordinates
             tables = [c.phi, c.psi, c.grad_phi, c.grad_psi, self._bound_target]
-            wp.launch(deform_kernels.apply_dense_map_kernel, dim=count, inputs=tables + [dv, face_vectors],
-                      outputs=[means, jacobians], device=dev, record_tape=False)
+            lanes = 32 if dev.is_cuda else 1  # one CUDA warp per point: coalesced reads of its table row
+            wp.launch(deform_kernels.apply_dense_map_kernel, dim=(count, lanes),
+                      inputs=tables + [dv, face_vectors, lanes], outputs=[means, jacobians], device=dev,
+                      record_tape=False)
             columns = self.num_vertices + c.psi.shape[1]
 
             def backward():
