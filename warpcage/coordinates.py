@@ -50,7 +50,7 @@ CoordinateKind = Literal["green", "mvc"]
 OutsidePolicy = Literal["error", "rigid", "drop"]
 MapMode = Literal["auto", "dense", "recompute"]
 
-#: Default memory budget of the dense (precomputed) coordinate tables, bytes.
+#: Memory budget of the dense (precomputed) coordinate tables on the CPU, bytes (CUDA: half the free memory).
 DEFAULT_MEMORY_BUDGET_BYTES = 2 * 1024**3
 #: Default inside margin, as a fraction of the cage's bounding-box diagonal.
 DEFAULT_MARGIN = 1.0e-3
@@ -388,7 +388,8 @@ class CageMap:
         outside: Policy for points outside or too close to the cage.
         margin: Inside margin as a fraction of the cage's bounding-box diagonal.
         mode: ``"auto"``, ``"dense"`` or ``"recompute"``.
-        memory_budget_bytes: Budget for the dense tables in ``"auto"`` mode.
+        memory_budget_bytes: Budget for the dense tables in ``"auto"`` mode; None means half the free memory
+            of a CUDA device, or ``DEFAULT_MEMORY_BUDGET_BYTES`` on the CPU.
         device: Warp device; ``None`` means the device of ``points`` (Warp's default for host arrays).
 
     Attributes:
@@ -407,7 +408,7 @@ class CageMap:
 
     def __init__(self, points, cage, *, kind: CoordinateKind = "green", outside: OutsidePolicy = "error",
                  margin: float = DEFAULT_MARGIN, mode: MapMode = "auto",
-                 memory_budget_bytes: int = DEFAULT_MEMORY_BUDGET_BYTES, device=None):
+                 memory_budget_bytes: int | None = None, device=None):
         _check_kind(kind)
         if outside not in ("error", "rigid", "drop"):
             raise CageError(f"outside must be 'error', 'rigid' or 'drop', got {outside!r}")
@@ -460,6 +461,9 @@ class CageMap:
 
         dense_bytes = dense_coordinate_bytes(len(bound), len(vertices), len(faces), kind)
         if mode == "auto":
+            if memory_budget_bytes is None:
+                memory_budget_bytes = (self.device.free_memory // 2 if self.device.is_cuda
+                                       else DEFAULT_MEMORY_BUDGET_BYTES)
             mode = "dense" if dense_bytes <= memory_budget_bytes else "recompute"
         self.mode = mode
         self.coordinates = (

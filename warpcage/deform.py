@@ -24,7 +24,6 @@ from warpcage.kernels import sh_rotation as sh_kernels
 
 from .coordinates import (
     DEFAULT_MARGIN,
-    DEFAULT_MEMORY_BUDGET_BYTES,
     CageBindingReport,
     CageMap,
     CoordinateKind,
@@ -208,7 +207,7 @@ def _clamp_anisotropy(log_scales: np.ndarray, rest_log_scales: np.ndarray, max_a
 
 def deform(splats: GaussianSplats, cage, deformed_vertices: np.ndarray, *, kind: CoordinateKind = "green",
            outside: OutsidePolicy = "error", margin: float = DEFAULT_MARGIN, max_anisotropy: float | None = None,
-           mode: MapMode = "auto", memory_budget_bytes: int = DEFAULT_MEMORY_BUDGET_BYTES,
+           mode: MapMode = "auto", memory_budget_bytes: int | None = None,
            device=None) -> tuple[GaussianSplats, DeformReport]:
     """Deform splats by a cage: μ' = f(μ), Σ' = J Σ Jᵀ (J at μ), SH bands 1–3 rotated by J's polar rotation.
 
@@ -227,7 +226,7 @@ def deform(splats: GaussianSplats, cage, deformed_vertices: np.ndarray, *, kind:
         max_anisotropy: Needle guard: bound the growth of each splat's max/min scale ratio to this factor
             over its rest ratio (≥ 1), preserving volume; None (default) leaves Σ' as is.
         mode: Cage map mode (``"auto"``, ``"dense"``, ``"recompute"``; see :class:`CageMap`).
-        memory_budget_bytes: Budget for dense coordinate tables in ``"auto"`` mode.
+        memory_budget_bytes: Budget for dense coordinate tables in ``"auto"`` mode (None: see :class:`CageMap`).
         device: Warp device for the computation; None means Warp's default device.
 
     Returns:
