@@ -5,6 +5,7 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
+import trimesh
 import pytest
 from conftest import shared_file
 
@@ -457,3 +458,18 @@ def test_unreadable_cage_files_raise_cage_error_naming_the_file(tmp_path, name, 
         Cage.load(tmp_path / "missing.obj")
     with pytest.raises(CageError, match="format"):
         Cage(*cube()).save(tmp_path / "cage.stl")
+
+
+def test_load_cage_from_usd(tmp_path):
+    """A cage written into a USD stage (guide UsdGeom.Mesh) loads with the same vertices and faces."""
+    from warpcage.usd_io import add_usd_cage, create_usd_stage, save_usd_stage
+
+    mesh = trimesh.creation.icosphere(subdivisions=1)
+    cage = Cage(mesh.vertices, mesh.faces)
+    stage = create_usd_stage()
+    add_usd_cage(stage, cage, "/Scene/Cage")
+    save_usd_stage(stage, tmp_path / "cage.usda")
+    loaded = Cage.load(tmp_path / "cage.usda")
+    np.testing.assert_allclose(loaded.vertices, cage.vertices, atol=1e-6)  # USD points are float32
+    np.testing.assert_array_equal(loaded.faces, cage.faces)
+    assert loaded.validate().ok

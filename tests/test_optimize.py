@@ -157,3 +157,13 @@ def test_count_needle_splats(scene):
     stretched.log_scales[:7, 0] += np.log(10.0)
     assert count_needle_splats(splats, stretched) == 7
     assert count_needle_splats(splats, splats) == 0
+
+
+def test_needle_guard_is_applied_to_the_result(scene):
+    splats, cage, camera = scene
+    goal = deform(splats, cage, cage.vertices * [1.5, 0.75, 1.0])[0]
+    target = render(goal, camera).alpha
+    result = Deformer(splats, cage, camera, target, max_anisotropy=1.05, device="cpu").run(20, progress=False)
+    assert result.metrics["needle_guard_clamped"] > 0
+    spread = lambda s: s.log_scales.max(axis=1) - s.log_scales.min(axis=1)  # noqa: E731
+    assert np.all(spread(result.splats) <= spread(splats) + np.log(1.05) + 1e-4)

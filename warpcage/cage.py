@@ -271,7 +271,8 @@ class Cage:
     # ------------------------------------------------------------------ files
     @classmethod
     def load(cls, path: str | os.PathLike) -> Cage:
-        """Read a triangle cage from OBJ, OFF (own parsers), PLY or STL (trimesh, ``process=False``).
+        """Read a triangle cage from OBJ, OFF (own parsers), PLY or STL (trimesh, ``process=False``), or the
+        guide ``UsdGeom.Mesh`` of a USD stage (``.usd/.usda/.usdc/.usdz``, via :mod:`warpcage.usd_io`).
 
         Vertex order is kept exactly as in the file (unreferenced vertices included), so a rest cage and a
         deformed cage written by :meth:`save` keep their vertex correspondence. Polygons are split into
@@ -283,12 +284,17 @@ class Cage:
         """
         path = pathlib.Path(path)
         ext = path.suffix.lower()
-        if ext not in (".obj", ".off", ".ply", ".stl"):
-            raise CageError("unknown cage file extension (want .obj, .off, .ply or .stl)", path=path)
+        if ext not in (".obj", ".off", ".ply", ".stl", ".usd", ".usda", ".usdc", ".usdz"):
+            raise CageError("unknown cage file extension (want .obj, .off, .ply, .stl or a USD stage)", path=path)
         if not path.is_file():
             raise CageError("cage file does not exist", path=path)
         try:
-            if ext == ".obj":
+            if ext.startswith(".usd"):
+                from .usd_io import read_usd_cage  # lazy: only USD users need pxr
+
+                vertices, faces = read_usd_cage(path)
+                note = ", the guide mesh of a USD stage"
+            elif ext == ".obj":
                 vertices, faces, note = _read_obj(path)
             elif ext == ".off":
                 vertices, faces, note = _read_off(path)

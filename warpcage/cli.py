@@ -224,7 +224,8 @@ def _cmd_deform(args: argparse.Namespace) -> int:
     else:
         _say("diffusion guidance off (no --reference-model / --sds-model): the sketch is the target")
     deformer = Deformer(splats, cage, camera, target, mode=args.mode, kind=args.kind, lr=args.lr,
-                        outside=args.outside, device=args.device, extra_loss=extra_loss)
+                        outside=args.outside, device=args.device, extra_loss=extra_loss,
+                        max_anisotropy=args.max_anisotropy)
     _say(f"optimising {args.mode} for up to {args.iterations} iterations on {deformer.device.alias} "
          f"({deformer.cage_map.report.summary()})")
     result = deformer.run(args.iterations, patience=args.patience, progress=not args.quiet)
@@ -359,6 +360,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=0.002, help="Adam learning rate (default 0.002)")
     p.add_argument("--outside", choices=["error", "rigid", "drop"], default="rigid",
                    help="splats outside the cage: error, follow the nearest face rigidly, or drop (default rigid)")
+    p.add_argument("--max-anisotropy", type=float, default=None,
+                   help="needle guard: bound each splat's max/min scale ratio to this factor over its rest ratio")
     p.add_argument("--reference-model", help="ControlNet img2img model directory (docs/GUIDANCE.md): its deformed "
                    "reference image's silhouette becomes the target")
     p.add_argument("--sds-model", help="Zero123 model directory for 3D-aware score distillation on random views")

@@ -174,13 +174,16 @@ class Deformer:
         device: Warp device (``"cpu"``, ``"cuda:0"``); None = Warp's default device.
         extra_loss: Optional callable ``(deformer, loss)`` that adds further terms into the scalar ``loss``
             array (shape [1] float32) on the active tape each iteration (the diffusion-guidance hook).
+        max_anisotropy: Needle guard of the final deformation (see :func:`warpcage.deform.deform`): bound each
+            splat's max/min scale ratio to this factor over its rest ratio; None (default) leaves Σ' as is.
     """
 
     def __init__(self, splats: GaussianSplats, cage, camera: Camera, target: np.ndarray, *,
                  mode: ControlMode = "dnjf", kind: Literal["green", "mvc"] = "green", lr: float = 0.002,
                  weights: LossWeights = LossWeights(), outside: Literal["error", "rigid", "drop"] = "error",
                  coordinates: Literal["auto", "dense", "recompute"] = "auto", device=None,
-                 extra_loss: Callable[["Deformer", wp.array], None] | None = None):
+                 extra_loss: Callable[["Deformer", wp.array], None] | None = None,
+                 max_anisotropy: float | None = None):
         if mode not in ("dnjf", "njf", "vertices"):
             raise WarpcageError(f"mode must be 'dnjf', 'njf' or 'vertices', got {mode!r}")
         splats.validate()
@@ -200,6 +203,7 @@ class Deformer:
         self.faces = np.asarray(cage.faces, dtype=np.int32)
         self.outside = outside
         self.extra_loss = extra_loss
+        self.max_anisotropy = max_anisotropy
 
         self.control = CageControl(self.rest_cage_vertices, self.faces, mode=mode, device=self.device)
         self.cage_map = CageMap(splats.means, cage, kind=kind, outside=outside, mode=coordinates,
@@ -396,7 +400,8 @@ class Deformer:
     def result(self, iterations: int, seconds: float, sil_before: float, iou_before: float) -> DeformResult:
         """Assemble the :class:`DeformResult` of the current cage (exact host deformation, metrics)."""
         cage_vertices = self.deformed_cage().numpy().astype(np.float64)
-        deformed, report = deform_with_map(self.rest_splats, self.cage_map, cage_vertices)
+        deformed, report = deform_with_map(self.rest_splats, self.cage_map, cage_vertices,
+                                           max_anisotropy=self.max_anisotropy)
         alpha_after = render(deformed, self.camera, device=self.device).alpha
         target = self.target.numpy()
         metrics = {
@@ -420,6 +425,7 @@ class Deformer:
             "needle_splats": count_needle_splats(self.bound_splats, deformed)
             if len(self.bound_splats) == len(deformed) else -1,
             "splats_outside_cage": int(report.binding.num_outside + report.binding.num_near),
+            "needle_guard_clamped": int(report.num_anisotropy_clamped),
         }
 
         def history(array: wp.array | None) -> np.ndarray:
