@@ -119,6 +119,8 @@ def run_demo(out_dir: str | os.PathLike, *, n_splats: int = 8000, iterations: in
         handle.write("\n")
     say(f"[5/5] IoU {metrics['iou_before']:.3f} -> {metrics['iou_after']:.3f}; "
         f"{metrics['iterations']} iterations, {metrics['demo_seconds_total']:.1f} s in all")
+    described = {**OUTPUT_FILES, "scene.ply": "the rest splats (INRIA 3DGS PLY)",
+                 "camera.json": "the sketch camera (OpenCV, JSON)"}
     for name in sorted(paths):
-        say(f"      {paths[name]:<40s} {OUTPUT_FILES.get(name, '')}")
+        say(f"      {paths[name]:<40s} {described[name]}")
     return {"paths": paths, "metrics": metrics}
