@@ -6,7 +6,7 @@ sphere cage (the paper's 268k-Gaussian scene has a 376-vertex cage).
 
     python bench/bench_coordinates.py                          # CPU, 50k points
     python bench/bench_coordinates.py --device cuda:0          # GPU, 268k points (target: precompute ≤ 1 s)
-    python bench/bench_coordinates.py --kind mvc --points 20000 --no-append
+    python bench/bench_coordinates.py --kind mvc --points 20000 --no-record
 
 Cold (first-call) times include Warp's module compilation and are reported apart from warm times.
 """
@@ -54,7 +54,7 @@ def main(argv=None) -> int:
     parser.add_argument("--cage-vertices", type=int, default=376)
     parser.add_argument("--kind", choices=["green", "mvc"], default="green")
     parser.add_argument("--repeats", type=int, default=None, help="timed repeats (default 3 on CPU, 20 on GPU)")
-    parser.add_argument("--no-append", action="store_true", help="print only, do not append to RESULTS.md")
+    parser.add_argument("--no-record", action="store_true", help="print only, do not append to RESULTS.md")
     args = parser.parse_args(argv)
 
     wp.config.quiet = True
@@ -122,7 +122,7 @@ def main(argv=None) -> int:
              f"(module compile, or kernel-cache load) {cold_ms:.0f} ms; dense tables {dense_bytes / 2**30:.2f} GiB; "
              f"max |dense - recompute|: f {diff_f:.1e}, J {diff_j:.1e}; times are medians of {repeats} runs.")
     report(f"Cage coordinates and cage map ({args.kind}, {count:,} points, {num_vertices}-vertex cage)",
-           ["stage", "time (ms)", "memory"], rows, args.device, notes=notes, append=not args.no_append)
+           ["stage", "time (ms)", "memory"], rows, args.device, notes=notes, append=not args.no_record)
     return 0
 
 
