@@ -18,6 +18,7 @@ import numpy as np
 from pxr import Usd, UsdGeom, Vt
 
 from warpcage.errors import CageError, SceneFormatError
+from warpcage.types import CageLike
 
 from .stage import as_prim_path, define_ancestors, get_value, open_usd_stage, stage_identifier, time_code, world_matrix
 
@@ -66,7 +67,7 @@ def set_usd_cage_points(mesh: UsdGeom.Mesh, vertices: np.ndarray, time: Usd.Time
     mesh.GetExtentAttr().Set(Vt.Vec3fArray.FromNumpy(_points_extent(points)), time)
 
 
-def add_usd_cage(stage: Usd.Stage, cage, prim_path: str = "/Scene/Cage", *, time: float | None = None) -> Usd.Prim:
+def add_usd_cage(stage: Usd.Stage, cage: CageLike, prim_path: str = "/Scene/Cage", *, time: float | None = None) -> Usd.Prim:
     """Author a cage as a guide ``UsdGeom.Mesh`` (right-handed, subdivision ``none``) on an open stage.
 
     Args:

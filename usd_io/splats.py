@@ -35,6 +35,7 @@ from pxr import Sdf, Usd, UsdVol, Vt
 from warpcage.camera import Camera
 from warpcage.errors import SceneFormatError, SplatDataError
 from warpcage.splats import GaussianSplats, sh_coeff_count
+from warpcage.types import CageLike
 
 from .cage import add_usd_cage
 from .camera import add_usd_camera, camera_prim_names
@@ -261,7 +262,7 @@ def write_usd_splats(
     prim_path: str = "/Scene/Splats",
     up_axis: Literal["Y", "Z"] = "Y",
     meters_per_unit: float = 1.0,
-    cage=None,
+    cage: CageLike | None = None,
     cameras: Mapping[str, Camera] | None = None,
 ) -> None:
     """Write splats (and optionally a cage and cameras) to a USD file, atomically.

@@ -43,6 +43,7 @@ from warpcage.kernels import njf
 from .tape import active_tape
 from .errors import CageError, WarpcageError
 from .rotation import matrix_to_quat_wxyz, quat_wxyz_to_matrix
+from .types import CageLike, Devicelike
 
 __all__ = [
     "CageControl",
@@ -216,7 +217,7 @@ class PoissonSolver:
         CageError: malformed arrays, zero-area faces, or a cage too large for the dense inverse.
     """
 
-    def __init__(self, vertices, faces=None, *, device=None, device_inverse: bool = True,
+    def __init__(self, vertices: np.ndarray | CageLike, faces: np.ndarray | None = None, *, device: Devicelike = None, device_inverse: bool = True,
                  max_dense_vertices: int = 8192):
         if device is None:
             device = vertices.device if isinstance(vertices, wp.array) else None
@@ -420,7 +421,7 @@ class CageControl:
         CageError: bad cage arrays; WarpcageError: unknown mode or a solver of another cage.
     """
 
-    def __init__(self, vertices, faces=None, *, mode: ControlMode = "dnjf", device=None,
+    def __init__(self, vertices: np.ndarray | CageLike, faces: np.ndarray | None = None, *, mode: ControlMode = "dnjf", device: Devicelike = None,
                  solver: PoissonSolver | None = None):
         if mode not in _MODES:
             raise WarpcageError(f"mode must be one of {_MODES}, got {mode!r}")

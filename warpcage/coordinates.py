@@ -29,6 +29,7 @@ from warpcage.kernels import mvc as mvc_kernels
 
 from .tape import active_tape
 from .errors import CageError, SplatDataError
+from .types import CageLike, Devicelike, PointsLike
 
 __all__ = [
     "DEFAULT_MARGIN",
@@ -290,8 +291,8 @@ def _compute_coordinates(points: np.ndarray, vertices: np.ndarray, faces: np.nda
                            wp.array(winding, dtype=float, device=device))
 
 
-def cage_coordinates(points, vertices, faces, *, kind: CoordinateKind = "green", gradients: bool = True,
-                     device=None) -> CageCoordinates:
+def cage_coordinates(points: PointsLike, vertices: PointsLike, faces: np.ndarray, *, kind: CoordinateKind = "green", gradients: bool = True,
+                     device: Devicelike = None) -> CageCoordinates:
     """Dense cage coordinates of points w.r.t. a rest cage, with their gradients, on a Warp device.
 
     One thread per point loops over the faces and accumulates its own row (no atomics). Green coordinates
@@ -406,9 +407,9 @@ class CageMap:
     inside).
     """
 
-    def __init__(self, points, cage, *, kind: CoordinateKind = "green", outside: OutsidePolicy = "error",
+    def __init__(self, points: PointsLike, cage: CageLike, *, kind: CoordinateKind = "green", outside: OutsidePolicy = "error",
                  margin: float = DEFAULT_MARGIN, mode: MapMode = "auto",
-                 memory_budget_bytes: int | None = None, device=None):
+                 memory_budget_bytes: int | None = None, device: Devicelike = None):
         _check_kind(kind)
         if outside not in ("error", "rigid", "drop"):
             raise CageError(f"outside must be 'error', 'rigid' or 'drop', got {outside!r}")
@@ -491,7 +492,7 @@ class CageMap:
             raise CageError("deformed vertices have non-finite values")
         return wp.array(array.astype(np.float32), dtype=wp.vec3, device=self.device)
 
-    def apply(self, deformed_vertices) -> tuple[wp.array, wp.array]:
+    def apply(self, deformed_vertices: PointsLike) -> tuple[wp.array, wp.array]:
         """Deformed points f(x) and Jacobians J(x) for a deformed cage.
 
         Works inside a ``wp.Tape``: when ``deformed_vertices.requires_grad``, the outputs require grad and

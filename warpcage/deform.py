@@ -32,6 +32,7 @@ from .coordinates import (
 )
 from .errors import SplatDataError
 from .splats import GaussianSplats
+from .types import CageLike, Devicelike
 
 __all__ = [
     "SH_SAMPLE_DIRECTIONS",
@@ -205,10 +206,10 @@ def _clamp_anisotropy(log_scales: np.ndarray, rest_log_scales: np.ndarray, max_a
     return log_scales, clamped
 
 
-def deform(splats: GaussianSplats, cage, deformed_vertices: np.ndarray, *, kind: CoordinateKind = "green",
+def deform(splats: GaussianSplats, cage: CageLike, deformed_vertices: np.ndarray, *, kind: CoordinateKind = "green",
            outside: OutsidePolicy = "error", margin: float = DEFAULT_MARGIN, max_anisotropy: float | None = None,
            mode: MapMode = "auto", memory_budget_bytes: int | None = None,
-           device=None) -> tuple[GaussianSplats, DeformReport]:
+           device: Devicelike = None) -> tuple[GaussianSplats, DeformReport]:
     """Deform splats by a cage: μ' = f(μ), Σ' = J Σ Jᵀ (J at μ), SH bands 1–3 rotated by J's polar rotation.
 
     Orientation and scales are re-extracted exactly from Σ' (:meth:`GaussianSplats.from_covariances`);

@@ -33,6 +33,7 @@ from .kernels import njf as njf_kernels
 from .rasterize import Rasterizer, render
 from .sketch import silhouette_iou
 from .splats import GaussianSplats
+from .types import CageLike, Devicelike
 
 __all__ = ["Adam", "Deformer", "DeformResult", "LossWeights", "count_needle_splats"]
 
@@ -178,10 +179,10 @@ class Deformer:
             splat's max/min scale ratio to this factor over its rest ratio; None (default) leaves Σ' as is.
     """
 
-    def __init__(self, splats: GaussianSplats, cage, camera: Camera, target: np.ndarray, *,
+    def __init__(self, splats: GaussianSplats, cage: CageLike, camera: Camera, target: np.ndarray, *,
                  mode: ControlMode = "dnjf", kind: Literal["green", "mvc"] = "green", lr: float = 0.002,
                  weights: LossWeights = LossWeights(), outside: Literal["error", "rigid", "drop"] = "error",
-                 coordinates: Literal["auto", "dense", "recompute"] = "auto", device=None,
+                 coordinates: Literal["auto", "dense", "recompute"] = "auto", device: Devicelike = None,
                  extra_loss: Callable[["Deformer", wp.array], None] | None = None,
                  max_anisotropy: float | None = None):
         if mode not in ("dnjf", "njf", "vertices"):

@@ -19,6 +19,7 @@ from .optimize import DeformResult
 from .rasterize import render, save_png
 from .sketch import mask_outline_loops, write_mask_png
 from .splats import GaussianSplats
+from .types import Devicelike
 
 __all__ = ["write_deformation_outputs", "overlay_image", "write_loss_plot", "OUTPUT_FILES"]
 
@@ -109,7 +110,7 @@ def write_loss_plot(result: DeformResult, path: str | os.PathLike) -> None:
 
 
 def write_deformation_outputs(out_dir: str | os.PathLike, result: DeformResult, rest_splats: GaussianSplats,
-                              camera: Camera, target: np.ndarray, *, device=None, usd: bool = True) -> dict:
+                              camera: Camera, target: np.ndarray, *, device: Devicelike = None, usd: bool = True) -> dict:
     """Write every file of :data:`OUTPUT_FILES` into ``out_dir`` and return their paths.
 
     Args:

@@ -46,6 +46,7 @@ from .atomic_file import atomic_output
 from .camera import Camera
 from .errors import CameraError, SplatDataError, WarpcageError
 from .splats import GaussianSplats
+from .types import Devicelike
 
 __all__ = [
     "RasterOutput",
@@ -439,7 +440,7 @@ def rasterize(
     *,
     sh_degree: int,
     background: Sequence[float] = (0.0, 0.0, 0.0),
-    device=None,
+    device: Devicelike = None,
 ) -> RasterOutput:
     """Render splats into ``camera`` with differentiable front-to-back alpha compositing.
 
@@ -474,7 +475,7 @@ def render(
     splats: GaussianSplats,
     camera: Camera,
     *,
-    device=None,
+    device: Devicelike = None,
     background: Sequence[float] = (0.0, 0.0, 0.0),
 ) -> RenderedImage:
     """Render a host splat set (no gradients) and return the images as numpy arrays.

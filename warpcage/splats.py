@@ -13,6 +13,7 @@ import warp as wp
 
 from .errors import SplatDataError
 from .rotation import matrix_to_quat_wxyz, quat_wxyz_to_matrix
+from .types import Devicelike
 
 __all__ = ["GaussianSplats", "SplatArrays", "SH_C0", "sh_coeff_count", "sh_degree_from_count"]
 
@@ -269,7 +270,7 @@ class GaussianSplats:
         return self.means.min(axis=0).astype(np.float64), self.means.max(axis=0).astype(np.float64)
 
     # ---------------------------------------------------------------- device transfer
-    def to_warp(self, device: wp.context.Devicelike = None, *, requires_grad: bool = False) -> SplatArrays:
+    def to_warp(self, device: Devicelike = None, *, requires_grad: bool = False) -> SplatArrays:
         """Copy the splats to a Warp device in activated form (covariances, opacities) for the kernels.
 
         Args:

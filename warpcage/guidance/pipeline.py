@@ -19,6 +19,7 @@ from ..rasterize import render
 from ..splats import GaussianSplats
 from .reference import ReferenceGenerator, ReferenceResult
 from .sds import SDSLoss, ScoreDistillation
+from ..types import CageLike, Devicelike
 
 __all__ = ["GuidanceSetup", "prepare_guidance"]
 
@@ -41,10 +42,10 @@ class GuidanceSetup:
     messages: list[str]
 
 
-def prepare_guidance(splats: GaussianSplats, cage, camera: Camera, sketch: np.ndarray, *,
+def prepare_guidance(splats: GaussianSplats, cage: CageLike, camera: Camera, sketch: np.ndarray, *,
                      reference_model: str | os.PathLike | None = None, sds_model: str | os.PathLike | None = None,
                      sds_views: int = 4, sds_weight: float = 10000.0, iterations: int = 2000, seed: int = 0,
-                     device=None) -> GuidanceSetup:
+                     device: Devicelike = None) -> GuidanceSetup:
     """Build the target silhouette and the score-distillation hook of a sketch-guided deformation.
 
     Args:

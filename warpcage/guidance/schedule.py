@@ -112,7 +112,7 @@ class NoiseSchedule:
         """ᾱ of timestep −1 (after the last DDIM step)."""
         return 1.0 if self.set_alpha_to_one else float(self._alphas_cumprod[0])
 
-    def alpha_bar(self, timesteps) -> np.ndarray:
+    def alpha_bar(self, timesteps: int | np.ndarray) -> np.ndarray:
         """ᾱ at integer ``timesteps`` (any shape; −1 or below gives :attr:`final_alpha_cumprod`), float64."""
         t = np.asarray(timesteps)
         if not np.issubdtype(t.dtype, np.integer):
@@ -121,12 +121,12 @@ class NoiseSchedule:
             raise ModelError(f"timesteps must be < {self.num_train_timesteps}, got max {int(t.max())}")
         return np.where(t >= 0, self._alphas_cumprod[np.clip(t, 0, None)], self.final_alpha_cumprod)
 
-    def add_noise(self, x0: np.ndarray, noise: np.ndarray, timesteps) -> np.ndarray:
+    def add_noise(self, x0: np.ndarray, noise: np.ndarray, timesteps: int | np.ndarray) -> np.ndarray:
         """Forward process z_t = √ᾱ_t x0 + √(1 − ᾱ_t) ε; x0 and noise [B, ...], timesteps [B] or scalar."""
         ab = _per_sample(self.alpha_bar(timesteps), np.ndim(x0))
         return np.sqrt(ab) * x0 + np.sqrt(1.0 - ab) * noise
 
-    def timestep_from_fraction(self, fraction) -> np.ndarray:
+    def timestep_from_fraction(self, fraction: float | np.ndarray) -> np.ndarray:
         """Integer timesteps ⌊fraction · T⌋ clipped to [0, T − 1] (threestudio's min/max_step convention)."""
         f = np.asarray(fraction, dtype=np.float64)
         return np.clip(np.floor(f * self.num_train_timesteps), 0, self.num_train_timesteps - 1).astype(np.int64)
