@@ -1,7 +1,19 @@
 #!/usr/bin/env bash
 # Run the GPU benchmarks and the CUDA tests in one call on the device machine (see ../shared/device/README.md).
-# Expects warp-lang (and optionally gsplat + torch) installed under /tmp/site and PYTHONPATH pointing there.
-# Writes logs and the updated RESULTS.md to $OUT.
+#
+# How this session ran it (four `run` calls back to back, the machine stays warm for 30 s between them):
+#   here:   bash ../shared/device/prepare-warp-parts.sh 1.19.0 --with-gsplat
+#           pip download --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
+#             --platform manylinux_2_28_x86_64 --platform manylinux2014_x86_64 -d .wD \
+#             libigl==2.6.3 pillow pytest pluggy iniconfig trimesh packaging onnx protobuf ml_dtypes typing_extensions
+#   run 1-3 (carry .wA / .wB / .wD): mkdir -p /tmp/parts && cp .wX/* /tmp/parts/
+#   run 4 (carry .wC): cp .wC/* /tmp/parts/ && W=$(cat .wC/WHEEL_NAME) && cat /tmp/parts/warp.part.0* > /tmp/$W &&
+#     python3 -m pip install -q --no-index --no-deps --target /tmp/site /tmp/$W /tmp/parts/*.whl &&
+#     mkdir -p /tmp/pkg && cp -r warpcage /tmp/pkg/ && cp -r kernels /tmp/pkg/warpcage/kernels &&
+#     cp -r usd_io /tmp/pkg/warpcage/usd_io && export PYTHONPATH=/tmp/pkg:/tmp/site WARPCAGE_COMMIT=<hash> GSPLAT=1 &&
+#     bash bench/gpu_batch.sh
+# (the /tmp/pkg copy lays out the warpcage namespace without building the project; GSPLAT=1 adds the gsplat
+# comparison, whose CUDA extension builds in about 90 s.) Writes logs and the updated RESULTS.md to $OUT.
 set -u
 cd "$(dirname "$0")"
 out=${OUT:-/tmp/out}
