@@ -170,7 +170,9 @@ class Deformer:
         lr: Adam learning rate (paper: 0.002). Parameters in world units (vertex offsets, the global
             translation of ``dnjf``/``njf``) use it multiplied by the cage's bounding-box diagonal.
         weights: Loss weights (:class:`LossWeights`).
-        outside: Policy for splats outside the cage (see :class:`warpcage.coordinates.CageMap`).
+        outside: Policy for splats outside the cage (see :class:`warpcage.coordinates.CageMap`); the default
+            ``"rigid"`` lets stray splats (floaters an automatic cage left out) follow their nearest cage face,
+            and ``metrics["splats_outside_cage"]`` counts them.
         coordinates: Cage map mode: ``"auto"``, ``"dense"`` or ``"recompute"``.
         device: Warp device (``"cpu"``, ``"cuda:0"``); None = Warp's default device.
         extra_loss: Optional callable ``(deformer, loss)`` that adds further terms into the scalar ``loss``
@@ -181,7 +183,7 @@ class Deformer:
 
     def __init__(self, splats: GaussianSplats, cage: CageLike, camera: Camera, target: np.ndarray, *,
                  mode: ControlMode = "dnjf", kind: Literal["green", "mvc"] = "green", lr: float = 0.002,
-                 weights: LossWeights = LossWeights(), outside: Literal["error", "rigid", "drop"] = "error",
+                 weights: LossWeights = LossWeights(), outside: Literal["error", "rigid", "drop"] = "rigid",
                  coordinates: Literal["auto", "dense", "recompute"] = "auto", device: Devicelike = None,
                  extra_loss: Callable[["Deformer", wp.array], None] | None = None,
                  max_anisotropy: float | None = None):
