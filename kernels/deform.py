@@ -113,6 +113,31 @@ def apply_dense_map_backward_kernel(
         wp.atomic_add(adj_face_vectors, j, acc)
 
 
+@wp.kernel(enable_backward=False)
+def apply_dense_map_backward_rows_kernel(
+    phi: wp.array2d(dtype=float),
+    psi: wp.array2d(dtype=float),
+    grad_phi: wp.array2d(dtype=wp.vec3),
+    grad_psi: wp.array2d(dtype=wp.vec3),
+    target_index: wp.array(dtype=wp.int32),
+    adj_means: wp.array(dtype=wp.vec3),
+    adj_jacobians: wp.array(dtype=wp.mat33),
+    adj_deformed_vertices: wp.array(dtype=wp.vec3),
+    adj_face_vectors: wp.array(dtype=wp.vec3),
+):
+    """The same adjoint as :func:`apply_dense_map_backward_kernel`, one thread per point reading its table row
+    contiguously and scattering with atomics: the layout for the CPU, where threads run one after another and
+    column-wise reads would stride through memory."""
+    r = wp.tid()
+    row = target_index[r]
+    adj_f = adj_means[row]
+    adj_j = adj_jacobians[row]
+    for i in range(phi.shape[1]):
+        wp.atomic_add(adj_deformed_vertices, i, phi[r, i] * adj_f + adj_j @ grad_phi[r, i])
+    for j in range(psi.shape[1]):
+        wp.atomic_add(adj_face_vectors, j, psi[r, j] * adj_f + adj_j @ grad_psi[r, j])
+
+
 @wp.kernel
 def apply_rigid_face_map_kernel(
     points: wp.array(dtype=wp.vec3),

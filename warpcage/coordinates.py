@@ -545,10 +545,15 @@ class CageMap:
             columns = self.num_vertices + c.psi.shape[1]
 
             def backward():
-                wp.launch(deform_kernels.apply_dense_map_backward_kernel, dim=(chunks, columns),
-                          inputs=tables + [means.grad, jacobians.grad, BACKWARD_CHUNK],
-                          outputs=[dv.grad, face_vectors.grad if self.kind == "green" else face_vectors],
-                          device=dev, record_tape=False)
+                adj_faces = face_vectors.grad if self.kind == "green" else face_vectors
+                if dev.is_cuda:  # columns per thread: coalesced reads, one atomic per chunk
+                    wp.launch(deform_kernels.apply_dense_map_backward_kernel, dim=(chunks, columns),
+                              inputs=tables + [means.grad, jacobians.grad, BACKWARD_CHUNK],
+                              outputs=[dv.grad, adj_faces], device=dev, record_tape=False)
+                else:  # rows per thread: contiguous reads on the CPU
+                    wp.launch(deform_kernels.apply_dense_map_backward_rows_kernel, dim=count,
+                              inputs=tables + [means.grad, jacobians.grad], outputs=[dv.grad, adj_faces],
+                              device=dev, record_tape=False)
 
             return backward
         cage = [self._bound_points, self._bound_target, self._rest_vertices, self._faces]
