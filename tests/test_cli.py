@@ -58,8 +58,7 @@ def test_info_and_convert_round_trip(workdir):
     for ext in (".splat", ".usda"):
         run_cli("convert", str(workdir / "scene.ply"), "--out", str(workdir / f"scene{ext}"))
         assert "splats:       1500" in run_cli("info", str(workdir / f"scene{ext}")).stdout
-    assert "0 error" in run_cli("validate", str(workdir / "scene.usda")).stdout.lower() or \
-        run_cli("validate", str(workdir / "scene.usda")).returncode == 0
+    assert run_cli("validate", str(workdir / "scene.usda"), check=False).returncode == 0
 
 
 def test_from_mesh_keeps_vertex_colours(workdir):
@@ -103,7 +102,7 @@ def test_demo_small(tmp_path):
                   "48").stdout
     assert "IoU" in out and "overlay.png" in out
     metrics = json.loads((tmp_path / "demo" / "metrics.json").read_text())
-    assert metrics["iterations"] == 8 and metrics["iou_after"] >= metrics["iou_before"] - 0.02
+    assert metrics["iterations"] == 8 and metrics["iou_after"] > metrics["iou_before"]
 
 
 @pytest.mark.parametrize(

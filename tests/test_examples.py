@@ -8,8 +8,6 @@ import pathlib
 import subprocess
 import sys
 
-import pytest
-
 EXAMPLES = pathlib.Path(__file__).resolve().parents[1] / "examples"
 
 
@@ -54,7 +52,6 @@ def test_compare_modes(tmp_path):
     assert all(len(r) == 6 and 0.0 <= float(r[2]) <= 1.0 for r in rows)
 
 
-@pytest.mark.skipif(not (EXAMPLES / "example_animation.py").exists(), reason="animation example not written yet")
 def test_animation(tmp_path):
     out = run_example("example_animation.py", "--out", "anim.usda", "--iterations", "4", "--resolution", "40",
                       cwd=tmp_path)

@@ -21,7 +21,6 @@ from warpcage.usd_io import (
     read_usd_cameras,
     read_usd_splats,
     read_usd_time_codes,
-    rotate_sh,
     save_usd_stage,
     transform_splats,
     usd_to_opencv_camera,
@@ -29,7 +28,8 @@ from warpcage.usd_io import (
     write_usd_animation,
     write_usd_splats,
 )
-from warpcage.usd_io.transform import sh_basis
+from warpcage.sh import rotate_sh_numpy as rotate_sh
+from warpcage.sh import sh_basis
 from warpcage.usd_io.validate import PARTICLE_FIELD_VALIDATOR
 
 from warpcage import Camera, GaussianSplats, SceneFormatError

@@ -22,7 +22,7 @@ from .camera import (
 )
 from .splats import OPACITY_EPS, add_usd_splats, find_usd_splat_prims, read_usd_splats, write_usd_splats
 from .stage import create_usd_stage, open_usd_stage, save_usd_stage
-from .transform import rotate_sh, transform_splats
+from .transform import transform_splats
 from .validate import ValidationIssue, ValidationReport, validate_usd
 
 __all__ = [
@@ -43,7 +43,6 @@ __all__ = [
     "read_usd_cameras",
     "read_usd_splats",
     "read_usd_time_codes",
-    "rotate_sh",
     "save_usd_stage",
     "transform_splats",
     "usd_to_opencv_camera",

@@ -31,6 +31,7 @@ from .coordinates import (
     OutsidePolicy,
 )
 from .errors import SplatDataError
+from .sh import sh_basis
 from .splats import GaussianSplats
 from .types import CageLike, Devicelike
 
@@ -59,23 +60,6 @@ SH_SAMPLE_DIRECTIONS = np.array([
 SH_SAMPLE_DIRECTIONS = SH_SAMPLE_DIRECTIONS / np.linalg.norm(SH_SAMPLE_DIRECTIONS, axis=1, keepdims=True)
 
 
-def _sh_basis_bands(dirs: np.ndarray) -> np.ndarray:
-    """3DGS real SH basis of bands 1–3 (coefficients 1..15) at unit directions (S, 3) → (S, 15), float64."""
-    x, y, z = dirs[:, 0], dirs[:, 1], dirs[:, 2]
-    xx, yy, zz = x * x, y * y, z * z
-    c1 = 0.4886025119029199
-    c2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
-    c3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154, -0.4570457994644658,
-          1.445305721320277, -0.5900435899266435)
-    return np.stack([
-        -c1 * y, c1 * z, -c1 * x,
-        c2[0] * x * y, c2[1] * y * z, c2[2] * (2 * zz - xx - yy), c2[3] * x * z, c2[4] * (xx - yy),
-        c3[0] * y * (3 * xx - yy), c3[1] * x * y * z, c3[2] * y * (4 * zz - xx - yy),
-        c3[3] * z * (2 * zz - 3 * xx - 3 * yy), c3[4] * x * (4 * zz - xx - yy), c3[5] * z * (xx - yy),
-        c3[6] * x * (xx - 3 * yy),
-    ], axis=1)
-
-
 @functools.cache
 def sh_band_solve_table() -> np.ndarray:
     """The (15, S) table of per-band pseudo-inverses Q_l = pinv(B_lᵀ) for :data:`SH_SAMPLE_DIRECTIONS`.
@@ -83,7 +67,7 @@ def sh_band_solve_table() -> np.ndarray:
     Row k - 1 belongs to SH coefficient k (bands 1, 2, 3 = rows 0–2, 3–7, 8–14); c'_k = Σ_s Q[k-1, s] e_s where
     e_s is the band's old function value at Rᵀ d_s (see ``warpcage.kernels.sh_rotation``).
     """
-    basis = _sh_basis_bands(SH_SAMPLE_DIRECTIONS)  # (S, 15)
+    basis = sh_basis(SH_SAMPLE_DIRECTIONS, 3)[:, 1:]  # bands 1–3, (S, 15)
     table = np.zeros((15, len(SH_SAMPLE_DIRECTIONS)))
     for lo, hi in ((0, 3), (3, 8), (8, 15)):
         table[lo:hi] = np.linalg.pinv(basis[:, lo:hi])  # pinv(B_lᵀ) with B_lᵀ = basis[:, band]

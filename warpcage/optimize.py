@@ -425,8 +425,7 @@ class Deformer:
             "cage_faces": int(len(self.faces)),
             "flipped_cage_faces": int(count_flipped_faces(self.rest_cage_vertices, self.faces, cage_vertices)),
             "cage_self_intersections": int(Cage(cage_vertices, self.faces).validate().self_intersections),
-            "needle_splats": count_needle_splats(self.bound_splats, deformed)
-            if len(self.bound_splats) == len(deformed) else -1,
+            "needle_splats": count_needle_splats(self.bound_splats, deformed),
             "splats_outside_cage": int(report.binding.num_outside + report.binding.num_near),
             "needle_guard_clamped": int(report.num_anisotropy_clamped),
         }
