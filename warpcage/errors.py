@@ -16,6 +16,10 @@ __all__ = [
     "CageError",
     "SketchError",
     "ModelError",
+    "LimitError",
+    "ConfinementError",
+    "OutputError",
+    "WarpcageWarning",
 ]
 
 
@@ -50,3 +54,31 @@ class SketchError(WarpcageError, ValueError):
 
 class ModelError(WarpcageError, ValueError):
     """A guidance model directory, manifest or ONNX graph is missing or does not match its contract."""
+
+
+class LimitError(WarpcageError, ValueError):
+    """A size read from a file or a flag (pixels, vertices, nesting depth, frames, ...) exceeds its bound.
+
+    The bounds are :data:`warpcage.limits.LIMITS`; the message names the limit so a user can raise it.
+    """
+
+
+class ConfinementError(WarpcageError, PermissionError):
+    """An input refers to a file outside the folder tree warpcage was confined to (``--confine DIR``)."""
+
+
+class OutputError(WarpcageError, OSError):
+    """An output cannot be written: it is (or links to) an input, its folder is not writable, or a file is
+    in the way of a folder."""
+
+
+class WarpcageWarning(UserWarning):
+    """A recoverable problem in an input (clamped values, dropped splats, ...); the message names the file.
+
+    The CLI prints these as one ``warpcage: warning: FILE: ...`` line each.
+    """
+
+    def __init__(self, message: str, *, path: str | os.PathLike | None = None):
+        self.path = None if path is None else os.fspath(path)
+        self.reason = message
+        super().__init__(f"{self.path}: {message}" if self.path else message)
