@@ -165,7 +165,9 @@ def test_similarity_cage_gives_that_similarity_of_every_splat(device, rng, kind)
     np.testing.assert_allclose(out.means, scale * splats.means @ rot.T + shift, atol=5e-6)
     expected_cov = scale**2 * rot @ splats.covariances() @ rot.T
     np.testing.assert_allclose(out.covariances(), expected_cov, atol=3e-5 * np.abs(expected_cov).max())
-    np.testing.assert_allclose(out.scales, scale * np.sort(splats.scales, axis=1), rtol=1e-4)
+    # The factorisation keeps every rest axis: scales ×1.6 in rest order, orientation rot · R (up to sign).
+    np.testing.assert_allclose(out.scales, scale * splats.scales, rtol=2e-5)
+    np.testing.assert_allclose(out.rotations(), rot @ splats.rotations(), atol=2e-5)
     np.testing.assert_allclose(out.sh, rotate_sh_ref(splats.sh, np.broadcast_to(rot, (30, 3, 3))), atol=3e-5)
 
 
@@ -208,7 +210,12 @@ def test_deform_outside_policies(device, rng):
     splats = _random_splats(rng, 12)
     splats.means[[2, 7]] = [[1.5, 0.0, 0.0], [0.0, 0.0, -2.0]]
     with pytest.raises(CageError, match="2 point.* outside"):
-        deform(splats, cage, cage.vertices * 1.1, device=device)
+        deform(splats, cage, cage.vertices * 1.1, outside="error", device=device)
+    default, report = deform(splats, cage, cage.vertices + 0.5, device=device)  # a few strays: rigid
+    assert report.binding.policy == "rigid" and report.binding.num_rigid == 2
+    np.testing.assert_allclose(report.binding.outside_fraction,
+                               splats.opacities[[2, 7]].sum() / splats.opacities.sum(), rtol=1e-6)
+    np.testing.assert_allclose(default.means, splats.means + 0.5, atol=5e-6)
     dropped, report = deform(splats, cage, cage.vertices * 1.1, outside="drop", device=device)
     assert len(dropped) == 10 and report.binding.num_dropped == 2
     np.testing.assert_array_equal(dropped.extra["tag"], np.delete(np.arange(12), [2, 7]))

@@ -33,6 +33,7 @@ from .types import CageLike, Devicelike, PointsLike
 
 __all__ = [
     "DEFAULT_MARGIN",
+    "MAX_OUTSIDE_FRACTION",
     "DEFAULT_MEMORY_BUDGET_BYTES",
     "CageBindingReport",
     "CageCoordinates",
@@ -57,6 +58,9 @@ DEFAULT_MEMORY_BUDGET_BYTES = 2 * 1024**3
 DEFAULT_MARGIN = 1.0e-3
 #: Points closer than this fraction of the bounding-box diagonal are "on the cage" for cage_coordinates().
 ON_CAGE_TOLERANCE = 1.0e-6
+#: With the default outside policy (``outside=None``), the largest weighted fraction of points that may lie
+#: outside the cage (winding number ≤ ½); a cage that leaves more outside is taken for the wrong cage.
+MAX_OUTSIDE_FRACTION = 0.5
 #: Points per thread in the chunked adjoint kernels (one atomic per chunk and cage element).
 BACKWARD_CHUNK = 256
 
@@ -148,7 +152,18 @@ def validate_cage_arrays(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
 def _cage_arrays(cage) -> tuple[np.ndarray, np.ndarray]:
     if not (hasattr(cage, "vertices") and hasattr(cage, "faces")):
         raise CageError(f"cage must have .vertices (V, 3) and .faces (F, 3), got {type(cage).__name__}")
-    return validate_cage_arrays(cage.vertices, cage.faces)
+    try:
+        return validate_cage_arrays(cage.vertices, cage.faces)
+    except CageError as exc:
+        if exc.path is not None or _cage_source(cage) is None:
+            raise
+        raise CageError(exc.reason, path=_cage_source(cage)) from None
+
+
+def _cage_source(cage) -> str | None:
+    """The file a cage was read from (``Cage.source_path``), for error messages; None when unknown."""
+    source = getattr(cage, "source_path", None)
+    return None if source is None else str(source)
 
 
 def _bbox_diagonal(vertices: np.ndarray) -> float:
@@ -336,7 +351,8 @@ class CageBindingReport:
     """How the points of a :class:`CageMap` were bound to the cage.
 
     Attributes:
-        policy: The outside policy (``"error"``, ``"rigid"`` or ``"drop"``).
+        policy: The outside policy applied (``"error"``, ``"rigid"`` or ``"drop"``; the default ``None``
+            binds as ``"rigid"``).
         margin: Inside margin in world units (points closer to the cage surface count as outside).
         num_points: Points given.
         num_inside: Points bound by cage coordinates (winding number > ½ and farther than ``margin``).
@@ -345,6 +361,8 @@ class CageBindingReport:
         num_rigid: Points that follow their nearest cage face rigidly (policy ``"rigid"``).
         num_dropped: Points removed (policy ``"drop"``).
         kept_index: Indices (into the given points) of the map's output rows, shape (P_out,), int64.
+        outside_fraction: Weighted fraction of the points outside the cage (winding number ≤ ½), with the
+            map's ``weights`` (splat opacities from :func:`~warpcage.deform.deform`), else by count.
     """
 
     policy: str
@@ -356,12 +374,36 @@ class CageBindingReport:
     num_rigid: int
     num_dropped: int
     kept_index: np.ndarray
+    outside_fraction: float = 0.0
 
     def summary(self) -> str:
         """One line for logs and the CLI."""
         return (f"{self.num_points} point(s): {self.num_inside} inside, {self.num_outside} outside, "
                 f"{self.num_near} within {self.margin:.3g} of the cage; policy {self.policy!r}: "
                 f"{self.num_rigid} rigid, {self.num_dropped} dropped")
+
+
+def _point_weights(weights, count: int) -> np.ndarray | None:
+    """Validated point weights as float64 (P,), or None."""
+    if weights is None:
+        return None
+    array = np.asarray(weights.numpy() if isinstance(weights, wp.array) else weights)
+    if array.dtype.kind not in "fiub" or array.shape != (count,):
+        raise SplatDataError(f"weights must be a numeric array of shape ({count},), got {array.dtype} {array.shape}")
+    array = array.astype(np.float64)
+    if not (np.all(np.isfinite(array)) and np.all(array >= 0.0)):
+        raise SplatDataError("weights must be finite and non-negative")
+    return array
+
+
+def _weighted_fraction(mask: np.ndarray, weights: np.ndarray | None) -> float:
+    """Fraction of the points in ``mask``, weighted (by count when there are no weights or they sum to 0)."""
+    if not len(mask):
+        return 0.0
+    total = 0.0 if weights is None else float(weights.sum())
+    if total > 0.0:
+        return float(weights[mask].sum()) / total
+    return float(mask.mean())
 
 
 class CageMap:
@@ -379,19 +421,27 @@ class CageMap:
     Outside policy, for points with winding number ≤ ½ or closer than ``margin`` to the cage surface:
     ``"error"`` raises :class:`CageError`; ``"rigid"`` makes them follow their nearest cage face by its
     rotation + translation from rest to deformed (J = that rotation); ``"drop"`` leaves them out of the
-    output (``report.kept_index`` says which points remain).
+    output (``report.kept_index`` says which points remain). The default ``None`` is ``"rigid"`` for a few
+    strays (floaters an automatic cage left out) but raises :class:`CageError` when the ``weights``-weighted
+    fraction of points outside exceeds :data:`MAX_OUTSIDE_FRACTION` (a cage of another scene, or of the wrong
+    units or place); pass ``"rigid"`` or ``"drop"`` explicitly to deform such a scene anyway. Cage errors name
+    the cage's file (``cage.source_path``) when it has one.
 
     Args:
         points: Rest points (splat centres), world space, shape (P, 3) numpy or (P,) Warp vec3. Constant.
         cage: Rest cage: any object with ``vertices`` (V, 3) and ``faces`` (F, 3), faces counter-clockwise
             seen from outside. Constant.
         kind: ``"green"`` or ``"mvc"``.
-        outside: Policy for points outside or too close to the cage.
+        outside: Policy for points outside or too close to the cage: None (default: rigid, unless most of the
+            weight is outside), ``"error"``, ``"rigid"`` or ``"drop"``.
         margin: Inside margin as a fraction of the cage's bounding-box diagonal.
         mode: ``"auto"``, ``"dense"`` or ``"recompute"``.
         memory_budget_bytes: Budget for the dense tables in ``"auto"`` mode; None means half the free memory
             of a CUDA device, or ``DEFAULT_MEMORY_BUDGET_BYTES`` on the CPU.
         device: Warp device; ``None`` means the device of ``points`` (Warp's default for host arrays).
+        weights: Non-negative weight of each point for the outside fraction of the default policy, shape
+            (P,): the splats' activated opacities (so transparent haze outside counts little; the error message
+            calls the fraction opacity-weighted); None weighs every point 1. Constant, not differentiated.
 
     Attributes:
         kind: Coordinate kind.
@@ -407,12 +457,13 @@ class CageMap:
     inside).
     """
 
-    def __init__(self, points: PointsLike, cage: CageLike, *, kind: CoordinateKind = "green", outside: OutsidePolicy = "error",
-                 margin: float = DEFAULT_MARGIN, mode: MapMode = "auto",
-                 memory_budget_bytes: int | None = None, device: Devicelike = None):
+    def __init__(self, points: PointsLike, cage: CageLike, *, kind: CoordinateKind = "green",
+                 outside: OutsidePolicy | None = None, margin: float = DEFAULT_MARGIN, mode: MapMode = "auto",
+                 memory_budget_bytes: int | None = None, device: Devicelike = None,
+                 weights: np.ndarray | None = None):
         _check_kind(kind)
-        if outside not in ("error", "rigid", "drop"):
-            raise CageError(f"outside must be 'error', 'rigid' or 'drop', got {outside!r}")
+        if outside not in (None, "error", "rigid", "drop"):
+            raise CageError(f"outside must be None, 'error', 'rigid' or 'drop', got {outside!r}")
         if mode not in ("auto", "dense", "recompute"):
             raise CageError(f"mode must be 'auto', 'dense' or 'recompute', got {mode!r}")
         if not (math.isfinite(margin) and margin >= 0.0):
@@ -423,17 +474,28 @@ class CageMap:
         vertices, faces = _cage_arrays(cage)
         self.num_vertices, self.num_faces = len(vertices), len(faces)
 
+        weights = _point_weights(weights, len(host))
+        source = _cage_source(cage)
+
         winding, distance, nearest = _classify(host, vertices, faces, self.device)
         margin_abs = max(margin, ON_CAGE_TOLERANCE) * _bbox_diagonal(vertices)
         is_out = ~(winding > 0.5)
         is_near = ~is_out & (distance <= margin_abs)
         inside = ~is_out & ~is_near
         num_bad = int((~inside).sum())
+        outside_fraction = _weighted_fraction(is_out, weights)
         if outside == "error" and num_bad:
             first = int(np.argmax(~inside))
             raise CageError(f"{int(is_out.sum())} point(s) outside the cage and {int(is_near.sum())} within "
                             f"{margin_abs:.3g} of it (first at index {first}, winding number {winding[first]:.3g},"
-                            f" distance {distance[first]:.3g}); use outside='rigid' or 'drop', or a larger cage")
+                            f" distance {distance[first]:.3g}); use outside='rigid' or 'drop', or a larger cage",
+                            path=source)
+        if outside is None and outside_fraction > MAX_OUTSIDE_FRACTION:
+            what = "points" if weights is None else "splats (opacity-weighted)"
+            raise CageError(f"{100.0 * outside_fraction:.0f}% of the {what} lie outside the cage "
+                            f"({int(is_out.sum())} of {len(host)}); pass outside='rigid' or 'drop' to deform "
+                            "them anyway", path=source)
+        outside = "rigid" if outside is None else outside
         bound = np.nonzero(inside)[0]
         others = np.nonzero(~inside)[0]
         if outside == "drop":
@@ -447,6 +509,7 @@ class CageMap:
             policy=outside, margin=margin_abs, num_points=len(host), num_inside=len(bound),
             num_outside=int(is_out.sum()), num_near=int(is_near.sum()),
             num_rigid=len(others), num_dropped=len(host) - len(kept), kept_index=kept.astype(np.int64),
+            outside_fraction=outside_fraction,
         )
         self.num_points = len(kept)
 

@@ -13,9 +13,9 @@ The loss history and IoU are written into device arrays by kernels and read back
 from __future__ import annotations
 
 import dataclasses
-import math
 import sys
 import time
+import warnings
 from typing import Callable, Literal, Sequence
 
 import numpy as np
@@ -25,8 +25,8 @@ from .cage import Cage
 from .cage_control import CageControl, count_flipped_faces
 from .camera import Camera
 from .coordinates import CageMap
-from .deform import deform_covariances, deform_with_map
-from .errors import SketchError, WarpcageError
+from .deform import NEEDLE_GROWTH, deform_covariances, deform_with_map, needle_mask, tangle_summary
+from .errors import SketchError, WarpcageError, WarpcageWarning
 from .kernels import adam as adam_kernels
 from .kernels import losses as loss_kernels
 from .kernels import njf as njf_kernels
@@ -120,7 +120,9 @@ class DeformResult:
         faces: Cage triangles (F, 3) int32.
         metrics: Scalar results (``iou_before``, ``iou_after``, ``sil_loss_before``, ``sil_loss_after``,
             ``iterations``, ``seconds``, ``seconds_per_iteration``, ``device``, ``mode``, ``n_gaussians``,
-            ``cage_vertices``, ``cage_self_intersections``, ``flipped_cage_faces``, ``needle_splats``, ...).
+            ``cage_vertices``, ``cage_self_intersections``, ``flipped_cage_faces``, ``needle_splats`` (see
+            :func:`count_needle_splats`), ``inverted_splats`` (det J < 0), ``needle_guard_clamped``,
+            ``splats_outside_cage``, ``outside_fraction`` (opacity-weighted), ...).
         loss_history: Total loss per iteration, shape (iterations,).
         silhouette_loss_history: Weighted silhouette term per iteration, shape (iterations,).
         iou_history: Silhouette IoU (threshold 0.5) per iteration, shape (iterations,).
@@ -136,8 +138,12 @@ class DeformResult:
     iou_history: np.ndarray
 
 
-def count_needle_splats(rest: GaussianSplats, deformed: GaussianSplats, *, growth: float = 3.0) -> int:
-    """Splats whose largest/smallest scale ratio grew by more than ``growth`` times its rest value.
+def count_needle_splats(rest: GaussianSplats, deformed: GaussianSplats, *, growth: float = NEEDLE_GROWTH) -> int:
+    """Needles the deformation created: splats whose largest/smallest scale ratio is more than ``growth``
+    (default :data:`warpcage.deform.NEEDLE_GROWTH` = 3) times their own rest ratio.
+
+    Anisotropy a splat had at rest never counts (a flat disc stays a disc, not a needle), nor do rotations or
+    uniform scaling; see :func:`warpcage.deform.needle_mask`.
 
     Args:
         rest: Rest splats.
@@ -146,11 +152,7 @@ def count_needle_splats(rest: GaussianSplats, deformed: GaussianSplats, *, growt
     """
     if len(rest) != len(deformed):
         raise WarpcageError(f"rest and deformed splats differ in count ({len(rest)} vs {len(deformed)})")
-
-    def spread(s: GaussianSplats) -> np.ndarray:
-        return s.log_scales.max(axis=1).astype(np.float64) - s.log_scales.min(axis=1)
-
-    return int(np.sum(spread(deformed) - spread(rest) > math.log(growth)))
+    return int(needle_mask(rest.log_scales, deformed.log_scales, growth=growth).sum())
 
 
 # ---------------------------------------------------------------------------------------------- deformer
@@ -171,19 +173,24 @@ class Deformer:
             translation of ``dnjf``/``njf``) use it multiplied by the cage's bounding-box diagonal.
         weights: Loss weights (:class:`LossWeights`).
         outside: Policy for splats outside the cage (see :class:`warpcage.coordinates.CageMap`); the default
-            ``"rigid"`` lets stray splats (floaters an automatic cage left out) follow their nearest cage face,
-            and ``metrics["splats_outside_cage"]`` counts them.
+            None lets stray splats (floaters an automatic cage left out) follow their nearest cage face
+            rigidly, but raises :class:`~warpcage.errors.CageError` (naming the cage's file) when more than
+            half of the opacity lies outside: pass ``"rigid"`` or ``"drop"`` to deform such a scene anyway.
+            ``metrics["splats_outside_cage"]`` counts them.
         coordinates: Cage map mode: ``"auto"``, ``"dense"`` or ``"recompute"``.
         device: Warp device (``"cpu"``, ``"cuda:0"``); None = Warp's default device.
         extra_loss: Optional callable ``(deformer, loss)`` that adds further terms into the scalar ``loss``
             array (shape [1] float32) on the active tape each iteration (the diffusion-guidance hook).
         max_anisotropy: Needle guard of the final deformation (see :func:`warpcage.deform.deform`): bound each
             splat's max/min scale ratio to this factor over its rest ratio; None (default) leaves Σ' as is.
+
+    :meth:`run` emits one :class:`~warpcage.errors.WarpcageWarning` when the optimised cage is tangled
+    (self-intersecting, inside out, or inverting splats; :func:`warpcage.deform.tangle_summary`).
     """
 
     def __init__(self, splats: GaussianSplats, cage: CageLike, camera: Camera, target: np.ndarray, *,
                  mode: ControlMode = "dnjf", kind: Literal["green", "mvc"] = "green", lr: float = 0.002,
-                 weights: LossWeights = LossWeights(), outside: Literal["error", "rigid", "drop"] = "rigid",
+                 weights: LossWeights = LossWeights(), outside: Literal["error", "rigid", "drop"] | None = None,
                  coordinates: Literal["auto", "dense", "recompute"] = "auto", device: Devicelike = None,
                  extra_loss: Callable[["Deformer", wp.array], None] | None = None,
                  max_anisotropy: float | None = None):
@@ -208,9 +215,10 @@ class Deformer:
         self.extra_loss = extra_loss
         self.max_anisotropy = max_anisotropy
 
-        self.control = CageControl(self.rest_cage_vertices, self.faces, mode=mode, device=self.device)
+        # the map first: it validates the cage and names its file in errors
         self.cage_map = CageMap(splats.means, cage, kind=kind, outside=outside, mode=coordinates,
-                                device=self.device)
+                                device=self.device, weights=splats.opacities)
+        self.control = CageControl(self.rest_cage_vertices, self.faces, mode=mode, device=self.device)
         kept = self.cage_map.report.kept_index
         self.bound_splats = splats if len(kept) == len(splats) else splats.subset(kept)
         on_device = self.bound_splats.to_warp(self.device)
@@ -398,10 +406,21 @@ class Deformer:
                     if history.min() > history[: done - patience].min() * (1.0 - min_improvement):
                         break
         wp.synchronize_device(self.device)
-        return self.result(done, time.perf_counter() - start, sil_before, iou_before)
+        result, tangle = self._result(done, time.perf_counter() - start, sil_before, iou_before)
+        if tangle is not None:
+            warnings.warn(WarpcageWarning(tangle, path=getattr(self.cage, "source_path", None)), stacklevel=2)
+        return result
 
     def result(self, iterations: int, seconds: float, sil_before: float, iou_before: float) -> DeformResult:
-        """Assemble the :class:`DeformResult` of the current cage (exact host deformation, metrics)."""
+        """Assemble the :class:`DeformResult` of the current cage (exact host deformation, metrics); warns
+        as :meth:`run` does when the cage is tangled."""
+        result, tangle = self._result(iterations, seconds, sil_before, iou_before)
+        if tangle is not None:
+            warnings.warn(WarpcageWarning(tangle, path=getattr(self.cage, "source_path", None)), stacklevel=2)
+        return result
+
+    def _result(self, iterations: int, seconds: float, sil_before: float,
+                iou_before: float) -> tuple[DeformResult, str | None]:
         cage_vertices = self.deformed_cage().numpy().astype(np.float64)
         deformed, report = deform_with_map(self.rest_splats, self.cage_map, cage_vertices,
                                            max_anisotropy=self.max_anisotropy)
@@ -426,9 +445,13 @@ class Deformer:
             "flipped_cage_faces": int(count_flipped_faces(self.rest_cage_vertices, self.faces, cage_vertices)),
             "cage_self_intersections": int(Cage(cage_vertices, self.faces).validate().self_intersections),
             "needle_splats": count_needle_splats(self.bound_splats, deformed),
+            "inverted_splats": int(report.num_inverted),
             "splats_outside_cage": int(report.binding.num_outside + report.binding.num_near),
+            "outside_fraction": float(report.binding.outside_fraction),
             "needle_guard_clamped": int(report.num_anisotropy_clamped),
         }
+        tangle = tangle_summary(self.rest_cage_vertices, self.faces, cage_vertices,
+                                num_inverted=report.num_inverted, num_splats=len(deformed))
 
         def history(array: wp.array | None) -> np.ndarray:
             return np.zeros(0, np.float32) if array is None else array.numpy()[:iterations].copy()
@@ -442,4 +465,4 @@ class Deformer:
             loss_history=history(self._loss_history),
             silhouette_loss_history=history(self._sil_history),
             iou_history=history(self._iou_history),
-        )
+        ), tangle

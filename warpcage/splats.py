@@ -6,19 +6,39 @@ Letters: N splats, K = (degree + 1)² spherical-harmonic coefficients per colour
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Iterable, Sequence
 
 import numpy as np
 import warp as wp
 
 from .errors import SplatDataError
-from .rotation import matrix_to_quat_wxyz, quat_wxyz_to_matrix
+from .rotation import matrix_to_quat_wxyz, normalize_quats_wxyz, quat_wxyz_to_matrix
 from .types import Devicelike
 
-__all__ = ["GaussianSplats", "SplatArrays", "SH_C0", "sh_coeff_count", "sh_degree_from_count"]
+__all__ = [
+    "GaussianSplats",
+    "MIN_MAPPED_SCALE",
+    "SplatArrays",
+    "SH_C0",
+    "factor_linear_maps",
+    "sh_coeff_count",
+    "sh_degree_from_count",
+]
 
 #: Degree-0 real spherical-harmonic basis constant: rgb = SH_C0 * f_dc + 0.5.
 SH_C0 = 0.28209479177387814
+
+#: Smallest standard deviation :func:`factor_linear_maps` returns, world units: an axis that a map collapses
+#: (a singular Jacobian) gets this scale, which keeps log-scales finite.
+MIN_MAPPED_SCALE = 1e-30
+
+#: Column pairs of M whose overlap |m_p·m_q| is at most this fraction of the smaller squared norm count as
+#: orthogonal and are not rotated. The relative error this leaves in the Gaussian is of this order (shape) and
+#: its square (variance along the thin axis); it is above the float32 noise of cage-map Jacobians (~3e-6), so
+#: an identity map does not turn the frame of a nearly isotropic pair of axes.
+_ORTHOGONAL_TOLERANCE = 2e-5
+_MAX_JACOBI_SWEEPS = 30
 
 
 def sh_coeff_count(degree: int) -> int:
@@ -34,6 +54,169 @@ def sh_degree_from_count(count: int) -> int:
         if (degree + 1) ** 2 == count:
             return degree
     raise SplatDataError(f"{count} SH coefficients per channel is not (d+1)² for a degree d in 0..3")
+
+
+def _jacobi_orthogonalize(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One-sided (Hestenes) Jacobi on the columns of m (N, 3, 3), float64: w = m V with mutually orthogonal
+    columns (to :data:`_ORTHOGONAL_TOLERANCE` of the smaller, or to round-off), V a product of plane rotations.
+
+    Column scaling does not limit its accuracy (Demmel & Veselić 1992): for m = A·S the column norms of w are
+    the singular values of m to about eps·cond(A) relative, however flat the diagonal S is.
+    """
+    w, v = m.copy(), np.broadcast_to(np.eye(3), m.shape).copy()
+    eps = np.finfo(np.float64).eps
+    active = np.arange(len(m))
+    for _ in range(_MAX_JACOBI_SWEEPS):
+        if not len(active):
+            break
+        ws, vs = w[active], v[active]
+        rotated = np.zeros(len(active), dtype=bool)
+        for p, q in ((0, 1), (0, 2), (1, 2)):
+            a = np.einsum("ni,ni->n", ws[:, :, p], ws[:, :, p])
+            b = np.einsum("ni,ni->n", ws[:, :, q], ws[:, :, q])
+            g = np.einsum("ni,ni->n", ws[:, :, p], ws[:, :, q])
+            rotate = np.abs(g) > np.maximum(_ORTHOGONAL_TOLERANCE * np.minimum(a, b), 4.0 * eps * np.sqrt(a * b))
+            if not rotate.any():
+                continue
+            rotated |= rotate
+            with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+                # ζ = ±inf for a vanishing overlap gives t = 0: no rotation; |t| ≤ 1: at most 45°
+                zeta = np.where(rotate, (b - a) / (2.0 * g), np.inf)
+                t = np.copysign(1.0, zeta) / (np.abs(zeta) + np.hypot(1.0, zeta))
+            c = 1.0 / np.sqrt(1.0 + t * t)
+            s = (c * t)[:, None]
+            c = c[:, None]
+            for x in (ws, vs):
+                xp, xq = x[:, :, p].copy(), x[:, :, q].copy()
+                x[:, :, p] = c * xp - s * xq
+                x[:, :, q] = s * xp + c * xq
+        w[active], v[active] = ws, vs
+        active = active[rotated]
+    return w, v
+
+
+def _frame_to_quat_wxyz(frame: np.ndarray) -> np.ndarray:
+    """Unit (w, x, y, z) quaternions of proper orthonormal frames (N, 3, 3) (orthonormal to round-off), by
+    Shepperd's method: the largest of 1 + trace and 1 + 2 r_kk − trace gives the best-conditioned component."""
+    r = frame
+    trace = r[:, 0, 0] + r[:, 1, 1] + r[:, 2, 2]
+    candidates = np.stack([trace, r[:, 0, 0], r[:, 1, 1], r[:, 2, 2]], axis=1)
+    pick = np.argmax(candidates, axis=1)
+    q = np.empty((len(r), 4))
+    for k in range(4):
+        rows = pick == k
+        m = r[rows]
+        if k == 0:
+            s = 2.0 * np.sqrt(np.maximum(1.0 + trace[rows], 0.0))
+            q[rows] = np.stack([0.25 * s, (m[:, 2, 1] - m[:, 1, 2]) / s, (m[:, 0, 2] - m[:, 2, 0]) / s,
+                                (m[:, 1, 0] - m[:, 0, 1]) / s], axis=1)
+            continue
+        i, j, l = k - 1, k % 3, (k + 1) % 3
+        s = 2.0 * np.sqrt(np.maximum(1.0 + m[:, i, i] - m[:, j, j] - m[:, l, l], 0.0))
+        comp = np.empty((len(m), 4))
+        comp[:, 0] = (m[:, l, j] - m[:, j, l]) / s
+        comp[:, 1 + i] = 0.25 * s
+        comp[:, 1 + j] = (m[:, j, i] + m[:, i, j]) / s
+        comp[:, 1 + l] = (m[:, l, i] + m[:, i, l]) / s
+        q[rows] = comp
+    return q / np.linalg.norm(q, axis=1, keepdims=True) if len(q) else q
+
+
+def _unit(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of x (N, 3) normalised, and a mask of the rows whose norm was too small to normalise."""
+    norm = np.linalg.norm(x, axis=1)
+    ok = norm > np.finfo(np.float64).tiny
+    return np.divide(x, norm[:, None], out=np.zeros_like(x), where=ok[:, None]), ok
+
+
+def _orthogonal_to(u: np.ndarray, candidates: list[np.ndarray]) -> np.ndarray:
+    """Unit vectors orthogonal to the unit rows u (N, 3): the first candidate (N, 3) whose part orthogonal to u
+    can be normalised, else the coordinate axis least aligned with u (always works)."""
+    out = np.zeros_like(u)
+    done = np.zeros(len(u), dtype=bool)
+    axes = np.eye(3)[np.argmin(np.abs(u), axis=1)]
+    for x in candidates + [axes]:
+        d, ok = _unit(x - np.einsum("ni,ni->n", x, u)[:, None] * u)
+        take = ok & ~done
+        out[take] = d[take]
+        done |= take
+    return out
+
+
+def factor_linear_maps(quats: np.ndarray, log_scales: np.ndarray,
+                       jacobians: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rotation and scales of Gaussians mapped by per-splat linear maps, without forming Σ' = J Σ Jᵀ.
+
+    With R the rotation of the normalised rest quaternion and S = diag(scales), the mapped Gaussian is
+    Σ' = M Mᵀ with M = J·R·S. Its scales are the singular values of M and its rotation the left singular
+    vectors, found by one-sided Jacobi on M's columns in float64. Their relative accuracy does not depend on
+    how flat the splat is — about eps·cond(J), and at worst 1e-5 for two nearly equal axes that J shears by
+    less than 2e-5 (left unrotated, see below) — where an eigen-decomposition of a float32 Σ' loses every
+    scale below ~1e-4 of the largest (1e-8 in float64).
+
+    Conventions:
+
+    * Axis k of the result is the image of rest axis k (scales are not sorted): the columns of M are rotated
+      only as far as needed to make them orthogonal (overlaps below 2e-5 of the smaller squared norm count as
+      orthogonal, above the float32 noise of cage-map Jacobians), so J = I + noise returns the rest scales
+      and rotation, also for nearly isotropic splats, and a similarity λ·Q returns λ·scales and Q·R.
+    * The rotation is proper (det +1): for a reflecting J (det J < 0) one axis direction is negated, which
+      leaves Σ' unchanged. Quaternions are (w, x, y, z) with the sign that makes q'·q_rest ≥ 0 (the rest
+      quaternion's hemisphere), so an identity map returns the input quaternions and frames of an animation do
+      not flip sign.
+    * A singular J (an axis collapsed, or J = 0) gives scale :data:`MIN_MAPPED_SCALE` on the collapsed axes;
+      their directions complete the surviving ones to a right-handed frame, taken from the rest frame where
+      possible (J = 0 keeps the rest rotation).
+
+    Args:
+        quats: Rest rotations (w, x, y, z), shape (N, 4); normalised here (any non-zero norm).
+        log_scales: Rest log standard deviations, shape (N, 3).
+        jacobians: Linear maps J (rows: output axes), shape (N, 3, 3).
+
+    Returns:
+        (quats (N, 4) float64 unit (w, x, y, z), log_scales (N, 3) float64, inverted (N,) bool: det J < 0).
+
+    Raises:
+        SplatDataError: mismatched shapes, non-finite values or zero quaternions.
+    """
+    q = np.asarray(quats, dtype=np.float64)
+    ls = np.asarray(log_scales, dtype=np.float64)
+    jac = np.asarray(jacobians, dtype=np.float64)
+    n = q.shape[0] if q.ndim == 2 else -1
+    if q.shape != (n, 4) or ls.shape != (n, 3) or jac.shape != (n, 3, 3):
+        raise SplatDataError(f"factor_linear_maps needs quats (N, 4), log_scales (N, 3) and jacobians (N, 3, 3), "
+                             f"got {q.shape}, {ls.shape} and {jac.shape}")
+    for name, array in (("quats", q), ("log_scales", ls), ("jacobians", jac)):
+        if not np.all(np.isfinite(array)):
+            raise SplatDataError(f"{name} have non-finite values")
+    try:
+        rest_q = normalize_quats_wxyz(q)
+    except ValueError as exc:
+        raise SplatDataError(str(exc)) from None
+    rest_r = quat_wxyz_to_matrix(rest_q)
+    top = ls.max(axis=1, keepdims=True) if n else np.zeros((0, 1))
+    m = jac @ rest_r * np.exp(ls - top)[:, None, :]  # columns J r_k s_k / s_max: no over- or underflow
+    if not np.all(np.isfinite(m)):
+        raise SplatDataError("jacobians are too large: J·R·S overflows")
+    w, v = _jacobi_orthogonalize(m)
+    sigma = np.linalg.norm(w, axis=1)  # (N, 3): singular values / s_max, in rest-axis order
+    order = np.argsort(-sigma, axis=1, kind="stable")
+    cols = np.take_along_axis(w, order[:, None, :], axis=2)
+    rest_cols = np.take_along_axis(rest_r @ v, order[:, None, :], axis=2)  # rest frame, same rotations
+    u0, ok0 = _unit(cols[:, :, 0])
+    u0[~ok0] = rest_cols[~ok0, :, 0]
+    u1 = _orthogonal_to(u0, [cols[:, :, 1], rest_cols[:, :, 1]])
+    u2 = np.cross(u0, u1)
+    frame = np.empty_like(w)
+    np.put_along_axis(frame, order[:, None, :], np.stack([u0, u1, u2], axis=2), axis=2)
+    flip = np.linalg.det(frame) < 0.0  # an odd permutation of the sorted axes: negate the smallest
+    rows = np.nonzero(flip)[0]
+    frame[rows, :, order[rows, 2]] *= -1.0
+    out_q = _frame_to_quat_wxyz(frame)
+    out_q = np.where(np.einsum("ni,ni->n", out_q, rest_q)[:, None] < 0.0, -out_q, out_q)
+    with np.errstate(divide="ignore"):
+        out_ls = np.maximum(np.log(sigma) + top, math.log(MIN_MAPPED_SCALE))
+    return out_q, out_ls, np.linalg.det(jac) < 0.0
 
 
 @dataclasses.dataclass(frozen=True)
