@@ -424,6 +424,7 @@ class _FailingHandle:
 
 
 @pytest.mark.parametrize("writer", ["ply_binary", "ply_ascii", "splat"])
+@pytest.mark.filterwarnings("ignore::warpcage.scene_io.SceneDataWarning")  # .splat clips the random DC colours
 def test_a_failed_write_leaves_no_file_and_keeps_the_old_one(tmp_path, rng, monkeypatch, writer):
     real = scene_io.atomic_output
 
@@ -534,7 +535,8 @@ def test_write_splat_warns_about_lost_data_and_rejects_unencodable_values(tmp_pa
     bad = splats.with_sh_degree(0)
     bad.extra = {}
     bad.sh[1, 0, 2] = np.nan
-    with pytest.raises(SplatDataError, match=r"1 splat\(s\).*first at index 1"):
+    with raises_format_error(tmp_path / "nan.splat", r"cannot store 1 splat\(s\) with non-finite DC colour "
+                             r"\(first at index 1\); nothing was written"):
         write_splat(bad, tmp_path / "nan.splat")
     assert not (tmp_path / "nan.splat").exists()
 
@@ -542,6 +544,7 @@ def test_write_splat_warns_about_lost_data_and_rejects_unencodable_values(tmp_pa
 # ============================================================================ dispatch
 
 
+@pytest.mark.filterwarnings("ignore::warpcage.scene_io.SceneDataWarning")  # .splat clips the random DC colours
 def test_load_and_save_scene_dispatch_on_extension(tmp_path, rng, monkeypatch):
     splats = random_splats(rng, 5, 1, extra=("e",))
     save_scene(splats, tmp_path / "a.PLY")
@@ -554,16 +557,20 @@ def test_load_and_save_scene_dispatch_on_extension(tmp_path, rng, monkeypatch):
     np.testing.assert_array_equal(load_scene(tmp_path / "a.splat").means, splats.means)
 
     calls = []
-    monkeypatch.setattr(warpcage.usd_io, "read_usd_splats", lambda p: calls.append(("read", p)) or splats,
-                        raising=False)
+    monkeypatch.setattr(warpcage.usd_io, "read_usd_splats",
+                        lambda p, confine=None: calls.append(("read", p, confine)) or splats, raising=False)
     monkeypatch.setattr(warpcage.usd_io, "write_usd_splats", lambda s, p: calls.append(("write", p)),
                         raising=False)
     for ext in (".usd", ".usda", ".usdc", ".USDZ"):
         path = tmp_path / f"scene{ext}"
+        path.write_bytes(b"")  # load_scene checks that the file exists before handing it to the USD reader
         assert load_scene(path) is splats
         save_scene(splats, path)
     assert [c[0] for c in calls] == ["read", "write"] * 4
+    assert calls[0][2] is None
     assert calls[-1][1] == str(tmp_path / "scene.USDZ")
+    assert load_scene(tmp_path / "scene.usda", confine=tmp_path) is splats
+    assert calls[-1] == ("read", str(tmp_path / "scene.usda"), tmp_path)  # the confinement reaches the USD reader
 
 
 @pytest.mark.parametrize("name", ["scene.obj", "scene", "scene.ply.gz"])

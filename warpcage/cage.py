@@ -1,42 +1,15 @@
 """Cages: closed triangle meshes around a splat scene — the ``Cage`` type, its files and its validation.
 
-The automatic builder described below is :func:`warpcage.cage_build.build_cage`.
+The automatic builder is :func:`warpcage.cage_build.build_cage` (its module describes the pipeline).
 
 Letters: N splats, V cage vertices, F cage faces. Faces are counter-clockwise seen from outside (outward
 normals, positive signed volume), as everywhere in warpcage.
 
-The builder (:func:`warpcage.cage_build.build_cage`) follows the paper's recipe (§ implementation: "a triangulated offset surface
-using a function from Libigl that applies marching cubes on a grid of signed distance values"), with the
-SuGaR mesh replaced by a surface of the splats' own density:
-
-1. **Density field.** On a grid whose cell h is the longest side of the centres' quantile box over
-   ``resolution``, every Gaussian with opacity ≥ ``opacity_threshold`` adds ``o·exp(-½ dᵀ Σ'⁻¹ d)``
-   truncated at 3σ (Mahalanobis distance 3), where Σ' = Σ + (h/2)² I is the covariance low-passed by half
-   a cell so that splats thinner than a cell still register (the peak ``o`` is kept, so the field can
-   only grow). Splats with σ above 8 cells (haze, background) are left out.
-2. **Core surface.** ``igl.marching_cubes`` at ``density_threshold`` (the field is negated so faces come
-   out outward). Floaters are removed: connected components with non-positive volume (cavities, which
-   are filled, as are shells nested in others) or a volume below ``min_component_fraction`` of the largest
-   are dropped, and splats whose centres lie outside the grid box (the 0.1 %..99.9 % quantile box of the
-   centres, widened by a quarter of its size) are ignored.
-3. **Offset.** ``igl.offset_surface`` at ``margin`` (default ``DEFAULT_MARGIN_FRACTION`` of the core's
-   bounding-box diagonal): marching cubes on the winding-number signed distance, watertight and outward.
-4. **Decimation** to ``target_faces`` with ``igl.decimate`` (shortest edge first, midpoint placement) with
-   intersection blocking. On the fox scene it gives a smallest angle of ~18° and aspect ratio ~5 at 1000
-   faces, where ``igl.qslim`` (Garland & Heckbert 1997) keeps 3 % more volume but leaves 2–3° slivers that
-   condition Green coordinates and Jacobian fields badly; the volume lost is checked by the enclosure test.
-5. **Validation and repair** (:meth:`Cage.validate`): closed, edge- and vertex-manifold, consistently
-   outward, no self-intersections (``igl.predicates.find_self_intersections``, exact predicates), no
-   degenerate faces, every *required* splat centre inside (generalised winding number > ½, Jacobson et al.
-   2013) and at least ``min_clearance`` from the surface. Enclosure failures retry with the margin ×1.5;
-   surface failures retry with a shifted grid and, when ``robust`` allows, wrap the cage in a fTetWild
-   envelope (``pytetwild``; Hu et al. 2020): tetrahedralise, take the boundary, orient it outward.
-
-Required splats (unless the caller passes its own mask): opacity ≥ ``opacity_threshold`` and centre no
-farther than ``margin / 2`` outside the core surface. Every other splat is an outlier; the builder's final
-report (``cage.build_report``) still says, for *every* splat, whether its centre is inside
-(``report.inside``), so a caller can keep exactly the splats the cage can deform:
-``splats.subset(cage.build_report.inside)``.
+Cage files (:meth:`Cage.load`) are read by warpcage's own strict parsers (OBJ, OFF, PLY, STL; USD through
+:mod:`warpcage.usd_io`): ASCII-only numbers, finite coordinates, valid indices, and vertex / face counts checked
+against :data:`warpcage.limits.LIMITS` before anything is allocated. Every error names the file
+(:attr:`Cage.source_path`). A cage is usable only when it encloses most of the scene: at least
+:data:`MIN_INSIDE_FRACTION` of the splats' total opacity (:meth:`Cage.validate`).
 """
 
 from __future__ import annotations
@@ -45,19 +18,28 @@ import dataclasses
 import math
 import os
 import pathlib
+import stat
 
 import igl
 import igl.predicates
 import numpy as np
 
 from .atomic_file import atomic_output
-from .errors import CageError, SplatDataError
+from .cage_files import read_cage_mesh
+from .confine import ConfineRoot, check_confined
+from .errors import CageError, ConfinementError, LimitError, SplatDataError, WarpcageError
+from .scene_io import _first_line, _path_argument
 from .splats import GaussianSplats
 
-__all__ = ["Cage", "CageReport"]
+__all__ = ["Cage", "CageReport", "CAGE_EXTENSIONS", "MIN_INSIDE_FRACTION"]
 
 _MIN_ANGLE_WARN_DEG = 2.0
 _ASPECT_WARN = 30.0
+
+#: File extensions :meth:`Cage.load` reads (lower case); :meth:`Cage.save` writes the first three.
+CAGE_EXTENSIONS = (".obj", ".off", ".ply", ".stl", ".usd", ".usda", ".usdc", ".usdz")
+#: Smallest opacity-weighted fraction of the splats a usable cage must enclose (:meth:`Cage.validate`).
+MIN_INSIDE_FRACTION = 0.5
 
 
 # ====================================================================================== report
@@ -82,6 +64,9 @@ class CageReport:
         num_splats: N (0 when validated without splats).
         num_required: Splats that must be inside.
         num_inside: Splats whose centre is inside (winding number > ½).
+        inside_opacity_fraction: Σ opacity of the inside splats / Σ opacity of all splats (1.0 without splats;
+            the plain fraction when every opacity is 0).
+        min_inside_fraction: The smallest ``inside_opacity_fraction`` the check demanded.
         required_outside: Required splats whose centre is outside.
         min_clearance: Smallest distance from a required, inside centre to the cage surface, world units
             (``inf`` without such centres).
@@ -111,6 +96,8 @@ class CageReport:
     num_splats: int = 0
     num_required: int = 0
     num_inside: int = 0
+    inside_opacity_fraction: float = 1.0
+    min_inside_fraction: float = 0.0
     required_outside: int = 0
     min_clearance: float = math.inf
     required_clearance: float = 0.0
@@ -153,6 +140,11 @@ class CageReport:
         return self.required_outside == 0 and self.too_close == 0
 
     @property
+    def encloses_most(self) -> bool:
+        """The inside splats carry at least ``min_inside_fraction`` of the total opacity."""
+        return self.inside_opacity_fraction >= self.min_inside_fraction
+
+    @property
     def inside_fraction(self) -> float:
         """Fraction of all splat centres inside (1.0 without splats)."""
         return self.num_inside / self.num_splats if self.num_splats else 1.0
@@ -173,8 +165,9 @@ class CageReport:
         if self.num_splats:
             lines.append(
                 f"  splats: {self.num_inside} of {self.num_splats} centres inside "
-                f"({100 * self.inside_fraction:.2f} %); required {self.num_required}, of which "
-                f"{self.required_outside} outside"
+                f"({100 * self.inside_fraction:.2f} %, {100 * self.inside_opacity_fraction:.2f} % of the opacity; "
+                f"at least {100 * self.min_inside_fraction:.0f} % demanded); required {self.num_required}, of "
+                f"which {self.required_outside} outside"
             )
             lines.append(f"  clearance of required centres: min {self.min_clearance:.6g} "
                          f"(demanded {self.required_clearance:.6g}, {self.too_close} too close)")
@@ -199,6 +192,8 @@ class Cage:
         build_log: What produced this cage, one line a step (builder stages, repairs, the file it came from).
         build_report: The builder's final :class:`CageReport` against the splats it was built for, or None.
             It describes the cage as built; re-run :meth:`validate` after editing ``vertices``.
+        source_path: The file :meth:`load` read the cage from (kept by :meth:`with_vertices`), named by every
+            :class:`CageError` about this cage; None for cages made in code. Not part of equality.
 
     Construction checks shapes, finiteness and index range (raising :class:`CageError`), not topology:
     purpose-built invalid meshes can be held and validated.
@@ -208,22 +203,26 @@ class Cage:
     faces: np.ndarray
     build_log: list[str] = dataclasses.field(default_factory=list)
     build_report: CageReport | None = None
+    source_path: str | None = dataclasses.field(default=None, compare=False)
 
     def __post_init__(self) -> None:
+        path = self.source_path = None if self.source_path is None else os.fspath(self.source_path)
         vertices = np.asarray(self.vertices)
         faces = np.asarray(self.faces)
         if vertices.ndim != 2 or vertices.shape[1] != 3 or vertices.dtype.kind not in "fiu":
             raise CageError(f"cage vertices must be a numeric (V, 3) array, got shape {vertices.shape}, "
-                            f"dtype {vertices.dtype}")
+                            f"dtype {vertices.dtype}", path=path)
         if faces.ndim != 2 or faces.shape[1] != 3 or (faces.size and faces.dtype.kind not in "iu"):
-            raise CageError(f"cage faces must be an integer (F, 3) array, got shape {faces.shape}, dtype {faces.dtype}")
+            raise CageError(f"cage faces must be an integer (F, 3) array, got shape {faces.shape}, dtype "
+                            f"{faces.dtype}", path=path)
         if faces.shape[0] == 0:
-            raise CageError("cage has no faces")
+            raise CageError("cage has no faces", path=path)
         if not np.all(np.isfinite(vertices)):
-            raise CageError(f"cage has {int((~np.isfinite(vertices)).any(axis=1).sum())} non-finite vertices")
+            raise CageError(f"cage has {int((~np.isfinite(vertices)).any(axis=1).sum())} non-finite vertices",
+                            path=path)
         if faces.min() < 0 or faces.max() >= vertices.shape[0]:
             raise CageError(f"cage face indices must lie in [0, {vertices.shape[0]}), got range "
-                            f"[{int(faces.min())}, {int(faces.max())}]")
+                            f"[{int(faces.min())}, {int(faces.max())}]", path=path)
         self.vertices = np.ascontiguousarray(vertices, dtype=np.float64)
         self.faces = np.ascontiguousarray(faces, dtype=np.int32)
         self.build_log = list(self.build_log)
@@ -248,75 +247,115 @@ class Cage:
 
     def with_vertices(self, vertices: np.ndarray) -> Cage:
         """The same topology with new positions (e.g. a deformed cage), shape (V, 3); ``build_log`` is kept."""
-        vertices = np.asarray(vertices, dtype=np.float64)
+        try:
+            vertices = np.asarray(vertices, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise CageError("new cage vertices must be a numeric (V, 3) array", path=self.source_path) from None
         if vertices.shape != self.vertices.shape:
-            raise CageError(f"new cage vertices must have shape {self.vertices.shape}, got {vertices.shape}")
-        return Cage(vertices, self.faces.copy(), list(self.build_log))
+            raise CageError(f"new cage vertices must have shape {self.vertices.shape}, got {vertices.shape}",
+                            path=self.source_path)
+        return Cage(vertices, self.faces.copy(), list(self.build_log), source_path=self.source_path)
 
     # ------------------------------------------------------------------ validation
     def validate(self, splats: GaussianSplats | None = None, *, required: np.ndarray | None = None,
-                 min_clearance: float = 0.0) -> CageReport:
+                 min_clearance: float = 0.0, min_inside_fraction: float = MIN_INSIDE_FRACTION) -> CageReport:
         """Check that this cage can deform ``splats``: see :class:`CageReport` for every quantity.
 
         Args:
             splats: Scene whose Gaussian centres must be enclosed; None checks the mesh alone.
             required: Boolean mask, shape (N,), of the splats that must be inside; None means all of them.
             min_clearance: Smallest allowed distance from a required centre to the surface, world units.
+            min_inside_fraction: Smallest opacity-weighted fraction of all splats that must be inside, in
+                [0, 1]; a cage leaving most of the scene outside is not usable. Pass 0 when an explicit
+                outside policy handles the splats left out.
 
         Returns:
             The report; ``report.ok`` tells whether the cage is usable, ``report.summary()`` explains.
+
+        Raises:
+            CageError: a bad ``required`` mask or ``min_inside_fraction`` (naming :attr:`source_path`).
         """
-        return _validate(self.vertices, self.faces, splats, required, float(min_clearance))
+        try:
+            fraction, clearance = float(min_inside_fraction), float(min_clearance)
+        except (TypeError, ValueError):
+            fraction = clearance = math.nan
+        if not (0.0 <= fraction <= 1.0 and clearance >= 0.0):
+            raise CageError(f"min_inside_fraction must lie in [0, 1] and min_clearance be >= 0, got "
+                            f"{min_inside_fraction!r} and {min_clearance!r}", path=self.source_path)
+        return _validate(self.vertices, self.faces, splats, required, clearance, fraction, self.source_path)
 
     # ------------------------------------------------------------------ files
     @classmethod
-    def load(cls, path: str | os.PathLike) -> Cage:
-        """Read a triangle cage from OBJ, OFF (own parsers), PLY or STL (trimesh, ``process=False``), or the
-        guide ``UsdGeom.Mesh`` of a USD stage (``.usd/.usda/.usdc/.usdz``, via :mod:`warpcage.usd_io`).
+    def load(cls, path: str | os.PathLike, *, confine: ConfineRoot = None) -> Cage:
+        """Read a triangle cage from OBJ, OFF, PLY (binary or ASCII) or STL (binary or ASCII) with warpcage's own
+        strict parsers, or the guide ``UsdGeom.Mesh`` of a USD stage (``.usd/.usda/.usdc/.usdz``, via
+        :mod:`warpcage.usd_io`).
 
         Vertex order is kept exactly as in the file (unreferenced vertices included), so a rest cage and a
         deformed cage written by :meth:`save` keep their vertex correspondence. Polygons are split into
         triangle fans (which adds faces but never moves vertices) and logged; STL, a triangle soup, has its
         bit-identical corner positions merged in order of first appearance.
 
+        Numbers are ASCII only (``'\u0661'`` is no digit here), coordinates must be finite, face indices integers
+        naming existing vertices (OBJ: 1-based, negative ones count back), polygons have at least 3 corners.
+        Vertex and face counts are checked against ``LIMITS.max_cage_vertices`` / ``LIMITS.max_cage_faces``
+        before anything is allocated (OFF and PLY headers are also checked against the file size; OBJ and ASCII
+        files are counted as they are read).
+
+        Args:
+            path: The cage file.
+            confine: A folder the file (and, for USD, every layer it composes) must lie in; None: no check.
+
+        Returns:
+            The cage, with :attr:`source_path` set to ``path``.
+
         Raises:
-            CageError: unreadable file, unknown extension, no faces, bad indices or non-finite positions.
+            CageError: a missing, unreadable or malformed file, an unknown extension, no faces, bad indices or
+                non-finite positions; the message names the file.
+            LimitError: more vertices or faces than the limits allow.
+            ConfinementError: ``path`` (or a layer of a USD stage) lies outside ``confine``.
         """
-        path = pathlib.Path(path)
-        ext = path.suffix.lower()
-        if ext not in (".obj", ".off", ".ply", ".stl", ".usd", ".usda", ".usdc", ".usdz"):
+        path = _path_argument(path, "cage file", CageError)
+        ext = pathlib.Path(path).suffix.lower()
+        if ext not in CAGE_EXTENSIONS:
             raise CageError("unknown cage file extension (want .obj, .off, .ply, .stl or a USD stage)", path=path)
-        if not path.is_file():
-            raise CageError("cage file does not exist", path=path)
+        check_confined(path, confine, what="cage file")
+        try:
+            info = os.stat(path)
+        except OSError as error:
+            missing = isinstance(error, FileNotFoundError)
+            raise CageError("cage file does not exist" if missing else f"cannot open: {error.strerror or error}",
+                            path=path) from None
+        if not stat.S_ISREG(info.st_mode):
+            raise CageError("is a folder, not a cage file" if stat.S_ISDIR(info.st_mode)
+                            else "is not a regular file (a device, pipe or socket)", path=path)
         try:
             if ext.startswith(".usd"):
                 from .usd_io import read_usd_cage  # lazy: only USD users need pxr
 
-                vertices, faces = read_usd_cage(path)
+                vertices, faces = read_usd_cage(path, confine=confine)
                 note = ", the guide mesh of a USD stage"
-            elif ext == ".obj":
-                vertices, faces, note = _read_obj(path)
-            elif ext == ".off":
-                vertices, faces, note = _read_off(path)
             else:
-                vertices, faces, note = _read_with_trimesh(path, ext)
-        except CageError:
+                vertices, faces, note = read_cage_mesh(path, ext)
+        except (CageError, LimitError, ConfinementError):
             raise
-        except Exception as exc:       # parsers and trimesh raise many types on malformed files
-            raise CageError(f"unreadable cage file: {type(exc).__name__}: {exc}", path=path) from exc
+        except WarpcageError as exc:    # the USD reader's SceneFormatError: a cage file problem
+            raise CageError(exc.reason, path=exc.path or path) from exc
+        except OSError as exc:
+            raise CageError(f"cannot read: {exc.strerror or _first_line(exc)}", path=path) from None
+        except Exception as exc:        # a parser bug must still be one line naming the file
+            raise CageError(f"unreadable cage file: {type(exc).__name__}: {_first_line(exc)}", path=path) from exc
+        if len(vertices) == 0:
+            raise CageError("cage file has no vertices", path=path)
         if len(faces) == 0:
             raise CageError("cage file has no triangle faces", path=path)
-        try:
-            line = f"loaded {ext[1:].upper()} {path} ({len(vertices)} vertices, {len(faces)} faces){note}"
-            cage = cls(vertices, faces, [line])
-        except CageError as exc:
-            raise CageError(exc.reason, path=path) from exc
-        return cage
+        line = f"loaded {ext[1:].upper()} {path} ({len(vertices)} vertices, {len(faces)} faces){note}"
+        return cls(vertices, faces, [line], source_path=path)
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the cage atomically as OBJ or OFF (text, 17 significant digits: exact round trip) or
         binary little-endian PLY (float64 positions). Vertex order and face winding are kept."""
-        path = pathlib.Path(path)
+        path = pathlib.Path(_path_argument(path, "cage file", CageError))
         ext = path.suffix.lower()
         if ext == ".ply":
             header = (f"ply\nformat binary_little_endian 1.0\ncomment warpcage cage\nelement vertex "
@@ -343,83 +382,6 @@ class Cage:
             raise CageError("cannot write this cage format (want .obj, .off or .ply)", path=path)
 
 
-# ====================================================================================== file readers
-def _fan(polygon: list[int]) -> list[tuple[int, int, int]]:
-    return [(polygon[0], polygon[k], polygon[k + 1]) for k in range(1, len(polygon) - 1)]
-
-
-def _read_obj(path: pathlib.Path) -> tuple[np.ndarray, np.ndarray, str]:
-    vertices: list[list[float]] = []
-    faces: list[tuple[int, int, int]] = []
-    polygons = 0
-    with open(path, encoding="utf-8", errors="strict") as handle:
-        for number, line in enumerate(handle, 1):
-            words = line.split()
-            if not words or words[0].startswith("#"):
-                continue
-            if words[0] == "v":
-                if len(words) < 4:
-                    raise CageError(f"line {number}: vertex needs 3 coordinates", path=path)
-                vertices.append([float(w) for w in words[1:4]])
-            elif words[0] == "f":
-                if len(words) < 4:
-                    raise CageError(f"line {number}: face needs at least 3 vertices", path=path)
-                corners = []
-                for word in words[1:]:
-                    index = int(word.split("/")[0])
-                    corners.append(index - 1 if index > 0 else len(vertices) + index)
-                polygons += len(corners) > 3
-                faces.extend(_fan(corners))
-    note = f", {polygons} polygon(s) split into triangles" if polygons else ""
-    return np.array(vertices, dtype=np.float64).reshape(-1, 3), np.array(faces, dtype=np.int64).reshape(-1, 3), note
-
-
-def _read_off(path: pathlib.Path) -> tuple[np.ndarray, np.ndarray, str]:
-    with open(path, encoding="utf-8", errors="strict") as handle:
-        lines = [line.split("#", 1)[0].split() for line in handle]
-    lines = [words for words in lines if words]
-    if not lines or lines[0][0] != "OFF":
-        raise CageError("not a plain OFF file (first word must be OFF)", path=path)
-    counts = lines[0][1:] or (lines[1] if len(lines) > 1 else [])
-    body = lines[1:] if lines[0][1:] else lines[2:]
-    if len(counts) < 2:
-        raise CageError("OFF header lacks the vertex and face counts", path=path)
-    nv, nf = int(counts[0]), int(counts[1])
-    if len(body) < nv + nf:
-        raise CageError(f"OFF file is truncated: {nv} vertices and {nf} faces announced, {len(body)} lines "
-                        "follow", path=path)
-    vertices = np.array([[float(w) for w in words[:3]] for words in body[:nv]], dtype=np.float64).reshape(-1, 3)
-    faces: list[tuple[int, int, int]] = []
-    polygons = 0
-    for number, words in enumerate(body[nv:nv + nf]):
-        count = int(words[0])
-        if count < 3 or len(words) < 1 + count:
-            raise CageError(f"OFF face {number} has {count} corners", path=path)
-        polygons += count > 3
-        faces.extend(_fan([int(w) for w in words[1:1 + count]]))   # trailing words are a face colour
-    note = f", {polygons} polygon(s) split into triangles" if polygons else ""
-    return vertices, np.array(faces, dtype=np.int64).reshape(-1, 3), note
-
-
-def _read_with_trimesh(path: pathlib.Path, ext: str) -> tuple[np.ndarray, np.ndarray, str]:
-    import trimesh
-
-    mesh = trimesh.load(str(path), process=False, force="mesh")
-    if not isinstance(mesh, trimesh.Trimesh):
-        raise CageError("file holds no triangle mesh", path=path)
-    vertices = np.asarray(mesh.vertices, dtype=np.float64)
-    faces = np.asarray(mesh.faces, dtype=np.int64).reshape(-1, 3)
-    if ext != ".stl" or len(faces) == 0:
-        return vertices, faces, ""
-    _, first, inverse = np.unique(vertices, axis=0, return_index=True, return_inverse=True)
-    order = np.argsort(first)                   # unique rows in order of first appearance
-    rank = np.empty_like(order)
-    rank[order] = np.arange(order.size)
-    return (vertices[first[order]], rank[inverse.reshape(-1)][faces],
-            f", STL corners merged {len(vertices)} -> {order.size}")
-
-
-# ====================================================================================== validation
 def _face_cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     p0, p1, p2 = (vertices[faces[:, k]] for k in range(3))
     return np.cross(p1 - p0, p2 - p0)
@@ -454,7 +416,8 @@ def _triangle_quality(vertices: np.ndarray, faces: np.ndarray, degenerate: np.nd
 
 
 def _validate(vertices: np.ndarray, faces: np.ndarray, splats: GaussianSplats | None,
-              required: np.ndarray | None, min_clearance: float) -> CageReport:
+              required: np.ndarray | None, min_clearance: float, min_inside_fraction: float = MIN_INSIDE_FRACTION,
+              path: str | None = None) -> CageReport:
     faces64 = faces.astype(np.int64)
     nv, nf = len(vertices), len(faces)
     boundary, nonmanifold, misoriented = _edge_counts(faces64, nv)
@@ -495,18 +458,22 @@ def _validate(vertices: np.ndarray, faces: np.ndarray, splats: GaussianSplats | 
         report.warnings.append(f"{report.num_components} components: a Jacobian-field solve needs one pinned "
                                "vertex per component")
     if splats is not None:
-        _check_enclosure(report, vertices, faces64, splats, required, min_clearance)
+        _check_enclosure(report, vertices, faces64, splats, required, min_clearance, min_inside_fraction, path)
     return report
 
 
 def _check_enclosure(report: CageReport, vertices: np.ndarray, faces: np.ndarray, splats: GaussianSplats,
-                     required: np.ndarray | None, min_clearance: float) -> None:
+                     required: np.ndarray | None, min_clearance: float, min_inside_fraction: float,
+                     path: str | None) -> None:
+    if not isinstance(splats, GaussianSplats):
+        raise CageError(f"validate needs GaussianSplats, got {type(splats).__name__}", path=path)
     n = len(splats)
     if required is None:
         required = np.ones(n, dtype=bool)
     required = np.asarray(required)
     if required.dtype != bool or required.shape != (n,):
-        raise CageError(f"required must be a boolean mask of shape ({n},), got {required.dtype} {required.shape}")
+        raise CageError(f"required must be a boolean mask of shape ({n},), got {required.dtype} {required.shape}",
+                        path=path)
     means = splats.means.astype(np.float64)
     if not np.all(np.isfinite(means)):
         raise SplatDataError("splat centres have non-finite values")
@@ -515,6 +482,11 @@ def _check_enclosure(report: CageReport, vertices: np.ndarray, faces: np.ndarray
         inside = igl.winding_number(vertices, faces, means) > 0.5
     report.num_splats, report.num_required, report.num_inside = n, int(required.sum()), int(inside.sum())
     report.inside, report.required = inside, required.copy()
+    opacity = splats.opacities.astype(np.float64)
+    total = float(opacity.sum())
+    report.inside_opacity_fraction = (float(opacity[inside].sum()) / total if total > 0.0
+                                      else report.inside_fraction)
+    report.min_inside_fraction = min_inside_fraction
     report.required_outside = int((required & ~inside).sum())
     near = required & inside
     if near.any():
@@ -528,6 +500,7 @@ def _check_enclosure(report: CageReport, vertices: np.ndarray, faces: np.ndarray
     if report.too_close:
         report.problems.append(f"{report.too_close} required splat centres are closer than {min_clearance:.4g} "
                                f"to the cage surface (min {report.min_clearance:.4g})")
-
-
-# ====================================================================================== density field
+    if not report.encloses_most:
+        report.problems.append(f"the cage leaves most of the scene outside: only "
+                               f"{100 * report.inside_opacity_fraction:.1f} % of the splats' opacity is inside "
+                               f"(at least {100 * min_inside_fraction:.0f} % must be)")

@@ -1,8 +1,42 @@
 """Automatic cage building: splat density field → marching cubes → libigl offset surface → decimation →
 validation, with retries (larger margin, shifted grid) and a fTetWild envelope as the robust fallback.
 
-The pipeline and its rules are described in :mod:`warpcage.cage`; the result is a :class:`warpcage.cage.Cage`
-whose ``build_report`` validates it against the splats it was built for.
+The result is a :class:`warpcage.cage.Cage` whose ``build_report`` validates it against the splats it was built
+for.
+
+The builder (:func:`build_cage`) follows the paper's recipe (§ implementation: "a triangulated offset
+surface using a function from Libigl that applies marching cubes on a grid of signed distance values"), with the
+SuGaR mesh replaced by a surface of the splats' own density:
+
+1. **Density field.** On a grid whose cell h is the longest side of the centres' quantile box over
+   ``resolution``, every Gaussian with opacity ≥ ``opacity_threshold`` adds ``o·exp(-½ dᵀ Σ'⁻¹ d)``
+   truncated at 3σ (Mahalanobis distance 3), where Σ' = Σ + (h/2)² I is the covariance low-passed by half
+   a cell so that splats thinner than a cell still register (the peak ``o`` is kept, so the field can
+   only grow). Splats with σ above 8 cells (haze, background) are left out.
+2. **Core surface.** ``igl.marching_cubes`` at ``density_threshold`` (the field is negated so faces come
+   out outward). Floaters are removed: connected components with non-positive volume (cavities, which
+   are filled, as are shells nested in others) or a volume below ``min_component_fraction`` of the largest
+   are dropped, and splats whose centres lie outside the grid box (the 0.1 %..99.9 % quantile box of the
+   centres, widened by a quarter of its size) are ignored.
+3. **Offset.** ``igl.offset_surface`` at ``margin`` (default ``DEFAULT_MARGIN_FRACTION`` of the core's
+   bounding-box diagonal): marching cubes on the winding-number signed distance, watertight and outward.
+4. **Decimation** to ``target_faces`` with ``igl.decimate`` (shortest edge first, midpoint placement) with
+   intersection blocking. On the fox scene it gives a smallest angle of ~18° and aspect ratio ~5 at 1000
+   faces, where ``igl.qslim`` (Garland & Heckbert 1997) keeps 3 % more volume but leaves 2–3° slivers that
+   condition Green coordinates and Jacobian fields badly; the volume lost is checked by the enclosure test.
+5. **Validation and repair** (:meth:`warpcage.cage.Cage.validate`): closed, edge- and vertex-manifold,
+   consistently outward, no self-intersections (``igl.predicates.find_self_intersections``, exact predicates), no
+   degenerate faces, every *required* splat centre inside (generalised winding number > ½, Jacobson et al.
+   2013) and at least ``min_clearance`` from the surface. Enclosure failures retry with the margin ×1.5;
+   surface failures retry with a shifted grid and, when ``robust`` allows, wrap the cage in a fTetWild
+   envelope (``pytetwild``; Hu et al. 2020): tetrahedralise, take the boundary, orient it outward.
+
+Required splats (unless the caller passes its own mask): opacity ≥ ``opacity_threshold`` and centre no
+farther than ``margin / 2`` outside the core surface. Every other splat is an outlier; the builder's final
+report (``cage.build_report``) still says, for *every* splat, whether its centre is inside
+(``report.inside``), so a caller can keep exactly the splats the cage can deform:
+``splats.subset(cage.build_report.inside)``. A cage that leaves more than half of the scene's opacity outside
+is not valid (``report.ok`` is False). The grid resolution is bounded by ``LIMITS.max_grid_resolution``.
 """
 
 from __future__ import annotations
@@ -17,7 +51,8 @@ import igl.predicates
 import numpy as np
 
 from .cage import Cage, _signed_volumes
-from .errors import CageError, SplatDataError
+from .errors import CageError, LimitError, SplatDataError
+from .limits import LIMITS, check_limit
 from .splats import GaussianSplats
 
 
@@ -79,6 +114,7 @@ def _density_field(means: np.ndarray, covariances: np.ndarray, opacities: np.nda
     pad = 2                                                    # empty cells around [lo, hi]: closed surface
     origin = lo - pad * h
     shape = np.ceil((hi - lo) / h).astype(np.int64) + 2 * pad + 1
+    _check_grid(shape)
     centre_cell = np.rint((means - origin) / h).astype(np.int64)
     centre_offset = origin + centre_cell * h - means          # node minus centre, shape (N, 3)
     centre_flat = centre_cell[:, 0] + shape[0] * (centre_cell[:, 1] + shape[1] * centre_cell[:, 2])
@@ -109,6 +145,24 @@ def _density_field(means: np.ndarray, covariances: np.ndarray, opacities: np.nda
             nodes = centre_flat[ids, None] + stencil_flat
             field += np.bincount(nodes[within], weights=weight[within], minlength=field.size)
     return field.reshape(shape[::-1]).transpose(2, 1, 0), origin
+
+
+def _real(value) -> float:
+    """``value`` as a float, NaN when it is not a real number (so every range check fails)."""
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+def _check_grid(shape: np.ndarray) -> None:
+    """Refuse a density grid longer than twice ``LIMITS.max_grid_resolution`` along a side (the widened box is
+    1.5 × the resolution; more means required splats far outside the quantile box) before it is allocated."""
+    bound = 2 * LIMITS.max_grid_resolution
+    if int(shape.max()) > bound:
+        raise LimitError(f"the density grid would be {' x '.join(str(int(n)) for n in shape)} nodes: more than "
+                         f"2 x max_grid_resolution={LIMITS.max_grid_resolution} along a side (required splats far "
+                         "from the others stretch the grid; raise it with --limit max_grid_resolution=N)")
 
 
 def _grid_box(means: np.ndarray, required: np.ndarray | None, resolution: int,
@@ -297,7 +351,8 @@ def build_cage(
             fTetWild envelope ran, which follows an edge length instead).
         margin: Offset distance of the cage from the density surface, world units; None means
             ``DEFAULT_MARGIN_FRACTION`` × the core surface's bounding-box diagonal.
-        resolution: Grid cells along the longest side, for the density field and the offset surface.
+        resolution: Grid cells along the longest side, for the density field and the offset surface; at most
+            ``LIMITS.max_grid_resolution``.
         density_threshold: Iso level of Σ o·exp(-½ dᵀΣ'⁻¹d), activated opacity units.
         opacity_threshold: Splats with a lower activated opacity neither feed the field nor are required.
         min_component_fraction: Density components smaller than this fraction of the largest (by volume)
@@ -315,22 +370,35 @@ def build_cage(
 
     Returns:
         The cage; ``cage.build_report`` validates it against ``splats`` (``inside`` is the mask of enclosed
-        splats) and ``cage.build_log`` says what each stage did.
+        splats) and ``cage.build_report.ok`` is False when a check failed, including a cage that leaves more
+        than half of the scene's opacity outside (:data:`warpcage.cage.MIN_INSIDE_FRACTION`); no retry is made
+        for that one, as neither a larger margin nor a shifted grid changes which splats are required.
+        ``cage.build_log`` says what each stage did.
 
     Raises:
         CageError: bad arguments, no usable splats, or (with ``on_failure="raise"``) no valid cage.
+        LimitError: ``resolution`` above ``LIMITS.max_grid_resolution``, or required splats so far apart that
+            the density grid would exceed twice that along a side.
         SplatDataError: non-finite centres or covariances.
     """
+    if not isinstance(splats, GaussianSplats):
+        raise CageError(f"build_cage needs GaussianSplats, got {type(splats).__name__}")
     n = len(splats)
     if n == 0:
         raise CageError("cannot build a cage around zero splats")
-    if not isinstance(target_faces, (int, np.integer)) or target_faces < 20:
+    if isinstance(target_faces, bool) or not isinstance(target_faces, (int, np.integer)) or target_faces < 20:
         raise CageError(f"target_faces must be an integer >= 20, got {target_faces!r}")
-    if not isinstance(resolution, (int, np.integer)) or resolution < 8:
+    if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution < 8:
         raise CageError(f"resolution must be an integer >= 8, got {resolution!r}")
-    if margin is not None and not (np.isfinite(margin) and margin > 0.0):
+    check_limit(int(resolution), "max_grid_resolution", "cage grid resolution (cells along the longest side)")
+    if isinstance(max_retries, bool) or not isinstance(max_retries, (int, np.integer)) or not 0 <= max_retries <= 20:
+        raise CageError(f"max_retries must be an integer in [0, 20], got {max_retries!r}")
+    if margin is not None and not (np.isfinite(_real(margin)) and _real(margin) > 0.0):
         raise CageError(f"margin must be a positive finite distance, got {margin!r}")
-    if not density_threshold > 0.0 or not 0.0 <= opacity_threshold < 1.0 or not 0.0 <= min_component_fraction <= 1.0:
+    if min_clearance is not None and not (np.isfinite(_real(min_clearance)) and _real(min_clearance) >= 0.0):
+        raise CageError(f"min_clearance must be a finite distance >= 0, got {min_clearance!r}")
+    if (not _real(density_threshold) > 0.0 or not 0.0 <= _real(opacity_threshold) < 1.0
+            or not 0.0 <= _real(min_component_fraction) <= 1.0):
         raise CageError("density_threshold must be > 0, opacity_threshold in [0, 1), min_component_fraction in [0, 1]")
     if robust not in (True, False, "auto") or on_failure not in ("raise", "return"):
         raise CageError(f"robust must be True, False or 'auto' and on_failure 'raise' or 'return'; got "
@@ -379,6 +447,8 @@ def build_cage(
         if report.ok:
             break
         log.append(f"attempt {attempt + 1} failed: " + "; ".join(report.problems))
+        if report.surface_ok and report.encloses_required:   # most of the scene is outside: no retry changes that
+            break
         if not report.encloses_required:
             offset_margin *= 1.5
         if not report.surface_ok:

@@ -12,7 +12,9 @@ from typing import Literal
 
 import numpy as np
 
+from .confine import ConfineRoot, check_confined
 from .errors import SceneFormatError, SplatDataError
+from .limits import check_limit
 from .rotation import matrix_to_quat_wxyz
 from .splats import SH_C0, GaussianSplats
 
@@ -36,6 +38,14 @@ def _validate_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray,
     if not np.all(np.isfinite(v)):
         raise SplatDataError("mesh vertices have non-finite coordinates")
     return v, f.astype(np.int64)
+
+
+def _real(value) -> float:
+    """``value`` as a float, NaN when it is not a real number (so every range check fails)."""
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return float("nan")
 
 
 def _colors_as_unit_float(colors: np.ndarray, count: int, what: str) -> np.ndarray:
@@ -91,7 +101,8 @@ def splats_from_mesh(
     Args:
         vertices: Mesh vertex positions, shape (V, 3), world units.
         faces: Triangle vertex indices, shape (F, 3), integer.
-        n: Number of splats (>= 1).
+        n: Number of splats, an integer in [1, ``LIMITS.max_mesh_samples``] (checked before anything is
+            allocated).
         colors: Optional per-vertex colours, shape (V, 3|4), floats in [0, 1] or uint8; interpolated
             barycentrically.
         uv: Optional per-vertex texture coordinates, shape (V, 2) (v = 0 at the image bottom), used with
@@ -105,14 +116,22 @@ def splats_from_mesh(
     Returns:
         GaussianSplats of SH degree 0 whose DC colour reproduces the sampled colour
         (``f_dc = (rgb - 0.5) / SH_C0``), with unit quaternions (w, x, y, z).
+
+    Raises:
+        SplatDataError: a malformed mesh (shapes, indices, non-finite or zero-area), ``n`` not a positive
+            integer, or ``opacity``/``overlap``/``flatness``/colours/texture out of range.
+        LimitError: ``n`` above ``LIMITS.max_mesh_samples``.
     """
-    v, f = _validate_mesh(vertices, faces)
-    if n < 1:
-        raise SplatDataError(f"n must be at least 1, got {n}")
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise SplatDataError(f"n (the number of splats) must be a positive integer, got {n!r}")
+    check_limit(int(n), "max_mesh_samples", "splats to sample on the mesh (n)")
+    n = int(n)
+    opacity, overlap, flatness = (_real(x) for x in (opacity, overlap, flatness))
     if not (0.0 < opacity < 1.0):
         raise SplatDataError(f"opacity must be in (0, 1), got {opacity}")
-    if not (0.0 < flatness <= 1.0) or overlap <= 0.0:
+    if not (0.0 < flatness <= 1.0) or not (0.0 < overlap < np.inf):
         raise SplatDataError(f"flatness must be in (0, 1] and overlap positive, got {flatness}, {overlap}")
+    v, f = _validate_mesh(vertices, faces)
     rng = np.random.default_rng(seed)
 
     p0, p1, p2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
@@ -175,9 +194,16 @@ def splats_from_mesh(
 
 
 def load_mesh(
-    path: str | os.PathLike,
+    path: str | os.PathLike, *, confine: ConfineRoot = None
 ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
     """Read a triangle mesh file (anything trimesh reads: PLY, OBJ, OFF, STL, GLB, ...).
+
+    Files a mesh refers to (OBJ materials, textures) are read by trimesh's resolver, which stays inside the
+    mesh file's folder.
+
+    Args:
+        path: The mesh file.
+        confine: A folder the mesh file must lie in (symlinks followed); None: no check.
 
     Returns:
         ``(vertices (V, 3) float64, faces (F, 3) int64, appearance)`` where ``appearance`` may hold
@@ -185,31 +211,45 @@ def load_mesh(
         of :func:`splats_from_mesh`. Vertex order is kept as in the file (no merging).
 
     Raises:
-        SceneFormatError: the file is missing, unreadable, or holds no triangles.
+        SceneFormatError: the file is missing, a folder, unreadable, or holds no triangles (one line naming
+            the file, whatever trimesh raised).
+        ConfinementError: ``path`` lies outside ``confine``.
     """
     import trimesh
 
-    path = os.fspath(path)
+    try:
+        path = os.fsdecode(path)
+    except TypeError:
+        raise SceneFormatError(f"mesh file path must be a str or os.PathLike, got {type(path).__name__}") from None
+    check_confined(path, confine, what="mesh file")
+    if os.path.isdir(path):
+        raise SceneFormatError("is a folder, not a mesh file", path=path)
     if not os.path.isfile(path):
         raise SceneFormatError("mesh file does not exist", path=path)
     try:
         mesh = trimesh.load(path, force="mesh", process=False)
-    except Exception as exc:  # trimesh raises many types for unreadable files
-        raise SceneFormatError(f"cannot read mesh: {exc}", path=path) from None
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-        raise SceneFormatError("file holds no triangle mesh", path=path)
-    appearance: dict[str, np.ndarray] = {}
-    visual = mesh.visual
-    if visual.kind == "vertex":
-        appearance["colors"] = np.asarray(visual.vertex_colors)
-    elif visual.kind == "texture" and getattr(visual, "uv", None) is not None:
-        image = getattr(visual.material, "image", None)
-        if image is None and hasattr(visual.material, "baseColorTexture"):
-            image = visual.material.baseColorTexture
-        if image is not None:
-            appearance["uv"] = np.asarray(visual.uv, dtype=np.float64)
-            appearance["texture"] = np.asarray(image.convert("RGB"))
-    return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64), appearance
+        if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+            raise SceneFormatError("file holds no triangle mesh", path=path)
+        appearance: dict[str, np.ndarray] = {}
+        visual = mesh.visual
+        if visual.kind == "vertex":
+            appearance["colors"] = np.asarray(visual.vertex_colors)
+        elif visual.kind == "texture" and getattr(visual, "uv", None) is not None:
+            image = getattr(visual.material, "image", None)
+            if image is None and hasattr(visual.material, "baseColorTexture"):
+                image = visual.material.baseColorTexture
+            if image is not None:
+                appearance["uv"] = np.asarray(visual.uv, dtype=np.float64)
+                appearance["texture"] = np.asarray(image.convert("RGB"))
+        vertices = np.asarray(mesh.vertices, dtype=np.float64)
+        faces = np.asarray(mesh.faces, dtype=np.int64)
+    except SceneFormatError:
+        raise
+    except Exception as exc:  # trimesh (and PIL for textures) raise many types for unreadable files
+        text = (str(exc).strip().splitlines() or [""])[0][:100]
+        raise SceneFormatError(f"cannot read mesh: {type(exc).__name__}{': ' + text if text else ''}",
+                               path=path) from None
+    return vertices, faces, appearance
 
 
 def demo_mesh(name: Literal["ant"] = "ant") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
