@@ -135,3 +135,58 @@ def test_animate(workdir):
     np.testing.assert_array_equal(read_usd_time_codes(workdir / "anim.usda"), [0, 1, 2, 3])
     assert len(list((workdir / "frames").glob("frame_*.ply"))) == 4
     assert run_cli("validate", str(workdir / "anim.usda"), check=False).returncode == 0
+
+
+def _deep_json(depth: int) -> str:
+    return "[" * depth + "]" * depth
+
+
+@pytest.mark.parametrize(
+    "args, message, status",
+    [
+        (["render", "{scene}", "--camera", "{cam}", "--out", "x.png", "--device", "cuda:7"], "not a device", 1),
+        (["render", "{scene}", "--camera", "{cam}", "--out", "x.png", "--device", "gpu!"], "not a device", 1),
+        (["camera", "{scene}", "--out", "c.json", "--width", "0"], "positive integer", 2),
+        (["camera", "{scene}", "--out", "c.json", "--width", "١٢"], "positive integer", 2),
+        (["camera", "{scene}", "--out", "c.json", "--fov", "nan"], "expected a number", 2),
+        (["from-mesh", "{scene}", "--out", "m.ply", "-n", "-5"], "positive integer", 2),
+        (["from-mesh", "{scene}", "--out", "m.ply", "-n", "10000000000"], "max_mesh_samples", 2),
+        (["info", "{scene}", "--limit", "max_nothing=3"], "unknown limit", 2),
+        (["convert", "{scene}", "--out", "{scene}"], "would overwrite the input", 1),
+        (["render", "{scene}", "--camera", "{cam}", "--out", "a.png", "--alpha", "a.png"], "same file", 1),
+        (["render", "{scene}", "--camera", "{cam}", "--out", "{cam}"], "would overwrite the input", 1),
+        (["info", "{scene}", "--confine", "{elsewhere}"], "outside the confined folder", 1),
+        (["render", "{scene}", "--camera", "{deep}", "--out", "x.png"], "deep.json", 1),
+    ],
+)
+def test_every_failure_is_exactly_one_line(workdir, tmp_path, args, message, status):
+    (tmp_path / "deep.json").write_text(_deep_json(100_000))
+    args = [a.format(scene=workdir / "scene.ply", cam=workdir / "cam.json", elsewhere=tmp_path,
+                     deep=tmp_path / "deep.json") for a in args]
+    before = (workdir / "scene.ply").read_bytes()
+    proc = run_cli(*args, cwd=tmp_path, check=False)
+    assert proc.returncode == status, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("warpcage: error: ") and message in lines[0], proc.stderr
+    assert (workdir / "scene.ply").read_bytes() == before
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_warp_stays_quiet_and_warnings_are_one_line_each(workdir, tmp_path):
+    from warpcage.scene_io import read_ply, write_ply
+
+    splats = read_ply(workdir / "scene.ply")
+    splats.opacity_logits[:3] = np.inf  # read back as clamped, with one warning naming the file
+    write_ply(splats, tmp_path / "inf.ply")
+    env = {k: v for k, v in os.environ.items() if k not in ("WARP_QUIET", "PYTHONWARNINGS")}
+    proc = subprocess.run([sys.executable, "-m", "warpcage", "render", str(tmp_path / "inf.ply"), "--camera",
+                           str(workdir / "cam.json"), "--out", str(tmp_path / "r.png")],
+                          capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert "Warp" not in proc.stdout + proc.stderr and "Module" not in proc.stdout + proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith(f"warpcage: warning: {tmp_path / 'inf.ply'}: ") and ".py:" not in lines[0]
+    debug = subprocess.run([sys.executable, "-m", "warpcage", "--debug", "info", str(workdir / "scene.ply")],
+                           capture_output=True, text=True, env=env, timeout=600)
+    assert "Warp " in debug.stdout + debug.stderr  # --debug shows Warp's banner

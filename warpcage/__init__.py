@@ -29,12 +29,17 @@ from .deform import DeformReport, deform
 from .errors import (
     CageError,
     CameraError,
+    ConfinementError,
+    LimitError,
     ModelError,
+    OutputError,
     SceneFormatError,
     SketchError,
     SplatDataError,
     WarpcageError,
+    WarpcageWarning,
 )
+from .limits import LIMITS, set_limits
 from .mesh_splats import demo_mesh, load_mesh, splats_from_mesh
 from .optimize import Adam, Deformer, DeformResult, LossWeights
 from .outputs import write_deformation_outputs
@@ -55,12 +60,16 @@ __all__ = [
     "CageReport",
     "Camera",
     "CameraError",
+    "ConfinementError",
     "DeformReport",
     "DeformResult",
     "Deformer",
     "GaussianSplats",
+    "LIMITS",
+    "LimitError",
     "LossWeights",
     "ModelError",
+    "OutputError",
     "PoissonSolver",
     "RasterOutput",
     "Rasterizer",
@@ -71,6 +80,7 @@ __all__ = [
     "SplatArrays",
     "SplatDataError",
     "WarpcageError",
+    "WarpcageWarning",
     "build_cage",
     "cage_coordinates",
     "deform",
@@ -88,6 +98,7 @@ __all__ = [
     "render",
     "save_png",
     "save_scene",
+    "set_limits",
     "silhouette_iou",
     "splats_from_mesh",
     "write_deformation_outputs",

@@ -1,37 +1,136 @@
 """The ``warpcage`` command line: ``warpcage <command> --help`` describes each command.
 
-Errors print one line (``warpcage: error: ...``) and exit with status 1; ``--debug`` shows the traceback.
+Every failure prints one line, ``warpcage: error: FILE: what is wrong``, and exits with status 1 (``--debug``
+shows the traceback and Warp's log); warnings print as ``warpcage: warning: FILE: ...`` lines. Before any work a
+command checks its outputs: none may be (or link to) an input, and each must be writable. ``--confine DIR`` keeps
+every file read (the arguments and what they refer to: USD layers, keyframe sketches) inside ``DIR``;
+``--limit NAME=N`` raises a bound of :mod:`warpcage.limits`.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import math
 import os
 import sys
+import tempfile
 import warnings
-from typing import Callable, Sequence
+from typing import Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
-from .errors import WarpcageError
+from .atomic_file import check_outputs, check_writable_folder, recover_output_folder
+from .confine import check_confined
+from .errors import OutputError, WarpcageError
+from .limits import LIMITS, check_limit, set_limits
 
-__all__ = ["main"]
+__all__ = ["main", "build_parser"]
 
 
 # ---------------------------------------------------------------------------------------------- helpers
-def _load_scene(path: str):
-    from .scene_io import load_scene
-
-    return load_scene(path)
-
-
 def _say(message: str) -> None:
     print(message, flush=True)
 
 
+def _inputs(args: argparse.Namespace, *paths: str | None) -> list[str]:
+    """The command's input files, each checked against ``--confine``; Nones dropped."""
+    kept = [p for p in paths if p is not None]
+    for path in kept:
+        check_confined(path, args.confine, what="input")
+    return kept
+
+
+def _load_scene(args: argparse.Namespace, path: str):
+    from .scene_io import load_scene
+
+    return load_scene(path, confine=args.confine)
+
+
+def _load_cage(args: argparse.Namespace, path: str):
+    from .cage import Cage
+
+    return Cage.load(path, confine=args.confine)
+
+
+def _device(name: str | None) -> str | None:
+    """Check a ``--device`` string against the devices this machine has (one-line error otherwise)."""
+    if name is None:
+        return None
+    import warp as wp
+
+    try:
+        return wp.get_device(name).alias
+    except Exception:  # noqa: BLE001 - Warp raises ValueError/RuntimeError for unknown or absent devices
+        available = ", ".join(d.alias for d in wp.get_devices())
+        raise WarpcageError(f"--device {name!r} is not a device of this machine (available: {available})") from None
+
+
+def _positive_int(limit_name: str | None = None) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            value = int(text.strip()) if text.strip().isascii() else None
+        except ValueError:
+            value = None
+        if value is None or value <= 0:
+            raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+        if limit_name is not None and value > getattr(LIMITS, limit_name):
+            raise argparse.ArgumentTypeError(f"{value:,} is above the limit {limit_name}="
+                                             f"{getattr(LIMITS, limit_name):,} (raise it with --limit "
+                                             f"{limit_name}=N)")
+        return value
+
+    return parse
+
+
+def _float_in(low: float, high: float, *, low_open: bool = True, high_open: bool = False) -> Callable[[str], float]:
+    def parse(text: str) -> float:
+        try:
+            value = float(text) if text.strip().isascii() else math.nan
+        except ValueError:
+            value = math.nan
+        ok = math.isfinite(value) and (value > low if low_open else value >= low) and (
+            value < high if high_open else value <= high)
+        if not ok:
+            lo_b, hi_b = ("(" if low_open else "["), (")" if high_open else "]")
+            raise argparse.ArgumentTypeError(f"expected a number in {lo_b}{low:g}, {high:g}{hi_b}, got {text!r}")
+        return value
+
+    return parse
+
+
+_POSITIVE = _float_in(0.0, math.inf, high_open=True)
+
+
+def _limit_setting(text: str) -> tuple[str, int]:
+    name, sep, value = text.partition("=")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"expected NAME=N, got {text!r}")
+    return name.strip(), _positive_int()(value)
+
+
+def _check_outputs(args: argparse.Namespace, outputs: dict[str, str | None], inputs: Iterable[str]) -> None:
+    """Refuse outputs that are inputs or cannot be written, before any work; then clean what killed runs left
+    in the output folders (stale temporaries, half-moved output folders)."""
+    check_outputs(outputs, inputs)
+    for folder in sorted({os.path.dirname(os.path.abspath(p)) for p in outputs.values() if p is not None}):
+        for line in recover_output_folder(folder):
+            _say(line)
+
+
+def _folder_outputs(folder: str, names: Iterable[str]) -> dict[str, str]:
+    if os.path.exists(folder) and not os.path.isdir(folder):
+        raise OutputError("is a file, not a folder (--out names the output folder)", path=folder)
+    return {name: os.path.join(folder, name) for name in names}
+
+
 # ---------------------------------------------------------------------------------------------- info
 def _scene_problems(splats) -> list[str]:
-    """Plain-language problems worth a user's attention in a loaded scene."""
+    """Plain-language problems worth a user's attention in a loaded scene.
+
+    Flat discs (one tiny scale) are normal in 3DGS captures and not reported; a *needle* here is a splat whose
+    largest scale exceeds its middle one 100-fold (a line, not a disc).
+    """
     problems = []
     if len(splats) == 0:
         return ["the scene has no splats"]
@@ -39,24 +138,24 @@ def _scene_problems(splats) -> list[str]:
     invisible = int(np.sum(opac < 1.0 / 255.0))
     if invisible:
         problems.append(f"{invisible} splat(s) are invisible (opacity < 1/255)")
-    scales = splats.scales.astype(np.float64)
-    ratio = scales.max(axis=1) / np.maximum(scales.min(axis=1), 1e-30)
-    needles = int(np.sum(ratio > 100.0))
+    scales = np.sort(splats.scales.astype(np.float64), axis=1)
+    needles = int(np.sum(scales[:, 2] > 100.0 * np.maximum(scales[:, 1], 1e-30)))
     if needles:
-        problems.append(f"{needles} splat(s) are needle-like (largest/smallest scale > 100)")
+        problems.append(f"{needles} splat(s) are needles (largest scale > 100 × the middle one)")
     lo, hi = splats.bounds()
     diag = float(np.linalg.norm(hi - lo))
     if diag > 0:
-        huge = int(np.sum(scales.max(axis=1) > 0.25 * diag))
+        huge = int(np.sum(scales[:, 2] > 0.25 * diag))
         if huge:
             problems.append(f"{huge} splat(s) are larger than a quarter of the scene's bounding-box diagonal")
     return problems
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
+    _inputs(args, args.scene)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        splats = _load_scene(args.scene)
+        splats = _load_scene(args, args.scene)
     lo, hi = splats.bounds()
     _say(f"scene:        {args.scene}")
     _say(f"splats:       {len(splats)}")
@@ -71,7 +170,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
         _say("opacity:      min {:.4g}  p5 {:.4g}  median {:.4g}  p95 {:.4g}  max {:.4g}".format(*q))
         q = np.percentile(splats.scales.max(axis=1), [0, 5, 50, 95, 100])
         _say("largest σ:    min {:.4g}  p5 {:.4g}  median {:.4g}  p95 {:.4g}  max {:.4g}".format(*q))
-    problems = [str(w.message) for w in caught] + _scene_problems(splats)
+    problems = [_one_line(str(w.message)) for w in caught] + _scene_problems(splats)
     _say("problems:     " + ("none found" if not problems else ""))
     for p in problems:
         _say(f"  - {p}")
@@ -83,7 +182,8 @@ def _cmd_from_mesh(args: argparse.Namespace) -> int:
     from .mesh_splats import load_mesh, splats_from_mesh
     from .scene_io import save_scene
 
-    vertices, faces, appearance = load_mesh(args.mesh)
+    _check_outputs(args, {"--out": args.out}, _inputs(args, args.mesh))
+    vertices, faces, appearance = load_mesh(args.mesh, confine=args.confine)
     splats = splats_from_mesh(vertices, faces, n=args.n, seed=args.seed, **appearance)
     save_scene(splats, args.out)
     _say(f"wrote {len(splats)} splats to {args.out}")
@@ -94,7 +194,8 @@ def _cmd_from_mesh(args: argparse.Namespace) -> int:
 def _cmd_convert(args: argparse.Namespace) -> int:
     from .scene_io import save_scene
 
-    splats = _load_scene(args.scene)
+    _check_outputs(args, {"--out": args.out}, _inputs(args, args.scene))
+    splats = _load_scene(args, args.scene)
     save_scene(splats, args.out)
     _say(f"wrote {len(splats)} splats to {args.out}")
     return 0
@@ -107,7 +208,9 @@ _UP_AXES = {"x": (1, 0, 0), "y": (0, 1, 0), "z": (0, 0, 1), "-x": (-1, 0, 0), "-
 def _cmd_camera(args: argparse.Namespace) -> int:
     from .camera import Camera
 
-    splats = _load_scene(args.scene)
+    _check_outputs(args, {"--out": args.out}, _inputs(args, args.scene))
+    check_limit(args.width * args.height, "max_image_pixels", "camera pixels (--width × --height)")
+    splats = _load_scene(args, args.scene)
     camera = Camera.framing(splats.means, _UP_AXES[args.up], args.width, args.height, args.fov,
                             azimuth_degrees=args.azimuth, elevation_degrees=args.elevation, fill=args.fill)
     camera.to_json(args.out)
@@ -122,8 +225,8 @@ def _parse_rgb(text: str) -> tuple[float, float, float]:
         values = tuple(float(v) for v in text.split(","))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected R,G,B floats, got {text!r}") from None
-    if len(values) != 3:
-        raise argparse.ArgumentTypeError(f"expected three comma-separated values, got {text!r}")
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"expected three comma-separated finite values, got {text!r}")
     return values  # type: ignore[return-value]
 
 
@@ -131,9 +234,12 @@ def _cmd_render(args: argparse.Namespace) -> int:
     from .camera import Camera
     from .rasterize import depth_to_unit, render, save_png
 
-    splats = _load_scene(args.scene)
+    inputs = _inputs(args, args.scene, args.camera)
+    _check_outputs(args, {"--out": args.out, "--alpha": args.alpha, "--depth": args.depth}, inputs)
+    device = _device(args.device)
     camera = Camera.from_json(args.camera)
-    image = render(splats, camera, device=args.device, background=args.background)
+    splats = _load_scene(args, args.scene)
+    image = render(splats, camera, device=device, background=args.background)
     save_png(image.rgb, args.out)
     _say(f"wrote {args.out} ({camera.width}x{camera.height}, coverage {image.alpha.mean():.3f})")
     if args.alpha:
@@ -149,7 +255,8 @@ def _cmd_render(args: argparse.Namespace) -> int:
 def _cmd_cage(args: argparse.Namespace) -> int:
     from .cage_build import build_cage
 
-    splats = _load_scene(args.scene)
+    _check_outputs(args, {"--out": args.out}, _inputs(args, args.scene))
+    splats = _load_scene(args, args.scene)
     kwargs = {"target_faces": args.faces, "margin": args.margin, "on_failure": "return"}
     if args.resolution:
         kwargs["resolution"] = args.resolution
@@ -159,9 +266,8 @@ def _cmd_cage(args: argparse.Namespace) -> int:
     report = cage.build_report if cage.build_report is not None else cage.validate(splats)
     _say(report.summary())
     if not report.ok:
-        print(f"warpcage: error: the cage is not usable (see the report above); {args.out} not written",
-              file=sys.stderr)
-        return 1
+        raise WarpcageError(f"the cage is not usable (see the report above); {args.out} not written",
+                            path=args.scene)
     cage.save(args.out)
     _say(f"wrote cage V={len(cage.vertices)} F={len(cage.faces)} to {args.out}")
     return 0
@@ -173,9 +279,12 @@ def _cmd_silhouette(args: argparse.Namespace) -> int:
     from .rasterize import render
     from .sketch import mask_outline_loops, write_mask_png, write_outline_svg, write_polyline_json
 
-    splats = _load_scene(args.scene)
+    inputs = _inputs(args, args.scene, args.camera)
+    _check_outputs(args, {"--out": args.out, "--svg": args.svg, "--json": args.json}, inputs)
+    device = _device(args.device)
     camera = Camera.from_json(args.camera)
-    alpha = render(splats, camera, device=args.device).alpha
+    splats = _load_scene(args, args.scene)
+    alpha = render(splats, camera, device=device).alpha
     write_mask_png(alpha, args.out)
     _say(f"wrote silhouette mask {args.out} ({camera.width}x{camera.height})")
     if args.svg or args.json:
@@ -191,45 +300,50 @@ def _cmd_silhouette(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------------------------- deform
 def _cmd_deform(args: argparse.Namespace) -> int:
-    from .cage import Cage
     from .cage_build import build_cage
     from .camera import Camera
     from .optimize import Deformer
-    from .outputs import write_deformation_outputs
+    from .outputs import OPTIONAL_OUTPUT_FILES, OUTPUT_FILES, write_deformation_outputs
     from .sketch import load_sketch
 
-    splats = _load_scene(args.scene)
+    inputs = _inputs(args, args.scene, args.camera, args.sketch, args.cage, args.reference_model, args.sds_model)
+    _check_outputs(args, _folder_outputs(args.out, [*OUTPUT_FILES, *OPTIONAL_OUTPUT_FILES]), inputs)
+    device = _device(args.device)
     camera = Camera.from_json(args.camera)
     target = load_sketch(args.sketch, camera.width, camera.height)
+    splats = _load_scene(args, args.scene)
     if args.cage:
-        cage = Cage.load(args.cage)
+        cage = _load_cage(args, args.cage)
         _say(f"cage {args.cage}: V={len(cage.vertices)} F={len(cage.faces)}")
     else:
         _say(f"building a cage around {len(splats)} splats (target {args.faces} faces) ...")
         cage = build_cage(splats, target_faces=args.faces)
         _say(f"cage: V={len(cage.vertices)} F={len(cage.faces)}")
     extra_loss = None
+    extra_files = {}
     if args.reference_model or args.sds_model:
         from .guidance import prepare_guidance
         from .rasterize import save_png
 
         guidance = prepare_guidance(splats, cage, camera, target, reference_model=args.reference_model,
                                     sds_model=args.sds_model, sds_views=args.sds_views, sds_weight=args.sds_weight,
-                                    iterations=args.iterations, device=args.device)
+                                    iterations=args.iterations, device=device)
         for message in guidance.messages:
             _say(message)
         target, extra_loss = guidance.target, guidance.extra_loss
         if guidance.reference is not None and guidance.reference.generated:
-            save_png(guidance.reference.image, os.path.join(args.out, "reference.png"))
+            reference_image = guidance.reference.image
+            extra_files["reference.png"] = lambda path: save_png(reference_image, path)
     else:
         _say("diffusion guidance off (no --reference-model / --sds-model): the sketch is the target")
     deformer = Deformer(splats, cage, camera, target, mode=args.mode, kind=args.kind, lr=args.lr,
-                        outside=args.outside, device=args.device, extra_loss=extra_loss,
+                        outside=args.outside, device=device, extra_loss=extra_loss,
                         max_anisotropy=args.max_anisotropy)
     _say(f"optimising {args.mode} for up to {args.iterations} iterations on {deformer.device.alias} "
          f"({deformer.cage_map.report.summary()})")
     result = deformer.run(args.iterations, patience=args.patience, progress=not args.quiet)
-    paths = write_deformation_outputs(args.out, result, splats, camera, target, device=args.device)
+    paths = write_deformation_outputs(args.out, result, splats, camera, target, device=device,
+                                      extra_files=extra_files)
     m = result.metrics
     _say(f"IoU {m['iou_before']:.4f} -> {m['iou_after']:.4f}, silhouette loss {m['sil_loss_before']:.4g} -> "
          f"{m['sil_loss_after']:.4g}, {m['iterations']} iterations in {m['seconds']:.1f} s")
@@ -240,17 +354,24 @@ def _cmd_deform(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------------------------------------- animate
 def _cmd_animate(args: argparse.Namespace) -> int:
     from .animation import Animation, load_keyframes
-    from .cage import Cage
     from .cage_build import build_cage
 
-    splats = _load_scene(args.scene)
-    keys, settings = load_keyframes(args.keyframes)
+    inputs = _inputs(args, args.scene, args.keyframes, args.cage)
+    outputs = {"--out": args.out}
+    if args.ply_sequence:
+        if os.path.exists(args.ply_sequence) and not os.path.isdir(args.ply_sequence):
+            raise OutputError("is a file, not a folder (--ply-sequence names a folder)", path=args.ply_sequence)
+        check_writable_folder(args.ply_sequence)
+    _check_outputs(args, outputs, inputs)
+    device = _device(args.device)
+    keys, settings = load_keyframes(args.keyframes, confine=args.confine)
+    splats = _load_scene(args, args.scene)
     fps = args.fps if args.fps is not None else settings["fps"]
     rest_frame = None if args.no_rest_frame else settings["rest_frame"]
-    cage = Cage.load(args.cage) if args.cage else build_cage(splats, target_faces=args.faces)
+    cage = _load_cage(args, args.cage) if args.cage else build_cage(splats, target_faces=args.faces)
     _say(f"{len(keys)} keyframe(s) at {[k.frame for k in keys]}, rest frame {rest_frame}, cage V={len(cage.vertices)}")
     animation = Animation.from_keyframes(splats, cage, keys, rest_frame=rest_frame, warm_start=not args.from_rest,
-                                         mode=args.mode, iterations=args.iterations, device=args.device,
+                                         mode=args.mode, iterations=args.iterations, device=device,
                                          progress=not args.quiet)
     for frame, result in sorted(animation.results.items()):
         _say(f"key {frame:g}: IoU {result.metrics['iou_before']:.4f} -> {result.metrics['iou_after']:.4f}")
@@ -264,7 +385,8 @@ def _cmd_animate(args: argparse.Namespace) -> int:
 def _cmd_validate(args: argparse.Namespace) -> int:
     from .usd_io import validate_usd
 
-    report = validate_usd(args.file, builtin=not args.no_builtin)
+    _inputs(args, args.file)
+    report = validate_usd(args.file, builtin=not args.no_builtin, confine=args.confine)
     _say(report.format())
     return 0 if report.ok else 1
 
@@ -273,25 +395,38 @@ def _cmd_validate(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
 
+    _folder_outputs(args.out, [])
+    device = _device(args.device)
     run_demo(args.out, n_splats=args.n, iterations=args.iterations, resolution=args.resolution,
-             mode=args.mode, device=args.device)
+             mode=args.mode, device=device)
     _say(f"open {os.path.join(os.path.abspath(args.out), 'overlay.png')} to compare before | after with the target")
     return 0
 
 
 # ---------------------------------------------------------------------------------------------- parser
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``warpcage: error: ...`` and exit status 2, no usage dump."""
+
+    def error(self, message: str):  # type: ignore[override]
+        command = self.prog.removeprefix("warpcage").strip()
+        self.exit(2, f"warpcage: error: {command + ': ' if command else ''}{_one_line(message)} "
+                     f"(see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argparse parser of the ``warpcage`` command (one subparser per command)."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="warpcage",
         description="Sketch-guided cage-based deformation of 3D Gaussian splats (NVIDIA Warp, OpenUSD).",
     )
-    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors and Warp's log")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    _add_common_options(parser, None)
+    common = _Parser(add_help=False)
+    _add_common_options(common, argparse.SUPPRESS)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
 
     def add(name: str, handler: Callable[[argparse.Namespace], int], help_text: str) -> argparse.ArgumentParser:
-        p = sub.add_parser(name, help=help_text, description=help_text)
+        p = sub.add_parser(name, help=help_text, description=help_text, parents=[common])
         p.set_defaults(handler=handler)
         return p
 
@@ -301,7 +436,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("from-mesh", _cmd_from_mesh, "sample flat Gaussians on a triangle mesh and write them as a scene")
     p.add_argument("mesh", help="mesh file (PLY, OBJ, OFF, STL, GLB, ...); vertex colours or a texture are used")
     p.add_argument("--out", required=True, help="output scene (.ply, .splat or USD)")
-    p.add_argument("-n", type=int, default=20000, help="number of splats (default 20000)")
+    p.add_argument("-n", type=_positive_int("max_mesh_samples"), default=20000, help="number of splats (default 20000)")
     p.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
 
     p = add("convert", _cmd_convert, "convert a scene between PLY, .splat and USD (chosen by the extensions)")
@@ -312,12 +447,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scene", help="scene file")
     p.add_argument("--out", required=True, help="camera JSON to write")
     p.add_argument("--up", choices=sorted(_UP_AXES), default="z", help="world up axis of the scene (default z)")
-    p.add_argument("--azimuth", type=float, default=0.0, help="degrees around the up axis (default 0)")
-    p.add_argument("--elevation", type=float, default=15.0, help="degrees above the horizontal (default 15)")
-    p.add_argument("--width", type=int, default=512, help="image width in pixels (default 512)")
-    p.add_argument("--height", type=int, default=512, help="image height in pixels (default 512)")
-    p.add_argument("--fov", type=float, default=45.0, help="vertical field of view in degrees (default 45)")
-    p.add_argument("--fill", type=float, default=0.8, help="fraction of the image the scene spans (default 0.8)")
+    p.add_argument("--azimuth", type=_float_in(-1e6, 1e6, low_open=False), default=0.0, help="degrees around the up axis (default 0)")
+    p.add_argument("--elevation", type=_float_in(-90.0, 90.0, low_open=False), default=15.0, help="degrees above the horizontal (default 15)")
+    p.add_argument("--width", type=_positive_int("max_image_side"), default=512, help="image width in pixels (default 512)")
+    p.add_argument("--height", type=_positive_int("max_image_side"), default=512, help="image height in pixels (default 512)")
+    p.add_argument("--fov", type=_float_in(0.0, 180.0, high_open=True), default=45.0, help="vertical field of view in degrees (default 45)")
+    p.add_argument("--fill", type=_float_in(0.0, 1.0), default=0.8, help="fraction of the image the scene spans (default 0.8)")
 
     p = add("render", _cmd_render, "render a scene from a camera to PNG (colour, and optionally alpha and depth)")
     p.add_argument("scene", help="scene file")
@@ -331,9 +466,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("cage", _cmd_cage, "build a watertight cage around a scene, print its report, write it")
     p.add_argument("scene", help="scene file")
     p.add_argument("--out", required=True, help="cage mesh to write (.obj, .ply, .off)")
-    p.add_argument("--faces", type=int, default=1000, help="target face count (default 1000)")
-    p.add_argument("--margin", type=float, default=None, help="offset from the splats, world units (default: auto)")
-    p.add_argument("--resolution", type=int, default=None, help="grid cells along the longest side")
+    p.add_argument("--faces", type=_positive_int("max_cage_faces"), default=1000, help="target face count (default 1000)")
+    p.add_argument("--margin", type=_POSITIVE, default=None, help="offset from the splats, world units (default: auto)")
+    p.add_argument("--resolution", type=_positive_int("max_grid_resolution"), default=None, help="grid cells along the longest side")
 
     p = add("silhouette", _cmd_silhouette,
             "write a scene's current silhouette from a camera as a mask PNG (and an editable SVG / JSON outline)")
@@ -342,7 +477,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="mask PNG to write")
     p.add_argument("--svg", help="also write the outline as SVG paths (edit in Inkscape, Illustrator, ...)")
     p.add_argument("--json", help="also write the outline as polyline JSON")
-    p.add_argument("--tolerance", type=float, default=0.25, help="outline simplification in pixels (default 0.25)")
+    p.add_argument("--tolerance", type=_float_in(0.0, 1e6, low_open=False), default=0.25, help="outline simplification in pixels (default 0.25)")
     p.add_argument("--device", default=None, help="Warp device")
 
     p = add("deform", _cmd_deform, "deform a scene so its silhouette from a camera matches a sketch")
@@ -351,22 +486,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sketch", required=True, help="target silhouette: mask PNG, outline drawing, polyline JSON or SVG")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--cage", help="cage mesh (default: built automatically)")
-    p.add_argument("--faces", type=int, default=1000, help="target faces of an automatic cage (default 1000)")
+    p.add_argument("--faces", type=_positive_int("max_cage_faces"), default=1000, help="target faces of an automatic cage (default 1000)")
     p.add_argument("--mode", choices=["dnjf", "njf", "vertices"], default="dnjf",
                    help="cage parametrisation (default dnjf, the paper's decomposed NJF)")
     p.add_argument("--kind", choices=["green", "mvc"], default="green", help="cage coordinates (default green)")
-    p.add_argument("--iterations", type=int, default=2000, help="most Adam iterations (default 2000)")
-    p.add_argument("--patience", type=int, default=200, help="stop after this many iterations without progress")
-    p.add_argument("--lr", type=float, default=0.002, help="Adam learning rate (default 0.002)")
-    p.add_argument("--outside", choices=["error", "rigid", "drop"], default="rigid",
-                   help="splats outside the cage: error, follow the nearest face rigidly, or drop (default rigid)")
-    p.add_argument("--max-anisotropy", type=float, default=None,
+    p.add_argument("--iterations", type=_positive_int("max_iterations"), default=2000, help="most Adam iterations (default 2000)")
+    p.add_argument("--patience", type=_positive_int(), default=200, help="stop after this many iterations without progress")
+    p.add_argument("--lr", type=_POSITIVE, default=0.002, help="Adam learning rate (default 0.002)")
+    p.add_argument("--outside", choices=["error", "rigid", "drop"], default=None,
+                   help="splats outside the cage: error, follow the nearest face rigidly, or drop (default: rigid, "
+                   "but an error when most of the splats, opacity-weighted, lie outside)")
+    p.add_argument("--max-anisotropy", type=_float_in(1.0, 1e12, low_open=False), default=None,
                    help="needle guard: bound each splat's max/min scale ratio to this factor over its rest ratio")
     p.add_argument("--reference-model", help="ControlNet img2img model directory (docs/GUIDANCE.md): its deformed "
                    "reference image's silhouette becomes the target")
     p.add_argument("--sds-model", help="Zero123 model directory for 3D-aware score distillation on random views")
-    p.add_argument("--sds-views", type=int, default=4, help="random SDS views per iteration (default 4, as the paper)")
-    p.add_argument("--sds-weight", type=float, default=10000.0, help="weight of the SDS term (default 10000)")
+    p.add_argument("--sds-views", type=_positive_int(), default=4, help="random SDS views per iteration (default 4, as the paper)")
+    p.add_argument("--sds-weight", type=_float_in(0.0, 1e30, low_open=False), default=10000.0, help="weight of the SDS term (default 10000)")
     p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
@@ -375,14 +511,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keyframes", required=True, help='keyframe JSON: {"fps", "rest_frame", "keys": [{"frame", '
                    '"camera", "sketch"}]}')
     p.add_argument("--out", required=True, help="animated USD stage (.usda, .usdc, .usdz)")
-    p.add_argument("--fps", type=float, default=None, help="time codes per second (default: the JSON's, else 24)")
+    p.add_argument("--fps", type=_POSITIVE, default=None, help="time codes per second (default: the JSON's, else 24)")
     p.add_argument("--interp", choices=["jacobian", "linear"], default="jacobian",
                    help="in-betweens: per-face rotation/stretch + Poisson solve, or linear vertices")
     p.add_argument("--ply-sequence", help="also write one PLY per frame into this folder")
     p.add_argument("--cage", help="cage mesh (default: built automatically)")
-    p.add_argument("--faces", type=int, default=1000, help="target faces of an automatic cage (default 1000)")
+    p.add_argument("--faces", type=_positive_int("max_cage_faces"), default=1000, help="target faces of an automatic cage (default 1000)")
     p.add_argument("--mode", choices=["dnjf", "njf", "vertices"], default="dnjf", help="cage parametrisation")
-    p.add_argument("--iterations", type=int, default=2000, help="most Adam iterations per key (default 2000)")
+    p.add_argument("--iterations", type=_positive_int("max_iterations"), default=2000, help="most Adam iterations per key (default 2000)")
     p.add_argument("--from-rest", action="store_true", help="optimise every key from the rest cage (no warm start)")
     p.add_argument("--no-rest-frame", action="store_true", help="do not hold the JSON's rest frame at the rest pose")
     p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
@@ -395,34 +531,119 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("demo", _cmd_demo, "run warpcage on the embedded default scene (pyvista's ant) and write the results")
     p.add_argument("--out", default="warpcage_demo", help="output folder (default ./warpcage_demo)")
     p.add_argument("-n", type=int, default=8000, help="number of splats in the demo scene (default 8000)")
-    p.add_argument("--iterations", type=int, default=250, help="most Adam iterations (default 250)")
-    p.add_argument("--resolution", type=int, default=128, help="sketch image size in pixels (default 128)")
+    p.add_argument("--iterations", type=_positive_int("max_iterations"), default=250, help="most Adam iterations (default 250)")
+    p.add_argument("--resolution", type=_positive_int("max_image_side"), default=128, help="sketch image size in pixels (default 128)")
     p.add_argument("--mode", choices=["dnjf", "njf", "vertices"], default="dnjf", help="cage parametrisation")
     p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``warpcage`` console script; returns the process exit status."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+def _add_common_options(parser: argparse.ArgumentParser, default) -> None:
+    """``--debug``, ``--confine`` and ``--limit``, accepted before the command and after it."""
+    parser.add_argument("--debug", action="store_true", default=False if default is None else default,
+                        help="show tracebacks on errors and Warp's log")
+    parser.add_argument("--confine", metavar="DIR", default=default,
+                        help="read only files inside DIR: the arguments and everything they refer to (USD "
+                        "sublayers, references and payloads, keyframe sketches and cameras)")
+    parser.add_argument("--limit", metavar="NAME=N", type=_limit_setting, action="append",
+                        default=[] if default is None else default,
+                        help="raise a size bound of warpcage.limits for this run, e.g. max_image_pixels=100000000")
+
+
+def _one_line(text: str) -> str:
+    """A message folded onto one line (control characters become spaces)."""
+    return " ".join("".join(c if c.isprintable() else " " for c in text).split())
+
+
+def _error_text(exc: BaseException) -> str:
+    if isinstance(exc, WarpcageError):
+        return str(exc)
+    if isinstance(exc, MemoryError):
+        return "out of memory (the input is too large for this machine; see --limit)"
+    if isinstance(exc, RecursionError):
+        return "the input is nested too deeply"
+    if isinstance(exc, OSError):
+        what = (exc.strerror or str(exc)).rstrip(".")
+        what = what[:1].lower() + what[1:]
+        return f"{exc.filename}: {what}" if exc.filename else what
+    return f"internal error: {type(exc).__name__}: {exc} (run with --debug for the traceback)"
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Warnings as ``warpcage: warning: FILE: ...`` lines, without Python's source location."""
+    print(f"warpcage: warning: {_one_line(str(message))}", file=sys.stderr, flush=True)
+
+
+@contextlib.contextmanager
+def _quiet_stderr(enabled: bool) -> Iterator[None]:
+    """Hide what native code writes to stderr (Warp's CUDA-driver probe on CPU-only hosts) unless debugging."""
+    if not enabled:
+        yield
+        return
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as sink:
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+
+
+def _init_warp(debug: bool) -> None:
     import warp as wp
 
-    if not args.debug:
-        wp.config.quiet = True  # no kernel-cache chatter on the command line; --debug shows it
+    if not debug:
+        if hasattr(wp.config, "log_level"):
+            wp.config.log_level = wp.LOG_ERROR  # no banner or module-load lines; --debug shows them
+        if hasattr(wp.config, "quiet"):  # Warp < 1.20
+            wp.config.quiet = True
+    with _quiet_stderr(not debug):
+        wp.init()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``warpcage`` console script; returns the process exit status.
+
+    Every failure is one ``warpcage: error: ...`` line on stderr and status 1 (130 when interrupted);
+    ``--debug`` shows tracebacks instead.
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # --limit first, so the bounds it raises apply to the other flags' checks too
+    early = _Parser(add_help=False)
+    early.add_argument("--limit", type=_limit_setting, action="append", default=[])
     try:
+        set_limits(**dict(early.parse_known_args(argv)[0].limit))
+    except WarpcageError as exc:
+        print(f"warpcage: error: {_one_line(str(exc))}", file=sys.stderr)
+        return 2
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    debug = bool(getattr(args, "debug", False))
+    previous_showwarning = warnings.showwarning
+    if not debug:
+        warnings.showwarning = _show_warning
+    try:
+        if args.confine is not None:
+            from .confine import confine_root
+
+            confine_root(args.confine)
+        _init_warp(debug)
         return int(args.handler(args) or 0)
     except BrokenPipeError:  # output piped into `head` and closed early: not an error of ours
         sys.stderr.close()
         return 0
-    except (WarpcageError, OSError) as exc:
-        if args.debug:
-            raise
-        print(f"warpcage: error: {exc}", file=sys.stderr)
-        return 1
     except KeyboardInterrupt:
         print("warpcage: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # noqa: BLE001 - every failure becomes one line
+        if debug:
+            raise
+        print(f"warpcage: error: {_one_line(_error_text(exc))}", file=sys.stderr)
+        return 1
+    finally:
+        warnings.showwarning = previous_showwarning
 
 
 if __name__ == "__main__":

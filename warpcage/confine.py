@@ -58,8 +58,9 @@ def check_confined(path: str | os.PathLike, confine: ConfineRoot, *, source: str
     resolved = os.path.realpath(os.fspath(path))
     root = confine_root(confine)
     if root is not None and not _inside(resolved, root):
-        raise ConfinementError(f"{what} {os.fspath(path)!r} is outside the confined folder {root}",
-                               path=source if source is not None else path)
+        if source is None:
+            raise ConfinementError(f"the {what} is outside the confined folder {root}", path=path)
+        raise ConfinementError(f"{what} {os.fspath(path)!r} is outside the confined folder {root}", path=source)
     return resolved
 
 

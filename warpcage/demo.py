@@ -7,14 +7,13 @@ so the demo needs no drawing and its result can be checked: the optimised silhou
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import time
 
 import numpy as np
 
-from .atomic_file import atomic_output
+from .atomic_file import check_writable_folder
 from .cage_build import build_cage
 from .camera import Camera
 from .deform import deform
@@ -80,11 +79,10 @@ def run_demo(out_dir: str | os.PathLike, *, n_splats: int = 8000, iterations: in
     say = print if progress else (lambda *a, **k: None)
     start = time.perf_counter()
     out_dir = os.fspath(out_dir)
-    os.makedirs(out_dir, exist_ok=True)
+    check_writable_folder(out_dir)  # before any work; every file is written at the end, all or nothing
 
     vertices, faces, colors = demo_mesh()
     splats = splats_from_mesh(vertices, faces, n=n_splats, colors=colors, seed=0)
-    write_ply(splats, os.path.join(out_dir, "scene.ply"))
     say(f"[1/5] scene: {len(splats)} splats sampled on pyvista's bundled ant mesh")
 
     cage = build_cage(splats, target_faces=cage_faces)
@@ -98,7 +96,6 @@ def run_demo(out_dir: str | os.PathLike, *, n_splats: int = 8000, iterations: in
                                 start=0.0, end=0.25 * length, angle_degrees=bend_degrees)
     camera = Camera.framing(np.concatenate([cage.vertices, bent_cage]), (0.0, 1.0, 0.0), resolution, resolution,
                             40.0, azimuth_degrees=0.0, elevation_degrees=0.0, fill=0.9)
-    camera.to_json(os.path.join(out_dir, "camera.json"))
     bent_splats, _ = deform(splats, cage, bent_cage, outside="rigid", device=device)
     target = render(bent_splats, camera, device=device).alpha
     target = np.clip(target, 0.0, 1.0)
@@ -108,15 +105,12 @@ def run_demo(out_dir: str | os.PathLike, *, n_splats: int = 8000, iterations: in
     deformer = Deformer(splats, cage, camera, target, mode=mode, outside="rigid", device=device)
     result = deformer.run(iterations, patience=max(iterations // 4, 50), progress=progress)
 
-    paths = write_deformation_outputs(out_dir, result, splats, camera, target, device=device)
-    paths["scene.ply"] = os.path.join(out_dir, "scene.ply")
-    paths["camera.json"] = os.path.join(out_dir, "camera.json")
-    metrics = dict(result.metrics)
-    metrics["demo_seconds_total"] = time.perf_counter() - start
-    metrics["bend_degrees"] = bend_degrees
-    with atomic_output(paths["metrics.json"], "w") as handle:
-        json.dump({k: (v.item() if isinstance(v, np.generic) else v) for k, v in metrics.items()}, handle, indent=2)
-        handle.write("\n")
+    extra_metrics = {"demo_seconds_total": time.perf_counter() - start, "bend_degrees": bend_degrees}
+    paths = write_deformation_outputs(out_dir, result, splats, camera, target, device=device,
+                                      extra_files={"scene.ply": lambda path: write_ply(splats, path),
+                                                   "camera.json": camera.to_json},
+                                      extra_metrics=extra_metrics)
+    metrics = {**result.metrics, **extra_metrics}
     say(f"[5/5] IoU {metrics['iou_before']:.3f} -> {metrics['iou_after']:.3f}; "
         f"{metrics['iterations']} iterations, {metrics['demo_seconds_total']:.1f} s in all")
     described = {**OUTPUT_FILES, "scene.ply": "the rest splats (INRIA 3DGS PLY)",

@@ -35,7 +35,8 @@ class Limits:
         max_frames: Frames one animation export may write.
         max_cage_vertices: Vertices of a cage mesh file.
         max_cage_faces: Faces of a cage mesh file.
-        max_grid_resolution: Density-grid cells along the longest side when building a cage.
+        max_grid_resolution: Density-grid cells along the longest side when building a cage (the grid may
+            grow to twice this along a side to reach required splats far from the rest).
         max_mesh_samples: Splats ``from-mesh`` may sample (``-n``).
         max_schedule_steps: Diffusion schedule length (train steps, inference steps, iterations).
         max_iterations: Optimisation iterations of one run.

@@ -1,18 +1,19 @@
 """The files a deformation run leaves behind: scenes, cages, renders, overlay, loss plot, metrics, USD stage.
 
-``write_deformation_outputs`` is what ``warpcage deform`` and ``warpcage demo`` call; every file is written
-atomically.
+``write_deformation_outputs`` is what ``warpcage deform`` and ``warpcage demo`` call. The folder is written all
+or nothing (:class:`~warpcage.atomic_file.OutputFolder`): after a failure or a kill it holds the previous run's
+files, never a mix of two runs.
 """
 
 from __future__ import annotations
 
 import json
 import os
-from typing import Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from .atomic_file import atomic_output, atomic_output_path
+from .atomic_file import OutputFolder, atomic_output, atomic_output_path
 from .cage import Cage
 from .camera import Camera
 from .optimize import DeformResult
@@ -21,7 +22,7 @@ from .sketch import mask_outline_loops, write_mask_png
 from .splats import GaussianSplats
 from .types import Devicelike
 
-__all__ = ["write_deformation_outputs", "overlay_image", "write_loss_plot", "OUTPUT_FILES"]
+__all__ = ["write_deformation_outputs", "overlay_image", "write_loss_plot", "OUTPUT_FILES", "OPTIONAL_OUTPUT_FILES"]
 
 #: Files :func:`write_deformation_outputs` writes into its folder, with what each holds.
 OUTPUT_FILES = {
@@ -35,6 +36,11 @@ OUTPUT_FILES = {
     "overlay.png": "target outline (blue) over before | after, silhouette mismatch in red",
     "loss.png": "loss and IoU per iteration",
     "metrics.json": "IoU and silhouette loss before/after, timings, cage and splat quality counts",
+}
+
+#: Files a run writes only in some configurations; an earlier run's copy is removed when this run has none.
+OPTIONAL_OUTPUT_FILES = {
+    "reference.png": "the diffusion reference image whose silhouette became the target (--reference-model)",
 }
 
 
@@ -110,8 +116,14 @@ def write_loss_plot(result: DeformResult, path: str | os.PathLike) -> None:
 
 
 def write_deformation_outputs(out_dir: str | os.PathLike, result: DeformResult, rest_splats: GaussianSplats,
-                              camera: Camera, target: np.ndarray, *, device: Devicelike = None, usd: bool = True) -> dict:
-    """Write every file of :data:`OUTPUT_FILES` into ``out_dir`` and return their paths.
+                              camera: Camera, target: np.ndarray, *, device: Devicelike = None, usd: bool = True,
+                              extra_files: Mapping[str, Callable[[str], None]] | None = None,
+                              extra_metrics: Mapping[str, object] | None = None) -> dict[str, str]:
+    """Write every file of :data:`OUTPUT_FILES` into ``out_dir``, all or nothing, and return their paths.
+
+    Every file is first written into a hidden staging folder inside ``out_dir``; only when all are written do
+    they move into place together (see :class:`~warpcage.atomic_file.OutputFolder`). Files of an earlier run
+    that this run does not write (:data:`OPTIONAL_OUTPUT_FILES`, ``extra_files`` names) are removed.
 
     Args:
         out_dir: Output folder (created if missing).
@@ -121,37 +133,49 @@ def write_deformation_outputs(out_dir: str | os.PathLike, result: DeformResult, 
         target: Target silhouette, (H, W) in [0, 1].
         device: Warp device for the renders.
         usd: Also write ``deformed.usda`` (needs usd-core).
+        extra_files: More files of the run, name → a function that writes that file at the path it is given
+            (e.g. ``{"reference.png": lambda p: save_png(image, p)}``).
+        extra_metrics: More entries for ``metrics.json``.
+
+    Returns:
+        Output name → final path, for every file written.
+
+    Raises:
+        OutputError: the folder cannot be written (nothing in it has changed then).
     """
     from .scene_io import write_ply
 
-    out_dir = os.fspath(out_dir)
-    os.makedirs(out_dir, exist_ok=True)
-    path = {name: os.path.join(out_dir, name) for name in OUTPUT_FILES}
-    write_ply(result.splats, path["deformed.ply"])
-    rest_cage = Cage(result.rest_cage_vertices, result.faces)
-    deformed_cage = Cage(result.cage_vertices, result.faces)
-    rest_cage.save(path["cage_rest.obj"])
-    deformed_cage.save(path["cage_deformed.obj"])
-    before = render(rest_splats, camera, device=device)
-    after = render(result.splats, camera, device=device)
-    save_png(before.rgb, path["before.png"])
-    save_png(after.rgb, path["after.png"])
-    write_mask_png(target, path["target.png"])
-    save_png(overlay_image(before.rgb, before.alpha, after.rgb, after.alpha, target), path["overlay.png"])
-    write_loss_plot(result, path["loss.png"])
-    with atomic_output(path["metrics.json"], "w") as handle:
-        json.dump({k: (v.item() if isinstance(v, np.generic) else v) for k, v in result.metrics.items()},
-                  handle, indent=2)
-        handle.write("\n")
-    if usd:
-        from .usd_io import add_usd_cage, add_usd_camera, add_usd_splats, create_usd_stage, save_usd_stage
+    extra_files = dict(extra_files or {})
+    managed = [*OUTPUT_FILES, *OPTIONAL_OUTPUT_FILES, *extra_files]
+    names = [n for n in OUTPUT_FILES if usd or n != "deformed.usda"] + list(extra_files)
+    with OutputFolder(out_dir, managed) as folder:
+        path = {name: folder.path(name) for name in names}
+        write_ply(result.splats, path["deformed.ply"])
+        rest_cage = Cage(result.rest_cage_vertices, result.faces)
+        deformed_cage = Cage(result.cage_vertices, result.faces)
+        rest_cage.save(path["cage_rest.obj"])
+        deformed_cage.save(path["cage_deformed.obj"])
+        before = render(rest_splats, camera, device=device)
+        after = render(result.splats, camera, device=device)
+        save_png(before.rgb, path["before.png"])
+        save_png(after.rgb, path["after.png"])
+        write_mask_png(target, path["target.png"])
+        save_png(overlay_image(before.rgb, before.alpha, after.rgb, after.alpha, target), path["overlay.png"])
+        write_loss_plot(result, path["loss.png"])
+        metrics = {**result.metrics, **(extra_metrics or {})}
+        with atomic_output(path["metrics.json"], "w") as handle:
+            json.dump({k: (v.item() if isinstance(v, np.generic) else v) for k, v in metrics.items()},
+                      handle, indent=2)
+            handle.write("\n")
+        if usd:
+            from .usd_io import add_usd_cage, add_usd_camera, add_usd_splats, create_usd_stage, save_usd_stage
 
-        stage = create_usd_stage()
-        add_usd_splats(stage, result.splats, "/Scene/Splats")
-        add_usd_cage(stage, rest_cage, "/Scene/CageRest")
-        add_usd_cage(stage, deformed_cage, "/Scene/CageDeformed")
-        add_usd_camera(stage, camera, "/Scene/Cameras/SketchCamera")
-        save_usd_stage(stage, path["deformed.usda"])
-    else:
-        del path["deformed.usda"]
-    return path
+            stage = create_usd_stage()
+            add_usd_splats(stage, result.splats, "/Scene/Splats")
+            add_usd_cage(stage, rest_cage, "/Scene/CageRest")
+            add_usd_cage(stage, deformed_cage, "/Scene/CageDeformed")
+            add_usd_camera(stage, camera, "/Scene/Cameras/SketchCamera")
+            save_usd_stage(stage, path["deformed.usda"])
+        for name, write in extra_files.items():
+            write(path[name])
+    return {name: folder.final_path(name) for name in names}
