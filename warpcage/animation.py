@@ -42,10 +42,17 @@ class Keyframe:
     """One keyframe: the silhouette the object should have from ``camera`` at time code ``frame``.
 
     Attributes:
-        frame: Time code (frames at the stage's fps).
+        frame: Time code (frames at the stage's fps), a finite number with |frame| ≤ ``LIMITS.max_frame_number``
+            (stored as float).
         camera: The sketch view.
         target: Target coverage (H, W) float32 in [0, 1] at the camera's resolution.
         name: Label used for the key camera in USD.
+
+    Raises:
+        SketchError: a frame that is not a finite number, a target whose shape is not the camera's (H, W), or
+            a name that is not a string.
+        CameraError: ``camera`` is not a :class:`~warpcage.camera.Camera`.
+        LimitError: |frame| above ``LIMITS.max_frame_number``.
     """
 
     frame: float
@@ -53,46 +60,140 @@ class Keyframe:
     target: np.ndarray
     name: str = ""
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "frame", _frame_number(self.frame, "keyframe frame"))
+        if not isinstance(self.camera, Camera):
+            from .errors import CameraError
 
-def load_keyframes(path: str | os.PathLike) -> tuple[list[Keyframe], dict]:
-    """Read a keyframe JSON file.
+            raise CameraError(f"keyframe camera must be a warpcage Camera, got {type(self.camera).__name__}")
+        shape = tuple(getattr(self.target, "shape", None) or np.shape(self.target))
+        if shape != (self.camera.height, self.camera.width):
+            raise SketchError(f"keyframe target has shape {shape}, but its camera is "
+                              f"{self.camera.width}x{self.camera.height} (needs shape (H, W))")
+        if not isinstance(self.name, str):
+            raise SketchError(f"keyframe name must be a string, got {type(self.name).__name__}")
 
-    Format (paths relative to the JSON file)::
+
+def _frame_number(value, what: str, path: str | None = None) -> float:
+    """A frame number (time code) as a float: a finite int or float with |value| ≤ ``LIMITS.max_frame_number``."""
+    from .limits import check_limit
+
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise SketchError(f"{what} must be a number, got {_json_value(value)}", path=path)
+    if isinstance(value, (int, np.integer)):
+        check_limit(abs(int(value)), "max_frame_number", f"{what} (absolute value)", path=path)
+    value = float(value)
+    if not np.isfinite(value):
+        raise SketchError(f"{what} must be finite, got {value!r}", path=path)
+    check_limit(abs(value), "max_frame_number", f"{what} (absolute value)", path=path)
+    return value
+
+
+def _json_value(value) -> str:
+    """A JSON value for a one-line message (long or nested values elided)."""
+    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 64:
+        return f"an integer of {value.bit_length()} bits"
+    text = repr(value) if isinstance(value, (str, int, float, bool, type(None))) else type(value).__name__
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _file_entry(entry: dict, key: str, where: str, path: str) -> str:
+    """A file name written in a keyframe entry: a non-empty string usable as a path."""
+    value = entry[key]
+    if not isinstance(value, str) or not value:
+        raise SketchError(f"{where}.{key} must be a non-empty file name, got {_json_value(value)}", path=path)
+    try:
+        os.fsencode(value)
+    except UnicodeEncodeError:
+        raise SketchError(f"{where}.{key} is not a valid file name (unencodable characters)", path=path) from None
+    if "\x00" in value:
+        raise SketchError(f"{where}.{key} is not a valid file name (it holds a NUL character)", path=path)
+    return value
+
+
+def load_keyframes(path: str | os.PathLike, *, confine: str | os.PathLike | None = None
+                   ) -> tuple[list[Keyframe], dict]:
+    """Read a keyframe JSON file and the cameras and sketches it names.
+
+    Format (paths relative to the JSON file's folder)::
 
         {"fps": 24, "rest_frame": 0,
          "keys": [{"frame": 12, "camera": "cam.json", "sketch": "key12.svg"},
-                  {"frame": 24, "camera": "cam.json", "sketch": "key24.png"}]}
+                  {"frame": 24, "camera": "cam.json", "sketch": "key24.png", "name": "up"}]}
 
-    ``rest_frame`` (optional, null for none) is a frame held at the rest pose. Returns the keys sorted by
-    frame and the remaining settings (``fps``, ``rest_frame``).
+    ``rest_frame`` (optional, null for none) is a frame held at the rest pose; ``fps`` (optional, default
+    24) must be positive. Frame numbers are finite numbers with |frame| ≤ ``LIMITS.max_frame_number``; at most
+    ``LIMITS.max_keyframes`` keys; no two keys (nor the rest frame) share a frame. The file is read within
+    ``LIMITS.max_text_bytes`` and ``max_nesting_depth``.
+
+    Args:
+        path: The keyframe JSON file.
+        confine: A folder every file read must lie in (the keyframe file, and each camera and sketch it names,
+            symlinks followed); absolute entries and entries that climb out with ``..`` are errors. None:
+            entries resolve relative to the file's folder (absolute ones are used as written).
+
+    Returns:
+        The keys sorted by frame, and the settings ``{"fps": float, "rest_frame": float | int | None}``.
+
+    Raises:
+        SketchError: the file is missing or not valid JSON, or a field is missing or wrongly typed; the message
+            names the file and the entry (``keys[2].frame``). Errors of a named camera or sketch name that file.
+        ConfinementError: a named file lies outside ``confine``.
+        LimitError: too many keys, or a frame number beyond ``LIMITS.max_frame_number``.
     """
+    from .confine import check_confined, resolve_relative_entry
+    from .json_io import read_json
+    from .limits import check_limit
+
     path = os.fspath(path)
-    try:
-        with open(path, encoding="utf-8") as handle:
-            data = json.load(handle)
-    except FileNotFoundError:
-        raise SketchError("keyframe file does not exist", path=path) from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise SketchError(f"not valid JSON: {exc}", path=path) from None
-    if not isinstance(data, dict) or not isinstance(data.get("keys"), list) or not data["keys"]:
-        raise SketchError('keyframe JSON needs a non-empty "keys" list', path=path)
-    base = os.path.dirname(os.path.abspath(path))
+    check_confined(path, confine, what="keyframe file")
+    data = read_json(path, what="keyframe file", error=SketchError)
+    if not isinstance(data, dict):
+        raise SketchError(f'keyframe JSON must be an object with a "keys" list, got {_json_value(data)}', path=path)
+    entries = data.get("keys")
+    if not isinstance(entries, list) or not entries:
+        raise SketchError(f'keyframe JSON needs a non-empty "keys" list, got {_json_value(entries)}', path=path)
+    check_limit(len(entries), "max_keyframes", "keyframes", path=path)
+    fps = data.get("fps", 24.0)
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not 0 < fps < float("inf"):
+        raise SketchError(f"fps must be a positive number, got {_json_value(fps)}", path=path)
+    rest_frame = data.get("rest_frame", 0)
+    if rest_frame is not None:
+        checked = _frame_number(rest_frame, "rest_frame", path)
+        rest_frame = rest_frame if isinstance(rest_frame, int) else checked  # an int stays an int
+    parsed, first_at = [], {}
+    for index, entry in enumerate(entries):
+        where = f"keys[{index}]"
+        if not isinstance(entry, dict):
+            raise SketchError(f"{where} must be an object, got {_json_value(entry)}", path=path)
+        missing = [key for key in ("frame", "camera", "sketch") if key not in entry]
+        if missing:
+            raise SketchError(f'{where} needs "frame", "camera" and "sketch" (missing {", ".join(missing)})',
+                              path=path)
+        frame = _frame_number(entry["frame"], f"{where}.frame", path)
+        if frame in first_at:
+            raise SketchError(f"{where}.frame {frame:g} repeats keys[{first_at[frame]}].frame (two keys share a "
+                              "frame)", path=path)
+        if rest_frame is not None and frame == rest_frame:
+            raise SketchError(f"{where}.frame {frame:g} is also the rest_frame", path=path)
+        first_at[frame] = index
+        name = entry.get("name", f"key{index}")
+        if not isinstance(name, str):
+            raise SketchError(f"{where}.name must be a string, got {_json_value(name)}", path=path)
+        camera_file = resolve_relative_entry(_file_entry(entry, "camera", where, path), path, confine,
+                                             what=f"{where}.camera")
+        sketch_file = resolve_relative_entry(_file_entry(entry, "sketch", where, path), path, confine,
+                                             what=f"{where}.sketch")
+        parsed.append((frame, camera_file, sketch_file, name))
+    cameras: dict[str, Camera] = {}
     keys = []
-    for index, entry in enumerate(data["keys"]):
-        if not isinstance(entry, dict) or not {"frame", "camera", "sketch"} <= set(entry):
-            raise SketchError(f'key {index} needs "frame", "camera" and "sketch"', path=path)
-        if isinstance(entry["frame"], bool) or not isinstance(entry["frame"], (int, float)):
-            raise SketchError(f"key {index}: frame must be a number, got {entry['frame']!r}", path=path)
-        camera = Camera.from_json(os.path.join(base, entry["camera"]))
-        target = load_sketch(os.path.join(base, entry["sketch"]), camera.width, camera.height)
-        keys.append(Keyframe(float(entry["frame"]), camera, target, str(entry.get("name", f"key{index}"))))
+    for frame, camera_file, sketch_file, name in parsed:
+        if camera_file not in cameras:
+            cameras[camera_file] = Camera.from_json(camera_file)
+        camera = cameras[camera_file]
+        keys.append(Keyframe(frame, camera, load_sketch(sketch_file, camera.width, camera.height), name))
     keys.sort(key=lambda k: k.frame)
-    frames = [k.frame for k in keys]
-    if len(set(frames)) != len(frames):
-        raise SketchError(f"two keys share a frame: {frames}", path=path)
-    settings = {"fps": float(data.get("fps", 24.0)), "rest_frame": data.get("rest_frame", 0)}
-    if settings["rest_frame"] is not None and settings["rest_frame"] in frames:
-        raise SketchError(f"rest_frame {settings['rest_frame']} is also a keyframe", path=path)
+    settings = {"fps": float(fps), "rest_frame": rest_frame}
     return keys, settings
 
 
@@ -103,14 +204,20 @@ class Animation:
         splats: Rest splats.
         cage: Rest cage (``vertices`` (V, 3), ``faces`` (F, 3), outward).
         kind: Cage coordinates (``"green"`` or ``"mvc"``).
-        outside: Policy for splats outside the cage (see :class:`warpcage.coordinates.CageMap`).
+        outside: Policy for splats outside the cage (see :class:`warpcage.coordinates.CageMap`); the default
+            None follows strays rigidly but raises :class:`~warpcage.errors.CageError` naming the cage's file
+            when more than half of the opacity lies outside.
         device: Warp device for the per-frame deformation.
+
+    Frames are deformed with the exact factorisation of :func:`warpcage.deform.deform_with_map`: a frame
+    whose cage is the rest cage gives back the rest splats.
     """
 
     def __init__(self, splats: GaussianSplats, cage, *, kind: Literal["green", "mvc"] = "green",
-                 outside: Literal["error", "rigid", "drop"] = "rigid", device=None):
+                 outside: Literal["error", "rigid", "drop"] | None = None, device=None):
         self.splats = splats
-        self.cage = Cage(np.asarray(cage.vertices, dtype=np.float64), np.asarray(cage.faces, dtype=np.int32))
+        self.cage = Cage(np.asarray(cage.vertices, dtype=np.float64), np.asarray(cage.faces, dtype=np.int32),
+                         source_path=getattr(cage, "source_path", None))  # names the cage file in errors
         self.kind, self.outside, self.device = kind, outside, device
         self.keys: dict[float, np.ndarray] = {}
         self.key_cameras: dict[float, tuple[str, Camera]] = {}
@@ -133,7 +240,7 @@ class Animation:
     def from_keyframes(cls, splats: GaussianSplats, cage, keyframes: Sequence[Keyframe], *,
                        rest_frame: float | None = 0.0, warm_start: bool = True, mode: str = "dnjf",
                        iterations: int = 2000, weights: LossWeights = LossWeights(), kind: str = "green",
-                       outside: str = "rigid", device=None, progress: bool = True) -> "Animation":
+                       outside: str | None = None, device=None, progress: bool = True) -> "Animation":
         """Optimise every keyframe and return the animation of their cages.
 
         Args:
@@ -146,7 +253,7 @@ class Animation:
             iterations: Most Adam iterations per key.
             weights: Loss weights.
             kind: Cage coordinates.
-            outside: Policy for splats outside the cage.
+            outside: Policy for splats outside the cage (None: rigid, unless most of the opacity is outside).
             device: Warp device.
             progress: Print progress lines.
         """
@@ -199,9 +306,13 @@ class Animation:
     def splats_at(self, frame: float, *, interpolation: Interpolation = "jacobian") -> GaussianSplats:
         """The deformed splats at ``frame`` (covariances J Σ Jᵀ, SH rotated), computed on the device."""
         if self._cage_map is None:
-            self._cage_map = CageMap(self.splats.means, self.cage, kind=self.kind, outside=self.outside,
-                                     device=self.device)
+            self._cage_map = self._bind()
         return deform_with_map(self.splats, self._cage_map, self.cage_at(frame, interpolation=interpolation))[0]
+
+    def _bind(self) -> CageMap:
+        """The map of the rest splats to the rest cage, built once for every frame."""
+        return CageMap(self.splats.means, self.cage, kind=self.kind, outside=self.outside, device=self.device,
+                       weights=self.splats.opacities)
 
     def frames(self, step: float = 1.0) -> np.ndarray:
         """Time codes from the first to the last key, ``step`` apart (the last key always included)."""
@@ -236,8 +347,7 @@ class Animation:
         codes = self.frames(step)
         cages = [self.cage_at(t, interpolation=interpolation) for t in codes]
         if self._cage_map is None:
-            self._cage_map = CageMap(self.splats.means, self.cage, kind=self.kind, outside=self.outside,
-                                     device=self.device)
+            self._cage_map = self._bind()
         frames = [deform_with_map(self.splats, self._cage_map, vertices)[0] for vertices in cages]
         if ply_sequence is not None:
             os.makedirs(ply_sequence, exist_ok=True)

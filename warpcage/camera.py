@@ -16,11 +16,22 @@ from typing import Sequence
 import numpy as np
 
 from .atomic_file import atomic_output
-from .errors import CameraError
+from .errors import CameraError, WarpcageError
+from .json_io import read_json
+from .limits import check_limit
 
 __all__ = ["Camera"]
 
 _JSON_KEYS = ("width", "height", "fx", "fy", "cx", "cy", "world_to_camera")
+_MAX_MAGNITUDE = 1e12  # largest intrinsic (pixels) or pose entry (scene units) accepted
+
+
+def _short(value) -> str:
+    """A value for a one-line message (long ones elided)."""
+    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 64:
+        return f"an integer of {value.bit_length()} bits"
+    text = repr(value) if isinstance(value, (str, int, float, bool, type(None), np.generic)) else type(value).__name__
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -35,6 +46,12 @@ class Camera:
         cx: Principal point x, pixels (image centre is width / 2).
         cy: Principal point y, pixels.
         world_to_camera: Rigid 4×4 world-to-camera transform (OpenCV camera frame), float64.
+
+    Raises:
+        CameraError: a field of the wrong type, non-positive sizes or focal lengths, non-finite intrinsics or
+            pose (or beyond ±1e12), or a pose that is not rigid.
+        LimitError: width or height above ``LIMITS.max_image_side``, or width × height above
+            ``LIMITS.max_image_pixels`` (:data:`warpcage.limits.LIMITS`).
     """
 
     width: int
@@ -48,16 +65,24 @@ class Camera:
     def __post_init__(self) -> None:
         for name in ("width", "height"):
             value = getattr(self, name)
-            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value <= 0:
-                raise CameraError(f"{name} must be a positive integer, got {value!r}")
+            if not isinstance(value, (int, np.integer)) or isinstance(value, (bool, np.bool_)) or value <= 0:
+                raise CameraError(f"{name} must be a positive integer, got {_short(value)}")
+            check_limit(int(value), "max_image_side", f"camera {name} in pixels")
             object.__setattr__(self, name, int(value))
+        check_limit(self.width * self.height, "max_image_pixels", "camera pixels (width x height)")
         for name in ("fx", "fy", "cx", "cy"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-                raise CameraError(f"{name} must be a number, got {value!r}")
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.floating, np.integer)):
+                raise CameraError(f"{name} must be a number, got {_short(value)}")
+            try:
+                value = float(value)
+            except OverflowError:  # an int beyond the float range
+                value = math.inf
             if not math.isfinite(value):
-                raise CameraError(f"{name} must be finite, got {value!r}")
-            object.__setattr__(self, name, float(value))
+                raise CameraError(f"{name} must be finite, got {_short(getattr(self, name))}")
+            if abs(value) > _MAX_MAGNITUDE:
+                raise CameraError(f"{name} must be within ±{_MAX_MAGNITUDE:g}, got {value:g}")
+            object.__setattr__(self, name, value)
         if self.fx <= 0 or self.fy <= 0:
             raise CameraError(f"focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
         try:
@@ -68,10 +93,14 @@ class Camera:
             raise CameraError(f"world_to_camera must be 4x4, got shape {matrix.shape}")
         if not np.all(np.isfinite(matrix)):
             raise CameraError("world_to_camera has non-finite entries")
+        if np.abs(matrix).max() > _MAX_MAGNITUDE:
+            raise CameraError(f"world_to_camera has entries beyond ±{_MAX_MAGNITUDE:g} (a translation that far "
+                              "out overflows projections)")
         if not np.allclose(matrix[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6):
             raise CameraError(f"world_to_camera's last row must be [0, 0, 0, 1], got {matrix[3].tolist()}")
         rot = matrix[:3, :3]
-        if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-4) or np.linalg.det(rot) < 0:
+        if np.abs(rot).max() > 1.0 + 1e-3 or not np.allclose(rot @ rot.T, np.eye(3), atol=1e-4) \
+                or np.linalg.det(rot) < 0:  # (entries of a rotation are within [-1, 1]: no overflow below)
             raise CameraError("world_to_camera's upper 3x3 block must be a rotation (orthonormal, det +1)")
         matrix.setflags(write=False)
         object.__setattr__(self, "world_to_camera", matrix)
@@ -271,16 +300,33 @@ class Camera:
 
     @classmethod
     def from_dict(cls, data: dict, *, path: str | os.PathLike | None = None) -> "Camera":
-        """Camera from a dict as written by :meth:`to_dict`; errors name ``path`` when given."""
+        """Camera from a dict as written by :meth:`to_dict` (JSON types: ints, numbers, a 4×4 list of lists).
+
+        Raises:
+            CameraError: not an object, a missing or wrongly typed field, or invalid values; names ``path``
+                (when given) and the field.
+            LimitError: width, height or their product above ``LIMITS.max_image_side`` / ``max_image_pixels``.
+        """
         if not isinstance(data, dict):
             raise CameraError(f"camera JSON must be an object, got {type(data).__name__}", path=path)
         missing = [key for key in _JSON_KEYS if key not in data]
         if missing:
             raise CameraError(f"camera JSON is missing key(s): {', '.join(missing)}", path=path)
+        for key in ("width", "height"):
+            if isinstance(data[key], bool) or not isinstance(data[key], int):
+                raise CameraError(f"{key} must be a positive integer, got {_short(data[key])}", path=path)
+        for key in ("fx", "fy", "cx", "cy"):
+            if isinstance(data[key], bool) or not isinstance(data[key], (int, float)):
+                raise CameraError(f"{key} must be a number, got {_short(data[key])}", path=path)
+        matrix = data["world_to_camera"]
+        if not (isinstance(matrix, list) and len(matrix) == 4 and all(
+                isinstance(row, list) and len(row) == 4 and all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) for v in row) for row in matrix)):
+            raise CameraError("world_to_camera must be 4x4: a list of 4 rows of 4 numbers", path=path)
         try:
             return cls(**{key: data[key] for key in _JSON_KEYS})
-        except CameraError as exc:
-            raise CameraError(exc.reason, path=path) from None
+        except WarpcageError as exc:
+            raise type(exc)(exc.reason, path=path) from None
 
     def to_json(self, path: str | os.PathLike) -> None:
         """Write the camera as JSON (atomically)."""
@@ -290,12 +336,12 @@ class Camera:
 
     @classmethod
     def from_json(cls, path: str | os.PathLike) -> "Camera":
-        """Read a camera JSON file written by :meth:`to_json` (or by hand with the same keys)."""
-        try:
-            with open(path, encoding="utf-8") as handle:
-                data = json.load(handle)
-        except FileNotFoundError:
-            raise CameraError("camera file does not exist", path=path) from None
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise CameraError(f"not valid JSON: {exc}", path=path) from None
-        return cls.from_dict(data, path=path)
+        """Read a camera JSON file written by :meth:`to_json` (or by hand with the same keys).
+
+        The file is read within ``LIMITS.max_text_bytes`` and ``max_nesting_depth`` (:mod:`warpcage.json_io`).
+
+        Raises:
+            CameraError: the file is missing, unreadable, not valid JSON, or not a valid camera; names the file.
+            LimitError: the file or the image size is above its bound in :data:`warpcage.limits.LIMITS`.
+        """
+        return cls.from_dict(read_json(path, what="camera file", error=CameraError), path=path)

@@ -13,15 +13,25 @@ Loops are closed polygons, shape [M, 2] float64 (x, y), the closing point not re
 boundaries have a positive shoelace area ½·Σ(x_k·y_{k+1} − x_{k+1}·y_k) in these y-down coordinates (they run
 clockwise as displayed), holes a negative one; so both the even-odd and the nonzero fill rule fill them right.
 
-Polygons are rasterised with anti-aliasing by exact horizontal span coverage on 16 sub-scanlines per pixel row,
-split again at vertex heights (exact total area), curves flattened to within 0.02 pixel.
+Polygons are rasterised with anti-aliasing by exact area coverage: edges are walked through 16 sub-rows per
+pixel row, each pixel gets the exact integral of the winding number over it and the fill rule folds it, which is
+exact for loops that do not cross; where loops cross or overlap within a pixel, the same is done per 1 × 1/16
+cell and, where even that is ambiguous, from the cell's middle line (see :func:`rasterize_loops`). Memory is
+O(H·W + E) for E edges. Curves are flattened to within 0.02 pixel.
+
+Every size read from a sketch is bounded before anything is allocated (:data:`warpcage.limits.LIMITS`): the
+requested and the image's declared width, height and pixel count (``max_image_side``, ``max_image_pixels``,
+checked from the image header before decoding), JSON and SVG file sizes (``max_text_bytes``), JSON and SVG
+nesting depth (``max_nesting_depth``) and polyline / flattened SVG vertex counts (``max_polyline_vertices``).
 """
 
 from __future__ import annotations
 
 import io
 import json
+import math
 import os
+import warnings
 from typing import Literal, Sequence
 from xml.sax.saxutils import quoteattr
 
@@ -29,7 +39,9 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from .atomic_file import atomic_output
-from .errors import SketchError
+from .errors import LimitError, SketchError, WarpcageError, WarpcageWarning
+from .json_io import open_input_file, parse_json
+from .limits import LIMITS, check_limit
 from .sketch_svg import FILL_RULES, distinct_points, svg_shapes
 
 __all__ = [
@@ -47,7 +59,13 @@ SketchKind = Literal["auto", "mask", "outline", "polyline", "svg"]
 FillRule = Literal["evenodd", "nonzero"]
 
 _KINDS = ("auto", "mask", "outline", "polyline", "svg")
-_SUBROWS = 16  # sub-scanlines per pixel row of the rasteriser
+#: Image formats a sketch may be (Pillow plugins); others (EPS through Ghostscript, PSD, ...) are refused.
+_IMAGE_FORMATS = ("PNG", "JPEG", "BMP", "GIF", "TIFF", "WEBP", "PPM", "TGA")
+_SNIFF_BYTES = 65536  # bytes read to tell a JSON or SVG sketch from an image
+_MAX_COORDINATE = 1e12  # loop coordinates beyond this many pixels are refused (no shape is that far out)
+_SUBROWS = 16  # sub-rows per pixel row of the rasteriser
+_BAND_CELLS = 1 << 20  # rasteriser cells per band of sub-rows (8 MiB of float64)
+_BAND_PIECES = 1 << 16  # edge pieces per band of sub-rows and per vectorised batch
 
 
 # ================================================================================================ loading
@@ -64,7 +82,7 @@ def load_sketch(
     Formats (``kind="auto"`` picks by extension ``.json`` / ``.svg``, else by content: ``{`` starts a JSON,
     ``<svg`` an SVG, anything else is read as an image):
 
-    * **Image** (PNG, JPEG, ...). If it has an alpha channel that varies (max − min > 0.5), the alpha is the
+    * **Image** (PNG, JPEG, BMP, GIF, TIFF, WebP, PPM/PGM, TGA; other formats are refused). If it has an alpha channel that varies (max − min > 0.5), the alpha is the
       mask (opaque = object) and colours are ignored. Otherwise its luminance is used, with polarity chosen by
       the image border: when the median of the outermost pixel ring is light, the drawing is dark-on-light
       (black shape on white paper) and is inverted. ``invert`` forces the polarity either way. Levels are then
@@ -93,7 +111,8 @@ def load_sketch(
       image and must have the camera's aspect ratio to within 1 %. Hidden elements (``display:none``,
       ``visibility:hidden``), ``defs``/``clipPath``/``mask`` content, ``image`` (a reference picture to trace
       over) and ``text`` are ignored; ``use`` and nested ``svg`` raise. Inline ``style`` attributes are read,
-      ``<style>`` sheets are not.
+      ``<style>`` sheets are not. Encodings: UTF-8 (default), UTF-16 with a byte-order mark, US-ASCII,
+      ISO-8859-1/-15, Windows-1252; DTD internal subsets and entity declarations are refused.
 
     Args:
         path: Sketch file.
@@ -109,25 +128,32 @@ def load_sketch(
     Raises:
         SketchError: unreadable file, wrong size or aspect, inconsistent JSON, unsupported SVG content, an
             outline that encloses nothing, or an empty / full-frame result; the message names the file.
+        LimitError: the requested size, the image's declared size, the file size, the nesting depth or the
+            vertex count is above its bound in :data:`warpcage.limits.LIMITS`.
     """
-    try:
-        width, height = _check_size(width, height)
-    except SketchError as exc:
-        raise SketchError(exc.reason, path=path) from None
+    if not isinstance(path, (str, os.PathLike)):
+        raise SketchError(f"the sketch path must be a str or os.PathLike, got {type(path).__name__}")
+    width, height = _check_size(width, height, path)
     if kind not in _KINDS:
         raise SketchError(f"kind must be one of {_KINDS}, got {kind!r}", path=path)
     try:
-        with open(path, "rb") as handle:
-            data = handle.read()
+        with open_input_file(path, what="sketch file", error=SketchError) as handle:
+            size = os.fstat(handle.fileno()).st_size
+            head = handle.read(_SNIFF_BYTES)
+            fmt = _sniff_format(os.fspath(path), head) if kind == "auto" else kind
+            if fmt in ("polyline", "svg"):
+                check_limit(size, "max_text_bytes", f"{fmt} sketch size in bytes", path=path)
+                data = head + handle.read(LIMITS.max_text_bytes + 1 - len(head))
+            else:
+                handle.seek(0)
+                coverage = _load_image(handle, width, height, path, fmt if fmt != "image" else "auto", invert)
     except OSError as exc:
         raise SketchError(f"cannot read sketch file: {exc.strerror or exc}", path=path) from None
-    fmt = _sniff_format(os.fspath(path), data) if kind == "auto" else kind
     if fmt == "polyline":
         coverage = _load_polyline_json(data, width, height, path)
     elif fmt == "svg":
+        check_limit(len(data), "max_text_bytes", "svg sketch size in bytes", path=path)
         coverage = _coverage(svg_shapes(data, width, height, path), width, height)
-    else:
-        coverage = _load_image(data, width, height, path, fmt if fmt != "image" else "auto", invert)
     if not np.any(coverage >= 0.5):
         raise SketchError("the sketch is empty: no pixel is at least half inside the silhouette", path=path)
     if np.all(coverage >= 0.5):
@@ -136,41 +162,70 @@ def load_sketch(
     return coverage.astype(np.float32)
 
 
-def _sniff_format(path: str, data: bytes) -> str:
+def _sniff_format(path: str, head: bytes) -> str:
     extension = os.path.splitext(path)[1].lower()
     if extension == ".json":
         return "polyline"
     if extension == ".svg":
         return "svg"
-    head = data[:4096].lstrip(b"\xef\xbb\xbf \t\r\n")
-    if head.startswith(b"{"):
+    start = head[:4096].lstrip(b"\xef\xbb\xbf \t\r\n")
+    if start.startswith(b"{"):
         return "polyline"
-    if head.startswith(b"<") and b"<svg" in data[:65536]:
+    if start.startswith(b"<") and b"<svg" in head:
         return "svg"
     return "image"
 
 
-def _check_size(width: int, height: int) -> tuple[int, int]:
+def _check_size(width: int, height: int, path=None) -> tuple[int, int]:
+    """Width and height as ints, positive and within ``LIMITS`` (errors name ``path`` when given)."""
     for name, value in (("width", width), ("height", height)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
-            raise SketchError(f"{name} must be a positive integer, got {value!r}")
+            raise SketchError(f"{name} must be a positive integer, got {value!r}", path=path)
+        check_limit(int(value), "max_image_side", f"sketch {name} in pixels", path=path)
+    check_limit(int(width) * int(height), "max_image_pixels", "sketch pixels (width x height)", path=path)
     return int(width), int(height)
 
 
 # ------------------------------------------------------------------------------------------------ images
-def _load_image(data: bytes, width: int, height: int, path, kind: str, invert: bool | None) -> np.ndarray:
+def _load_image(handle, width: int, height: int, path, kind: str, invert: bool | None) -> np.ndarray:
+    """Decode an image sketch after checking its declared size (the header) against the limits and the camera."""
     try:
-        with Image.open(io.BytesIO(data)) as image:
-            image.load()
-            values, from_alpha = _image_values(image)
-    except (UnidentifiedImageError, OSError, ValueError, Image.DecompressionBombError) as exc:
-        raise SketchError(f"not a readable image: {exc}", path=path) from None
-    image_h, image_w = values.shape
-    if (image_w, image_h) != (width, height) and not (
-        abs(image_h - image_w * height / width) <= 1.0 or abs(image_w - image_h * width / height) <= 1.0
-    ):
-        raise SketchError(f"image is {image_w}x{image_h} but the camera is {width}x{height}, and the aspect "
-                          "ratios differ; crop or pad the drawing to the camera's aspect ratio", path=path)
+        with warnings.catch_warnings(record=True) as decoder_warnings:
+            warnings.simplefilter("always")
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # the limits below are ours
+            with Image.open(handle, formats=_IMAGE_FORMATS) as image:
+                image_w, image_h = image.size
+                check_limit(image_w, "max_image_side", "sketch image width in pixels", path=path)
+                check_limit(image_h, "max_image_side", "sketch image height in pixels", path=path)
+                check_limit(image_w * image_h, "max_image_pixels", "sketch image pixels", path=path)
+                if min(image_w, image_h) < 1:
+                    raise SketchError(f"image declares an empty size {image_w}x{image_h}", path=path)
+                if (image_w, image_h) != (width, height) and not (
+                    abs(image_h - image_w * height / width) <= 1.0 or abs(image_w - image_h * width / height) <= 1.0
+                ):
+                    raise SketchError(f"image is {image_w}x{image_h} but the camera is {width}x{height}, and the "
+                                      "aspect ratios differ; crop or pad the drawing to the camera's aspect ratio",
+                                      path=path)
+                image.load()
+                values, from_alpha = _image_values(image)
+    except WarpcageError:
+        raise
+    except Image.DecompressionBombError:  # Pillow refuses > 2·MAX_IMAGE_PIXELS itself, before we see the size
+        pillow_bound = 2 * (Image.MAX_IMAGE_PIXELS or 0)
+        if LIMITS.max_image_pixels < pillow_bound:
+            raise LimitError(f"sketch image pixels: more than {pillow_bound:,}, above the limit max_image_pixels="
+                             f"{LIMITS.max_image_pixels:,}", path=path) from None
+        raise SketchError(f"image declares more than {pillow_bound:,} pixels, Pillow's decompression-bomb limit",
+                          path=path) from None
+    except UnidentifiedImageError:
+        raise SketchError(f"not a readable image (supported: {', '.join(_IMAGE_FORMATS)})", path=path) from None
+    except Exception as exc:  # a third-party decoder on untrusted bytes: any failure is a bad file
+        raise SketchError(f"not a readable image: {_one_line(exc)}", path=path) from None
+    for message in dict.fromkeys(_one_line(w.message) for w in decoder_warnings):  # as warpcage warnings
+        warnings.warn(WarpcageWarning(f"image decoder: {message}", path=path), stacklevel=3)
+    if values.shape != (image_h, image_w):
+        raise SketchError(f"image decodes to {values.shape[1]}x{values.shape[0]}, not the declared "
+                          f"{image_w}x{image_h}", path=path)
     if invert is None:
         invert = not from_alpha and float(np.median(values[_border_mask(values.shape)])) > 0.5
     if invert:
@@ -197,6 +252,10 @@ def _load_image(data: bytes, width: int, height: int, path, kind: str, invert: b
         resized = Image.fromarray(values.astype(np.float32)).resize((width, height), method)
         values = np.clip(np.asarray(resized, dtype=np.float64), 0.0, 1.0)
     return values
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 def _image_values(image: Image.Image) -> tuple[np.ndarray, bool]:
@@ -275,40 +334,53 @@ def _is_thin(ink: np.ndarray) -> bool:
 
 # ------------------------------------------------------------------------------------------------ polyline JSON
 def _load_polyline_json(data: bytes, width: int, height: int, path) -> np.ndarray:
-    try:
-        doc = json.loads(data.decode("utf-8-sig"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise SketchError(f"not valid polyline JSON: {exc}", path=path) from None
+    doc = parse_json(data, path=path, what="polyline JSON", error=SketchError)
     if not isinstance(doc, dict):
         raise SketchError("polyline JSON must be an object with keys width, height, loops", path=path)
     for key, expected in (("width", width), ("height", height)):
         value = doc.get(key)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise SketchError(f"polyline JSON needs a numeric {key!r}, got {value!r}", path=path)
+            raise SketchError(f"polyline JSON needs a numeric {key!r}, got {_short(value)}", path=path)
         if value != expected:
-            raise SketchError(f"polyline JSON is for a {doc.get('width')}x{doc.get('height')} image but the "
-                              f"camera is {width}x{height}", path=path)
+            raise SketchError(f"polyline JSON is for a {_short(doc.get('width'))}x{_short(doc.get('height'))} "
+                              f"image but the camera is {width}x{height}", path=path)
     rule = doc.get("fill_rule", "evenodd")
-    if rule not in FILL_RULES:
-        raise SketchError(f"fill_rule must be one of {FILL_RULES}, got {rule!r}", path=path)
+    if not isinstance(rule, str) or rule not in FILL_RULES:
+        raise SketchError(f"fill_rule must be one of {FILL_RULES}, got {_short(rule)}", path=path)
     raw_loops = doc.get("loops")
     if not isinstance(raw_loops, list) or not raw_loops:
         raise SketchError("polyline JSON needs a non-empty list 'loops' of [[x, y], ...] loops", path=path)
+    total = 0
+    for index, raw in enumerate(raw_loops):
+        if not isinstance(raw, list):
+            raise SketchError(f"loops[{index}] is not a list of [x, y] number pairs", path=path)
+        total += len(raw)
+        check_limit(total, "max_polyline_vertices", "polyline vertices (all loops)", path=path)
     loops = []
     for index, raw in enumerate(raw_loops):
         try:
-            loop = np.array(raw, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise SketchError(f"loop {index} is not a list of [x, y] number pairs", path=path) from None
-        if loop.ndim != 2 or loop.shape[1] != 2:
-            raise SketchError(f"loop {index} must be a list of [x, y] pairs, got shape {loop.shape}", path=path)
-        if not np.all(np.isfinite(loop)):
-            raise SketchError(f"loop {index} has non-finite coordinates", path=path)
+            loop = np.array(raw)
+        except (TypeError, ValueError, OverflowError):
+            loop = np.zeros(0)
+        if loop.dtype.kind not in "iuf" or loop.ndim != 2 or loop.shape[1] != 2:
+            raise SketchError(f"loops[{index}] must be a list of [x, y] number pairs", path=path)
+        loop = loop.astype(np.float64)
+        if not np.all(np.abs(loop) <= _MAX_COORDINATE):
+            raise SketchError(f"loops[{index}] has coordinates beyond ±{_MAX_COORDINATE:g} pixels", path=path)
         loop = distinct_points(loop)
         if len(loop) < 3:
-            raise SketchError(f"loop {index} has {len(loop)} distinct points; a loop needs at least 3", path=path)
+            raise SketchError(f"loops[{index}] has {len(loop)} distinct points; a loop needs at least 3",
+                              path=path)
         loops.append(loop)
     return _coverage([(loops, rule)], width, height)
+
+
+def _short(value) -> str:
+    """A JSON value for a one-line message (long or nested values elided)."""
+    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 64:
+        return f"an integer of {value.bit_length()} bits"
+    text = repr(value) if isinstance(value, (str, int, float, bool, type(None))) else type(value).__name__
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
 # ================================================================================================ rasterising
@@ -317,9 +389,11 @@ def rasterize_loops(
 ) -> np.ndarray:
     """Anti-aliased coverage of closed polygon loops.
 
-    Each pixel's value is the fraction of its area inside the loops, from exact horizontal spans on 16
-    sub-scanlines per row split again at every vertex: the total area is exact, axis-aligned edges are exact
-    per pixel, slanted ones within ~1/16 of a row. Parts outside the image are clipped.
+    Each pixel's value is the fraction of its area inside the loops. It is exact (to round-off) for loops that
+    do not cross or overlap — any number of outer boundaries and holes. Where loops cross or overlap inside a
+    pixel, it is exact per 1 × 1/16-pixel cell crossed by one winding boundary, and elsewhere within such a
+    cell's area (the inside length of the cell's middle line). Parts outside the image are clipped. Memory is
+    O(H·W + E) for E edges; time grows with the sub-rows and columns the edges cross.
 
     Args:
         loops: Closed polygons in pixel coordinates (x right, y down, centres at +0.5), each shape [M, 2],
@@ -330,6 +404,11 @@ def rasterize_loops(
 
     Returns:
         Coverage, shape [H, W], float64 in [0, 1].
+
+    Raises:
+        SketchError: a loop is not a finite [M, 2] array with M ≥ 3 (coordinates within ±1e12 pixels), or an
+            unknown fill rule.
+        LimitError: the size or the total vertex count is above its bound in :data:`warpcage.limits.LIMITS`.
     """
     width, height = _check_size(width, height)
     if fill_rule not in FILL_RULES:
@@ -338,62 +417,248 @@ def rasterize_loops(
 
 
 def _coverage(shapes: Sequence[tuple[Sequence[np.ndarray], str]], width: int, height: int) -> np.ndarray:
-    """Union of shapes (loops, fill rule) by exact horizontal spans on weighted sub-scanlines.
+    """Union of shapes (loops, fill rule): exact area coverage where the loops do not cross.
 
-    The rows [0, H] are cut into strips at every 1/16 pixel and at every vertex height; each strip is sampled at
-    its middle and weighted by its height. Between vertices a span's ends move linearly in y, so the midpoint
-    rule makes the total area exact and a pixel's coverage exact up to where an edge crosses a pixel column
-    inside a strip (≤ 1/16 of a row).
+    Each pixel row is cut into 16 sub-rows. Every edge is walked through the sub-rows and pixel columns it
+    crosses and adds, to each pixel it passes, the exact signed area between it and the pixel's right side
+    (and its full height to the pixels further right, through a cumulative sum along the row): each pixel gets
+    the exact integral of the winding number over it. The fill rule folds that integral (nonzero:
+    min(|w|, 1), even-odd: distance of w to the nearest even number), which is exact wherever the winding
+    takes two consecutive values — everywhere for loops that do not cross or overlap. Where the crossings of
+    the sub-rows' middle lines show more winding values (crossing or overlapping loops), the same is done per
+    1 × 1/16-pixel cell, and a cell whose middle line still shows more values gets the inside length of that
+    line. Shapes are united per pixel (sum clipped at 1).
+
+    Memory is O(H·W + E): sub-rows are processed in bands holding a bounded number of cells and edge pieces
+    (a band may be a single sub-row crossed by all E edges).
     """
-    segments, owners = [], []
-    for index, (loops, _) in enumerate(shapes):
-        for loop in loops:
-            segments.append(np.concatenate([loop, np.roll(loop, -1, axis=0)], axis=1))
-            owners.append(np.full(len(loop), index))
-    if not segments:
-        return np.zeros((height, width))
-    x0, y0, x1, y1 = np.concatenate(segments).T
-    owner = np.concatenate(owners)
-    breaks = np.unique(np.concatenate([np.arange(height * _SUBROWS + 1) / _SUBROWS,
-                                       y0[(y0 > 0) & (y0 < height)]]))
-    middle, weight = (breaks[:-1] + breaks[1:]) / 2, np.diff(breaks)
-    first = np.searchsorted(middle, np.minimum(y0, y1))  # an edge crosses the strips with y_min <= middle < y_max
-    counts = np.searchsorted(middle, np.maximum(y0, y1)) - first
-    edge = np.repeat(np.arange(len(x0)), counts)
-    if edge.size == 0:
-        return np.zeros((height, width))
-    strip = first[edge] + np.arange(edge.size) - np.repeat(np.cumsum(counts) - counts, counts)
-    y = middle[strip]
-    x = np.clip(x0[edge] + (y - y0[edge]) * (x1 - x0)[edge] / (y1 - y0)[edge], 0.0, float(width))
-    direction = np.where(y1 > y0, 1, -1)[edge]
-    order = np.lexsort((x, strip))
-    strip, x, direction, owner = strip[order], x[order], direction[order], owner[edge][order]
-    inside = np.zeros(strip.size, dtype=bool)
-    for index, (_, rule) in enumerate(shapes):  # loops are closed, so every strip's winding returns to 0
-        winding = np.cumsum(np.where(owner == index, direction, 0))
-        inside |= (winding != 0) if rule == "nonzero" else (winding % 2 != 0)
-    span = np.nonzero(inside[:-1])[0]
-    row_base = np.minimum(middle[strip[span]].astype(np.int64), height - 1) * (width + 2)
-    span_weight = weight[strip[span]]
-    accumulated = np.zeros(height * (width + 2))
-    for ends, sign in ((x[span], 1.0), (x[span + 1], -1.0)):  # g_a(i): fraction of pixel i right of a
-        column = np.floor(ends).astype(np.int64)
-        fraction = ends - column
-        for offset, share in ((0, 1.0 - fraction), (1, fraction)):
-            accumulated += np.bincount(row_base + column + offset, sign * span_weight * share,
-                                       minlength=accumulated.size)
-    coverage = np.cumsum(accumulated.reshape(height, width + 2), axis=1)[:, :width]
+    prepared = [edges for edges in (_shape_edges(loops, rule) for loops, rule in shapes) if edges is not None]
+    coverage = np.zeros((height, width))
+    if not prepared:
+        return coverage
+    rows = height * _SUBROWS
+    load = np.zeros(rows + 1)  # pieces per sub-row, as a difference array: 1 + columns crossed per sub-row
+    for edges in prepared:
+        first = np.clip(np.floor(edges.y_lo), 0, rows).astype(np.int64)
+        last = np.clip(np.ceil(edges.y_hi), 0, rows).astype(np.int64)
+        density = 1.0 + np.minimum(np.abs(edges.slope), width + 2.0)
+        load += np.bincount(first, density, minlength=rows + 1) - np.bincount(last, density, minlength=rows + 1)
+    cost = np.concatenate([[0.0], np.cumsum(np.cumsum(load)[:rows])])
+    start = 0
+    while start < rows:
+        by_pieces = int(np.searchsorted(cost, cost[start] + _BAND_PIECES, side="right")) - 1
+        end = min(rows, max(start + 1, min(by_pieces, start + max(1, _BAND_CELLS // (width + 2)))))
+        band = _Band(start, end, width)
+        for edges in prepared:
+            if edges.y_max > start and edges.y_min < end:
+                _add_shape(band, edges)
+        coverage[band.first_row : band.first_row + len(band.union)] += band.union
+        start = end
     return np.clip(coverage, 0.0, 1.0)
 
 
+class _Edges:
+    """Non-horizontal edges of one shape: x in pixels, y in sub-rows (16 per pixel row); its fill rule.
+
+    ``data`` rows: x0, y0, dx/dy, y_lo, y_hi, direction (+1 going down, −1 up), one column per edge.
+    """
+
+    def __init__(self, x0: np.ndarray, y0: np.ndarray, x1: np.ndarray, y1: np.ndarray, rule: str):
+        with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+            slope = (x1 - x0) / (y1 - y0)
+        slope[~np.isfinite(slope)] = 0.0  # |dy| below 1e-290 sub-rows: no area to speak of
+        self.y_lo, self.y_hi, self.slope, self.rule = np.minimum(y0, y1), np.maximum(y0, y1), slope, rule
+        self.data = np.stack([x0, y0, slope, self.y_lo, self.y_hi, np.where(y1 > y0, 1.0, -1.0)])
+        self.y_min, self.y_max = float(self.y_lo.min()), float(self.y_hi.max())
+        self.x_min, self.x_max = float(min(x0.min(), x1.min())), float(max(x0.max(), x1.max()))
+
+
+class _Band:
+    """Sub-rows ``start`` … ``end`` − 1 of the image and the shapes' united coverage of their pixel rows."""
+
+    def __init__(self, start: int, end: int, width: int):
+        self.start, self.end, self.width = start, end, width
+        self.first_row = start // _SUBROWS
+        pixel_rows = np.arange(start, end) // _SUBROWS - self.first_row
+        self.share = np.bincount(pixel_rows)[:, None] / _SUBROWS  # fraction of each pixel row in the band
+        self.union = np.zeros((len(self.share), width))
+
+
+def _shape_edges(loops: Sequence[np.ndarray], rule: str) -> _Edges | None:
+    loops = [np.asarray(loop, dtype=np.float64) for loop in loops if len(loop)]
+    if not loops:
+        return None
+    begin = np.concatenate(loops)
+    end = np.concatenate([np.roll(loop, -1, axis=0) for loop in loops])
+    keep = begin[:, 1] != end[:, 1]  # horizontal edges bound no area
+    if not keep.any():
+        return None
+    return _Edges(begin[keep, 0], begin[keep, 1] * _SUBROWS, end[keep, 0], end[keep, 1] * _SUBROWS, rule)
+
+
+def _fold(winding: np.ndarray, rule: str) -> np.ndarray:
+    """Coverage of a mean winding number: nonzero min(|w|, 1), even-odd distance to the nearest even."""
+    if rule == "nonzero":
+        return np.minimum(np.abs(winding), 1.0)
+    return np.abs(winding - 2.0 * np.rint(winding / 2.0))
+
+
+def _linear(low: np.ndarray, high: np.ndarray, rule: str) -> np.ndarray:
+    """Whether the fold is linear on the winding range [low, high] (so it commutes with the area mean)."""
+    linear = high - low <= 1
+    return linear | (low >= 1) | (high <= -1) if rule == "nonzero" else linear
+
+
+def _add_shape(band: _Band, edges: _Edges) -> None:
+    """Unite one shape's coverage of the band's sub-rows into ``band.union``."""
+    width = band.width
+    r0, r1 = max(band.start, int(math.floor(edges.y_min))), min(band.end, int(math.ceil(edges.y_max)))
+    c0 = int(min(max(math.floor(edges.x_min), 0), width))
+    c1 = int(min(max(math.ceil(edges.x_max), 0), width))
+    if r1 <= r0 or c0 >= width:
+        return
+    columns, shown = c1 - c0 + 2, min(c1, width - 1) - c0 + 1  # cells c0 … c1 and a sink column
+    active = np.flatnonzero((edges.y_hi > r0) & (edges.y_lo < r1))
+    first = np.maximum(np.floor(edges.y_lo[active]), r0)
+    counts = np.maximum(np.minimum(np.ceil(edges.y_hi[active]), r1) - first, 0).astype(np.int64)
+    x0, y0, slope, y_lo, y_hi, direction = np.repeat(edges.data[:, active], counts, axis=1)
+    row = np.repeat(first - np.cumsum(counts) + counts, counts) + np.arange(len(x0))
+    ya, yb, middle = np.maximum(y_lo, row), np.minimum(y_hi, row + 1.0), row + 0.5
+    crossing = (ya <= middle) & (yb > middle)  # pieces crossing their sub-row's middle line
+    row = row.astype(np.int64) - band.start
+    lines = _MiddleLines(row, x0 + (middle - y0) * slope, direction, crossing, width)
+    xa, xb, height = x0 + (ya - y0) * slope, x0 + (yb - y0) * slope, (yb - ya) * direction
+    if _linear(lines.low, lines.high, edges.rule):  # exact per pixel: integrate over whole pixel rows
+        rows = len(band.share)
+        area = np.zeros(rows * columns)
+        _add_areas(area, (row + band.start % _SUBROWS) // _SUBROWS, xa, xb, height, c0, columns, width)
+        winding = np.cumsum(area.reshape(rows, columns), axis=1)[:, :shown] / (band.share * _SUBROWS)
+        folded = _fold(_snapped(winding), edges.rule) * band.share
+    else:  # per cell, with the middle line's inside length where a cell's fold is not linear either
+        rows = band.end - band.start
+        area = np.zeros(rows * columns)
+        _add_areas(area, row, xa, xb, height, c0, columns, width)
+        cells = _fold(_snapped(np.cumsum(area.reshape(rows, columns), axis=1)[:, :shown]), edges.rule)
+        lines.replace_nonlinear_cells(cells, edges.rule, c0)
+        pixel_rows = (np.arange(rows) + band.start) // _SUBROWS - band.first_row
+        firsts = np.flatnonzero(np.diff(pixel_rows, prepend=-1))
+        folded = np.add.reduceat(cells, firsts, axis=0) / _SUBROWS
+    target = band.union[:, c0 : c0 + shown]
+    np.minimum(target + folded, band.share, out=target)
+
+
+def _snapped(winding: np.ndarray) -> np.ndarray:
+    """Winding integrals with cumulative-sum round-off (below 1e-11) removed at integers."""
+    nearest = np.rint(winding)
+    return np.where(np.abs(winding - nearest) < 1e-11, nearest, winding)
+
+
+def _add_areas(area: np.ndarray, row: np.ndarray, xa: np.ndarray, xb: np.ndarray, height: np.ndarray,
+               c0: int, columns: int, width: int) -> None:
+    """Split sub-row pieces at pixel columns and add each part's signed area to ``area`` [row, column]."""
+    lo, hi = np.minimum(xa, xb), np.maximum(xa, xb)
+    left = np.clip(np.floor(lo) + 1, 0, width + 1)  # first column boundary strictly inside (lo, hi)
+    splits = np.maximum(np.clip(np.ceil(hi) - 1, -1, width) - left + 1, 0).astype(np.int64)
+    split = np.flatnonzero(splits)
+    if len(split) == 0:
+        _add_parts(area, row, lo, hi, height, c0, columns, width)
+        return
+    whole = np.flatnonzero(splits == 0)
+    _add_parts(area, row[whole], lo[whole], hi[whole], height[whole], c0, columns, width)
+    for begin, end in _chunks(splits[split] + 1, _BAND_PIECES):
+        piece = split[begin:end]
+        parts = splits[piece] + 1
+        piece = np.repeat(piece, parts)
+        j = np.arange(len(piece)) - np.repeat(np.cumsum(parts) - parts, parts)
+        a = np.where(j == 0, lo[piece], left[piece] + j - 1)
+        b = np.where(j == splits[piece], hi[piece], left[piece] + j)
+        share = (b - a) / (hi[piece] - lo[piece])
+        _add_parts(area, row[piece], a, b, height[piece] * share, c0, columns, width)
+
+
+def _add_parts(area: np.ndarray, row: np.ndarray, a: np.ndarray, b: np.ndarray, height: np.ndarray,
+               c0: int, columns: int, width: int) -> None:
+    """Add parts lying within one column each: the area right of the part to its cell, the rest to the next."""
+    middle = np.minimum(np.maximum(a, 0.0), width)  # beyond the image's sides: on the side
+    middle += np.minimum(np.maximum(b, 0.0), width)
+    middle *= 0.5
+    column = np.minimum(np.floor(middle), width)
+    right = height * (column + 1.0 - middle)
+    flat = row * columns + (column.astype(np.int64) - c0)
+    area += np.bincount(flat, right, minlength=area.size)
+    area += np.bincount(flat + 1, height - right, minlength=area.size)
+
+
+class _MiddleLines:
+    """Crossings of the sub-rows' middle lines, sorted along each line, with the winding after each."""
+
+    def __init__(self, row: np.ndarray, x: np.ndarray, direction: np.ndarray, crossing: np.ndarray, width: int):
+        key = row * (width + 3.0) + (np.clip(x, -1.0, width + 1.0) + 1.0)  # by row, then x
+        key[~crossing] = np.inf
+        order = np.argsort(key)[: np.count_nonzero(crossing)]
+        self.row, self.x, self.direction = row[order], x[order], direction[order]
+        self.width = width
+        self.after = np.cumsum(self.direction)
+        starts = np.flatnonzero(np.diff(self.row, prepend=-1))
+        self.after -= np.repeat(self.after[starts] - self.direction[starts], np.diff(starts, append=len(order)))
+        # winding values seen inside the image: after each crossing whose following segment meets [0, W)
+        following = np.append(self.x[1:], np.inf)
+        following[np.append(starts[1:], len(order)) - 1] = np.inf
+        seen = self.after[(self.x < width) & (following > 0)]
+        self.low = min(float(seen.min()), 0.0) if len(seen) else 0.0
+        self.high = max(float(seen.max()), 0.0) if len(seen) else 0.0
+
+    def replace_nonlinear_cells(self, cells: np.ndarray, rule: str, c0: int) -> None:
+        """Where a cell's middle line shows a winding range with a non-linear fold, use its inside length."""
+        inside = np.flatnonzero((self.x >= 0) & (self.x < self.width))
+        column = np.floor(self.x[inside])
+        cell = self.row[inside] * cells.shape[1] + (column.astype(np.int64) - c0)
+        group = np.flatnonzero(np.diff(cell, prepend=-1))  # cells are contiguous: sorted by row, then x
+        sizes = np.diff(group, append=len(cell))
+        many = sizes >= 2
+        if not many.any():
+            return
+        after, x = self.after[inside], self.x[inside]
+        start = after[group] - self.direction[inside][group]  # winding at the cell's left side
+        low = np.minimum(np.minimum.reduceat(after, group), start)
+        high = np.maximum(np.maximum.reduceat(after, group), start)
+        bad = many & ~_linear(low, high, rule)
+        if not bad.any():
+            return
+        following = np.append(x[1:], 0.0)
+        last = group + sizes - 1
+        following[last] = column[last] + 1.0
+        span = np.add.reduceat(_fold(after, rule) * (following - x), group)
+        span += _fold(start, rule) * (x[group] - column[group])
+        cells.reshape(-1)[cell[group[bad]]] = span[bad]
+
+
+def _chunks(counts: np.ndarray, size: int):
+    """(begin, end) index ranges of ``counts`` whose sums stay near ``size`` (one item may exceed it)."""
+    total = np.cumsum(counts)
+    begin = 0
+    while begin < len(counts):
+        base = total[begin - 1] if begin else 0
+        end = max(int(np.searchsorted(total, base + size, side="right")), begin + 1)
+        yield begin, end
+        begin = end
+
+
 def _check_loops(loops: Sequence[np.ndarray]) -> list[np.ndarray]:
-    checked = []
+    checked, total = [], 0
     for index, loop in enumerate(loops):
-        array = np.asarray(loop, dtype=np.float64)
+        try:
+            array = np.asarray(loop, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise SketchError(f"loop {index} is not a numeric [M, 2] array") from None
         if array.ndim != 2 or array.shape[1] != 2 or len(array) < 3:
             raise SketchError(f"loop {index} must have shape [M, 2] with M >= 3, got {array.shape}")
         if not np.all(np.isfinite(array)):
             raise SketchError(f"loop {index} has non-finite coordinates")
+        if not np.all(np.abs(array) <= _MAX_COORDINATE):
+            raise SketchError(f"loop {index} has coordinates beyond ±{_MAX_COORDINATE:g} pixels")
+        total += len(array)
+        check_limit(total, "max_polyline_vertices", "loop vertices (all loops)")
         checked.append(array)
     return checked
 
@@ -577,7 +842,7 @@ def write_outline_svg(
         reference_image: Optional picture (e.g. the rendered view) linked beneath the path, by a path
             relative to the SVG's folder, to trace over; :func:`load_sketch` ignores it.
     """
-    width, height = _check_size(width, height)
+    width, height = _check_size(width, height, path)
     checked = _check_loops(loops)
     data = " ".join("M " + " L ".join(f"{_fmt(x)} {_fmt(y)}" for x, y in loop) + " Z" for loop in checked)
     lines = ['<?xml version="1.0" encoding="UTF-8"?>',
@@ -606,7 +871,7 @@ def write_polyline_json(loops: Sequence[np.ndarray], width: int, height: int, pa
         height: Camera image height H, pixels.
         path: Output JSON file.
     """
-    width, height = _check_size(width, height)
+    width, height = _check_size(width, height, path)
     doc = {"width": width, "height": height, "fill_rule": "evenodd",
            "loops": [np.round(loop, 4).tolist() for loop in _check_loops(loops)]}
     with atomic_output(path, "w") as handle:

@@ -59,18 +59,27 @@ when separate)::
               "prompt_token_ids": [[...77 ints...]], "negative_token_ids": [[...]]}}
 
 ``docs/GUIDANCE.md`` shows complete manifests for SDXL + ControlNet and Zero123-XL.
+
+Every file a manifest names (``graphs.<role>.file``, ``conditioning.text.embeddings``) resolves relative to the
+model folder and must stay inside it, confined or not: an absolute name, or one that climbs out with ``..`` or
+through a symlink, is a :class:`~warpcage.errors.ConfinementError` naming the manifest and the entry. The
+manifest is read within ``LIMITS.max_text_bytes`` / ``max_nesting_depth``; ``resolution`` is bounded by
+``LIMITS.max_image_side`` / ``max_image_pixels`` and ``schedule.num_train_timesteps`` by
+``LIMITS.max_schedule_steps`` (:data:`warpcage.limits.LIMITS`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import pathlib
 from typing import Any, Literal
 
-from ..errors import ModelError
+from ..confine import resolve_relative_entry
+from ..errors import ModelError, WarpcageError
+from ..json_io import read_json
+from ..limits import LIMITS, check_limit
 from .schedule import BETA_SCHEDULES, PREDICTION_TYPES, NoiseSchedule
 
 __all__ = [
@@ -229,6 +238,18 @@ class ModelManifest:
 
 
 # ---------------------------------------------------------------------------------------------- parsing
+_MAX_INT = 2**31 - 1  # largest integer a manifest field may hold (dims, token ids, counts)
+_SCHEDULE_DEFAULTS = {field.name: field.default for field in dataclasses.fields(NoiseSchedule)}
+
+
+def _short(value: Any) -> str:
+    """A JSON value for a one-line message (long or nested values elided)."""
+    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 64:
+        return f"an integer of {value.bit_length()} bits"
+    text = repr(value) if isinstance(value, (str, int, float, bool, type(None))) else type(value).__name__
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
 class _Reader:
     """Typed access to a JSON object with errors that name the manifest and the key path."""
 
@@ -250,31 +271,49 @@ class _Reader:
             self.fail(f"{where} is missing key {key!r}")
         return default
 
-    def integer(self, value: Any, where: str, minimum: int | None = None) -> int:
+    def integer(self, value: Any, where: str, minimum: int | None = None, maximum: int = _MAX_INT) -> int:
         if isinstance(value, bool) or not isinstance(value, int):
-            self.fail(f"{where} must be an integer, got {value!r}")
+            self.fail(f"{where} must be an integer, got {_short(value)}")
         if minimum is not None and value < minimum:
-            self.fail(f"{where} must be >= {minimum}, got {value}")
+            self.fail(f"{where} must be >= {minimum}, got {_short(value)}")
+        if value > maximum:
+            self.fail(f"{where} must be <= {maximum}, got {_short(value)}")
         return value
 
     def number(self, value: Any, where: str) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            self.fail(f"{where} must be a finite number, got {value!r}")
+            self.fail(f"{where} must be a finite number, got {_short(value)}")
         return float(value)
 
+    def boolean(self, value: Any, where: str) -> bool:
+        if not isinstance(value, bool):
+            self.fail(f"{where} must be true or false, got {_short(value)}")
+        return value
+
     def choice(self, value: Any, where: str, choices: tuple) -> Any:
-        if value not in choices:
-            self.fail(f"{where} must be one of {list(choices)}, got {value!r}")
+        if not isinstance(value, (str, int, float)) or isinstance(value, bool) or value not in choices:
+            self.fail(f"{where} must be one of {list(choices)}, got {_short(value)}")
         return value
 
     def string(self, value: Any, where: str) -> str:
         if not isinstance(value, str) or not value:
-            self.fail(f"{where} must be a non-empty string, got {value!r}")
+            self.fail(f"{where} must be a non-empty string, got {_short(value)}")
         return value
+
+    def file(self, value: Any, where: str, directory: pathlib.Path) -> pathlib.Path:
+        """A file named in the manifest, resolved inside the model folder (always: see the module docstring)."""
+        name = self.string(value, where)
+        try:
+            os.fsencode(name)
+        except UnicodeEncodeError:
+            self.fail(f"{where} is not a valid file name (unencodable characters)")
+        if "\x00" in name:
+            self.fail(f"{where} is not a valid file name (it holds a NUL character)")
+        return pathlib.Path(resolve_relative_entry(name, self.path, directory, what=where))
 
     def triple(self, value: Any, where: str) -> tuple[float, float, float]:
         if not isinstance(value, list) or len(value) != 3:
-            self.fail(f"{where} must be a list of 3 numbers, got {value!r}")
+            self.fail(f"{where} must be a list of 3 numbers, got {_short(value)}")
         return tuple(self.number(v, where) for v in value)  # type: ignore[return-value]
 
     def token_ids(self, value: Any, where: str) -> tuple[tuple[int, ...], ...]:
@@ -291,10 +330,12 @@ def _tensor_specs(reader: _Reader, value: Any, where: str) -> dict[str, TensorSp
         entry = reader.obj(entry, f"{where}.{name}")
         shape = reader.get(entry, "shape", f"{where}.{name}")
         if not isinstance(shape, list):
-            reader.fail(f"{where}.{name}.shape must be a list of ints and strings, got {shape!r}")
+            reader.fail(f"{where}.{name}.shape must be a list of ints and strings, got {_short(shape)}")
         for dim in shape:
-            if isinstance(dim, bool) or not ((isinstance(dim, int) and dim >= 0) or (isinstance(dim, str) and dim)):
-                reader.fail(f"{where}.{name}.shape has an invalid dim {dim!r} (use a non-negative int or a name)")
+            if isinstance(dim, bool) or not ((isinstance(dim, int) and 0 <= dim <= _MAX_INT)
+                                             or (isinstance(dim, str) and dim)):
+                reader.fail(f"{where}.{name}.shape has an invalid dim {_short(dim)} (use a non-negative int or "
+                            "a name)")
         dtype = reader.choice(reader.get(entry, "dtype", f"{where}.{name}"), f"{where}.{name}.dtype", DTYPES)
         specs[name] = TensorSpec(name, tuple(shape), dtype)
     return specs
@@ -305,8 +346,7 @@ def _graph_spec(reader: _Reader, directory: pathlib.Path, role: str, value: Any)
     if role not in ROLE_CONTRACTS:
         reader.fail(f"{where}: unknown graph role {role!r} (known: {', '.join(sorted(ROLE_CONTRACTS))})")
     entry = reader.obj(value, where)
-    file = reader.string(reader.get(entry, "file", where), f"{where}.file")
-    path = (directory / file).resolve()
+    path = reader.file(reader.get(entry, "file", where), f"{where}.file", directory)
     inputs = _tensor_specs(reader, reader.get(entry, "inputs", where), f"{where}.inputs")
     outputs = _tensor_specs(reader, reader.get(entry, "outputs", where), f"{where}.outputs")
     required_in, required_out, optional_in = ROLE_CONTRACTS[role]
@@ -332,9 +372,10 @@ def _zero123_conditioning(reader: _Reader, value: Any) -> Zero123Conditioning:
     result = Zero123Conditioning(
         camera_projection=reader.choice(c.get("camera_projection", d.camera_projection),
                                         "conditioning.camera_projection", ("graph", "fused")),
-        image_size=reader.integer(c.get("image_size", d.image_size), "conditioning.image_size", 1),
-        image_mean=reader.triple(list(c.get("image_mean", d.image_mean)), "conditioning.image_mean"),
-        image_std=reader.triple(list(c.get("image_std", d.image_std)), "conditioning.image_std"),
+        image_size=reader.integer(c.get("image_size", d.image_size), "conditioning.image_size", 1,
+                                  LIMITS.max_image_side),
+        image_mean=reader.triple(c.get("image_mean", list(d.image_mean)), "conditioning.image_mean"),
+        image_std=reader.triple(c.get("image_std", list(d.image_std)), "conditioning.image_std"),
         fov_degrees=reader.number(c.get("fov_degrees", d.fov_degrees), "conditioning.fov_degrees"),
         radius_scale=reader.number(c.get("radius_scale", d.radius_scale), "conditioning.radius_scale"),
         azimuth_sign=reader.choice(c.get("azimuth_sign", d.azimuth_sign), "conditioning.azimuth_sign", (1, -1)),
@@ -355,11 +396,14 @@ def _controlnet_conditioning(reader: _Reader, directory: pathlib.Path, value: An
     text = reader.obj(c.get("text", {}), "conditioning.text")
     embeddings = None
     if "embeddings" in text:
-        embeddings = (directory / reader.string(text["embeddings"], "conditioning.text.embeddings")).resolve()
+        embeddings = reader.file(text["embeddings"], "conditioning.text.embeddings", directory)
         if not embeddings.is_file():
             raise ModelError(f"prompt embeddings file (listed in {reader.path}) does not exist", path=embeddings)
     encoders = []
-    for k, entry in enumerate(text.get("encoders", [])):
+    encoder_list = text.get("encoders", [])
+    if not isinstance(encoder_list, list):
+        reader.fail(f"conditioning.text.encoders must be a list, got {_short(encoder_list)}")
+    for k, entry in enumerate(encoder_list):
         where = f"conditioning.text.encoders[{k}]"
         entry = reader.obj(entry, where)
         graph = reader.choice(reader.get(entry, "graph", where), f"{where}.graph", ("text_encoder", "text_encoder_2"))
@@ -429,16 +473,9 @@ def load_manifest(model_dir: str | os.PathLike) -> ModelManifest:
     if not directory.is_dir():
         raise ModelError("model directory does not exist", path=directory)
     path = directory / MANIFEST_NAME
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ModelError(f"no {MANIFEST_NAME} in the model directory", path=path) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ModelError(f"cannot read the manifest: {exc}", path=path) from None
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ModelError(f"not valid JSON: {exc}", path=path) from None
+    if not path.exists():
+        raise ModelError(f"no {MANIFEST_NAME} in the model directory", path=path)
+    data = read_json(path, what="manifest", error=ModelError)
     reader = _Reader(path)
     data = reader.obj(data, "the manifest")
     fmt = reader.get(data, "format", "the manifest")
@@ -449,9 +486,12 @@ def load_manifest(model_dir: str | os.PathLike) -> ModelManifest:
     if not isinstance(resolution, list) or len(resolution) != 2:
         reader.fail(f"resolution must be [H, W], got {resolution!r}")
     resolution = (reader.integer(resolution[0], "resolution[0]", 1), reader.integer(resolution[1], "resolution[1]", 1))
+    for axis, side in enumerate(resolution):
+        check_limit(side, "max_image_side", f"resolution[{axis}] in pixels", path=path)
+    check_limit(resolution[0] * resolution[1], "max_image_pixels", "resolution pixels (H x W)", path=path)
 
     lat = reader.obj(reader.get(data, "latent", "the manifest"), "latent")
-    latent = LatentSpec(reader.integer(reader.get(lat, "channels", "latent"), "latent.channels", 1),
+    latent = LatentSpec(reader.integer(reader.get(lat, "channels", "latent"), "latent.channels", 1, 4096),
                         reader.integer(reader.get(lat, "downsampling", "latent"), "latent.downsampling", 1),
                         reader.number(reader.get(lat, "scaling_factor", "latent"), "latent.scaling_factor"))
     if latent.scaling_factor <= 0:
@@ -460,21 +500,22 @@ def load_manifest(model_dir: str | os.PathLike) -> ModelManifest:
         reader.fail(f"resolution {list(resolution)} is not a multiple of latent.downsampling {latent.downsampling}")
 
     sch = reader.obj(reader.get(data, "schedule", "the manifest"), "schedule")
-    defaults = NoiseSchedule()
+    defaults = _SCHEDULE_DEFAULTS
     try:
         schedule = NoiseSchedule(
             num_train_timesteps=reader.integer(reader.get(sch, "num_train_timesteps", "schedule"),
-                                               "schedule.num_train_timesteps", 2),
+                                               "schedule.num_train_timesteps", 2, 2**62),
             beta_start=reader.number(reader.get(sch, "beta_start", "schedule"), "schedule.beta_start"),
             beta_end=reader.number(reader.get(sch, "beta_end", "schedule"), "schedule.beta_end"),
             beta_schedule=reader.choice(reader.get(sch, "beta_schedule", "schedule"), "schedule.beta_schedule",
                                         BETA_SCHEDULES),
-            steps_offset=reader.integer(sch.get("steps_offset", defaults.steps_offset), "schedule.steps_offset", 0),
-            set_alpha_to_one=bool(sch.get("set_alpha_to_one", defaults.set_alpha_to_one)),
+            steps_offset=reader.integer(sch.get("steps_offset", defaults["steps_offset"]), "schedule.steps_offset", 0),
+            set_alpha_to_one=reader.boolean(sch.get("set_alpha_to_one", defaults["set_alpha_to_one"]),
+                                            "schedule.set_alpha_to_one"),
         )
-    except ModelError as exc:
+    except WarpcageError as exc:
         if exc.path is None:
-            reader.fail(f"schedule: {exc.reason}")
+            raise type(exc)(f"schedule: {exc.reason}", path=path) from None
         raise
     prediction_type = reader.choice(reader.get(data, "prediction_type", "the manifest"), "prediction_type",
                                     PREDICTION_TYPES)

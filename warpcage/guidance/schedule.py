@@ -24,6 +24,7 @@ from typing import Literal
 import numpy as np
 
 from ..errors import ModelError
+from ..limits import check_limit
 
 __all__ = [
     "BetaSchedule",
@@ -46,6 +47,19 @@ PredictionType = Literal["epsilon", "v_prediction", "sample"]
 TimestepSchedule = Literal["random", "linear", "sqrt"]
 PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
 BETA_SCHEDULES = ("scaled_linear", "linear")
+
+
+def _check_steps(value, name: str, *, minimum: int = 1, limit: str = "max_schedule_steps") -> int:
+    """A schedule length as an int: an integer ≥ ``minimum`` and ≤ ``LIMITS.<limit>``.
+
+    Raises:
+        ModelError: not an integer, or below ``minimum``.
+        LimitError: above the limit.
+    """
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ModelError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    check_limit(int(value), limit, name)
+    return int(value)
 
 
 def _per_sample(values, ndim: int) -> np.ndarray:
@@ -76,15 +90,20 @@ class NoiseSchedule:
     set_alpha_to_one: bool = False
 
     def __post_init__(self) -> None:
-        if isinstance(self.num_train_timesteps, bool) or not isinstance(self.num_train_timesteps, (int, np.integer)) \
-                or self.num_train_timesteps < 2:
-            raise ModelError(f"num_train_timesteps must be an integer >= 2, got {self.num_train_timesteps!r}")
-        if self.beta_schedule not in BETA_SCHEDULES:
+        _check_steps(self.num_train_timesteps, "num_train_timesteps", minimum=2)
+        if not isinstance(self.beta_schedule, str) or self.beta_schedule not in BETA_SCHEDULES:
             raise ModelError(f"beta_schedule must be one of {BETA_SCHEDULES}, got {self.beta_schedule!r}")
+        for name in ("beta_start", "beta_end"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+                raise ModelError(f"{name} must be a number, got {value!r}")
         if not (0.0 < self.beta_start < 1.0 and 0.0 < self.beta_end < 1.0):
             raise ModelError(f"beta_start and beta_end must be in (0, 1), got {self.beta_start}, {self.beta_end}")
-        if not 0 <= self.steps_offset < self.num_train_timesteps:
-            raise ModelError(f"steps_offset must be in [0, num_train_timesteps), got {self.steps_offset}")
+        if isinstance(self.steps_offset, bool) or not isinstance(self.steps_offset, (int, np.integer)) \
+                or not 0 <= self.steps_offset < self.num_train_timesteps:
+            raise ModelError(f"steps_offset must be an integer in [0, num_train_timesteps), got {self.steps_offset!r}")
+        if not isinstance(self.set_alpha_to_one, (bool, np.bool_)):
+            raise ModelError(f"set_alpha_to_one must be a bool, got {self.set_alpha_to_one!r}")
         n = int(self.num_train_timesteps)
         if self.beta_schedule == "scaled_linear":
             betas = np.linspace(math.sqrt(self.beta_start), math.sqrt(self.beta_end), n, dtype=np.float64) ** 2
@@ -94,6 +113,8 @@ class NoiseSchedule:
         betas.setflags(write=False)
         alphas_cumprod.setflags(write=False)
         object.__setattr__(self, "num_train_timesteps", n)
+        object.__setattr__(self, "steps_offset", int(self.steps_offset))
+        object.__setattr__(self, "set_alpha_to_one", bool(self.set_alpha_to_one))
         object.__setattr__(self, "_betas", betas)
         object.__setattr__(self, "_alphas_cumprod", alphas_cumprod)
 
@@ -136,8 +157,8 @@ class NoiseSchedule:
 
         This is diffusers' default for Stable Diffusion pipelines (e.g. 50 steps: 981, 961, …, 1).
         """
-        n = int(num_inference_steps)
-        if n < 1 or n > self.num_train_timesteps:
+        n = _check_steps(num_inference_steps, "num_inference_steps")
+        if n > self.num_train_timesteps:
             raise ModelError(f"num_inference_steps must be in [1, {self.num_train_timesteps}], got {n}")
         ratio = self.num_train_timesteps // n
         steps = np.arange(n, dtype=np.int64)[::-1] * ratio + self.steps_offset
@@ -145,13 +166,14 @@ class NoiseSchedule:
 
     def previous_timestep(self, timestep: int, num_inference_steps: int) -> int:
         """The DDIM step's target timestep t − ⌊T/n⌋ (negative after the last step)."""
-        return int(timestep) - self.num_train_timesteps // int(num_inference_steps)
+        return int(timestep) - self.num_train_timesteps // _check_steps(num_inference_steps, "num_inference_steps")
 
     def img2img_timesteps(self, num_inference_steps: int, strength: float) -> np.ndarray:
         """The last ⌊n · strength⌋ of :meth:`ddim_timesteps` (diffusers' img2img): strength 1 starts from
         (almost) pure noise, strength 0 runs no step."""
-        if not 0.0 <= strength <= 1.0:
-            raise ModelError(f"strength must be in [0, 1], got {strength}")
+        if isinstance(strength, bool) or not isinstance(strength, (int, float, np.integer, np.floating)) \
+                or not 0.0 <= strength <= 1.0:
+            raise ModelError(f"strength must be a number in [0, 1], got {strength!r}")
         steps = self.ddim_timesteps(num_inference_steps)
         keep = min(int(num_inference_steps * strength), num_inference_steps)
         return steps[len(steps) - keep:]
@@ -285,8 +307,7 @@ def annealed_timestep_fraction(iteration: int, total_iterations: int, t_range: t
     t_min, t_max = float(t_range[0]), float(t_range[1])
     if not 0.0 <= t_min <= t_max <= 1.0:
         raise ModelError(f"t_range must satisfy 0 <= min <= max <= 1, got {t_range}")
-    if total_iterations < 1:
-        raise ModelError(f"total_iterations must be >= 1, got {total_iterations}")
+    _check_steps(total_iterations, "total_iterations", limit="max_iterations")
     progress = min(max(iteration, 0), total_iterations) / total_iterations
     if schedule == "random":
         if rng is None:
