@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
 import trimesh
 
-from warpcage import Camera, SketchError, write_mask_png
-from warpcage.animation import Animation, Keyframe, load_keyframes
+from warpcage import Camera, LimitError, SketchError, WarpcageError, write_mask_png
+from warpcage.animation import Animation, Keyframe, load_keyframes, ply_frame_names
+from warpcage.limits import limits_overridden
 from warpcage.cage import Cage
 from warpcage.deform import deform
 from warpcage.mesh_splats import splats_from_mesh
@@ -71,10 +73,23 @@ def test_from_keyframes_and_usd_export(scene, tmp_path):
     assert sorted(anim.keys) == [0.0, 4.0] and anim.results[4.0].metrics["iou_after"] > \
         anim.results[4.0].metrics["iou_before"]
     path = tmp_path / "anim.usda"
+    (tmp_path / "ply").mkdir()
+    for stale in ("frame_0009.ply", "frame_0002.ply"):  # an earlier, longer run's frames
+        (tmp_path / "ply" / stale).write_bytes(b"earlier run")
+    (tmp_path / "ply" / "notes.txt").write_text("the user's own file")
     codes = anim.export_usd(path, fps=12, ply_sequence=tmp_path / "ply")
     np.testing.assert_array_equal(codes, np.arange(5.0))
     np.testing.assert_array_equal(read_usd_time_codes(path), codes)
-    assert len(list((tmp_path / "ply").glob("frame_*.ply"))) == 5
+    # exactly this animation's frames (stale ones gone, no temporaries), the user's file kept
+    assert sorted(os.listdir(tmp_path / "ply")) == [f"frame_{i:04d}.ply" for i in range(5)] + ["notes.txt"]
+    assert (tmp_path / "ply" / "frame_0002.ply").read_bytes()[:3] == b"ply"
+    half_steps = anim.frames(0.5)
+    assert len(set(ply_frame_names(half_steps))) == len(half_steps) == 9
+    with pytest.raises(WarpcageError, match="fps"):
+        anim.export_usd(tmp_path / "bad.usda", fps=float("nan"))
+    with limits_overridden(max_frames=3):
+        with pytest.raises(LimitError, match="max_frames"):
+            anim.frames(1.0)
     at_key = read_usd_splats(path, time=4.0)
     expected = deform(splats, cage, anim.keys[4.0], outside="rigid")[0]
     np.testing.assert_allclose(at_key.means, expected.means, atol=1e-5)

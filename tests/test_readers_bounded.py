@@ -24,7 +24,7 @@ from hypothesis import strategies as st
 from PIL import Image
 
 import warpcage.json_io as json_io
-import warpcage.sketch as sketch_module
+import warpcage.sketch_raster as sketch_module
 from warpcage.animation import Keyframe, load_keyframes
 from warpcage.camera import Camera
 from warpcage.errors import (

@@ -16,23 +16,28 @@ cameras.
 from __future__ import annotations
 
 import dataclasses
-import json
+import math
 import os
 from typing import Literal, Sequence
 
 import numpy as np
 
+from .atomic_file import OutputFolder
 from .cage import Cage
 from .cage_control import PoissonSolver, interpolate_cages
 from .camera import Camera
+from .confine import check_confined, resolve_relative_entry
 from .coordinates import CageMap
 from .deform import deform_with_map
-from .errors import SketchError, WarpcageError
+from .errors import CameraError, SketchError, WarpcageError
+from .json_io import read_json
+from .limits import check_limit
 from .optimize import Deformer, DeformResult, LossWeights
+from .scene_io import write_ply
 from .sketch import load_sketch
 from .splats import GaussianSplats
 
-__all__ = ["Keyframe", "Animation", "load_keyframes"]
+__all__ = ["Keyframe", "Animation", "load_keyframes", "ply_frame_names"]
 
 Interpolation = Literal["jacobian", "linear"]
 
@@ -63,8 +68,6 @@ class Keyframe:
     def __post_init__(self) -> None:
         object.__setattr__(self, "frame", _frame_number(self.frame, "keyframe frame"))
         if not isinstance(self.camera, Camera):
-            from .errors import CameraError
-
             raise CameraError(f"keyframe camera must be a warpcage Camera, got {type(self.camera).__name__}")
         shape = tuple(getattr(self.target, "shape", None) or np.shape(self.target))
         if shape != (self.camera.height, self.camera.width):
@@ -76,7 +79,6 @@ class Keyframe:
 
 def _frame_number(value, what: str, path: str | None = None) -> float:
     """A frame number (time code) as a float: a finite int or float with |value| ≤ ``LIMITS.max_frame_number``."""
-    from .limits import check_limit
 
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise SketchError(f"{what} must be a number, got {_json_value(value)}", path=path)
@@ -141,10 +143,6 @@ def load_keyframes(path: str | os.PathLike, *, confine: str | os.PathLike | None
         ConfinementError: a named file lies outside ``confine``.
         LimitError: too many keys, or a frame number beyond ``LIMITS.max_frame_number``.
     """
-    from .confine import check_confined, resolve_relative_entry
-    from .json_io import read_json
-    from .limits import check_limit
-
     path = os.fspath(path)
     check_confined(path, confine, what="keyframe file")
     data = read_json(path, what="keyframe file", error=SketchError)
@@ -315,8 +313,16 @@ class Animation:
                        weights=self.splats.opacities)
 
     def frames(self, step: float = 1.0) -> np.ndarray:
-        """Time codes from the first to the last key, ``step`` apart (the last key always included)."""
+        """Time codes from the first to the last key, ``step`` apart (the last key always included).
+
+        Raises:
+            WarpcageError: ``step`` is not a positive finite number.
+            LimitError: more than ``LIMITS.max_frames`` frames (checked before any is made).
+        """
+        if isinstance(step, bool) or not isinstance(step, (int, float)) or not (math.isfinite(step) and step > 0):
+            raise WarpcageError(f"the frame step must be a positive finite number, got {step!r}")
         first, last = self.frame_range
+        check_limit(int(math.floor((last - first) / step)) + 1, "max_frames", "animation frames")
         codes = np.arange(first, last, step, dtype=np.float64)
         return np.append(codes, last) if len(codes) == 0 or codes[-1] != last else codes
 
@@ -335,28 +341,59 @@ class Animation:
             fps: Time codes per second.
             step: Frame spacing in time codes.
             interpolation: ``"jacobian"`` or ``"linear"`` in-betweens.
-            ply_sequence: Folder for ``frame_XXXX.ply`` files (for tools without USD), or None.
+            ply_sequence: Folder for one PLY per frame (for tools without USD; names from :func:`ply_frame_names`),
+                or None. The folder is written all or nothing, and ``frame_*.ply`` files of an earlier run that
+                this one does not write are removed, so it holds exactly this animation's frames.
             up_axis: Stage up axis metadata.
 
         Returns:
             The time codes written.
         """
-        from .scene_io import write_ply
-        from .usd_io import write_usd_animation
+        from .usd_io import write_usd_animation  # pxr only for USD users
 
+        if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not (math.isfinite(fps) and fps > 0):
+            raise WarpcageError(f"fps must be a positive finite number, got {fps!r}", path=path)
         codes = self.frames(step)
         cages = [self.cage_at(t, interpolation=interpolation) for t in codes]
         if self._cage_map is None:
             self._cage_map = self._bind()
         frames = [deform_with_map(self.splats, self._cage_map, vertices)[0] for vertices in cages]
-        if ply_sequence is not None:
-            os.makedirs(ply_sequence, exist_ok=True)
-            for t, splats in zip(codes, frames):
-                write_ply(splats, os.path.join(ply_sequence, f"frame_{int(round(t)):04d}.ply"))
         rest = self.splats.subset(self._cage_map.report.kept_index) \
             if len(self._cage_map.report.kept_index) != len(self.splats) else self.splats
         cameras = {name: camera for name, camera in self.key_cameras.values()}
-        write_usd_animation(path, frames=frames, time_codes=codes, fps=fps, rest_splats=rest,
-                            cage_faces=self.cage.faces, cage_frames=np.stack(cages),
-                            rest_cage_vertices=self.cage.vertices, cameras=cameras or None, up_axis=up_axis)
+        if ply_sequence is None:
+            write_usd_animation(path, frames=frames, time_codes=codes, fps=fps, rest_splats=rest,
+                                cage_faces=self.cage.faces, cage_frames=np.stack(cages),
+                                rest_cage_vertices=self.cage.vertices, cameras=cameras or None, up_axis=up_axis)
+            return codes
+        names = ply_frame_names(codes)
+        earlier = [n for n in _listdir(ply_sequence) if n.startswith("frame_") and n.endswith(".ply")]
+        with OutputFolder(ply_sequence, [*names, *earlier]) as folder:  # the frames land together, or not at all
+            for name, splats in zip(names, frames):
+                write_ply(splats, folder.path(name))
+            write_usd_animation(path, frames=frames, time_codes=codes, fps=fps, rest_splats=rest,
+                                cage_faces=self.cage.faces, cage_frames=np.stack(cages),
+                                rest_cage_vertices=self.cage.vertices, cameras=cameras or None, up_axis=up_axis)
         return codes
+
+
+def ply_frame_names(codes: np.ndarray) -> list[str]:
+    """File names of per-frame PLYs: ``frame_0012.ply`` for whole time codes, ``frame_0012_500.ply`` (thousandths)
+    when some are fractional, so two frames never share a name."""
+    codes = np.asarray(codes, dtype=np.float64)
+    if np.all(codes == np.round(codes)):
+        return [f"frame_{int(t):04d}.ply" for t in codes]
+    names = []
+    for t in codes:
+        whole = math.floor(t)
+        names.append(f"frame_{whole:04d}_{int(round((t - whole) * 1000)):03d}.ply")
+    if len(set(names)) != len(names):
+        raise WarpcageError("frames closer than 1/1000 of a time code cannot be written as a PLY sequence")
+    return names
+
+
+def _listdir(folder: str | os.PathLike) -> list[str]:
+    try:
+        return os.listdir(folder)
+    except OSError:
+        return []
