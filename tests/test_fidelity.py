@@ -367,3 +367,20 @@ def test_deformer_run_warns_on_a_tangled_result(rng):
     result, caught = _caught(lambda: deformer.run(0, progress=False))
     assert len(caught) == 1 and str(caught[0].message).startswith("opt_cage.obj: the deformed cage is tangled")
     assert result.metrics["cage_self_intersections"] > 0
+
+
+def test_usd_ancestor_transforms_keep_flat_splats(flower):
+    """A non-uniform ancestor scale and its inverse (USD xforms) give the flower tile back, flat splats and all."""
+    from warpcage.usd_io.transform import transform_splats
+
+    splats, _ = flower
+    shear = np.array([[2.0, 0.3, 0.0, 0.1], [0.0, 1.0, 0.0, -0.2], [0.0, 0.0, 0.5, 0.3], [0.0, 0.0, 0.0, 1.0]])
+    there = transform_splats(splats, shear)
+    back = transform_splats(there, np.linalg.inv(shear))
+    # splats with two equal axes may come back turned about their symmetry axis: compare shapes, not quaternions
+    np.testing.assert_allclose(np.sort(back.scales, axis=1) / np.sort(splats.scales, axis=1), 1.0, rtol=0,
+                               atol=1e-4)
+    sigma, sigma_back = splats.covariances(), back.covariances()
+    scale2 = np.max(splats.scales.astype(np.float64), axis=1) ** 2
+    assert float(np.max(np.abs(sigma_back - sigma).max(axis=(1, 2)) / scale2)) < 5e-5  # Jacobi tolerance 2e-5
+    assert float(there.scales.min()) > 0.2 * float(splats.scales.min())  # not driven to a floor on the way

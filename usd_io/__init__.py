@@ -6,8 +6,19 @@
 * Time-sampled animation of splats, cage and cameras (:mod:`.animation`).
 * Validation with ``pxr.UsdValidation`` plus warpcage's registered particle-field validator (:mod:`.validate`).
 
+Readers compose a file's sublayers, references and payloads as every USD tool does, after checking and
+opening its layers one by one (:mod:`.dependencies`): with ``confine=DIR`` every file (value clips included)
+must lie inside ``DIR``, symlinks and ``..`` followed, or a :class:`warpcage.ConfinementError` names the stage
+and the entry; text layers are bounded by ``LIMITS.max_text_bytes`` and ``LIMITS.max_usd_nesting_depth`` before
+they are parsed; under confinement, binary layers are first read in a child process so that a corrupt crate
+file that crashes OpenUSD cannot end this one. OpenUSD's diagnostics are captured (:mod:`.diagnostics`):
+nothing it prints reaches the terminal, its failures are one-line :class:`warpcage.SceneFormatError` messages
+and its warnings one-line :class:`warpcage.WarpcageWarning` warnings, both naming the file. Wrongly typed
+attributes, counts that disagree, non-finite values and sizes above ``LIMITS`` are one-line errors naming the
+file, prim and attribute.
+
 Writers save atomically (temporary file beside the target, then rename; ``.usdz`` via
-``UsdUtils.CreateNewUsdzPackage``). Readers raise :class:`warpcage.SceneFormatError` naming the file.
+``UsdUtils.CreateNewUsdzPackage``).
 """
 
 from .animation import iter_usd_frames, read_usd_time_codes, write_usd_animation

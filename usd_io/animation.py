@@ -26,11 +26,14 @@ import numpy as np
 from pxr import Usd, UsdGeom
 
 from warpcage.camera import Camera
+from warpcage.confine import ConfineRoot
 from warpcage.errors import CageError, CameraError, SceneFormatError, SplatDataError
+from warpcage.limits import check_limit
 from warpcage.splats import GaussianSplats
 
 from .cage import add_usd_cage, cage_arrays, set_usd_cage_points
 from .camera import add_usd_camera, camera_prim_names
+from .diagnostics import usd_diagnostics
 from .splats import (
     define_splat_prim,
     read_usd_splats,
@@ -39,7 +42,15 @@ from .splats import (
     set_splat_values,
     usd_splat_values,
 )
-from .stage import as_prim_path, create_usd_stage, open_usd_stage, save_usd_stage, stage_identifier
+from .stage import (
+    as_prim_path,
+    create_usd_stage,
+    describe_name,
+    save_usd_stage,
+    source_name,
+    stage_from_source,
+    stage_identifier,
+)
 
 __all__ = ["iter_usd_frames", "read_usd_time_codes", "write_usd_animation"]
 
@@ -229,24 +240,58 @@ def _author_cage_frames(stage, prim_path, faces, cage_frames, rest_vertices, tim
         set_usd_cage_points(mesh, vertices, Usd.TimeCode(float(time)))
 
 
-def read_usd_time_codes(source: str | os.PathLike | Usd.Stage, *, prim_path: str | None = None) -> np.ndarray:
+def read_usd_time_codes(
+    source: str | os.PathLike | Usd.Stage, *, prim_path: str | None = None, confine: ConfineRoot = None
+) -> np.ndarray:
     """Sorted time codes at which the particle field's positions, orientations or scales are sampled
-    (float64, shape [T]; empty for a static field)."""
-    stage = source if isinstance(source, Usd.Stage) else open_usd_stage(source)
-    prim = resolve_splat_prim(stage, prim_path, stage_identifier(stage))
-    times: set[float] = set()
-    for name in ("positions", "positionsh", "orientations", "orientationsh", "scales", "scalesh"):
-        attr = prim.GetAttribute(name)
-        if attr:
-            times.update(attr.GetTimeSamples())
-    return np.array(sorted(times), dtype=np.float64)
+    (float64, shape [T]; empty for a static field).
+
+    Args:
+        source: USD file or open stage.
+        prim_path: The particle field prim (see :func:`~warpcage.usd_io.read_usd_splats`).
+        confine: Folder the file and every layer it composes must lie in; None: no confinement.
+
+    Raises:
+        SceneFormatError: as :func:`~warpcage.usd_io.read_usd_splats`.
+        LimitError: an attribute with more time samples than ``LIMITS.max_frames``.
+        ConfinementError: the file or a dependency lies outside ``confine``.
+    """
+    with usd_diagnostics(source_name(source)):
+        stage = stage_from_source(source, confine)
+        where = stage_identifier(stage)
+        prim = resolve_splat_prim(stage, prim_path, where)
+        times: set[float] = set()
+        for name in ("positions", "positionsh", "orientations", "orientationsh", "scales", "scalesh"):
+            attr = prim.GetAttribute(name)
+            if attr:
+                check_limit(attr.GetNumTimeSamples(), "max_frames", f"{describe_name(attr.GetPath())}: time samples",
+                            path=where)
+                times.update(attr.GetTimeSamples())
+        return np.array(sorted(times), dtype=np.float64)
 
 
 def iter_usd_frames(
-    source: str | os.PathLike | Usd.Stage, *, prim_path: str | None = None, strict: bool = True
+    source: str | os.PathLike | Usd.Stage,
+    *,
+    prim_path: str | None = None,
+    strict: bool = True,
+    confine: ConfineRoot = None,
 ) -> Iterator[tuple[float, GaussianSplats]]:
     """Yield (time code, splats in world space) for every time sample of an animated particle field, opening
-    the file once."""
-    stage = source if isinstance(source, Usd.Stage) else open_usd_stage(source)
+    the file once.
+
+    Args:
+        source: USD file or open stage.
+        prim_path: The particle field prim (see :func:`~warpcage.usd_io.read_usd_splats`).
+        strict: As for :func:`~warpcage.usd_io.read_usd_splats`.
+        confine: Folder the file and every layer it composes must lie in; None: no confinement.
+
+    Raises:
+        SceneFormatError, LimitError, ConfinementError: as :func:`read_usd_time_codes` and
+            :func:`~warpcage.usd_io.read_usd_splats`.
+    """
+    with usd_diagnostics(source_name(source)):
+        stage = stage_from_source(source, confine)
     for time in read_usd_time_codes(stage, prim_path=prim_path):
-        yield float(time), read_usd_splats(stage, prim_path=prim_path, time=float(time), strict=strict)
+        frame = read_usd_splats(stage, prim_path=prim_path, time=float(time), strict=strict)
+        yield float(time), frame  # outside any diagnostics block: the consumer's output is not captured

@@ -17,10 +17,24 @@ import os
 import numpy as np
 from pxr import Usd, UsdGeom, Vt
 
+from warpcage.confine import ConfineRoot
 from warpcage.errors import CageError, SceneFormatError
+from warpcage.limits import LIMITS, check_limit
 from warpcage.types import CageLike
 
-from .stage import as_prim_path, define_ancestors, get_value, open_usd_stage, stage_identifier, time_code, world_matrix
+from .diagnostics import usd_diagnostics
+from .stage import (
+    as_prim_path,
+    authored_type,
+    define_ancestors,
+    describe_name,
+    get_value,
+    source_name,
+    stage_from_source,
+    stage_identifier,
+    time_code,
+    world_matrix,
+)
 
 __all__ = ["add_usd_cage", "cage_arrays", "read_usd_cage", "set_usd_cage_points"]
 
@@ -112,6 +126,7 @@ def read_usd_cage(
     prim_path: str | None = None,
     time: float | None = None,
     apply_transforms: bool = True,
+    confine: ConfineRoot = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Read a cage mesh as (vertices [V, 3] float64, faces [F, 3] int32), faces counter-clockwise seen from
     outside, vertices in world space.
@@ -122,54 +137,84 @@ def read_usd_cage(
         time: Time code for the points (``None``: default value, else the earliest time sample).
         apply_transforms: Map the points by the prim's local-to-world transform (a mirroring transform
             also flips the winding, so faces stay outward).
+        confine: Folder the file and every layer it composes must lie in (see
+            :func:`~warpcage.usd_io.open_usd_stage`); None: no confinement.
 
     Raises:
         SceneFormatError: missing file, no such (or an ambiguous) mesh, or malformed mesh data (no points,
-            indices out of range, faces with fewer than three vertices, non-finite points).
+            wrongly typed ``points`` / ``faceVertexCounts`` / ``faceVertexIndices``, indices out of range,
+            faces with fewer than three vertices, counts that do not add up, non-finite points).
+        LimitError: more points than ``LIMITS.max_cage_vertices`` or more polygons (or triangles after fan
+            triangulation) than ``LIMITS.max_cage_faces``, checked before the arrays are converted.
+        ConfinementError: the file or a dependency lies outside ``confine``.
     """
-    stage = source if isinstance(source, Usd.Stage) else open_usd_stage(source)
-    where = stage_identifier(stage)
-    guides, meshes = _guide_meshes(stage)
-    if prim_path is None:
-        if len(guides) != 1:
-            found = guides or meshes
-            listing = ", ".join(str(p.GetPath()) for p in found) or "none"
-            if not guides:
-                listing = f"meshes of other purposes: {listing}"
-            raise SceneFormatError(
-                f"expected exactly one guide-purpose mesh as the cage, found {len(guides)} ({listing}); pass prim_path",
-                path=where,
-            )
-        prim = guides[0]
-    else:
-        prim = stage.GetPrimAtPath(as_prim_path(prim_path))
-        if not prim.IsValid() or not prim.IsA(UsdGeom.Mesh):
-            listing = ", ".join(str(p.GetPath()) for p in meshes) or "none"
-            raise SceneFormatError(f"no mesh prim at {prim_path} (meshes: {listing})", path=where)
+    with usd_diagnostics(source_name(source)):
+        stage = stage_from_source(source, confine)
+        where = stage_identifier(stage)
+        guides, meshes = _guide_meshes(stage)
+        if prim_path is None:
+            if len(guides) != 1:
+                found = guides or meshes
+                listing = _listing(found)
+                if not guides:
+                    listing = f"meshes of other purposes: {listing}"
+                raise SceneFormatError(
+                    f"expected exactly one guide-purpose mesh as the cage, found {len(guides)} ({listing}); "
+                    "pass prim_path",
+                    path=where,
+                )
+            prim = guides[0]
+        else:
+            prim = stage.GetPrimAtPath(as_prim_path(prim_path))
+            if not prim.IsValid() or not prim.IsA(UsdGeom.Mesh):
+                raise SceneFormatError(f"no mesh prim at {prim_path} (meshes: {_listing(meshes)})", path=where)
+        return _read_cage_prim(prim, time_code(time), apply_transforms, where)
+
+
+def _listing(prims: list[Usd.Prim], limit: int = 10) -> str:
+    names = ", ".join(describe_name(p.GetPath()) for p in prims[:limit])
+    return (names + (" ..." if len(prims) > limit else "")) or "none"
+
+
+def _read_cage_prim(prim: Usd.Prim, tc: Usd.TimeCode, apply_transforms: bool, where: str):
     mesh = UsdGeom.Mesh(prim)
-    tc = time_code(time)
+    path = describe_name(prim.GetPath())
 
     def fail(message: str) -> SceneFormatError:
-        return SceneFormatError(f"{prim.GetPath()}: {message}", path=where)
+        return SceneFormatError(f"{path}: {message}", path=where)
 
     points = get_value(mesh.GetPointsAttr(), tc)
     counts = get_value(mesh.GetFaceVertexCountsAttr(), tc)
     indices = get_value(mesh.GetFaceVertexIndicesAttr(), tc)
     if points is None or counts is None or indices is None:
         raise fail("mesh needs points, faceVertexCounts and faceVertexIndices")
+    for attr, value, classes, expected in (
+        (mesh.GetPointsAttr(), points, _POINT_ARRAYS, "point3f[]"),
+        (mesh.GetFaceVertexCountsAttr(), counts, (Vt.IntArray,), "int[]"),
+        (mesh.GetFaceVertexIndicesAttr(), indices, (Vt.IntArray,), "int[]"),
+    ):
+        if not isinstance(value, classes):
+            raise fail(f"{attr.GetName()}: authored as {authored_type(value, attr)}, expected {expected}")
+    check_limit(len(points), "max_cage_vertices", f"{path}.points: cage vertices", path=where)
+    check_limit(len(counts), "max_cage_faces", f"{path}.faceVertexCounts: cage faces", path=where)
+    if len(indices) - 2 * len(counts) > LIMITS.max_cage_faces:
+        check_limit(len(indices) - 2 * len(counts), "max_cage_faces",
+                    f"{path}: cage triangles after fan triangulation", path=where)
     vertices = np.array(points, dtype=np.float64).reshape(-1, 3)
     counts = np.array(counts, dtype=np.int64)
     indices = np.array(indices, dtype=np.int64)
     if not np.all(np.isfinite(vertices)):
         raise fail("points have non-finite values")
     if np.any(counts < 3) or counts.sum() != len(indices):
-        raise fail("faceVertexCounts must be ≥ 3 each and sum to len(faceVertexIndices)")
+        raise fail(f"faceVertexCounts must be ≥ 3 each and sum to len(faceVertexIndices) = {len(indices)}")
     if indices.size and (indices.min() < 0 or indices.max() >= len(vertices)):
         raise fail(f"faceVertexIndices out of range [0, {len(vertices)})")
     faces = _fan_triangulate(counts, indices)
     flip = mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded
     if apply_transforms:
         matrix = world_matrix(prim, tc)
+        if not np.all(np.isfinite(matrix)):
+            raise fail("the prim's transform has non-finite values")
         if not np.array_equal(matrix, np.eye(4)):
             vertices = vertices @ matrix[:3, :3].T + matrix[:3, 3]
             flip ^= bool(np.linalg.det(matrix[:3, :3]) < 0)
@@ -178,13 +223,20 @@ def read_usd_cage(
     return vertices, np.ascontiguousarray(faces, dtype=np.int32)
 
 
+#: Vt arrays accepted for a cage's points (float, double and half precision).
+_POINT_ARRAYS = (Vt.Vec3fArray, Vt.Vec3dArray, Vt.Vec3hArray)
+
+
 def _fan_triangulate(counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
     """Triangles (first, k, k + 1) of every polygon, keeping its winding, shape [Σ(count − 2), 3]."""
     if counts.size and np.all(counts == 3):
         return indices.reshape(-1, 3)
+    if counts.size == 0:
+        return np.zeros((0, 3), dtype=np.int64)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    tris = [
-        np.stack([np.full(c - 2, indices[s]), indices[s + 1 : s + c - 1], indices[s + 2 : s + c]], axis=1)
-        for s, c in zip(starts, counts)
-    ]
-    return np.concatenate(tris) if tris else np.zeros((0, 3), dtype=np.int64)
+    per_polygon = counts - 2
+    polygon = np.repeat(np.arange(len(counts)), per_polygon)
+    first_triangle = np.concatenate([[0], np.cumsum(per_polygon)[:-1]])
+    k = np.arange(len(polygon)) - first_triangle[polygon] + 1  # 1 .. count - 2 within each polygon
+    base = starts[polygon]
+    return np.stack([indices[base], indices[base + k], indices[base + k + 1]], axis=1)

@@ -27,14 +27,20 @@ import numpy as np
 from pxr import Gf, Sdf, Tf, Usd, UsdGeom
 
 from warpcage.camera import Camera
+from warpcage.confine import ConfineRoot
 from warpcage.errors import CameraError, SceneFormatError
+from warpcage.limits import check_limit
 
+from .diagnostics import usd_diagnostics
 from .stage import (
     as_prim_path,
+    authored_type,
     define_ancestors,
+    describe_name,
     get_value,
-    open_usd_stage,
     set_matrix_xform,
+    source_name,
+    stage_from_source,
     stage_identifier,
     time_code,
     world_matrix,
@@ -202,18 +208,42 @@ def add_usd_camera(
     return prim
 
 
+def _number(value: object) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _image_size(prim: Usd.Prim, given: tuple[int | None, int | None], where: str) -> tuple[int, int]:
+    """(width, height) of the camera's image: the arguments, else ``warpcage:imageWidth/Height``, checked
+    against ``LIMITS.max_image_side`` and ``LIMITS.max_image_pixels``."""
+    path = describe_name(prim.GetPath())
+    size = []
+    for value, name in zip(given, (_WIDTH_ATTR, _HEIGHT_ATTR)):
+        source = "argument " + ("width" if name == _WIDTH_ATTR else "height")
+        attr = None
+        if value is None:
+            attr = prim.GetAttribute(name)
+            value = attr.Get() if attr and attr.HasAuthoredValue() else None
+            source = f"{path}.{name}"
+            if value is None:
+                raise SceneFormatError(f"{path}: has no {name}; pass width and height", path=where)
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            got = f"authored as {authored_type(value, attr)}" if attr is not None else f"got {value!r}"
+            raise SceneFormatError(f"{source}: {got}, expected an int", path=where)
+        if value <= 0:
+            raise SceneFormatError(f"{source}: image size must be positive, got {int(value)}", path=where)
+        check_limit(int(value), "max_image_side", f"{source}: camera image side, pixels", path=where)
+        size.append(int(value))
+    check_limit(size[0] * size[1], "max_image_pixels", f"{path}: camera image pixels ({size[0]}x{size[1]})",
+                path=where)
+    return size[0], size[1]
+
+
 def _camera_from_prim(prim: Usd.Prim, tc: Usd.TimeCode, width, height, where: str) -> Camera:
     usd_camera = UsdGeom.Camera(prim)
+    path = describe_name(prim.GetPath())
     if usd_camera.GetProjectionAttr().Get(tc) != UsdGeom.Tokens.perspective:
-        raise SceneFormatError(f"{prim.GetPath()}: only perspective cameras can be read", path=where)
-    size = []
-    for given, name in ((width, _WIDTH_ATTR), (height, _HEIGHT_ATTR)):
-        if given is None:
-            attr = prim.GetAttribute(name)
-            given = attr.Get() if attr and attr.HasAuthoredValue() else None
-        if given is None:
-            raise SceneFormatError(f"{prim.GetPath()}: has no {name}; pass width and height", path=where)
-        size.append(int(given))
+        raise SceneFormatError(f"{path}: only perspective cameras can be read", path=where)
+    size = _image_size(prim, (width, height), where)
     values = {}
     for key, attr in (
         ("focal_length", usd_camera.GetFocalLengthAttr()),
@@ -222,17 +252,31 @@ def _camera_from_prim(prim: Usd.Prim, tc: Usd.TimeCode, width, height, where: st
         ("horizontal_aperture_offset", usd_camera.GetHorizontalApertureOffsetAttr()),
         ("vertical_aperture_offset", usd_camera.GetVerticalApertureOffsetAttr()),
     ):
-        values[key] = float(get_value(attr, tc))  # schema fallbacks make these always resolvable
-    params = UsdCameraParameters(camera_to_world=world_matrix(prim, tc), **values)
+        value = get_value(attr, tc)  # schema fallbacks make these always resolvable
+        if not _number(value):
+            raise SceneFormatError(f"{path}.{attr.GetName()}: authored as {authored_type(value, attr)}, expected float",
+                                   path=where)
+        if not np.isfinite(value):
+            raise SceneFormatError(f"{path}.{attr.GetName()}: must be finite, got {value!r}", path=where)
+        values[key] = float(value)
+    matrix = world_matrix(prim, tc)
+    if not np.all(np.isfinite(matrix)):
+        raise SceneFormatError(f"{path}: the camera transform has non-finite values", path=where)
+    params = UsdCameraParameters(camera_to_world=matrix, **values)
     try:
         return usd_to_opencv_camera(params, *size)
     except CameraError as exc:
-        raise SceneFormatError(f"{prim.GetPath()}: {exc.reason}", path=where) from None
+        raise SceneFormatError(f"{path}: {exc.reason}", path=where) from None
 
 
 def _camera_prims(stage: Usd.Stage) -> list[Usd.Prim]:
     predicate = Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)
     return [p for p in Usd.PrimRange.Stage(stage, predicate) if p.IsA(UsdGeom.Camera)]
+
+
+def _listing(prims: list[Usd.Prim], limit: int = 10) -> str:
+    names = ", ".join(describe_name(p.GetPath()) for p in prims[:limit])
+    return (names + (" ..." if len(prims) > limit else "")) or "none"
 
 
 def read_usd_camera(
@@ -242,6 +286,7 @@ def read_usd_camera(
     time: float | None = None,
     width: int | None = None,
     height: int | None = None,
+    confine: ConfineRoot = None,
 ) -> Camera:
     """Read a ``UsdGeom.Camera`` as an OpenCV camera (world-to-camera in the stage's world space).
 
@@ -251,40 +296,58 @@ def read_usd_camera(
         time: Time code (``None``: default values, else the earliest time sample).
         width: Image width in pixels; ``None`` reads ``warpcage:imageWidth``.
         height: Image height in pixels; ``None`` reads ``warpcage:imageHeight``.
+        confine: Folder the file and every layer it composes must lie in (see
+            :func:`~warpcage.usd_io.open_usd_stage`); None: no confinement.
 
     Raises:
-        SceneFormatError: missing file, no such (or an ambiguous) camera, no image size, an orthographic
-            camera, or a camera transform with non-uniform scale or shear.
+        SceneFormatError: missing file, no such (or an ambiguous) camera, no image size, wrongly typed
+            camera attributes, an orthographic camera, or a camera transform with non-uniform scale or shear.
+        LimitError: an image side above ``LIMITS.max_image_side`` or more pixels than
+            ``LIMITS.max_image_pixels``.
+        ConfinementError: the file or a dependency lies outside ``confine``.
     """
-    stage = source if isinstance(source, Usd.Stage) else open_usd_stage(source)
-    where = stage_identifier(stage)
-    if prim_path is None:
-        prims = _camera_prims(stage)
-        if len(prims) != 1:
-            listing = ", ".join(str(p.GetPath()) for p in prims) or "none"
-            raise SceneFormatError(
-                f"expected exactly one camera, found {len(prims)} ({listing}); pass prim_path", path=where
-            )
-        prim = prims[0]
-    else:
-        prim = stage.GetPrimAtPath(as_prim_path(prim_path))
-        if not prim.IsValid() or not prim.IsA(UsdGeom.Camera):
-            listing = ", ".join(str(p.GetPath()) for p in _camera_prims(stage)) or "none"
-            raise SceneFormatError(f"no camera prim at {prim_path} (cameras: {listing})", path=where)
-    return _camera_from_prim(prim, time_code(time), width, height, where)
+    with usd_diagnostics(source_name(source)):
+        stage = stage_from_source(source, confine)
+        where = stage_identifier(stage)
+        if prim_path is None:
+            prims = _camera_prims(stage)
+            if len(prims) != 1:
+                raise SceneFormatError(
+                    f"expected exactly one camera, found {len(prims)} ({_listing(prims)}); pass prim_path", path=where
+                )
+            prim = prims[0]
+        else:
+            prim = stage.GetPrimAtPath(as_prim_path(prim_path))
+            if not prim.IsValid() or not prim.IsA(UsdGeom.Camera):
+                raise SceneFormatError(
+                    f"no camera prim at {prim_path} (cameras: {_listing(_camera_prims(stage))})", path=where
+                )
+        return _camera_from_prim(prim, time_code(time), width, height, where)
 
 
-def read_usd_cameras(source: str | os.PathLike | Usd.Stage, *, time: float | None = None) -> dict[str, Camera]:
+def read_usd_cameras(
+    source: str | os.PathLike | Usd.Stage, *, time: float | None = None, confine: ConfineRoot = None
+) -> dict[str, Camera]:
     """Every camera on the stage that carries its image size, by prim name (full prim path where two
-    cameras share a name), in traversal order. Cameras without ``warpcage:imageWidth/Height`` are skipped."""
-    stage = source if isinstance(source, Usd.Stage) else open_usd_stage(source)
-    where = stage_identifier(stage)
-    prims = [p for p in _camera_prims(stage) if p.GetAttribute(_WIDTH_ATTR) and p.GetAttribute(_HEIGHT_ATTR)]
-    names = [p.GetName() for p in prims]
-    tc = time_code(time)
-    return {
-        (p.GetName() if names.count(p.GetName()) == 1 else str(p.GetPath())): _camera_from_prim(
-            p, tc, None, None, where
-        )
-        for p in prims
-    }
+    cameras share a name), in traversal order. Cameras without ``warpcage:imageWidth/Height`` are skipped.
+
+    Args:
+        source: USD file or open stage.
+        time: Time code (``None``: default values, else the earliest time sample).
+        confine: Folder the file and every layer it composes must lie in; None: no confinement.
+
+    Raises:
+        SceneFormatError, LimitError, ConfinementError: as :func:`read_usd_camera`, for any of the cameras.
+    """
+    with usd_diagnostics(source_name(source)):
+        stage = stage_from_source(source, confine)
+        where = stage_identifier(stage)
+        prims = [p for p in _camera_prims(stage) if p.GetAttribute(_WIDTH_ATTR) and p.GetAttribute(_HEIGHT_ATTR)]
+        names = [p.GetName() for p in prims]
+        tc = time_code(time)
+        return {
+            (p.GetName() if names.count(p.GetName()) == 1 else str(p.GetPath())): _camera_from_prim(
+                p, tc, None, None, where
+            )
+            for p in prims
+        }

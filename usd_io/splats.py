@@ -33,19 +33,25 @@ import numpy as np
 from pxr import Sdf, Usd, UsdVol, Vt
 
 from warpcage.camera import Camera
+from warpcage.confine import ConfineRoot
 from warpcage.errors import SceneFormatError, SplatDataError
+from warpcage.limits import check_limit
 from warpcage.splats import GaussianSplats, sh_coeff_count
 from warpcage.types import CageLike
 
 from .cage import add_usd_cage
 from .camera import add_usd_camera, camera_prim_names
+from .diagnostics import usd_diagnostics
 from .stage import (
     as_prim_path,
+    authored_type,
     create_usd_stage,
     define_ancestors,
+    describe_name,
     get_value,
-    open_usd_stage,
     save_usd_stage,
+    source_name,
+    stage_from_source,
     stage_identifier,
     time_code,
     world_matrix,
@@ -333,20 +339,6 @@ def resolve_splat_prim(stage: Usd.Stage, prim_path: str | None, where: str) -> U
     raise SceneFormatError(f"{len(inside)} particle field prims under {path} ({listing}); name one", path=where)
 
 
-def _read_array(prim: Usd.Prim, key: str, time: Usd.TimeCode) -> tuple[np.ndarray | None, str, bool]:
-    """(values as float32 numpy or None, attribute name used, is_half)."""
-    for name, half in zip(SPLAT_ATTRIBUTES[key], (False, True)):
-        value = get_value(prim.GetAttribute(name), time)
-        if value is not None:
-            array = np.array(value)
-            if key == "orientations":
-                array = array.reshape(-1, 4)[:, [3, 0, 1, 2]]  # Vt memory order (x, y, z, w) -> (w, x, y, z)
-            elif key != "opacities":
-                array = array.reshape(-1, 3)
-            return array.astype(np.float32), name, half
-    return None, SPLAT_ATTRIBUTES[key][0], False
-
-
 def read_usd_splats(
     source: str | os.PathLike | Usd.Stage,
     *,
@@ -354,6 +346,7 @@ def read_usd_splats(
     time: float | None = None,
     strict: bool = True,
     apply_transforms: bool = True,
+    confine: ConfineRoot = None,
 ) -> GaussianSplats:
     """Read a particle field as ``GaussianSplats`` (log scales, logits), in world space.
 
@@ -369,60 +362,126 @@ def read_usd_splats(
             for half), non-finite values, scales ≤ 0, opacities outside [0, 1]). ``False`` follows the
             schema's lenient reading instead: long arrays are truncated, short ones ignored (identity
             rotation, unit scale, opacity 1, zero SH of degree 0), quaternions normalised, values clamped.
+            Attributes authored with the wrong type (``positions`` as ``string[]``, ``scales`` as a single
+            ``float``, rows of the wrong width) are errors either way; float, half and double precision
+            arrays of the right width are all accepted.
         apply_transforms: Map the splats by the prim's local-to-world transform at ``time`` (ancestors'
             xforms included); SH bands ≥ 1 are rotated by the transform's rotation part.
+        confine: Folder the file and every layer it composes must lie in (see :func:`open_usd_stage`); for
+            an open stage, its used layers are checked. None: no confinement.
 
     Raises:
-        SceneFormatError: missing or unreadable file, no (or an ambiguous) particle field prim, or invalid
-            data as described for ``strict``; the message names the file, prim and attribute.
+        SceneFormatError: missing or unreadable file, no (or an ambiguous) particle field prim, wrongly
+            typed attributes, or invalid data as described for ``strict``; the message names the file, prim
+            and attribute.
+        LimitError: more particles than ``LIMITS.max_splats``, or a text layer above ``LIMITS.max_text_bytes``.
+        ConfinementError: the file or a dependency lies outside ``confine``.
     """
-    stage = source if isinstance(source, Usd.Stage) else open_usd_stage(source)
-    where = stage_identifier(stage)
-    prim = resolve_splat_prim(stage, prim_path, where)
-    tc = time_code(time)
-    splats = _read_prim(prim, tc, strict, where)
-    if apply_transforms:
-        matrix = world_matrix(prim, tc)
-        if not np.array_equal(matrix, np.eye(4)):
-            try:
-                splats = transform_splats(splats, matrix)
-            except SplatDataError as exc:
-                raise SceneFormatError(f"{prim.GetPath()}: {exc.reason}", path=where) from None
+    with usd_diagnostics(source_name(source)):
+        stage = stage_from_source(source, confine)
+        where = stage_identifier(stage)
+        prim = resolve_splat_prim(stage, prim_path, where)
+        tc = time_code(time)
+        splats = _read_prim(prim, tc, strict, where)
+        if apply_transforms:
+            matrix = world_matrix(prim, tc)
+            if not np.array_equal(matrix, np.eye(4)):
+                try:
+                    splats = transform_splats(splats, matrix)
+                except SplatDataError as exc:
+                    raise SceneFormatError(f"{describe_name(prim.GetPath())}: {exc.reason}", path=where) from None
     return splats
 
 
+#: Row width and schema type (float, half) of each per-particle array.
+SPLAT_ARRAY_TYPES = {
+    "positions": (3, "point3f[]", "point3h[]"),
+    "orientations": (4, "quatf[]", "quath[]"),
+    "scales": (3, "float3[]", "half3[]"),
+    "opacities": (1, "float[]", "half[]"),
+    "sh": (3, "float3[]", "half3[]"),
+}
+#: Vt array classes read as arrays of rows of a width (float, half and double precision).
+FLOAT_ARRAY_CLASSES = {
+    1: (Vt.FloatArray, Vt.HalfArray, Vt.DoubleArray),
+    3: (Vt.Vec3fArray, Vt.Vec3hArray, Vt.Vec3dArray),
+    4: (Vt.QuatfArray, Vt.QuathArray, Vt.QuatdArray),
+}
+
+
+def read_splat_array(prim: Usd.Prim, key: str, tc: Usd.TimeCode) -> tuple[object | None, str, bool, str | None]:
+    """The float attribute of ``key`` or else its half variant at ``tc``, unconverted.
+
+    Returns:
+        (Vt array or None when neither has a value, attribute name, is_half, type problem or None). The
+        problem names the authored and the expected type when the value is not an array of float rows of
+        the key's width.
+    """
+    width, float_type, half_type = SPLAT_ARRAY_TYPES[key]
+    for name, half in zip(SPLAT_ATTRIBUTES[key], (False, True)):
+        attr = prim.GetAttribute(name)
+        value = get_value(attr, tc)
+        if value is None:
+            continue
+        if not isinstance(value, FLOAT_ARRAY_CLASSES[width]):
+            expected = half_type if half else float_type
+            return value, name, half, f"authored as {authored_type(value, attr)}, expected {expected}"
+        return value, name, half, None
+    return None, SPLAT_ATTRIBUTES[key][0], False, None
+
+
+def _rows(value, count: int, width: int) -> np.ndarray:
+    """The first ``count`` entries of a Vt array as float32 rows (one copy; Vt quaternions reordered to
+    w, x, y, z)."""
+    view = np.asarray(value)[:count]
+    if width == 4:
+        view = view[:, [3, 0, 1, 2]]  # Vt memory order (x, y, z, w) -> (w, x, y, z)
+    return np.array(view, dtype=np.float32)
+
+
 def _read_prim(prim: Usd.Prim, tc: Usd.TimeCode, strict: bool, where: str) -> GaussianSplats:
-    path = prim.GetPath()
+    path = describe_name(prim.GetPath())
 
     def fail(message: str) -> SceneFormatError:
         return SceneFormatError(f"{path}.{message}", path=where)
 
-    positions, pos_name, _ = _read_array(prim, "positions", tc)
-    if positions is None:
-        positions = np.zeros((0, 3), np.float32)
-    n = len(positions)
+    def typed(key: str) -> tuple[object | None, str, bool]:
+        value, name, half, problem = read_splat_array(prim, key, tc)
+        if problem:
+            raise fail(f"{name}: {problem}")
+        return value, name, half
+
+    value, pos_name, _ = typed("positions")
+    n = 0 if value is None else len(value)
+    check_limit(n, "max_splats", f"{path}.{pos_name}: particles", path=where)
+    positions = np.zeros((0, 3), np.float32) if value is None else _rows(value, n, 3)
+    del value
     if not np.all(np.isfinite(positions)):
         if strict:
             raise fail(f"{pos_name}: non-finite values")
         positions = np.nan_to_num(positions, nan=0.0, posinf=0.0, neginf=0.0)
 
     degree_attr = prim.GetAttribute(SH_DEGREE_ATTRIBUTE)
-    degree = degree_attr.Get() if degree_attr and degree_attr.HasValue() else 3
+    degree = get_value(degree_attr, Usd.TimeCode.Default()) if degree_attr else None
+    degree = 3 if degree is None else degree
+    if isinstance(degree, bool) or not isinstance(degree, int):
+        raise fail(f"{SH_DEGREE_ATTRIBUTE}: authored as {authored_type(degree, degree_attr)}, expected int")
     if degree not in (0, 1, 2, 3):
         raise fail(f"{SH_DEGREE_ATTRIBUTE}: degree {degree} is not supported (0..3)")
 
-    def per_particle(key: str, width: int, default) -> np.ndarray:
-        array, name, half = _read_array(prim, key, tc)
-        rows = n * width
-        if array is None:
+    def per_particle(key: str, per_splat: int, default) -> np.ndarray:
+        value, name, half = typed(key)
+        rows = n * per_splat
+        if value is None:
             return default()
-        if len(array) != rows:
+        count = len(value)
+        if count != rows:
             if strict:
-                expected = f"{n}·{width} = {rows}" if width > 1 else f"{n} (as positions)"
-                raise fail(f"{name}: has {len(array)} entries, expected {expected}")
-            if len(array) < rows:
+                expected = f"{n}·{per_splat} = {rows}" if per_splat > 1 else f"{n} (as positions)"
+                raise fail(f"{name}: has {count} entries, expected {expected}")
+            if count < rows:
                 return default()
-            array = array[:rows]
+        array = _rows(value, rows, SPLAT_ARRAY_TYPES[key][0])
         if not np.all(np.isfinite(array)):
             if strict:
                 raise fail(f"{name}: non-finite values")
@@ -458,20 +517,37 @@ def _read_prim(prim: Usd.Prim, tc: Usd.TimeCode, strict: bool, where: str) -> Ga
     opacities = per_particle("opacities", 1, lambda: np.ones(n))
     sh_flat = per_particle("sh", k, lambda: None)
     sh = np.zeros((n, 1, 3), np.float32) if sh_flat is None else sh_flat.reshape(n, k, 3)
-
-    extra = {}
-    for attr in prim.GetAttributes():
-        name = attr.GetName()
-        if name.startswith(EXTRA_NAMESPACE):
-            value = get_value(attr, tc)
-            values = None if value is None else np.array(value, dtype=np.float32).reshape(-1)
-            if values is None or len(values) != n:
-                if strict:
-                    raise fail(f"{name}: has {0 if values is None else len(values)} entries, expected {n}")
-                continue
-            extra[name[len(EXTRA_NAMESPACE) :]] = values
+    extra = _read_extra(prim, tc, n, strict, fail)
 
     o = np.clip(opacities.astype(np.float64), OPACITY_EPS, 1.0 - OPACITY_EPS)
     logits = np.log(o) - np.log1p(-o)
     log_scales = np.log(scales.astype(np.float64))
     return GaussianSplats(positions, quats, log_scales, logits, sh, extra)
+
+
+def _read_extra(prim: Usd.Prim, tc: Usd.TimeCode, n: int, strict: bool, fail) -> dict[str, np.ndarray]:
+    """``warpcage:extra:<name>`` float[] attributes of length N (wrong types or lengths: errors when strict,
+    else skipped)."""
+    try:
+        names = [str(name) for name in prim.GetPropertyNames()]
+    except UnicodeError:
+        raise fail("(a property name) is not valid UTF-8") from None
+    extra = {}
+    for name in names:
+        if not name.startswith(EXTRA_NAMESPACE):
+            continue
+        attr = prim.GetAttribute(name)
+        value = get_value(attr, tc)
+        problem = None
+        if value is None:
+            problem = "has no value"
+        elif not isinstance(value, FLOAT_ARRAY_CLASSES[1]):
+            problem = f"authored as {authored_type(value, attr)}, expected float[]"
+        elif len(value) != n:
+            problem = f"has {len(value)} entries, expected {n}"
+        if problem:
+            if strict:
+                raise fail(f"{describe_name(name)}: {problem}")
+            continue
+        extra[name[len(EXTRA_NAMESPACE) :]] = np.array(value, dtype=np.float32)
+    return extra

@@ -1,28 +1,40 @@
 """Opening, creating and atomically saving USD stages, with warpcage's error types.
 
+Reading: :func:`open_usd_stage` checks and opens the file's layers one by one before composing them
+(:mod:`.dependencies`: confinement to a folder, text-layer size limits), with OpenUSD's diagnostics captured
+(:mod:`.diagnostics`): nothing USD prints reaches the terminal, and its failures are one-line
+:class:`~warpcage.errors.SceneFormatError` messages.
+
 Writers author into an in-memory stage and save it in one step at the end: the root layer is exported to a
 temporary file beside the target (same extension, so USD picks the same file format) and renamed over it;
-``.usdz`` targets are packed with ``UsdUtils.CreateNewUsdzPackage`` from a temporary ``.usdc``. A failed
-write never leaves a half-written file at the target path.
+``.usdz`` targets are packed with ``UsdUtils.CreateNewUsdzPackage`` from a temporary ``.usdc`` in a temporary
+folder beside the target (named like warpcage's other temporaries, so a killed run's leftovers are cleaned by
+the next run). A failed write never leaves a half-written file at the target path.
 """
 
 from __future__ import annotations
 
 import os
-import tempfile
+import shutil
 from typing import Literal
 
 import numpy as np
-from pxr import Gf, Sdf, Tf, Usd, UsdGeom, UsdUtils
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdUtils
 
 from warpcage.atomic_file import atomic_output_path
+from warpcage.confine import ConfineRoot
 from warpcage.errors import SceneFormatError
+
+from .dependencies import check_stage_confined, open_checked_layers
+from .diagnostics import sanitise_text, usd_diagnostics
 
 __all__ = [
     "USD_EXTENSIONS",
     "create_usd_stage",
     "open_usd_stage",
     "save_usd_stage",
+    "source_name",
+    "stage_from_source",
     "stage_identifier",
 ]
 
@@ -45,30 +57,56 @@ def stage_identifier(stage: Usd.Stage) -> str:
     return layer.realPath or layer.identifier
 
 
-def open_usd_stage(path: str | os.PathLike) -> Usd.Stage:
+def open_usd_stage(path: str | os.PathLike, *, confine: ConfineRoot = None) -> Usd.Stage:
     """Open a USD file (``.usd``, ``.usda``, ``.usdc``, ``.usdz``) as a fully loaded, composed stage.
 
-    Sublayers, references and payloads are composed by USD. A layer of this path already held in memory
-    (by another open stage) is reloaded from disk first, so a file rewritten since is read afresh.
+    Sublayers, references and payloads are composed by USD, after every layer has been checked and opened
+    one by one (:mod:`warpcage.usd_io.dependencies`). A layer already held in memory (by another open stage)
+    and not edited is reloaded from disk first, so a file rewritten since is read afresh. USD's diagnostics
+    are captured: its warnings (e.g. a reference that cannot be found) become one-line
+    :class:`~warpcage.errors.WarpcageWarning` warnings naming the file, never text on stderr.
+
+    Args:
+        path: The root file.
+        confine: Folder that the root file and every layer it composes (and value clip) must lie in,
+            symlinks and ``..`` followed; None for no confinement.
 
     Raises:
+        ConfinementError: the file or one of its dependencies lies outside ``confine``.
+        LimitError: a text layer is larger than ``LIMITS.max_text_bytes``.
         SceneFormatError: the file does not exist, has another extension, or is not a readable USD layer.
     """
     path = os.fspath(path)
     _extension(path)
-    if not os.path.isfile(path):
-        raise SceneFormatError("file does not exist", path=path)
-    held = Sdf.Layer.Find(path)
-    if held is not None and not held.dirty:
-        held.Reload(force=True)
-    try:
-        stage = Usd.Stage.Open(path, Usd.Stage.LoadAll)
-    except Tf.ErrorException as exc:
-        detail = " ".join(str(exc).split())
-        raise SceneFormatError(f"not a readable USD layer ({detail[-300:]})", path=path) from None
+    with usd_diagnostics(path, failure="not a readable USD layer"):
+        root, layers = open_checked_layers(path, confine)
+        stage = Usd.Stage.Open(root, Usd.Stage.LoadAll)
+        del layers  # the stage holds what it composed
     if stage is None:
         raise SceneFormatError("not a readable USD layer", path=path)
     return stage
+
+
+def source_name(source: str | os.PathLike | Usd.Stage) -> str | None:
+    """The file a reader's ``source`` names (a path as given, or an open stage's root layer), for messages."""
+    if isinstance(source, Usd.Stage):
+        return stage_identifier(source)
+    return os.fspath(source) if isinstance(source, (str, os.PathLike)) else None
+
+
+def stage_from_source(source: str | os.PathLike | Usd.Stage, confine: ConfineRoot = None) -> Usd.Stage:
+    """The stage of a reader's ``source``: a file opened with :func:`open_usd_stage`, or an open stage whose
+    used layers are checked against ``confine`` (they were read already; this only refuses to go on).
+
+    Raises:
+        ConfinementError, LimitError, SceneFormatError: as :func:`open_usd_stage`.
+    """
+    if isinstance(source, Usd.Stage):
+        check_stage_confined(source, confine)
+        return source
+    if not isinstance(source, (str, os.PathLike)):
+        raise SceneFormatError(f"expected a USD file path or a Usd.Stage, got {type(source).__name__}")
+    return open_usd_stage(source, confine=confine)
 
 
 def create_usd_stage(
@@ -110,29 +148,52 @@ def save_usd_stage(stage: Usd.Stage, path: str | os.PathLike) -> None:
 
     Raises:
         SceneFormatError: unsupported extension or a USD error while writing.
+        OutputError: the target cannot be written (a folder, an unwritable folder).
     """
     path = os.fspath(path)
     ext = _extension(path)
-    try:
-        with atomic_output_path(path) as tmp:
-            if ext == ".usdz":
-                stem = os.path.splitext(os.path.basename(path))[0] or "scene"
-                with tempfile.TemporaryDirectory(dir=os.path.dirname(os.path.abspath(path))) as folder:
-                    layer_path = os.path.join(folder, f"{stem}.usdc")
-                    _export(stage, layer_path)
-                    if not UsdUtils.CreateNewUsdzPackage(Sdf.AssetPath(layer_path), tmp):
-                        raise SceneFormatError("UsdUtils.CreateNewUsdzPackage failed", path=path)
-            else:
-                _export(stage, tmp)
-    except Tf.ErrorException as exc:
-        raise SceneFormatError(
-            f"USD could not write the file ({' '.join(str(exc).split())[-300:]})", path=path
-        ) from None
+    with usd_diagnostics(path, failure="USD could not write the file"), atomic_output_path(path) as tmp:
+        if ext == ".usdz":
+            stem = os.path.splitext(os.path.basename(path))[0] or "scene"
+            folder = os.path.splitext(tmp)[0] + ".d"  # a warpcage temporary: cleaned if this run is killed
+            os.mkdir(folder)
+            try:
+                layer_path = os.path.join(folder, f"{stem}.usdc")
+                _export(stage, layer_path, path)
+                if not UsdUtils.CreateNewUsdzPackage(Sdf.AssetPath(layer_path), tmp):
+                    raise SceneFormatError("UsdUtils.CreateNewUsdzPackage failed", path=path)
+            finally:
+                shutil.rmtree(folder, ignore_errors=True)
+        else:
+            _export(stage, tmp, path)
 
 
-def _export(stage: Usd.Stage, path: str) -> None:
+def _export(stage: Usd.Stage, path: str, shown: str) -> None:
     if not stage.GetRootLayer().Export(path, comment="written by warpcage"):
-        raise SceneFormatError("USD could not export the layer", path=path)
+        raise SceneFormatError("USD could not export the layer", path=shown)
+
+
+def authored_type(value: object, attr: Usd.Attribute | None = None) -> str:
+    """The type an attribute was authored with (``string[]``, ``float``) for messages: the strongest spec's
+    type name when ``attr`` is given (a schema attribute reports the schema's type, not the authored one),
+    else the USD type of the value read."""
+    if attr is not None:
+        try:
+            specs = attr.GetPropertyStack(Usd.TimeCode.Default())
+            if specs and specs[0].typeName:
+                return str(specs[0].typeName)
+        except Exception:  # noqa: BLE001, S110 - fall back to the value's type
+            pass
+    try:
+        name = str(Sdf.GetValueTypeNameForValue(value))
+    except Exception:  # noqa: BLE001 - any value: fall back to its Python type
+        name = ""
+    return name or type(value).__name__
+
+
+def describe_name(name: object, limit: int = 120) -> str:
+    """A prim path, property or token name from a file, made printable for a one-line message."""
+    return sanitise_text(str(name), limit)
 
 
 # ---------------------------------------------------------------- helpers shared by the readers and writers

@@ -5,8 +5,9 @@ matrix x' = A x + t:
 
 * a similarity A = s·R (s > 0, R a proper rotation) moves centres, rotates orientations (q' = q_R ⊗ q) and
   adds log s to the log scales, exactly;
-* any other invertible A (non-uniform scale, shear, reflection) maps covariances Σ' = A Σ Aᵀ and re-extracts
-  rotation and scales with ``GaussianSplats.from_covariances``.
+* any other invertible A (non-uniform scale, shear, reflection) maps each Gaussian's factor A·R·S and takes
+  rotation and scales from its singular value decomposition (:func:`warpcage.splats.factor_linear_maps`:
+  float64, exact for flat splats, Σ' = A Σ Aᵀ never formed).
 
 View-dependent colour transforms with the rotation part of A: f'(d) = f(Qᵀ d), Q the orthogonal polar factor
 of A (Q = R for a similarity). Each SH band l is an invariant subspace of O(3), so the coefficients of band l
@@ -22,7 +23,7 @@ import numpy as np
 from warpcage.errors import SplatDataError
 from warpcage.rotation import matrix_to_quat_wxyz, normalize_quats_wxyz
 from warpcage.sh import rotate_sh_numpy
-from warpcage.splats import GaussianSplats
+from warpcage.splats import GaussianSplats, factor_linear_maps
 
 __all__ = ["transform_splats"]
 
@@ -74,5 +75,6 @@ def transform_splats(splats: GaussianSplats, matrix: np.ndarray, *, rotate_colou
         quats = normalize_quats_wxyz(_quat_multiply(q_rot, normalize_quats_wxyz(splats.quats)))
         log_scales = splats.log_scales.astype(np.float64) + np.log(scale)
         return GaussianSplats(means, quats, log_scales, splats.opacity_logits, sh, dict(splats.extra))
-    cov = np.einsum("ij,njk,lk->nil", a, splats.covariances(), a)
-    return GaussianSplats.from_covariances(means, cov, splats.opacity_logits, sh, dict(splats.extra))
+    quats, log_scales, _ = factor_linear_maps(splats.quats, splats.log_scales,
+                                              np.broadcast_to(a, (len(splats), 3, 3)))
+    return GaussianSplats(means, quats, log_scales, splats.opacity_logits, sh, dict(splats.extra))

@@ -8,7 +8,11 @@ schema type ``UsdVolParticleField3DGaussianSplat``, time dependent), when it is 
 (when positions have a default value) and at every time sample in the validated range it checks:
 
 * ``MissingPositions`` (warning): no ``positions``/``positionsh``: the field has no particles.
-* ``ArrayLengthMismatch`` (error): orientations, scales or opacities whose length differs from N.
+* ``ArrayLengthMismatch`` (error): orientations, scales, opacities or ``warpcage:extra:*`` arrays whose length
+  differs from N.
+* ``WrongValueType`` (error): a per-particle array (or the SH degree, or an extra property) authored with
+  another type than the schema's (``string[]`` positions, a single ``float`` of scales); float, half and double
+  arrays of the right width are accepted. ``TooManyParticles`` (error): more than ``LIMITS.max_splats``.
 * ``ShLengthMismatch`` (error): SH coefficients that are not N·(d+1)² long (too short ones are ignored by
   renderers). ``ShDegreeNotAuthored`` (warning): the degree falls back to 3. ``UnsupportedShDegree``.
 * ``NonFiniteValues``, ``NonUnitQuaternion`` (|‖q‖ − 1| > 1e-3, 1e-2 for half), ``NonPositiveScale``,
@@ -29,10 +33,23 @@ from typing import Literal
 import numpy as np
 from pxr import Sdf, Usd, UsdValidation, UsdVol
 
-from .splats import EXTENT_SIGMAS, SH_DEGREE_ATTRIBUTE, SPLAT_ATTRIBUTES, find_usd_splat_prims
-from .stage import open_usd_stage, stage_identifier
+from warpcage.confine import ConfineRoot
+from warpcage.limits import LIMITS
+
+from .diagnostics import describe_usd_message, sanitise_text, usd_diagnostics
+from .splats import (
+    EXTENT_SIGMAS,
+    EXTRA_NAMESPACE,
+    FLOAT_ARRAY_CLASSES,
+    SH_DEGREE_ATTRIBUTE,
+    SPLAT_ARRAY_TYPES,
+    SPLAT_ATTRIBUTES,
+    find_usd_splat_prims,
+)
+from .stage import authored_type, source_name, stage_from_source, stage_identifier
 
 __all__ = [
+    "ASSET_READING_VALIDATORS",
     "PARTICLE_FIELD_VALIDATOR",
     "ValidationIssue",
     "ValidationReport",
@@ -151,9 +168,6 @@ def particle_field_issues(prim: Usd.Prim, times: Iterable[Usd.TimeCode] | None =
     return issues
 
 
-_WIDTHS = {"positions": 3, "orientations": 4, "scales": 3, "opacities": 1, "sh": 3}
-
-
 def _value(prim: Usd.Prim, key: str, tc: Usd.TimeCode, cache: dict):
     """(float32 array [M, width] or [M], attribute path, content issues) of the float or else the half
     attribute at ``tc``, or (None, path, []). Attributes without time samples are read and checked once."""
@@ -167,10 +181,18 @@ def _value(prim: Usd.Prim, key: str, tc: Usd.TimeCode, cache: dict):
         value = attr.Get(tc)
         if value is None:
             continue
-        array = np.array(value)
-        width = _WIDTHS[key]
-        array = array.reshape(-1, width) if width > 1 else array.reshape(-1)
-        entry = (array, str(attr.GetPath()), list(_content_issues(key, array, half)))
+        width, float_type, half_type = SPLAT_ARRAY_TYPES[key]
+        if not isinstance(value, FLOAT_ARRAY_CLASSES[width]):
+            expected = half_type if half else float_type
+            problem = f"{name} is authored as {authored_type(value, attr)}, expected {expected}"
+            entry = (None, str(attr.GetPath()), [("error", "WrongValueType", problem)])
+        elif len(value) > LIMITS.max_splats * (16 if key == "sh" else 1):
+            problem = f"{len(value):,} {key}: above the limit max_splats={LIMITS.max_splats:,}; not checked"
+            entry = (None, str(attr.GetPath()), [("error", "TooManyParticles", problem)])
+        else:
+            array = np.array(value)
+            array = array.reshape(-1, width) if width > 1 else array.reshape(-1)
+            entry = (array, str(attr.GetPath()), list(_content_issues(key, array, half)))
         if static:
             cache[name] = entry
         return entry
@@ -205,7 +227,10 @@ def _issues_at(prim: Usd.Prim, tc: Usd.TimeCode, cache: dict) -> Iterable[tuple[
     """Yield (severity, code, site, message) for one time code."""
     positions, pos_site, content = _value(prim, "positions", tc, cache)
     if positions is None:
-        yield "warning", "MissingPositions", pos_site, "no positions: the particle field has no particles"
+        for severity, code, message in content:
+            yield severity, code, pos_site, message
+        if not content:
+            yield "warning", "MissingPositions", pos_site, "no positions: the particle field has no particles"
         return
     n = len(positions)
     for severity, code, message in content:
@@ -214,6 +239,8 @@ def _issues_at(prim: Usd.Prim, tc: Usd.TimeCode, cache: dict) -> Iterable[tuple[
     for key in ("orientations", "scales", "opacities"):
         values, site, content = _value(prim, key, tc, cache)
         if values is None:
+            for severity, code, message in content:
+                yield severity, code, site, message
             continue
         if len(values) != n:
             yield "error", "ArrayLengthMismatch", site, f"{len(values)} {key} for {n} positions"
@@ -222,11 +249,35 @@ def _issues_at(prim: Usd.Prim, tc: Usd.TimeCode, cache: dict) -> Iterable[tuple[
         for severity, code, message in content:
             yield severity, code, site, message
 
+    for name in prim.GetPropertyNames():
+        if not name.startswith(EXTRA_NAMESPACE):
+            continue
+        attr = prim.GetAttribute(name)
+        value = attr.Get(tc) if attr else None
+        if value is None:
+            continue
+        if not isinstance(value, FLOAT_ARRAY_CLASSES[1]):
+            message = f"{name} is authored as {authored_type(value, attr)}, expected float[]"
+            yield "error", "WrongValueType", str(attr.GetPath()), message
+        elif len(value) != n:
+            yield "error", "ArrayLengthMismatch", str(attr.GetPath()), f"{len(value)} {name} values for {n} positions"
+
     degree_attr = prim.GetAttribute(SH_DEGREE_ATTRIBUTE)
     sh, sh_site, sh_content = _value(prim, "sh", tc, cache)
     degree = 3
+    if sh is None:
+        for severity, code, message in sh_content:
+            yield severity, code, sh_site, message
     if degree_attr and degree_attr.HasAuthoredValue():
-        degree = int(degree_attr.Get())
+        degree = degree_attr.Get()
+        if isinstance(degree, bool) or not isinstance(degree, int):
+            yield (
+                "error",
+                "WrongValueType",
+                str(degree_attr.GetPath()),
+                f"{SH_DEGREE_ATTRIBUTE} is authored as {authored_type(degree, degree_attr)}, expected int",
+            )
+            return
     elif sh is not None:
         yield (
             "warning",
@@ -337,7 +388,8 @@ def _prim_task(prim: Usd.Prim, time_range: UsdValidation.ValidationTimeRange) ->
         times = _times_to_check(prim, time_range.GetInterval(), time_range.IncludesTimeCodeDefault())
         issues = particle_field_issues(prim, times)
     except Exception as exc:  # noqa: BLE001 - a crash must surface as an error, not vanish in USD's task runner
-        issues = [ValidationIssue("error", "ValidatorFailed", f"{type(exc).__name__}: {exc}", str(prim.GetPath()))]
+        detail = sanitise_text(f"{type(exc).__name__}: {_exception_text(exc)}")
+        issues = [ValidationIssue("error", "ValidatorFailed", detail, str(prim.GetPath()))]
     return [
         UsdValidation.ValidationError(
             issue.code,
@@ -347,6 +399,13 @@ def _prim_task(prim: Usd.Prim, time_range: UsdValidation.ValidationTimeRange) ->
         )
         for issue in issues
     ]
+
+
+def _exception_text(exc: BaseException) -> str:
+    try:
+        return str(exc)
+    except Exception:  # noqa: BLE001 - e.g. a Tf.ErrorException whose text is not valid UTF-8
+        return "(no message)"
 
 
 def register_usd_validators() -> UsdValidation.Validator:
@@ -381,37 +440,65 @@ def _site_of(error) -> str:
     return ""
 
 
-def validate_usd(source: str | os.PathLike | Usd.Stage, *, builtin: bool = True) -> ValidationReport:
+#: Built-in validators left out under confinement: they open non-layer assets (textures) named by the stage.
+ASSET_READING_VALIDATORS = ("usdShadeValidators:NormalMapTextureValidator",)
+
+
+def validate_usd(
+    source: str | os.PathLike | Usd.Stage, *, builtin: bool = True, confine: ConfineRoot = None
+) -> ValidationReport:
     """Validate a USD file with OpenUSD's validators and warpcage's particle-field validator.
 
     Args:
         source: USD file (``.usd``, ``.usda``, ``.usdc``, ``.usdz``) or an open stage.
         builtin: Also run every built-in ``UsdValidation`` validator (stage metadata, composition errors,
             attribute types, USDZ package rules, ...); ``False`` runs warpcage's checks only.
+        confine: Folder the file and every layer it composes must lie in (see
+            :func:`~warpcage.usd_io.open_usd_stage`); under confinement the built-in validators that open
+            other assets (:data:`ASSET_READING_VALIDATORS`) do not run. None: no confinement.
 
     Returns:
         The report; ``report.ok`` is False when any error was found. A stage without any particle field
-        gets a ``NoParticleField`` warning.
+        gets a ``NoParticleField`` warning. Messages are one printable line each.
 
     Raises:
         SceneFormatError: the file is missing or is not a readable USD layer (nothing to validate).
+        LimitError: a text layer is larger than ``LIMITS.max_text_bytes``.
+        ConfinementError: the file or a dependency lies outside ``confine``.
     """
-    stage = source if isinstance(source, Usd.Stage) else open_usd_stage(source)
-    path = os.fspath(source) if not isinstance(source, Usd.Stage) else stage_identifier(stage)
-    registry = UsdValidation.ValidationRegistry()
-    ours = register_usd_validators()
-    validators = registry.GetOrLoadAllValidators() if builtin else [ours]
-    issues = []
-    for error in UsdValidation.ValidationContext(validators).Validate(stage):
-        severity = {v: k for k, v in _USD_TYPES.items()}.get(error.GetType())
-        if severity is None:
-            continue
-        validator = error.GetValidator()
-        name = validator.GetMetadata().name if validator is not None else ""
-        issues.append(ValidationIssue(severity, str(error.GetName()), error.GetMessage(), _site_of(error), name))
-    if not find_usd_splat_prims(stage):
-        issues.append(
-            ValidationIssue("warning", "NoParticleField", "the stage has no particle field prim", "", "warpcage")
-        )
+    with usd_diagnostics(source_name(source), failure="USD could not validate the file", errors_fail=False):
+        stage = stage_from_source(source, confine)
+        path = os.fspath(source) if not isinstance(source, Usd.Stage) else stage_identifier(stage)
+        registry = UsdValidation.ValidationRegistry()
+        ours = register_usd_validators()
+        validators = registry.GetOrLoadAllValidators() if builtin else [ours]
+        if confine is not None:
+            validators = [v for v in validators if v.GetMetadata().name not in ASSET_READING_VALIDATORS]
+        issues = []
+        for error in UsdValidation.ValidationContext(validators).Validate(stage):
+            severity = {v: k for k, v in _USD_TYPES.items()}.get(error.GetType())
+            if severity is None:
+                continue
+            validator = error.GetValidator()
+            name = validator.GetMetadata().name if validator is not None else ""
+            message = _text(error.GetMessage)
+            if name == PARTICLE_FIELD_VALIDATOR:
+                message = sanitise_text(message, limit=1000)
+            else:
+                message = describe_usd_message(message, [path, stage_identifier(stage)], limit=300)
+            issues.append(ValidationIssue(severity, _text(lambda e=error: str(e.GetName())), message, _site_of(error),
+                                          name))
+        if not find_usd_splat_prims(stage):
+            issues.append(
+                ValidationIssue("warning", "NoParticleField", "the stage has no particle field prim", "", "warpcage")
+            )
     issues.sort(key=lambda i: (_SEVERITY_RANK[i.severity], i.site, i.code, i.message))
     return ValidationReport(path, tuple(issues))
+
+
+def _text(get) -> str:
+    """A string from OpenUSD that may not be valid UTF-8 (then a placeholder)."""
+    try:
+        return str(get())
+    except UnicodeError:
+        return "(text that is not valid UTF-8)"

@@ -29,10 +29,12 @@ class Limits:
         max_image_pixels: Width × height of a camera image, sketch PNG or rendered view, pixels.
         max_polyline_vertices: Vertices in all loops of one polyline JSON or SVG sketch together.
         max_nesting_depth: Nesting depth of JSON values and of SVG/XML elements.
+        max_usd_nesting_depth: Bracket nesting depth of a USD text layer (each prim level adds one; OpenUSD's
+            parser overflows its stack on very deep layers, so this is checked before USD parses the file).
         max_text_bytes: Size of one JSON, SVG or USD text file read whole, bytes.
         max_keyframes: Keyframes in one keyframes file.
         max_frame_number: Absolute value of a keyframe's frame number (time code).
-        max_frames: Frames one animation export may write.
+        max_frames: Frames one animation export may write, and time samples a USD animation may hold.
         max_cage_vertices: Vertices of a cage mesh file.
         max_cage_faces: Faces of a cage mesh file.
         max_grid_resolution: Density-grid cells along the longest side when building a cage (the grid may
@@ -47,6 +49,7 @@ class Limits:
     max_image_pixels: int = 67_108_864  # 8192²
     max_polyline_vertices: int = 2_000_000
     max_nesting_depth: int = 64
+    max_usd_nesting_depth: int = 1_000
     max_text_bytes: int = 256 * 1024 * 1024
     max_keyframes: int = 10_000
     max_frame_number: int = 10_000_000
