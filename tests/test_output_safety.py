@@ -295,3 +295,17 @@ def test_deform_refuses_to_write_over_its_inputs_before_any_work(tmp_path, defor
     a_file.write_text("x")
     assert main([*deform_inputs, "--out", str(a_file)]) == 1
     assert a_file.read_text() == "x" and os.path.isdir(folder)
+
+
+def test_an_output_may_not_overwrite_a_usd_sublayer(tmp_path):
+    from warpcage.cli import main
+    from warpcage.scene_io import load_scene, save_scene
+
+    splats = load_scene(_small_scene(tmp_path))
+    save_scene(splats, tmp_path / "layer.usda")
+    (tmp_path / "shot.usda").write_text('#usda 1.0\n(\n    subLayers = [@./layer.usda@]\n)\n')
+    before = (tmp_path / "layer.usda").read_bytes()
+    assert main(["convert", str(tmp_path / "shot.usda"), "--out", str(tmp_path / "layer.usda")]) == 1
+    assert (tmp_path / "layer.usda").read_bytes() == before
+    assert main(["convert", str(tmp_path / "shot.usda"), "--out", str(tmp_path / "flat.ply")]) == 0
+    assert len(load_scene(tmp_path / "flat.ply")) == len(splats)

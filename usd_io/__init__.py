@@ -32,7 +32,7 @@ from .camera import (
     usd_to_opencv_camera,
 )
 from .splats import OPACITY_EPS, add_usd_splats, find_usd_splat_prims, read_usd_splats, write_usd_splats
-from .stage import create_usd_stage, open_usd_stage, save_usd_stage
+from .stage import create_usd_stage, open_usd_stage, save_usd_stage, usd_layer_files
 from .transform import transform_splats
 from .validate import ValidationIssue, ValidationReport, validate_usd
 
@@ -56,6 +56,7 @@ __all__ = [
     "read_usd_time_codes",
     "save_usd_stage",
     "transform_splats",
+    "usd_layer_files",
     "usd_to_opencv_camera",
     "validate_usd",
     "write_usd_animation",

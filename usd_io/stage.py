@@ -34,6 +34,7 @@ __all__ = [
     "open_usd_stage",
     "save_usd_stage",
     "source_name",
+    "usd_layer_files",
     "stage_from_source",
     "stage_identifier",
 ]
@@ -85,6 +86,24 @@ def open_usd_stage(path: str | os.PathLike, *, confine: ConfineRoot = None) -> U
     if stage is None:
         raise SceneFormatError("not a readable USD layer", path=path)
     return stage
+
+
+def usd_layer_files(path: str | os.PathLike, *, confine: ConfineRoot = None) -> list[str]:
+    """Every file a USD stage reads: its root layer and each sublayer, reference and payload it composes
+    (resolved real paths; a ``.usdz`` package counts as one file). Commands treat all of them as inputs, so
+    no output may overwrite one.
+
+    Raises:
+        ConfinementError, LimitError, SceneFormatError: as :func:`open_usd_stage`.
+    """
+    stage = open_usd_stage(path, confine=confine)
+    files = {os.path.realpath(os.fspath(path))}
+    with usd_diagnostics(os.fspath(path), failure="not a readable USD layer"):
+        for layer in stage.GetUsedLayers():
+            real = layer.realPath
+            if real:
+                files.add(os.path.realpath(real.split("[", 1)[0]))
+    return sorted(files)
 
 
 def source_name(source: str | os.PathLike | Usd.Stage) -> str | None:

@@ -33,11 +33,20 @@ def _say(message: str) -> None:
     print(message, flush=True)
 
 
+_USD_EXTENSIONS = (".usd", ".usda", ".usdc", ".usdz")
+
+
 def _inputs(args: argparse.Namespace, *paths: str | None) -> list[str]:
-    """The command's input files, each checked against ``--confine``; Nones dropped."""
+    """The command's input files, each checked against ``--confine``; Nones dropped. A USD input adds every
+    layer it composes (so no output overwrites a sublayer or a referenced asset)."""
     kept = [p for p in paths if p is not None]
     for path in kept:
         check_confined(path, args.confine, what="input")
+    for path in list(kept):
+        if path.lower().endswith(_USD_EXTENSIONS) and os.path.isfile(path):
+            from .usd_io import usd_layer_files
+
+            kept.extend(usd_layer_files(path, confine=args.confine))
     return kept
 
 
