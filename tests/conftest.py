@@ -9,7 +9,10 @@ import numpy as np
 import pytest
 import warp as wp
 
-wp.config.quiet = True
+if hasattr(wp.config, "log_level"):
+    wp.config.log_level = wp.LOG_WARNING  # no banner or module-load lines in test output
+else:  # Warp < 1.20
+    wp.config.quiet = True
 wp.init()
 
 #: Devices every device-parametrised test runs on: the CPU always, the first CUDA device when present.

@@ -331,13 +331,20 @@ def canary_child(path: str, confine: str) -> int:
                         attr.Get(time)
                 except MemoryError:
                     raise
-                except Exception:  # noqa: BLE001, S112 - the parent reports data errors itself
+                except Exception as exc:  # noqa: BLE001 - the parent reports data errors itself
+                    if _out_of_memory(exc):
+                        raise MemoryError from None
                     continue
     except MemoryError:
         return _CANARY_OUT_OF_MEMORY
-    except Exception:  # noqa: BLE001 - project errors and USD errors: the parent meets them again
-        return 0
+    except Exception as exc:  # noqa: BLE001 - project errors and USD errors: the parent meets them again
+        return _CANARY_OUT_OF_MEMORY if _out_of_memory(exc) else 0
     return 0
+
+
+def _out_of_memory(exc: BaseException) -> bool:
+    """True for OpenUSD's report of a failed allocation (a ``std::bad_alloc`` caught inside a reader)."""
+    return "bad_alloc" in str(exc)
 
 
 def crate_canary(stage_path: str, confine: ConfineRoot) -> None:
@@ -347,7 +354,7 @@ def crate_canary(stage_path: str, confine: ConfineRoot) -> None:
     corrupt crate files, in ``GetCompositionAssetDependencies``, composition and value reads alike, roughly
     once in a thousand random byte changes of a small file. A crash in the child becomes a one-line error here
     instead of the end of this process. The child applies the same confinement and limits (it reads only what
-    this process would), has at most 8 GiB + 16 × the root file's size of address space and 120 s + 10 s per
+    this process would), has at most 2 GiB + 32 × the root file's size of address space and 120 s + 10 s per
     100 MB of root file, and prints nothing. Skipped where ``sys.executable`` is not a Python interpreter (a
     DCC's embedded Python).
 
@@ -360,7 +367,7 @@ def crate_canary(stage_path: str, confine: ConfineRoot) -> None:
     import warpcage
 
     size = os.path.getsize(_outer_file(os.path.abspath(stage_path)))
-    memory = 8 * 2**30 + 16 * size
+    memory = 2 * 2**30 + 32 * size  # Python and OpenUSD take well under 1 GiB of it
     timeout = 120.0 + 10.0 * size / 1e8
     request = {
         "path": stage_path,

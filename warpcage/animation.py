@@ -41,6 +41,8 @@ __all__ = ["Keyframe", "Animation", "load_keyframes", "ply_frame_names"]
 
 Interpolation = Literal["jacobian", "linear"]
 
+_MAX_FPS = 1e6  # time codes per second; real stages use 24–120
+
 
 @dataclasses.dataclass(frozen=True)
 class Keyframe:
@@ -153,8 +155,8 @@ def load_keyframes(path: str | os.PathLike, *, confine: str | os.PathLike | None
         raise SketchError(f'keyframe JSON needs a non-empty "keys" list, got {_json_value(entries)}', path=path)
     check_limit(len(entries), "max_keyframes", "keyframes", path=path)
     fps = data.get("fps", 24.0)
-    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not 0 < fps < float("inf"):
-        raise SketchError(f"fps must be a positive number, got {_json_value(fps)}", path=path)
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not 0 < fps <= _MAX_FPS:
+        raise SketchError(f"fps must be a positive number up to {_MAX_FPS:g}, got {_json_value(fps)}", path=path)
     rest_frame = data.get("rest_frame", 0)
     if rest_frame is not None:
         checked = _frame_number(rest_frame, "rest_frame", path)

@@ -9,6 +9,8 @@ from __future__ import annotations
 import os
 
 __all__ = [
+    "MAX_REASON_CHARS",
+    "printable",
     "WarpcageError",
     "SceneFormatError",
     "SplatDataError",
@@ -23,13 +25,39 @@ __all__ = [
 ]
 
 
+#: Longest reason kept in a message; longer ones (a value echoed from a hostile file) are cut in the middle.
+MAX_REASON_CHARS = 600
+
+
+def printable(text: object, limit: int | None = None) -> str:
+    """``text`` as one printable line: control characters (C0, DEL, C1, line and paragraph separators) are
+    escaped (``\\n``, ``\\x1b``), so a hostile file or path name cannot break a message into lines or send
+    terminal escapes; with ``limit``, the middle of a longer text is replaced by ``…``."""
+    text = os.fsdecode(text) if isinstance(text, bytes) else str(text)
+    out = "".join(ch if not (ord(ch) < 32 or 127 <= ord(ch) < 160 or ch in "\u2028\u2029")
+                  else repr(ch)[1:-1] for ch in text)
+    if limit is not None and len(out) > limit:
+        half = (limit - 1) // 2
+        out = out[:half] + "…" + out[len(out) - half:]
+    return out
+
+
+def _describe(message: object, path: str | None) -> tuple[str, str]:
+    reason = printable(message, MAX_REASON_CHARS)
+    return reason, (f"{printable(path)}: {reason}" if path else reason)
+
+
 class WarpcageError(Exception):
-    """Base class of every error warpcage raises on bad input or an impossible request."""
+    """Base class of every error warpcage raises on bad input or an impossible request.
+
+    The message is ``"PATH: reason"`` on one line: control characters in either are escaped and a very long
+    reason is shortened (:func:`printable`). ``path`` keeps the path as given; ``reason`` is the reason as shown.
+    """
 
     def __init__(self, message: str, *, path: str | os.PathLike | None = None):
         self.path = None if path is None else os.fspath(path)
-        self.reason = message
-        super().__init__(f"{self.path}: {message}" if self.path else message)
+        self.reason, text = _describe(message, self.path)
+        super().__init__(text)
 
 
 class SceneFormatError(WarpcageError, ValueError):
@@ -80,5 +108,5 @@ class WarpcageWarning(UserWarning):
 
     def __init__(self, message: str, *, path: str | os.PathLike | None = None):
         self.path = None if path is None else os.fspath(path)
-        self.reason = message
-        super().__init__(f"{self.path}: {message}" if self.path else message)
+        self.reason, text = _describe(message, self.path)
+        super().__init__(text)

@@ -54,9 +54,10 @@ def read_json(path: str | os.PathLike, *, what: str, error: type[WarpcageError] 
         WarpcageError: (``error``) the file is missing or unreadable, not UTF-8, or not valid JSON.
     """
     with open_input_file(path, what=what, error=error) as handle:
-        check_limit(os.fstat(handle.fileno()).st_size, "max_text_bytes", f"{what} size in bytes", path=path)
+        size = os.fstat(handle.fileno()).st_size
+        check_limit(size, "max_text_bytes", f"{what} size in bytes", path=path)
         try:
-            data = handle.read(LIMITS.max_text_bytes + 1)
+            data = handle.read(size + 1)  # read(n) allocates n bytes up front: ask for what the file holds
         except OSError as exc:
             raise error(f"cannot read the {what}: {exc.strerror or exc}", path=path) from None
     check_limit(len(data), "max_text_bytes", f"{what} size in bytes", path=path)  # a file that grew meanwhile

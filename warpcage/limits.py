@@ -32,6 +32,7 @@ class Limits:
         max_usd_nesting_depth: Bracket nesting depth of a USD text layer (each prim level adds one; OpenUSD's
             parser overflows its stack on very deep layers, so this is checked before USD parses the file).
         max_text_bytes: Size of one JSON, SVG or USD text file read whole, bytes.
+        max_image_file_bytes: Size of one sketch image file (PNG, JPEG, ...), bytes; it is decoded from memory.
         max_keyframes: Keyframes in one keyframes file.
         max_frame_number: Absolute value of a keyframe's frame number (time code).
         max_frames: Frames one animation export may write, and time samples a USD animation may hold.
@@ -51,6 +52,7 @@ class Limits:
     max_nesting_depth: int = 64
     max_usd_nesting_depth: int = 1_000
     max_text_bytes: int = 256 * 1024 * 1024
+    max_image_file_bytes: int = 1024 * 1024 * 1024
     max_keyframes: int = 10_000
     max_frame_number: int = 10_000_000
     max_frames: int = 100_000

@@ -595,15 +595,15 @@ def read_splat(path: str | os.PathLike) -> GaussianSplats:
     if len(data) != size:
         raise SceneFormatError(f"the file changed while it was read ({size} bytes, then {len(data)})", path=path)
     records = np.frombuffer(data, dtype=_SPLAT_RECORD)
-    scales = records["scale"].astype(np.float64)
-    with np.errstate(invalid="ignore", divide="ignore"):
+    with np.errstate(invalid="ignore", divide="ignore"):  # NaN (signalling ones too) are dropped by _clean_splats
+        scales = records["scale"].astype(np.float64)
         log_scales = np.log(np.where(scales == 0.0, _MIN_SPLAT_SCALE, scales))
     rgba = records["rgba"].astype(np.float64) / 255.0
     alpha = np.clip(rgba[:, 3], 0.5 / 255.0, 1.0 - 0.5 / 255.0)
     sh = ((rgba[:, :3] - 0.5) / SH_C0)[:, None, :]
     return _clean_splats(
         path,
-        means=records["position"].astype(np.float32),
+        means=records["position"].astype(np.float32),  # float32 to float32: no cast, no warning
         quats=((records["rot"].astype(np.float64) - 128.0) / 128.0).astype(np.float32),
         log_scales=log_scales.astype(np.float32),
         opacity_logits=np.log(alpha / (1.0 - alpha)).astype(np.float32),

@@ -138,10 +138,15 @@ def load_sketch(
             fmt = _sniff_format(os.fspath(path), head) if kind == "auto" else kind
             if fmt in ("polyline", "svg"):
                 check_limit(size, "max_text_bytes", f"{fmt} sketch size in bytes", path=path)
-                data = head + handle.read(LIMITS.max_text_bytes + 1 - len(head))
+                data = head + handle.read(max(size - len(head), 0) + 1)  # read(n) allocates n up front
             else:
-                handle.seek(0)
-                coverage = _load_image(handle, width, height, path, fmt if fmt != "image" else "auto", invert)
+                # decode from memory: a chunk that declares more bytes than the file holds (a PNG IDAT of
+                # length 2³²-1) then reads what is there instead of making the decoder allocate the declared size
+                check_limit(size, "max_image_file_bytes", "sketch image size in bytes", path=path)
+                data = head + handle.read(max(size - len(head), 0) + 1)  # read(n) allocates n up front
+                check_limit(len(data), "max_image_file_bytes", "sketch image size in bytes", path=path)
+                coverage = _load_image(io.BytesIO(data), width, height, path, fmt if fmt != "image" else "auto",
+                                       invert)
     except OSError as exc:
         raise SketchError(f"cannot read sketch file: {exc.strerror or exc}", path=path) from None
     if fmt == "polyline":
