@@ -286,7 +286,7 @@ import json, sys, types
 args = json.loads(sys.stdin.buffer.read())
 try:
     import resource
-    resource.setrlimit(resource.RLIMIT_AS, (args["memory"], args["memory"]))
+    resource.setrlimit(resource.RLIMIT_DATA, (args["memory"], args["memory"]))
 except Exception:
     pass
 for name, folder in args["packages"].items():
@@ -354,7 +354,7 @@ def crate_canary(stage_path: str, confine: ConfineRoot) -> None:
     corrupt crate files, in ``GetCompositionAssetDependencies``, composition and value reads alike, roughly
     once in a thousand random byte changes of a small file. A crash in the child becomes a one-line error here
     instead of the end of this process. The child applies the same confinement and limits (it reads only what
-    this process would), has at most 2 GiB + 32 × the root file's size of address space and 120 s + 10 s per
+    this process would), has at most 768 MiB + 32 × the root file's size of heap (``RLIMIT_DATA``) and 120 s + 10 s per
     100 MB of root file, and prints nothing. Skipped where ``sys.executable`` is not a Python interpreter (a
     DCC's embedded Python).
 
@@ -367,7 +367,7 @@ def crate_canary(stage_path: str, confine: ConfineRoot) -> None:
     import warpcage
 
     size = os.path.getsize(_outer_file(os.path.abspath(stage_path)))
-    memory = 2 * 2**30 + 32 * size  # Python and OpenUSD take well under 1 GiB of it
+    memory = 768 * 2**20 + 32 * size  # heap and anonymous mappings; Python and OpenUSD start at ~160 MiB
     timeout = 120.0 + 10.0 * size / 1e8
     request = {
         "path": stage_path,
