@@ -87,7 +87,7 @@ class Camera:
             raise CameraError(f"focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
         try:
             matrix = np.array(self.world_to_camera, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, OverflowError) as exc:
             raise CameraError(f"world_to_camera is not a numeric 4x4 matrix: {exc}") from None
         if matrix.shape != (4, 4):
             raise CameraError(f"world_to_camera must be 4x4, got shape {matrix.shape}")

@@ -32,6 +32,7 @@ _QUOTE, _BACKSLASH = ord('"'), ord("\\")
 _OPENERS, _CLOSERS = (ord("["), ord("{")), (ord("]"), ord("}"))
 # a number that may overflow a float: a long exponent or a long run of digits (the check after parsing is exact)
 _BIG_NUMBER = re.compile(rb"[eE][+-]?0*\d{3,}|\d{300,}")
+_MAX_INT_DIGITS = 300  # a JSON integer with more digits could overflow a float (10³⁰⁸)
 
 
 def read_json(path: str | os.PathLike, *, what: str, error: type[WarpcageError] = WarpcageError,
@@ -132,8 +133,14 @@ def parse_json(data: bytes, *, path: str | os.PathLike | None, what: str,
     def refuse_constant(name: str):
         raise ValueError(f"{name} is not a number JSON allows here")
 
+    def bounded_int(digits: str) -> int:  # every integer must convert to a float without overflow
+        if len(digits.lstrip("-")) > _MAX_INT_DIGITS:
+            raise ValueError(f"an integer of {len(digits.lstrip('-'))} digits is too large for a number here")
+        return int(digits)
+
     try:
-        value = json.loads(text, parse_constant=None if allow_nonfinite else refuse_constant)
+        value = json.loads(text, parse_constant=None if allow_nonfinite else refuse_constant,
+                           parse_int=None if allow_nonfinite else bounded_int)
     except json.JSONDecodeError as exc:
         raise error(f"{what} is not valid JSON: {exc.msg} (line {exc.lineno} column {exc.colno})",
                     path=path) from None
