@@ -722,3 +722,25 @@ def test_only_project_errors_escape_for_garbage_inputs(tmp_path):
         write(folder, "manifest.json", data)
         with pytest.raises(WarpcageError):
             load_manifest(folder)
+
+
+def test_camera_and_sketch_readers_take_confine(tmp_path):
+    from warpcage.camera import Camera
+    from warpcage.errors import ConfinementError
+    from warpcage.sketch import load_sketch, write_mask_png
+
+    inside, outside = tmp_path / "inside", tmp_path / "outside"
+    inside.mkdir()
+    outside.mkdir()
+    camera = Camera.look_at([0, 0, -3], [0, 0, 0], [0, 1, 0], 16, 12, 45.0)
+    camera.to_json(outside / "cam.json")
+    mask = np.zeros((12, 16))
+    mask[3:9, 4:12] = 1
+    write_mask_png(mask, outside / "s.png")
+    (inside / "cam.json").symlink_to(outside / "cam.json")
+    with pytest.raises(ConfinementError, match="outside the confined folder"):
+        Camera.from_json(inside / "cam.json", confine=inside)
+    with pytest.raises(ConfinementError, match="outside the confined folder"):
+        load_sketch(inside / ".." / "outside" / "s.png", 16, 12, confine=inside)
+    assert Camera.from_json(inside / "cam.json").width == 16
+    assert load_sketch(outside / "s.png", 16, 12, confine=outside).shape == (12, 16)

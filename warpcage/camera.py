@@ -16,6 +16,7 @@ from typing import Sequence
 import numpy as np
 
 from .atomic_file import atomic_output
+from .confine import ConfineRoot, check_confined
 from .errors import CameraError, WarpcageError
 from .json_io import read_json
 from .limits import check_limit
@@ -335,13 +336,19 @@ class Camera:
             handle.write("\n")
 
     @classmethod
-    def from_json(cls, path: str | os.PathLike) -> "Camera":
+    def from_json(cls, path: str | os.PathLike, *, confine: ConfineRoot = None) -> "Camera":
         """Read a camera JSON file written by :meth:`to_json` (or by hand with the same keys).
 
         The file is read within ``LIMITS.max_text_bytes`` and ``max_nesting_depth`` (:mod:`warpcage.json_io`).
 
+        Args:
+            path: The camera JSON file.
+            confine: A folder the file must lie in (symlinks followed); None: no check.
+
         Raises:
             CameraError: the file is missing, unreadable, not valid JSON, or not a valid camera; names the file.
             LimitError: the file or the image size is above its bound in :data:`warpcage.limits.LIMITS`.
+            ConfinementError: the file lies outside ``confine``.
         """
+        check_confined(path, confine, what="camera file")
         return cls.from_dict(read_json(path, what="camera file", error=CameraError), path=path)

@@ -246,7 +246,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
     inputs = _inputs(args, args.scene, args.camera)
     _check_outputs(args, {"--out": args.out, "--alpha": args.alpha, "--depth": args.depth}, inputs)
     device = _device(args.device)
-    camera = Camera.from_json(args.camera)
+    camera = Camera.from_json(args.camera, confine=args.confine)
     splats = _load_scene(args, args.scene)
     image = render(splats, camera, device=device, background=args.background)
     save_png(image.rgb, args.out)
@@ -291,7 +291,7 @@ def _cmd_silhouette(args: argparse.Namespace) -> int:
     inputs = _inputs(args, args.scene, args.camera)
     _check_outputs(args, {"--out": args.out, "--svg": args.svg, "--json": args.json}, inputs)
     device = _device(args.device)
-    camera = Camera.from_json(args.camera)
+    camera = Camera.from_json(args.camera, confine=args.confine)
     splats = _load_scene(args, args.scene)
     alpha = render(splats, camera, device=device).alpha
     write_mask_png(alpha, args.out)
@@ -318,8 +318,8 @@ def _cmd_deform(args: argparse.Namespace) -> int:
     inputs = _inputs(args, args.scene, args.camera, args.sketch, args.cage, args.reference_model, args.sds_model)
     _check_outputs(args, _folder_outputs(args.out, [*OUTPUT_FILES, *OPTIONAL_OUTPUT_FILES]), inputs)
     device = _device(args.device)
-    camera = Camera.from_json(args.camera)
-    target = load_sketch(args.sketch, camera.width, camera.height)
+    camera = Camera.from_json(args.camera, confine=args.confine)
+    target = load_sketch(args.sketch, camera.width, camera.height, confine=args.confine)
     splats = _load_scene(args, args.scene)
     if args.cage:
         cage = _load_cage(args, args.cage)

@@ -38,6 +38,7 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from .atomic_file import atomic_output
+from .confine import ConfineRoot, check_confined
 from .errors import LimitError, SketchError, WarpcageError, WarpcageWarning
 from .json_io import open_input_file, parse_json
 from .limits import LIMITS, check_limit
@@ -71,6 +72,7 @@ def load_sketch(
     *,
     kind: SketchKind = "auto",
     invert: bool | None = None,
+    confine: ConfineRoot = None,
 ) -> np.ndarray:
     """Load a silhouette sketch as a target coverage mask at the camera's resolution.
 
@@ -116,6 +118,7 @@ def load_sketch(
         kind: ``"auto"``, or force a format: ``"mask"`` / ``"outline"`` (image, no auto-detection),
             ``"polyline"`` (JSON) or ``"svg"``.
         invert: Image polarity: ``None`` auto (see above), ``True`` dark-on-light, ``False`` light-on-dark.
+        confine: A folder the sketch file must lie in (symlinks followed); None: no check.
 
     Returns:
         Target coverage, shape [H, W], float32 in [0, 1] (1 = object), row j = pixel row y ∈ [j, j+1).
@@ -125,10 +128,12 @@ def load_sketch(
             outline that encloses nothing, or an empty / full-frame result; the message names the file.
         LimitError: the requested size, the image's declared size, the file size, the nesting depth or the
             vertex count is above its bound in :data:`warpcage.limits.LIMITS`.
+        ConfinementError: the file lies outside ``confine``.
     """
     if not isinstance(path, (str, os.PathLike)):
         raise SketchError(f"the sketch path must be a str or os.PathLike, got {type(path).__name__}")
     width, height = _check_size(width, height, path)
+    check_confined(path, confine, what="sketch file")
     if kind not in _KINDS:
         raise SketchError(f"kind must be one of {_KINDS}, got {kind!r}", path=path)
     try:
