@@ -461,7 +461,7 @@ def camera_dict(**changes) -> dict:
     ({"width": 10_000, "height": 10_000}, LimitError, "camera pixels.*max_image_pixels"),
     ({"fx": "500"}, CameraError, "fx must be a number, got '500'"),
     ({"cy": None}, CameraError, "cy must be a number"),
-    ({"fy": 10**400}, CameraError, "fy must be finite"),
+    ({"fy": 10**400}, CameraError, "integer of 401 digits is too large"),
     ({"world_to_camera": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, "5"], [0, 0, 0, 1]]}, CameraError, "4x4"),
     ({"world_to_camera": "eye"}, CameraError, "world_to_camera must be 4x4"),
     ({"world_to_camera": [[[1]] * 4] * 4}, CameraError, "world_to_camera must be 4x4"),
@@ -479,6 +479,8 @@ def test_camera_api_checks_limits_and_finiteness():
         Camera(20_000, 10, 10.0, 10.0, 5.0, 5.0, pose)
     with pytest.raises(CameraError, match="finite"):
         Camera(10, 10, float("nan"), 10.0, 5.0, 5.0, pose)
+    with pytest.raises(CameraError, match="fy must be finite"):  # an int beyond the float range, from the API
+        Camera(10, 10, 10.0, 10**400, 5.0, 5.0, pose)
     bad_pose = pose.copy()
     bad_pose[0, 3] = np.inf
     with pytest.raises(CameraError, match="non-finite"):
