@@ -102,7 +102,8 @@ def main() -> None:
     report("Cost of the trust guarantees (host paths)", ["what", "size", "seconds", "peak Python memory", "note"],
            rows, "cpu", append=not args.no_record,
            notes="Sketch memory is tracemalloc's peak during rasterize_loops; times are medians of 3 runs "
-                 "(factorisation: one run).")
+                 "(factorisation: one run). USD reads after the first reuse OpenUSD's layer registry; the confined "
+                 "read's extra time is the child process that reads binary layers first.")
 
 
 if __name__ == "__main__":
