@@ -44,15 +44,24 @@ def disc_splats(points: np.ndarray, normals: np.ndarray, radius: float) -> Gauss
     t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
     frames = np.stack([t1, np.cross(normals, t1), normals], axis=2)
     n = len(points)
-    return GaussianSplats(points, matrix_to_quat_wxyz(frames), np.log(np.tile([radius, radius, radius / 10], (n, 1))),
-                          np.full(n, np.log(9.0)), np.zeros((n, 1, 3)))
+    return GaussianSplats(
+        points,
+        matrix_to_quat_wxyz(frames),
+        np.log(np.tile([radius, radius, radius / 10], (n, 1))),
+        np.full(n, np.log(9.0)),
+        np.zeros((n, 1, 3)),
+    )
 
 
 def torus(n: int) -> GaussianSplats:
     nv = int(np.sqrt(n / 2.86))
     nu = n // nv
-    u, v = (g.ravel() for g in np.meshgrid(np.linspace(0, 2 * np.pi, nu, endpoint=False),
-                                           np.linspace(0, 2 * np.pi, nv, endpoint=False)))
+    u, v = (
+        g.ravel()
+        for g in np.meshgrid(
+            np.linspace(0, 2 * np.pi, nu, endpoint=False), np.linspace(0, 2 * np.pi, nv, endpoint=False)
+        )
+    )
     normals = np.stack([np.cos(v) * np.cos(u), np.cos(v) * np.sin(u), np.sin(v)], axis=1)
     centres = np.stack([np.cos(u), np.sin(u), np.zeros_like(u)], axis=1) + 0.35 * normals
     return disc_splats(centres, normals, 2 * np.pi / nu)
@@ -60,7 +69,7 @@ def torus(n: int) -> GaussianSplats:
 
 def sphere(n: int) -> GaussianSplats:
     k = np.arange(n) + 0.5
-    polar, azimuth = np.arccos(1 - 2 * k / n), np.pi * (1 + 5 ** 0.5) * k
+    polar, azimuth = np.arccos(1 - 2 * k / n), np.pi * (1 + 5**0.5) * k
     normals = np.stack([np.sin(polar) * np.cos(azimuth), np.sin(polar) * np.sin(azimuth), np.cos(polar)], axis=1)
     return disc_splats(normals, normals, np.sqrt(4 * np.pi / n))
 
@@ -86,21 +95,38 @@ def median_seconds(fn, repeats: int) -> tuple[float, object]:
 
 def bench_scene(name: str, splats: GaussianSplats, faces: int, repeats: int) -> list:
     log: list[str] = []
-    kwargs = {"resolution": DEFAULT_RESOLUTION, "density_threshold": DEFAULT_DENSITY_THRESHOLD,
-              "opacity_threshold": DEFAULT_OPACITY_THRESHOLD, "required": None, "log": log,
-              "min_component_fraction": DEFAULT_MIN_COMPONENT_FRACTION}
+    kwargs = {
+        "resolution": DEFAULT_RESOLUTION,
+        "density_threshold": DEFAULT_DENSITY_THRESHOLD,
+        "opacity_threshold": DEFAULT_OPACITY_THRESHOLD,
+        "required": None,
+        "log": log,
+        "min_component_fraction": DEFAULT_MIN_COMPONENT_FRACTION,
+    }
     t_core, (core_v, core_f) = median_seconds(lambda: _core_surface(splats, **kwargs), repeats)
     margin = DEFAULT_MARGIN_FRACTION * float(np.linalg.norm(core_v.max(axis=0) - core_v.min(axis=0)))
     t_offset, (cage_v, cage_f) = median_seconds(
-        lambda: _offset_and_decimate(core_v, core_f, margin, DEFAULT_RESOLUTION, faces, log), repeats)
+        lambda: _offset_and_decimate(core_v, core_f, margin, DEFAULT_RESOLUTION, faces, log), repeats
+    )
     cage = Cage(cage_v, cage_f)
     t_validate, _ = median_seconds(lambda: cage.validate(splats), repeats)
     t_build, built = median_seconds(lambda: build_cage(splats, target_faces=faces), repeats)
     t_robust, robust = median_seconds(lambda: build_cage(splats, target_faces=faces, robust=True), 1)
     r = built.build_report
-    return [name, len(splats), len(core_f), 1e3 * t_core, 1e3 * t_offset, 1e3 * t_validate, 1e3 * t_build,
-            f"{len(built.vertices)}/{len(built.faces)}", f"{r.num_inside}/{r.num_splats}",
-            "yes" if r.ok else "NO", 1e3 * t_robust, f"{len(robust.vertices)}/{len(robust.faces)}"]
+    return [
+        name,
+        len(splats),
+        len(core_f),
+        1e3 * t_core,
+        1e3 * t_offset,
+        1e3 * t_validate,
+        1e3 * t_build,
+        f"{len(built.vertices)}/{len(built.faces)}",
+        f"{r.num_inside}/{r.num_splats}",
+        "yes" if r.ok else "NO",
+        1e3 * t_robust,
+        f"{len(robust.vertices)}/{len(robust.faces)}",
+    ]
 
 
 def main() -> None:
@@ -120,13 +146,31 @@ def main() -> None:
             continue
         rows.append(bench_scene(name, splats, args.faces, args.repeats))
         print(rows[-1], flush=True)
-    report("Cage building (build_cage)",
-           ["scene", "N", "core F", "field+core ms", "offset+decimate ms", "validate ms", "build_cage ms",
-            "cage V/F", "inside", "valid", "robust=True ms", "robust V/F"],
-           rows, "cpu", append=not args.no_record,
-           notes=(f"Target {args.faces} faces, resolution {DEFAULT_RESOLUTION}, default margin "
-                  f"{DEFAULT_MARGIN_FRACTION} x core diagonal; median of {args.repeats} runs (robust: 1 run). "
-                  "Host-only stages (numpy + libigl + pytetwild); machine shared with other jobs."))
+    report(
+        "Cage building (build_cage)",
+        [
+            "scene",
+            "N",
+            "core F",
+            "field+core ms",
+            "offset+decimate ms",
+            "validate ms",
+            "build_cage ms",
+            "cage V/F",
+            "inside",
+            "valid",
+            "robust=True ms",
+            "robust V/F",
+        ],
+        rows,
+        "cpu",
+        append=not args.no_record,
+        notes=(
+            f"Target {args.faces} faces, resolution {DEFAULT_RESOLUTION}, default margin "
+            f"{DEFAULT_MARGIN_FRACTION} x core diagonal; median of {args.repeats} runs (robust: 1 run). "
+            "Host-only stages (numpy + libigl + pytetwild); machine shared with other jobs."
+        ),
+    )
 
 
 if __name__ == "__main__":

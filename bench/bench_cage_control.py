@@ -22,6 +22,7 @@ import warp as wp
 wp.config.quiet = True
 
 from common import report, time_call  # noqa: E402
+
 from warpcage.cage_control import CageControl  # noqa: E402
 
 #: Cage sizes (target vertex counts) → repeats of the warm timings.
@@ -86,17 +87,40 @@ def main(argv=None) -> int:
         forward_ms = time_call(control.deformed_vertices, device, repeats=repeats)
         solve_ms = time_call(lambda: control.solver.solve(control.solver.rest_jacobians), device, repeats=repeats)
         both_ms = time_call(lambda: forward_backward(control, loss), device, repeats=repeats)
-        rows.append([len(vertices), len(faces), construct_s, first_ms, solve_ms, forward_ms, both_ms,
-                     graph_time(control, loss, device, repeats), f"{4 * len(vertices) ** 2 / 2 ** 20:.1f}"])
+        rows.append(
+            [
+                len(vertices),
+                len(faces),
+                construct_s,
+                first_ms,
+                solve_ms,
+                forward_ms,
+                both_ms,
+                graph_time(control, loss, device, repeats),
+                f"{4 * len(vertices) ** 2 / 2**20:.1f}",
+            ]
+        )
 
-    report("Cage control (dnjf) and Poisson solve",
-           ["V", "F", "construct s", "first call ms", "solve ms", "forward ms", "fwd+bwd ms", "fwd+bwd graph ms",
-            "L⁺ MiB"],
-           rows, device,
-           notes="construct = igl.grad + sparse LU + dense float64 Cholesky inverse + upload; forward = 6D "
-                 "rotation/stretch targets + Poisson solve; fwd+bwd adds Laplacian + rotation smoothness "
-                 "losses, tape.backward and tape.zero.",
-           append=not args.no_record)
+    report(
+        "Cage control (dnjf) and Poisson solve",
+        [
+            "V",
+            "F",
+            "construct s",
+            "first call ms",
+            "solve ms",
+            "forward ms",
+            "fwd+bwd ms",
+            "fwd+bwd graph ms",
+            "L⁺ MiB",
+        ],
+        rows,
+        device,
+        notes="construct = igl.grad + sparse LU + dense float64 Cholesky inverse + upload; forward = 6D "
+        "rotation/stretch targets + Poisson solve; fwd+bwd adds Laplacian + rotation smoothness "
+        "losses, tape.backward and tape.zero.",
+        append=not args.no_record,
+    )
     return 0
 
 

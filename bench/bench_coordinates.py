@@ -44,7 +44,8 @@ class SphereCage:
 def random_interior_points(count: int, radius: float, rng: np.random.Generator) -> np.ndarray:
     d = rng.normal(size=(count, 3))
     return (d * (radius * rng.uniform(size=count) ** (1.0 / 3.0) / np.linalg.norm(d, axis=1))[:, None]).astype(
-        np.float32)
+        np.float32
+    )
 
 
 def main(argv=None) -> int:
@@ -87,8 +88,9 @@ def main(argv=None) -> int:
 
     precompute_ms = time_call(precompute, device, warmup=1, repeats=max(1, repeats // 4))
     coords_bytes = precompute().nbytes
-    rows.append(["precompute φ, ψ, ∇φ, ∇ψ (incl. classification)", f"{precompute_ms:.1f}",
-                 f"{coords_bytes / 2**20:.0f} MiB"])
+    rows.append(
+        ["precompute φ, ψ, ∇φ, ∇ψ (incl. classification)", f"{precompute_ms:.1f}", f"{coords_bytes / 2**20:.0f} MiB"]
+    )
 
     maps = {}
     for mode in ("dense", "recompute"):
@@ -96,10 +98,16 @@ def main(argv=None) -> int:
         maps[mode] = CageMap(points, cage, kind=args.kind, mode=mode, memory_budget_bytes=1 << 40, device=device)
         wp.synchronize_device(device)
         build_ms = (time.perf_counter() - start) * 1e3
-        rows.append([f"CageMap build ({mode})", f"{build_ms:.1f}",
-                     f"{dense_bytes / 2**20:.0f} MiB" if mode == "dense" else "0 MiB"])
+        rows.append(
+            [
+                f"CageMap build ({mode})",
+                f"{build_ms:.1f}",
+                f"{dense_bytes / 2**20:.0f} MiB" if mode == "dense" else "0 MiB",
+            ]
+        )
 
     for mode, cage_map in maps.items():
+
         def forward(cage_map=cage_map):
             return cage_map.apply(deformed_wp)
 
@@ -111,18 +119,31 @@ def main(argv=None) -> int:
             tape.backward(grads={means: adj_means, jacobians: adj_jac})
 
         rows.append([f"apply forward ({mode})", f"{time_call(forward, device, warmup=1, repeats=repeats):.2f}", ""])
-        rows.append([f"apply forward+backward ({mode})",
-                     f"{time_call(forward_backward, device, warmup=1, repeats=repeats):.2f}", ""])
+        rows.append(
+            [
+                f"apply forward+backward ({mode})",
+                f"{time_call(forward_backward, device, warmup=1, repeats=repeats):.2f}",
+                "",
+            ]
+        )
 
     means_dense, jac_dense = maps["dense"].apply(deformed_wp)
     means_re, jac_re = maps["recompute"].apply(deformed_wp)
     diff_f = float(np.abs(means_dense.numpy() - means_re.numpy()).max())
     diff_j = float(np.abs(jac_dense.numpy() - jac_re.numpy()).max())
-    notes = (f"{args.kind} coordinates, P = {count:,} points, V = {num_vertices}, F = {num_faces}; first call "
-             f"(module compile, or kernel-cache load) {cold_ms:.0f} ms; dense tables {dense_bytes / 2**30:.2f} GiB; "
-             f"max |dense - recompute|: f {diff_f:.1e}, J {diff_j:.1e}; times are medians of {repeats} runs.")
-    report(f"Cage coordinates and cage map ({args.kind}, {count:,} points, {num_vertices}-vertex cage)",
-           ["stage", "time (ms)", "memory"], rows, args.device, notes=notes, append=not args.no_record)
+    notes = (
+        f"{args.kind} coordinates, P = {count:,} points, V = {num_vertices}, F = {num_faces}; first call "
+        f"(module compile, or kernel-cache load) {cold_ms:.0f} ms; dense tables {dense_bytes / 2**30:.2f} GiB; "
+        f"max |dense - recompute|: f {diff_f:.1e}, J {diff_j:.1e}; times are medians of {repeats} runs."
+    )
+    report(
+        f"Cage coordinates and cage map ({args.kind}, {count:,} points, {num_vertices}-vertex cage)",
+        ["stage", "time (ms)", "memory"],
+        rows,
+        args.device,
+        notes=notes,
+        append=not args.no_record,
+    )
     return 0
 
 

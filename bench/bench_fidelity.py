@@ -23,8 +23,17 @@ import warp as wp
 wp.config.quiet = True
 
 from common import report  # noqa: E402
-from warpcage import Camera, Deformer, build_cage, deform, demo_mesh, read_ply, render  # noqa: E402
-from warpcage import splats_from_mesh  # noqa: E402
+
+from warpcage import (  # noqa: E402
+    Camera,
+    Deformer,
+    build_cage,
+    deform,
+    demo_mesh,
+    read_ply,
+    render,
+    splats_from_mesh,  # noqa: E402
+)
 from warpcage.demo import bend_about_axis  # noqa: E402
 
 FOX = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "fox_cc0.ply"
@@ -36,8 +45,15 @@ def ant_problem(resolution: int, device):
     cage = build_cage(splats, target_faces=600)
     lo, hi = splats.bounds()
     length = hi[2] - lo[2]
-    bent = bend_about_axis(cage.vertices, pivot=[0.0, 0.5 * (lo[1] + hi[1]), lo[2] + 0.62 * length], axis=[1, 0, 0],
-                           along=[0, 0, 1], start=0.0, end=0.25 * length, angle_degrees=35.0)
+    bent = bend_about_axis(
+        cage.vertices,
+        pivot=[0.0, 0.5 * (lo[1] + hi[1]), lo[2] + 0.62 * length],
+        axis=[1, 0, 0],
+        along=[0, 0, 1],
+        start=0.0,
+        end=0.25 * length,
+        angle_degrees=35.0,
+    )
     up = (0.0, 1.0, 0.0)
     return splats, cage, bent, up
 
@@ -52,8 +68,15 @@ def fox_problem(resolution: int, device):
     lo, hi = splats.bounds()
     height = hi[2] - lo[2]
     # the statue's upper half (head and shoulders) leans forward by 25° about the x axis
-    bent = bend_about_axis(cage.vertices, pivot=[0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), lo[2] + 0.55 * height],
-                           axis=[1, 0, 0], along=[0, 0, 1], start=0.0, end=0.3 * height, angle_degrees=25.0)
+    bent = bend_about_axis(
+        cage.vertices,
+        pivot=[0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), lo[2] + 0.55 * height],
+        axis=[1, 0, 0],
+        along=[0, 0, 1],
+        start=0.0,
+        end=0.3 * height,
+        angle_degrees=25.0,
+    )
     up = (0.0, 0.0, 1.0)
     return splats, cage, bent, up
 
@@ -73,23 +96,62 @@ def main() -> None:
             print(f"skipping fox: {FOX} is not present")
             continue
         splats, cage, bent, up = (ant_problem if scene == "ant" else fox_problem)(args.resolution, args.device)
-        camera = Camera.framing(np.concatenate([cage.vertices, bent]), up, args.resolution, args.resolution, 40.0,
-                                azimuth_degrees=0.0, elevation_degrees=0.0, fill=0.9)
-        target = render(deform(splats, cage, bent, outside="rigid", device=args.device)[0], camera,
-                        device=args.device).alpha
+        camera = Camera.framing(
+            np.concatenate([cage.vertices, bent]),
+            up,
+            args.resolution,
+            args.resolution,
+            40.0,
+            azimuth_degrees=0.0,
+            elevation_degrees=0.0,
+            fill=0.9,
+        )
+        target = render(
+            deform(splats, cage, bent, outside="rigid", device=args.device)[0], camera, device=args.device
+        ).alpha
         for mode in args.modes.split(","):
             result = Deformer(splats, cage, camera, target, mode=mode, outside="rigid", device=args.device).run(
-                args.iterations, patience=0, progress=False)
+                args.iterations, patience=0, progress=False
+            )
             m = result.metrics
-            rows.append((scene, len(splats), len(cage.vertices), mode, m["iterations"], round(m["iou_before"], 4),
-                         round(m["iou_after"], 4), round(m["sil_loss_after"], 3), m["cage_self_intersections"],
-                         m["flipped_cage_faces"], m["needle_splats"], round(m["seconds_per_iteration"], 3)))
+            rows.append(
+                (
+                    scene,
+                    len(splats),
+                    len(cage.vertices),
+                    mode,
+                    m["iterations"],
+                    round(m["iou_before"], 4),
+                    round(m["iou_after"], 4),
+                    round(m["sil_loss_after"], 3),
+                    m["cage_self_intersections"],
+                    m["flipped_cage_faces"],
+                    m["needle_splats"],
+                    round(m["seconds_per_iteration"], 3),
+                )
+            )
             print(rows[-1], flush=True)
-    report("Fidelity: silhouette IoU after a known bend, and the cage-control ablation",
-           ["scene", "splats", "cage V", "mode", "iters", "IoU before", "IoU after", "L_sil after", "cage self-int",
-            "flipped faces", "needles", "s / iter"], rows, args.device,
-           notes=f"{args.resolution}² sketch view, lr 0.002, default LossWeights (α = 10000), no diffusion guidance.",
-           append=not args.no_record)
+    report(
+        "Fidelity: silhouette IoU after a known bend, and the cage-control ablation",
+        [
+            "scene",
+            "splats",
+            "cage V",
+            "mode",
+            "iters",
+            "IoU before",
+            "IoU after",
+            "L_sil after",
+            "cage self-int",
+            "flipped faces",
+            "needles",
+            "s / iter",
+        ],
+        rows,
+        args.device,
+        notes=f"{args.resolution}² sketch view, lr 0.002, default LossWeights (α = 10000), no diffusion guidance.",
+        append=not args.no_record,
+    )
 
 
 if __name__ == "__main__":

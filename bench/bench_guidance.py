@@ -29,9 +29,10 @@ import warp as wp
 wp.config.quiet = True
 
 from common import report, time_call  # noqa: E402
+
 from warpcage.cage import Cage  # noqa: E402
 from warpcage.camera import Camera  # noqa: E402
-from warpcage.guidance import SDSLoss, ScoreDistillation  # noqa: E402
+from warpcage.guidance import ScoreDistillation, SDSLoss  # noqa: E402
 from warpcage.guidance.oracle import write_oracle_model  # noqa: E402
 from warpcage.mesh_splats import splats_from_mesh  # noqa: E402
 from warpcage.optimize import Deformer  # noqa: E402
@@ -43,8 +44,9 @@ GPU_CASES = {(100_000, 1, 256): 20, (100_000, 4, 256): 20, (268_000, 4, 256): 10
 
 def _scene(n: int):
     sphere = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
-    splats = splats_from_mesh(sphere.vertices, sphere.faces, n=n, seed=0,
-                              colors=np.tile([0.8, 0.3, 0.2], (len(sphere.vertices), 1)))
+    splats = splats_from_mesh(
+        sphere.vertices, sphere.faces, n=n, seed=0, colors=np.tile([0.8, 0.3, 0.2], (len(sphere.vertices), 1))
+    )
     cage_mesh = trimesh.creation.icosphere(subdivisions=2, radius=1.4)
     return splats, Cage(cage_mesh.vertices, cage_mesh.faces)
 
@@ -54,12 +56,18 @@ def run_case(n: int, views: int, size: int, repeats: int, device: str, model_roo
     splats, cage = _scene(n)
     camera = Camera.look_at([0, 0, -4.5], [0, 0, 0], [0, 1, 0], size, size, 49.1)
     target = np.zeros((size, size), np.float32)
-    target[size // 4: 3 * size // 4, size // 4: 3 * size // 4] = 1.0
+    target[size // 4 : 3 * size // 4, size // 4 : 3 * size // 4] = 1.0
     model_dir = model_root / f"zero123_{size}"
     if not model_dir.exists():
         write_oracle_model(model_dir, resolution=(size, size), downsampling=8)
-    sd = ScoreDistillation(model_dir, reference_image=np.ones((size, size, 3)), reference_camera=camera,
-                           guidance_scale=5.0, views_per_iteration=views, seed=0)
+    sd = ScoreDistillation(
+        model_dir,
+        reference_image=np.ones((size, size, 3)),
+        reference_camera=camera,
+        guidance_scale=5.0,
+        views_per_iteration=views,
+        seed=0,
+    )
     host = {"seconds": 0.0}
     targets = sd.targets
 
@@ -101,16 +109,29 @@ def main(argv=None) -> int:
         for (n, views, size), repeats in cases.items():
             rows.append(run_case(n, views, size, repeats, device, pathlib.Path(tmp)))
             print(rows[-1], flush=True)
-    report("Score-distillation overhead per iteration (oracle Zero123, model time excluded)",
-           ["splats", "views", "view size", "plain step ms", "step + SDS ms", "oracle model ms", "overhead ms",
-            "overhead / view ms", "host targets ms"], rows, device,
-           notes="Overhead = (step + SDS) − plain step − time inside onnxruntime; it covers the extra renders "
-                 "(forward + backward), one readback per view, host resampling and CFG math, target upload and "
-                 "the loss kernel. 'host targets' is the part spent in ScoreDistillation.targets outside "
-                 "onnxruntime (numpy resampling, feeds, CFG and x̂0 arithmetic). Each view re-applies the cage "
-                 "map (Deformer.render_deformed), which dominates the rest. Guidance scale 5 (2V UNet batch), "
-                 "dnjf mode, 162-vertex cage.",
-           append=not args.no_record)
+    report(
+        "Score-distillation overhead per iteration (oracle Zero123, model time excluded)",
+        [
+            "splats",
+            "views",
+            "view size",
+            "plain step ms",
+            "step + SDS ms",
+            "oracle model ms",
+            "overhead ms",
+            "overhead / view ms",
+            "host targets ms",
+        ],
+        rows,
+        device,
+        notes="Overhead = (step + SDS) − plain step − time inside onnxruntime; it covers the extra renders "
+        "(forward + backward), one readback per view, host resampling and CFG math, target upload and "
+        "the loss kernel. 'host targets' is the part spent in ScoreDistillation.targets outside "
+        "onnxruntime (numpy resampling, feeds, CFG and x̂0 arithmetic). Each view re-applies the cage "
+        "map (Deformer.render_deformed), which dominates the rest. Guidance scale 5 (2V UNet batch), "
+        "dnjf mode, 162-vertex cage.",
+        append=not args.no_record,
+    )
     return 0
 
 

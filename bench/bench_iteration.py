@@ -21,6 +21,7 @@ import warp as wp
 wp.config.quiet = True
 
 from common import report, time_call  # noqa: E402
+
 from warpcage import Camera, Deformer, build_cage, deform, render, splats_from_mesh  # noqa: E402
 
 
@@ -59,21 +60,36 @@ def main() -> None:
     for coordinates in args.coordinates.split(","):
         for mode in args.modes.split(","):
             start = time.perf_counter()
-            deformer = Deformer(splats, cage, camera, target, mode=mode, outside="rigid", coordinates=coordinates,
-                                device=args.device)
+            deformer = Deformer(
+                splats, cage, camera, target, mode=mode, outside="rigid", coordinates=coordinates, device=args.device
+            )
             setup = time.perf_counter() - start
             start = time.perf_counter()
             deformer.step()
             wp.synchronize_device(args.device)
             first = time.perf_counter() - start
             ms = time_call(deformer.step, args.device, warmup=2, repeats=repeats)
-            rows.append((n, f"{resolution}²", len(cage.vertices), mode, coordinates, round(setup, 2),
-                         round(first, 2), round(ms, 3)))
+            rows.append(
+                (
+                    n,
+                    f"{resolution}²",
+                    len(cage.vertices),
+                    mode,
+                    coordinates,
+                    round(setup, 2),
+                    round(first, 2),
+                    round(ms, 3),
+                )
+            )
             print(rows[-1], flush=True)
-    report("Full optimisation iteration (Deformer.step, no guidance)",
-           ["splats", "image", "cage V", "mode", "cage map", "setup s", "first iter s", "ms / iter"], rows,
-           args.device, notes=f"Cage built in {cage_seconds:.1f} s (host). Target ≤ 10 ms/iter at 268k / 376 V / "
-                              "512² on an H100.", append=not args.no_record)
+    report(
+        "Full optimisation iteration (Deformer.step, no guidance)",
+        ["splats", "image", "cage V", "mode", "cage map", "setup s", "first iter s", "ms / iter"],
+        rows,
+        args.device,
+        notes=f"Cage built in {cage_seconds:.1f} s (host). Target ≤ 10 ms/iter at 268k / 376 V / 512² on an H100.",
+        append=not args.no_record,
+    )
 
 
 if __name__ == "__main__":

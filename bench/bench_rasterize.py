@@ -27,14 +27,14 @@ import warp as wp
 wp.config.quiet = True
 
 from common import report, time_call  # noqa: E402
+
 from warpcage.camera import Camera  # noqa: E402
 from warpcage.rasterize import Rasterizer  # noqa: E402
 from warpcage.rotation import quat_wxyz_to_matrix  # noqa: E402
 
 #: (splat count, width, height) → repeats of the warm timings.
 CPU_CASES = {(20_000, 256, 256): 3, (20_000, 512, 512): 3, (100_000, 256, 256): 2, (100_000, 512, 512): 2}
-GPU_CASES = {(100_000, 512, 512): 50, (268_000, 512, 512): 50, (268_000, 1024, 1024): 30,
-             (1_000_000, 1920, 1080): 20}
+GPU_CASES = {(100_000, 512, 512): 50, (268_000, 512, 512): 50, (268_000, 1024, 1024): 30, (1_000_000, 1920, 1080): 20}
 SH_DEGREE = 3
 
 
@@ -76,8 +76,11 @@ class WarpCase:
         self.cam = cam
         self.plan = Rasterizer(sync_free=sync_free)
         shape = (cam.height, cam.width)
-        self.adj = (wp.ones(shape, dtype=wp.vec3, device=device), wp.ones(shape, dtype=float, device=device),
-                    wp.ones(shape, dtype=float, device=device))
+        self.adj = (
+            wp.ones(shape, dtype=wp.vec3, device=device),
+            wp.ones(shape, dtype=float, device=device),
+            wp.ones(shape, dtype=float, device=device),
+        )
 
     def forward(self):
         return self.plan(*self.inputs, self.cam, sh_degree=SH_DEGREE)
@@ -123,8 +126,19 @@ def gsplat_times(scene: dict, cam: Camera, warp_rgb: np.ndarray, repeats: int, m
     ks = torch.tensor(cam.intrinsics, dtype=torch.float32, device=dev)[None]
 
     def forward():
-        return gsplat.rasterization(means, quats, scales, opacities, sh, viewmats, ks, cam.width, cam.height,
-                                    sh_degree=SH_DEGREE, render_mode=mode)
+        return gsplat.rasterization(
+            means,
+            quats,
+            scales,
+            opacities,
+            sh,
+            viewmats,
+            ks,
+            cam.width,
+            cam.height,
+            sh_degree=SH_DEGREE,
+            render_mode=mode,
+        )
 
     def forward_backward():
         colors, alphas, _ = forward()
@@ -200,11 +214,16 @@ def main(argv=None) -> int:
     columns = ["N", "image", "pairs", "first call ms", "fwd ms", "fwd+bwd ms", "graph fwd+bwd ms"]
     if args.gsplat:
         columns += ["gsplat fwd ms", "gsplat fwd+bwd ms", "fwd+bwd / gsplat", "max |Δrgb|"]
-    report("Rasterizer (bench_rasterize.py)", columns, rows, device,
-           notes="Random splats in [-1,1]³, SH degree 3, camera 3 units away, 50° FOV. 'first call' = first "
-                 "forward + first forward+backward (includes module load/compile). fwd/fwd+bwd: reused "
-                 "Rasterizer, one int32 readback per call. 'graph' = sync-free Rasterizer, CUDA-graph replay.",
-           append=not args.no_record)
+    report(
+        "Rasterizer (bench_rasterize.py)",
+        columns,
+        rows,
+        device,
+        notes="Random splats in [-1,1]³, SH degree 3, camera 3 units away, 50° FOV. 'first call' = first "
+        "forward + first forward+backward (includes module load/compile). fwd/fwd+bwd: reused "
+        "Rasterizer, one int32 readback per call. 'graph' = sync-free Rasterizer, CUDA-graph replay.",
+        append=not args.no_record,
+    )
     return 0
 
 

@@ -49,8 +49,15 @@ def sketch_rows(vertex_counts) -> list:
         seconds = time.perf_counter() - start
         peak = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
-        rows.append(["sketch 512², star polygon", f"{n:,} vertices", seconds, f"{peak / 2**20:.0f} MiB",
-                     f"coverage {coverage.mean():.3f}"])
+        rows.append(
+            [
+                "sketch 512², star polygon",
+                f"{n:,} vertices",
+                seconds,
+                f"{peak / 2**20:.0f} MiB",
+                f"coverage {coverage.mean():.3f}",
+            ]
+        )
     return rows
 
 
@@ -69,8 +76,9 @@ def factor_rows(counts) -> list:
         m = jacobians @ r * np.exp(log_scales)[:, None, :]
         sigma = (m @ np.swapaxes(m, 1, 2)).astype(np.float32).astype(np.float64)
         means = np.zeros((n, 3))
-        lossy = _seconds(lambda: GaussianSplats.from_covariances(means, sigma, np.zeros(n), np.zeros((n, 1, 3))),
-                         repeats=1)
+        lossy = _seconds(
+            lambda: GaussianSplats.from_covariances(means, sigma, np.zeros(n), np.zeros((n, 1, 3))), repeats=1
+        )
         rows.append(["factor J·R·S (float64 Jacobi)", f"{n:,} splats", exact, "", f"eigen route {lossy:.3f} s"])
     return rows
 
@@ -81,17 +89,23 @@ def usd_rows() -> list:
 
     rng = np.random.default_rng(2)
     n = 100_000
-    splats = GaussianSplats(rng.normal(size=(n, 3)).astype(np.float32), rng.normal(size=(n, 4)).astype(np.float32),
-                            rng.uniform(-5, -2, size=(n, 3)).astype(np.float32),
-                            rng.normal(size=n).astype(np.float32), rng.normal(size=(n, 16, 3)).astype(np.float32))
+    splats = GaussianSplats(
+        rng.normal(size=(n, 3)).astype(np.float32),
+        rng.normal(size=(n, 4)).astype(np.float32),
+        rng.uniform(-5, -2, size=(n, 3)).astype(np.float32),
+        rng.normal(size=n).astype(np.float32),
+        rng.normal(size=(n, 16, 3)).astype(np.float32),
+    )
     with tempfile.TemporaryDirectory() as folder:
         path = os.path.join(folder, "scene.usdc")
         save_scene(splats, path)
         size = os.path.getsize(path) / 1e6
         plain = _seconds(lambda: load_scene(path))
         confined = _seconds(lambda: load_scene(path, confine=folder))
-    return [["USD crate read", f"{n:,} splats SH3 ({size:.0f} MB)", plain, "", "unconfined"],
-            ["USD crate read", f"{n:,} splats SH3 ({size:.0f} MB)", confined, "", "confined (crash canary)"]]
+    return [
+        ["USD crate read", f"{n:,} splats SH3 ({size:.0f} MB)", plain, "", "unconfined"],
+        ["USD crate read", f"{n:,} splats SH3 ({size:.0f} MB)", confined, "", "confined (crash canary)"],
+    ]
 
 
 def main() -> None:
@@ -99,11 +113,16 @@ def main() -> None:
     parser.add_argument("--no-record", action="store_true", help="print only; do not append to RESULTS.md")
     args = parser.parse_args()
     rows = sketch_rows([1_000, 10_000, 50_000]) + factor_rows([100_000, 268_000]) + usd_rows()
-    report("Cost of the trust guarantees (host paths)", ["what", "size", "seconds", "peak Python memory", "note"],
-           rows, "cpu", append=not args.no_record,
-           notes="Sketch memory is tracemalloc's peak during rasterize_loops; times are medians of 3 runs "
-                 "(factorisation: one run). USD reads after the first reuse OpenUSD's layer registry; the confined "
-                 "read's extra time is the child process that reads binary layers first.")
+    report(
+        "Cost of the trust guarantees (host paths)",
+        ["what", "size", "seconds", "peak Python memory", "note"],
+        rows,
+        "cpu",
+        append=not args.no_record,
+        notes="Sketch memory is tracemalloc's peak during rasterize_loops; times are medians of 3 runs "
+        "(factorisation: one run). USD reads after the first reuse OpenUSD's layer registry; the confined "
+        "read's extra time is the child process that reads binary layers first.",
+    )
 
 
 if __name__ == "__main__":

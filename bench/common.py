@@ -22,10 +22,12 @@ def commit() -> str:
     """Short hash of HEAD (with ``+dirty`` when the tree has changes), or ``unknown`` outside git."""
     root = pathlib.Path(__file__).resolve().parents[1]
     try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
-                              text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                               capture_output=True, text=True).stdout.strip()
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True, text=True
+        ).stdout.strip()
         return head + ("+dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return os.environ.get("WARPCAGE_COMMIT", "unknown")
@@ -54,11 +56,20 @@ def time_call(fn: Callable[[], object], device: str, *, warmup: int = 2, repeats
     return samples[len(samples) // 2]
 
 
-def report(title: str, columns: Sequence[str], rows: Sequence[Sequence[object]], device: str,
-           *, notes: str = "", append: bool = True) -> str:
+def report(
+    title: str,
+    columns: Sequence[str],
+    rows: Sequence[Sequence[object]],
+    device: str,
+    *,
+    notes: str = "",
+    append: bool = True,
+) -> str:
     """Print a markdown table and append it, with date, device, Warp version and commit, to RESULTS.md."""
-    header = (f"### {title}\n\n{datetime.date.today().isoformat()} · {device_name(device)} · "
-              f"warp {wp.__version__} · commit {commit()}\n")
+    header = (
+        f"### {title}\n\n{datetime.date.today().isoformat()} · {device_name(device)} · "
+        f"warp {wp.__version__} · commit {commit()}\n"
+    )
     lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     for row in rows:
         lines.append("| " + " | ".join(f"{v:.3f}" if isinstance(v, float) else str(v) for v in row) + " |")

@@ -35,15 +35,18 @@ def main(argv=None) -> None:
     lo, hi = splats.bounds()
     length = hi[2] - lo[2]
     pivot = [0.0, 0.5 * (lo[1] + hi[1]), lo[2] + 0.62 * length]
-    side = wc.Camera.framing(splats.means, (0, 1, 0), args.resolution, args.resolution, 40.0,
-                             elevation_degrees=0.0, fill=0.7)
-    top = wc.Camera.framing(splats.means, (0, 1, 0), args.resolution, args.resolution, 40.0,
-                            elevation_degrees=80.0, fill=0.7)
+    side = wc.Camera.framing(
+        splats.means, (0, 1, 0), args.resolution, args.resolution, 40.0, elevation_degrees=0.0, fill=0.7
+    )
+    top = wc.Camera.framing(
+        splats.means, (0, 1, 0), args.resolution, args.resolution, 40.0, elevation_degrees=80.0, fill=0.7
+    )
 
     def sketch(camera: wc.Camera, axis, angle: float) -> np.ndarray:
         """Stand-in for a drawing: the silhouette of a known bend of the head."""
-        bent = bend_about_axis(cage.vertices, pivot=pivot, axis=axis, along=[0, 0, 1], start=0.0,
-                               end=0.25 * length, angle_degrees=angle)
+        bent = bend_about_axis(
+            cage.vertices, pivot=pivot, axis=axis, along=[0, 0, 1], start=0.0, end=0.25 * length, angle_degrees=angle
+        )
         return wc.render(wc.deform(splats, cage, bent, outside="rigid")[0], camera).alpha
 
     keys = [
@@ -51,8 +54,9 @@ def main(argv=None) -> None:
         Keyframe(24, side, sketch(side, [1, 0, 0], -25.0), "head_up"),
         Keyframe(36, top, sketch(top, [0, 1, 0], 30.0), "head_turned"),
     ]
-    animation = Animation.from_keyframes(splats, cage, keys, rest_frame=0, iterations=args.iterations,
-                                         device=args.device, progress=False)
+    animation = Animation.from_keyframes(
+        splats, cage, keys, rest_frame=0, iterations=args.iterations, device=args.device, progress=False
+    )
     for frame, result in sorted(animation.results.items()):
         print(f"key {frame:g}: IoU {result.metrics['iou_before']:.3f} -> {result.metrics['iou_after']:.3f}")
     codes = animation.export_usd(args.out, fps=args.fps)

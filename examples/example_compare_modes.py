@@ -31,20 +31,37 @@ def main(argv=None) -> None:
     cage = wc.build_cage(splats, target_faces=500)
     lo, hi = splats.bounds()
     length = hi[2] - lo[2]
-    bent = bend_about_axis(cage.vertices, pivot=[0.0, 0.5 * (lo[1] + hi[1]), lo[2] + 0.62 * length],
-                           axis=[1, 0, 0], along=[0, 0, 1], start=0.0, end=0.25 * length, angle_degrees=35.0)
-    camera = wc.Camera.framing(np.concatenate([cage.vertices, bent]), (0, 1, 0), args.resolution,
-                               args.resolution, 40.0, elevation_degrees=0.0, fill=0.9)
+    bent = bend_about_axis(
+        cage.vertices,
+        pivot=[0.0, 0.5 * (lo[1] + hi[1]), lo[2] + 0.62 * length],
+        axis=[1, 0, 0],
+        along=[0, 0, 1],
+        start=0.0,
+        end=0.25 * length,
+        angle_degrees=35.0,
+    )
+    camera = wc.Camera.framing(
+        np.concatenate([cage.vertices, bent]),
+        (0, 1, 0),
+        args.resolution,
+        args.resolution,
+        40.0,
+        elevation_degrees=0.0,
+        fill=0.9,
+    )
     target = wc.render(wc.deform(splats, cage, bent, outside="rigid")[0], camera).alpha
 
     print(f"{'mode':<9} {'sil loss':>10} {'IoU':>7} {'flipped':>8} {'self-int':>9} {'s/iter':>7}")
     for mode in ("dnjf", "njf", "vertices"):
-        result = wc.Deformer(splats, cage, camera, target, mode=mode, outside="rigid",
-                             device=args.device).run(args.iterations, progress=False)
+        result = wc.Deformer(splats, cage, camera, target, mode=mode, outside="rigid", device=args.device).run(
+            args.iterations, progress=False
+        )
         report = cage.with_vertices(result.cage_vertices).validate()
         m = result.metrics
-        print(f"{mode:<9} {m['sil_loss_after']:10.4g} {m['iou_after']:7.4f} {m['flipped_cage_faces']:8d} "
-              f"{report.self_intersections:9d} {m['seconds_per_iteration']:7.3f}")
+        print(
+            f"{mode:<9} {m['sil_loss_after']:10.4g} {m['iou_after']:7.4f} {m['flipped_cage_faces']:8d} "
+            f"{report.self_intersections:9d} {m['seconds_per_iteration']:7.3f}"
+        )
 
 
 if __name__ == "__main__":

@@ -24,8 +24,9 @@ def make_sketch_for_ant(splats: wc.GaussianSplats, cage: wc.Cage, camera: wc.Cam
     lo, hi = splats.bounds()
     length = hi[2] - lo[2]
     pivot = np.array([0.0, 0.5 * (lo[1] + hi[1]), lo[2] + 0.62 * length])
-    raised = bend_about_axis(cage.vertices, pivot=pivot, axis=[1, 0, 0], along=[0, 0, 1], start=0.0,
-                             end=0.25 * length, angle_degrees=-30.0)
+    raised = bend_about_axis(
+        cage.vertices, pivot=pivot, axis=[1, 0, 0], along=[0, 0, 1], start=0.0, end=0.25 * length, angle_degrees=-30.0
+    )
     edited, _ = wc.deform(splats, cage, raised, outside="rigid")
     alpha = wc.render(edited, camera).alpha
     wc.write_outline_svg(wc.mask_outline_loops(alpha), camera.width, camera.height, path)
@@ -47,11 +48,15 @@ def main(argv=None) -> None:
     else:
         vertices, faces, colors = wc.demo_mesh()
         splats = wc.splats_from_mesh(vertices, faces, n=6000, colors=colors)
-    camera = (wc.Camera.from_json(args.camera) if args.camera else
-              wc.Camera.framing(splats.means, (0, 1, 0), args.resolution, args.resolution, 40.0,
-                                elevation_degrees=0.0, fill=0.75))
+    camera = (
+        wc.Camera.from_json(args.camera)
+        if args.camera
+        else wc.Camera.framing(
+            splats.means, (0, 1, 0), args.resolution, args.resolution, 40.0, elevation_degrees=0.0, fill=0.75
+        )
+    )
 
-    cage = wc.build_cage(splats, target_faces=600)           # watertight, validated, encloses the splats
+    cage = wc.build_cage(splats, target_faces=600)  # watertight, validated, encloses the splats
     print(cage.build_report.summary())
 
     sketch_path = args.sketch
@@ -64,8 +69,10 @@ def main(argv=None) -> None:
     result = deformer.run(args.iterations)
     wc.write_deformation_outputs(args.out, result, splats, camera, target, device=args.device)
     m = result.metrics
-    print(f"IoU {m['iou_before']:.3f} -> {m['iou_after']:.3f} in {m['iterations']} iterations "
-          f"({m['seconds_per_iteration'] * 1e3:.0f} ms each); outputs in {args.out}/")
+    print(
+        f"IoU {m['iou_before']:.3f} -> {m['iou_after']:.3f} in {m['iterations']} iterations "
+        f"({m['seconds_per_iteration'] * 1e3:.0f} ms each); outputs in {args.out}/"
+    )
 
 
 if __name__ == "__main__":

@@ -29,8 +29,16 @@ def main(argv=None) -> None:
 
     vertices, faces, colors = wc.demo_mesh()
     splats = wc.splats_from_mesh(vertices, faces, n=4000, colors=colors)
-    camera = wc.Camera.framing(splats.means, (0, 1, 0), args.resolution, args.resolution, 40.0,
-                               azimuth_degrees=90.0, elevation_degrees=20.0, fill=0.7)
+    camera = wc.Camera.framing(
+        splats.means,
+        (0, 1, 0),
+        args.resolution,
+        args.resolution,
+        40.0,
+        azimuth_degrees=90.0,
+        elevation_degrees=20.0,
+        fill=0.7,
+    )
 
     # 1. the template: the current silhouette as editable outlines
     alpha = wc.render(splats, camera, device=args.device).alpha
@@ -49,8 +57,10 @@ def main(argv=None) -> None:
     cage = wc.build_cage(splats, target_faces=500)
     result = wc.Deformer(splats, cage, camera, target, device=args.device).run(args.iterations)
     wc.write_deformation_outputs(args.out, result, splats, camera, target, device=args.device)
-    print(f"template {template}, edited {edited}: IoU {result.metrics['iou_before']:.3f} -> "
-          f"{result.metrics['iou_after']:.3f}")
+    print(
+        f"template {template}, edited {edited}: IoU {result.metrics['iou_before']:.3f} -> "
+        f"{result.metrics['iou_after']:.3f}"
+    )
 
 
 if __name__ == "__main__":

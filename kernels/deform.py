@@ -68,9 +68,15 @@ def apply_dense_map_kernel(
         jac += wp.outer(b, grad_psi[r, j])
     f_x = wp.vec3(warp_sum(f_x[0]), warp_sum(f_x[1]), warp_sum(f_x[2]))
     jac = wp.mat33(
-        warp_sum(jac[0, 0]), warp_sum(jac[0, 1]), warp_sum(jac[0, 2]),
-        warp_sum(jac[1, 0]), warp_sum(jac[1, 1]), warp_sum(jac[1, 2]),
-        warp_sum(jac[2, 0]), warp_sum(jac[2, 1]), warp_sum(jac[2, 2]),
+        warp_sum(jac[0, 0]),
+        warp_sum(jac[0, 1]),
+        warp_sum(jac[0, 2]),
+        warp_sum(jac[1, 0]),
+        warp_sum(jac[1, 1]),
+        warp_sum(jac[1, 2]),
+        warp_sum(jac[2, 0]),
+        warp_sum(jac[2, 1]),
+        warp_sum(jac[2, 2]),
     )
     if lane == 0:
         means[target_index[r]] = f_x

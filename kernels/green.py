@@ -88,9 +88,11 @@ def green_face_constants(p0: wp.vec3, p1: wp.vec3, p2: wp.vec3) -> GreenFace:
     face = GreenFace()
     face.normal = n
     face.edge_lengths = wp.vec3(wp.length(e0), wp.length(e1), wp.length(e2))
-    face.edge_normals = wp.matrix_from_rows(wp.cross(e0, n) / face.edge_lengths[0],
-                                            wp.cross(e1, n) / face.edge_lengths[1],
-                                            wp.cross(e2, n) / face.edge_lengths[2])
+    face.edge_normals = wp.matrix_from_rows(
+        wp.cross(e0, n) / face.edge_lengths[0],
+        wp.cross(e1, n) / face.edge_lengths[1],
+        wp.cross(e2, n) / face.edge_lengths[2],
+    )
     face.bary_grads = wp.matrix_from_rows(wp.cross(n, e1), wp.cross(n, e2), wp.cross(n, e0)) * inv_twice_area
     return face
 
@@ -147,8 +149,9 @@ def green_face_terms(x: wp.vec3, p0: wp.vec3, p1: wp.vec3, p2: wp.vec3, face: Gr
 
     terms = GreenFaceTerms()
     terms.omega = omega
-    terms.psi = (wp.dot(m[0], r0) * gamma0 + wp.dot(m[1], r1) * gamma1 + wp.dot(m[2], r2) * gamma2
-                 - h * omega) * INV_FOUR_PI
+    terms.psi = (
+        wp.dot(m[0], r0) * gamma0 + wp.dot(m[1], r1) * gamma1 + wp.dot(m[2], r2) * gamma2 - h * omega
+    ) * INV_FOUR_PI
     terms.grad_psi = (omega * n - sum_m_gamma) * INV_FOUR_PI
 
     g = face.bary_grads
@@ -297,8 +300,12 @@ def compute_face_stretch_normals_kernel(
     j = wp.tid()
     f = faces[j]
     stretch_normals[j] = face_stretch_normal(
-        rest_vertices[f[0]], rest_vertices[f[1]], rest_vertices[f[2]],
-        deformed_vertices[f[0]], deformed_vertices[f[1]], deformed_vertices[f[2]],
+        rest_vertices[f[0]],
+        rest_vertices[f[1]],
+        rest_vertices[f[2]],
+        deformed_vertices[f[0]],
+        deformed_vertices[f[1]],
+        deformed_vertices[f[2]],
     )
 
 

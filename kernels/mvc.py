@@ -38,8 +38,7 @@ class MvcFaceTerms:
 
 
 @wp.func
-def mvc_edge_terms(u_a: wp.vec3d, u_b: wp.vec3d, d_a: wp.float64, d_b: wp.float64, du_a: wp.mat33d,
-                   du_b: wp.mat33d):
+def mvc_edge_terms(u_a: wp.vec3d, u_b: wp.vec3d, d_a: wp.float64, d_b: wp.float64, du_a: wp.mat33d, du_b: wp.mat33d):
     """One edge's part ½ θ n of the mean vector and its Jacobian ∂/∂x (3×3)."""
     half = wp.float64(0.5)
     w = wp.cross(u_a, u_b)
@@ -126,8 +125,9 @@ def mvc_face_terms(x: wp.vec3, p0: wp.vec3, p1: wp.vec3, p2: wp.vec3) -> MvcFace
     c_far = wp.float64(-1.0 / 6.0)
     terms = MvcFaceTerms()
     terms.weights = c_near * (near_a.weights + near_b.weights) + c_far * (far_a.weights + far_b.weights)
-    terms.grad_weights = (c_near * (near_a.grad_weights + near_b.grad_weights)
-                          + c_far * (far_a.grad_weights + far_b.grad_weights))
+    terms.grad_weights = c_near * (near_a.grad_weights + near_b.grad_weights) + c_far * (
+        far_a.grad_weights + far_b.grad_weights
+    )
     return terms
 
 

@@ -40,9 +40,15 @@ def rotation_from_6d(a1: wp.vec3, a2: wp.vec3) -> wp.mat33:
 def symmetric_from_6(diagonal: wp.vec3, off_diagonal: wp.vec3) -> wp.mat33:
     """Symmetric 3×3 matrix from its diagonal (xx, yy, zz) and off-diagonal (xy, xz, yz) entries."""
     return wp.mat33(
-        diagonal[0], off_diagonal[0], off_diagonal[1],
-        off_diagonal[0], diagonal[1], off_diagonal[2],
-        off_diagonal[1], off_diagonal[2], diagonal[2],
+        diagonal[0],
+        off_diagonal[0],
+        off_diagonal[1],
+        off_diagonal[0],
+        diagonal[1],
+        off_diagonal[2],
+        off_diagonal[1],
+        off_diagonal[2],
+        diagonal[2],
     )
 
 
@@ -53,9 +59,7 @@ def rows_to_matrix(r0: wp.vec3, r1: wp.vec3, r2: wp.vec3) -> wp.mat33:
 
 
 @wp.func
-def face_displacement_gradient(
-    d0: wp.vec3, d1: wp.vec3, d2: wp.vec3, gradients: wp.mat33
-) -> wp.mat33:
+def face_displacement_gradient(d0: wp.vec3, d1: wp.vec3, d2: wp.vec3, gradients: wp.mat33) -> wp.mat33:
     """Per-face gradient Σ_k d_k g_kᵀ of a piecewise-linear vector field (rows of ``gradients`` are g_k)."""
     return wp.outer(d0, gradients[0]) + wp.outer(d1, gradients[1]) + wp.outer(d2, gradients[2])
 

@@ -73,8 +73,12 @@ def perspective_jacobian(mean_cam: wp.vec3, camera: PinholeCamera) -> mat23:
     ty = z * wp.clamp(mean_cam[1] / z, -lim_y_neg, lim_y_pos)
     inv_z = 1.0 / z
     return mat23(
-        camera.fx * inv_z, 0.0, -camera.fx * tx * inv_z * inv_z,
-        0.0, camera.fy * inv_z, -camera.fy * ty * inv_z * inv_z,
+        camera.fx * inv_z,
+        0.0,
+        -camera.fx * tx * inv_z * inv_z,
+        0.0,
+        camera.fy * inv_z,
+        -camera.fy * ty * inv_z * inv_z,
     )
 
 

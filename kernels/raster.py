@@ -66,7 +66,9 @@ def float_bits(x: float) -> int:
 @wp.func
 def gaussian_exponent(conic: wp.vec3, offset: wp.vec2) -> float:
     """−½ dᵀ Σ⁻¹ d for d = ``offset`` and Σ⁻¹ = [[xx, xy], [xy, yy]] given as ``conic`` (xx, xy, yy)."""
-    return -0.5 * (conic[0] * offset[0] * offset[0] + conic[2] * offset[1] * offset[1]) - conic[1] * offset[0] * offset[1]
+    return (
+        -0.5 * (conic[0] * offset[0] * offset[0] + conic[2] * offset[1] * offset[1]) - conic[1] * offset[0] * offset[1]
+    )
 
 
 @wp.func

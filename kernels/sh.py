@@ -42,8 +42,13 @@ def sh_band2(d: wp.vec3) -> vec5:
     x = d[0]
     y = d[1]
     z = d[2]
-    return vec5(SH_C2_0 * x * y, SH_C2_1 * y * z, SH_C2_2 * (2.0 * z * z - x * x - y * y), SH_C2_3 * x * z,
-                SH_C2_4 * (x * x - y * y))
+    return vec5(
+        SH_C2_0 * x * y,
+        SH_C2_1 * y * z,
+        SH_C2_2 * (2.0 * z * z - x * x - y * y),
+        SH_C2_3 * x * z,
+        SH_C2_4 * (x * x - y * y),
+    )
 
 
 @wp.func

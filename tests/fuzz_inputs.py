@@ -47,8 +47,21 @@ HOSTILE_JSON_VALUES = (
 )  # fmt: skip
 
 #: Path entries that are not usable file names (embedded NUL, too long, folders, empty).
-HOSTILE_PATHS = ("", ".", "..", "/", "\x00", "a\x00b", "x" * 5000, "d/" * 300 + "f", "nonexistent.json",
-                 "\udcff.json", "C:\\x.json", "~/x.json", "file:///etc/hostname")
+HOSTILE_PATHS = (
+    "",
+    ".",
+    "..",
+    "/",
+    "\x00",
+    "a\x00b",
+    "x" * 5000,
+    "d/" * 300 + "f",
+    "nonexistent.json",
+    "\udcff.json",
+    "C:\\x.json",
+    "~/x.json",
+    "file:///etc/hostname",
+)
 
 #: Ways a path written inside a file can leave the input folder (see :func:`escape_entry`).
 ESCAPES = ("absolute", "dotdot", "dotdot_via_sub", "symlink_file", "symlink_dir", "double_slash")
@@ -101,13 +114,13 @@ def byte_mutations(draw, seed: bytes, max_ops: int = 3) -> bytes:
             data[at] = draw(st.sampled_from((0x00, 0xFF, 0x80, 0x7F, 0x0A, 0x20, 0x2D, 0x39)))
         elif op == "special":
             word = draw(st.sampled_from(_SPECIAL_WORDS))
-            data[at:at + len(word)] = word
+            data[at : at + len(word)] = word
         elif op == "insert":
             data[at:at] = draw(st.binary(min_size=1, max_size=16))
         elif op == "delete":
-            del data[at:at + draw(st.integers(1, 64))]
+            del data[at : at + draw(st.integers(1, 64))]
         elif op == "duplicate":
-            data[at:at] = data[at:at + draw(st.integers(1, 256))] * draw(st.integers(1, 4))
+            data[at:at] = data[at : at + draw(st.integers(1, 256))] * draw(st.integers(1, 4))
     return bytes(data)
 
 
@@ -121,7 +134,7 @@ def number_token_mutations(draw, seed: bytes, max_ops: int = 2, replacements=HOS
             break
         match = matches[draw(st.integers(0, len(matches) - 1))]
         new = draw(st.sampled_from(replacements)).encode("utf-8", "surrogatepass")
-        data = data[:match.start()] + new + data[match.end():]
+        data = data[: match.start()] + new + data[match.end() :]
     return data
 
 
@@ -134,7 +147,7 @@ def word_swaps(draw, seed: bytes, words: tuple[bytes, ...], alternatives: tuple[
     word = draw(st.sampled_from(present))
     starts = [m.start() for m in re.finditer(re.escape(word), seed)]
     at = draw(st.sampled_from(starts))
-    return seed[:at] + draw(st.sampled_from(alternatives)) + seed[at + len(word):]
+    return seed[:at] + draw(st.sampled_from(alternatives)) + seed[at + len(word) :]
 
 
 @st.composite
@@ -172,9 +185,14 @@ def encoding_mutations(draw, seed: bytes) -> bytes:
     if op == "bom8":
         return b"\xef\xbb\xbf" + seed
     at = draw(st.integers(0, len(seed)))
-    insert = {"latin1": "\u00e9\u00ff".encode("latin-1"), "invalid": draw(st.sampled_from(
-        (b"\xff\xfe", b"\xc3\x28", b"\xa0\xa1", b"\xe2\x28\xa1", b"\xf0\x28\x8c\x28", b"\x80"))),
-        "nul": b"\x00", "surrogate": b"\xed\xa0\x80"}[op]
+    insert = {
+        "latin1": "\u00e9\u00ff".encode("latin-1"),
+        "invalid": draw(
+            st.sampled_from((b"\xff\xfe", b"\xc3\x28", b"\xa0\xa1", b"\xe2\x28\xa1", b"\xf0\x28\x8c\x28", b"\x80"))
+        ),
+        "nul": b"\x00",
+        "surrogate": b"\xed\xa0\x80",
+    }[op]
     return seed[:at] + insert + seed[at:]
 
 
@@ -262,8 +280,13 @@ def _get(value, path):
 def json_file_mutations(seed: object):
     """Structured JSON mutations plus byte, number and encoding mutations of the serialised seed."""
     data = json.dumps(seed).encode()
-    return st.one_of(json_mutations(seed), json_mutations(seed), number_token_mutations(data),
-                     encoding_mutations(data), byte_mutations(data))
+    return st.one_of(
+        json_mutations(seed),
+        json_mutations(seed),
+        number_token_mutations(data),
+        encoding_mutations(data),
+        byte_mutations(data),
+    )
 
 
 # ============================================================================================ seeds
@@ -286,9 +309,14 @@ def seed_splats(n: int = 4, degree: int = 1, extra: bool = False):
 
     rng = np.random.default_rng(7)
     extras = {"confidence": rng.uniform(0, 1, n).astype(np.float32)} if extra else {}
-    return GaussianSplats(rng.standard_normal((n, 3)), normalize_quats_wxyz(rng.standard_normal((n, 4))),
-                          rng.uniform(-4.0, -1.0, (n, 3)), rng.uniform(-3.0, 3.0, n),
-                          rng.standard_normal((n, (degree + 1) ** 2, 3)) * 0.3, extras)
+    return GaussianSplats(
+        rng.standard_normal((n, 3)),
+        normalize_quats_wxyz(rng.standard_normal((n, 4))),
+        rng.uniform(-4.0, -1.0, (n, 3)),
+        rng.uniform(-3.0, 3.0, n),
+        rng.standard_normal((n, (degree + 1) ** 2, 3)) * 0.3,
+        extras,
+    )
 
 
 def seed_camera():
@@ -309,8 +337,9 @@ def seed_cage():
 def ply_seed(binary: bool = True, degree: int = 1, extra: bool = True) -> bytes:
     from warpcage.scene_io import write_ply
 
-    return _written(f"s_{binary}_{degree}_{extra}.ply",
-                    lambda p: write_ply(seed_splats(3, degree, extra), p, binary=binary))
+    return _written(
+        f"s_{binary}_{degree}_{extra}.ply", lambda p: write_ply(seed_splats(3, degree, extra), p, binary=binary)
+    )
 
 
 @functools.lru_cache(maxsize=None)
@@ -326,8 +355,9 @@ def usd_seed(ext: str = ".usda") -> bytes:
     from warpcage.usd_io import write_usd_splats
 
     cage = seed_cage()
-    return _written("s" + ext, lambda p: write_usd_splats(seed_splats(3, 1, True), p, cage=cage,
-                                                          cameras={"cam": seed_camera()}))
+    return _written(
+        "s" + ext, lambda p: write_usd_splats(seed_splats(3, 1, True), p, cage=cage, cameras={"cam": seed_camera()})
+    )
 
 
 @functools.lru_cache(maxsize=None)
@@ -386,7 +416,7 @@ def png_seeds() -> tuple[bytes, ...]:
     rgba[..., :3] = 90
     rgba[..., 3] = disc * 255
     out.append(encoded(Image.fromarray(rgba, "RGBA"), "PNG"))
-    ring = (np.abs(np.hypot(xx - SKETCH_W / 2, yy - SKETCH_H / 2) - 4) < 0.8)
+    ring = np.abs(np.hypot(xx - SKETCH_W / 2, yy - SKETCH_H / 2) - 4) < 0.8
     out.append(encoded(Image.fromarray(np.where(ring, 0, 255).astype(np.uint8)), "PNG"))
     out.append(encoded(Image.fromarray(disc > 0.5), "PNG"))
     out.append(encoded(Image.fromarray((disc * 65535).astype(np.uint16)), "PNG"))
@@ -404,10 +434,10 @@ def png_with_size(seed: bytes, width: int, height: int) -> bytes:
 
     if not seed.startswith(b"\x89PNG\r\n\x1a\n"):
         return seed
-    ihdr = bytearray(seed[8 + 8:8 + 8 + 13])
+    ihdr = bytearray(seed[8 + 8 : 8 + 8 + 13])
     ihdr[0:8] = struct.pack(">II", width & 0xFFFFFFFF, height & 0xFFFFFFFF)
     crc = struct.pack(">I", zlib.crc32(b"IHDR" + bytes(ihdr)) & 0xFFFFFFFF)
-    return seed[:16] + bytes(ihdr) + crc + seed[16 + 13 + 4:]
+    return seed[:16] + bytes(ihdr) + crc + seed[16 + 13 + 4 :]
 
 
 @functools.lru_cache(maxsize=None)
@@ -472,19 +502,55 @@ def manifest_graph_files(manifest: object) -> list[str]:
 
 def keyframe_seed_files() -> dict[str, bytes]:
     """A keyframes file and the cameras and sketches (SVG, polyline JSON, PNG) it names, by file name."""
-    keys = {"fps": 24, "rest_frame": 0, "keys": [
-        {"frame": 12, "camera": "cam.json", "sketch": "k12.svg", "name": "bend"},
-        {"frame": 24, "camera": "cam.json", "sketch": "k24.json"},
-        {"frame": 36, "camera": "cam.json", "sketch": "k36.png"}]}
-    return {"keys.json": json.dumps(keys, indent=1).encode(), "cam.json": camera_seed(), "k12.svg": SVG_SEED,
-            "k24.json": polyline_seed(), "k36.png": png_seeds()[0]}
+    keys = {
+        "fps": 24,
+        "rest_frame": 0,
+        "keys": [
+            {"frame": 12, "camera": "cam.json", "sketch": "k12.svg", "name": "bend"},
+            {"frame": 24, "camera": "cam.json", "sketch": "k24.json"},
+            {"frame": 36, "camera": "cam.json", "sketch": "k36.png"},
+        ],
+    }
+    return {
+        "keys.json": json.dumps(keys, indent=1).encode(),
+        "cam.json": camera_seed(),
+        "k12.svg": SVG_SEED,
+        "k24.json": polyline_seed(),
+        "k36.png": png_seeds()[0],
+    }
 
 
 # ============================================================================================ PLY structure
-PLY_TYPE_ALTERNATIVES = (b"float", b"double", b"uchar", b"int", b"float16", b"list uchar float", b"list int int",
-                         b"bogus", b"", b"float float", b"int8", b"uint32")
-PLY_WORDS = (b"float", b"vertex", b"binary_little_endian", b"ascii", b"end_header", b"property", b"element",
-             b"f_rest_0", b"f_dc_0", b"rot_0", b"scale_0", b"opacity", b"format", b"1.0")
+PLY_TYPE_ALTERNATIVES = (
+    b"float",
+    b"double",
+    b"uchar",
+    b"int",
+    b"float16",
+    b"list uchar float",
+    b"list int int",
+    b"bogus",
+    b"",
+    b"float float",
+    b"int8",
+    b"uint32",
+)
+PLY_WORDS = (
+    b"float",
+    b"vertex",
+    b"binary_little_endian",
+    b"ascii",
+    b"end_header",
+    b"property",
+    b"element",
+    b"f_rest_0",
+    b"f_dc_0",
+    b"rot_0",
+    b"scale_0",
+    b"opacity",
+    b"format",
+    b"1.0",
+)
 PLY_WORD_ALTERNATIVES = (b"double", b"uchar", b"list uchar int", b"face", b"binary_big_endian", b"ascii",
                          b"binary_little_endian", b"f_rest_00", b"f_rest_0", b"x", b"\xff\xfe", b"\xc3\xa9",
                          b"element vertex 99999999999", b"", b"end_header\nend_header", b"comment", b"2.0",
@@ -497,7 +563,7 @@ def ply_header_count_mutations(draw, seed: bytes) -> bytes:
     match = re.search(rb"element vertex (\d+)", seed)
     count = draw(st.sampled_from(HOSTILE_NUMBERS)).encode("utf-8")
     if draw(st.booleans()) or match is None:
-        return seed[:match.start(1)] + count + seed[match.end(1):] if match else seed
+        return seed[: match.start(1)] + count + seed[match.end(1) :] if match else seed
     extra = b"element face " + count + b"\nproperty list uchar int vertex_indices\n"
     before = draw(st.booleans())
     at = match.start() if before else seed.index(b"end_header")
@@ -512,16 +578,21 @@ def ply_binary_values(draw, seed: bytes) -> bytes:
     values = (math.nan, math.inf, -math.inf, 3.4e38, -3.4e38, 1e-45, 0.0, -0.0, 1e30)
     for _ in range(draw(st.integers(1, 6))):
         at = draw(st.integers(0, max(len(body) // 4 - 1, 0))) * 4
-        body[at:at + 4] = struct.pack("<f", draw(st.sampled_from(values)))
+        body[at : at + 4] = struct.pack("<f", draw(st.sampled_from(values)))
     return seed[:end] + bytes(body)
 
 
 def ply_mutations(seed: bytes):
     return st.one_of(
-        ply_header_count_mutations(seed), ply_binary_values(seed) if b"binary" in seed[:64] else
-        number_token_mutations(seed, 3), word_swaps(seed, PLY_WORDS, PLY_WORD_ALTERNATIVES),
-        word_swaps(seed, (b"float",), PLY_TYPE_ALTERNATIVES), line_edits(seed[:seed.index(b"end_header")]).map(
-            lambda head, seed=seed: head + seed[seed.index(b"end_header"):]), byte_mutations(seed))
+        ply_header_count_mutations(seed),
+        ply_binary_values(seed) if b"binary" in seed[:64] else number_token_mutations(seed, 3),
+        word_swaps(seed, PLY_WORDS, PLY_WORD_ALTERNATIVES),
+        word_swaps(seed, (b"float",), PLY_TYPE_ALTERNATIVES),
+        line_edits(seed[: seed.index(b"end_header")]).map(
+            lambda head, seed=seed: head + seed[seed.index(b"end_header") :]
+        ),
+        byte_mutations(seed),
+    )
 
 
 # ============================================================================================ USD text structure
@@ -541,9 +612,9 @@ def usda_deep_nesting(draw, seed: bytes) -> bytes:
     """The seed with a chain of nested prims (or a deeply nested dictionary) added."""
     depth = draw(st.sampled_from((65, 200, 1000, 5000)))
     if draw(st.booleans()):
-        block = ("def Xform \"n\" {\n" * depth) + ("}\n" * depth)
+        block = ('def Xform "n" {\n' * depth) + ("}\n" * depth)
     else:
-        block = "def Xform \"d\" (\n customData = " + "{ dictionary a = " * depth + "{}" + " }" * depth + "\n) {}\n"
+        block = 'def Xform "d" (\n customData = ' + "{ dictionary a = " * depth + "{}" + " }" * depth + "\n) {}\n"
     return seed + block.encode()
 
 
@@ -555,15 +626,19 @@ def usda_big_arrays(draw, seed: bytes) -> bytes:
         return seed
     items = match.group(2)
     factor = draw(st.sampled_from((2, 100, 10_000)))
-    return seed[:match.start(2)] + b", ".join([items] * factor) + seed[match.end(2):]
+    return seed[: match.start(2)] + b", ".join([items] * factor) + seed[match.end(2) :]
 
 
 def usda_mutations(seed: bytes):
-    return st.one_of(number_token_mutations(seed, 3), word_swaps(seed, USD_WORDS, USD_ALTERNATIVES),
-                     line_edits(seed), encoding_mutations(seed), usda_deep_nesting(seed), usda_big_arrays(seed),
-                     byte_mutations(seed))
-
-
+    return st.one_of(
+        number_token_mutations(seed, 3),
+        word_swaps(seed, USD_WORDS, USD_ALTERNATIVES),
+        line_edits(seed),
+        encoding_mutations(seed),
+        usda_deep_nesting(seed),
+        usda_big_arrays(seed),
+        byte_mutations(seed),
+    )
 
 
 # ============================================================================================ format strategies
@@ -575,16 +650,26 @@ def splat_files(draw):
     if choice == "mutated":
         return draw(byte_mutations(splat_seed()))
     if choice == "records":
-        words = st.sampled_from([struct.pack("<f", v) for v in (0.0, -0.0, 1.0, -1.0, math.nan, math.inf, -math.inf,
-                                                                3.4e38, 1e-45, 0.05)]
-                                + [struct.pack("<I", w) for w in (0x7F800001, 0xFF800001, 0x7FBFFFFF, 0xFFFFFFFF)])
-        return b"".join(b"".join(draw(words) for _ in range(6)) + draw(st.binary(min_size=8, max_size=8))
-                        for _ in range(draw(st.integers(0, 8))))
+        words = st.sampled_from(
+            [struct.pack("<f", v) for v in (0.0, -0.0, 1.0, -1.0, math.nan, math.inf, -math.inf, 3.4e38, 1e-45, 0.05)]
+            + [struct.pack("<I", w) for w in (0x7F800001, 0xFF800001, 0x7FBFFFFF, 0xFFFFFFFF)]
+        )
+        return b"".join(
+            b"".join(draw(words) for _ in range(6)) + draw(st.binary(min_size=8, max_size=8))
+            for _ in range(draw(st.integers(0, 8)))
+        )
     return draw(st.binary(max_size=200))
 
 
-USD_ESCAPE_SITES = ("sublayer", "reference", "payload", "clip", "nested_sublayer", "variant_reference",
-                    "specializes_reference")
+USD_ESCAPE_SITES = (
+    "sublayer",
+    "reference",
+    "payload",
+    "clip",
+    "nested_sublayer",
+    "variant_reference",
+    "specializes_reference",
+)
 
 
 def usd_with_dependency(site: str, folder: str, sentinel: str, how: str) -> bytes:
@@ -603,16 +688,22 @@ def usd_with_dependency(site: str, folder: str, sentinel: str, how: str) -> byte
     prim = {
         "reference": f'def Xform "Ref" (\n    prepend references = @{entry}@\n)\n{{\n}}\n',
         "payload": f'def Xform "Pay" (\n    prepend payload = @{entry}@\n)\n{{\n}}\n',
-        "clip": ('def Xform "Clipped" (\n    clips = {\n        dictionary default = {\n'
-                 f'            asset[] assetPaths = [@{entry}@]\n            string primPath = "/Scene"\n'
-                 '            double2[] active = [(0, 0)]\n            double2[] times = [(0, 0)]\n'
-                 f'            asset manifestAssetPath = @{entry}@\n        }}\n    }}\n)\n{{\n}}\n'),
-        "variant_reference": ('def Xform "Var" (\n    variants = {\n        string look = "a"\n    }\n'
-                              '    prepend variantSets = "look"\n)\n{\n    variantSet "look" = {\n'
-                              f'        "a" (\n            prepend references = @{entry}@\n        ) {{\n'
-                              '        }\n    }\n}\n'),
-        "specializes_reference": (f'class "Base" (\n    prepend references = @{entry}@\n)\n{{\n}}\n'
-                                  'def Xform "Special" (\n    specializes = </Base>\n)\n{\n}\n'),
+        "clip": (
+            'def Xform "Clipped" (\n    clips = {\n        dictionary default = {\n'
+            f'            asset[] assetPaths = [@{entry}@]\n            string primPath = "/Scene"\n'
+            "            double2[] active = [(0, 0)]\n            double2[] times = [(0, 0)]\n"
+            f"            asset manifestAssetPath = @{entry}@\n        }}\n    }}\n)\n{{\n}}\n"
+        ),
+        "variant_reference": (
+            'def Xform "Var" (\n    variants = {\n        string look = "a"\n    }\n'
+            '    prepend variantSets = "look"\n)\n{\n    variantSet "look" = {\n'
+            f'        "a" (\n            prepend references = @{entry}@\n        ) {{\n'
+            "        }\n    }\n}\n"
+        ),
+        "specializes_reference": (
+            f'class "Base" (\n    prepend references = @{entry}@\n)\n{{\n}}\n'
+            'def Xform "Special" (\n    specializes = </Base>\n)\n{\n}\n'
+        ),
     }[site]
     return (seed + "\n" + prim).encode()
 
@@ -630,18 +721,52 @@ def big_polylines(draw):
     return json.dumps({"width": SKETCH_W, "height": SKETCH_H, "loops": loops}).encode()
 
 
-SVG_WORDS = (b"<g", b"<path", b"<rect", b"<circle", b"viewBox", b"transform", b"fill-rule", b"M ", b"C ",
-             b"a 2", b"UTF-8", b"<svg", b"</g>", b"points")
-SVG_ALTERNATIVES = (b"<use", b"<svg", b"<image", b"<text", b"<g><g><g>", b"<!-- x -->", b"viewbox",
-                    b"transform=\"scale(1e308)\"", b"fill-rule=\"bogus\"", b"A 1e308 1e308 0 1 1 ",
-                    b"Q", b"UTF-7", b"x-unknown", b"latin-1", b"UTF-16", b"<svg:svg", b"\xff\xfe", b"</g></g>")
+SVG_WORDS = (
+    b"<g",
+    b"<path",
+    b"<rect",
+    b"<circle",
+    b"viewBox",
+    b"transform",
+    b"fill-rule",
+    b"M ",
+    b"C ",
+    b"a 2",
+    b"UTF-8",
+    b"<svg",
+    b"</g>",
+    b"points",
+)
+SVG_ALTERNATIVES = (
+    b"<use",
+    b"<svg",
+    b"<image",
+    b"<text",
+    b"<g><g><g>",
+    b"<!-- x -->",
+    b"viewbox",
+    b'transform="scale(1e308)"',
+    b'fill-rule="bogus"',
+    b"A 1e308 1e308 0 1 1 ",
+    b"Q",
+    b"UTF-7",
+    b"x-unknown",
+    b"latin-1",
+    b"UTF-16",
+    b"<svg:svg",
+    b"\xff\xfe",
+    b"</g></g>",
+)
 
 
 @st.composite
 def svg_hazards(draw):
     """SVG documents built around one hazard: deep groups, entities, encodings, extreme numbers and viewBoxes."""
-    hazard = draw(st.sampled_from(("deep", "laughs", "external", "encoding", "viewbox", "number", "many",
-                                   "arc", "transform", "doctype")))
+    hazard = draw(
+        st.sampled_from(
+            ("deep", "laughs", "external", "encoding", "viewbox", "number", "many", "arc", "transform", "doctype")
+        )
+    )
     w, h = SKETCH_W, SKETCH_H
     body = '<path d="M 2 2 L 12 2 L 10 9 Z"/>'
     head = f'<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 {w} {h}">'
@@ -649,42 +774,95 @@ def svg_hazards(draw):
         depth = draw(st.sampled_from((65, 500, 5000)))
         return (head + "<g>" * depth + body + "</g>" * depth + "</svg>").encode()
     if hazard == "laughs":
-        ents = '<!ENTITY a0 "lol">' + "".join(f'<!ENTITY a{i} "{("&a" + str(i - 1) + ";") * 10}">'
-                                                for i in range(1, 10))
+        ents = '<!ENTITY a0 "lol">' + "".join(
+            f'<!ENTITY a{i} "{("&a" + str(i - 1) + ";") * 10}">' for i in range(1, 10)
+        )
         return f'<?xml version="1.0"?><!DOCTYPE svg [{ents}]>{head}<text>&a9;</text>{body}</svg>'.encode()
     if hazard == "external":
         target = draw(st.sampled_from(("file:///etc/passwd", "../outside/sentinel.svg", "http://127.0.0.1:9/x")))
-        return (f'<?xml version="1.0"?><!DOCTYPE svg [<!ENTITY x SYSTEM "{target}">]>'
-                f'{head}<text>&x;</text>{body}</svg>').encode()
+        return (
+            f'<?xml version="1.0"?><!DOCTYPE svg [<!ENTITY x SYSTEM "{target}">]>{head}<text>&x;</text>{body}</svg>'
+        ).encode()
     if hazard == "doctype":
-        return (f'<?xml version="1.0"?><!DOCTYPE svg PUBLIC "-//W3C//DTD SVG 1.1//EN" '
-                f'"http://www.w3.org/Graphics/SVG/1.1/DTD/svg11.dtd">{head}{body}</svg>').encode()
+        return (
+            f'<?xml version="1.0"?><!DOCTYPE svg PUBLIC "-//W3C//DTD SVG 1.1//EN" '
+            f'"http://www.w3.org/Graphics/SVG/1.1/DTD/svg11.dtd">{head}{body}</svg>'
+        ).encode()
     if hazard == "encoding":
-        name = draw(st.sampled_from(("x-unknown", "UTF-7", "EBCDIC", "utf-16", "utf-32", "shift_jis", "",
-                                     "latin-1", "\u00e9")))
+        name = draw(
+            st.sampled_from(("x-unknown", "UTF-7", "EBCDIC", "utf-16", "utf-32", "shift_jis", "", "latin-1", "\u00e9"))
+        )
         doc = f'<?xml version="1.0" encoding="{name}"?>{head}{body}</svg>'
         return doc.encode(draw(st.sampled_from(("utf-8", "utf-16", "latin-1"))), "replace")
     if hazard == "viewbox":
-        box = draw(st.sampled_from(("0 0 0 0", "0 0 -16 -12", "0 0 1e-300 0.75e-300", "0 0 1e308 0.75e308",
-                                    "nan nan nan nan", "0 0 inf inf", "1e308 1e308 16 12", "0 0 16", "",
-                                    "0,0,16,12", "0 0 16 12 99", "0 0 1e999 1e999")))
-        size = draw(st.sampled_from(("", 'width="1e999" height="1e999"', 'width="-5" height="0"',
-                                     'width="16in" height="12in"', 'width="100%" height="nan"')))
+        box = draw(
+            st.sampled_from(
+                (
+                    "0 0 0 0",
+                    "0 0 -16 -12",
+                    "0 0 1e-300 0.75e-300",
+                    "0 0 1e308 0.75e308",
+                    "nan nan nan nan",
+                    "0 0 inf inf",
+                    "1e308 1e308 16 12",
+                    "0 0 16",
+                    "",
+                    "0,0,16,12",
+                    "0 0 16 12 99",
+                    "0 0 1e999 1e999",
+                )
+            )
+        )
+        size = draw(
+            st.sampled_from(
+                (
+                    "",
+                    'width="1e999" height="1e999"',
+                    'width="-5" height="0"',
+                    'width="16in" height="12in"',
+                    'width="100%" height="nan"',
+                )
+            )
+        )
         return (f'<svg xmlns="http://www.w3.org/2000/svg" {size} viewBox="{box}">{body}</svg>').encode()
     if hazard == "number":
         value = draw(st.sampled_from(HOSTILE_NUMBERS))
-        return (head + f'<path d="M {value} 2 L 12 {value} L 10 9 Z"/><circle cx="5" cy="5" r="{value}"/>'
-                f'<rect x="1" y="1" width="{value}" height="3" rx="{value}"/></svg>').encode()
+        return (
+            head + f'<path d="M {value} 2 L 12 {value} L 10 9 Z"/><circle cx="5" cy="5" r="{value}"/>'
+            f'<rect x="1" y="1" width="{value}" height="3" rx="{value}"/></svg>'
+        ).encode()
     if hazard == "many":
         n = draw(st.sampled_from((1000, 12_000)))
         return (head + '<path d="M 2 2 ' + "l 0.00001 0.00001 " * n + 'Z"/></svg>').encode()
     if hazard == "arc":
-        arc = draw(st.sampled_from(("A 1e308 1e308 0 1 1 10 9", "A 0 0 0 0 0 10 9", "A 1e-300 1e-300 1e308 1 1 10 9",
-                                    "A nan 1 0 1 1 10 9", "A 5 5 0 2 1 10 9", "C 1e308 -1e308 1e308 1e308 10 9")))
+        arc = draw(
+            st.sampled_from(
+                (
+                    "A 1e308 1e308 0 1 1 10 9",
+                    "A 0 0 0 0 0 10 9",
+                    "A 1e-300 1e-300 1e308 1 1 10 9",
+                    "A nan 1 0 1 1 10 9",
+                    "A 5 5 0 2 1 10 9",
+                    "C 1e308 -1e308 1e308 1e308 10 9",
+                )
+            )
+        )
         return (head + f'<path d="M 2 2 L 12 2 {arc} Z"/></svg>').encode()
-    matrix = draw(st.sampled_from(("matrix(1e308 0 0 1e308 0 0)", "matrix(0 0 0 0 0 0)", "scale(nan)",
-                                   "rotate(1e308)", "translate(1e999)", "matrix(1 2 3)", "skewX(90)",
-                                   "scale(" + "1 " * 10000 + ")", "rotate(" * 1000)))
+    matrix = draw(
+        st.sampled_from(
+            (
+                "matrix(1e308 0 0 1e308 0 0)",
+                "matrix(0 0 0 0 0 0)",
+                "scale(nan)",
+                "rotate(1e308)",
+                "translate(1e999)",
+                "matrix(1 2 3)",
+                "skewX(90)",
+                "scale(" + "1 " * 10000 + ")",
+                "rotate(" * 1000,
+            )
+        )
+    )
     return (head + f'<g transform="{matrix}">{body}</g></svg>').encode()
 
 
@@ -698,11 +876,29 @@ def images(draw):
         side = st.sampled_from((0, 1, 8, 16, 32, 4097, 65535, 100_000, 2**31 - 1, 2**32 - 1))
         return png_with_size(png_seeds()[draw(st.integers(0, 4))], draw(side), draw(side))
     if choice == "eps":  # Pillow hands EPS to Ghostscript (a subprocess)
-        return (b"%!PS-Adobe-3.0 EPSF-3.0\n%%BoundingBox: 0 0 16 12\n%%EndComments\n"
-                b"newpath 2 2 moveto 10 2 lineto 6 9 lineto closepath fill\nshowpage\n%%EOF\n")
-    magic = draw(st.sampled_from((b"\x89PNG\r\n\x1a\n", b"GIF89a", b"BM", b"II*\x00", b"\xff\xd8\xff", b"RIFF",
-                                  b"8BPS", b"P5\n99999 99999\n255\n", b"P6\n16 12\n255\n", b"\x00\x00\x01\x00",
-                                  b"DDS ", b"qoif", b"#define x_width 99999\n")))
+        return (
+            b"%!PS-Adobe-3.0 EPSF-3.0\n%%BoundingBox: 0 0 16 12\n%%EndComments\n"
+            b"newpath 2 2 moveto 10 2 lineto 6 9 lineto closepath fill\nshowpage\n%%EOF\n"
+        )
+    magic = draw(
+        st.sampled_from(
+            (
+                b"\x89PNG\r\n\x1a\n",
+                b"GIF89a",
+                b"BM",
+                b"II*\x00",
+                b"\xff\xd8\xff",
+                b"RIFF",
+                b"8BPS",
+                b"P5\n99999 99999\n255\n",
+                b"P6\n16 12\n255\n",
+                b"\x00\x00\x01\x00",
+                b"DDS ",
+                b"qoif",
+                b"#define x_width 99999\n",
+            )
+        )
+    )
     return magic + draw(st.binary(max_size=200))
 
 
@@ -714,8 +910,21 @@ def forget_ghostscript() -> None:
         eps.gs_binary = None
 
 
-CAGE_WORDS = (b"v ", b"f ", b"OFF", b"element vertex", b"element face", b"property", b"solid", b"facet",
-               b"vertex ", b"endloop", b"list uchar int", b"double", b"format")
+CAGE_WORDS = (
+    b"v ",
+    b"f ",
+    b"OFF",
+    b"element vertex",
+    b"element face",
+    b"property",
+    b"solid",
+    b"facet",
+    b"vertex ",
+    b"endloop",
+    b"list uchar int",
+    b"double",
+    b"format",
+)
 CAGE_ALTERNATIVES = (b"vt ", b"f 1/1/1 ", b"COFF", b"element vertex 99999999999", b"element face -1",
                       b"property list uint int", b"solid \xff", b"facet normal nan nan nan", b"vertex 1e999 ",
                       b"list uchar float", b"float", b"format binary_big_endian", b"comment TextureFile x.png\n",
@@ -729,11 +938,17 @@ def cage_files(draw):
     text = ext in (".obj", ".off", ".ply_ascii", ".stl_ascii")
     options = [byte_mutations(seed)]
     if text:
-        options += [number_token_mutations(seed, 3), line_edits(seed), encoding_mutations(seed),
-                    word_swaps(seed, CAGE_WORDS, CAGE_ALTERNATIVES)]
+        options += [
+            number_token_mutations(seed, 3),
+            line_edits(seed),
+            encoding_mutations(seed),
+            word_swaps(seed, CAGE_WORDS, CAGE_ALTERNATIVES),
+        ]
     else:
-        options += [word_swaps(seed, CAGE_WORDS, CAGE_ALTERNATIVES), ply_header_count_mutations(seed)
-                    if ext == ".ply" else byte_mutations(seed, max_ops=6)]
+        options += [
+            word_swaps(seed, CAGE_WORDS, CAGE_ALTERNATIVES),
+            ply_header_count_mutations(seed) if ext == ".ply" else byte_mutations(seed, max_ops=6),
+        ]
     return ext.split("_")[0], Blob(draw(st.one_of(options)))
 
 

@@ -18,8 +18,15 @@ FOUR_PI = 4.0 * np.pi
 SH_C0 = 0.28209479177387814
 SH_C1 = 0.4886025119029199
 SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
-SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154, -0.4570457994644658,
-         1.445305721320277, -0.5900435899266435)
+SH_C3 = (
+    -0.5900435899266435,
+    2.890611442640554,
+    -0.4570457994644658,
+    0.3731763325901154,
+    -0.4570457994644658,
+    1.445305721320277,
+    -0.5900435899266435,
+)
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -133,15 +140,24 @@ def mvc_weights_ju_ref(points, vertices, faces, eps: float = 1e-12):
             ll = np.array([np.linalg.norm(uu[(i + 1) % 3] - uu[(i - 1) % 3]) for i in range(3)])
             theta = 2.0 * np.arcsin(np.clip(ll / 2.0, -1.0, 1.0))
             hh = theta.sum() / 2.0
-            c = np.array([2.0 * np.sin(hh) * np.sin(hh - theta[i]) / (np.sin(theta[(i + 1) % 3]) *
-                                                                       np.sin(theta[(i - 1) % 3])) - 1.0
-                          for i in range(3)])
+            c = np.array(
+                [
+                    2.0 * np.sin(hh) * np.sin(hh - theta[i]) / (np.sin(theta[(i + 1) % 3]) * np.sin(theta[(i - 1) % 3]))
+                    - 1.0
+                    for i in range(3)
+                ]
+            )
             sign = np.sign(np.linalg.det(uu))
             s = sign * np.sqrt(np.maximum(1.0 - c * c, 0.0))
             if np.any(np.abs(s) <= eps):
                 continue
-            w = np.array([(theta[i] - c[(i + 1) % 3] * theta[(i - 1) % 3] - c[(i - 1) % 3] * theta[(i + 1) % 3]) /
-                          (dd[i] * np.sin(theta[(i + 1) % 3]) * s[(i - 1) % 3]) for i in range(3)])
+            w = np.array(
+                [
+                    (theta[i] - c[(i + 1) % 3] * theta[(i - 1) % 3] - c[(i - 1) % 3] * theta[(i + 1) % 3])
+                    / (dd[i] * np.sin(theta[(i + 1) % 3]) * s[(i - 1) % 3])
+                    for i in range(3)
+                ]
+            )
             total[tri] += w
         out[p] = total / total.sum()
     return out
@@ -240,6 +256,7 @@ def face_rigid_transforms_ref(rest_vertices, faces, deformed_vertices):
 
     R maps the rest frame (first edge, normal × first edge, normal) onto the deformed one.
     """
+
     def frames(vertices):
         p = _face_corners(vertices, faces)
         e1 = p[1] - p[0]
@@ -272,12 +289,23 @@ def sh_basis_ref(dirs: np.ndarray, degree: int) -> np.ndarray:
     if degree >= 1:
         cols += [-SH_C1 * y, SH_C1 * z, -SH_C1 * x]
     if degree >= 2:
-        cols += [SH_C2[0] * x * y, SH_C2[1] * y * z, SH_C2[2] * (2 * zz - xx - yy), SH_C2[3] * x * z,
-                 SH_C2[4] * (xx - yy)]
+        cols += [
+            SH_C2[0] * x * y,
+            SH_C2[1] * y * z,
+            SH_C2[2] * (2 * zz - xx - yy),
+            SH_C2[3] * x * z,
+            SH_C2[4] * (xx - yy),
+        ]
     if degree >= 3:
-        cols += [SH_C3[0] * y * (3 * xx - yy), SH_C3[1] * x * y * z, SH_C3[2] * y * (4 * zz - xx - yy),
-                 SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy), SH_C3[4] * x * (4 * zz - xx - yy),
-                 SH_C3[5] * z * (xx - yy), SH_C3[6] * x * (xx - 3 * yy)]
+        cols += [
+            SH_C3[0] * y * (3 * xx - yy),
+            SH_C3[1] * x * y * z,
+            SH_C3[2] * y * (4 * zz - xx - yy),
+            SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy),
+            SH_C3[4] * x * (4 * zz - xx - yy),
+            SH_C3[5] * z * (xx - yy),
+            SH_C3[6] * x * (xx - 3 * yy),
+        ]
     return np.stack(cols, axis=1)
 
 
@@ -357,8 +385,10 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
     """A uniformly random proper rotation matrix (3, 3)."""
     q = rng.normal(size=4)
     w, x, y, z = q / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )

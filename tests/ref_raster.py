@@ -25,8 +25,15 @@ LOW_PASS = 0.3
 SH_C0 = 0.28209479177387814
 SH_C1 = 0.4886025119029199
 SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
-SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
-         -0.4570457994644658, 1.445305721320277, -0.5900435899266435)
+SH_C3 = (
+    -0.5900435899266435,
+    2.890611442640554,
+    -0.4570457994644658,
+    0.3731763325901154,
+    -0.4570457994644658,
+    1.445305721320277,
+    -0.5900435899266435,
+)
 
 
 def sh_basis_ref(dirs: np.ndarray, degree: int) -> np.ndarray:
@@ -37,12 +44,23 @@ def sh_basis_ref(dirs: np.ndarray, degree: int) -> np.ndarray:
         cols += [-SH_C1 * y, SH_C1 * z, -SH_C1 * x]
     if degree > 1:
         xx, yy, zz = x * x, y * y, z * z
-        cols += [SH_C2[0] * x * y, SH_C2[1] * y * z, SH_C2[2] * (2 * zz - xx - yy), SH_C2[3] * x * z,
-                 SH_C2[4] * (xx - yy)]
+        cols += [
+            SH_C2[0] * x * y,
+            SH_C2[1] * y * z,
+            SH_C2[2] * (2 * zz - xx - yy),
+            SH_C2[3] * x * z,
+            SH_C2[4] * (xx - yy),
+        ]
     if degree > 2:
-        cols += [SH_C3[0] * y * (3 * xx - yy), SH_C3[1] * x * y * z, SH_C3[2] * y * (4 * zz - xx - yy),
-                 SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy), SH_C3[4] * x * (4 * zz - xx - yy),
-                 SH_C3[5] * z * (xx - yy), SH_C3[6] * x * (xx - 3 * yy)]
+        cols += [
+            SH_C3[0] * y * (3 * xx - yy),
+            SH_C3[1] * x * y * z,
+            SH_C3[2] * y * (4 * zz - xx - yy),
+            SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy),
+            SH_C3[4] * x * (4 * zz - xx - yy),
+            SH_C3[5] * z * (xx - yy),
+            SH_C3[6] * x * (xx - 3 * yy),
+        ]
     return np.stack(cols, axis=1)
 
 
@@ -65,10 +83,12 @@ def project_ref(means: np.ndarray, covs: np.ndarray, camera) -> dict:
         v = camera.fy * cam[:, 1] / z + camera.cy
         margin_x = 0.3 * 0.5 * camera.width / camera.fx
         margin_y = 0.3 * 0.5 * camera.height / camera.fy
-        tx = z * np.clip(cam[:, 0] / z, -(camera.cx / camera.fx + margin_x),
-                         (camera.width - camera.cx) / camera.fx + margin_x)
-        ty = z * np.clip(cam[:, 1] / z, -(camera.cy / camera.fy + margin_y),
-                         (camera.height - camera.cy) / camera.fy + margin_y)
+        tx = z * np.clip(
+            cam[:, 0] / z, -(camera.cx / camera.fx + margin_x), (camera.width - camera.cx) / camera.fx + margin_x
+        )
+        ty = z * np.clip(
+            cam[:, 1] / z, -(camera.cy / camera.fy + margin_y), (camera.height - camera.cy) / camera.fy + margin_y
+        )
         jac = np.zeros((means.shape[0], 2, 3))
         jac[:, 0, 0] = camera.fx / z
         jac[:, 0, 2] = -camera.fx * tx / z**2
@@ -101,8 +121,9 @@ class Decisions:
     color_clamped: np.ndarray
 
 
-def rasterize_ref(means, covs, opacities, sh, camera, sh_degree: int, background=(0.0, 0.0, 0.0),
-                  decisions: Decisions | None = None) -> tuple[dict, Decisions]:
+def rasterize_ref(
+    means, covs, opacities, sh, camera, sh_degree: int, background=(0.0, 0.0, 0.0), decisions: Decisions | None = None
+) -> tuple[dict, Decisions]:
     """Dense float64 render: ({"rgb": (H, W, 3), "alpha": (H, W), "depth": (H, W)}, decisions)."""
     means = np.asarray(means, np.float64)
     covs = np.asarray(covs, np.float64)
@@ -132,8 +153,10 @@ def rasterize_ref(means, covs, opacities, sh, camera, sh_degree: int, background
     inv_det = 1.0 / det[order]
     conic = np.stack([cov2d[order, 2] * inv_det, -cov2d[order, 1] * inv_det, cov2d[order, 0] * inv_det], axis=1)
     d = mean2d[order][None, :, :] - pix[:, None, :]  # (P, V, 2)
-    power = -0.5 * (conic[None, :, 0] * d[..., 0] ** 2 + conic[None, :, 2] * d[..., 1] ** 2) \
+    power = (
+        -0.5 * (conic[None, :, 0] * d[..., 0] ** 2 + conic[None, :, 2] * d[..., 1] ** 2)
         - conic[None, :, 1] * d[..., 0] * d[..., 1]
+    )
     raw_alpha = opacities[order][None, :] * np.exp(power)
 
     if decisions is None:
@@ -183,7 +206,9 @@ def min_threshold_margin(means, covs, opacities, camera) -> float:
     px, py = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
     pix = np.stack([px.ravel(), py.ravel()], axis=1)
     d = proj["mean2d"][keep][None] - pix[:, None]
-    power = -0.5 * (conic[None, :, 0] * d[..., 0] ** 2 + conic[None, :, 2] * d[..., 1] ** 2) \
+    power = (
+        -0.5 * (conic[None, :, 0] * d[..., 0] ** 2 + conic[None, :, 2] * d[..., 1] ** 2)
         - conic[None, :, 1] * d[..., 0] * d[..., 1]
+    )
     alpha = np.asarray(opacities, np.float64)[keep][None] * np.exp(power)
     return float(np.min(np.abs(alpha / ALPHA_MIN - 1.0)))

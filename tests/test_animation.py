@@ -11,9 +11,9 @@ import trimesh
 
 from warpcage import Camera, LimitError, SketchError, WarpcageError, write_mask_png
 from warpcage.animation import Animation, Keyframe, load_keyframes, ply_frame_names
-from warpcage.limits import limits_overridden
 from warpcage.cage import Cage
 from warpcage.deform import deform
+from warpcage.limits import limits_overridden
 from warpcage.mesh_splats import splats_from_mesh
 from warpcage.rasterize import render
 
@@ -68,10 +68,13 @@ def test_from_keyframes_and_usd_export(scene, tmp_path):
     camera = Camera.look_at([0, 0, -5], [0, 0, 0], [0, 1, 0], 32, 32, 45.0)
     goal_cage = cage.vertices * [1.3, 1.0, 1.0]
     target = render(deform(splats, cage, goal_cage)[0], camera).alpha
-    anim = Animation.from_keyframes(splats, cage, [Keyframe(4.0, camera, target, "wide")], iterations=30,
-                                    device="cpu", progress=False)
-    assert sorted(anim.keys) == [0.0, 4.0] and anim.results[4.0].metrics["iou_after"] > \
-        anim.results[4.0].metrics["iou_before"]
+    anim = Animation.from_keyframes(
+        splats, cage, [Keyframe(4.0, camera, target, "wide")], iterations=30, device="cpu", progress=False
+    )
+    assert (
+        sorted(anim.keys) == [0.0, 4.0]
+        and anim.results[4.0].metrics["iou_after"] > anim.results[4.0].metrics["iou_before"]
+    )
     path = tmp_path / "anim.usda"
     (tmp_path / "ply").mkdir()
     for stale in ("frame_0009.ply", "frame_0002.ply"):  # an earlier, longer run's frames
@@ -105,17 +108,31 @@ def test_load_keyframes(tmp_path):
     mask[4:12, 5:11] = 1.0
     write_mask_png(mask, tmp_path / "k.png")
     keys_file = tmp_path / "keys.json"
-    keys_file.write_text(json.dumps({"fps": 30, "keys": [
-        {"frame": 20, "camera": "cam.json", "sketch": "k.png"},
-        {"frame": 10, "camera": "cam.json", "sketch": "k.png", "name": "first"}]}))
+    keys_file.write_text(
+        json.dumps(
+            {
+                "fps": 30,
+                "keys": [
+                    {"frame": 20, "camera": "cam.json", "sketch": "k.png"},
+                    {"frame": 10, "camera": "cam.json", "sketch": "k.png", "name": "first"},
+                ],
+            }
+        )
+    )
     keys, settings = load_keyframes(keys_file)
     assert [k.frame for k in keys] == [10.0, 20.0] and keys[0].name == "first"
     assert settings == {"fps": 30.0, "rest_frame": 0}
     assert keys[0].target.shape == (16, 16) and keys[0].target.max() == pytest.approx(1.0)
-    for bad, message in [("{", "not valid JSON"), ('{"keys": []}', "non-empty"),
-                         ('{"keys": [{"frame": 1}]}', "needs"),
-                         ('{"keys": [{"frame": 1, "camera": "cam.json", "sketch": "k.png"},'
-                          '{"frame": 1, "camera": "cam.json", "sketch": "k.png"}]}', "share a frame")]:
+    for bad, message in [
+        ("{", "not valid JSON"),
+        ('{"keys": []}', "non-empty"),
+        ('{"keys": [{"frame": 1}]}', "needs"),
+        (
+            '{"keys": [{"frame": 1, "camera": "cam.json", "sketch": "k.png"},'
+            '{"frame": 1, "camera": "cam.json", "sketch": "k.png"}]}',
+            "share a frame",
+        ),
+    ]:
         keys_file.write_text(bad)
         with pytest.raises(SketchError, match=message):
             load_keyframes(keys_file)

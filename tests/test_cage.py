@@ -5,8 +5,8 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
-import trimesh
 import pytest
+import trimesh
 from conftest import shared_file
 
 from warpcage.cage import Cage, CageReport
@@ -41,7 +41,7 @@ def _disc_splats(points: np.ndarray, normals: np.ndarray, radius: float, opacity
 def sphere_scene(n: int = 1500, radius: float = 1.0) -> GaussianSplats:
     k = np.arange(n) + 0.5
     polar = np.arccos(1.0 - 2.0 * k / n)
-    azimuth = np.pi * (1.0 + 5.0 ** 0.5) * k
+    azimuth = np.pi * (1.0 + 5.0**0.5) * k
     normals = np.stack([np.sin(polar) * np.cos(azimuth), np.sin(polar) * np.sin(azimuth), np.cos(polar)], axis=1)
     return _disc_splats(radius * normals, normals, radius * np.sqrt(4.0 * np.pi / n))
 
@@ -57,15 +57,30 @@ def torus_scene(major: float = 1.0, minor: float = 0.35, nu: int = 72, nv: int =
 def cube(half: float = 1.0, offset=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
     """Axis-aligned cube [-half, half]³ + offset, 8 vertices, 12 outward faces."""
     v = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64) * half
-    f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    f = np.array(
+        [
+            [0, 1, 3],
+            [0, 3, 2],
+            [4, 6, 7],
+            [4, 7, 5],
+            [0, 4, 5],
+            [0, 5, 1],
+            [2, 3, 7],
+            [2, 7, 6],
+            [0, 2, 6],
+            [0, 6, 4],
+            [1, 5, 7],
+            [1, 7, 3],
+        ]
+    )
     return v + np.asarray(offset), f
 
 
 def points_as_splats(points: np.ndarray) -> GaussianSplats:
     n = len(points)
-    return GaussianSplats(points, np.tile([1.0, 0, 0, 0], (n, 1)), np.full((n, 3), -4.0), np.zeros(n),
-                          np.zeros((n, 1, 3)))
+    return GaussianSplats(
+        points, np.tile([1.0, 0, 0, 0], (n, 1)), np.full((n, 3), -4.0), np.zeros(n), np.zeros((n, 1, 3))
+    )
 
 
 def euler_characteristic(cage: Cage) -> int:
@@ -94,7 +109,7 @@ def test_sphere_cage_is_valid_and_encloses_every_splat(sphere_cage):
     report = assert_valid_enclosing(cage, splats)
     assert cage.build_report.ok and cage.build_report.inside.all()
     assert euler_characteristic(cage) == 2
-    margin = 0.03 * np.linalg.norm([2.0, 2.0, 2.0])          # default margin on a bbox of ~2 x 2 x 2
+    margin = 0.03 * np.linalg.norm([2.0, 2.0, 2.0])  # default margin on a bbox of ~2 x 2 x 2
     radii = np.linalg.norm(cage.vertices, axis=1)
     assert radii.min() > 1.0 and radii.max() < 1.0 + 3.0 * margin
     assert report.min_clearance >= cage.build_report.required_clearance
@@ -114,11 +129,12 @@ def test_target_face_count_is_respected(sphere_cage):
 def test_building_is_translation_and_scale_equivariant(sphere_cage):
     splats, cage = sphere_cage
     scale, shift = 8.0, np.array([100.0, -50.0, 3.0])
-    moved = GaussianSplats(splats.means * scale + shift, splats.quats, splats.log_scales + np.log(scale),
-                           splats.opacity_logits, splats.sh)
+    moved = GaussianSplats(
+        splats.means * scale + shift, splats.quats, splats.log_scales + np.log(scale), splats.opacity_logits, splats.sh
+    )
     other = build_cage(moved, target_faces=400, resolution=40)
     assert len(other.faces) == len(cage.faces)
-    assert other.volume() / scale ** 3 == pytest.approx(cage.volume(), rel=1e-3)
+    assert other.volume() / scale**3 == pytest.approx(cage.volume(), rel=1e-3)
     np.testing.assert_allclose((other.vertices.mean(axis=0) - shift) / scale, cage.vertices.mean(axis=0), atol=0.02)
     assert_valid_enclosing(other, moved)
 
@@ -127,8 +143,8 @@ def test_torus_cage_keeps_the_hole():
     splats = torus_scene()
     cage = build_cage(splats, target_faces=600, resolution=48)
     assert_valid_enclosing(cage, splats)
-    assert euler_characteristic(cage) == 0                  # genus 1
-    assert cage.validate(points_as_splats(np.zeros((1, 3)))).num_inside == 0   # the hole is outside
+    assert euler_characteristic(cage) == 0  # genus 1
+    assert cage.validate(points_as_splats(np.zeros((1, 3)))).num_inside == 0  # the hole is outside
 
 
 def test_margin_argument_sets_the_offset(sphere_cage):
@@ -143,7 +159,7 @@ def test_floaters_are_dropped_reported_and_can_be_required(sphere_cage):
     splats, _ = sphere_cage
     rng = np.random.default_rng(7)
     far = rng.normal(size=(6, 3))
-    far = 3.0 * far / np.linalg.norm(far, axis=1, keepdims=True)     # isolated splats at distance 3
+    far = 3.0 * far / np.linalg.norm(far, axis=1, keepdims=True)  # isolated splats at distance 3
     floaters = points_as_splats(np.vstack([far, [[400.0, 0.0, 0.0]]]))
     scene = GaussianSplats.concatenate([splats, floaters])
     cage = build_cage(scene, target_faces=300, resolution=40)
@@ -163,28 +179,34 @@ def test_floaters_are_dropped_reported_and_can_be_required(sphere_cage):
 
 def test_nested_shells_are_filled_and_giant_splats_ignored():
     outer, inner = sphere_scene(1200), sphere_scene(400, radius=0.5)
-    giant = GaussianSplats(np.zeros((1, 3)), np.array([[1.0, 0, 0, 0]]), np.log([[3.0, 3.0, 3.0]]), np.array([3.0]),
-                           np.zeros((1, 1, 3)))
+    giant = GaussianSplats(
+        np.zeros((1, 3)), np.array([[1.0, 0, 0, 0]]), np.log([[3.0, 3.0, 3.0]]), np.array([3.0]), np.zeros((1, 1, 3))
+    )
     scene = GaussianSplats.concatenate([outer, inner, giant])
     cage = build_cage(scene, target_faces=300, resolution=40)
     report = assert_valid_enclosing(cage, scene)
-    assert report.num_components == 1 and euler_characteristic(cage) == 2    # one shell, no inner cavity
-    assert np.linalg.norm(cage.vertices, axis=1).max() < 1.5                 # the σ = 3 splat did not fill the grid
+    assert report.num_components == 1 and euler_characteristic(cage) == 2  # one shell, no inner cavity
+    assert np.linalg.norm(cage.vertices, axis=1).max() < 1.5  # the σ = 3 splat did not fill the grid
     assert any("1 with sigma" in line for line in cage.build_log)
 
 
 def test_low_opacity_splats_are_not_required():
     splats = sphere_scene(800)
     faint = points_as_splats(np.array([[0.0, 0.0, 2.5]]))
-    faint.opacity_logits[:] = -6.0                                   # opacity 0.0025
+    faint.opacity_logits[:] = -6.0  # opacity 0.0025
     cage = build_cage(GaussianSplats.concatenate([splats, faint]), target_faces=200, resolution=32)
     assert cage.build_report.ok and cage.build_report.num_required == len(splats)
     assert not cage.build_report.inside[-1]
 
 
 def test_single_splat_and_empty_scene():
-    one = GaussianSplats(np.array([[0.5, -1.0, 2.0]]), np.array([[1.0, 0, 0, 0]]), np.log([[0.2, 0.1, 0.05]]),
-                         np.array([3.0]), np.zeros((1, 1, 3)))
+    one = GaussianSplats(
+        np.array([[0.5, -1.0, 2.0]]),
+        np.array([[1.0, 0, 0, 0]]),
+        np.log([[0.2, 0.1, 0.05]]),
+        np.array([3.0]),
+        np.zeros((1, 1, 3)),
+    )
     cage = build_cage(one, target_faces=100, resolution=24)
     report = assert_valid_enclosing(cage, one)
     assert report.min_clearance > 0.05
@@ -194,8 +216,14 @@ def test_single_splat_and_empty_scene():
 
 def test_bad_arguments_raise_cage_error(sphere_cage):
     splats, _ = sphere_cage
-    for kwargs in ({"target_faces": 5}, {"margin": -1.0}, {"resolution": 2}, {"robust": "sometimes"},
-                   {"required": np.ones(3, dtype=bool)}, {"opacity_threshold": 1.5}):
+    for kwargs in (
+        {"target_faces": 5},
+        {"margin": -1.0},
+        {"resolution": 2},
+        {"robust": "sometimes"},
+        {"required": np.ones(3, dtype=bool)},
+        {"opacity_threshold": 1.5},
+    ):
         with pytest.raises(CageError):
             build_cage(splats, **kwargs)
     with pytest.raises(CageError, match="opacity"):
@@ -244,7 +272,7 @@ def test_surface_failure_is_repaired_by_the_envelope_or_reported(monkeypatch, tm
     monkeypatch.chdir(tmp_path)
     import igl
 
-    va, fa = igl.upsample(*cube(half=1.3), 2)                 # finer boxes: fTetWild is faster on them
+    va, fa = igl.upsample(*cube(half=1.3), 2)  # finer boxes: fTetWild is faster on them
     vb, fb = igl.upsample(*cube(half=0.8, offset=(1.0, 0.0, 0.0)), 2)
     broken = (np.vstack([va, vb]), np.vstack([fa, fb + len(va)]))
     monkeypatch.setattr(cage_module, "_offset_and_decimate", lambda *args: broken)
@@ -252,7 +280,7 @@ def test_surface_failure_is_repaired_by_the_envelope_or_reported(monkeypatch, tm
     cage = build_cage(splats, target_faces=100, resolution=24, robust="auto", max_retries=1)
     assert cage.build_report.ok and cage.build_report.self_intersections == 0
     assert any("fTetWild" in line for line in cage.build_log)
-    assert cage.volume() == pytest.approx(2.6 ** 3 + 1.6 ** 2 * 0.5, rel=1e-3)     # the union of the boxes
+    assert cage.volume() == pytest.approx(2.6**3 + 1.6**2 * 0.5, rel=1e-3)  # the union of the boxes
     with pytest.raises(CageError, match="self-intersecting"):
         build_cage(splats, target_faces=100, resolution=24, robust=False, max_retries=1)
     returned = build_cage(splats, target_faces=100, resolution=24, robust=False, max_retries=0, on_failure="return")
@@ -268,9 +296,9 @@ def test_envelope_repairs_self_intersecting_cage(tmp_path, monkeypatch):
     repaired = envelope_cage(broken, edge_length=0.8)
     report = repaired.validate()
     assert report.ok, report.summary()
-    assert repaired.volume() == pytest.approx(15.0, rel=1e-3)          # 8 + 8 - 1: the union
+    assert repaired.volume() == pytest.approx(15.0, rel=1e-3)  # 8 + 8 - 1: the union
     assert report.num_components == 1
-    assert not list(tmp_path.iterdir())                          # fTetWild's scratch file went elsewhere
+    assert not list(tmp_path.iterdir())  # fTetWild's scratch file went elsewhere
 
 
 def test_fox_scene_gets_a_valid_cage():
@@ -313,9 +341,13 @@ def _read_inria_ply(path) -> GaussianSplats:
         return np.stack([col[k] for k in keys], axis=1)
 
     quats = stack("rot_0", "rot_1", "rot_2", "rot_3")
-    return GaussianSplats(stack("x", "y", "z"), quats / np.linalg.norm(quats, axis=1, keepdims=True),
-                          stack("scale_0", "scale_1", "scale_2"), np.clip(col["opacity"], -20, 20),
-                          stack("f_dc_0", "f_dc_1", "f_dc_2")[:, None, :])
+    return GaussianSplats(
+        stack("x", "y", "z"),
+        quats / np.linalg.norm(quats, axis=1, keepdims=True),
+        stack("scale_0", "scale_1", "scale_2"),
+        np.clip(col["opacity"], -20, 20),
+        stack("f_dc_0", "f_dc_1", "f_dc_2")[:, None, :],
+    )
 
 
 # ------------------------------------------------------------------------------------------ validation
@@ -325,13 +357,13 @@ def test_valid_cube_geometry_and_report():
     assert c.volume() == pytest.approx(8.0, abs=1e-12)
     np.testing.assert_allclose(c.face_areas(), 2.0, atol=1e-12)
     centroids = v[f].mean(axis=1)
-    assert np.all(np.einsum("ij,ij->i", c.face_normals(), centroids) > 0.0)      # outward
+    assert np.all(np.einsum("ij,ij->i", c.face_normals(), centroids) > 0.0)  # outward
     np.testing.assert_allclose(np.linalg.norm(c.face_normals(), axis=1), 1.0, atol=1e-12)
     points = np.array([[0.9, 0.0, 0.0], [0.0, 0.0, 0.0], [1.5, 0.0, 0.0], [0.0, -0.75, 0.2]])
     report = c.validate(points_as_splats(points))
     assert not report.ok and report.required_outside == 1
     np.testing.assert_array_equal(report.inside, [True, True, False, True])
-    assert report.min_clearance == pytest.approx(0.1, abs=1e-6)          # float32 centres
+    assert report.min_clearance == pytest.approx(0.1, abs=1e-6)  # float32 centres
     report = c.validate(points_as_splats(points), required=np.array([True, True, False, True]), min_clearance=0.05)
     assert report.ok, report.summary()
     assert report.min_angle_deg == pytest.approx(45.0) and report.max_aspect_ratio == pytest.approx(1.2071, abs=1e-4)
@@ -374,7 +406,7 @@ def test_validation_detects_self_intersection():
 
 def test_validation_detects_non_manifold_and_degenerate_meshes():
     va, fa = cube()
-    vb, fb = cube(offset=(2.0, 2.0, 0.0))                # touches the first cube along one edge
+    vb, fb = cube(offset=(2.0, 2.0, 0.0))  # touches the first cube along one edge
     shared = np.vstack([va, vb])
     merged = np.unique(np.round(shared, 9), axis=0, return_inverse=True)[1].reshape(-1)
     verts = np.zeros((merged.max() + 1, 3))
@@ -383,7 +415,7 @@ def test_validation_detects_non_manifold_and_degenerate_meshes():
     assert not report.ok and report.nonmanifold_edges == 1
     unreferenced = Cage(np.vstack([va, [[5.0, 5.0, 5.0]]]), fa).validate()
     assert not unreferenced.ok and unreferenced.unreferenced_vertices == 1
-    degenerate = Cage(np.vstack([va, [[0.0, 1.0, 1.0]]]), np.vstack([fa, [[3, 8, 7]]])).validate()   # collinear
+    degenerate = Cage(np.vstack([va, [[0.0, 1.0, 1.0]]]), np.vstack([fa, [[3, 8, 7]]])).validate()  # collinear
     assert not degenerate.ok and degenerate.degenerate_faces == 1
 
 
@@ -407,7 +439,7 @@ def test_cage_constructor_rejects_bad_arrays():
 @pytest.mark.parametrize("ext", [".obj", ".ply", ".off"])
 def test_save_load_round_trip_keeps_vertex_order_exactly(tmp_path, rng, ext):
     vertices = rng.normal(size=(40, 3)) * np.array([1e-3, 1.0, 1e4])
-    faces = rng.integers(0, 39, size=(30, 3))               # vertex 39 is unreferenced: order must hold
+    faces = rng.integers(0, 39, size=(30, 3))  # vertex 39 is unreferenced: order must hold
     cage = Cage(vertices, faces)
     path = tmp_path / f"cage{ext}"
     cage.save(path)
@@ -416,7 +448,7 @@ def test_save_load_round_trip_keeps_vertex_order_exactly(tmp_path, rng, ext):
     np.testing.assert_array_equal(loaded.faces, faces)
     assert loaded.faces.dtype == np.int32 and loaded.vertices.dtype == np.float64
     assert str(path) in loaded.build_log[0]
-    assert not list(tmp_path.glob(".*tmp*"))                 # atomic write left no temporary file
+    assert not list(tmp_path.glob(".*tmp*"))  # atomic write left no temporary file
 
 
 def test_load_triangulates_polygons_and_merges_stl(tmp_path):
@@ -438,16 +470,19 @@ def test_load_triangulates_polygons_and_merges_stl(tmp_path):
     assert loaded.volume() == pytest.approx(8.0, rel=1e-6)
 
 
-@pytest.mark.parametrize("name, content", [
-    ("garbage.obj", "this is not a mesh\n"),
-    ("empty.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\n"),
-    ("badindex.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 7\n"),
-    ("badnumber.obj", "v 0 zero 0\nf 1 2 3\n"),
-    ("truncated.off", "OFF\n4 4 0\n0 0 0\n1 0 0\n"),
-    ("notoff.off", "PLY\n"),
-    ("garbage.ply", "ply\nformat binary_little_endian 1.0\nelement vertex 5\nproperty float x\nend_header\n"),
-    ("mesh.xyz", "0 0 0\n"),
-])
+@pytest.mark.parametrize(
+    "name, content",
+    [
+        ("garbage.obj", "this is not a mesh\n"),
+        ("empty.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\n"),
+        ("badindex.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 7\n"),
+        ("badnumber.obj", "v 0 zero 0\nf 1 2 3\n"),
+        ("truncated.off", "OFF\n4 4 0\n0 0 0\n1 0 0\n"),
+        ("notoff.off", "PLY\n"),
+        ("garbage.ply", "ply\nformat binary_little_endian 1.0\nelement vertex 5\nproperty float x\nend_header\n"),
+        ("mesh.xyz", "0 0 0\n"),
+    ],
+)
 def test_unreadable_cage_files_raise_cage_error_naming_the_file(tmp_path, name, content):
     path = tmp_path / name
     path.write_text(content)

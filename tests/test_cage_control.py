@@ -70,8 +70,9 @@ def gradients_ref(vertices, faces):
     normal = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
     double_area = np.linalg.norm(normal, axis=1)
     unit = normal / double_area[:, None]
-    return np.stack([np.cross(unit, p[:, (k + 2) % 3] - p[:, (k + 1) % 3]) / double_area[:, None]
-                     for k in range(3)], axis=1)
+    return np.stack(
+        [np.cross(unit, p[:, (k + 2) % 3] - p[:, (k + 1) % 3]) / double_area[:, None] for k in range(3)], axis=1
+    )
 
 
 def components_ref(vertex_count, faces):
@@ -90,8 +91,9 @@ def components_ref(vertex_count, faces):
 def solver_ref(vertices, faces):
     """x(T) = argmin Σ w_i ‖x ∇_iᵀ − T_i‖² with every component's vertex mean kept at rest (dense lstsq)."""
     g = gradients_ref(vertices, faces)
-    weights = np.linalg.norm(np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]],
-                                      vertices[faces[:, 2]] - vertices[faces[:, 0]]), axis=1)
+    weights = np.linalg.norm(
+        np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]]), axis=1
+    )
     vertex_count, face_count = len(vertices), len(faces)
     operator = np.zeros((face_count, 3, vertex_count))  # ∂(grad on face i, direction d)/∂x_v
     for k in range(3):
@@ -118,8 +120,14 @@ def rotation_6d_ref(a1, a2):
 
 def symmetric_ref(stretches):
     d, o = stretches[0::2], stretches[1::2]
-    return np.stack([np.stack([d[:, 0], o[:, 0], o[:, 1]], -1), np.stack([o[:, 0], d[:, 1], o[:, 2]], -1),
-                     np.stack([o[:, 1], o[:, 2], d[:, 2]], -1)], axis=1)
+    return np.stack(
+        [
+            np.stack([d[:, 0], o[:, 0], o[:, 1]], -1),
+            np.stack([o[:, 0], d[:, 1], o[:, 2]], -1),
+            np.stack([o[:, 1], o[:, 2], d[:, 2]], -1),
+        ],
+        axis=1,
+    )
 
 
 def rest_jacobians_ref(vertices, faces):
@@ -144,8 +152,9 @@ def face_pairs_ref(vertices, faces):
         for i in range(len(group)):
             for j in range(i + 1, len(group)):
                 f, h = group[i], group[j]
-                pairs.append((f, h, np.linalg.norm(vertices[a] - vertices[b])
-                              / np.linalg.norm(centroids[f] - centroids[h])))
+                pairs.append(
+                    (f, h, np.linalg.norm(vertices[a] - vertices[b]) / np.linalg.norm(centroids[f] - centroids[h]))
+                )
     return pairs
 
 
@@ -168,7 +177,8 @@ def assert_gradient_close(actual, expected, rtol=2e-3):
     assert actual.shape == expected.shape
     assert np.linalg.norm(expected) > 0
     assert np.linalg.norm(actual - expected) <= rtol * np.linalg.norm(expected), (
-        f"relative gradient error {np.linalg.norm(actual - expected) / np.linalg.norm(expected):.2e}")
+        f"relative gradient error {np.linalg.norm(actual - expected) / np.linalg.norm(expected):.2e}"
+    )
 
 
 def random_rotation(rng):
@@ -191,8 +201,7 @@ def test_face_gradients_match_formula_and_cotmatrix(cage):
 
 @pytest.mark.parametrize("mode", MODES)
 def test_identity_parameters_reproduce_rest_exactly(cage, solvers, device, mode):
-    control = CageControl(*cage, mode=mode, solver=solvers(device) if mode != "vertices" else None,
-                          device=device)
+    control = CageControl(*cage, mode=mode, solver=solvers(device) if mode != "vertices" else None, device=device)
     deformed = control.deformed_vertices().numpy()
     np.testing.assert_array_equal(deformed, cage[0].astype(np.float32))
     control.set_from_vertices(cage[0] + 0.1)
@@ -222,8 +231,9 @@ def test_global_stretch_scales_about_centroid(cage, solvers, device, rng, kind):
     packed = [stretch[[0, 1, 2], [0, 1, 2]], stretch[[0, 0, 1], [1, 2, 2]]]
     control.stretches.assign(np.tile(np.array(packed), (len(faces), 1)).astype(np.float32))
     centroid = vertices.mean(axis=0)
-    np.testing.assert_allclose(control.deformed_vertices_numpy(), centroid + (vertices - centroid) @ stretch.T,
-                               atol=2e-5)
+    np.testing.assert_allclose(
+        control.deformed_vertices_numpy(), centroid + (vertices - centroid) @ stretch.T, atol=2e-5
+    )
 
 
 def test_solve_matches_dense_least_squares(cage, solvers, device, rng):
@@ -267,8 +277,9 @@ def test_two_components_keep_their_own_centroids(device, rng):
 @pytest.mark.parametrize("mode", MODES)
 def test_gradients_match_finite_differences(cage, solvers, device, rng, mode):
     vertices, faces = cage
-    control = CageControl(vertices, faces, mode=mode, device=device,
-                          solver=solvers(device) if mode != "vertices" else None)
+    control = CageControl(
+        vertices, faces, mode=mode, device=device, solver=solvers(device) if mode != "vertices" else None
+    )
     solve = solver_ref(vertices, faces)
     rest_jacobians = rest_jacobians_ref(vertices, faces)
     weights = rng.normal(size=vertices.shape)  # loss = Σ_v c_v · x_v
@@ -287,11 +298,17 @@ def test_gradients_match_finite_differences(cage, solvers, device, rng, mode):
     loss = wp.zeros(1, dtype=float, device=device, requires_grad=True)
     with wp.Tape() as tape:
         deformed = control.deformed_vertices()
-        wp.launch(weighted_sum_kernel, dim=len(vertices),
-                  inputs=[deformed, wp.array(weights, dtype=wp.vec3, device=device)], outputs=[loss], device=device)
+        wp.launch(
+            weighted_sum_kernel,
+            dim=len(vertices),
+            inputs=[deformed, wp.array(weights, dtype=wp.vec3, device=device)],
+            outputs=[loss],
+            device=device,
+        )
     np.testing.assert_allclose(deformed.numpy(), deformed_ref(params), atol=2e-5 * np.abs(vertices).max())
     tape.backward(loss)
     for index, array in enumerate(control.parameters):
+
         def loss_of(value, index=index):
             values = list(params)
             values[index] = value
@@ -303,8 +320,7 @@ def test_gradients_match_finite_differences(cage, solvers, device, rng, mode):
 
 
 @wp.kernel
-def weighted_sum_kernel(values: wp.array(dtype=wp.vec3), weights: wp.array(dtype=wp.vec3),
-                        loss: wp.array(dtype=float)):
+def weighted_sum_kernel(values: wp.array(dtype=wp.vec3), weights: wp.array(dtype=wp.vec3), loss: wp.array(dtype=float)):
     i = wp.tid()
     wp.atomic_add(loss, 0, wp.dot(values[i], weights[i]))
 
@@ -322,8 +338,9 @@ def _regularizer(control, term, device, vertices=None):
 
 def test_regularizers_values_and_gradients(cage, solvers, device, rng):
     vertices, faces = cage
-    areas = 0.5 * np.linalg.norm(np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]],
-                                          vertices[faces[:, 2]] - vertices[faces[:, 0]]), axis=1)
+    areas = 0.5 * np.linalg.norm(
+        np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]]), axis=1
+    )
     fractions = areas / areas.sum()
     dnjf = CageControl(vertices, faces, solver=solvers(device))
     assert _regularizer(dnjf, "add_rotation_smoothness", device) == pytest.approx(0.0, abs=1e-6)
@@ -342,8 +359,10 @@ def test_regularizers_values_and_gradients(cage, solvers, device, rng):
     def stretch_ref(values):
         return 0.5 * np.sum(fractions * np.sum((symmetric_ref(values) - np.eye(3)) ** 2, axis=(1, 2)))
 
-    for term, reference, array, value in [("add_rotation_smoothness", smoothness_ref, dnjf.rotations, rotations),
-                                          ("add_stretch_penalty", stretch_ref, dnjf.stretches, stretches)]:
+    for term, reference, array, value in [
+        ("add_rotation_smoothness", smoothness_ref, dnjf.rotations, rotations),
+        ("add_stretch_penalty", stretch_ref, dnjf.stretches, stretches),
+    ]:
         assert _regularizer(dnjf, term, device) == pytest.approx(reference(value), rel=1e-4)
         assert_gradient_close(array.grad.numpy(), finite_difference_gradient(reference, value.copy()))
 
@@ -384,8 +403,7 @@ def test_poisson_round_trip(cage, solvers, device, rng):
     assert np.all(np.linalg.det(gradients) > 0)
     np.testing.assert_allclose(solver.solve_numpy(gradients), gauge, atol=1e-10)
     for mode in MODES:
-        control = CageControl(vertices, faces, mode=mode, solver=solver if mode != "vertices" else None,
-                              device=device)
+        control = CageControl(vertices, faces, mode=mode, solver=solver if mode != "vertices" else None, device=device)
         control.set_from_vertices(shape)
         expected = shape if mode == "vertices" else gauge
         np.testing.assert_allclose(control.deformed_vertices_numpy(), expected, atol=5e-5)
@@ -395,8 +413,9 @@ def test_polar_decompose_and_slerp(rng):
     matrices = rng.normal(size=(20, 3, 3))
     rotations, stretches = polar_decompose(matrices)
     np.testing.assert_allclose(rotations @ stretches, matrices, atol=1e-12)
-    np.testing.assert_allclose(rotations @ rotations.transpose(0, 2, 1), np.broadcast_to(np.eye(3), (20, 3, 3)),
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        rotations @ rotations.transpose(0, 2, 1), np.broadcast_to(np.eye(3), (20, 3, 3)), atol=1e-12
+    )
     np.testing.assert_allclose(np.linalg.det(rotations), 1.0, atol=1e-12)
     np.testing.assert_allclose(stretches, stretches.transpose(0, 2, 1), atol=1e-12)
     positive = np.linalg.det(matrices) > 0
@@ -457,8 +476,9 @@ def test_single_triangle(device, rng):
     rotation = random_rotation(rng)
     control.rotations.assign(rotation[:, :2].T.astype(np.float32))
     centroid = vertices.mean(axis=0)
-    np.testing.assert_allclose(control.deformed_vertices_numpy(), centroid + (vertices - centroid) @ rotation.T,
-                               atol=1e-5)
+    np.testing.assert_allclose(
+        control.deformed_vertices_numpy(), centroid + (vertices - centroid) @ rotation.T, atol=1e-5
+    )
     loss = wp.full(1, 2.5, dtype=float, device=device)
     control.add_rotation_smoothness(loss)  # no adjacent pairs: nothing added
     assert loss.numpy()[0] == 2.5
@@ -468,16 +488,20 @@ def test_optimisation_with_adam_reaches_a_rotated_cage(cage, solvers, device):
     vertices, faces = cage
     control = CageControl(vertices, faces, solver=solvers(device))
     centroid = vertices.mean(axis=0)
-    target = wp.array(centroid + (vertices - centroid) @ quat_wxyz_to_matrix(np.array([0.95, 0.0, 0.3, 0.0])).T,
-                      dtype=wp.vec3, device=device)
+    target = wp.array(
+        centroid + (vertices - centroid) @ quat_wxyz_to_matrix(np.array([0.95, 0.0, 0.3, 0.0])).T,
+        dtype=wp.vec3,
+        device=device,
+    )
     optimizer = warp.optim.Adam(control.parameters, lr=0.02)
     losses = []
     for _ in range(40):
         loss = wp.zeros(1, dtype=float, device=device, requires_grad=True)
         with wp.Tape() as tape:
             deformed = control.deformed_vertices()
-            wp.launch(squared_distance_kernel, dim=len(vertices), inputs=[deformed, target], outputs=[loss],
-                      device=device)
+            wp.launch(
+                squared_distance_kernel, dim=len(vertices), inputs=[deformed, target], outputs=[loss], device=device
+            )
             control.add_stretch_penalty(loss, weight=0.1)
         tape.backward(loss)
         optimizer.step([p.grad for p in control.parameters])
@@ -487,8 +511,9 @@ def test_optimisation_with_adam_reaches_a_rotated_cage(cage, solvers, device):
 
 
 @wp.kernel
-def squared_distance_kernel(values: wp.array(dtype=wp.vec3), targets: wp.array(dtype=wp.vec3),
-                            loss: wp.array(dtype=float)):
+def squared_distance_kernel(
+    values: wp.array(dtype=wp.vec3), targets: wp.array(dtype=wp.vec3), loss: wp.array(dtype=float)
+):
     i = wp.tid()
     wp.atomic_add(loss, 0, wp.length_sq(values[i] - targets[i]))
 
@@ -500,8 +525,7 @@ def test_invalid_input_raises(cage):
     with pytest.raises(CageError, match="indices"):
         PoissonSolver(vertices, faces + 1000, device="cpu")
     with pytest.raises(CageError, match="zero area"):
-        PoissonSolver(np.vstack([vertices, vertices[:1]]), np.vstack([faces, [[0, 1, len(vertices)]]]),
-                      device="cpu")
+        PoissonSolver(np.vstack([vertices, vertices[:1]]), np.vstack([faces, [[0, 1, len(vertices)]]]), device="cpu")
     bad = vertices.copy()
     bad[3, 1] = np.nan
     with pytest.raises(CageError, match="not finite"):

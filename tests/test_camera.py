@@ -59,7 +59,13 @@ def test_json_roundtrip(tmp_path):
     back = Camera.from_json(path)
     np.testing.assert_array_equal(back.world_to_camera, cam.world_to_camera)
     assert (back.width, back.height, back.fx, back.fy, back.cx, back.cy) == (
-        cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
+        cam.width,
+        cam.height,
+        cam.fx,
+        cam.fy,
+        cam.cx,
+        cam.cy,
+    )
 
 
 @pytest.mark.parametrize(
@@ -68,14 +74,22 @@ def test_json_roundtrip(tmp_path):
         ("{not json", "not valid JSON"),
         ("[]", "must be an object"),
         ('{"width": 10}', "missing key"),
-        ('{"width": 0, "height": 5, "fx": 1, "fy": 1, "cx": 0, "cy": 0, '
-         '"world_to_camera": [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}', "width must be a positive integer"),
-        ('{"width": 4, "height": 5, "fx": -1, "fy": 1, "cx": 0, "cy": 0, '
-         '"world_to_camera": [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}', "focal lengths"),
-        ('{"width": 4, "height": 5, "fx": 1, "fy": 1, "cx": 0, "cy": 0, "world_to_camera": [[1,0,0],[0,1,0]]}',
-         "4x4"),
-        ('{"width": 4, "height": 5, "fx": 1, "fy": 1, "cx": 0, "cy": 0, '
-         '"world_to_camera": [[2,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}', "rotation"),
+        (
+            '{"width": 0, "height": 5, "fx": 1, "fy": 1, "cx": 0, "cy": 0, '
+            '"world_to_camera": [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}',
+            "width must be a positive integer",
+        ),
+        (
+            '{"width": 4, "height": 5, "fx": -1, "fy": 1, "cx": 0, "cy": 0, '
+            '"world_to_camera": [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}',
+            "focal lengths",
+        ),
+        ('{"width": 4, "height": 5, "fx": 1, "fy": 1, "cx": 0, "cy": 0, "world_to_camera": [[1,0,0],[0,1,0]]}', "4x4"),
+        (
+            '{"width": 4, "height": 5, "fx": 1, "fy": 1, "cx": 0, "cy": 0, '
+            '"world_to_camera": [[2,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}',
+            "rotation",
+        ),
     ],
 )
 def test_bad_json_names_file(tmp_path, text, match):

@@ -13,14 +13,26 @@ import pytest
 from warpcage import read_ply
 from warpcage.mesh_splats import demo_mesh
 
-COMMANDS = ["info", "from-mesh", "convert", "camera", "render", "cage", "silhouette", "deform", "animate", "validate",
-            "demo"]
+COMMANDS = [
+    "info",
+    "from-mesh",
+    "convert",
+    "camera",
+    "render",
+    "cage",
+    "silhouette",
+    "deform",
+    "animate",
+    "validate",
+    "demo",
+]
 
 
 def run_cli(*args: str, cwd=None, check: bool = True) -> subprocess.CompletedProcess:
     env = dict(os.environ, WARP_QUIET="1", PYTHONWARNINGS="ignore")
-    proc = subprocess.run([sys.executable, "-m", "warpcage", *args], capture_output=True, text=True, cwd=cwd,
-                          env=env, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, "-m", "warpcage", *args], capture_output=True, text=True, cwd=cwd, env=env, timeout=600
+    )
     if check and proc.returncode != 0:
         raise AssertionError(f"warpcage {' '.join(args)} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
     return proc
@@ -36,10 +48,32 @@ def workdir(tmp_path_factory):
     mesh = trimesh.Trimesh(v, f, vertex_colors=(np.c_[c, np.ones(len(c))] * 255).astype(np.uint8), process=False)
     mesh.export(folder / "ant.ply")
     run_cli("from-mesh", str(folder / "ant.ply"), "--out", str(folder / "scene.ply"), "-n", "1500")
-    run_cli("camera", str(folder / "scene.ply"), "--out", str(folder / "cam.json"), "--up", "y", "--width", "48",
-            "--height", "40", "--elevation", "0")
-    run_cli("silhouette", str(folder / "scene.ply"), "--camera", str(folder / "cam.json"), "--out",
-            str(folder / "sil.png"), "--svg", str(folder / "sil.svg"), "--json", str(folder / "sil.json"))
+    run_cli(
+        "camera",
+        str(folder / "scene.ply"),
+        "--out",
+        str(folder / "cam.json"),
+        "--up",
+        "y",
+        "--width",
+        "48",
+        "--height",
+        "40",
+        "--elevation",
+        "0",
+    )
+    run_cli(
+        "silhouette",
+        str(folder / "scene.ply"),
+        "--camera",
+        str(folder / "cam.json"),
+        "--out",
+        str(folder / "sil.png"),
+        "--svg",
+        str(folder / "sil.svg"),
+        "--json",
+        str(folder / "sil.json"),
+    )
     out = run_cli("cage", str(folder / "scene.ply"), "--out", str(folder / "cage.obj"), "--faces", "300").stdout
     assert "wrote cage" in out and "ok" in out.lower()
     return folder
@@ -71,8 +105,18 @@ def test_from_mesh_keeps_vertex_colours(workdir):
 def test_render_and_silhouette(workdir):
     from PIL import Image
 
-    run_cli("render", str(workdir / "scene.ply"), "--camera", str(workdir / "cam.json"), "--out",
-            str(workdir / "r.png"), "--alpha", str(workdir / "a.png"), "--depth", str(workdir / "d.png"))
+    run_cli(
+        "render",
+        str(workdir / "scene.ply"),
+        "--camera",
+        str(workdir / "cam.json"),
+        "--out",
+        str(workdir / "r.png"),
+        "--alpha",
+        str(workdir / "a.png"),
+        "--depth",
+        str(workdir / "d.png"),
+    )
     assert Image.open(workdir / "r.png").size == (48, 40)
     alpha = np.asarray(Image.open(workdir / "a.png"))
     assert 0.05 < (alpha > 127).mean() < 0.9
@@ -83,23 +127,58 @@ def test_render_and_silhouette(workdir):
 
 def test_cage_and_deform(workdir):
     out_dir = workdir / "deform"
-    run_cli("deform", str(workdir / "scene.ply"), "--camera", str(workdir / "cam.json"), "--sketch",
-            str(workdir / "sil.svg"), "--cage", str(workdir / "cage.obj"), "--out", str(out_dir), "--iterations",
-            "3", "--quiet")
-    for name in ("deformed.ply", "deformed.usda", "cage_rest.obj", "cage_deformed.obj", "before.png", "after.png",
-                 "overlay.png", "loss.png", "metrics.json", "target.png"):
+    run_cli(
+        "deform",
+        str(workdir / "scene.ply"),
+        "--camera",
+        str(workdir / "cam.json"),
+        "--sketch",
+        str(workdir / "sil.svg"),
+        "--cage",
+        str(workdir / "cage.obj"),
+        "--out",
+        str(out_dir),
+        "--iterations",
+        "3",
+        "--quiet",
+    )
+    for name in (
+        "deformed.ply",
+        "deformed.usda",
+        "cage_rest.obj",
+        "cage_deformed.obj",
+        "before.png",
+        "after.png",
+        "overlay.png",
+        "loss.png",
+        "metrics.json",
+        "target.png",
+    ):
         assert (out_dir / name).is_file(), name
     metrics = json.loads((out_dir / "metrics.json").read_text())
-    for key in ("iou_before", "iou_after", "sil_loss_before", "sil_loss_after", "iterations", "seconds", "device",
-                "mode", "n_gaussians", "cage_vertices", "flipped_cage_faces", "needle_splats"):
+    for key in (
+        "iou_before",
+        "iou_after",
+        "sil_loss_before",
+        "sil_loss_after",
+        "iterations",
+        "seconds",
+        "device",
+        "mode",
+        "n_gaussians",
+        "cage_vertices",
+        "flipped_cage_faces",
+        "needle_splats",
+    ):
         assert key in metrics, key
     assert metrics["iou_before"] > 0.9  # the sketch is the scene's own silhouette
     assert run_cli("validate", str(out_dir / "deformed.usda"), check=False).returncode == 0
 
 
 def test_demo_small(tmp_path):
-    out = run_cli("demo", "--out", str(tmp_path / "demo"), "-n", "1500", "--iterations", "8", "--resolution",
-                  "48").stdout
+    out = run_cli(
+        "demo", "--out", str(tmp_path / "demo"), "-n", "1500", "--iterations", "8", "--resolution", "48"
+    ).stdout
     assert "IoU" in out and "overlay.png" in out
     metrics = json.loads((tmp_path / "demo" / "metrics.json").read_text())
     assert metrics["iterations"] == 8 and metrics["iou_after"] > metrics["iou_before"]
@@ -128,9 +207,21 @@ def test_animate(workdir):
 
     keys = {"fps": 12, "rest_frame": 0, "keys": [{"frame": 3, "camera": "cam.json", "sketch": "sil.svg"}]}
     (workdir / "keys.json").write_text(json.dumps(keys))
-    out = run_cli("animate", str(workdir / "scene.ply"), "--keyframes", str(workdir / "keys.json"), "--out",
-                  str(workdir / "anim.usda"), "--cage", str(workdir / "cage.obj"), "--iterations", "3",
-                  "--ply-sequence", str(workdir / "frames"), "--quiet").stdout
+    out = run_cli(
+        "animate",
+        str(workdir / "scene.ply"),
+        "--keyframes",
+        str(workdir / "keys.json"),
+        "--out",
+        str(workdir / "anim.usda"),
+        "--cage",
+        str(workdir / "cage.obj"),
+        "--iterations",
+        "3",
+        "--ply-sequence",
+        str(workdir / "frames"),
+        "--quiet",
+    ).stdout
     assert "wrote 4 frames" in out
     np.testing.assert_array_equal(read_usd_time_codes(workdir / "anim.usda"), [0, 1, 2, 3])
     assert len(list((workdir / "frames").glob("frame_*.ply"))) == 4
@@ -161,8 +252,10 @@ def _deep_json(depth: int) -> str:
 )
 def test_every_failure_is_exactly_one_line(workdir, tmp_path, args, message, status):
     (tmp_path / "deep.json").write_text(_deep_json(100_000))
-    args = [a.format(scene=workdir / "scene.ply", cam=workdir / "cam.json", elsewhere=tmp_path,
-                     deep=tmp_path / "deep.json") for a in args]
+    args = [
+        a.format(scene=workdir / "scene.ply", cam=workdir / "cam.json", elsewhere=tmp_path, deep=tmp_path / "deep.json")
+        for a in args
+    ]
     before = (workdir / "scene.ply").read_bytes()
     proc = run_cli(*args, cwd=tmp_path, check=False)
     assert proc.returncode == status, proc.stderr
@@ -179,14 +272,33 @@ def test_warp_stays_quiet_and_warnings_are_one_line_each(workdir, tmp_path):
     splats.opacity_logits[:3] = np.inf  # read back as clamped, with one warning naming the file
     write_ply(splats, tmp_path / "inf.ply")
     env = {k: v for k, v in os.environ.items() if k not in ("WARP_QUIET", "PYTHONWARNINGS")}
-    proc = subprocess.run([sys.executable, "-m", "warpcage", "render", str(tmp_path / "inf.ply"), "--camera",
-                           str(workdir / "cam.json"), "--out", str(tmp_path / "r.png")],
-                          capture_output=True, text=True, env=env, timeout=600)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "warpcage",
+            "render",
+            str(tmp_path / "inf.ply"),
+            "--camera",
+            str(workdir / "cam.json"),
+            "--out",
+            str(tmp_path / "r.png"),
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "Warp" not in proc.stdout + proc.stderr and "Module" not in proc.stdout + proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr
     assert lines[0].startswith(f"warpcage: warning: {tmp_path / 'inf.ply'}: ") and ".py:" not in lines[0]
-    debug = subprocess.run([sys.executable, "-m", "warpcage", "--debug", "info", str(workdir / "scene.ply")],
-                           capture_output=True, text=True, env=env, timeout=600)
+    debug = subprocess.run(
+        [sys.executable, "-m", "warpcage", "--debug", "info", str(workdir / "scene.ply")],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+    )
     assert "Warp " in debug.stdout + debug.stderr  # --debug shows Warp's banner

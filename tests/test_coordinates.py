@@ -6,7 +6,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import warp as wp
-
 from ref_cage import (
     SimpleCage,
     face_rigid_transforms_ref,
@@ -21,6 +20,7 @@ from ref_cage import (
     random_rotation,
     winding_numbers_ref,
 )
+
 from warpcage.coordinates import CageMap, cage_coordinates, classify_points, dense_coordinate_bytes
 from warpcage.errors import CageError, SplatDataError
 
@@ -57,8 +57,11 @@ def test_reference_gradients_match_finite_differences(rng):
         w_lo = mvc_coordinates_ref(x[:3] - dx, cage.vertices, cage.faces)[0]
         np.testing.assert_allclose((w_hi - w_lo) / (2 * eps), grad_w[..., axis], atol=1e-8)
     # Two independent MVC transcriptions agree (mean-vector form vs Ju et al.'s robust pseudo-code).
-    np.testing.assert_allclose(mvc_coordinates_ref(x, cage.vertices, cage.faces)[0],
-                               mvc_weights_ju_ref(x, cage.vertices, cage.faces), atol=1e-12)
+    np.testing.assert_allclose(
+        mvc_coordinates_ref(x, cage.vertices, cage.faces)[0],
+        mvc_weights_ju_ref(x, cage.vertices, cage.faces),
+        atol=1e-12,
+    )
 
 
 # ---------------------------------------------------------------------------------------------- kernels vs twins
@@ -183,8 +186,12 @@ def test_classify_points_distance_and_nearest_face(device, rng):
     sq_distance, _, _ = igl.point_mesh_squared_distance(x, v, f.astype(np.int64))
     np.testing.assert_allclose(distance, np.sqrt(sq_distance), atol=1e-6)
     # The reported face is a nearest one (ties between faces sharing the closest point are allowed).
-    sq_nearest = np.array([igl.point_mesh_squared_distance(x[i:i + 1], v, f[nearest[i]][None].astype(np.int64))[0][0]
-                           for i in range(len(x))])
+    sq_nearest = np.array(
+        [
+            igl.point_mesh_squared_distance(x[i : i + 1], v, f[nearest[i]][None].astype(np.int64))[0][0]
+            for i in range(len(x))
+        ]
+    )
     np.testing.assert_allclose(np.sqrt(sq_nearest), np.sqrt(sq_distance), atol=1e-6)
     np.testing.assert_allclose(winding, winding_numbers_ref(x, v, f), atol=1e-5)
 
@@ -230,8 +237,12 @@ def _tape_gradient(cage_map: CageMap, deformed: np.ndarray, weight_f: np.ndarray
     tape = wp.Tape()
     with tape:
         means, jacobians = cage_map.apply(dv)
-    tape.backward(grads={means: wp.array(weight_f.astype(np.float32), dtype=wp.vec3, device=device),
-                         jacobians: wp.array(weight_j.astype(np.float32), dtype=wp.mat33, device=device)})
+    tape.backward(
+        grads={
+            means: wp.array(weight_f.astype(np.float32), dtype=wp.vec3, device=device),
+            jacobians: wp.array(weight_j.astype(np.float32), dtype=wp.mat33, device=device),
+        }
+    )
     return dv.grad.numpy()
 
 
@@ -254,8 +265,9 @@ def test_green_tape_gradient_matches_finite_differences(device, rng, mode):
             d = np.zeros_like(deformed)
             d[i, a] = eps
             fd[i, a] = (loss(deformed + d) - loss(deformed - d)) / (2 * eps)
-    grad = _tape_gradient(CageMap(x, cage, kind="green", mode=mode, device=device), deformed, weight_f, weight_j,
-                          device)
+    grad = _tape_gradient(
+        CageMap(x, cage, kind="green", mode=mode, device=device), deformed, weight_f, weight_j, device
+    )
     np.testing.assert_allclose(grad, fd, atol=2e-5 * np.abs(fd).max())
 
 
@@ -268,8 +280,7 @@ def test_mvc_tape_gradient_matches_reference(device, rng, mode):
     weight_f, weight_j = rng.normal(size=(10, 3)), rng.normal(size=(10, 3, 3))
     w, grad_w = mvc_coordinates_ref(x, cage.vertices, cage.faces)
     expected = w.T @ weight_f + np.einsum("pij,pvj->vi", weight_j, grad_w)
-    grad = _tape_gradient(CageMap(x, cage, kind="mvc", mode=mode, device=device), deformed, weight_f, weight_j,
-                          device)
+    grad = _tape_gradient(CageMap(x, cage, kind="mvc", mode=mode, device=device), deformed, weight_f, weight_j, device)
     np.testing.assert_allclose(grad, expected, atol=2e-5 * np.abs(expected).max())
 
 
@@ -279,11 +290,17 @@ def test_face_stretch_normals_match_reference(device, rng):
     from warpcage.kernels import green as green_kernels
 
     out = wp.zeros(len(cage.faces), dtype=wp.vec3, device=device)
-    wp.launch(green_kernels.compute_face_stretch_normals_kernel, dim=len(cage.faces),
-              inputs=[wp.array(cage.vertices.astype(np.float32), dtype=wp.vec3, device=device),
-                      wp.array(cage.faces, dtype=wp.vec3i, device=device),
-                      wp.array(deformed.astype(np.float32), dtype=wp.vec3, device=device)],
-              outputs=[out], device=device)
+    wp.launch(
+        green_kernels.compute_face_stretch_normals_kernel,
+        dim=len(cage.faces),
+        inputs=[
+            wp.array(cage.vertices.astype(np.float32), dtype=wp.vec3, device=device),
+            wp.array(cage.faces, dtype=wp.vec3i, device=device),
+            wp.array(deformed.astype(np.float32), dtype=wp.vec3, device=device),
+        ],
+        outputs=[out],
+        device=device,
+    )
     np.testing.assert_allclose(out.numpy(), face_stretch_normals_ref(cage.vertices, cage.faces, deformed), atol=2e-6)
 
 
@@ -314,8 +331,9 @@ def test_outside_policy_drop(device, rng):
     np.testing.assert_array_equal(r.kept_index, np.nonzero(kind_of == "in")[0])
     deformed = _deformed(cage, rng)
     means, _ = cage_map.apply(deformed)
-    np.testing.assert_allclose(means.numpy(), green_map_ref(points[r.kept_index], cage.vertices, cage.faces,
-                                                            deformed)[0], atol=2e-6)
+    np.testing.assert_allclose(
+        means.numpy(), green_map_ref(points[r.kept_index], cage.vertices, cage.faces, deformed)[0], atol=2e-6
+    )
     assert "dropped" in r.summary()
 
 
@@ -411,8 +429,9 @@ def test_zero_and_one_point(device, rng, kind, mode, count):
 
 def test_points_on_the_cage_are_reported_not_nan(rng):
     cage = make_cage("sphere")
-    x = np.concatenate([interior_points("sphere", 3, rng), cage.vertices[:1],
-                        cage.vertices[cage.faces[5]].mean(axis=0, keepdims=True)])
+    x = np.concatenate(
+        [interior_points("sphere", 3, rng), cage.vertices[:1], cage.vertices[cage.faces[5]].mean(axis=0, keepdims=True)]
+    )
     with pytest.raises(CageError, match="2 point.* on the cage surface.*index 3"):
         cage_coordinates(x, cage.vertices, cage.faces, device="cpu")
     cage_map = CageMap(x, cage, outside="rigid", device="cpu")

@@ -6,7 +6,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import warp as wp
-
 from ref_cage import (
     SH_C1,
     green_map_ref,
@@ -18,6 +17,7 @@ from ref_cage import (
     rotate_sh_ref,
     sh_basis_ref,
 )
+
 from warpcage.coordinates import CageMap
 from warpcage.deform import (
     deform,
@@ -64,8 +64,9 @@ def test_rotate_sh_matches_reference_and_rotates_the_function(device, rng, degre
     dirs = rng.normal(size=(32, 3))
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     for n in range(count):
-        np.testing.assert_allclose(sh_basis_ref(dirs @ rotations[n].T, degree) @ out[n],
-                                   sh_basis_ref(dirs, degree) @ sh[n], atol=5e-5)
+        np.testing.assert_allclose(
+            sh_basis_ref(dirs @ rotations[n].T, degree) @ out[n], sh_basis_ref(dirs, degree) @ sh[n], atol=5e-5
+        )
 
 
 def test_rotate_sh_band1_closed_form(device, rng):
@@ -111,8 +112,12 @@ def test_polar_rotations_match_reference(device, rng):
     count = 20
     rots = np.stack([random_rotation(rng) for _ in range(count)])
     # Well separated singular values: the polar factor (and, for det < 0, the flipped axis) is well defined.
-    stretch = np.stack([q @ np.diag(rng.uniform(0.9, 1.1, 3) * [0.5, 1.0, 2.0]) @ q.T
-                        for q in (random_rotation(rng) for _ in range(count))])
+    stretch = np.stack(
+        [
+            q @ np.diag(rng.uniform(0.9, 1.1, 3) * [0.5, 1.0, 2.0]) @ q.T
+            for q in (random_rotation(rng) for _ in range(count))
+        ]
+    )
     jac = rots @ stretch
     jac[::4] = jac[::4] @ np.diag([1.0, 1.0, -1.0])  # inverted (det < 0)
     out = polar_rotations(_mat_device(jac, device)).numpy()
@@ -136,8 +141,7 @@ def test_deform_covariances_value_and_tape_gradient(device, rng):
     # L = Σ W : J Σ Jᵀ → ∂L/∂J = (W + Wᵀ) J Σ (Σ symmetric), ∂L/∂Σ = Jᵀ W J.
     wt = np.transpose(weight, (0, 2, 1))
     np.testing.assert_allclose(jac_d.grad.numpy(), (weight + wt) @ jac @ cov, rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(cov_d.grad.numpy(), np.transpose(jac, (0, 2, 1)) @ weight @ jac, rtol=1e-4,
-                               atol=1e-4)
+    np.testing.assert_allclose(cov_d.grad.numpy(), np.transpose(jac, (0, 2, 1)) @ weight @ jac, rtol=1e-4, atol=1e-4)
     with pytest.raises(SplatDataError, match="mat33"):
         deform_covariances(cov_d, wp.zeros(3, dtype=wp.vec3, device=device))
 
@@ -213,8 +217,9 @@ def test_deform_outside_policies(device, rng):
         deform(splats, cage, cage.vertices * 1.1, outside="error", device=device)
     default, report = deform(splats, cage, cage.vertices + 0.5, device=device)  # a few strays: rigid
     assert report.binding.policy == "rigid" and report.binding.num_rigid == 2
-    np.testing.assert_allclose(report.binding.outside_fraction,
-                               splats.opacities[[2, 7]].sum() / splats.opacities.sum(), rtol=1e-6)
+    np.testing.assert_allclose(
+        report.binding.outside_fraction, splats.opacities[[2, 7]].sum() / splats.opacities.sum(), rtol=1e-6
+    )
     np.testing.assert_allclose(default.means, splats.means + 0.5, atol=5e-6)
     dropped, report = deform(splats, cage, cage.vertices * 1.1, outside="drop", device=device)
     assert len(dropped) == 10 and report.binding.num_dropped == 2
@@ -238,8 +243,9 @@ def test_deform_with_a_prebuilt_map_matches_deform(device, rng):
         expected, _ = deform(splats, cage, deformed, outside="drop", device=device)
         assert len(frame) == 14 and report.binding.num_dropped == 1 and report.mode == "recompute"
         np.testing.assert_allclose(frame.means, expected.means, atol=1e-6)
-        np.testing.assert_allclose(frame.covariances(), expected.covariances(),
-                                   atol=1e-5 * np.abs(expected.covariances()).max())  # recompute vs dense
+        np.testing.assert_allclose(
+            frame.covariances(), expected.covariances(), atol=1e-5 * np.abs(expected.covariances()).max()
+        )  # recompute vs dense
         np.testing.assert_allclose(frame.sh, expected.sh, atol=1e-6)
     with pytest.raises(SplatDataError, match="built on 15 points"):
         deform_with_map(splats.subset(slice(0, 5)), cage_map, cage.vertices)
@@ -287,8 +293,13 @@ def test_rigidly_rotated_cage_renders_like_a_rotated_camera():
     means = directions * rng.uniform(0.2, 0.8, (n, 1))
     sh = rng.normal(0.0, 0.35, (n, 16, 3))
     sh[:, 0] = rng.normal(0.0, 0.5, (n, 3))
-    splats = GaussianSplats(means, normalize_quats_wxyz(rng.normal(size=(n, 4))),
-                            np.log(rng.uniform(0.05, 0.12, (n, 3))), rng.normal(1.0, 0.5, n), sh)
+    splats = GaussianSplats(
+        means,
+        normalize_quats_wxyz(rng.normal(size=(n, 4))),
+        np.log(rng.uniform(0.05, 0.12, (n, 3))),
+        rng.normal(1.0, 0.5, n),
+        sh,
+    )
     cage = icosphere_cage(subdivisions=2, radius=1.2)
 
     angle = np.radians(50.0)
@@ -301,8 +312,9 @@ def test_rigidly_rotated_cage_renders_like_a_rotated_camera():
     camera = Camera.look_at([0.4, 0.3, -3.5], [0, 0, 0], [0, 1, 0], 48, 40, 45.0)
     rigid = np.eye(4)
     rigid[:3, :3], rigid[:3, 3] = rotation, translation
-    moved_camera = Camera(48, 40, camera.fx, camera.fy, camera.cx, camera.cy,
-                          camera.world_to_camera @ np.linalg.inv(rigid))
+    moved_camera = Camera(
+        48, 40, camera.fx, camera.fy, camera.cx, camera.cy, camera.world_to_camera @ np.linalg.inv(rigid)
+    )
 
     reference = render(splats, camera)
     image = render(moved, moved_camera)

@@ -15,11 +15,11 @@ import warnings
 import numpy as np
 import pytest
 import trimesh
+from conftest import shared_file
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from conftest import shared_file
 from ref_cage import icosphere_cage, interior_points, make_cage, random_rotation
+
 from warpcage import Camera
 from warpcage.animation import Animation
 from warpcage.cage import Cage
@@ -53,8 +53,7 @@ def assert_same_splats(out: GaussianSplats, rest: GaussianSplats, *, scale_rtol:
     round-off, every scale within ``scale_rtol`` relative."""
     extent = float(np.abs(rest.means).max())
     np.testing.assert_allclose(out.means, rest.means, atol=2e-6 * max(extent, 1.0))
-    np.testing.assert_allclose(np.abs(np.einsum("ni,ni->n", out.quats.astype(np.float64), rest.quats)), 1.0,
-                               atol=2e-6)
+    np.testing.assert_allclose(np.abs(np.einsum("ni,ni->n", out.quats.astype(np.float64), rest.quats)), 1.0, atol=2e-6)
     np.testing.assert_array_equal(out.opacity_logits, rest.opacity_logits)
     np.testing.assert_allclose(out.sh, rest.sh, atol=2e-6 * max(float(np.abs(rest.sh).max()), 1.0))
     np.testing.assert_allclose(out.scales.astype(np.float64) / rest.scales, 1.0, rtol=0, atol=scale_rtol)
@@ -87,8 +86,9 @@ def test_identity_deformation_of_the_flower_tile_is_lossless(flower, kind):
 def test_the_eigen_route_would_lose_the_flat_splats(flower):
     """Guards the test above from being vacuous: Σ in float32 and an eigen-decomposition lose the flat axes."""
     splats, _ = flower
-    lossy = GaussianSplats.from_covariances(splats.means, splats.covariances().astype(np.float32),
-                                            splats.opacity_logits, splats.sh)
+    lossy = GaussianSplats.from_covariances(
+        splats.means, splats.covariances().astype(np.float32), splats.opacity_logits, splats.sh
+    )
     error = np.abs(np.sort(lossy.scales, axis=1) / np.sort(splats.scales, axis=1) - 1.0)
     assert (error > 1e-4).sum() > 100
 
@@ -148,10 +148,11 @@ def test_one_axis_stretch_counts_needles_and_the_guard_clamps_growth_only(flower
     assert (flat & ~needles).sum() > 100  # flat at rest is not a needle
 
     guard = 2.0
-    guarded, report = deform(splats, cage, cage.vertices * stretch, kind="mvc", max_anisotropy=guard,
-                             device="cpu")
-    clamped = free.log_scales.max(axis=1) - free.log_scales.min(axis=1) > \
-        splats.log_scales.max(axis=1) - splats.log_scales.min(axis=1) + math.log(guard) + 1e-5
+    guarded, report = deform(splats, cage, cage.vertices * stretch, kind="mvc", max_anisotropy=guard, device="cpu")
+    clamped = (
+        free.log_scales.max(axis=1) - free.log_scales.min(axis=1)
+        > splats.log_scales.max(axis=1) - splats.log_scales.min(axis=1) + math.log(guard) + 1e-5
+    )
     assert report.num_anisotropy_clamped == clamped.sum() > 0 and report.num_needles == 0
     assert np.all(clamped[growth > guard * 1.001]) and not np.any(clamped[growth < guard * 0.999])
     # untouched splats are exactly the free result; clamped ones keep rotation and volume …
@@ -160,8 +161,9 @@ def test_one_axis_stretch_counts_needles_and_the_guard_clamps_growth_only(flower
     np.testing.assert_allclose(guarded.log_scales.sum(axis=1), free.log_scales.sum(axis=1), atol=2e-5)
     # … and end exactly at the allowed growth
     spread = lambda ls: ls.max(axis=1).astype(np.float64) - ls.min(axis=1)  # noqa: E731
-    np.testing.assert_allclose(spread(guarded.log_scales[clamped]),
-                               spread(splats.log_scales[clamped]) + math.log(guard), atol=2e-5)
+    np.testing.assert_allclose(
+        spread(guarded.log_scales[clamped]), spread(splats.log_scales[clamped]) + math.log(guard), atol=2e-5
+    )
     # every axis between its free value and its rest shape at the deformed volume: never below the rest shape
     # along an axis the map stretched
     rest = splats.log_scales.astype(np.float64)
@@ -259,7 +261,7 @@ def test_near_identity_maps_keep_every_axis(seed, flatness, noise):
     quats = normalize_quats_wxyz(rng.normal(size=(count, 4)))
     log_scales = rng.uniform(-4.0, 0.0, (count, 3))
     log_scales[: count // 2, 2] = log_scales[: count // 2, 0]  # some exactly equal pairs
-    log_scales[count // 2:, 1] -= flatness * math.log(10.0)
+    log_scales[count // 2 :, 1] -= flatness * math.log(10.0)
     jac = np.eye(3) + rng.uniform(-noise, noise, (count, 3, 3))
     q, ls, _ = factor_linear_maps(quats, log_scales, jac)
     np.testing.assert_allclose(np.exp(ls - log_scales), 1.0, rtol=0, atol=1e-4)
@@ -268,9 +270,13 @@ def test_near_identity_maps_keep_every_axis(seed, flatness, noise):
 
 # ---------------------------------------------------------------------------------------------- binding
 def _sphere_splats(rng, count: int, opacity_logit: float = 2.0) -> GaussianSplats:
-    return GaussianSplats(interior_points("sphere", count, rng), normalize_quats_wxyz(rng.normal(size=(count, 4))),
-                          np.log(rng.uniform(0.01, 0.03, (count, 3))), np.full(count, opacity_logit),
-                          np.zeros((count, 1, 3)))
+    return GaussianSplats(
+        interior_points("sphere", count, rng),
+        normalize_quats_wxyz(rng.normal(size=(count, 4))),
+        np.log(rng.uniform(0.01, 0.03, (count, 3))),
+        np.full(count, opacity_logit),
+        np.zeros((count, 1, 3)),
+    )
 
 
 def test_a_cage_that_leaves_most_of_the_opacity_outside_is_an_error_naming_it(rng):
@@ -278,8 +284,11 @@ def test_a_cage_that_leaves_most_of_the_opacity_outside_is_an_error_naming_it(rn
     cage = Cage(cage.vertices, cage.faces, source_path="wrong_cage.obj")
     splats = _sphere_splats(rng, 40)
     far = cage.with_vertices(cage.vertices + [2.5, 0.0, 0.0])  # a cage of another place: ~all outside
-    with pytest.raises(CageError, match=r"^wrong_cage\.obj: \d+% of the splats \(opacity-weighted\) lie outside "
-                                        r"the cage .*pass outside='rigid' or 'drop'") as caught:
+    with pytest.raises(
+        CageError,
+        match=r"^wrong_cage\.obj: \d+% of the splats \(opacity-weighted\) lie outside "
+        r"the cage .*pass outside='rigid' or 'drop'",
+    ) as caught:
         deform(splats, far, far.vertices, device="cpu")
     assert "\n" not in str(caught.value) and caught.value.path == "wrong_cage.obj"
     for policy in ("rigid", "drop"):  # an explicit policy deforms them anyway
@@ -297,13 +306,23 @@ def test_a_cage_that_leaves_most_of_the_opacity_outside_is_an_error_naming_it(rn
 
     # weighted by opacity: 60 % of the splats outside but nearly transparent is fine, 40 % opaque is not
     outside = np.arange(40) < 24
-    haze = GaussianSplats(np.where(outside[:, None], splats.means + [2.5, 0, 0], splats.means), splats.quats,
-                          splats.log_scales, np.where(outside, -8.0, 2.0), splats.sh)
+    haze = GaussianSplats(
+        np.where(outside[:, None], splats.means + [2.5, 0, 0], splats.means),
+        splats.quats,
+        splats.log_scales,
+        np.where(outside, -8.0, 2.0),
+        splats.sh,
+    )
     _, report = deform(haze, cage, cage.vertices, device="cpu")
     assert report.binding.num_outside == 24 and report.binding.outside_fraction < 0.01
     opaque = np.arange(40) < 16
-    heavy = GaussianSplats(np.where(opaque[:, None], splats.means + [2.5, 0, 0], splats.means), splats.quats,
-                           splats.log_scales, np.where(opaque, 4.0, -3.0), splats.sh)
+    heavy = GaussianSplats(
+        np.where(opaque[:, None], splats.means + [2.5, 0, 0], splats.means),
+        splats.quats,
+        splats.log_scales,
+        np.where(opaque, 4.0, -3.0),
+        splats.sh,
+    )
     with pytest.raises(CageError, match=r"^wrong_cage\.obj: 9\d% of the splats"):
         deform(heavy, cage, cage.vertices, device="cpu")
     # without weights a CageMap counts points; weights are checked
@@ -378,8 +397,7 @@ def test_usd_ancestor_transforms_keep_flat_splats(flower):
     there = transform_splats(splats, shear)
     back = transform_splats(there, np.linalg.inv(shear))
     # splats with two equal axes may come back turned about their symmetry axis: compare shapes, not quaternions
-    np.testing.assert_allclose(np.sort(back.scales, axis=1) / np.sort(splats.scales, axis=1), 1.0, rtol=0,
-                               atol=1e-4)
+    np.testing.assert_allclose(np.sort(back.scales, axis=1) / np.sort(splats.scales, axis=1), 1.0, rtol=0, atol=1e-4)
     sigma, sigma_back = splats.covariances(), back.covariances()
     scale2 = np.max(splats.scales.astype(np.float64), axis=1) ** 2
     assert float(np.max(np.abs(sigma_back - sigma).max(axis=(1, 2)) / scale2)) < 5e-5  # Jacobi tolerance 2e-5

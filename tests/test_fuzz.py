@@ -63,10 +63,9 @@ import warnings
 import pytest
 
 hypothesis = pytest.importorskip("hypothesis")
+import fuzz_inputs as fz  # noqa: E402
 from hypothesis import HealthCheck, Phase, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
-
-import fuzz_inputs as fz  # noqa: E402
 
 from warpcage.animation import load_keyframes  # noqa: E402
 from warpcage.cage import Cage  # noqa: E402
@@ -92,9 +91,18 @@ ADDRESS_SPACE_HEADROOM = 4 * 2**30
 #: Wall time one read may take, seconds (tiny inputs: anything near this is a denial of service).
 TIME_BOUND = 20.0
 #: Reduced limits the examples run under: a reader that honours them stays far below the memory bounds.
-FUZZ_LIMITS = dict(max_splats=200_000, max_image_side=4096, max_image_pixels=1 << 20,
-                   max_polyline_vertices=10_000, max_nesting_depth=64, max_text_bytes=16 * 2**20,
-                   max_keyframes=100, max_frames=10_000, max_cage_vertices=200_000, max_cage_faces=400_000)
+FUZZ_LIMITS = dict(
+    max_splats=200_000,
+    max_image_side=4096,
+    max_image_pixels=1 << 20,
+    max_polyline_vertices=10_000,
+    max_nesting_depth=64,
+    max_text_bytes=16 * 2**20,
+    max_keyframes=100,
+    max_frames=10_000,
+    max_cage_vertices=200_000,
+    max_cage_faces=400_000,
+)
 
 
 #: Wall times of the guarded reads by reader, appended to the file ``WARPCAGE_FUZZ_STATS`` names (if set).
@@ -107,8 +115,15 @@ def examples(n: int):
     ``WARPCAGE_FUZZ_NO_SHRINK=1`` skips shrinking (to time the generation phase alone).
     """
     phases = [p for p in Phase if not (p is Phase.shrink and os.environ.get("WARPCAGE_FUZZ_NO_SHRINK"))]
-    return settings(max_examples=max(1, int(n * SCALE)), deadline=None, derandomize=True, database=None,
-                    suppress_health_check=list(HealthCheck), print_blob=False, phases=phases)
+    return settings(
+        max_examples=max(1, int(n * SCALE)),
+        deadline=None,
+        derandomize=True,
+        database=None,
+        suppress_health_check=list(HealthCheck),
+        print_blob=False,
+        phases=phases,
+    )
 
 
 # ============================================================================================ audit hook
@@ -136,13 +151,43 @@ def _read_only_roots() -> tuple[str, ...]:
 _READ_ONLY_ROOTS = _read_only_roots()
 
 _READ_EVENTS = {"open", "os.listdir", "os.scandir", "glob.glob", "os.chdir"}
-_CHANGE_EVENTS = {"os.remove", "os.rename", "os.rmdir", "os.mkdir", "os.chmod", "os.chown", "os.truncate",
-                  "os.utime", "os.symlink", "os.link", "shutil.rmtree", "shutil.move", "shutil.copyfile",
-                  "os.chflags", "os.setxattr", "os.removexattr"}
-_FORBIDDEN_EVENTS = {"subprocess.Popen", "os.system", "os.exec", "os.posix_spawn", "os.spawn", "os.fork",
-                     "os.forkpty", "os.startfile", "pty.spawn", "socket.connect", "socket.getaddrinfo",
-                     "socket.gethostbyname", "urllib.Request", "ftplib.connect", "http.client.connect",
-                     "webbrowser.open", "ctypes.dlopen"}
+_CHANGE_EVENTS = {
+    "os.remove",
+    "os.rename",
+    "os.rmdir",
+    "os.mkdir",
+    "os.chmod",
+    "os.chown",
+    "os.truncate",
+    "os.utime",
+    "os.symlink",
+    "os.link",
+    "shutil.rmtree",
+    "shutil.move",
+    "shutil.copyfile",
+    "os.chflags",
+    "os.setxattr",
+    "os.removexattr",
+}
+_FORBIDDEN_EVENTS = {
+    "subprocess.Popen",
+    "os.system",
+    "os.exec",
+    "os.posix_spawn",
+    "os.spawn",
+    "os.fork",
+    "os.forkpty",
+    "os.startfile",
+    "pty.spawn",
+    "socket.connect",
+    "socket.getaddrinfo",
+    "socket.gethostbyname",
+    "urllib.Request",
+    "ftplib.connect",
+    "http.client.connect",
+    "webbrowser.open",
+    "ctypes.dlopen",
+}
 _WRITE_FLAGS = os.O_WRONLY | os.O_RDWR | os.O_CREAT | os.O_TRUNC | os.O_APPEND
 
 
@@ -155,9 +200,18 @@ class _AuditState:
 _AUDIT = _AuditState()
 
 #: Where the path and the folder descriptor it is relative to sit in an event's arguments (path, dir_fd).
-_PATH_ARGS = {"os.remove": (0, 1), "os.rmdir": (0, 1), "os.mkdir": (0, 2), "os.chmod": (0, 2), "os.chown": (0, 3),
-              "os.utime": (0, 3), "os.rename": (0, 2), "os.link": (1, 3), "os.symlink": (1, 2),
-              "shutil.rmtree": (0, 1)}
+_PATH_ARGS = {
+    "os.remove": (0, 1),
+    "os.rmdir": (0, 1),
+    "os.mkdir": (0, 2),
+    "os.chmod": (0, 2),
+    "os.chown": (0, 3),
+    "os.utime": (0, 3),
+    "os.rename": (0, 2),
+    "os.link": (1, 3),
+    "os.symlink": (1, 2),
+    "shutil.rmtree": (0, 1),
+}
 
 
 def _audit_hook(event: str, args: tuple) -> None:
@@ -191,8 +245,10 @@ def _resolve_event(event: str, args: tuple) -> tuple[str | None, bool]:
     writing = event in _CHANGE_EVENTS
     if event == "open":
         mode, flags = (args + (None, None))[1:3]
-        writing = bool((isinstance(mode, str) and any(c in mode for c in "wax+"))
-                       or (isinstance(flags, int) and flags & _WRITE_FLAGS))
+        writing = bool(
+            (isinstance(mode, str) and any(c in mode for c in "wax+"))
+            or (isinstance(flags, int) and flags & _WRITE_FLAGS)
+        )
     if not os.path.isabs(path):
         dir_fd = args[dir_at] if dir_at is not None and dir_at < len(args) else None
         base = _fd_path(dir_fd) if isinstance(dir_fd, int) and dir_fd >= 0 else os.getcwd()
@@ -214,12 +270,14 @@ def _audit_problems(events: list, folder: str, allowed: tuple[str, ...] = (), pr
     system temporary folder, outside ``protected`` (the workspace of inputs and sentinels), is its own scratch
     space: what happens inside it is allowed."""
     temp = os.path.realpath(tempfile.gettempdir())
-    scratch = [path for event, _, path, _ in events if event == "os.mkdir" and path
-               and _inside(os.path.dirname(path), temp) and not _inside(path, protected)]
+    scratch = [
+        path
+        for event, _, path, _ in events
+        if event == "os.mkdir" and path and _inside(os.path.dirname(path), temp) and not _inside(path, protected)
+    ]
     problems = []
     for event, args, path, writing in events:
-        if event == "subprocess.Popen" and args and os.path.realpath(str(args[0])) == os.path.realpath(
-                sys.executable):
+        if event == "subprocess.Popen" and args and os.path.realpath(str(args[0])) == os.path.realpath(sys.executable):
             continue  # warpcage's own crash canary: the same interpreter, reading under the same confinement
         if event in _FORBIDDEN_EVENTS:
             problems.append(f"{event}{_short(args)}")
@@ -230,8 +288,11 @@ def _audit_problems(events: list, folder: str, allowed: tuple[str, ...] = (), pr
             if "/__pycache__/" in path or path == os.devnull:
                 continue  # an import caching bytecode; silencing a stream
             problems.append(f"{event} for writing {path!r}")
-        elif (not _inside(path, folder) and path not in allowed
-              and not any(_inside(path, root) for root in _READ_ONLY_ROOTS)):
+        elif (
+            not _inside(path, folder)
+            and path not in allowed
+            and not any(_inside(path, root) for root in _READ_ONLY_ROOTS)
+        ):
             problems.append(f"{event} {path!r} outside the input folder {folder}")
     return problems
 
@@ -272,7 +333,7 @@ class _OpenWatch:
             at = 0
             while at + 16 <= len(data):
                 _, _, _, length = struct.unpack_from("iIII", data, at)
-                names.append(data[at + 16:at + 16 + length].rstrip(b"\0").decode("utf-8", "replace"))
+                names.append(data[at + 16 : at + 16 + length].rstrip(b"\0").decode("utf-8", "replace"))
                 at += 16 + length
         return names
 
@@ -293,13 +354,30 @@ class Workspace:
         os.makedirs(self.outside)
         self._count = 0
         camera = fz.camera_seed()
-        sentinel_layer = (b'#usda 1.0\n(\n    defaultPrim = "Scene"\n)\n\ndef Xform "Scene"\n{\n'
-                          b'    def Xform "FromOutside"\n    {\n    }\n}\n')
-        self.sentinels = {"camera": "sentinel_cam.json", "svg": "sentinel.svg", "png": "sentinel.png",
-                          "usda": "sentinel.usda", "onnx": "sentinel.onnx", "npz": "sentinel.npz",
-                          "json": "sentinel.json", "ply": "sentinel.ply"}
-        contents = {"camera": camera, "svg": fz.SVG_SEED, "png": fz.png_seeds()[0], "usda": sentinel_layer,
-                    "onnx": b"", "npz": b"", "json": fz.polyline_seed(), "ply": fz.ply_seed()}
+        sentinel_layer = (
+            b'#usda 1.0\n(\n    defaultPrim = "Scene"\n)\n\ndef Xform "Scene"\n{\n'
+            b'    def Xform "FromOutside"\n    {\n    }\n}\n'
+        )
+        self.sentinels = {
+            "camera": "sentinel_cam.json",
+            "svg": "sentinel.svg",
+            "png": "sentinel.png",
+            "usda": "sentinel.usda",
+            "onnx": "sentinel.onnx",
+            "npz": "sentinel.npz",
+            "json": "sentinel.json",
+            "ply": "sentinel.ply",
+        }
+        contents = {
+            "camera": camera,
+            "svg": fz.SVG_SEED,
+            "png": fz.png_seeds()[0],
+            "usda": sentinel_layer,
+            "onnx": b"",
+            "npz": b"",
+            "json": fz.polyline_seed(),
+            "ply": fz.ply_seed(),
+        }
         for key, name in self.sentinels.items():
             with open(os.path.join(self.outside, name), "wb") as handle:
                 handle.write(contents[key])
@@ -423,8 +501,9 @@ class Outcome:
     error: WarpcageError | None = None
 
 
-def read_guarded(ws: Workspace, folder: str, call, what: str, *, time_bound: float = TIME_BOUND,
-                 allowed: tuple[str, ...] = ()) -> Outcome:
+def read_guarded(
+    ws: Workspace, folder: str, call, what: str, *, time_bound: float = TIME_BOUND, allowed: tuple[str, ...] = ()
+) -> Outcome:
     """Run ``call()`` (one reader on files in ``folder``) and check the four properties of the module docstring.
 
     Args:
@@ -475,12 +554,27 @@ def read_guarded(ws: Workspace, folder: str, call, what: str, *, time_bound: flo
             if not tracing:
                 tracemalloc.stop()
     events, _AUDIT.events = _AUDIT.events, []
-    rss_growth = max(_peak_rss() - rss_before,
-                     resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024 - child_rss_before)
+    rss_growth = max(
+        _peak_rss() - rss_before, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024 - child_rss_before
+    )
     opened_sentinels = ws.watch.drain()
     try:
-        _check(ws, folder, what, outcome, other, peak, rss_growth, elapsed, events, opened_sentinels, written[0],
-               caught, time_bound, allowed)
+        _check(
+            ws,
+            folder,
+            what,
+            outcome,
+            other,
+            peak,
+            rss_growth,
+            elapsed,
+            events,
+            opened_sentinels,
+            written[0],
+            caught,
+            time_bound,
+            allowed,
+        )
     except BaseException as failure:
         save = os.environ.get("WARPCAGE_FUZZ_SAVE")
         if save and what != "self-test":  # keep the failing input whole; the last one saved per kind is the shrunk one
@@ -496,8 +590,22 @@ def read_guarded(ws: Workspace, folder: str, call, what: str, *, time_bound: flo
     return outcome
 
 
-def _check(ws, folder, what, outcome, other, peak, rss_growth, elapsed, events, opened_sentinels, written, caught,
-           time_bound, allowed):
+def _check(
+    ws,
+    folder,
+    what,
+    outcome,
+    other,
+    peak,
+    rss_growth,
+    elapsed,
+    events,
+    opened_sentinels,
+    written,
+    caught,
+    time_bound,
+    allowed,
+):
     # 1. only project errors escape, in one line naming the input
     if isinstance(other, _Timeout):
         raise AssertionError(f"{what}: the read took more than {time_bound:g} s")
@@ -512,22 +620,26 @@ def _check(ws, folder, what, outcome, other, peak, rss_growth, elapsed, events, 
         reason = getattr(outcome.error, "reason", message)  # the part after "FILE: "
         assert len(reason) <= 1000, f"{what}: error message of {len(reason)} characters: {reason[:300]!r}..."
     # 2. bounded memory and time
-    assert peak <= MEMORY_BOUND, f"{what}: peak Python allocation {peak / 2**20:.0f} MiB (bound " \
-                                 f"{MEMORY_BOUND / 2**20:.0f} MiB)"
-    assert rss_growth <= RSS_BOUND, f"{what}: RSS high-water mark (this process or a child) grew by " \
-                                    f"{rss_growth / 2**20:.0f} MiB"
+    assert peak <= MEMORY_BOUND, (
+        f"{what}: peak Python allocation {peak / 2**20:.0f} MiB (bound {MEMORY_BOUND / 2**20:.0f} MiB)"
+    )
+    assert rss_growth <= RSS_BOUND, (
+        f"{what}: RSS high-water mark (this process or a child) grew by {rss_growth / 2**20:.0f} MiB"
+    )
     assert elapsed <= time_bound, f"{what}: the read took {elapsed:.1f} s"
     # 3. nothing outside the folder read, nothing written or run
     problems = _audit_problems(events, folder, allowed, protected=ws.root)
     assert not problems, f"{what}: {'; '.join(problems[:5])}"
-    assert not opened_sentinels, f"{what}: opened {sorted(set(opened_sentinels))} in the sentinel folder " \
-                                 f"{ws.outside} (outside the input folder)"
+    assert not opened_sentinels, (
+        f"{what}: opened {sorted(set(opened_sentinels))} in the sentinel folder {ws.outside} (outside the input folder)"
+    )
     # 4. quiet: no terminal output, warnings are one-line WarpcageWarnings naming the input
     assert not written, f"{what}: wrote to stdout/stderr: {written[:300]!r}"
     for record in caught:
         text = str(record.message)
-        assert issubclass(record.category, WarpcageWarning), \
+        assert issubclass(record.category, WarpcageWarning), (
             f"{what}: emitted {record.category.__name__} (not a WarpcageWarning): {text[:200]!r}"
+        )
         assert "\n" not in text and folder in text, f"{what}: warning is not one line naming the input: {text!r}"
         assert not _controls(text), f"{what}: warning has control characters: {text!r}"
 
@@ -555,8 +667,13 @@ def _sketch_reader(path):
     return load_sketch(path, fz.SKETCH_W, fz.SKETCH_H)
 
 
-USD_READER_FUNCTIONS = {"read_usd_splats": read_usd_splats, "read_usd_cage": read_usd_cage,
-                        "read_usd_camera": read_usd_camera, "load_scene": load_scene, "Cage.load": Cage.load}
+USD_READER_FUNCTIONS = {
+    "read_usd_splats": read_usd_splats,
+    "read_usd_cage": read_usd_cage,
+    "read_usd_camera": read_usd_camera,
+    "load_scene": load_scene,
+    "Cage.load": Cage.load,
+}
 
 
 def _usd_call(name: str, path: str, folder: str):
@@ -603,6 +720,7 @@ def _seed_cases():
         def setup(folder):
             path = write(folder, file_name, data)
             return lambda: read(path, folder)
+
         return setup
 
     def keyframes(folder):
@@ -615,21 +733,30 @@ def _seed_cases():
 
     scene = lambda p, f: confined(load_scene, f)(p)  # noqa: E731
     sketch = lambda p, f: _sketch_reader(p)  # noqa: E731
-    cases = [("ply_binary", reading(scene, "s.ply", fz.ply_seed())),
-             ("ply_ascii", reading(scene, "s.ply", fz.ply_seed(binary=False))),
-             ("ply_degree0", reading(scene, "s.ply", fz.ply_seed(degree=0, extra=False))),
-             ("splat", reading(scene, "s.splat", fz.splat_seed())),
-             ("camera_json", reading(lambda p, f: Camera.from_json(p), "cam.json", fz.camera_seed())),
-             ("keyframes", keyframes), ("manifest", manifest),
-             ("polyline", reading(sketch, "p.json", fz.polyline_seed())),
-             ("svg", reading(sketch, "s.svg", fz.SVG_SEED))]
+    cases = [
+        ("ply_binary", reading(scene, "s.ply", fz.ply_seed())),
+        ("ply_ascii", reading(scene, "s.ply", fz.ply_seed(binary=False))),
+        ("ply_degree0", reading(scene, "s.ply", fz.ply_seed(degree=0, extra=False))),
+        ("splat", reading(scene, "s.splat", fz.splat_seed())),
+        ("camera_json", reading(lambda p, f: Camera.from_json(p), "cam.json", fz.camera_seed())),
+        ("keyframes", keyframes),
+        ("manifest", manifest),
+        ("polyline", reading(sketch, "p.json", fz.polyline_seed())),
+        ("svg", reading(sketch, "s.svg", fz.SVG_SEED)),
+    ]
     cases += [(f"image{i}", reading(sketch, "sketch.img", data)) for i, data in enumerate(fz.png_seeds())]
-    cases += [(f"cage{ext}", reading(lambda p, f: confined(Cage.load, f)(p), "c" + ext.split("_")[0], data))
-              for ext, data in fz.cage_seeds().items()]
+    cases += [
+        (f"cage{ext}", reading(lambda p, f: confined(Cage.load, f)(p), "c" + ext.split("_")[0], data))
+        for ext, data in fz.cage_seeds().items()
+    ]
     for ext in (".usda", ".usdc", ".usdz"):
         for name, function in USD_READER_FUNCTIONS.items():
-            cases.append((f"{name}{ext}", reading(lambda p, f, function=function: confined(function, f)(p),
-                                                  "s" + ext, fz.usd_seed(ext))))
+            cases.append(
+                (
+                    f"{name}{ext}",
+                    reading(lambda p, f, function=function: confined(function, f)(p), "s" + ext, fz.usd_seed(ext)),
+                )
+            )
     return cases
 
 
@@ -680,6 +807,7 @@ def test_guard_catches_what_it_should(ws):
     def raising(message):
         def call():
             raise WarpcageError(message)
+
         return call
 
     def careless(text):  # a subclass that bypasses WarpcageError's escaping of control characters
@@ -689,6 +817,7 @@ def test_guard_catches_what_it_should(ws):
 
         def call():
             raise Careless("x")
+
         return call
 
     fails(raising("an error that names no file"))
@@ -706,9 +835,11 @@ def test_guard_catches_what_it_should(ws):
 # ============================================================================================ scenes: PLY and .splat
 def _ply_strategy():
     seeds = (fz.ply_seed(), fz.ply_seed(binary=False), fz.ply_seed(degree=0, extra=False))
-    return st.one_of(*(fz.ply_mutations(s) for s in seeds),
-                     st.binary(max_size=512).map(lambda b: b"ply\nformat binary_little_endian 1.0\n" + b),
-                     st.binary(max_size=256))
+    return st.one_of(
+        *(fz.ply_mutations(s) for s in seeds),
+        st.binary(max_size=512).map(lambda b: b"ply\nformat binary_little_endian 1.0\n" + b),
+        st.binary(max_size=256),
+    )
 
 
 @examples(500)
@@ -737,11 +868,21 @@ def test_usda_readers(ws, data, reader):
 
 
 @examples(40)
-@given(case=st.one_of(
-    st.tuples(st.just(".usdc"), fz.blobs(st.one_of(fz.byte_mutations(fz.usd_seed(".usdc"), max_ops=4),
-                                                   st.binary(max_size=300).map(lambda b: b"PXR-USDC" + b)))),
-    st.tuples(st.just(".usdz"), fz.blobs(fz.byte_mutations(fz.usd_seed(".usdz"), max_ops=4)))),
-       reader=st.sampled_from(sorted(USD_READER_FUNCTIONS)))
+@given(
+    case=st.one_of(
+        st.tuples(
+            st.just(".usdc"),
+            fz.blobs(
+                st.one_of(
+                    fz.byte_mutations(fz.usd_seed(".usdc"), max_ops=4),
+                    st.binary(max_size=300).map(lambda b: b"PXR-USDC" + b),
+                )
+            ),
+        ),
+        st.tuples(st.just(".usdz"), fz.blobs(fz.byte_mutations(fz.usd_seed(".usdz"), max_ops=4))),
+    ),
+    reader=st.sampled_from(sorted(USD_READER_FUNCTIONS)),
+)
 def test_usdc_and_usdz_readers(ws, case, reader):
     ext, data = case
     with ws.example() as folder:
@@ -750,8 +891,11 @@ def test_usdc_and_usdz_readers(ws, case, reader):
 
 
 @examples(60)
-@given(site=st.sampled_from(fz.USD_ESCAPE_SITES), how=st.sampled_from(fz.ESCAPES),
-       reader=st.sampled_from(sorted(USD_READER_FUNCTIONS)))
+@given(
+    site=st.sampled_from(fz.USD_ESCAPE_SITES),
+    how=st.sampled_from(fz.ESCAPES),
+    reader=st.sampled_from(sorted(USD_READER_FUNCTIONS)),
+)
 def test_usd_confinement(ws, site, how, reader):
     """Confined to its folder, a stage whose sublayer / reference / payload / clip / variant leaves the folder
     is a ConfinementError before anything outside is opened (inotify sees pxr's own opens)."""
@@ -759,8 +903,9 @@ def test_usd_confinement(ws, site, how, reader):
     with ws.example() as folder:
         path = write(folder, "stage.usda", fz.usd_with_dependency(site, folder, ws.sentinel("usda"), how))
         outcome = read_guarded(ws, folder, _usd_call(reader, path, folder), f"{reader}({site} via {how})")
-    assert isinstance(outcome.error, ConfinementError), \
+    assert isinstance(outcome.error, ConfinementError), (
         f"{reader}: a {site} escaping by {how} gave {outcome.error!r} instead of a ConfinementError"
+    )
 
 
 def test_usd_dependencies_inside_the_folder_are_fine(ws):
@@ -769,8 +914,11 @@ def test_usd_dependencies_inside_the_folder_are_fine(ws):
         require_confine(USD_READER_FUNCTIONS[reader], reader)
         with ws.example() as folder:
             write(folder, "inner/other.usda", b'#usda 1.0\n(\n    defaultPrim = "X"\n)\ndef Xform "X"\n{\n}\n')
-            seed = fz.usd_seed(".usda").decode().replace(
-                'upAxis = "Y"\n', 'upAxis = "Y"\n    subLayers = [@./inner/other.usda@]\n', 1)
+            seed = (
+                fz.usd_seed(".usda")
+                .decode()
+                .replace('upAxis = "Y"\n', 'upAxis = "Y"\n    subLayers = [@./inner/other.usda@]\n', 1)
+            )
             seed += '\ndef Xform "Ref" (\n    prepend references = @inner/other.usda@\n)\n{\n}\n'
             path = write(folder, "stage.usda", seed.encode())
             outcome = read_guarded(ws, folder, _usd_call(reader, path, folder), reader)
@@ -790,13 +938,25 @@ def test_camera_json_reader(ws, data):
 
 
 @examples(300)
-@given(data=fz.blobs(st.one_of(fz.json_file_mutations(_KEYS_SEED),
-                      fz.json_mutations(_KEYS_SEED, extra_values=fz.HOSTILE_PATHS),
-                      st.builds(lambda key, field, value: json.dumps(
-                          {**_KEYS_SEED, "keys": [({**k, field: value} if i == key else k)
-                                                  for i, k in enumerate(_KEYS_SEED["keys"])]}).encode(),
-                                st.integers(0, 2), st.sampled_from(("camera", "sketch", "frame", "name")),
-                                st.sampled_from(fz.HOSTILE_PATHS + fz.HOSTILE_JSON_VALUES)))))
+@given(
+    data=fz.blobs(
+        st.one_of(
+            fz.json_file_mutations(_KEYS_SEED),
+            fz.json_mutations(_KEYS_SEED, extra_values=fz.HOSTILE_PATHS),
+            st.builds(
+                lambda key, field, value: json.dumps(
+                    {
+                        **_KEYS_SEED,
+                        "keys": [({**k, field: value} if i == key else k) for i, k in enumerate(_KEYS_SEED["keys"])],
+                    }
+                ).encode(),
+                st.integers(0, 2),
+                st.sampled_from(("camera", "sketch", "frame", "name")),
+                st.sampled_from(fz.HOSTILE_PATHS + fz.HOSTILE_JSON_VALUES),
+            ),
+        )
+    )
+)
 def test_keyframes_reader(ws, data):
     with ws.example() as folder:
         path = _write_keyframe_folder(folder, data)
@@ -814,10 +974,12 @@ def test_keyframes_confinement(ws, key, field, how):
         doc = json.loads(json.dumps(_KEYS_SEED))
         doc["keys"][key][field] = fz.escape_entry(how, folder, sentinel)
         path = _write_keyframe_folder(folder, json.dumps(doc).encode())
-        outcome = read_guarded(ws, folder, lambda: load_keyframes(path, confine=folder),
-                               f"load_keyframes({field} via {how})")
-    assert isinstance(outcome.error, ConfinementError), \
+        outcome = read_guarded(
+            ws, folder, lambda: load_keyframes(path, confine=folder), f"load_keyframes({field} via {how})"
+        )
+    assert isinstance(outcome.error, ConfinementError), (
         f"key {key} {field} escaping by {how} gave {outcome.error!r} instead of a ConfinementError"
+    )
 
 
 # ============================================================================================ sketches
@@ -832,8 +994,15 @@ def test_polyline_sketch_reader(ws, data):
 
 
 @examples(250)
-@given(data=fz.blobs(st.one_of(fz.text_mutations(fz.SVG_SEED, words=fz.SVG_WORDS, alternatives=fz.SVG_ALTERNATIVES),
-                               fz.svg_hazards(), fz.svg_hazards())))
+@given(
+    data=fz.blobs(
+        st.one_of(
+            fz.text_mutations(fz.SVG_SEED, words=fz.SVG_WORDS, alternatives=fz.SVG_ALTERNATIVES),
+            fz.svg_hazards(),
+            fz.svg_hazards(),
+        )
+    )
+)
 def test_svg_sketch_reader(ws, data):
     with ws.example() as folder:
         path = write(folder, "sketch.svg", data)
@@ -868,8 +1037,9 @@ def test_cage_files_name_no_outside_files(ws, how, ext):
         entry = fz.escape_entry(how, folder, ws.sentinel("png"))
         seed = fz.cage_seeds()[".ply_ascii" if ext == ".ply" else ".obj"]
         if ext == ".ply":
-            data = seed.replace(b"format ascii 1.0\n", b"format ascii 1.0\ncomment TextureFile " + entry.encode()
-                                + b"\n", 1)
+            data = seed.replace(
+                b"format ascii 1.0\n", b"format ascii 1.0\ncomment TextureFile " + entry.encode() + b"\n", 1
+            )
         else:
             data = b"mtllib " + entry.encode() + b"\nusemtl m\n" + seed
         path = write(folder, "cage" + ext, data)
@@ -880,8 +1050,13 @@ def test_cage_files_name_no_outside_files(ws, how, ext):
 
 
 @examples(250)
-@given(data=fz.blobs(st.one_of(fz.json_file_mutations(_MANIFEST_SEED),
-                               fz.json_mutations(_MANIFEST_SEED, extra_values=fz.HOSTILE_PATHS))))
+@given(
+    data=fz.blobs(
+        st.one_of(
+            fz.json_file_mutations(_MANIFEST_SEED), fz.json_mutations(_MANIFEST_SEED, extra_values=fz.HOSTILE_PATHS)
+        )
+    )
+)
 def test_manifest_reader(ws, data):
     with ws.example() as folder:
         try:
@@ -907,19 +1082,29 @@ def test_manifest_paths_stay_in_the_model_folder(ws, role, how):
 
 # ============================================================================================ raw bytes everywhere
 _RAW_TARGETS = {
-    "scene.ply": lambda p, f: load_scene(p), "scene.splat": lambda p, f: load_scene(p),
-    "scene.usda": lambda p, f: confined(load_scene, f)(p), "scene.usdc": lambda p, f: confined(load_scene, f)(p),
-    "scene.usdz": lambda p, f: confined(load_scene, f)(p), "camera.json": lambda p, f: Camera.from_json(p),
-    "keys.json": lambda p, f: confined(load_keyframes, f)(p), "sketch.json": lambda p, f: _sketch_reader(p),
-    "sketch.svg": lambda p, f: _sketch_reader(p), "sketch.png": lambda p, f: _sketch_reader(p),
-    "cage.obj": lambda p, f: Cage.load(p), "cage.off": lambda p, f: Cage.load(p), "cage.ply": lambda p, f: Cage.load(p),
-    "cage.stl": lambda p, f: Cage.load(p), "manifest.json": lambda p, f: load_manifest(f),
+    "scene.ply": lambda p, f: load_scene(p),
+    "scene.splat": lambda p, f: load_scene(p),
+    "scene.usda": lambda p, f: confined(load_scene, f)(p),
+    "scene.usdc": lambda p, f: confined(load_scene, f)(p),
+    "scene.usdz": lambda p, f: confined(load_scene, f)(p),
+    "camera.json": lambda p, f: Camera.from_json(p),
+    "keys.json": lambda p, f: confined(load_keyframes, f)(p),
+    "sketch.json": lambda p, f: _sketch_reader(p),
+    "sketch.svg": lambda p, f: _sketch_reader(p),
+    "sketch.png": lambda p, f: _sketch_reader(p),
+    "cage.obj": lambda p, f: Cage.load(p),
+    "cage.off": lambda p, f: Cage.load(p),
+    "cage.ply": lambda p, f: Cage.load(p),
+    "cage.stl": lambda p, f: Cage.load(p),
+    "manifest.json": lambda p, f: load_manifest(f),
 }
 
 
 @examples(300)
-@given(name=st.sampled_from(sorted(_RAW_TARGETS)),
-       data=fz.blobs(st.one_of(st.binary(max_size=300), st.text(max_size=200).map(str.encode))))
+@given(
+    name=st.sampled_from(sorted(_RAW_TARGETS)),
+    data=fz.blobs(st.one_of(st.binary(max_size=300), st.text(max_size=200).map(str.encode))),
+)
 def test_random_bytes_for_every_reader(ws, name, data):
     with ws.example() as folder:
         path = write(folder, name, data)
@@ -959,8 +1144,9 @@ def test_special_files_are_errors_not_hangs(ws, kind, name, file_name, read):
             os.symlink("/dev/zero", path)
         else:
             os.makedirs(path)
-        outcome = read_guarded(ws, folder, lambda: read(path, folder), f"{name} of a {kind}", time_bound=5.0,
-                               allowed=("/dev/zero",))
+        outcome = read_guarded(
+            ws, folder, lambda: read(path, folder), f"{name} of a {kind}", time_bound=5.0, allowed=("/dev/zero",)
+        )
     assert outcome.error is not None, f"{name} read a {kind} without error"
 
 
@@ -976,8 +1162,13 @@ def test_keyframe_entries_that_are_special_files(ws):
                     os.mkfifo(os.path.join(folder, "special"))
                 else:
                     os.makedirs(os.path.join(folder, "special"))
-                outcome = read_guarded(ws, folder, lambda path=path, folder=folder: confined(load_keyframes, folder)(
-                    path), f"load_keyframes({field} is a {kind})", time_bound=5.0)
+                outcome = read_guarded(
+                    ws,
+                    folder,
+                    lambda path=path, folder=folder: confined(load_keyframes, folder)(path),
+                    f"load_keyframes({field} is a {kind})",
+                    time_bound=5.0,
+                )
             assert outcome.error is not None
 
 
@@ -994,8 +1185,17 @@ def _limit_cases():
         return confined(Cage.load, f)(p)
 
     keys = _KEYS_SEED
-    many_vertices = json.dumps({"width": fz.SKETCH_W, "height": fz.SKETCH_H, "loops": [np.stack(
-        [8 + 4 * np.cos(t := np.linspace(0, 6.28, 40, endpoint=False)), 6 + 3 * np.sin(t)], 1).round(3).tolist()]})
+    many_vertices = json.dumps(
+        {
+            "width": fz.SKETCH_W,
+            "height": fz.SKETCH_H,
+            "loops": [
+                np.stack([8 + 4 * np.cos(t := np.linspace(0, 6.28, 40, endpoint=False)), 6 + 3 * np.sin(t)], 1)
+                .round(3)
+                .tolist()
+            ],
+        }
+    )
     usd = fz.usd_seed(".usda")
     cases = [
         ("ply splats", {"max_splats": 2}, "s.ply", fz.ply_seed(), scene),
@@ -1005,26 +1205,25 @@ def _limit_cases():
         ("usd cage vertices", {"max_cage_vertices": 7}, "s.usda", usd, lambda p, f: confined(read_usd_cage, f)(p)),
         ("usd cage faces", {"max_cage_faces": 11}, "s.usda", usd, lambda p, f: confined(read_usd_cage, f)(p)),
         ("usd camera side", {"max_image_side": 15}, "s.usda", usd, lambda p, f: confined(read_usd_camera, f)(p)),
-        ("usd camera pixels", {"max_image_pixels": 100}, "s.usda", usd,
-         lambda p, f: confined(read_usd_camera, f)(p)),
+        ("usd camera pixels", {"max_image_pixels": 100}, "s.usda", usd, lambda p, f: confined(read_usd_camera, f)(p)),
         ("usd text bytes", {"max_text_bytes": 1000}, "s.usda", usd, scene),
         ("camera side", {"max_image_side": 15}, "cam.json", fz.camera_seed(), lambda p, f: Camera.from_json(p)),
-        ("camera pixels", {"max_image_pixels": 100}, "cam.json", fz.camera_seed(),
-         lambda p, f: Camera.from_json(p)),
-        ("camera json depth", {"max_nesting_depth": 2}, "cam.json", fz.camera_seed(),
-         lambda p, f: Camera.from_json(p)),
-        ("camera json bytes", {"max_text_bytes": 100}, "cam.json", fz.camera_seed(),
-         lambda p, f: Camera.from_json(p)),
+        ("camera pixels", {"max_image_pixels": 100}, "cam.json", fz.camera_seed(), lambda p, f: Camera.from_json(p)),
+        ("camera json depth", {"max_nesting_depth": 2}, "cam.json", fz.camera_seed(), lambda p, f: Camera.from_json(p)),
+        ("camera json bytes", {"max_text_bytes": 100}, "cam.json", fz.camera_seed(), lambda p, f: Camera.from_json(p)),
         ("keyframe count", {"max_keyframes": 2}, "keys.json", None, None),
         ("keyframe frame number", {"max_frame_number": 30}, "keys.json", None, None),
         ("keyframe json depth", {"max_nesting_depth": 2}, "keys.json", None, None),
         ("keyframe json bytes", {"max_text_bytes": 100}, "keys.json", None, None),
-        ("polyline vertices", {"max_polyline_vertices": 39}, "p.json", many_vertices.encode(),
-         lambda p, f: _sketch_reader(p)),
-        ("polyline json depth", {"max_nesting_depth": 3}, "p.json", fz.polyline_seed(),
-         lambda p, f: _sketch_reader(p)),
-        ("polyline json bytes", {"max_text_bytes": 50}, "p.json", fz.polyline_seed(),
-         lambda p, f: _sketch_reader(p)),
+        (
+            "polyline vertices",
+            {"max_polyline_vertices": 39},
+            "p.json",
+            many_vertices.encode(),
+            lambda p, f: _sketch_reader(p),
+        ),
+        ("polyline json depth", {"max_nesting_depth": 3}, "p.json", fz.polyline_seed(), lambda p, f: _sketch_reader(p)),
+        ("polyline json bytes", {"max_text_bytes": 50}, "p.json", fz.polyline_seed(), lambda p, f: _sketch_reader(p)),
         ("svg vertices", {"max_polyline_vertices": 20}, "s.svg", fz.SVG_SEED, lambda p, f: _sketch_reader(p)),
         ("svg nesting", {"max_nesting_depth": 2}, "s.svg", fz.SVG_SEED, lambda p, f: _sketch_reader(p)),
         ("svg bytes", {"max_text_bytes": 200}, "s.svg", fz.SVG_SEED, lambda p, f: _sketch_reader(p)),
@@ -1058,8 +1257,9 @@ def test_sizes_above_the_limits_are_limit_errors(ws, name, limits, file_name, da
             call = lambda: read(path, folder)  # noqa: E731
         outcome = read_guarded(ws, folder, call, f"{name} above {limits}")
     limit = next(iter(limits))
-    assert isinstance(outcome.error, LimitError) and limit in str(outcome.error), \
+    assert isinstance(outcome.error, LimitError) and limit in str(outcome.error), (
         f"{name}: a file above {limit} gave {outcome.error!r}, not a LimitError naming {limit}"
+    )
 
 
 # ============================================================================================ hostile file names
@@ -1073,8 +1273,12 @@ def test_file_names_with_control_characters_do_not_break_the_line(ws):
             os.makedirs(sub)
             path = write(sub, file_name, b"\x00 not a valid file \xff")
             try:
-                read_guarded(ws, folder, lambda read=read, path=path, sub=sub: read(path, sub),
-                             f"{name} of a file with a control-character name")
+                read_guarded(
+                    ws,
+                    folder,
+                    lambda read=read, path=path, sub=sub: read(path, sub),
+                    f"{name} of a file with a control-character name",
+                )
             except AssertionError as exc:
                 failures.append(str(exc).splitlines()[0][:200])
             except Exception as exc:  # a crash is reported by the other tests; note it here too
@@ -1083,14 +1287,25 @@ def test_file_names_with_control_characters_do_not_break_the_line(ws):
 
 
 # ============================================================================================ the input itself
-@pytest.mark.parametrize("name,file_name,sentinel", [
-    ("load_scene", "scene.usda", "usda"), ("load_scene", "scene.ply", "ply"), ("read_usd_splats", "s.usda", "usda"),
-    ("Cage.load", "cage.usda", "usda"), ("load_keyframes", "keys.json", "camera")])
+@pytest.mark.parametrize(
+    "name,file_name,sentinel",
+    [
+        ("load_scene", "scene.usda", "usda"),
+        ("load_scene", "scene.ply", "ply"),
+        ("read_usd_splats", "s.usda", "usda"),
+        ("Cage.load", "cage.usda", "usda"),
+        ("load_keyframes", "keys.json", "camera"),
+    ],
+)
 def test_confined_input_that_links_outside(ws, name, file_name, sentinel):
     """Confined, an input inside the folder that is a symlink to a file outside it is a ConfinementError, and the
     outside file is not opened."""
-    function = {"load_scene": load_scene, "read_usd_splats": read_usd_splats, "Cage.load": Cage.load,
-                "load_keyframes": load_keyframes}[name]
+    function = {
+        "load_scene": load_scene,
+        "read_usd_splats": read_usd_splats,
+        "Cage.load": Cage.load,
+        "load_keyframes": load_keyframes,
+    }[name]
     require_confine(function, name)
     with ws.example() as folder:
         path = os.path.join(folder, file_name)

@@ -147,8 +147,9 @@ def test_ddim_sampling_and_inversion_closed_forms():
         z, steps, sched = _ddim_gaussian(z_start, n, mean, std)
         ab_T, ab_0 = sched.alphas_cumprod[steps[0]], sched.alphas_cumprod[0]
         sig_T, sig_0 = math.sqrt((1 - ab_T) / ab_T), math.sqrt((1 - ab_0) / ab_0)
-        exact = math.sqrt(ab_0) * (mean + (z_start / math.sqrt(ab_T) - mean)
-                                   * math.sqrt(std**2 + sig_0**2) / math.sqrt(std**2 + sig_T**2))
+        exact = math.sqrt(ab_0) * (
+            mean + (z_start / math.sqrt(ab_T) - mean) * math.sqrt(std**2 + sig_0**2) / math.sqrt(std**2 + sig_T**2)
+        )
         errors[n] = np.abs(z - exact).max() / np.abs(exact - mean * math.sqrt(ab_0)).max()
     assert errors[1000] < 0.006 and 4.0 < errors[200] / errors[1000] < 6.0, errors
     eps_fn = _gaussian_denoiser(mean, std)
@@ -202,16 +203,19 @@ def oracles(tmp_path_factory):
     root = tmp_path_factory.mktemp("oracles")
     return {
         "zero123": write_oracle_model(root / "zero123", clean_color=(0.8, 0.3, 0.2)),
-        "zero123_v": write_oracle_model(root / "zero123_v", prediction_type="v_prediction",
-                                        timestep_dtype="float32", clean_color=(0.6, 0.45, 0.5)),
+        "zero123_v": write_oracle_model(
+            root / "zero123_v", prediction_type="v_prediction", timestep_dtype="float32", clean_color=(0.6, 0.45, 0.5)
+        ),
         "zero123_x0": write_oracle_model(root / "zero123_x0", prediction_type="sample", clean_color=(0.6, 0.45, 0.5)),
         "zero123_eps": write_oracle_model(root / "zero123_eps", clean_color=(0.6, 0.45, 0.5)),
         "zero123_ref": write_oracle_model(root / "zero123_ref", clean_color=(0.5, 0.5, 0.5), reference_gain=0.18215),
         "cn_fused": write_oracle_model(root / "cn_fused", kind="controlnet_img2img", downsampling=2),
-        "cn_sdxl": write_oracle_model(root / "cn_sdxl", kind="controlnet_img2img", downsampling=2,
-                                      added_conditions=True),
-        "cn_separate": write_oracle_model(root / "cn_separate", kind="controlnet_img2img", controlnet="separate",
-                                          text="encoder", downsampling=2),
+        "cn_sdxl": write_oracle_model(
+            root / "cn_sdxl", kind="controlnet_img2img", downsampling=2, added_conditions=True
+        ),
+        "cn_separate": write_oracle_model(
+            root / "cn_separate", kind="controlnet_img2img", controlnet="separate", text="encoder", downsampling=2
+        ),
         "cn_white": write_oracle_model(root / "cn_white", kind="controlnet_img2img", control_color=(1, 1, 1)),
     }
 
@@ -280,26 +284,50 @@ def test_manifest_and_graph_errors_name_the_file(oracles, tmp_path):
         (lambda m: m["graphs"].pop("image_encoder"), "needs graph\\(s\\) image_encoder", "manifest.json"),
         (lambda m: m["graphs"].update(refiner=m["graphs"]["unet"]), "unknown graph role 'refiner'", "manifest.json"),
         (lambda m: m["graphs"]["unet"]["inputs"].pop("timestep"), "must declare timestep", "manifest.json"),
-        (lambda m: m["graphs"]["unet"]["inputs"]["sample"].update(shape="batch"), "shape must be a list",
-         "manifest.json"),
-        (lambda m: m["graphs"]["unet"]["inputs"]["sample"].update(shape=["batch", 5, 8, 8]), "has 5 channels",
-         "manifest.json"),
+        (
+            lambda m: m["graphs"]["unet"]["inputs"]["sample"].update(shape="batch"),
+            "shape must be a list",
+            "manifest.json",
+        ),
+        (
+            lambda m: m["graphs"]["unet"]["inputs"]["sample"].update(shape=["batch", 5, 8, 8]),
+            "has 5 channels",
+            "manifest.json",
+        ),
         (lambda m: m["latent"].update(scaling_factor=-1), "scaling_factor must be positive", "manifest.json"),
         (lambda m: m["schedule"].update(beta_schedule="cosine"), "beta_schedule", "manifest.json"),
         (lambda m: m["graphs"]["vae_decoder"].update(file="missing.onnx"), "does not exist", "missing.onnx"),
         # the graph files exist, but the manifest disagrees with the actual ONNX signature
-        (lambda m: m["graphs"]["vae_encoder"]["inputs"]["sample"].update(shape=["batch", 3, 64, 64]),
-         "size 64 on axis 2, but resolution", "manifest.json"),
-        (lambda m: m["graphs"]["image_encoder"]["inputs"]["pixel_values"].update(shape=["batch", 3, 64, 64]),
-         "size 32 on axis 2", "image_encoder/model.onnx"),
-        (lambda m: m["graphs"]["vae_encoder"]["inputs"]["sample"].update(shape=["batch", 3, 32]),
-         "must be 4-D", "manifest.json"),
-        (lambda m: m["graphs"]["image_encoder"]["outputs"]["image_embeds"].update(shape=["batch", 1, 8]),
-         "has rank 2", "image_encoder/model.onnx"),
-        (lambda m: m["graphs"]["unet"]["inputs"]["timestep"].update(dtype="float32"), "element type int64",
-         "unet/model.onnx"),
-        (lambda m: m["graphs"]["image_encoder"]["outputs"].update(pooled={"shape": [1], "dtype": "float32"}),
-         "declares output 'pooled'", "image_encoder/model.onnx"),
+        (
+            lambda m: m["graphs"]["vae_encoder"]["inputs"]["sample"].update(shape=["batch", 3, 64, 64]),
+            "size 64 on axis 2, but resolution",
+            "manifest.json",
+        ),
+        (
+            lambda m: m["graphs"]["image_encoder"]["inputs"]["pixel_values"].update(shape=["batch", 3, 64, 64]),
+            "size 32 on axis 2",
+            "image_encoder/model.onnx",
+        ),
+        (
+            lambda m: m["graphs"]["vae_encoder"]["inputs"]["sample"].update(shape=["batch", 3, 32]),
+            "must be 4-D",
+            "manifest.json",
+        ),
+        (
+            lambda m: m["graphs"]["image_encoder"]["outputs"]["image_embeds"].update(shape=["batch", 1, 8]),
+            "has rank 2",
+            "image_encoder/model.onnx",
+        ),
+        (
+            lambda m: m["graphs"]["unet"]["inputs"]["timestep"].update(dtype="float32"),
+            "element type int64",
+            "unet/model.onnx",
+        ),
+        (
+            lambda m: m["graphs"]["image_encoder"]["outputs"].update(pooled={"shape": [1], "dtype": "float32"}),
+            "declares output 'pooled'",
+            "image_encoder/model.onnx",
+        ),
     ]
     for k, (edit, message, file) in enumerate(cases):
         d = _copy(oracles, tmp_path / f"case{k}")
@@ -310,8 +338,9 @@ def test_manifest_and_graph_errors_name_the_file(oracles, tmp_path):
 
     d = _copy(oracles, tmp_path / "renamed")  # wrong input name inside the graph
     _rename_graph_input(d / "vae_decoder" / "model.onnx", "latent_sample", "latents")
-    with pytest.raises(ModelError, match="declares input 'latent_sample' but the graph's inputs are \\['latents'\\]") \
-            as info:
+    with pytest.raises(
+        ModelError, match="declares input 'latent_sample' but the graph's inputs are \\['latents'\\]"
+    ) as info:
         load_models(d)
     assert info.value.path.endswith("vae_decoder/model.onnx")
 
@@ -336,8 +365,11 @@ def test_manifest_and_graph_errors_name_the_file(oracles, tmp_path):
     with pytest.raises(ModelError, match="controlnet_img2img"):
         ReferenceGenerator(d)
     with pytest.raises(ModelError, match="zero123"):
-        ScoreDistillation(oracles["cn_fused"], reference_image=np.ones((8, 8, 3)),
-                          reference_camera=Camera.look_at([0, 0, -4], [0, 0, 0], [0, 1, 0], 8, 8, 49.1))
+        ScoreDistillation(
+            oracles["cn_fused"],
+            reference_image=np.ones((8, 8, 3)),
+            reference_camera=Camera.look_at([0, 0, -4], [0, 0, 0], [0, 1, 0], 8, 8, 49.1),
+        )
 
 
 # ---------------------------------------------------------------------------------------------- SDS targets
@@ -350,8 +382,13 @@ def _front_camera(size=32):
 def test_sds_targets_are_the_oracle_image(oracles, name, scale):
     """x̂0 = k·c on the conditional branch, 0 on the zero unconditional one, so CFG gives scale·c: the decoded
     target is the colour (scale·(2q − 1) + 1)/2 for q = (0.6, 0.45, 0.5), whatever the render and timestep."""
-    sd = ScoreDistillation(oracles[name], reference_image=np.ones((20, 20, 3)), reference_camera=_front_camera(),
-                           guidance_scale=scale, seed=4)
+    sd = ScoreDistillation(
+        oracles[name],
+        reference_image=np.ones((20, 20, 3)),
+        reference_camera=_front_camera(),
+        guidance_scale=scale,
+        seed=4,
+    )
     rng = np.random.default_rng(2)
     renders = [rng.uniform(size=(24, 24, 3)).astype(np.float32) for _ in range(3)]
     cameras = Camera.orbit(3, [0, 0, 0], 4.0, [0, 1, 0], 24, 24, 49.1)
@@ -378,9 +415,16 @@ def test_sds_reference_latent_and_refinement(oracles):
     reference = np.stack([xx, yy, 0.5 * (xx + yy)], axis=-1).astype(np.float32)
     blocks = reference.reshape(8, 4, 8, 4, 3).mean(axis=(1, 3)).repeat(4, axis=0).repeat(4, axis=1)
     for refine in (0, 3):
-        sd = ScoreDistillation(oracles["zero123_ref"], reference_image=reference, reference_camera=_front_camera(),
-                               guidance_scale=1.0, refine_steps=refine, t_schedule="linear", total_iterations=10)
-        (target, weight), = sd.targets([np.zeros((32, 32, 3))], [_front_camera()], iteration=5)
+        sd = ScoreDistillation(
+            oracles["zero123_ref"],
+            reference_image=reference,
+            reference_camera=_front_camera(),
+            guidance_scale=1.0,
+            refine_steps=refine,
+            t_schedule="linear",
+            total_iterations=10,
+        )
+        ((target, weight),) = sd.targets([np.zeros((32, 32, 3))], [_front_camera()], iteration=5)
         np.testing.assert_allclose(target, blocks, atol=3e-4)
         t = SD.timestep_from_fraction(0.98 - 0.96 * 0.5)
         assert weight == pytest.approx(S.sds_weight(SD.alphas_cumprod[t], "sds"))
@@ -392,8 +436,9 @@ def test_relative_pose_and_conditioning(oracles):
     reference = Camera.orbit(1, center, 3.0, up, 32, 32, 49.1, elevation_degrees=20, start_azimuth_degrees=30)[0]
     polar, azimuth, radius = camera_pose(reference, center, up)
     assert (polar, azimuth, radius) == pytest.approx((70.0, 30.0, 3.0))
-    sd = ScoreDistillation(oracles["zero123"], reference_image=np.ones((32, 32, 3)), reference_camera=reference,
-                           center=center)
+    sd = ScoreDistillation(
+        oracles["zero123"], reference_image=np.ones((32, 32, 3)), reference_camera=reference, center=center
+    )
     np.testing.assert_allclose(sd.up, up, atol=1e-12)  # the world axis nearest the image-up direction
     view = Camera.orbit(1, center, 3.6, up, 32, 32, 49.1, elevation_degrees=-10, start_azimuth_degrees=120)[0]
     pose = sd.relative_pose(view)
@@ -448,8 +493,10 @@ def test_reference_generator_follows_the_sketch(oracles, name):
         half = ReferenceGenerator(oracles[name], steps=10, strength=0.8, controlnet_scale=0.5)
         half = half.generate(rendering, sketch)
         np.testing.assert_allclose(half.image[18, 22], 1 + 0.5 * (np.array([0.2, 0.3, 0.9]) - 1), atol=1e-4)
-    np.testing.assert_array_equal(reference_target(oracles[name], rendering, sketch, steps=10, strength=0.8,
-                                                   guidance_scale=3.0, seed=1), result.silhouette)
+    np.testing.assert_array_equal(
+        reference_target(oracles[name], rendering, sketch, steps=10, strength=0.8, guidance_scale=3.0, seed=1),
+        result.silhouette,
+    )
 
 
 def test_reference_errors(oracles, tmp_path):
@@ -467,8 +514,9 @@ def test_reference_errors(oracles, tmp_path):
 # ---------------------------------------------------------------------------------------------- the Deformer hook
 def _sphere_scene():
     sphere = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
-    splats = splats_from_mesh(sphere.vertices, sphere.faces, n=300, seed=1,
-                              colors=np.tile([0.8, 0.3, 0.2], (len(sphere.vertices), 1)))
+    splats = splats_from_mesh(
+        sphere.vertices, sphere.faces, n=300, seed=1, colors=np.tile([0.8, 0.3, 0.2], (len(sphere.vertices), 1))
+    )
     cage_mesh = trimesh.creation.icosphere(subdivisions=1, radius=1.4)
     camera = Camera.look_at([0, 0, -4.5], [0, 0, 0], [0, 1, 0], 32, 32, 49.1)
     return splats, Cage(cage_mesh.vertices, cage_mesh.faces), camera
@@ -479,8 +527,9 @@ def test_sds_loss_adds_the_image_target_term(oracles, device):
     splats, cage, camera = _sphere_scene()
     target = np.zeros((32, 32), np.float32)
     target[8:24, 8:24] = 1.0
-    sd = ScoreDistillation(oracles["zero123"], reference_image=np.ones((32, 32, 3)), reference_camera=camera,
-                           guidance_scale=1.0, seed=3)
+    sd = ScoreDistillation(
+        oracles["zero123"], reference_image=np.ones((32, 32, 3)), reference_camera=camera, guidance_scale=1.0, seed=3
+    )
     hook = SDSLoss(sd, weight=50.0, views=2, seed=5)
     weights = LossWeights(silhouette=1.0, rotation_smoothness=0.0, stretch=0.0, laplacian=0.0)
     plain = Deformer(splats, cage, camera, target, weights=weights, device=device)
@@ -496,8 +545,9 @@ def test_sds_loss_adds_the_image_target_term(oracles, device):
         np.testing.assert_allclose(image_target, np.broadcast_to([0.8, 0.3, 0.2], image_target.shape), atol=2e-4)
     assert expected > 1e-3
     np.testing.assert_allclose(guided.loss.numpy()[0] - plain.loss.numpy()[0], expected, rtol=1e-4)
-    assert [c.world_to_camera.tolist() for c in hook.sample_cameras(0)] == \
-        [c.world_to_camera.tolist() for c in hook.last_cameras]  # deterministic camera sampling
+    assert [c.world_to_camera.tolist() for c in hook.sample_cameras(0)] == [
+        c.world_to_camera.tolist() for c in hook.last_cameras
+    ]  # deterministic camera sampling
     assert all(abs(c.fov_y_degrees - 49.1) < 1e-9 and (c.width, c.height) == (32, 32) for c in hook.last_cameras)
 
 
@@ -517,8 +567,14 @@ def test_sds_pulls_the_deformation_towards_the_oracle(oracles):
             d.step()
         return d.current_alpha().sum(), d.render_deformed(Rasterizer(), camera=side).alpha.numpy().sum()
 
-    sd = ScoreDistillation(oracles["zero123"], reference_image=np.ones((32, 32, 3)), reference_camera=camera,
-                           guidance_scale=1.0, weighting="uniform", seed=0)
+    sd = ScoreDistillation(
+        oracles["zero123"],
+        reference_image=np.ones((32, 32, 3)),
+        reference_camera=camera,
+        guidance_scale=1.0,
+        weighting="uniform",
+        seed=0,
+    )
     hook = SDSLoss(sd, weight=2000.0, views=2, seed=1)
     front_plain, side_plain = run(None)
     front_sds, side_sds = run(hook)
@@ -558,8 +614,17 @@ def test_prepare_guidance(oracles):
     plain = prepare_guidance(splats, cage, camera, sketch, device="cpu")
     assert plain.extra_loss is None and not plain.reference.generated
     np.testing.assert_array_equal(plain.target, sketch)
-    setup = prepare_guidance(splats, cage, camera, sketch, reference_model=oracles["cn_fused"],
-                             sds_model=oracles["zero123"], sds_views=3, sds_weight=5.0, device="cpu")
+    setup = prepare_guidance(
+        splats,
+        cage,
+        camera,
+        sketch,
+        reference_model=oracles["cn_fused"],
+        sds_model=oracles["zero123"],
+        sds_views=3,
+        sds_weight=5.0,
+        device="cpu",
+    )
     assert setup.reference.generated and len(setup.messages) == 2
     iou = np.sum((setup.target > 0.5) & (sketch > 0.5)) / np.sum((setup.target > 0.5) | (sketch > 0.5))
     assert iou > 0.8  # the oracle ControlNet paints the sketch

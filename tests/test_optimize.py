@@ -66,8 +66,13 @@ def _few_splat_scene():
     smooth at small steps (few alpha-cutoff crossings), so plain central differences are meaningful."""
     rng = np.random.default_rng(5)
     n = 8
-    splats = GaussianSplats(rng.uniform(-0.5, 0.5, (n, 3)), np.tile([1.0, 0, 0, 0], (n, 1)),
-                            np.log(rng.uniform(0.15, 0.3, (n, 3))), np.full(n, 1.0), np.zeros((n, 1, 3)))
+    splats = GaussianSplats(
+        rng.uniform(-0.5, 0.5, (n, 3)),
+        np.tile([1.0, 0, 0, 0], (n, 1)),
+        np.log(rng.uniform(0.15, 0.3, (n, 3))),
+        np.full(n, 1.0),
+        np.zeros((n, 1, 3)),
+    )
     cage_mesh = trimesh.creation.icosphere(subdivisions=1, radius=1.6)
     camera = Camera.look_at([0, 0, -4], [0, 0, 0], [0, 1, 0], 32, 32, 45.0)
     y, x = np.mgrid[0:32, 0:32] + 0.5
@@ -113,8 +118,9 @@ def test_loss_gradient_matches_finite_differences(mode):
                 minus = loss()
                 estimates.append((plus - minus) / (2 * h))
             p.assign(base)
-            np.testing.assert_allclose(flat_grad[index], np.median(estimates), rtol=0.05,
-                                       atol=0.02 * np.abs(flat_grad).max())
+            np.testing.assert_allclose(
+                flat_grad[index], np.median(estimates), rtol=0.05, atol=0.02 * np.abs(flat_grad).max()
+            )
             checked += 1
     assert checked >= 3 and max(np.abs(g).max() for g in analytic) > 1e-3
 
@@ -146,8 +152,7 @@ def test_rest_target_keeps_rest_cage_and_run_is_deterministic(scene):
 def test_early_stop_on_plateau(scene):
     splats, cage, camera = scene
     target = render(splats, camera).alpha
-    result = Deformer(splats, cage, camera, target, device="cpu").run(400, patience=20, check_every=10,
-                                                                     progress=False)
+    result = Deformer(splats, cage, camera, target, device="cpu").run(400, patience=20, check_every=10, progress=False)
     assert result.metrics["iterations"] < 400
 
 

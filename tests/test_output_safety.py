@@ -191,8 +191,13 @@ def test_recovery_rolls_killed_runs_back_or_forward(tmp_path):
 def _run_killed(driver: str, tmp_path) -> subprocess.CompletedProcess:
     script = tmp_path / "driver.py"
     script.write_text(textwrap.dedent(driver))
-    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=600,
-                          env=dict(os.environ, PYTHONWARNINGS="ignore"))
+    proc = subprocess.run(
+        [sys.executable, str(script)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=dict(os.environ, PYTHONWARNINGS="ignore"),
+    )
     assert proc.returncode == -signal.SIGKILL, proc.stderr
     return proc
 
@@ -212,7 +217,8 @@ def test_convert_killed_mid_write_keeps_the_old_file(tmp_path):
     out = tmp_path / "out" / "scene.splat"
     out.parent.mkdir()
     out.write_bytes(b"the previous conversion")
-    _run_killed(f"""
+    _run_killed(
+        f"""
         import os, signal
         real_fsync = os.fsync
         def killed(fd):  # the new file is written in full, but not yet renamed over the target
@@ -220,7 +226,9 @@ def test_convert_killed_mid_write_keeps_the_old_file(tmp_path):
         os.fsync = killed
         from warpcage.cli import main
         main(["convert", {scene!r}, "--out", {str(out)!r}])
-    """, tmp_path)
+    """,
+        tmp_path,
+    )
     assert out.read_bytes() == b"the previous conversion"
     leftovers = [n for n in os.listdir(out.parent) if n != "scene.splat"]
     assert leftovers and all("warpcage-tmp" in n for n in leftovers)
@@ -255,18 +263,23 @@ def test_deform_killed_mid_output_leaves_no_mixed_folder(tmp_path, deform_inputs
         (out / name).write_bytes(b"previous run: " + name.encode())
     (out / "reference.png").write_bytes(b"previous guided run")
     previous = _listing(out)
-    hook = ("import warpcage.outputs as o\n        o.write_loss_plot = lambda *a, **k: os.kill(os.getpid(), signal.SIGKILL)"
-            if kill_in == "writing" else
-            "import warpcage.atomic_file as af\n        real = af._move_into_place\n        count = [0]\n"
-            "        def moving(*a):\n            count[0] += 1\n"
-            "            if count[0] == 4: os.kill(os.getpid(), signal.SIGKILL)\n            real(*a)\n"
-            "        af._move_into_place = moving")
-    _run_killed(f"""
+    hook = (
+        "import warpcage.outputs as o\n        o.write_loss_plot = lambda *a, **k: os.kill(os.getpid(), signal.SIGKILL)"
+        if kill_in == "writing"
+        else "import warpcage.atomic_file as af\n        real = af._move_into_place\n        count = [0]\n"
+        "        def moving(*a):\n            count[0] += 1\n"
+        "            if count[0] == 4: os.kill(os.getpid(), signal.SIGKILL)\n            real(*a)\n"
+        "        af._move_into_place = moving"
+    )
+    _run_killed(
+        f"""
         import os, signal
         {hook}
         from warpcage.cli import main
         main({[*deform_inputs, "--out", str(out)]!r})
-    """, tmp_path)
+    """,
+        tmp_path,
+    )
     visible = {k: v for k, v in _listing(out).items() if not k.startswith(".")}
     if kill_in == "writing":
         assert visible == previous  # not one file of the killed run is visible
@@ -303,7 +316,7 @@ def test_an_output_may_not_overwrite_a_usd_sublayer(tmp_path):
 
     splats = load_scene(_small_scene(tmp_path))
     save_scene(splats, tmp_path / "layer.usda")
-    (tmp_path / "shot.usda").write_text('#usda 1.0\n(\n    subLayers = [@./layer.usda@]\n)\n')
+    (tmp_path / "shot.usda").write_text("#usda 1.0\n(\n    subLayers = [@./layer.usda@]\n)\n")
     before = (tmp_path / "layer.usda").read_bytes()
     assert main(["convert", str(tmp_path / "shot.usda"), "--out", str(tmp_path / "layer.usda")]) == 1
     assert (tmp_path / "layer.usda").read_bytes() == before

@@ -13,9 +13,11 @@ import warpcage.guidance
 import warpcage.usd_io
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-PUBLIC = [(warpcage, name) for name in warpcage.__all__] + \
-         [(warpcage.usd_io, name) for name in warpcage.usd_io.__all__] + \
-         [(warpcage.guidance, name) for name in warpcage.guidance.__all__]
+PUBLIC = (
+    [(warpcage, name) for name in warpcage.__all__]
+    + [(warpcage.usd_io, name) for name in warpcage.usd_io.__all__]
+    + [(warpcage.guidance, name) for name in warpcage.guidance.__all__]
+)
 
 
 @pytest.mark.parametrize("module, name", PUBLIC, ids=[f"{m.__name__}.{n}" for m, n in PUBLIC])
@@ -24,16 +26,26 @@ def test_public_names_are_documented_and_typed(module, name):
     if not (inspect.isfunction(obj) or inspect.isclass(obj)):
         return  # constants
     assert inspect.getdoc(obj), f"{module.__name__}.{name} has no docstring"
-    functions = [obj] if inspect.isfunction(obj) else [
-        member for attr, member in vars(obj).items()
-        if inspect.isfunction(member) and (not attr.startswith("_") or attr == "__init__")]
+    functions = (
+        [obj]
+        if inspect.isfunction(obj)
+        else [
+            member
+            for attr, member in vars(obj).items()
+            if inspect.isfunction(member) and (not attr.startswith("_") or attr == "__init__")
+        ]
+    )
     for function in functions:
         if function.__name__ != "__init__":
             assert inspect.getdoc(function), f"{module.__name__}.{name}.{function.__name__} has no docstring"
         signature = inspect.signature(function)
-        untyped = [p for p in signature.parameters.values()
-                   if p.name not in ("self", "cls") and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)
-                   and p.annotation is inspect.Parameter.empty]
+        untyped = [
+            p
+            for p in signature.parameters.values()
+            if p.name not in ("self", "cls")
+            and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)
+            and p.annotation is inspect.Parameter.empty
+        ]
         assert not untyped, f"{module.__name__}.{name}.{function.__name__}: untyped {[p.name for p in untyped]}"
 
 
@@ -49,8 +61,11 @@ def _imports(path: pathlib.Path) -> set[str]:
 
 
 def test_stack_boundaries():
-    sources = [p for folder in ("warpcage", "kernels", "usd_io", "examples", "tests", "bench")
-               for p in (ROOT / folder).rglob("*.py")]
+    sources = [
+        p
+        for folder in ("warpcage", "kernels", "usd_io", "examples", "tests", "bench")
+        for p in (ROOT / folder).rglob("*.py")
+    ]
     assert sources
     for path in sources:
         imported = _imports(path)

@@ -55,8 +55,9 @@ def device_inputs(host: dict, device, requires_grad=False):
 
 
 def reference(host: dict, cam: Camera, degree: int, background=BACKGROUND, decisions=None):
-    return rasterize_ref(host["means"], host["covs"], host["opacities"], host["sh"], cam, degree, background,
-                         decisions=decisions)
+    return rasterize_ref(
+        host["means"], host["covs"], host["opacities"], host["sh"], cam, degree, background, decisions=decisions
+    )
 
 
 def assert_images_close(out, ref, atol=2e-5):
@@ -100,8 +101,12 @@ def test_sh_degrees(device, degree, k):
 
 def test_empty_scene_gives_background(device):
     cam = camera(20, 18)
-    empty = {"means": np.zeros((0, 3)), "covs": np.zeros((0, 3, 3)), "opacities": np.zeros(0),
-             "sh": np.zeros((0, 4, 3))}
+    empty = {
+        "means": np.zeros((0, 3)),
+        "covs": np.zeros((0, 3, 3)),
+        "opacities": np.zeros(0),
+        "sh": np.zeros((0, 4, 3)),
+    }
     arrays = device_inputs(empty, device, requires_grad=True)
     tape = wp.Tape()
     with tape:
@@ -115,8 +120,12 @@ def test_empty_scene_gives_background(device):
 
 
 def test_single_splat(device):
-    host = {"means": np.array([[0.05, -0.1, 0.3]]), "covs": np.diag([0.04, 0.01, 0.02])[None],
-            "opacities": np.array([0.8]), "sh": np.array([[[0.3, -0.2, 0.1]]])}
+    host = {
+        "means": np.array([[0.05, -0.1, 0.3]]),
+        "covs": np.diag([0.04, 0.01, 0.02])[None],
+        "opacities": np.array([0.8]),
+        "sh": np.array([[[0.3, -0.2, 0.1]]]),
+    }
     cam = camera(33, 27)
     out = rasterize(*device_inputs(host, device), cam, sh_degree=0, background=BACKGROUND)
     ref, _ = reference(host, cam, 0)
@@ -125,8 +134,12 @@ def test_single_splat(device):
 
 
 def test_background_fills_uncovered_pixels(device):
-    host = {"means": np.array([[0.0, 0.0, 0.0]]), "covs": (np.eye(3) * 1e-4)[None],
-            "opacities": np.array([0.9]), "sh": np.zeros((1, 1, 3))}
+    host = {
+        "means": np.array([[0.0, 0.0, 0.0]]),
+        "covs": (np.eye(3) * 1e-4)[None],
+        "opacities": np.array([0.9]),
+        "sh": np.zeros((1, 1, 3)),
+    }
     cam = camera(48, 20)
     img = rasterize(*device_inputs(host, device), cam, sh_degree=0, background=(0.2, 0.5, 0.7)).numpy()
     far = img.alpha == 0.0
@@ -138,9 +151,12 @@ def test_background_fills_uncovered_pixels(device):
 def test_opaque_stack_clamps_alpha_and_stops_early(device):
     """Opaque splats piled along the view axis: α clamps at 0.999 and T drops below 1e-4."""
     n = 8
-    host = {"means": np.stack([np.zeros(n), np.zeros(n), np.linspace(-1.0, 1.0, n)], axis=1),
-            "covs": np.repeat((np.eye(3) * 0.3**2)[None], n, axis=0),
-            "opacities": np.full(n, 0.9999), "sh": np.random.default_rng(3).normal(size=(n, 1, 3)) * 0.3}
+    host = {
+        "means": np.stack([np.zeros(n), np.zeros(n), np.linspace(-1.0, 1.0, n)], axis=1),
+        "covs": np.repeat((np.eye(3) * 0.3**2)[None], n, axis=0),
+        "opacities": np.full(n, 0.9999),
+        "sh": np.random.default_rng(3).normal(size=(n, 1, 3)) * 0.3,
+    }
     cam = camera(25, 25, eye=(0.0, 0.0, -4.0))  # odd size: the splats' centres fall on a pixel centre
     out = rasterize(*device_inputs(host, device), cam, sh_degree=0, background=BACKGROUND)
     ref, decisions = reference(host, cam, 0)
@@ -163,17 +179,17 @@ def test_degenerate_and_out_of_view_splats_are_safe(device):
         return rot.T @ np.asarray(cam_point, float) + eye
 
     special_means = [
-        world([0.0, 0.0, -1.0]),   # behind the camera
+        world([0.0, 0.0, -1.0]),  # behind the camera
         world([0.0, 0.0, 0.005]),  # in front of the camera but before the near plane
         world([0.01, 0.0, 0.03]),  # just past the near plane: enormous footprint, larger than the image
-        world([50.0, 0.0, 3.0]),   # far outside the image
-        world([0.0, 0.0, 2.0]),    # zero opacity
-        world([0.2, 0.1, 3.5]),    # zero covariance (becomes the 0.3 px² low-pass blob)
-        world([-0.3, 0.2, 3.8]),   # rank-1 covariance
-        world([0.1, -0.1, 4.0]),   # NaN covariance
-        world([0.0, 0.3, 3.0]),    # negative definite covariance
-        eye,                       # at the camera centre
-        world([0.0, 0.0, 6.0]),    # huge splat, covers every tile
+        world([50.0, 0.0, 3.0]),  # far outside the image
+        world([0.0, 0.0, 2.0]),  # zero opacity
+        world([0.2, 0.1, 3.5]),  # zero covariance (becomes the 0.3 px² low-pass blob)
+        world([-0.3, 0.2, 3.8]),  # rank-1 covariance
+        world([0.1, -0.1, 4.0]),  # NaN covariance
+        world([0.0, 0.3, 3.0]),  # negative definite covariance
+        eye,  # at the camera centre
+        world([0.0, 0.0, 6.0]),  # huge splat, covers every tile
     ]
     m = len(special_means)
     covs = np.repeat((np.eye(3) * 0.05**2)[None], m, axis=0)
@@ -197,9 +213,13 @@ def test_degenerate_and_out_of_view_splats_are_safe(device):
     tape = wp.Tape()
     with tape:
         out = rasterize(*arrays, cam, sh_degree=1, background=BACKGROUND)
-    tape.backward(grads={out.rgb: wp.ones((h, w), dtype=wp.vec3, device=device),
-                         out.alpha: wp.ones((h, w), dtype=float, device=device),
-                         out.depth: wp.ones((h, w), dtype=float, device=device)})
+    tape.backward(
+        grads={
+            out.rgb: wp.ones((h, w), dtype=wp.vec3, device=device),
+            out.alpha: wp.ones((h, w), dtype=float, device=device),
+            out.depth: wp.ones((h, w), dtype=float, device=device),
+        }
+    )
     img = out.numpy()
     for image in (img.rgb, img.alpha, img.depth):
         assert np.all(np.isfinite(image))
@@ -240,8 +260,10 @@ def _check_gradients(host, grads, cam, degree, weights, rng, *, directions=3, en
         for probe in probes:
             plus = dict(host, **{name: value + step * probe})
             minus = dict(host, **{name: value - step * probe})
-            fd = (_frozen_loss(plus, cam, degree, decisions, weights)
-                  - _frozen_loss(minus, cam, degree, decisions, weights)) / (2 * step)
+            fd = (
+                _frozen_loss(plus, cam, degree, decisions, weights)
+                - _frozen_loss(minus, cam, degree, decisions, weights)
+            ) / (2 * step)
             analytic = float((grad * probe).sum())
             scale = np.abs(grad).max() * np.abs(probe).sum() + 1e-12
             # float32 accumulation error scales with the largest gradient entries, hence the absolute term
@@ -262,10 +284,18 @@ def test_gradients_match_finite_differences(device, outputs):
     with tape:
         out = rasterize(*arrays, cam, sh_degree=3, background=BACKGROUND)
     dtype = {"rgb": wp.vec3, "alpha": wp.float32, "depth": wp.float32}
-    tape.backward(grads={getattr(out, key): wp.array(weights[key].astype(np.float32), dtype=dtype[key], device=device)
-                         for key in outputs})
-    grads = {"means": arrays[0].grad.numpy().astype(np.float64), "covs": arrays[1].grad.numpy().astype(np.float64),
-             "opacities": arrays[2].grad.numpy().astype(np.float64), "sh": arrays[3].grad.numpy().astype(np.float64)}
+    tape.backward(
+        grads={
+            getattr(out, key): wp.array(weights[key].astype(np.float32), dtype=dtype[key], device=device)
+            for key in outputs
+        }
+    )
+    grads = {
+        "means": arrays[0].grad.numpy().astype(np.float64),
+        "covs": arrays[1].grad.numpy().astype(np.float64),
+        "opacities": arrays[2].grad.numpy().astype(np.float64),
+        "sh": arrays[3].grad.numpy().astype(np.float64),
+    }
     for key in ("means", "covs", "opacities"):
         assert np.abs(grads[key]).max() > 0.0
     _check_gradients(host, grads, cam, 3, weights, rng)
@@ -276,26 +306,38 @@ def test_gradients_with_clamped_alpha_and_early_stop(device):
     rng = np.random.default_rng(6)
     lateral = rng.uniform(-0.2, 0.2, (n, 2))
     lateral[::2] = 0.0  # on the optical axis, which hits a pixel centre of the odd-sized image: α clamps
-    host = {"means": np.concatenate([lateral, np.linspace(-1.0, 1.0, n)[:, None]], axis=1),
-            "covs": np.repeat((np.eye(3) * 0.35**2)[None], n, axis=0) + np.diag([0.01, -0.005, 0.0])[None],
-            "opacities": np.array([0.9999, 0.99, 0.9995, 0.98, 0.9999, 0.97]),
-            "sh": rng.normal(size=(n, 4, 3)) * 0.3}
+    host = {
+        "means": np.concatenate([lateral, np.linspace(-1.0, 1.0, n)[:, None]], axis=1),
+        "covs": np.repeat((np.eye(3) * 0.35**2)[None], n, axis=0) + np.diag([0.01, -0.005, 0.0])[None],
+        "opacities": np.array([0.9999, 0.99, 0.9995, 0.98, 0.9999, 0.97]),
+        "sh": rng.normal(size=(n, 4, 3)) * 0.3,
+    }
     cam = camera(25, 21, eye=(0.0, 0.0, -4.0))
-    weights = {"rgb": rng.normal(size=(21, 25, 3)), "alpha": rng.normal(size=(21, 25)),
-               "depth": rng.normal(size=(21, 25))}
+    weights = {
+        "rgb": rng.normal(size=(21, 25, 3)),
+        "alpha": rng.normal(size=(21, 25)),
+        "depth": rng.normal(size=(21, 25)),
+    }
     _, decisions = reference(host, cam, 1)
     assert decisions.alpha_clamped.any() and (decisions.included.sum(axis=1) < n).any()
     arrays = device_inputs(host, device, requires_grad=True)
     tape = wp.Tape()
     with tape:
         out = rasterize(*arrays, cam, sh_degree=1, background=BACKGROUND)
-    tape.backward(grads={out.rgb: wp.array(weights["rgb"].astype(np.float32), dtype=wp.vec3, device=device),
-                         out.alpha: wp.array(weights["alpha"].astype(np.float32), device=device),
-                         out.depth: wp.array(weights["depth"].astype(np.float32), device=device)})
-    grads = {"means": arrays[0].grad.numpy(), "covs": arrays[1].grad.numpy(), "opacities": arrays[2].grad.numpy(),
-             "sh": arrays[3].grad.numpy()}
-    _check_gradients(host, {k: v.astype(np.float64) for k, v in grads.items()}, cam, 1, weights, rng,
-                     rtol=3e-4)
+    tape.backward(
+        grads={
+            out.rgb: wp.array(weights["rgb"].astype(np.float32), dtype=wp.vec3, device=device),
+            out.alpha: wp.array(weights["alpha"].astype(np.float32), device=device),
+            out.depth: wp.array(weights["depth"].astype(np.float32), device=device),
+        }
+    )
+    grads = {
+        "means": arrays[0].grad.numpy(),
+        "covs": arrays[1].grad.numpy(),
+        "opacities": arrays[2].grad.numpy(),
+        "sh": arrays[3].grad.numpy(),
+    }
+    _check_gradients(host, {k: v.astype(np.float64) for k, v in grads.items()}, cam, 1, weights, rng, rtol=3e-4)
 
 
 @wp.kernel
@@ -319,8 +361,9 @@ def test_scalar_loss_from_taped_kernel(device):
             out = rasterize(*arrays, cam, sh_degree=2)
             if use_loss_kernel:
                 loss = wp.zeros(1, dtype=float, device=device, requires_grad=True)
-                wp.launch(weighted_sum_kernel, dim=(22, 30), inputs=[out.rgb, weights_wp], outputs=[loss],
-                          device=device)
+                wp.launch(
+                    weighted_sum_kernel, dim=(22, 30), inputs=[out.rgb, weights_wp], outputs=[loss], device=device
+                )
         if use_loss_kernel:
             tape.backward(loss)
             np.testing.assert_allclose(loss.numpy()[0], (out.numpy().rgb * weights).sum(), rtol=1e-4)
@@ -341,8 +384,9 @@ def test_scalar_loss_from_taped_kernel(device):
 def _smooth_targets(height: int, width: int) -> dict:
     """Low-frequency target images (not renders, not binary) for a smooth loss."""
     y, x = np.meshgrid((np.arange(height) + 0.5) / height, (np.arange(width) + 0.5) / width, indexing="ij")
-    rgb = np.stack([0.5 + 0.3 * np.sin(2 * np.pi * x + c) * np.cos(np.pi * y + 2 * c) for c in (0.0, 1.0, 2.0)],
-                   axis=-1)
+    rgb = np.stack(
+        [0.5 + 0.3 * np.sin(2 * np.pi * x + c) * np.cos(np.pi * y + 2 * c) for c in (0.0, 1.0, 2.0)], axis=-1
+    )
     alpha = 0.4 + 0.3 * np.cos(2 * np.pi * (x - 0.3)) * np.sin(np.pi * y + 0.5)
     return {"rgb": rgb, "alpha": alpha, "depth": 4.0 * alpha}
 
@@ -358,9 +402,13 @@ def _smooth_loss(img, targets) -> tuple[float, dict]:
 
 
 def _same_decisions(a, b) -> bool:
-    return (np.array_equal(a.visible, b.visible) and np.array_equal(a.order, b.order)
-            and np.array_equal(a.included, b.included) and np.array_equal(a.alpha_clamped, b.alpha_clamped)
-            and np.array_equal(a.color_clamped, b.color_clamped))
+    return (
+        np.array_equal(a.visible, b.visible)
+        and np.array_equal(a.order, b.order)
+        and np.array_equal(a.included, b.included)
+        and np.array_equal(a.alpha_clamped, b.alpha_clamped)
+        and np.array_equal(a.color_clamped, b.color_clamped)
+    )
 
 
 def _smooth_scene() -> dict:
@@ -369,10 +417,12 @@ def _smooth_scene() -> dict:
     Jacobian is clamped)."""
     rng = np.random.default_rng(21)
     host = host_inputs(random_splats(rng, 4, degree=1, spread=0.45, scale=(0.12, 0.25), logit=(0.5, 1.5)))
-    scene = {"means": np.concatenate([host["means"], [[3.6, 0.3, 0.5]]]),
-             "covs": np.concatenate([host["covs"], (np.eye(3) * 0.9**2 + np.diag([0.0, 0.1, -0.2]))[None]]),
-             "opacities": np.concatenate([host["opacities"], [0.8]]),
-             "sh": np.concatenate([host["sh"], rng.normal(size=(1, 4, 3)) * 0.2])}
+    scene = {
+        "means": np.concatenate([host["means"], [[3.6, 0.3, 0.5]]]),
+        "covs": np.concatenate([host["covs"], (np.eye(3) * 0.9**2 + np.diag([0.0, 0.1, -0.2]))[None]]),
+        "opacities": np.concatenate([host["opacities"], [0.8]]),
+        "sh": np.concatenate([host["sh"], rng.normal(size=(1, 4, 3)) * 0.2]),
+    }
     return {key: value.astype(np.float32).astype(np.float64) for key, value in scene.items()}
 
 
@@ -384,7 +434,7 @@ def test_gradients_match_finite_differences_of_the_forward(device):
     degree = 1
     targets = _smooth_targets(cam.height, cam.width)
     proj = project_ref(host["means"], host["covs"], cam)
-    cam_x = (host["means"] @ cam.rotation.T + cam.translation)
+    cam_x = host["means"] @ cam.rotation.T + cam.translation
     assert cam_x[4, 0] / cam_x[4, 2] > 0.65 * cam.width / cam.fx and proj["mean2d"][4, 0] > cam.width  # clamped
     assert min_threshold_margin(host["means"], host["covs"], host["opacities"], cam) > 1e-3
 
@@ -395,8 +445,12 @@ def test_gradients_match_finite_differences_of_the_forward(device):
     assert (out.tile_counts.numpy() > 0).all()
     _, adjoints = _smooth_loss(out.numpy(), targets)
     dtype = {"rgb": wp.vec3, "alpha": wp.float32, "depth": wp.float32}
-    tape.backward(grads={getattr(out, key): wp.array(adjoints[key].astype(np.float32), dtype=dtype[key],
-                                                     device=device) for key in adjoints})
+    tape.backward(
+        grads={
+            getattr(out, key): wp.array(adjoints[key].astype(np.float32), dtype=dtype[key], device=device)
+            for key in adjoints
+        }
+    )
     grads = dict(zip(("means", "covs", "opacities", "sh"), (a.grad.numpy().astype(np.float64) for a in arrays)))
     _, decisions = reference(host, cam, degree)
     assert 1.0 - out.numpy().alpha.max() > 1e-3 and not decisions.alpha_clamped.any()
@@ -438,8 +492,12 @@ def test_silhouette_gradient_of_one_splat_matches_forward_differences(device):
     rng = np.random.default_rng(0)
     mean = rng.normal(size=(1, 3)) * 0.1
     factor = rng.normal(size=(1, 3, 3)) * 0.15
-    host = {"means": mean, "covs": (factor @ factor.transpose(0, 2, 1) + 1e-4 * np.eye(3)).astype(np.float32)
-            .astype(np.float64), "opacities": np.array([0.9]), "sh": np.full((1, 1, 3), 0.5)}
+    host = {
+        "means": mean,
+        "covs": (factor @ factor.transpose(0, 2, 1) + 1e-4 * np.eye(3)).astype(np.float32).astype(np.float64),
+        "opacities": np.array([0.9]),
+        "sh": np.full((1, 1, 3), 0.5),
+    }
     target = (rng.random((40, 40)) > 0.5).astype(np.float32)
     target_wp = wp.array(target, device=device)
     arrays = device_inputs(host, device, requires_grad=True)
@@ -447,8 +505,13 @@ def test_silhouette_gradient_of_one_splat_matches_forward_differences(device):
     tape = wp.Tape()
     with tape:
         out = rasterize(*arrays, cam, sh_degree=0)
-        wp.launch(losses.silhouette_loss_kernel, dim=out.alpha.shape, inputs=[out.alpha, target_wp, 1.0],
-                  outputs=[loss], device=device)
+        wp.launch(
+            losses.silhouette_loss_kernel,
+            dim=out.alpha.shape,
+            inputs=[out.alpha, target_wp, 1.0],
+            outputs=[loss],
+            device=device,
+        )
     tape.backward(loss)
     grad = arrays[0].grad.numpy()[0].astype(np.float64)
     _, decisions = reference(host, cam, 0)
@@ -473,13 +536,13 @@ def test_rigid_motion_of_scene_and_camera_leaves_image_unchanged(device):
     axis_angle = rng.normal(size=4)
     rot = quat_wxyz_to_matrix((axis_angle / np.linalg.norm(axis_angle))[None])[0]
     shift = np.array([0.7, -1.2, 2.5])
-    moved = dict(host, means=host["means"] @ rot.T + shift,
-                 covs=np.einsum("ij,njk,lk->nil", rot, host["covs"], rot))
+    moved = dict(host, means=host["means"] @ rot.T + shift, covs=np.einsum("ij,njk,lk->nil", rot, host["covs"], rot))
     motion = np.eye(4)
     motion[:3, :3] = rot
     motion[:3, 3] = shift
-    moved_cam = Camera(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy,
-                       cam.world_to_camera @ np.linalg.inv(motion))
+    moved_cam = Camera(
+        cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, cam.world_to_camera @ np.linalg.inv(motion)
+    )
     a = rasterize(*device_inputs(host, device), cam, sh_degree=0, background=BACKGROUND).numpy()
     b = rasterize(*device_inputs(moved, device), moved_cam, sh_degree=0, background=BACKGROUND).numpy()
     assert a.alpha.max() > 0.5
@@ -528,8 +591,12 @@ def test_sync_free_mode_reports_overflow_and_recovers(device):
         tape = wp.Tape()
         with tape:
             out = render_fn(*arrays, cam, sh_degree=3, background=BACKGROUND)
-        tape.backward(grads={out.alpha: wp.ones((32, 40), dtype=float, device=device),
-                             out.rgb: wp.ones((32, 40), dtype=wp.vec3, device=device)})
+        tape.backward(
+            grads={
+                out.alpha: wp.ones((32, 40), dtype=float, device=device),
+                out.rgb: wp.ones((32, 40), dtype=wp.vec3, device=device),
+            }
+        )
         grads.append([a.grad.numpy() for a in arrays])
     for sync_free_grad, default_grad in zip(*grads):
         assert np.abs(default_grad).max() > 0.0

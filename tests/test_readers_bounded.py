@@ -131,9 +131,11 @@ def nesting(value) -> int:
 
 json_values = st.recursive(
     st.one_of(st.none(), st.booleans(), st.integers(-5, 5), st.text(alphabet='ab"\\[]{}é\n', max_size=6)),
-    lambda children: st.one_of(st.lists(children, max_size=3),
-                               st.dictionaries(st.text(alphabet='k"\\[{', max_size=3), children, max_size=3)),
-    max_leaves=12)
+    lambda children: st.one_of(
+        st.lists(children, max_size=3), st.dictionaries(st.text(alphabet='k"\\[{', max_size=3), children, max_size=3)
+    ),
+    max_leaves=12,
+)
 
 
 @settings(max_examples=150, deadline=None)
@@ -153,7 +155,7 @@ def test_deep_json_is_a_limit_error_before_the_parser_recurses():
     for text in ("[" * 200_000, '{"a":' * 50_000 + "1" + "}" * 50_000, "[\n" * 100):
         with pytest.raises(LimitError, match=r"f\.json: polyline JSON nesting depth \(at line \d+ column \d+\)"):
             parse_json(text.encode(), path="f.json", what="polyline JSON", error=SketchError)
-    shallow_but_bracketed = json.dumps({"a": "[" * 10_000, "b": ["\\\"[[[", "]]]"]}).encode()
+    shallow_but_bracketed = json.dumps({"a": "[" * 10_000, "b": ['\\"[[[', "]]]"]}).encode()
     assert parse_json(shallow_but_bracketed, path="f.json", what="x")["a"] == "[" * 10_000
     with limits_overridden(max_nesting_depth=3):
         assert parse_json(b"[[[1]]]", path="f", what="x") == [[[1]]]
@@ -161,13 +163,21 @@ def test_deep_json_is_a_limit_error_before_the_parser_recurses():
             parse_json(b"[[[[1]]]]", path="f", what="x")
 
 
-@pytest.mark.parametrize("text, match", [
-    (b'{"a": NaN}', "NaN is not a number"), (b"[Infinity]", "Infinity"), (b"[-Infinity]", "Infinity"),
-    (b"[1e999]", "overflows to infinity"), (b"[-1e400]", "overflows to infinity"),
-    (b"[" + b"1" * 5000 + b"]", "digits"), (b'{"a": [1, 2', r"line 1 column 12"),
-    (b"\xef\xbb\xbf\xff{}", "not UTF-8 text"), (b'{"a": "\xe9"}', r"not UTF-8 text \(invalid byte 0xe9 at line 1"),
-    (b"", "Expecting value"),
-])
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        (b'{"a": NaN}', "NaN is not a number"),
+        (b"[Infinity]", "Infinity"),
+        (b"[-Infinity]", "Infinity"),
+        (b"[1e999]", "overflows to infinity"),
+        (b"[-1e400]", "overflows to infinity"),
+        (b"[" + b"1" * 5000 + b"]", "digits"),
+        (b'{"a": [1, 2', r"line 1 column 12"),
+        (b"\xef\xbb\xbf\xff{}", "not UTF-8 text"),
+        (b'{"a": "\xe9"}', r"not UTF-8 text \(invalid byte 0xe9 at line 1"),
+        (b"", "Expecting value"),
+    ],
+)
 def test_invalid_json_is_the_callers_error_naming_the_file(text, match):
     with pytest.raises(CameraError, match=match) as info:
         parse_json(text, path="cam.json", what="camera file", error=CameraError)
@@ -201,9 +211,11 @@ def test_read_json_checks_the_size_and_file_type_before_reading(tmp_path):
 # ============================================================================================ image sketches
 def test_declared_image_size_is_checked_before_decoding(tmp_path):
     """A PNG declaring 60000² pixels is refused from its header: no decoding, no allocation."""
-    for size, match in (((20_000, 100), r"sketch image width in pixels: 20,000 .*max_image_side"),
-                        ((9_000, 9_000), r"sketch image pixels: 81,000,000 .*max_image_pixels"),
-                        ((60_000, 60_000), r"sketch image pixels: more than .* max_image_pixels")):
+    for size, match in (
+        ((20_000, 100), r"sketch image width in pixels: 20,000 .*max_image_side"),
+        ((9_000, 9_000), r"sketch image pixels: 81,000,000 .*max_image_pixels"),
+        ((60_000, 60_000), r"sketch image pixels: more than .* max_image_pixels"),
+    ):
         path = write(tmp_path, "bomb.png", png_declaring(*size))
         with traced() as peak:
             with pytest.raises(LimitError, match="bomb.png: " + match):
@@ -229,10 +241,19 @@ def test_images_in_formats_outside_the_list_are_refused(tmp_path):
         load_sketch(write(tmp_path, "drawing.eps", eps), 16, 12)
 
 
-@pytest.mark.parametrize("size, error", [((0, 5), SketchError), ((True, 5), SketchError), ((5.0, 5), SketchError),
-                                          (("5", 5), SketchError), ((1e300, 5), SketchError),
-                                          ((100_000, 5), LimitError), ((10**30, 5), LimitError),
-                                          ((9000, 9000), LimitError)])
+@pytest.mark.parametrize(
+    "size, error",
+    [
+        ((0, 5), SketchError),
+        ((True, 5), SketchError),
+        ((5.0, 5), SketchError),
+        (("5", 5), SketchError),
+        ((1e300, 5), SketchError),
+        ((100_000, 5), LimitError),
+        ((10**30, 5), LimitError),
+        ((9000, 9000), LimitError),
+    ],
+)
 def test_requested_size_is_a_positive_int_within_limits(tmp_path, size, error):
     mask = np.zeros((8, 8))
     mask[2:6, 2:6] = 1
@@ -266,12 +287,18 @@ def test_polyline_vertex_count_and_depth_are_limited(tmp_path):
         load_sketch(deep, 16, 12)
 
 
-@pytest.mark.parametrize("loops, match", [
-    ([[[1, 1], [5, "2"], [3, 4]]], r"loops\[0\] must be a list of \[x, y\] number pairs"),
-    ([[[1, 1], [5, None], [3, 4]]], "number pairs"), ([[[1, 1], [5, [2]], [3, 4]]], "number pairs"),
-    ([[[1, 1], [5, 10**30], [3, 4]]], "number pairs"), ([[[1, 1], [5, 1e300], [3, 4]]], "beyond"),
-    (["abc"], r"loops\[0\] is not a list"), ([{"x": 1}], "is not a list"),
-])
+@pytest.mark.parametrize(
+    "loops, match",
+    [
+        ([[[1, 1], [5, "2"], [3, 4]]], r"loops\[0\] must be a list of \[x, y\] number pairs"),
+        ([[[1, 1], [5, None], [3, 4]]], "number pairs"),
+        ([[[1, 1], [5, [2]], [3, 4]]], "number pairs"),
+        ([[[1, 1], [5, 10**30], [3, 4]]], "number pairs"),
+        ([[[1, 1], [5, 1e300], [3, 4]]], "beyond"),
+        (["abc"], r"loops\[0\] is not a list"),
+        ([{"x": 1}], "is not a list"),
+    ],
+)
 def test_polyline_fields_of_the_wrong_type_name_the_loop(tmp_path, loops, match):
     path = write(tmp_path, "p.json", json.dumps({"width": 16, "height": 12, "loops": loops}))
     with pytest.raises(SketchError, match=match) as info:
@@ -289,13 +316,16 @@ def test_deep_svg_groups_are_a_limit_error_not_a_recursion(tmp_path, depth):
     assert load_sketch(nested, 32, 24).sum() == pytest.approx(24 * 16 / 2, rel=1e-9)
 
 
-@pytest.mark.parametrize("prolog, match", [
-    ('<!DOCTYPE svg [<!ENTITY a "lol"><!ENTITY b "&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;">]>', "entity declarations"),
-    ('<!DOCTYPE svg [<!ENTITY x SYSTEM "file:///etc/passwd">]>', "entity declarations"),
-    ('<!DOCTYPE svg [<!ELEMENT svg ANY>]>', "internal subset"),
-    ('<?xml version="1.0" encoding="x-foo"?>', "unsupported XML encoding 'x-foo'"),
-    ('<?xml version="1.0" encoding="UTF-7"?>', "unsupported XML encoding 'utf-7'"),
-])
+@pytest.mark.parametrize(
+    "prolog, match",
+    [
+        ('<!DOCTYPE svg [<!ENTITY a "lol"><!ENTITY b "&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;">]>', "entity declarations"),
+        ('<!DOCTYPE svg [<!ENTITY x SYSTEM "file:///etc/passwd">]>', "entity declarations"),
+        ("<!DOCTYPE svg [<!ELEMENT svg ANY>]>", "internal subset"),
+        ('<?xml version="1.0" encoding="x-foo"?>', "unsupported XML encoding 'x-foo'"),
+        ('<?xml version="1.0" encoding="UTF-7"?>', "unsupported XML encoding 'utf-7'"),
+    ],
+)
 def test_dtds_entities_and_unknown_encodings_are_refused(tmp_path, prolog, match):
     body = "<text>&a;</text>" if "ENTITY a" in prolog else ""
     path = write(tmp_path, "s.svg", prolog + SVG_HEAD + body + TRIANGLE + "</svg>")
@@ -306,39 +336,58 @@ def test_dtds_entities_and_unknown_encodings_are_refused(tmp_path, prolog, match
 
 
 def test_harmless_doctype_and_declared_encodings_are_read(tmp_path):
-    doctype = ('<?xml version="1.0" standalone="no"?><!DOCTYPE svg PUBLIC "-//W3C//DTD SVG 1.1//EN" '
-               '"http://www.w3.org/Graphics/SVG/1.1/DTD/svg11.dtd">')
+    doctype = (
+        '<?xml version="1.0" standalone="no"?><!DOCTYPE svg PUBLIC "-//W3C//DTD SVG 1.1//EN" '
+        '"http://www.w3.org/Graphics/SVG/1.1/DTD/svg11.dtd">'
+    )
     expected = load_sketch(write(tmp_path, "plain.svg", SVG_HEAD + TRIANGLE + "</svg>"), 32, 24)
-    np.testing.assert_array_equal(load_sketch(write(tmp_path, "d.svg", doctype + SVG_HEAD + TRIANGLE + "</svg>"),
-                                              32, 24), expected)
-    latin = ('<?xml version="1.0" encoding="ISO-8859-1"?>' + SVG_HEAD + "<!-- café -->" + TRIANGLE + "</svg>")
+    np.testing.assert_array_equal(
+        load_sketch(write(tmp_path, "d.svg", doctype + SVG_HEAD + TRIANGLE + "</svg>"), 32, 24), expected
+    )
+    latin = '<?xml version="1.0" encoding="ISO-8859-1"?>' + SVG_HEAD + "<!-- café -->" + TRIANGLE + "</svg>"
     np.testing.assert_array_equal(load_sketch(write(tmp_path, "l.svg", latin.encode("latin-1")), 32, 24), expected)
     utf16 = (SVG_HEAD + "<!-- ça -->" + TRIANGLE + "</svg>").encode("utf-16")
     np.testing.assert_array_equal(load_sketch(write(tmp_path, "u.svg", utf16), 32, 24), expected)
     with pytest.raises(SketchError, match="not valid latin-1|not valid utf-8"):
-        load_sketch(write(tmp_path, "bad.svg", SVG_HEAD.encode() + b"\xff\xfe" + TRIANGLE.encode() + b"</svg>"),
-                    32, 24)
+        load_sketch(write(tmp_path, "bad.svg", SVG_HEAD.encode() + b"\xff\xfe" + TRIANGLE.encode() + b"</svg>"), 32, 24)
 
 
-@pytest.mark.parametrize("body", [
-    '<path d="M 1e999 4 L 28 4 L 16 20 Z"/>', '<path d="M 4 4 L 28 4 L 16 1e308 Z"/>',
-    '<circle cx="5" cy="5" r="1e999"/>', '<rect x="1" y="1" width="1e400" height="3"/>',
-    '<polygon points="4,4 28,4 16,1e999"/>', '<g transform="scale(1e999)">' + TRIANGLE + "</g>",
-    '<g transform="matrix(1e12 0 0 1e12 0 0)"><g transform="scale(1e12)">' + TRIANGLE + "</g></g>",
-    '<g transform="rotate(1e300)">' + TRIANGLE + "</g>",
-    '<path d="M 4 4 L 28 4 A 1e12 1e-300 0 1 1 16 20 Z"/>',
-    '<path d="M 4 4 l 9e11 0 l 9e11 0 l 9e11 0 Z"/>',
-])
+@pytest.mark.parametrize(
+    "body",
+    [
+        '<path d="M 1e999 4 L 28 4 L 16 20 Z"/>',
+        '<path d="M 4 4 L 28 4 L 16 1e308 Z"/>',
+        '<circle cx="5" cy="5" r="1e999"/>',
+        '<rect x="1" y="1" width="1e400" height="3"/>',
+        '<polygon points="4,4 28,4 16,1e999"/>',
+        '<g transform="scale(1e999)">' + TRIANGLE + "</g>",
+        '<g transform="matrix(1e12 0 0 1e12 0 0)"><g transform="scale(1e12)">' + TRIANGLE + "</g></g>",
+        '<g transform="rotate(1e300)">' + TRIANGLE + "</g>",
+        '<path d="M 4 4 L 28 4 A 1e12 1e-300 0 1 1 16 20 Z"/>',
+        '<path d="M 4 4 l 9e11 0 l 9e11 0 l 9e11 0 Z"/>',
+    ],
+)
 def test_svg_numbers_that_overflow_are_sketch_errors(tmp_path, body):
     with pytest.raises(SketchError, match="s.svg: .*(out of range|overflow|beyond)"):
         load_sketch(write(tmp_path, "s.svg", SVG_HEAD + body + "</svg>"), 32, 24)
 
 
-@pytest.mark.parametrize("attributes", [
-    'viewBox="0 0 0 0"', 'viewBox="0 0 -32 -24"', 'viewBox="0 0 1e-300 0.75e-300"', 'viewBox="0 0 1e308 1e308"',
-    'viewBox="0 0 inf inf"', 'viewBox="nan nan nan nan"', 'viewBox="1e12 1e12 1e-12 0.75e-12"', 'viewBox="0 0 32"',
-    'width="1e999" height="1e999"', 'width="-5" height="0"', 'width="100%" height="5"',
-])
+@pytest.mark.parametrize(
+    "attributes",
+    [
+        'viewBox="0 0 0 0"',
+        'viewBox="0 0 -32 -24"',
+        'viewBox="0 0 1e-300 0.75e-300"',
+        'viewBox="0 0 1e308 1e308"',
+        'viewBox="0 0 inf inf"',
+        'viewBox="nan nan nan nan"',
+        'viewBox="1e12 1e12 1e-12 0.75e-12"',
+        'viewBox="0 0 32"',
+        'width="1e999" height="1e999"',
+        'width="-5" height="0"',
+        'width="100%" height="5"',
+    ],
+)
 def test_extreme_viewboxes_are_sketch_errors(tmp_path, attributes):
     document = f'<svg xmlns="http://www.w3.org/2000/svg" {attributes}>{TRIANGLE}</svg>'
     with pytest.raises(SketchError, match="s.svg"):
@@ -350,8 +399,11 @@ def test_svg_vertices_are_counted_while_flattening(tmp_path):
     with limits_overridden(max_polyline_vertices=1000):
         with pytest.raises(LimitError, match="many.svg: SVG vertices once flattened"):
             load_sketch(path, 32, 24)
-    arcs = write(tmp_path, "arcs.svg", SVG_HEAD + '<g transform="scale(1e6)"><circle cx="1e-5" cy="1e-5" r="1e-5"/>'
-                 * 50 + "</g>" * 50 + "</svg>")
+    arcs = write(
+        tmp_path,
+        "arcs.svg",
+        SVG_HEAD + '<g transform="scale(1e6)"><circle cx="1e-5" cy="1e-5" r="1e-5"/>' * 50 + "</g>" * 50 + "</svg>",
+    )
     with limits_overridden(max_polyline_vertices=10_000):
         with pytest.raises(LimitError, match="arcs.svg"):
             load_sketch(arcs, 32, 24)
@@ -359,8 +411,12 @@ def test_svg_vertices_are_counted_while_flattening(tmp_path):
 
 # ============================================================================================ rasteriser
 @settings(max_examples=40, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), count=st.integers(3, 40), reverse=st.booleans(),
-       rule=st.sampled_from(("evenodd", "nonzero")))
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    count=st.integers(3, 40),
+    reverse=st.booleans(),
+    rule=st.sampled_from(("evenodd", "nonzero")),
+)
 def test_simple_polygons_have_exact_area_even_when_clipped(seed, count, reverse, rule):
     """Star-shaped (so simple) polygons reaching past the image: total coverage equals the clipped area."""
     rng = np.random.default_rng(seed)
@@ -384,15 +440,31 @@ def test_convex_polygons_are_exact_per_pixel(seed):
     points = rng.uniform(-2, 14, (12, 2))
     centre = points.mean(axis=0)
     hull = points[np.argsort(np.arctan2(points[:, 1] - centre[1], points[:, 0] - centre[0]))]
-    hull = np.array([p for k, p in enumerate(hull)  # keep a convex subset: drop reflex points repeatedly
-                     if cross2(hull[k] - hull[k - 1], hull[(k + 1) % len(hull)] - hull[k]) > 0])
-    if len(hull) < 3 or shoelace(hull) <= 0 or any(
-            cross2(hull[k] - hull[k - 1], hull[(k + 1) % len(hull)] - hull[k]) <= 0 for k in range(len(hull))):
+    hull = np.array(
+        [
+            p
+            for k, p in enumerate(hull)  # keep a convex subset: drop reflex points repeatedly
+            if cross2(hull[k] - hull[k - 1], hull[(k + 1) % len(hull)] - hull[k]) > 0
+        ]
+    )
+    if (
+        len(hull) < 3
+        or shoelace(hull) <= 0
+        or any(cross2(hull[k] - hull[k - 1], hull[(k + 1) % len(hull)] - hull[k]) <= 0 for k in range(len(hull)))
+    ):
         return
     coverage = rasterize_loops([hull], 12, 12)
-    reference = np.array([[abs(shoelace(clip_to_box(hull, i, j, i + 1, j + 1)))
-                           if len(clip_to_box(hull, i, j, i + 1, j + 1)) >= 3 else 0.0
-                           for i in range(12)] for j in range(12)])
+    reference = np.array(
+        [
+            [
+                abs(shoelace(clip_to_box(hull, i, j, i + 1, j + 1)))
+                if len(clip_to_box(hull, i, j, i + 1, j + 1)) >= 3
+                else 0.0
+                for i in range(12)
+            ]
+            for j in range(12)
+        ]
+    )
     np.testing.assert_allclose(coverage, reference, atol=1e-9)
 
 
@@ -416,8 +488,10 @@ def test_same_orientation_holes_and_overlaps_follow_the_rule():
 
 
 def test_band_splitting_does_not_change_the_result(rng, monkeypatch):
-    loops = [rng.uniform(-4, 36, (40, 2)), 15 + 9 * np.stack([np.cos(np.linspace(0, 6.28, 90)),
-                                                               np.sin(np.linspace(0, 6.28, 90))], axis=1)]
+    loops = [
+        rng.uniform(-4, 36, (40, 2)),
+        15 + 9 * np.stack([np.cos(np.linspace(0, 6.28, 90)), np.sin(np.linspace(0, 6.28, 90))], axis=1),
+    ]
     whole = rasterize_loops(loops, 33, 29, fill_rule="nonzero")
     monkeypatch.setattr(sketch_module, "_BAND_CELLS", 50)  # bands of one sub-row, starting mid-pixel
     monkeypatch.setattr(sketch_module, "_BAND_PIECES", 7)
@@ -450,22 +524,25 @@ def camera_dict(**changes) -> dict:
     return data
 
 
-@pytest.mark.parametrize("changes, error, match", [
-    ({"width": True}, CameraError, "width must be a positive integer, got True"),
-    ({"width": 64.0}, CameraError, "width must be a positive integer"),
-    ({"height": 1e300}, CameraError, "height must be a positive integer"),
-    ({"width": "64"}, CameraError, "width must be a positive integer, got '64'"),
-    ({"width": -3}, CameraError, "width must be a positive integer"),
-    ({"width": 10**40}, LimitError, "camera width in pixels.*max_image_side"),
-    ({"width": 16_385}, LimitError, "max_image_side"),
-    ({"width": 10_000, "height": 10_000}, LimitError, "camera pixels.*max_image_pixels"),
-    ({"fx": "500"}, CameraError, "fx must be a number, got '500'"),
-    ({"cy": None}, CameraError, "cy must be a number"),
-    ({"fy": 10**400}, CameraError, "integer of 401 digits is too large"),
-    ({"world_to_camera": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, "5"], [0, 0, 0, 1]]}, CameraError, "4x4"),
-    ({"world_to_camera": "eye"}, CameraError, "world_to_camera must be 4x4"),
-    ({"world_to_camera": [[[1]] * 4] * 4}, CameraError, "world_to_camera must be 4x4"),
-])
+@pytest.mark.parametrize(
+    "changes, error, match",
+    [
+        ({"width": True}, CameraError, "width must be a positive integer, got True"),
+        ({"width": 64.0}, CameraError, "width must be a positive integer"),
+        ({"height": 1e300}, CameraError, "height must be a positive integer"),
+        ({"width": "64"}, CameraError, "width must be a positive integer, got '64'"),
+        ({"width": -3}, CameraError, "width must be a positive integer"),
+        ({"width": 10**40}, LimitError, "camera width in pixels.*max_image_side"),
+        ({"width": 16_385}, LimitError, "max_image_side"),
+        ({"width": 10_000, "height": 10_000}, LimitError, "camera pixels.*max_image_pixels"),
+        ({"fx": "500"}, CameraError, "fx must be a number, got '500'"),
+        ({"cy": None}, CameraError, "cy must be a number"),
+        ({"fy": 10**400}, CameraError, "integer of 401 digits is too large"),
+        ({"world_to_camera": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, "5"], [0, 0, 0, 1]]}, CameraError, "4x4"),
+        ({"world_to_camera": "eye"}, CameraError, "world_to_camera must be 4x4"),
+        ({"world_to_camera": [[[1]] * 4] * 4}, CameraError, "world_to_camera must be 4x4"),
+    ],
+)
 def test_camera_fields_are_typed_and_bounded(tmp_path, changes, error, match):
     path = write(tmp_path, "cam.json", json.dumps(camera_dict(**changes)))
     with pytest.raises(error, match=match) as info:
@@ -505,10 +582,17 @@ def keyframe_folder(folder, keys: list[dict] | None = None, **top) -> str:
     mask = np.zeros((12, 16))
     mask[3:9, 4:12] = 1.0
     write_mask_png(mask, os.path.join(folder, "k.png"))
-    write_polyline_json([np.array([[3.0, 2.0], [13.0, 2.5], [12.0, 9.0], [3.5, 10.0]])], 16, 12,
-                        os.path.join(folder, "k.json"))
-    keys = keys if keys is not None else [{"frame": 12, "camera": "cam.json", "sketch": "k.png"},
-                                          {"frame": 24, "camera": "cam.json", "sketch": "k.json", "name": "b"}]
+    write_polyline_json(
+        [np.array([[3.0, 2.0], [13.0, 2.5], [12.0, 9.0], [3.5, 10.0]])], 16, 12, os.path.join(folder, "k.json")
+    )
+    keys = (
+        keys
+        if keys is not None
+        else [
+            {"frame": 12, "camera": "cam.json", "sketch": "k.png"},
+            {"frame": 24, "camera": "cam.json", "sketch": "k.json", "name": "b"},
+        ]
+    )
     return write(folder, "keys.json", json.dumps({"fps": 24, "keys": keys, **top}))
 
 
@@ -540,8 +624,10 @@ def test_confined_keyframe_entries_cannot_leave_the_folder(tmp_path, field, how)
     entry = {"absolute": str(target), "dotdot": os.path.relpath(target, project), "symlink": "link"}[how]
     if how == "symlink":
         os.symlink(target, project / "link")
-    keys = [{"frame": 1, "camera": "cam.json", "sketch": "k.png"}, {"frame": 2, "camera": "cam.json",
-                                                                     "sketch": "k.png", field: entry}]
+    keys = [
+        {"frame": 1, "camera": "cam.json", "sketch": "k.png"},
+        {"frame": 2, "camera": "cam.json", "sketch": "k.png", field: entry},
+    ]
     path = keyframe_folder(project, keys)
     with pytest.raises(ConfinementError, match=rf"keys.json: keys\[1\]\.{field} ") as info:
         load_keyframes(path, confine=project)
@@ -549,30 +635,47 @@ def test_confined_keyframe_entries_cannot_leave_the_folder(tmp_path, field, how)
     assert len(load_keyframes(path)[0]) == 2  # unconfined, the same file reads
 
 
-@pytest.mark.parametrize("keys, top, error, match", [
-    ("not a list", {}, SketchError, r'needs a non-empty "keys" list, got \'not a list\''),
-    ([], {}, SketchError, "non-empty"),
-    ([5], {}, SketchError, r"keys\[0\] must be an object, got 5"),
-    ([{"frame": "12", "camera": "cam.json", "sketch": "k.png"}], {}, SketchError,
-     r"keys\[0\]\.frame must be a number, got '12'"),
-    ([{"frame": True, "camera": "cam.json", "sketch": "k.png"}], {}, SketchError, "must be a number, got True"),
-    ([{"frame": 1e300, "camera": "cam.json", "sketch": "k.png"}], {}, LimitError, r"keys\[0\]\.frame"),
-    ([{"frame": 10**40, "camera": "cam.json", "sketch": "k.png"}], {}, LimitError, "max_frame_number"),
-    ([{"frame": 3, "camera": "cam.json"}], {}, SketchError, r"keys\[0\] needs .*missing sketch"),
-    ([{"frame": 3, "camera": 7, "sketch": "k.png"}], {}, SketchError, r"keys\[0\]\.camera must be a non-empty"),
-    ([{"frame": 3, "camera": "", "sketch": "k.png"}], {}, SketchError, "non-empty file name"),
-    ([{"frame": 3, "camera": "c\u0000.json", "sketch": "k.png"}], {}, SketchError, "NUL"),
-    ([{"frame": 3, "camera": "cam.json", "sketch": "\ud800.png"}], {}, SketchError, "unencodable"),
-    ([{"frame": 3, "camera": "cam.json", "sketch": "k.png", "name": ["x"]}], {}, SketchError,
-     r"keys\[0\]\.name must be a string"),
-    ([{"frame": 3, "camera": "cam.json", "sketch": "k.png"}, {"frame": 3.0, "camera": "cam.json",
-                                                              "sketch": "k.png"}], {}, SketchError,
-     r"keys\[1\]\.frame 3 repeats keys\[0\]\.frame"),
-    ([{"frame": 3, "camera": "cam.json", "sketch": "k.png"}], {"rest_frame": 3}, SketchError, "rest_frame"),
-    ([{"frame": 3, "camera": "cam.json", "sketch": "k.png"}], {"fps": 0}, SketchError, "fps must be a positive"),
-    ([{"frame": 3, "camera": "cam.json", "sketch": "k.png"}], {"fps": "24"}, SketchError, "fps"),
-    ([{"frame": 3, "camera": "cam.json", "sketch": "k.png"}], {"rest_frame": "0"}, SketchError, "rest_frame must"),
-])
+@pytest.mark.parametrize(
+    "keys, top, error, match",
+    [
+        ("not a list", {}, SketchError, r'needs a non-empty "keys" list, got \'not a list\''),
+        ([], {}, SketchError, "non-empty"),
+        ([5], {}, SketchError, r"keys\[0\] must be an object, got 5"),
+        (
+            [{"frame": "12", "camera": "cam.json", "sketch": "k.png"}],
+            {},
+            SketchError,
+            r"keys\[0\]\.frame must be a number, got '12'",
+        ),
+        ([{"frame": True, "camera": "cam.json", "sketch": "k.png"}], {}, SketchError, "must be a number, got True"),
+        ([{"frame": 1e300, "camera": "cam.json", "sketch": "k.png"}], {}, LimitError, r"keys\[0\]\.frame"),
+        ([{"frame": 10**40, "camera": "cam.json", "sketch": "k.png"}], {}, LimitError, "max_frame_number"),
+        ([{"frame": 3, "camera": "cam.json"}], {}, SketchError, r"keys\[0\] needs .*missing sketch"),
+        ([{"frame": 3, "camera": 7, "sketch": "k.png"}], {}, SketchError, r"keys\[0\]\.camera must be a non-empty"),
+        ([{"frame": 3, "camera": "", "sketch": "k.png"}], {}, SketchError, "non-empty file name"),
+        ([{"frame": 3, "camera": "c\u0000.json", "sketch": "k.png"}], {}, SketchError, "NUL"),
+        ([{"frame": 3, "camera": "cam.json", "sketch": "\ud800.png"}], {}, SketchError, "unencodable"),
+        (
+            [{"frame": 3, "camera": "cam.json", "sketch": "k.png", "name": ["x"]}],
+            {},
+            SketchError,
+            r"keys\[0\]\.name must be a string",
+        ),
+        (
+            [
+                {"frame": 3, "camera": "cam.json", "sketch": "k.png"},
+                {"frame": 3.0, "camera": "cam.json", "sketch": "k.png"},
+            ],
+            {},
+            SketchError,
+            r"keys\[1\]\.frame 3 repeats keys\[0\]\.frame",
+        ),
+        ([{"frame": 3, "camera": "cam.json", "sketch": "k.png"}], {"rest_frame": 3}, SketchError, "rest_frame"),
+        ([{"frame": 3, "camera": "cam.json", "sketch": "k.png"}], {"fps": 0}, SketchError, "fps must be a positive"),
+        ([{"frame": 3, "camera": "cam.json", "sketch": "k.png"}], {"fps": "24"}, SketchError, "fps"),
+        ([{"frame": 3, "camera": "cam.json", "sketch": "k.png"}], {"rest_frame": "0"}, SketchError, "rest_frame must"),
+    ],
+)
 def test_wrongly_typed_keyframe_fields_name_the_entry(tmp_path, keys, top, error, match):
     path = keyframe_folder(tmp_path, keys, **top)
     with pytest.raises(error, match=match) as info:
@@ -613,22 +716,44 @@ def manifest(graph_file: str = "unet/model.onnx", **changes) -> dict:
         return {"file": file, "inputs": inputs, "outputs": outputs}
 
     doc = {
-        "format": "warpcage-guidance/1", "kind": "zero123", "resolution": [32, 32],
+        "format": "warpcage-guidance/1",
+        "kind": "zero123",
+        "resolution": [32, 32],
         "latent": {"channels": 4, "downsampling": 8, "scaling_factor": 0.18215},
-        "schedule": {"num_train_timesteps": 1000, "beta_start": 0.00085, "beta_end": 0.012,
-                     "beta_schedule": "scaled_linear", "steps_offset": 1, "set_alpha_to_one": False},
+        "schedule": {
+            "num_train_timesteps": 1000,
+            "beta_start": 0.00085,
+            "beta_end": 0.012,
+            "beta_schedule": "scaled_linear",
+            "steps_offset": 1,
+            "set_alpha_to_one": False,
+        },
         "prediction_type": "epsilon",
         "graphs": {
-            "vae_encoder": graph({"sample": {"shape": ["b", 3, 32, 32], "dtype": "float32"}},
-                                 {"latent_parameters": {"shape": ["b", 8, 4, 4], "dtype": "float32"}}, "vae_e.onnx"),
-            "vae_decoder": graph({"latent_sample": {"shape": ["b", 4, 4, 4], "dtype": "float32"}},
-                                 {"sample": {"shape": ["b", 3, 32, 32], "dtype": "float32"}}, "vae_d.onnx"),
-            "unet": graph({"sample": {"shape": ["b", 8, 4, 4], "dtype": "float32"},
-                           "timestep": {"shape": ["b"], "dtype": "int64"},
-                           "encoder_hidden_states": {"shape": ["b", 1, 768], "dtype": "float32"}},
-                          {"out_sample": {"shape": ["b", 4, 4, 4], "dtype": "float32"}}, graph_file),
-            "image_encoder": graph({"pixel_values": {"shape": ["b", 3, 224, 224], "dtype": "float32"}},
-                                   {"image_embeds": {"shape": ["b", 768], "dtype": "float32"}}, "image.onnx"),
+            "vae_encoder": graph(
+                {"sample": {"shape": ["b", 3, 32, 32], "dtype": "float32"}},
+                {"latent_parameters": {"shape": ["b", 8, 4, 4], "dtype": "float32"}},
+                "vae_e.onnx",
+            ),
+            "vae_decoder": graph(
+                {"latent_sample": {"shape": ["b", 4, 4, 4], "dtype": "float32"}},
+                {"sample": {"shape": ["b", 3, 32, 32], "dtype": "float32"}},
+                "vae_d.onnx",
+            ),
+            "unet": graph(
+                {
+                    "sample": {"shape": ["b", 8, 4, 4], "dtype": "float32"},
+                    "timestep": {"shape": ["b"], "dtype": "int64"},
+                    "encoder_hidden_states": {"shape": ["b", 1, 768], "dtype": "float32"},
+                },
+                {"out_sample": {"shape": ["b", 4, 4, 4], "dtype": "float32"}},
+                graph_file,
+            ),
+            "image_encoder": graph(
+                {"pixel_values": {"shape": ["b", 3, 224, 224], "dtype": "float32"}},
+                {"image_embeds": {"shape": ["b", 768], "dtype": "float32"}},
+                "image.onnx",
+            ),
         },
         "conditioning": {"camera_projection": "fused"},
     }
@@ -653,8 +778,12 @@ def test_manifest_paths_always_stay_in_the_model_folder(tmp_path, how):
     folder, outside = tmp_path / "model", tmp_path / "outside.onnx"
     folder.mkdir()
     outside.write_bytes(b"")
-    entry = {"absolute": str(outside), "dotdot": "../outside.onnx", "dotdot_via_sub": "unet/../../outside.onnx",
-             "symlink": "link.onnx"}[how]
+    entry = {
+        "absolute": str(outside),
+        "dotdot": "../outside.onnx",
+        "dotdot_via_sub": "unet/../../outside.onnx",
+        "symlink": "link.onnx",
+    }[how]
     if how == "symlink":
         os.symlink(outside, folder / "link.onnx")
     model_folder(folder, manifest(entry))  # not confined: the model folder is the bound anyway
@@ -679,17 +808,29 @@ def test_manifest_embeddings_path_and_sizes(tmp_path):
     with pytest.raises(ModelError, match="set_alpha_to_one must be true or false"):
         load_manifest(model_folder(tmp_path / "d", bad))
     with pytest.raises(LimitError, match="manifest.json: manifest nesting depth"):
-        load_manifest(model_folder(tmp_path / "e", manifest(extra=[[[[[[[[[[[[[[[[[[[[[[[]]]]]]]]]]]]]]]]]]]]]]]
-                                                            * 1, deep=json.loads("[" * 70 + "]" * 70))))
+        load_manifest(
+            model_folder(
+                tmp_path / "e",
+                manifest(
+                    extra=[[[[[[[[[[[[[[[[[[[[[[[]]]]]]]]]]]]]]]]]]]]]]] * 1, deep=json.loads("[" * 70 + "]" * 70)
+                ),
+            )
+        )
 
 
 # ============================================================================================ schedules
-@pytest.mark.parametrize("kwargs, error", [
-    ({"num_train_timesteps": 10**9}, LimitError), ({"num_train_timesteps": 1}, ModelError),
-    ({"num_train_timesteps": 1000.0}, ModelError), ({"num_train_timesteps": True}, ModelError),
-    ({"steps_offset": 0.5}, ModelError), ({"set_alpha_to_one": "no"}, ModelError),
-    ({"beta_start": "0.1"}, ModelError),
-])
+@pytest.mark.parametrize(
+    "kwargs, error",
+    [
+        ({"num_train_timesteps": 10**9}, LimitError),
+        ({"num_train_timesteps": 1}, ModelError),
+        ({"num_train_timesteps": 1000.0}, ModelError),
+        ({"num_train_timesteps": True}, ModelError),
+        ({"steps_offset": 0.5}, ModelError),
+        ({"set_alpha_to_one": "no"}, ModelError),
+        ({"beta_start": "0.1"}, ModelError),
+    ],
+)
 def test_schedule_constructor_checks_lengths_and_types(kwargs, error):
     with pytest.raises(error):
         S.NoiseSchedule(**kwargs)
@@ -715,9 +856,13 @@ def test_only_project_errors_escape_for_garbage_inputs(tmp_path):
     garbage = [b"", b"\x00" * 10, b"{", b"[" * 100, b"\xff\xfe\x00", b'{"keys": [{}]}', b"<svg>", b"\x89PNG\r\n\x1a\n"]
     for k, data in enumerate(garbage):
         path = write(tmp_path, f"g{k}.json", data)
-        for read in (lambda: Camera.from_json(path), lambda: load_keyframes(path), lambda: load_sketch(path, 8, 8),
-                     lambda: load_sketch(write(tmp_path, f"g{k}.svg", data), 8, 8),
-                     lambda: load_sketch(write(tmp_path, f"g{k}.img", data), 8, 8)):
+        for read in (
+            lambda: Camera.from_json(path),
+            lambda: load_keyframes(path),
+            lambda: load_sketch(path, 8, 8),
+            lambda: load_sketch(write(tmp_path, f"g{k}.svg", data), 8, 8),
+            lambda: load_sketch(write(tmp_path, f"g{k}.img", data), 8, 8),
+        ):
             with pytest.raises(WarpcageError):
                 read()
         folder = tmp_path / f"m{k}"

@@ -65,8 +65,16 @@ def inria_columns(rng: np.random.Generator, n: int, degree: int, *, normals: boo
     return columns
 
 
-def ply_bytes(vertex: dict[str, np.ndarray], *, fmt: str = "binary_little_endian", types: dict | None = None,
-              before: tuple = (), after: tuple = (), comments: tuple = (), newline: str = "\n") -> bytes:
+def ply_bytes(
+    vertex: dict[str, np.ndarray],
+    *,
+    fmt: str = "binary_little_endian",
+    types: dict | None = None,
+    before: tuple = (),
+    after: tuple = (),
+    comments: tuple = (),
+    newline: str = "\n",
+) -> bytes:
     """An independent PLY writer. ``before`` / ``after``: (header lines of an element, body bytes) pairs."""
     types = types or {}
     n = len(next(iter(vertex.values()))) if vertex else 0
@@ -156,8 +164,27 @@ def test_write_ply_uses_the_inria_property_order_and_zero_normals(tmp_path, rng)
     data = path.read_bytes()
     head, body = data.split(b"end_header\n", 1)
     names = re.findall(r"property float (\S+)", head.decode())
-    expected = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", *(f"f_rest_{i}" for i in range(9)),
-                "opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3", "w_extra"]
+    expected = [
+        "x",
+        "y",
+        "z",
+        "nx",
+        "ny",
+        "nz",
+        "f_dc_0",
+        "f_dc_1",
+        "f_dc_2",
+        *(f"f_rest_{i}" for i in range(9)),
+        "opacity",
+        "scale_0",
+        "scale_1",
+        "scale_2",
+        "rot_0",
+        "rot_1",
+        "rot_2",
+        "rot_3",
+        "w_extra",
+    ]
     assert names == expected
     assert b"format binary_little_endian 1.0" in head and b"element vertex 4" in head
     table = np.frombuffer(body, dtype="<f4").reshape(4, len(expected))
@@ -218,8 +245,13 @@ def test_read_ply_header_variants(tmp_path, rng):
     before = ((["element camera 2", *(f"property float c{i}" for i in range(5))], camera.tobytes()),)
     faces = bytes([3]) + np.array([0, 1, 2], dtype="<i4").tobytes()
     after = ((["element face 1", "property list uchar int vertex_indices"], faces),)
-    data = ply_bytes(columns, before=before, after=after, newline="\r\n",
-                     comments=("comment made by hand", "obj_info anything at all", "comment"))
+    data = ply_bytes(
+        columns,
+        before=before,
+        after=after,
+        newline="\r\n",
+        comments=("comment made by hand", "obj_info anything at all", "comment"),
+    )
     assert_splats_equal(read_ply(write_bytes(tmp_path, "variant.ply", data)), reference)
     # ASCII: elements are one instance a line, so even list elements before the vertex are skipped.
     ascii_before = ((["element face 2", "property list uchar int vertex_indices"], b"3 0 1 2\n4 0 1 2 3\n"),)
@@ -271,8 +303,9 @@ def test_infinite_opacity_logits_are_clamped_with_a_counted_warning(tmp_path, rn
         splats = read_ply(path)
     assert len(record) == 1 and str(path) in str(record[0].message)
     assert len(splats) == 8
-    np.testing.assert_array_equal(splats.opacity_logits[[1, 3, 6]], [OPACITY_LOGIT_LIMIT, -OPACITY_LOGIT_LIMIT,
-                                                                     OPACITY_LOGIT_LIMIT])
+    np.testing.assert_array_equal(
+        splats.opacity_logits[[1, 3, 6]], [OPACITY_LOGIT_LIMIT, -OPACITY_LOGIT_LIMIT, OPACITY_LOGIT_LIMIT]
+    )
     keep = [0, 2, 4, 5, 7]
     np.testing.assert_array_equal(splats.opacity_logits[keep], columns["opacity"][keep])
     assert 1.0 - splats.opacities[1] < 1e-8
@@ -315,62 +348,102 @@ MALFORMED = {
     "not_ply": (lambda rng: b"solid cube\nfacet normal 0 0 1\n", "not a PLY file"),
     "no_end_header": (lambda rng: b"ply\nformat ascii 1.0\nelement vertex 0\n", "no end_header"),
     "no_format": (lambda rng: valid_ply(rng).replace(b"format binary_little_endian 1.0\n", b""), "no format line"),
-    "bad_format": (lambda rng: valid_ply(rng).replace(b"binary_little_endian", b"binary_middle_endian"),
-                   "unsupported PLY format"),
-    "unknown_keyword": (lambda rng: valid_ply(rng).replace(b"element vertex", b"elephant vertex"),
-                        "unknown PLY header line"),
-    "bad_count": (lambda rng: valid_ply(rng).replace(b"element vertex 4", b"element vertex -4"),
-                  "bad PLY element line"),
-    "bad_type": (lambda rng: valid_ply(rng).replace(b"property float opacity", b"property half opacity"),
-                 "bad PLY property line"),
+    "bad_format": (
+        lambda rng: valid_ply(rng).replace(b"binary_little_endian", b"binary_middle_endian"),
+        "unsupported PLY format",
+    ),
+    "unknown_keyword": (
+        lambda rng: valid_ply(rng).replace(b"element vertex", b"elephant vertex"),
+        "unknown PLY header line",
+    ),
+    "bad_count": (
+        lambda rng: valid_ply(rng).replace(b"element vertex 4", b"element vertex -4"),
+        "bad PLY element line",
+    ),
+    "bad_type": (
+        lambda rng: valid_ply(rng).replace(b"property float opacity", b"property half opacity"),
+        "bad PLY property line",
+    ),
     "truncated": (lambda rng: valid_ply(rng)[:-5], r"truncated: the header promises 4 vertices"),
-    "count_too_small": (lambda rng: valid_ply(rng).replace(b"element vertex 4", b"element vertex 3"),
-                        r"bytes follow the data the header describes"),
-    "count_too_large": (lambda rng: valid_ply(rng).replace(b"element vertex 4", b"element vertex 5"),
-                        "truncated"),
-    "no_vertex": (lambda rng: valid_ply(rng).replace(b"element vertex", b"element points"),
-                  "expected one 'vertex' element, found 0"),
-    "missing_required": (lambda rng: ply_bytes({k: v for k, v in inria_columns(rng, 2, 0, normals=False).items()
-                                                if k not in ("opacity", "rot_3")}),
-                         "lacks required 3DGS properties: opacity rot_3"),
-    "integer_required": (lambda rng: ply_bytes(inria_columns(rng, 2, 0, normals=False), types={"scale_1": "int"}),
-                         "property scale_1 has type int, expected float"),
-    "integer_rest": (lambda rng: ply_bytes(inria_columns(rng, 2, 1, normals=False), types={"f_rest_3": "uchar"}),
-                     "property f_rest_3 has type uchar, expected float"),
-    "odd_rest_count": (lambda rng: ply_bytes({**inria_columns(rng, 2, 0, normals=False),
-                                              **{f"f_rest_{i}": np.zeros(2) for i in range(10)}}),
-                       "10 f_rest_\\* properties"),
-    "gap_in_rest": (lambda rng: ply_bytes({**inria_columns(rng, 2, 0, normals=False),
-                                           **{f"f_rest_{i + 1}": np.zeros(2) for i in range(9)}}),
-                    "expected\\s+f_rest_0"),
-    "duplicate_property": (lambda rng: valid_ply(rng).replace(b"property float nz", b"property float ny"),
-                           "property 'ny' twice"),
-    "property_before_element": (lambda rng: valid_ply(rng).replace(b"format binary_little_endian 1.0\n",
-                                                                   b"format binary_little_endian 1.0\n"
-                                                                   b"property float q\n"),
-                                "comes before any element"),
-    "list_in_vertex": (lambda rng: valid_ply(rng).replace(b"property float nz",
-                                                          b"property list uchar float nz"),
-                       "vertex element has list properties \\['nz'\\]"),
+    "count_too_small": (
+        lambda rng: valid_ply(rng).replace(b"element vertex 4", b"element vertex 3"),
+        r"bytes follow the data the header describes",
+    ),
+    "count_too_large": (lambda rng: valid_ply(rng).replace(b"element vertex 4", b"element vertex 5"), "truncated"),
+    "no_vertex": (
+        lambda rng: valid_ply(rng).replace(b"element vertex", b"element points"),
+        "expected one 'vertex' element, found 0",
+    ),
+    "missing_required": (
+        lambda rng: ply_bytes(
+            {k: v for k, v in inria_columns(rng, 2, 0, normals=False).items() if k not in ("opacity", "rot_3")}
+        ),
+        "lacks required 3DGS properties: opacity rot_3",
+    ),
+    "integer_required": (
+        lambda rng: ply_bytes(inria_columns(rng, 2, 0, normals=False), types={"scale_1": "int"}),
+        "property scale_1 has type int, expected float",
+    ),
+    "integer_rest": (
+        lambda rng: ply_bytes(inria_columns(rng, 2, 1, normals=False), types={"f_rest_3": "uchar"}),
+        "property f_rest_3 has type uchar, expected float",
+    ),
+    "odd_rest_count": (
+        lambda rng: ply_bytes(
+            {**inria_columns(rng, 2, 0, normals=False), **{f"f_rest_{i}": np.zeros(2) for i in range(10)}}
+        ),
+        "10 f_rest_\\* properties",
+    ),
+    "gap_in_rest": (
+        lambda rng: ply_bytes(
+            {**inria_columns(rng, 2, 0, normals=False), **{f"f_rest_{i + 1}": np.zeros(2) for i in range(9)}}
+        ),
+        "expected\\s+f_rest_0",
+    ),
+    "duplicate_property": (
+        lambda rng: valid_ply(rng).replace(b"property float nz", b"property float ny"),
+        "property 'ny' twice",
+    ),
+    "property_before_element": (
+        lambda rng: valid_ply(rng).replace(
+            b"format binary_little_endian 1.0\n", b"format binary_little_endian 1.0\nproperty float q\n"
+        ),
+        "comes before any element",
+    ),
+    "list_in_vertex": (
+        lambda rng: valid_ply(rng).replace(b"property float nz", b"property list uchar float nz"),
+        "vertex element has list properties \\['nz'\\]",
+    ),
     "list_element_before_vertex": (
-        lambda rng: ply_bytes(inria_columns(rng, 2, 0, normals=False),
-                              before=((["element face 1", "property list uchar int vertex_indices"],
-                                       bytes([3]) + bytes(12)),)),
-        "cannot skip element 'face' before 'vertex'"),
+        lambda rng: ply_bytes(
+            inria_columns(rng, 2, 0, normals=False),
+            before=((["element face 1", "property list uchar int vertex_indices"], bytes([3]) + bytes(12)),),
+        ),
+        "cannot skip element 'face' before 'vertex'",
+    ),
     "truncated_later_element": (
-        lambda rng: ply_bytes(inria_columns(rng, 2, 0, normals=False),
-                              after=((["element camera 2", "property double fov"], bytes(8)),)),
-        "truncated: the header describes"),
-    "ascii_short_row": (lambda rng: _edit_ascii_row(rng, lambda row: row.rsplit(b" ", 1)[0]),
-                        r"1 vertex row\(s\) have the wrong number of values; row 1 has 22, expected 23"),
-    "ascii_long_row": (lambda rng: _edit_ascii_row(rng, lambda row: row + b" 1.0"),
-                       "row 1 has 24, expected 23"),
-    "ascii_not_a_number": (lambda rng: _edit_ascii_row(rng, lambda row: b"abc " + row.split(b" ", 1)[1]),
-                           "not a number"),
-    "ascii_truncated": (lambda rng: ply_bytes(inria_columns(rng, 3, 1, normals=False), fmt="ascii")
-                        .rsplit(b"\n", 2)[0] + b"\n", "promises 3 element lines, the file has 2"),
-    "ascii_extra_rows": (lambda rng: ply_bytes(inria_columns(rng, 3, 1, normals=False), fmt="ascii")
-                         + b"1 2 3\n", "1 non-empty lines follow"),
+        lambda rng: ply_bytes(
+            inria_columns(rng, 2, 0, normals=False), after=((["element camera 2", "property double fov"], bytes(8)),)
+        ),
+        "truncated: the header describes",
+    ),
+    "ascii_short_row": (
+        lambda rng: _edit_ascii_row(rng, lambda row: row.rsplit(b" ", 1)[0]),
+        r"1 vertex row\(s\) have the wrong number of values; row 1 has 22, expected 23",
+    ),
+    "ascii_long_row": (lambda rng: _edit_ascii_row(rng, lambda row: row + b" 1.0"), "row 1 has 24, expected 23"),
+    "ascii_not_a_number": (
+        lambda rng: _edit_ascii_row(rng, lambda row: b"abc " + row.split(b" ", 1)[1]),
+        "not a number",
+    ),
+    "ascii_truncated": (
+        lambda rng: ply_bytes(inria_columns(rng, 3, 1, normals=False), fmt="ascii").rsplit(b"\n", 2)[0] + b"\n",
+        "promises 3 element lines, the file has 2",
+    ),
+    "ascii_extra_rows": (
+        lambda rng: ply_bytes(inria_columns(rng, 3, 1, normals=False), fmt="ascii") + b"1 2 3\n",
+        "1 non-empty lines follow",
+    ),
 }
 
 
@@ -400,8 +473,9 @@ def test_missing_file_is_a_scene_format_error(tmp_path):
 def test_write_ply_rejects_bad_extra_names_and_non_splats(tmp_path, rng):
     splats = random_splats(rng, 2, 1)
     for name in ("opacity", "f_rest_99", "nx", "two words", ""):
-        bad = GaussianSplats(splats.means, splats.quats, splats.log_scales, splats.opacity_logits, splats.sh,
-                             {name: np.zeros(2)})
+        bad = GaussianSplats(
+            splats.means, splats.quats, splats.log_scales, splats.opacity_logits, splats.sh, {name: np.zeros(2)}
+        )
         with pytest.raises(SplatDataError, match="extra property name"):
             write_ply(bad, tmp_path / "bad.ply")
     with pytest.raises(SplatDataError, match="needs GaussianSplats"):
@@ -435,8 +509,11 @@ def test_a_failed_write_leaves_no_file_and_keeps_the_old_one(tmp_path, rng, monk
 
     monkeypatch.setattr(scene_io, "atomic_output", failing_output)
     splats = random_splats(rng, 50, 0)
-    write = {"ply_binary": lambda p: write_ply(splats, p), "ply_ascii": lambda p: write_ply(splats, p, binary=False),
-             "splat": lambda p: write_splat(splats, p)}[writer]
+    write = {
+        "ply_binary": lambda p: write_ply(splats, p),
+        "ply_ascii": lambda p: write_ply(splats, p, binary=False),
+        "splat": lambda p: write_splat(splats, p),
+    }[writer]
     fresh, existing = tmp_path / "fresh.out", tmp_path / "existing.out"
     existing.write_bytes(b"old content")
     for path in (fresh, existing):
@@ -456,8 +533,13 @@ def test_splat_round_trip_within_quantisation(tmp_path, rng):
     quats /= np.linalg.norm(quats, axis=1, keepdims=True)
     rgb = rng.uniform(0.0, 1.0, size=(n, 3))
     opacity = rng.uniform(0.01, 0.99, size=n)
-    splats = GaussianSplats(rng.normal(size=(n, 3)) * 5.0, quats, rng.normal(size=(n, 3)),
-                            np.log(opacity / (1.0 - opacity)), ((rgb - 0.5) / SH_C0)[:, None, :])
+    splats = GaussianSplats(
+        rng.normal(size=(n, 3)) * 5.0,
+        quats,
+        rng.normal(size=(n, 3)),
+        np.log(opacity / (1.0 - opacity)),
+        ((rgb - 0.5) / SH_C0)[:, None, :],
+    )
     path = tmp_path / "s.splat"
     write_splat(splats, path)
     assert path.stat().st_size == 32 * n
@@ -477,8 +559,13 @@ def test_splat_round_trip_within_quantisation(tmp_path, rng):
 
 
 def test_splat_record_layout_matches_antimatter15(tmp_path):
-    splats = GaussianSplats([[1.0, -2.0, 3.5]], [[1.0, 0.0, 0.0, 0.0]], np.log([[0.5, 1.0, 2.0]]), [0.0],
-                            np.array([[[0.0, 0.5 / SH_C0, -0.5 / SH_C0]]]))
+    splats = GaussianSplats(
+        [[1.0, -2.0, 3.5]],
+        [[1.0, 0.0, 0.0, 0.0]],
+        np.log([[0.5, 1.0, 2.0]]),
+        [0.0],
+        np.array([[[0.0, 0.5 / SH_C0, -0.5 / SH_C0]]]),
+    )
     path = tmp_path / "one.splat"
     write_splat(splats, path)
     data = path.read_bytes()
@@ -535,8 +622,11 @@ def test_write_splat_warns_about_lost_data_and_rejects_unencodable_values(tmp_pa
     bad = splats.with_sh_degree(0)
     bad.extra = {}
     bad.sh[1, 0, 2] = np.nan
-    with raises_format_error(tmp_path / "nan.splat", r"cannot store 1 splat\(s\) with non-finite DC colour "
-                             r"\(first at index 1\); nothing was written"):
+    with raises_format_error(
+        tmp_path / "nan.splat",
+        r"cannot store 1 splat\(s\) with non-finite DC colour "
+        r"\(first at index 1\); nothing was written",
+    ):
         write_splat(bad, tmp_path / "nan.splat")
     assert not (tmp_path / "nan.splat").exists()
 
@@ -557,10 +647,13 @@ def test_load_and_save_scene_dispatch_on_extension(tmp_path, rng, monkeypatch):
     np.testing.assert_array_equal(load_scene(tmp_path / "a.splat").means, splats.means)
 
     calls = []
-    monkeypatch.setattr(warpcage.usd_io, "read_usd_splats",
-                        lambda p, confine=None: calls.append(("read", p, confine)) or splats, raising=False)
-    monkeypatch.setattr(warpcage.usd_io, "write_usd_splats", lambda s, p: calls.append(("write", p)),
-                        raising=False)
+    monkeypatch.setattr(
+        warpcage.usd_io,
+        "read_usd_splats",
+        lambda p, confine=None: calls.append(("read", p, confine)) or splats,
+        raising=False,
+    )
+    monkeypatch.setattr(warpcage.usd_io, "write_usd_splats", lambda s, p: calls.append(("write", p)), raising=False)
     for ext in (".usd", ".usda", ".usdc", ".USDZ"):
         path = tmp_path / f"scene{ext}"
         path.write_bytes(b"")  # load_scene checks that the file exists before handing it to the USD reader

@@ -95,8 +95,13 @@ def disc_splats(n: int, rng) -> GaussianSplats:
     t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
     frames = np.stack([t1, np.cross(normals, t1), normals], axis=2)
     radius = np.sqrt(4.0 * np.pi / n)
-    return GaussianSplats(normals, matrix_to_quat_wxyz(frames), np.log(np.tile([radius, radius, radius / 10], (n, 1))),
-                          np.full(n, 2.0), np.zeros((n, 1, 3)))
+    return GaussianSplats(
+        normals,
+        matrix_to_quat_wxyz(frames),
+        np.log(np.tile([radius, radius, radius / 10], (n, 1))),
+        np.full(n, 2.0),
+        np.zeros((n, 1, 3)),
+    )
 
 
 def cube_cage(half: float = 1.0) -> Cage:
@@ -116,41 +121,79 @@ HOSTILE_PLY = {
     "fullwidth_count": (ply_header("\uff11") + ply_rows(1).tobytes(), SceneFormatError, "not printable ASCII"),
     "count_with_40_digits": (ply_header("9" * 40) + ply_rows(1).tobytes(), SceneFormatError, "count of 40 digits"),
     "negative_count": (ply_header(-1), SceneFormatError, "bad PLY element line"),
-    "non_utf8_property_name": (ply_header(1).replace(b"float z\n", b"float z\xff\xfe\n"), SceneFormatError,
-                               r"line \d+ holds bytes that are not printable ASCII"),
+    "non_utf8_property_name": (
+        ply_header(1).replace(b"float z\n", b"float z\xff\xfe\n"),
+        SceneFormatError,
+        r"line \d+ holds bytes that are not printable ASCII",
+    ),
     "nul_in_header": (ply_header(1).replace(b"float z\n", b"float z\x00\n"), SceneFormatError, "not printable"),
-    "unknown_type": (ply_header(1).replace(b"float opacity", b"half opacity"), SceneFormatError,
-                     "unknown type 'half'"),
-    "unknown_list_type": (ply_header(1).replace(b"float opacity", b"list uchar quad opacity"), SceneFormatError,
-                          "unknown type 'quad'"),
-    "list_in_vertex": (ply_header(1).replace(b"float opacity", b"list uchar float opacity"), SceneFormatError,
-                       "list properties"),
-    "f_rest_0_next_to_f_rest_00": (ply_header(1, _REQUIRED + [f"f_rest_{i}" for i in range(9)] + ["f_rest_00"]),
-                                   SceneFormatError, r"'f_rest_00' is ambiguous.*exists too"),
-    "zero_padded_rest": (ply_header(1, _REQUIRED + [f"f_rest_{i:02d}" for i in range(9)]), SceneFormatError,
-                         "'f_rest_00' is ambiguous"),
+    "unknown_type": (ply_header(1).replace(b"float opacity", b"half opacity"), SceneFormatError, "unknown type 'half'"),
+    "unknown_list_type": (
+        ply_header(1).replace(b"float opacity", b"list uchar quad opacity"),
+        SceneFormatError,
+        "unknown type 'quad'",
+    ),
+    "list_in_vertex": (
+        ply_header(1).replace(b"float opacity", b"list uchar float opacity"),
+        SceneFormatError,
+        "list properties",
+    ),
+    "f_rest_0_next_to_f_rest_00": (
+        ply_header(1, _REQUIRED + [f"f_rest_{i}" for i in range(9)] + ["f_rest_00"]),
+        SceneFormatError,
+        r"'f_rest_00' is ambiguous.*exists too",
+    ),
+    "zero_padded_rest": (
+        ply_header(1, _REQUIRED + [f"f_rest_{i:02d}" for i in range(9)]),
+        SceneFormatError,
+        "'f_rest_00' is ambiguous",
+    ),
     "zero_padded_scale": (ply_header(1, _REQUIRED + ["scale_01"]), SceneFormatError, "'scale_01' is ambiguous"),
     "scale_0_twice": (ply_header(1, _REQUIRED + ["scale_0"]), SceneFormatError, "property 'scale_0' twice"),
-    "vertex_element_twice": (ply_header(1).replace(b"end_header", b"element vertex 1\nproperty float x\nend_header"),
-                             SceneFormatError, "element 'vertex' twice"),
+    "vertex_element_twice": (
+        ply_header(1).replace(b"end_header", b"element vertex 1\nproperty float x\nend_header"),
+        SceneFormatError,
+        "element 'vertex' twice",
+    ),
     "header_line_without_end": (b"ply\nformat ascii 1.0\nelement vertex 1", SceneFormatError, "no end_header"),
-    "no_end_header_in_64_KiB": (b"ply\nformat ascii 1.0\n" + b"comment padding padding\n" * 4000,
-                                SceneFormatError, "no end_header line in its first 65536 bytes"),
-    "one_endless_header_line": (b"ply\nformat ascii 1.0\ncomment " + b"x" * 200_000 + b"\nend_header\n",
-                                SceneFormatError, "first 65536 bytes"),
+    "no_end_header_in_64_KiB": (
+        b"ply\nformat ascii 1.0\n" + b"comment padding padding\n" * 4000,
+        SceneFormatError,
+        "no end_header line in its first 65536 bytes",
+    ),
+    "one_endless_header_line": (
+        b"ply\nformat ascii 1.0\ncomment " + b"x" * 200_000 + b"\nend_header\n",
+        SceneFormatError,
+        "first 65536 bytes",
+    ),
     "above_max_splats": (ply_header(50_000_001) + ply_rows(1).tobytes(), LimitError, "max_splats=50,000,000"),
     "far_above_max_splats": (ply_header(10**17) + ply_rows(1).tobytes(), LimitError, "max_splats"),
     # within the limit, but the binary data cannot hold it: refused before anything is allocated
-    "count_beyond_file_size": (ply_header(40_000_000) + ply_rows(2).tobytes(), SceneFormatError,
-                               "truncated: the header promises 40000000 vertices"),
-    "ascii_count_beyond_lines": (ply_header(40_000_000, fmt="ascii") + b"0 " * 13 + b"1\n", SceneFormatError,
-                                 "truncated: the header promises 40000000 element lines"),
-    "ascii_huge_token": (ply_header(2, fmt="ascii") + b"0 " * 13 + b"1\n" + b"1" * 2_000_000 + b" 0" * 13 + b"\n",
-                         SceneFormatError, "2000000 characters long"),
-    "ascii_non_ascii_digit": (ply_header(1, fmt="ascii") + "\u0663 ".encode() + b"0 " * 12 + b"1\n",
-                              SceneFormatError, "not a number"),
-    "ascii_underscore_number": (ply_header(1, fmt="ascii") + b"1_000 " + b"0 " * 12 + b"1\n", SceneFormatError,
-                                "not a number"),
+    "count_beyond_file_size": (
+        ply_header(40_000_000) + ply_rows(2).tobytes(),
+        SceneFormatError,
+        "truncated: the header promises 40000000 vertices",
+    ),
+    "ascii_count_beyond_lines": (
+        ply_header(40_000_000, fmt="ascii") + b"0 " * 13 + b"1\n",
+        SceneFormatError,
+        "truncated: the header promises 40000000 element lines",
+    ),
+    "ascii_huge_token": (
+        ply_header(2, fmt="ascii") + b"0 " * 13 + b"1\n" + b"1" * 2_000_000 + b" 0" * 13 + b"\n",
+        SceneFormatError,
+        "2000000 characters long",
+    ),
+    "ascii_non_ascii_digit": (
+        ply_header(1, fmt="ascii") + "\u0663 ".encode() + b"0 " * 12 + b"1\n",
+        SceneFormatError,
+        "not a number",
+    ),
+    "ascii_underscore_number": (
+        ply_header(1, fmt="ascii") + b"1_000 " + b"0 " * 12 + b"1\n",
+        SceneFormatError,
+        "not a number",
+    ),
 }
 
 
@@ -168,8 +211,11 @@ def test_comments_may_hold_any_bytes_and_the_header_limit_is_64_KiB(tmp_path):
     comments = ("comment caf\u00e9 made by \u00c5ngstr\u00f6m", "obj_info \u2603")
     path = write(tmp_path, "ok.ply", ply_header(3, extra_lines=comments) + ply_rows(3).tobytes())
     np.testing.assert_array_equal(read_ply(path).means[:, 0], [0, 1, 2])
-    latin1 = write(tmp_path, "latin1.ply", ply_header(1).replace(b"end_header", b"comment \xe9t\xe9\nend_header")
-                   + ply_rows(1).tobytes())
+    latin1 = write(
+        tmp_path,
+        "latin1.ply",
+        ply_header(1).replace(b"end_header", b"comment \xe9t\xe9\nend_header") + ply_rows(1).tobytes(),
+    )
     assert len(read_ply(latin1)) == 1
     padding = tuple("comment " + "p" * 70 for _ in range(800))  # ~62 KiB of comments: still allowed
     big = write(tmp_path, "big.ply", ply_header(1, extra_lines=padding) + ply_rows(1).tobytes())
@@ -178,8 +224,12 @@ def test_comments_may_hold_any_bytes_and_the_header_limit_is_64_KiB(tmp_path):
 
 def test_doubles_beyond_float32_are_dropped_by_the_rule_without_numpy_warnings(tmp_path):
     names = _REQUIRED
-    body = (" ".join(["1e300"] + ["0"] * 9 + ["1", "0", "0", "0"]) + "\n" + " ".join(["0"] * 10 + ["1", "0", "0", "0"])
-            + "\n").encode()
+    body = (
+        " ".join(["1e300"] + ["0"] * 9 + ["1", "0", "0", "0"])
+        + "\n"
+        + " ".join(["0"] * 10 + ["1", "0", "0", "0"])
+        + "\n"
+    ).encode()
     header = ply_header(2, names, fmt="ascii").replace(b"property float x", b"property double x")
     path = write(tmp_path, "wide.ply", header + body)
     with warnings.catch_warnings(record=True) as caught:
@@ -238,30 +288,42 @@ def test_splat_record_count_is_bounded_from_the_file_size(tmp_path):
 
 
 def _splats(n=4, **changes) -> GaussianSplats:
-    arrays = dict(means=np.zeros((n, 3)), quats=np.tile([1.0, 0, 0, 0], (n, 1)), log_scales=np.full((n, 3), -2.0),
-                  opacity_logits=np.zeros(n), sh=np.zeros((n, 1, 3)))
+    arrays = dict(
+        means=np.zeros((n, 3)),
+        quats=np.tile([1.0, 0, 0, 0], (n, 1)),
+        log_scales=np.full((n, 3), -2.0),
+        opacity_logits=np.zeros(n),
+        sh=np.zeros((n, 1, 3)),
+    )
     for name, (index, value) in changes.items():
         arrays[name][index] = value
     return GaussianSplats(**arrays)
 
 
-@pytest.mark.parametrize("change, reason", [
-    ({"means": ((2, 0), np.nan)}, "non-finite position"),
-    ({"means": ((1, 2), np.inf)}, "non-finite position"),
-    ({"log_scales": ((2, 1), np.inf)}, "non-finite log scale"),
-    ({"log_scales": ((1, 0), 100.0)}, "scale above float32's largest value"),
-    ({"log_scales": ((1, 2), -200.0)}, "scale below float32's smallest positive value"),
-    ({"opacity_logits": (3, np.nan)}, "NaN opacity"),
-    ({"sh": ((1, 0, 1), np.inf)}, "non-finite DC colour"),
-])
+@pytest.mark.parametrize(
+    "change, reason",
+    [
+        ({"means": ((2, 0), np.nan)}, "non-finite position"),
+        ({"means": ((1, 2), np.inf)}, "non-finite position"),
+        ({"log_scales": ((2, 1), np.inf)}, "non-finite log scale"),
+        ({"log_scales": ((1, 0), 100.0)}, "scale above float32's largest value"),
+        ({"log_scales": ((1, 2), -200.0)}, "scale below float32's smallest positive value"),
+        ({"opacity_logits": (3, np.nan)}, "NaN opacity"),
+        ({"sh": ((1, 0, 1), np.inf)}, "non-finite DC colour"),
+    ],
+)
 def test_write_splat_refuses_values_it_cannot_hold_before_writing(tmp_path, change, reason):
     target = tmp_path / "out.splat"
     target.write_bytes(b"previous")
     splats = _splats(**change)
     index = next(iter(change.values()))[0]
     first = index if isinstance(index, int) else index[0]
-    with one_line_error(SceneFormatError, target, rf"cannot store 1 splat\(s\) with {reason}.*first at index "
-                                                  rf"{first}\); nothing was written"):
+    with one_line_error(
+        SceneFormatError,
+        target,
+        rf"cannot store 1 splat\(s\) with {reason}.*first at index "
+        rf"{first}\); nothing was written",
+    ):
         save_scene(splats, target)
     assert target.read_bytes() == b"previous"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.splat"]
@@ -269,8 +331,9 @@ def test_write_splat_refuses_values_it_cannot_hold_before_writing(tmp_path, chan
 
 def test_write_splat_keeps_visibility_and_warns_about_inherent_loss(tmp_path):
     logits = np.log(np.array([1e-6, 0.3 / 255, 0.5, 1 - 1e-7]) / (1 - np.array([1e-6, 0.3 / 255, 0.5, 1 - 1e-7])))
-    splats = GaussianSplats(np.zeros((4, 3)), np.tile([1.0, 0, 0, 0], (4, 1)), np.full((4, 3), -88.0), logits,
-                            np.zeros((4, 4, 3)))
+    splats = GaussianSplats(
+        np.zeros((4, 3)), np.tile([1.0, 0, 0, 0], (4, 1)), np.full((4, 3), -88.0), logits, np.zeros((4, 4, 3))
+    )
     path = tmp_path / "a.splat"
     with pytest.warns(SceneDataWarning, match=r"cannot store SH degree 1 \(kept degree 0\)") as record:
         write_splat(splats, path)
@@ -278,8 +341,13 @@ def test_write_splat_keeps_visibility_and_warns_about_inherent_loss(tmp_path):
     back = read_splat(path)
     assert np.all(np.abs(back.opacities - splats.opacities) <= 0.5 / 255 + 1e-7)
     np.testing.assert_allclose(back.log_scales, -88.0, atol=1e-5)  # tiny but representable scales survive
-    bright = GaussianSplats(np.zeros((2, 3)), np.tile([1.0, 0, 0, 0], (2, 1)), np.zeros((2, 3)), np.zeros(2),
-                            np.array([[[0.0, 0.0, 0.0]], [[3.0 / SH_C0, 0.0, 0.0]]]))
+    bright = GaussianSplats(
+        np.zeros((2, 3)),
+        np.tile([1.0, 0, 0, 0], (2, 1)),
+        np.zeros((2, 3)),
+        np.zeros(2),
+        np.array([[[0.0, 0.0, 0.0]], [[3.0 / SH_C0, 0.0, 0.0]]]),
+    )
     with pytest.warns(SceneDataWarning, match=r"DC colours outside \[0, 1\] of 1 splat\(s\) \(clipped\)"):
         write_splat(bright, tmp_path / "bright.splat")
 
@@ -387,34 +455,73 @@ HOSTILE_CAGES = {
     "bad_corner.off": (b"OFF\n4 1 0\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n3 0 1 4\n", CageError, "names vertex 4"),
     "two_corner_face.off": (b"OFF\n4 1 0\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n2 0 1\n", CageError, "has 2 corners"),
     "nan.off": (b"OFF\n4 1 0\n0 0 0\n1 0 inf\n0 1 0\n0 0 1\n3 0 1 2\n", CageError, "'inf' is not finite"),
-    "stl_count_mismatch.stl": (bytes(80) + (1000).to_bytes(4, "little") + bytes(100), CageError,
-                               r"header says 1000 triangles \(84 \+ 50 x 1000 = 50084 bytes\), the file has 184"),
+    "stl_count_mismatch.stl": (
+        bytes(80) + (1000).to_bytes(4, "little") + bytes(100),
+        CageError,
+        r"header says 1000 triangles \(84 \+ 50 x 1000 = 50084 bytes\), the file has 184",
+    ),
     "stl_too_short.stl": (b"abc", CageError, "too short"),
     "stl_too_many.stl": (bytes(80) + (3_000_000).to_bytes(4, "little") + bytes(50), CageError, "header says"),
-    "stl_nan.stl": (bytes(80) + (1).to_bytes(4, "little") + bytes(12)
-                    + np.array([np.nan, 0, 0, 1, 0, 0, 0, 1, 0], "<f4").tobytes() + bytes(2), CageError,
-                    "non-finite corners"),
-    "stl_ascii_two_corners.stl": (b"solid s\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex 1 0 0\nendloop\n"
-                                  b"endfacet\nendsolid s\n", CageError, "has 2 vertices, expected 3"),
-    "ply_count.ply": (b"ply\nformat binary_little_endian 1.0\nelement vertex 99999999999\nproperty float x\n"
-                      b"property float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\n"
-                      b"end_header\n", LimitError, "max_cage_vertices"),
-    "ply_beyond_size.ply": (b"ply\nformat binary_little_endian 1.0\nelement vertex 900000\nproperty float x\n"
-                            b"property float y\nproperty float z\nelement face 1\nproperty list uchar int "
-                            b"vertex_indices\nend_header\n" + bytes(40), CageError, "truncated"),
-    "ply_digits.ply": ("ply\nformat ascii 1.0\nelement vertex \u0663\nend_header\n".encode(), CageError,
-                       "not printable ASCII"),
-    "ply_no_faces.ply": (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
-                         b"property float z\nend_header\n0 0 0\n", CageError, "needs a 'vertex' element"),
-    "ply_float_indices.ply": (b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
-                              b"property float z\nelement face 1\nproperty list uchar float vertex_indices\n"
-                              b"end_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n", CageError, "integer list"),
-    "ply_ascii_nan.ply": (b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
-                          b"property float z\nelement face 1\nproperty list uchar int vertex_indices\n"
-                          b"end_header\n0 0 0\n1 nan 0\n0 1 0\n3 0 1 2\n", CageError, "'nan' is not finite"),
-    "ply_index_range.ply": (b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
-                            b"property float z\nelement face 1\nproperty list uchar int vertex_indices\n"
-                            b"end_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n", CageError, r"must lie in \[0, 3\)"),
+    "stl_nan.stl": (
+        bytes(80)
+        + (1).to_bytes(4, "little")
+        + bytes(12)
+        + np.array([np.nan, 0, 0, 1, 0, 0, 0, 1, 0], "<f4").tobytes()
+        + bytes(2),
+        CageError,
+        "non-finite corners",
+    ),
+    "stl_ascii_two_corners.stl": (
+        b"solid s\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex 1 0 0\nendloop\nendfacet\nendsolid s\n",
+        CageError,
+        "has 2 vertices, expected 3",
+    ),
+    "ply_count.ply": (
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 99999999999\nproperty float x\n"
+        b"property float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\n"
+        b"end_header\n",
+        LimitError,
+        "max_cage_vertices",
+    ),
+    "ply_beyond_size.ply": (
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 900000\nproperty float x\n"
+        b"property float y\nproperty float z\nelement face 1\nproperty list uchar int "
+        b"vertex_indices\nend_header\n" + bytes(40),
+        CageError,
+        "truncated",
+    ),
+    "ply_digits.ply": (
+        "ply\nformat ascii 1.0\nelement vertex \u0663\nend_header\n".encode(),
+        CageError,
+        "not printable ASCII",
+    ),
+    "ply_no_faces.ply": (
+        b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
+        b"property float z\nend_header\n0 0 0\n",
+        CageError,
+        "needs a 'vertex' element",
+    ),
+    "ply_float_indices.ply": (
+        b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+        b"property float z\nelement face 1\nproperty list uchar float vertex_indices\n"
+        b"end_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n",
+        CageError,
+        "integer list",
+    ),
+    "ply_ascii_nan.ply": (
+        b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+        b"property float z\nelement face 1\nproperty list uchar int vertex_indices\n"
+        b"end_header\n0 0 0\n1 nan 0\n0 1 0\n3 0 1 2\n",
+        CageError,
+        "'nan' is not finite",
+    ),
+    "ply_index_range.ply": (
+        b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+        b"property float z\nelement face 1\nproperty list uchar int vertex_indices\n"
+        b"end_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n",
+        CageError,
+        r"must lie in \[0, 3\)",
+    ),
 }
 
 
@@ -438,24 +545,32 @@ def test_obj_vertex_and_face_counts_are_bounded_as_they_are_read(tmp_path):
 
 
 def test_cage_files_with_latin1_comments_polygons_and_every_ply_variant_load(tmp_path, rng):
-    obj = write(tmp_path, "c.obj", b"# cr\xe9\xe9 par moi\n" + _TRI.encode() + b"vn 0 0 1\nf 1//1 2//1 3//1\n"
-                b"f 1 3 4\n")
+    obj = write(tmp_path, "c.obj", b"# cr\xe9\xe9 par moi\n" + _TRI.encode() + b"vn 0 0 1\nf 1//1 2//1 3//1\nf 1 3 4\n")
     assert Cage.load(obj).faces.tolist() == [[0, 1, 2], [0, 2, 3]]
     cage = cube_cage()
     for binary, name in ((True, "b.ply"), (False, "a.ply")):
-        trimesh.Trimesh(cage.vertices, cage.faces, process=False).export(tmp_path / name, encoding=(
-            "binary" if binary else "ascii"))
+        trimesh.Trimesh(cage.vertices, cage.faces, process=False).export(
+            tmp_path / name, encoding=("binary" if binary else "ascii")
+        )
         loaded = Cage.load(tmp_path / name)
         np.testing.assert_allclose(loaded.vertices, cage.vertices)
         np.testing.assert_array_equal(loaded.faces, cage.faces)
     # triangles and quads mixed (binary, big-endian, double coordinates, a face flag after the list)
-    header = (b"ply\nformat binary_big_endian 1.0\nelement vertex 4\nproperty double x\nproperty double y\n"
-              b"property double z\nproperty uchar red\nelement face 2\nproperty list uchar uint vertex_indices\n"
-              b"property uchar flag\nend_header\n")
+    header = (
+        b"ply\nformat binary_big_endian 1.0\nelement vertex 4\nproperty double x\nproperty double y\n"
+        b"property double z\nproperty uchar red\nelement face 2\nproperty list uchar uint vertex_indices\n"
+        b"property uchar flag\nend_header\n"
+    )
     records = np.zeros(4, dtype=[("p", ">f8", (3,)), ("red", "u1")])
     records["p"] = [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 0, 1]]
-    faces = (bytes([4]) + np.array([0, 1, 2, 3], ">u4").tobytes() + bytes([7])
-             + bytes([3]) + np.array([0, 1, 3], ">u4").tobytes() + bytes([7]))
+    faces = (
+        bytes([4])
+        + np.array([0, 1, 2, 3], ">u4").tobytes()
+        + bytes([7])
+        + bytes([3])
+        + np.array([0, 1, 3], ">u4").tobytes()
+        + bytes([7])
+    )
     mixed = Cage.load(write(tmp_path, "mixed.ply", header + records.tobytes() + faces))
     assert mixed.faces.tolist() == [[0, 1, 2], [0, 2, 3], [0, 1, 3]]
     assert "1 polygon(s) split" in mixed.build_log[0]
@@ -503,24 +618,29 @@ def test_cage_load_paths_and_confinement(tmp_path):
 
 
 # a tiny mutation fuzzer of the cage readers (the project-wide suite is tests/test_fuzz.py)
-_VALID_CAGES = {".obj": _obj(_TRI, "f 1 2 3\nf 1 3 4\nf 1 4 2\nf 2 4 3\n"),
-                ".off": b"OFF\n4 4 0\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n3 0 1 2\n3 0 2 3\n3 0 3 1\n3 1 3 2\n"}
+_VALID_CAGES = {
+    ".obj": _obj(_TRI, "f 1 2 3\nf 1 3 4\nf 1 4 2\nf 2 4 3\n"),
+    ".off": b"OFF\n4 4 0\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n3 0 1 2\n3 0 2 3\n3 0 3 1\n3 1 3 2\n",
+}
 
 
 @settings(max_examples=60, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(ext=st.sampled_from([".obj", ".off", ".ply", ".stl"]), cuts=st.lists(st.tuples(
-    st.integers(0, 400), st.binary(max_size=6)), max_size=4))
+@given(
+    ext=st.sampled_from([".obj", ".off", ".ply", ".stl"]),
+    cuts=st.lists(st.tuples(st.integers(0, 400), st.binary(max_size=6)), max_size=4),
+)
 def test_mutated_cage_files_only_raise_project_errors(tmp_path, ext, cuts):
     data = _VALID_CAGES.get(ext)
     if data is None:
         target = tmp_path / f"valid{ext}"
         cube_cage().save(target) if ext == ".ply" else trimesh.Trimesh(
-            cube_cage().vertices, cube_cage().faces, process=False).export(target)
+            cube_cage().vertices, cube_cage().faces, process=False
+        ).export(target)
         data = target.read_bytes()
     data = bytearray(data)
     for at, insert in cuts:
         at = min(at, len(data))
-        data[at:at + len(insert)] = insert
+        data[at : at + len(insert)] = insert
     path = write(tmp_path, f"mutated{ext}", bytes(data))
     try:
         Cage.load(path)
@@ -547,8 +667,14 @@ def test_build_cage_resolution_is_bounded(rng):
 
 def test_required_splats_far_apart_cannot_blow_up_the_density_grid(rng):
     splats = disc_splats(2000, rng)  # enough that the 0.1 % quantile box leaves the far splat out
-    far = GaussianSplats.concatenate([splats, GaussianSplats(np.array([[1e4, 0.0, 0.0]]), [[1.0, 0, 0, 0]],
-                                                             np.full((1, 3), -3.0), [3.0], np.zeros((1, 1, 3)))])
+    far = GaussianSplats.concatenate(
+        [
+            splats,
+            GaussianSplats(
+                np.array([[1e4, 0.0, 0.0]]), [[1.0, 0, 0, 0]], np.full((1, 3), -3.0), [3.0], np.zeros((1, 1, 3))
+            ),
+        ]
+    )
     required = np.ones(len(far), dtype=bool)
     tracemalloc.start()
     try:
@@ -566,21 +692,29 @@ def test_validate_demands_most_of_the_opacity_inside(rng):
     outside = GaussianSplats(inside.means + 10.0, inside.quats, inside.log_scales, inside.opacity_logits, inside.sh)
     faint = GaussianSplats(outside.means, outside.quats, outside.log_scales, np.full(100, -6.0), outside.sh)
     # 100 inside, 100 outside with equal opacity: exactly half inside, which is enough
-    half = cage.validate(GaussianSplats.concatenate([inside, outside]),
-                         required=np.r_[np.ones(100, bool), np.zeros(100, bool)])
+    half = cage.validate(
+        GaussianSplats.concatenate([inside, outside]), required=np.r_[np.ones(100, bool), np.zeros(100, bool)]
+    )
     assert MIN_INSIDE_FRACTION == 0.5 and half.ok and half.inside_opacity_fraction == pytest.approx(0.5)
-    mostly_out = cage.validate(GaussianSplats.concatenate([inside.subset(slice(0, 40)), outside]),
-                               required=np.r_[np.ones(40, bool), np.zeros(100, bool)])
+    mostly_out = cage.validate(
+        GaussianSplats.concatenate([inside.subset(slice(0, 40)), outside]),
+        required=np.r_[np.ones(40, bool), np.zeros(100, bool)],
+    )
     assert not mostly_out.ok and mostly_out.inside_fraction == pytest.approx(40 / 140)
     assert any("leaves most of the scene outside" in p for p in mostly_out.problems)
     assert "of the opacity" in mostly_out.summary() and "NOT OK" in mostly_out.summary()
     # many splats outside but faint: weighted by opacity, most of the scene is inside
-    weighted = cage.validate(GaussianSplats.concatenate([inside.subset(slice(0, 40)), faint]),
-                             required=np.r_[np.ones(40, bool), np.zeros(100, bool)])
+    weighted = cage.validate(
+        GaussianSplats.concatenate([inside.subset(slice(0, 40)), faint]),
+        required=np.r_[np.ones(40, bool), np.zeros(100, bool)],
+    )
     assert weighted.ok and weighted.inside_fraction < 0.5 < weighted.inside_opacity_fraction
     # an explicit outside policy opts out
-    assert cage.validate(GaussianSplats.concatenate([inside.subset(slice(0, 40)), outside]),
-                         required=np.r_[np.ones(40, bool), np.zeros(100, bool)], min_inside_fraction=0.0).ok
+    assert cage.validate(
+        GaussianSplats.concatenate([inside.subset(slice(0, 40)), outside]),
+        required=np.r_[np.ones(40, bool), np.zeros(100, bool)],
+        min_inside_fraction=0.0,
+    ).ok
     with pytest.raises(CageError, match="min_inside_fraction"):
         cage.validate(inside, min_inside_fraction=1.5)
 
@@ -590,8 +724,13 @@ def test_a_built_cage_that_leaves_most_splats_outside_is_not_ok(tmp_path, rng):
     says so, the builder does not retry in vain, and ``warpcage cage`` exits non-zero without writing the cage."""
     sphere = disc_splats(700, rng)
     core = GaussianSplats(sphere.means, sphere.quats, sphere.log_scales, np.full(700, 0.4), sphere.sh)  # o = 0.6
-    haze = GaussianSplats(rng.uniform(-30.0, 30.0, size=(500, 3)), np.tile([1.0, 0, 0, 0], (500, 1)),
-                          np.full((500, 3), np.log(40.0)), np.full(500, 5.0), np.zeros((500, 1, 3)))  # o = 0.99
+    haze = GaussianSplats(
+        rng.uniform(-30.0, 30.0, size=(500, 3)),
+        np.tile([1.0, 0, 0, 0], (500, 1)),
+        np.full((500, 3), np.log(40.0)),
+        np.full(500, 5.0),
+        np.zeros((500, 1, 3)),
+    )  # o = 0.99
     scene = GaussianSplats.concatenate([core, haze])
     cage = build_cage(scene, target_faces=100, resolution=24, on_failure="return")
     report = cage.build_report
@@ -636,8 +775,12 @@ def test_splats_from_mesh_bounds_n_before_allocating():
 def test_load_mesh_errors_are_one_line_naming_the_file(tmp_path):
     project = tmp_path / "project"
     project.mkdir()
-    for name, data in (("garbage.ply", b"ply\nformat ascii 1.0\nelement vertex 99\nend_header\n\x00\x01"),
-                       ("garbage.glb", b"glTF" + bytes(40)), ("empty.obj", b""), ("text.stl", b"solid\n")):
+    for name, data in (
+        ("garbage.ply", b"ply\nformat ascii 1.0\nelement vertex 99\nend_header\n\x00\x01"),
+        ("garbage.glb", b"glTF" + bytes(40)),
+        ("empty.obj", b""),
+        ("text.stl", b"solid\n"),
+    ):
         path = write(project, name, data)
         with one_line_error(SceneFormatError, path):
             load_mesh(path)

@@ -221,8 +221,13 @@ def test_png_round_trip_and_writer(tmp_path):
 def test_svg_template_with_reference_image(tmp_path):
     mask = rasterize_loops(SHAPES["disc"], 80, 64)
     write_mask_png(mask, tmp_path / "render.png")
-    write_outline_svg(mask_outline_loops(mask, tolerance=0.1), 80, 64, tmp_path / "sub" / "t.svg",
-                      reference_image=tmp_path / "render.png")
+    write_outline_svg(
+        mask_outline_loops(mask, tolerance=0.1),
+        80,
+        64,
+        tmp_path / "sub" / "t.svg",
+        reference_image=tmp_path / "render.png",
+    )
     assert 'href="../render.png"' in (tmp_path / "sub" / "t.svg").read_text()
     assert silhouette_iou(load_sketch(tmp_path / "sub" / "t.svg", 80, 64), mask) > 0.98
     write_outline_svg([], 80, 64, tmp_path / "empty.svg")  # N = 0 loops: a blank template
@@ -254,7 +259,8 @@ def test_image_polarities_and_alpha(tmp_path, rng):
     }
     Image.fromarray(np.round(mask * 65535).astype(np.uint16)).save(tmp_path / "grey16.png")
     Image.fromarray(np.dstack([np.full_like(mask, 128), np.round(mask * 255)]).astype(np.uint8), "LA").save(
-        tmp_path / "grey_alpha.png")
+        tmp_path / "grey_alpha.png"
+    )
     palette = Image.fromarray((mask > 0.5).astype(np.uint8), "P")
     palette.putpalette([0, 0, 0, 255, 0, 0])
     palette.save(tmp_path / "palette.png", transparency=0)  # index 0 transparent: alpha mask, both red and black
@@ -351,8 +357,12 @@ def test_svg_shapes_areas(tmp_path):
 
 def test_svg_path_commands_absolute_relative_and_curves(tmp_path):
     polygon = rasterize_loops([np.array([[10, 10], [40, 10], [40, 30], [25, 45], [10, 30.0]])], 64, 64)
-    for d in ("M10 10 L40 10 L40 30 L25 45 L10 30 Z", "m10,10 30,0 0,20 -15,15 -15-15z",
-              "M10 10H40V30L25 45L10 30z", "M 10 10 h 30 v 20 l -15 15 l -15 -15 Z"):
+    for d in (
+        "M10 10 L40 10 L40 30 L25 45 L10 30 Z",
+        "m10,10 30,0 0,20 -15,15 -15-15z",
+        "M10 10H40V30L25 45L10 30z",
+        "M 10 10 h 30 v 20 l -15 15 l -15 -15 Z",
+    ):
         np.testing.assert_allclose(load_sketch(svg(tmp_path, f'<path d="{d}"/>'), 64, 64), polygon, atol=1e-6)
     p = np.array([[8.0, 40.0], [15.0, 5.0], [50.0, 5.0], [56.0, 30.0]])
     t = np.linspace(0, 1, 20001)[:, None]
@@ -373,24 +383,33 @@ def test_svg_path_commands_absolute_relative_and_curves(tmp_path):
 def test_svg_viewbox_transforms_and_fill_rule(tmp_path):
     scaled = load_sketch(svg(tmp_path, '<rect x="8" y="8" width="16" height="8"/>', "0 0 32 32"), 64, 64)
     assert scaled.sum() == pytest.approx(512.0) and scaled[16:32, 16:48].min() == 1.0
-    grouped = ('<g transform="translate(16 0) scale(2)"><g transform="rotate(90 8 8)">'
-               '<rect x="4" y="6" width="8" height="4"/></g></g>')
+    grouped = (
+        '<g transform="translate(16 0) scale(2)"><g transform="rotate(90 8 8)">'
+        '<rect x="4" y="6" width="8" height="4"/></g></g>'
+    )
     expected = np.zeros((64, 64))
     expected[8:24, 28:36] = 1.0  # rotate about (8, 8): x' = 16 - y, y' = x; then ×2 and +16 in x
     np.testing.assert_allclose(load_sketch(svg(tmp_path, grouped), 64, 64), expected, atol=1e-9)
-    matrix = load_sketch(svg(tmp_path, '<rect transform="matrix(1 0 0.5 1 0 0)" x="10" y="10" width="20" '
-                                       'height="20"/>'), 64, 64)
+    matrix = load_sketch(
+        svg(tmp_path, '<rect transform="matrix(1 0 0.5 1 0 0)" x="10" y="10" width="20" height="20"/>'), 64, 64
+    )
     assert matrix.sum() == pytest.approx(400.0)
     chain = "translate(30 28) rotate(30) skewX(10) skewY(-5) scale(1.5 0.75)"
     c30, s30, t10, t5 = np.cos(np.pi / 6), np.sin(np.pi / 6), np.tan(np.radians(10)), np.tan(np.radians(-5))
-    composed = (np.array([[1, 0, 30], [0, 1, 28], [0, 0, 1.0]]) @ np.array([[c30, -s30, 0], [s30, c30, 0], [0, 0, 1]])
-                @ np.array([[1, t10, 0], [0, 1, 0], [0, 0, 1]]) @ np.array([[1, 0, 0], [t5, 1, 0], [0, 0, 1]])
-                @ np.diag([1.5, 0.75, 1.0]))
+    composed = (
+        np.array([[1, 0, 30], [0, 1, 28], [0, 0, 1.0]])
+        @ np.array([[c30, -s30, 0], [s30, c30, 0], [0, 0, 1]])
+        @ np.array([[1, t10, 0], [0, 1, 0], [0, 0, 1]])
+        @ np.array([[1, 0, 0], [t5, 1, 0], [0, 0, 1]])
+        @ np.diag([1.5, 0.75, 1.0])
+    )
     values = " ".join(f"{v:.12f}" for v in composed[:2].T.ravel())
     rect = 'x="-8" y="-10" width="16" height="20"/>'
-    np.testing.assert_allclose(load_sketch(svg(tmp_path, f'<rect transform="{chain}" {rect}'), 64, 64),
-                               load_sketch(svg(tmp_path, f'<rect transform="matrix({values})" {rect}'), 64, 64),
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        load_sketch(svg(tmp_path, f'<rect transform="{chain}" {rect}'), 64, 64),
+        load_sketch(svg(tmp_path, f'<rect transform="matrix({values})" {rect}'), 64, 64),
+        atol=1e-9,
+    )
     rings = "M10 10 H54 V54 H10 Z M20 20 H44 V44 H20 Z"
     assert load_sketch(svg(tmp_path, f'<path d="{rings}"/>'), 64, 64).sum() == pytest.approx(44**2)
     evenodd = load_sketch(svg(tmp_path, f'<g style="fill-rule:evenodd"><path d="{rings}"/></g>'), 64, 64)
@@ -398,13 +417,15 @@ def test_svg_viewbox_transforms_and_fill_rule(tmp_path):
 
 
 def test_svg_ignores_hidden_reference_and_metadata(tmp_path):
-    body = ('<sodipodi:namedview xmlns:sodipodi="http://sodipodi.sourceforge.net/DTD/sodipodi-0.dtd"/>'
-            '<defs><rect id="r" width="64" height="64"/></defs>'
-            '<image href="render.png" x="0" y="0" width="64" height="64"/>'
-            '<text x="5" y="5">note</text>'
-            '<g style="display:none"><rect width="64" height="64"/></g>'
-            '<rect width="64" height="64" visibility="hidden"/>'
-            '<g><rect x="10" y="10" width="20" height="20" fill="none" stroke="black"/></g>')
+    body = (
+        '<sodipodi:namedview xmlns:sodipodi="http://sodipodi.sourceforge.net/DTD/sodipodi-0.dtd"/>'
+        '<defs><rect id="r" width="64" height="64"/></defs>'
+        '<image href="render.png" x="0" y="0" width="64" height="64"/>'
+        '<text x="5" y="5">note</text>'
+        '<g style="display:none"><rect width="64" height="64"/></g>'
+        '<rect width="64" height="64" visibility="hidden"/>'
+        '<g><rect x="10" y="10" width="20" height="20" fill="none" stroke="black"/></g>'
+    )
     assert load_sketch(svg(tmp_path, body), 64, 64).sum() == pytest.approx(400.0)
     rect = '<rect x="4" y="4" width="20" height="20"/>'
     mm = 96 / 25.4  # no viewBox: user units are px of a 32 mm wide document
@@ -441,9 +462,9 @@ def test_every_bad_input_raises_sketch_error_naming_the_file(tmp_path):
         "nothing.svg": '<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 32 24"><g/></svg>',
         "aspect.svg": f'<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 32 32">{rect}</svg>',
         "transform.svg": f'<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 32 24"><g transform="shear(2)">'
-                         f"{rect}</g></svg>",
+        f"{rect}</g></svg>",
         "percent.svg": '<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 32 24"><rect width="50%" height="5"/>'
-                       "</svg>",
+        "</svg>",
         "full.svg": '<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 32 24"><rect width="32" height="24"/></svg>',
     }
     files = {**bad_json, **bad_svg}

@@ -40,8 +40,11 @@ def test_covariance_matches_rotation_and_scales(rng):
         ref = r[i] @ np.diag(np.exp(2 * s.log_scales[i].astype(np.float64))) @ r[i].T
         np.testing.assert_allclose(cov[i], ref, rtol=1e-12, atol=1e-14)
     # Σ is symmetric positive definite with eigenvalues = squared scales
-    np.testing.assert_allclose(np.sort(np.linalg.eigvalsh(cov), axis=1),
-                               np.sort(np.exp(2 * s.log_scales.astype(np.float64)), axis=1), rtol=1e-6)
+    np.testing.assert_allclose(
+        np.sort(np.linalg.eigvalsh(cov), axis=1),
+        np.sort(np.exp(2 * s.log_scales.astype(np.float64)), axis=1),
+        rtol=1e-6,
+    )
 
 
 def test_from_covariances_recovers_rotation_and_scales(rng):

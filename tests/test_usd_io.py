@@ -9,6 +9,12 @@ import types
 import numpy as np
 import pytest
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdValidation, UsdVol, Vt
+
+from warpcage import Camera, GaussianSplats, SceneFormatError
+from warpcage.errors import CageError, SplatDataError
+from warpcage.rotation import normalize_quats_wxyz, quat_wxyz_to_matrix
+from warpcage.sh import rotate_sh_numpy as rotate_sh
+from warpcage.sh import sh_basis
 from warpcage.usd_io import (
     OPACITY_EPS,
     add_usd_camera,
@@ -28,13 +34,7 @@ from warpcage.usd_io import (
     write_usd_animation,
     write_usd_splats,
 )
-from warpcage.sh import rotate_sh_numpy as rotate_sh
-from warpcage.sh import sh_basis
 from warpcage.usd_io.validate import PARTICLE_FIELD_VALIDATOR
-
-from warpcage import Camera, GaussianSplats, SceneFormatError
-from warpcage.errors import CageError, SplatDataError
-from warpcage.rotation import normalize_quats_wxyz, quat_wxyz_to_matrix
 
 
 def random_splats(rng: np.random.Generator, n: int, degree: int, logit_range: float = 6.0) -> GaussianSplats:
@@ -368,7 +368,7 @@ def test_animation_time_samples(tmp_path, rng, ext):
     rest = random_splats(rng, n, 1)
     times = np.array([0.0, 2.0, 5.0, 6.0])
     frames = []
-    for t in range(frames_count):
+    for _ in range(frames_count):
         frame = random_splats(rng, n, 1)
         frames.append(GaussianSplats(frame.means, frame.quats, frame.log_scales, rest.opacity_logits, rest.sh))
     cage_v, cage_f = cube_cage(6.0)

@@ -21,6 +21,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pxr import Sdf, Tf, Usd, UsdUtils
+
+from warpcage import Camera, GaussianSplats
+from warpcage.errors import ConfinementError, LimitError, SceneFormatError, WarpcageError, WarpcageWarning
+from warpcage.limits import limits_overridden
+from warpcage.rotation import normalize_quats_wxyz
 from warpcage.usd_io import dependencies as usd_dependencies
 from warpcage.usd_io import (
     open_usd_stage,
@@ -38,16 +43,15 @@ from warpcage.usd_io.cage import _fan_triangulate
 from warpcage.usd_io.dependencies import text_nesting_depth
 from warpcage.usd_io.diagnostics import describe_usd_message, quiet_stderr, sanitise_text, usd_diagnostics
 
-from warpcage import Camera, GaussianSplats
-from warpcage.errors import ConfinementError, LimitError, SceneFormatError, WarpcageError, WarpcageWarning
-from warpcage.limits import limits_overridden
-from warpcage.rotation import normalize_quats_wxyz
-
 
 def random_splats(rng: np.random.Generator, n: int, degree: int = 1) -> GaussianSplats:
-    return GaussianSplats(rng.standard_normal((n, 3)), normalize_quats_wxyz(rng.standard_normal((n, 4))),
-                          rng.uniform(-4.0, 0.0, (n, 3)), rng.uniform(-4.0, 4.0, n),
-                          rng.standard_normal((n, (degree + 1) ** 2, 3)))
+    return GaussianSplats(
+        rng.standard_normal((n, 3)),
+        normalize_quats_wxyz(rng.standard_normal((n, 4))),
+        rng.uniform(-4.0, 0.0, (n, 3)),
+        rng.uniform(-4.0, 4.0, n),
+        rng.standard_normal((n, (degree + 1) ** 2, 3)),
+    )
 
 
 def cube_cage() -> tuple[np.ndarray, np.ndarray]:
@@ -124,16 +128,18 @@ def tree(tmp_path, rng):
 
 
 ESCAPES = {
-    "sublayer": '#usda 1.0\n(\n    subLayers = [@{rel}@]\n)\n',
+    "sublayer": "#usda 1.0\n(\n    subLayers = [@{rel}@]\n)\n",
     "reference": '#usda 1.0\ndef Xform "Ref" (\n    references = @{rel}@\n)\n{{\n}}\n',
     "payload": '#usda 1.0\ndef Xform "Ref" (\n    payload = @{rel}@\n)\n{{\n}}\n',
     "absolute": '#usda 1.0\ndef Xform "Ref" (\n    references = @{abs}@\n)\n{{\n}}\n',
-    "variant": ('#usda 1.0\ndef Xform "Ref" (\n    variants = {{\n        string look = "a"\n    }}\n'
-                '    prepend variantSets = "look"\n)\n{{\n    variantSet "look" = {{\n        "a" (\n'
-                '            references = @{rel}@\n        ) {{\n        }}\n    }}\n}}\n'),
+    "variant": (
+        '#usda 1.0\ndef Xform "Ref" (\n    variants = {{\n        string look = "a"\n    }}\n'
+        '    prepend variantSets = "look"\n)\n{{\n    variantSet "look" = {{\n        "a" (\n'
+        "            references = @{rel}@\n        ) {{\n        }}\n    }}\n}}\n"
+    ),
     "symlink": '#usda 1.0\ndef Xform "Ref" (\n    references = @./link.usda@\n)\n{{\n}}\n',
     "symlinked folder": '#usda 1.0\ndef Xform "Ref" (\n    references = @./linked/secret.usda@\n)\n{{\n}}\n',
-    "nested": '#usda 1.0\n(\n    subLayers = [@./middle.usda@]\n)\n',
+    "nested": "#usda 1.0\n(\n    subLayers = [@./middle.usda@]\n)\n",
 }
 
 
@@ -219,8 +225,18 @@ def test_root_outside_or_linking_out_is_refused(tree):
         read_usd_splats(secret, confine=inside / "missing")
 
 
-@pytest.mark.parametrize("reader", [read_usd_splats, read_usd_cage, read_usd_camera, read_usd_cameras,
-                                    read_usd_time_codes, validate_usd, open_usd_stage])
+@pytest.mark.parametrize(
+    "reader",
+    [
+        read_usd_splats,
+        read_usd_cage,
+        read_usd_camera,
+        read_usd_cameras,
+        read_usd_time_codes,
+        validate_usd,
+        open_usd_stage,
+    ],
+)
 def test_every_reader_takes_confine(tree, reader):
     inside, outside, secret = tree
     stage, _ = _escaping_stage("reference", inside, outside, secret)
@@ -240,9 +256,11 @@ def test_open_stage_argument_is_checked_against_confine(tree):
 
 def test_value_clips_and_expressions_outside_are_refused(tree):
     inside, outside, _ = tree
-    clip = ('#usda 1.0\ndef Xform "Clipped" (\n    clips = {{\n        dictionary default = {{\n'
-            '            asset[] assetPaths = [@{asset}@]\n            string primPath = "/Scene"\n'
-            '            double2[] active = [(0, 0)]\n        }}\n    }}\n)\n{{\n}}\n')
+    clip = (
+        '#usda 1.0\ndef Xform "Clipped" (\n    clips = {{\n        dictionary default = {{\n'
+        '            asset[] assetPaths = [@{asset}@]\n            string primPath = "/Scene"\n'
+        "            double2[] active = [(0, 0)]\n        }}\n    }}\n)\n{{\n}}\n"
+    )
     stage = inside / "clips.usda"
     stage.write_text(clip.format(asset="../outside/secret.usda"))
     with OpenWatch(outside) as watch, pytest.raises(ConfinementError, match=r"value clip @\.\./outside"):
@@ -251,14 +269,19 @@ def test_value_clips_and_expressions_outside_are_refused(tree):
     open_usd_stage(stage)  # composes without confinement
 
     template = inside / "template.usda"
-    template.write_text(clip.replace("asset[] assetPaths = [@{asset}@]", 'string templateAssetPath = "{asset}"')
-                        .format(asset="../outside/secret.#.usda"))
+    template.write_text(
+        clip.replace("asset[] assetPaths = [@{asset}@]", 'string templateAssetPath = "{asset}"').format(
+            asset="../outside/secret.#.usda"
+        )
+    )
     with pytest.raises(ConfinementError, match="clip template"):
         open_usd_stage(template, confine=inside)
 
     expression = inside / "expression.usda"
-    expression.write_text('#usda 1.0\n(\n    expressionVariables = {\n        string NAME = "secret"\n    }\n'
-                          '    subLayers = [@`"../outside/${NAME}.usda"`@]\n)\n')
+    expression.write_text(
+        '#usda 1.0\n(\n    expressionVariables = {\n        string NAME = "secret"\n    }\n'
+        '    subLayers = [@`"../outside/${NAME}.usda"`@]\n)\n'
+    )
     with OpenWatch(outside) as watch, pytest.raises(ConfinementError, match="expression"):
         open_usd_stage(expression, confine=inside)
     assert not watch.opened
@@ -269,7 +292,7 @@ def test_value_clips_and_expressions_outside_are_refused(tree):
 def test_parse_error_is_one_sanitised_line_and_nothing_is_printed(tmp_path, capfd):
     secret = "TOPSECRET-" + "x" * 200 + "-END"
     path = tmp_path / "scene.usda"
-    path.write_bytes(b'#usda 1.0\ndef Xform "A" {\n    float x = \x01\x1b[31m' + secret.encode() + b'\n}\n')
+    path.write_bytes(b'#usda 1.0\ndef Xform "A" {\n    float x = \x01\x1b[31m' + secret.encode() + b"\n}\n")
     with pytest.raises(SceneFormatError) as info:
         read_usd_splats(path)
     message = one_line(info.value)
@@ -290,8 +313,10 @@ def test_parse_error_is_one_sanitised_line_and_nothing_is_printed(tmp_path, capf
 def test_usd_warnings_become_one_line_warpcage_warnings(tmp_path, rng, capfd):
     write_usd_splats(random_splats(rng, 3), tmp_path / "asset.usda")
     path = tmp_path / "shot.usda"
-    path.write_text('#usda 1.0\ndef Xform "A" (\n    references = @./asset.usda@\n)\n{\n}\n'
-                    'def Xform "B" (\n    references = @./gone.usda@\n)\n{\n}\n')
+    path.write_text(
+        '#usda 1.0\ndef Xform "A" (\n    references = @./asset.usda@\n)\n{\n}\n'
+        'def Xform "B" (\n    references = @./gone.usda@\n)\n{\n}\n'
+    )
     with pytest.warns(WarpcageWarning) as record:
         assert len(read_usd_splats(path)) == 3
     assert capfd.readouterr().err == ""
@@ -301,8 +326,12 @@ def test_usd_warnings_become_one_line_warpcage_warnings(tmp_path, rng, capfd):
 
 
 def test_invalid_utf8_and_garbage_are_scene_format_errors(tmp_path, capfd):
-    cases = {"utf8.usda": b'#usda 1.0\ndef Xform "A\xff\xfe" {\n}\n', "garbage.usdc": b"PXR-USDC" + bytes(range(256)),
-             "empty.usda": b"", "zip.usdz": b"PK\x03\x04" + b"\0" * 40}
+    cases = {
+        "utf8.usda": b'#usda 1.0\ndef Xform "A\xff\xfe" {\n}\n',
+        "garbage.usdc": b"PXR-USDC" + bytes(range(256)),
+        "empty.usda": b"",
+        "zip.usdz": b"PK\x03\x04" + b"\0" * 40,
+    }
     for name, data in cases.items():
         (tmp_path / name).write_bytes(data)
         with pytest.raises(SceneFormatError) as info:
@@ -375,21 +404,33 @@ GOOD = {
     "sh": "float3[] radiance:sphericalHarmonicsCoefficients = [(0, 0, 0), (1, 1, 1)]",
 }
 WRONG_TYPES = {
-    "positions as string[]": ("positions", 'string[] positions = ["a", "b"]',
-                              "positions: authored as string[], expected point3f[]"),
+    "positions as string[]": (
+        "positions",
+        'string[] positions = ["a", "b"]',
+        "positions: authored as string[], expected point3f[]",
+    ),
     "positions as int[]": ("positions", "int[] positions = [1, 2]", "positions: authored as int[], expected point3f[]"),
     "positions as float2[]": ("positions", "float2[] positions = [(0, 0), (1, 0)]", "expected point3f[]"),
     "scales as float": ("scales", "float scales = 3", "scales: authored as float, expected float3[]"),
     "orientations as float3[]": ("orientations", "float3[] orientations = [(1, 0, 0), (1, 0, 0)]", "expected quatf[]"),
     "opacities as double3[]": ("opacities", "double3[] opacities = [(1, 2, 3), (1, 2, 3)]", "expected float[]"),
-    "sh as float2[]": ("sh", "float2[] radiance:sphericalHarmonicsCoefficients = [(0, 0), (1, 1)]",
-                       "expected float3[]"),
+    "sh as float2[]": (
+        "sh",
+        "float2[] radiance:sphericalHarmonicsCoefficients = [(0, 0), (1, 1)]",
+        "expected float3[]",
+    ),
     "degree as string": ("degree", 'uniform string radiance:sphericalHarmonicsDegree = "zero"', "expected int"),
-    "half positions as float[]": ("positions", "float[] positionsh = [1, 2]",
-                                  "positionsh: authored as float[], expected point3h[]"),
-    "extra as string[]": ("extra", 'custom string[] warpcage:extra:f_x = ["a", "b"]',
-                          "warpcage:extra:f_x: authored as string[]"),
-    "token positions": ("positions", "token positions = \"x\"", "expected point3f[]"),
+    "half positions as float[]": (
+        "positions",
+        "float[] positionsh = [1, 2]",
+        "positionsh: authored as float[], expected point3h[]",
+    ),
+    "extra as string[]": (
+        "extra",
+        'custom string[] warpcage:extra:f_x = ["a", "b"]',
+        "warpcage:extra:f_x: authored as string[]",
+    ),
+    "token positions": ("positions", 'token positions = "x"', "expected point3f[]"),
 }
 
 
@@ -424,8 +465,11 @@ def test_counts_nan_and_double_precision(tmp_path):
     assert len(read_usd_splats(path, strict=False)) == 2
     with pytest.raises(SceneFormatError, match=r"/S\.positions: non-finite values"):
         read_usd_splats(_field(tmp_path, positions="point3f[] positions = [(nan, 0, 0), (1, 0, inf)]"))
-    doubles = _field(tmp_path, positions="double3[] positions = [(0.25, 0, 0), (1, 0, 0)]",
-                     scales="double3[] scales = [(0.1, 0.1, 0.1), (0.2, 0.2, 0.2)]")
+    doubles = _field(
+        tmp_path,
+        positions="double3[] positions = [(0.25, 0, 0), (1, 0, 0)]",
+        scales="double3[] scales = [(0.1, 0.1, 0.1), (0.2, 0.2, 0.2)]",
+    )
     back = read_usd_splats(doubles)
     np.testing.assert_array_equal(back.means[:, 0], [0.25, 1.0])
     np.testing.assert_allclose(np.exp(back.log_scales[:, 0]), [0.1, 0.2], rtol=1e-6)
@@ -434,8 +478,14 @@ def test_counts_nan_and_double_precision(tmp_path):
 def test_particle_count_is_bounded(tmp_path, rng):
     path = tmp_path / "four.usdc"
     write_usd_splats(random_splats(rng, 4), path)
-    with limits_overridden(max_splats=3), pytest.raises(LimitError, match=r"positions: particles: 4 is above the "
-                                                                          r"limit max_splats=3"):
+    with (
+        limits_overridden(max_splats=3),
+        pytest.raises(
+            LimitError,
+            match=r"positions: particles: 4 is above the "
+            r"limit max_splats=3",
+        ),
+    ):
         read_usd_splats(path)
     with limits_overridden(max_splats=4):
         assert len(read_usd_splats(path)) == 4
@@ -447,7 +497,7 @@ def test_text_layer_size_is_checked_before_parsing(tmp_path, rng):
     crate = tmp_path / "big.usdc"
     write_usd_splats(random_splats(rng, 20), crate)
     shot = tmp_path / "shot.usda"
-    shot.write_text('#usda 1.0\n(\n    subLayers = [@./big.usda@]\n)\n')
+    shot.write_text("#usda 1.0\n(\n    subLayers = [@./big.usda@]\n)\n")
     with limits_overridden(max_text_bytes=1000):
         for path, what in ((big, "big.usda: "), (shot, "sublayer @./big.usda@: ")):
             with pytest.raises(LimitError, match=f"{what}.*text layer bytes: .* max_text_bytes=1,000"):
@@ -461,16 +511,18 @@ def test_deep_nesting_is_refused_before_usd_parses_it(tmp_path):
     # process would die.
     path = tmp_path / "deep.usda"
     depth = 300_000
-    path.write_text('#usda 1.0\n(\n    customLayerData = {\n' + "dictionary a = {\n" * depth + "}\n" * depth + "}\n)\n")
+    path.write_text("#usda 1.0\n(\n    customLayerData = {\n" + "dictionary a = {\n" * depth + "}\n" * depth + "}\n)\n")
     with pytest.raises(LimitError, match="nesting depth .*300,002 is above the limit max_usd_nesting_depth"):
         read_usd_splats(path)
     assert text_nesting_depth(b'#usda 1.0 [[[\n( a = { b = [1, (2, 3)] } ) "((((" @[[@ /* {{{ */ // [[[\n') == 4
-    assert text_nesting_depth(b'"""\n[[[\n""" \'\'\'((\'\'\' []') == 1
+    assert text_nesting_depth(b"\"\"\"\n[[[\n\"\"\" '''((''' []") == 1
 
 
 def test_cage_types_limits_and_triangulation(tmp_path):
-    text = ('#usda 1.0\ndef Mesh "Cage" {{\n    uniform token purpose = "guide"\n    point3f[] points = {points}\n'
-            '    int[] faceVertexCounts = {counts}\n    int[] faceVertexIndices = {indices}\n}}\n')
+    text = (
+        '#usda 1.0\ndef Mesh "Cage" {{\n    uniform token purpose = "guide"\n    point3f[] points = {points}\n'
+        "    int[] faceVertexCounts = {counts}\n    int[] faceVertexIndices = {indices}\n}}\n"
+    )
     v, _ = cube_cage()
     quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
     points = "[" + ", ".join(f"({x}, {y}, {z})" for x, y, z in v) + "]"
@@ -485,12 +537,23 @@ def test_cage_types_limits_and_triangulation(tmp_path):
         read_usd_cage(path)
     with limits_overridden(max_cage_faces=11), pytest.raises(LimitError, match="after fan triangulation: 12"):
         read_usd_cage(path)
-    for old, new, expected in (("point3f[] points = [(", 'string[] points = ["a"]\n    float3[] x = [(',
-                                 "points: authored as string[], expected point3f[]"),
-                                ("int[] faceVertexCounts = [4, 4, 4, 4, 4, 4]", "float[] faceVertexCounts = [4.5]",
-                                 "faceVertexCounts: authored as float[], expected int[]"),
-                                ("int[] faceVertexCounts = [4, 4, 4, 4, 4, 4]", "int[] faceVertexCounts = [4, 4]",
-                                 "sum to len(faceVertexIndices)")):
+    for old, new, expected in (
+        (
+            "point3f[] points = [(",
+            'string[] points = ["a"]\n    float3[] x = [(',
+            "points: authored as string[], expected point3f[]",
+        ),
+        (
+            "int[] faceVertexCounts = [4, 4, 4, 4, 4, 4]",
+            "float[] faceVertexCounts = [4.5]",
+            "faceVertexCounts: authored as float[], expected int[]",
+        ),
+        (
+            "int[] faceVertexCounts = [4, 4, 4, 4, 4, 4]",
+            "int[] faceVertexCounts = [4, 4]",
+            "sum to len(faceVertexIndices)",
+        ),
+    ):
         path.write_text(text.format(**good).replace(old, new))
         with pytest.raises(SceneFormatError) as info:
             read_usd_cage(path)
@@ -507,17 +570,20 @@ def test_cage_types_limits_and_triangulation(tmp_path):
 
 
 def test_camera_types_and_image_limits(tmp_path):
-    template = ('#usda 1.0\ndef Camera "Cam" {{\n    float focalLength = {focal}\n'
-                '    custom uniform int warpcage:imageWidth = {width}\n'
-                '    custom uniform int warpcage:imageHeight = 48\n}}\n')
+    template = (
+        '#usda 1.0\ndef Camera "Cam" {{\n    float focalLength = {focal}\n'
+        "    custom uniform int warpcage:imageWidth = {width}\n"
+        "    custom uniform int warpcage:imageHeight = 48\n}}\n"
+    )
     path = tmp_path / "cam.usda"
     path.write_text(template.format(focal=50, width=64))
     assert read_usd_camera(path).width == 64
     path.write_text(template.format(focal='"long"', width=64).replace("float focalLength", "string focalLength"))
     with pytest.raises(SceneFormatError, match=r"/Cam\.focalLength: authored as string, expected float"):
         read_usd_camera(path)
-    path.write_text(template.format(focal=50, width=64).replace("int warpcage:imageWidth = 64",
-                                                                 'string warpcage:imageWidth = "64"'))
+    path.write_text(
+        template.format(focal=50, width=64).replace("int warpcage:imageWidth = 64", 'string warpcage:imageWidth = "64"')
+    )
     with pytest.raises(SceneFormatError, match=r"imageWidth: authored as string, expected an int"):
         read_usd_camera(path)
     path.write_text(template.format(focal=50, width=0))
@@ -535,10 +601,15 @@ def test_camera_types_and_image_limits(tmp_path):
 
 def test_unicode_names_read_and_are_named_in_errors(tmp_path):
     path = tmp_path / "named.usda"
-    body = "\n".join(f"    {line}" for line in GOOD.values()).replace("float[] opacities = [0.5, 0.5]",
-                                                                       "float[] opacities = [0.5]")
-    path.write_text('#usda 1.0\ndef Xform "Sc\u00e8ne" {\n    def ParticleField3DGaussianSplat "\u661f" {\n'
-                    + body + "\n    }\n}\n", encoding="utf-8")
+    body = "\n".join(f"    {line}" for line in GOOD.values()).replace(
+        "float[] opacities = [0.5, 0.5]", "float[] opacities = [0.5]"
+    )
+    path.write_text(
+        '#usda 1.0\ndef Xform "Sc\u00e8ne" {\n    def ParticleField3DGaussianSplat "\u661f" {\n'
+        + body
+        + "\n    }\n}\n",
+        encoding="utf-8",
+    )
     with pytest.raises(SceneFormatError) as info:
         read_usd_splats(path)
     assert "/Sc\u00e8ne/\u661f.opacities: has 1 entries" in one_line(info.value)
@@ -551,7 +622,7 @@ def test_dependency_that_is_not_a_regular_file_is_refused_without_blocking(tmp_p
     os.mkdir(tmp_path / "folder.usda")
     for name in ("pipe.usda", "folder.usda"):
         path = tmp_path / "stage.usda"
-        path.write_text(f'#usda 1.0\n(\n    subLayers = [@./{name}@]\n)\n')
+        path.write_text(f"#usda 1.0\n(\n    subLayers = [@./{name}@]\n)\n")
         with pytest.raises(SceneFormatError, match=f"sublayer @./{name}@ is not a regular file"):
             read_usd_splats(path)
     with pytest.raises(SceneFormatError, match="is not a regular file"):
@@ -579,8 +650,12 @@ def _crashing_crate(tmp_path) -> str:
     data = bytearray(path.read_bytes())
     data[88] = 239
     path.write_bytes(bytes(data))
-    probe = subprocess.run([sys.executable, "-c", "import sys\nfrom pxr import Usd\nUsd.Stage.Open(sys.argv[1])",
-                            str(path)], capture_output=True, env=dict(os.environ, TMPDIR=str(tmp_path)), check=False)
+    probe = subprocess.run(
+        [sys.executable, "-c", "import sys\nfrom pxr import Usd\nUsd.Stage.Open(sys.argv[1])", str(path)],
+        capture_output=True,
+        env=dict(os.environ, TMPDIR=str(tmp_path)),
+        check=False,
+    )
     if probe.returncode >= 0:
         pytest.skip("this OpenUSD does not crash on the corrupted crate file")
     return str(path)
@@ -632,8 +707,11 @@ def seeds(tmp_path_factory):
     return frames
 
 
-mutations = st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 255), st.sampled_from(["set", "cut", "dup"])),
-                     min_size=1, max_size=6)
+mutations = st.lists(
+    st.tuples(st.integers(0, 10**6), st.integers(0, 255), st.sampled_from(["set", "cut", "dup"])),
+    min_size=1,
+    max_size=6,
+)
 
 
 def _mutate(data: bytes, edits) -> bytes:

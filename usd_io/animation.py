@@ -264,8 +264,9 @@ def read_usd_time_codes(
         for name in ("positions", "positionsh", "orientations", "orientationsh", "scales", "scalesh"):
             attr = prim.GetAttribute(name)
             if attr:
-                check_limit(attr.GetNumTimeSamples(), "max_frames", f"{describe_name(attr.GetPath())}: time samples",
-                            path=where)
+                check_limit(
+                    attr.GetNumTimeSamples(), "max_frames", f"{describe_name(attr.GetPath())}: time samples", path=where
+                )
                 times.update(attr.GetTimeSamples())
         return np.array(sorted(times), dtype=np.float64)
 

@@ -81,7 +81,9 @@ def set_usd_cage_points(mesh: UsdGeom.Mesh, vertices: np.ndarray, time: Usd.Time
     mesh.GetExtentAttr().Set(Vt.Vec3fArray.FromNumpy(_points_extent(points)), time)
 
 
-def add_usd_cage(stage: Usd.Stage, cage: CageLike, prim_path: str = "/Scene/Cage", *, time: float | None = None) -> Usd.Prim:
+def add_usd_cage(
+    stage: Usd.Stage, cage: CageLike, prim_path: str = "/Scene/Cage", *, time: float | None = None
+) -> Usd.Prim:
     """Author a cage as a guide ``UsdGeom.Mesh`` (right-handed, subdivision ``none``) on an open stage.
 
     Args:
@@ -198,8 +200,12 @@ def _read_cage_prim(prim: Usd.Prim, tc: Usd.TimeCode, apply_transforms: bool, wh
     check_limit(len(points), "max_cage_vertices", f"{path}.points: cage vertices", path=where)
     check_limit(len(counts), "max_cage_faces", f"{path}.faceVertexCounts: cage faces", path=where)
     if len(indices) - 2 * len(counts) > LIMITS.max_cage_faces:
-        check_limit(len(indices) - 2 * len(counts), "max_cage_faces",
-                    f"{path}: cage triangles after fan triangulation", path=where)
+        check_limit(
+            len(indices) - 2 * len(counts),
+            "max_cage_faces",
+            f"{path}: cage triangles after fan triangulation",
+            path=where,
+        )
     vertices = np.array(points, dtype=np.float64).reshape(-1, 3)
     counts = np.array(counts, dtype=np.int64)
     indices = np.array(indices, dtype=np.int64)

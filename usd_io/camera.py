@@ -233,8 +233,7 @@ def _image_size(prim: Usd.Prim, given: tuple[int | None, int | None], where: str
             raise SceneFormatError(f"{source}: image size must be positive, got {int(value)}", path=where)
         check_limit(int(value), "max_image_side", f"{source}: camera image side, pixels", path=where)
         size.append(int(value))
-    check_limit(size[0] * size[1], "max_image_pixels", f"{path}: camera image pixels ({size[0]}x{size[1]})",
-                path=where)
+    check_limit(size[0] * size[1], "max_image_pixels", f"{path}: camera image pixels ({size[0]}x{size[1]})", path=where)
     return size[0], size[1]
 
 
@@ -254,8 +253,9 @@ def _camera_from_prim(prim: Usd.Prim, tc: Usd.TimeCode, width, height, where: st
     ):
         value = get_value(attr, tc)  # schema fallbacks make these always resolvable
         if not _number(value):
-            raise SceneFormatError(f"{path}.{attr.GetName()}: authored as {authored_type(value, attr)}, expected float",
-                                   path=where)
+            raise SceneFormatError(
+                f"{path}.{attr.GetName()}: authored as {authored_type(value, attr)}, expected float", path=where
+            )
         if not np.isfinite(value):
             raise SceneFormatError(f"{path}.{attr.GetName()}: must be finite, got {value!r}", path=where)
         values[key] = float(value)

@@ -92,8 +92,10 @@ class _Walk:
         real = os.path.realpath(file)
         if not _inside(real, self.root):
             where = "" if layer is None or layer is self.layers[0] else f" (in {_layer_name(layer)})"
-            raise ConfinementError(f"{_named(kind, entry)}{where} resolves to {real}, outside the confined folder "
-                                   f"{self.root}", path=self.stage_path)
+            raise ConfinementError(
+                f"{_named(kind, entry)}{where} resolves to {real}, outside the confined folder {self.root}",
+                path=self.stage_path,
+            )
 
     def sized(self, resolved: str, kind: str, entry: str) -> None:
         """Refuse a text layer above LIMITS.max_text_bytes, and a dependency that is not a regular file."""
@@ -126,8 +128,7 @@ class _Walk:
         label = f"{_named(kind, entry)}: " if _named(kind, entry) else ""
         check_limit(size, "max_text_bytes", f"{label}text layer bytes", path=self.stage_path)
         depth = text_nesting_depth(asset.Read(size, 0) if size else b"")
-        check_limit(depth, "max_usd_nesting_depth", f"{label}nesting depth of {{ }} [ ] ( )",
-                    path=self.stage_path)
+        check_limit(depth, "max_usd_nesting_depth", f"{label}nesting depth of {{ }} [ ] ( )", path=self.stage_path)
 
     # ------------------------------------------------------------ opening
     def open(self, identifier: str, kind: str, entry: str) -> Sdf.Layer | None:
@@ -143,8 +144,11 @@ class _Walk:
             return
         if entry.startswith("`"):
             if self.root is not None:
-                raise ConfinementError(f"{_named(kind, entry)} is an expression; expressions cannot be checked and are "
-                                       "not allowed when confined", path=self.stage_path)
+                raise ConfinementError(
+                    f"{_named(kind, entry)} is an expression; expressions cannot be checked and are "
+                    "not allowed when confined",
+                    path=self.stage_path,
+                )
             return
         if Sdf.Layer.IsAnonymousLayerIdentifier(entry):
             return
@@ -190,8 +194,9 @@ class _Walk:
         layer.Traverse(Sdf.Path.absoluteRootPath, visit)
         for kind, entry in found:
             if entry.startswith("`"):
-                raise ConfinementError(f"{_named(kind, entry)} is an expression; not allowed when confined",
-                                       path=self.stage_path)
+                raise ConfinementError(
+                    f"{_named(kind, entry)} is an expression; not allowed when confined", path=self.stage_path
+                )
             if kind != "clip template":
                 identifier = Sdf.ComputeAssetPathRelativeToLayer(layer, entry)
                 resolved = str(self.resolver.Resolve(Sdf.Layer.SplitIdentifier(identifier)[0])) or identifier
@@ -200,10 +205,12 @@ class _Walk:
                 continue
             folder_part, name_part = os.path.split(entry)
             if "#" in folder_part:
-                raise ConfinementError(f"{_named(kind, entry)} has '#' in its folder; not allowed when confined",
-                                       path=self.stage_path)
-            anchored = Sdf.ComputeAssetPathRelativeToLayer(layer, os.path.join(folder_part, "x") if folder_part
-                                                           else "x")
+                raise ConfinementError(
+                    f"{_named(kind, entry)} has '#' in its folder; not allowed when confined", path=self.stage_path
+                )
+            anchored = Sdf.ComputeAssetPathRelativeToLayer(
+                layer, os.path.join(folder_part, "x") if folder_part else "x"
+            )
             folder = os.path.dirname(_outer_file(anchored))
             if not os.path.isabs(folder):
                 continue
@@ -218,11 +225,13 @@ class _Walk:
     def run(self) -> Sdf.Layer:
         path = self.stage_path
         if self.root is not None and not _inside(os.path.realpath(path), self.root):
-            raise ConfinementError(f"the stage resolves to {os.path.realpath(path)}, outside the confined folder "
-                                   f"{self.root}", path=path)
+            raise ConfinementError(
+                f"the stage resolves to {os.path.realpath(path)}, outside the confined folder {self.root}", path=path
+            )
         if not os.path.isfile(path):
-            raise SceneFormatError("file does not exist" if not os.path.exists(path) else "is not a regular file",
-                                   path=path)
+            raise SceneFormatError(
+                "file does not exist" if not os.path.exists(path) else "is not a regular file", path=path
+            )
         self.sized(os.path.abspath(path), "stage", path)
         root = self.open(path, "stage", path)
         if root is None:
@@ -377,24 +386,44 @@ def crate_canary(stage_path: str, confine: ConfineRoot) -> None:
         "packages": {"warpcage": next(iter(warpcage.__path__)), "warpcage.usd_io": os.path.dirname(__file__)},
     }
     with tempfile.TemporaryDirectory(prefix="warpcage-canary-") as scratch:  # USD's crash report lands here
-        environment = dict(os.environ, TMPDIR=scratch, TEMP=scratch, TMP=scratch, OPENBLAS_NUM_THREADS="1",
-                           OMP_NUM_THREADS="1", PXR_WORK_THREAD_LIMIT="2")
+        environment = dict(
+            os.environ,
+            TMPDIR=scratch,
+            TEMP=scratch,
+            TMP=scratch,
+            OPENBLAS_NUM_THREADS="1",
+            OMP_NUM_THREADS="1",
+            PXR_WORK_THREAD_LIMIT="2",
+        )
         try:
-            done = subprocess.run([executable, "-c", _CANARY], input=json.dumps(request).encode(),
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=environment,
-                                  timeout=timeout, check=False)
+            done = subprocess.run(
+                [executable, "-c", _CANARY],
+                input=json.dumps(request).encode(),
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                env=environment,
+                timeout=timeout,
+                check=False,
+            )
         except subprocess.TimeoutExpired:
-            raise SceneFormatError(f"USD took more than {timeout:.0f} s to read the file in a test process; "
-                                   "it is not read", path=stage_path) from None
+            raise SceneFormatError(
+                f"USD took more than {timeout:.0f} s to read the file in a test process; it is not read",
+                path=stage_path,
+            ) from None
         except OSError:
             return  # no child process here: read in this process as without confinement
     if done.returncode == _CANARY_OUT_OF_MEMORY:
-        raise SceneFormatError(f"USD needed more than {memory / 2**30:.1f} GiB to read the file in a test process "
-                               "(corrupt array sizes?); it is not read", path=stage_path)
+        raise SceneFormatError(
+            f"USD needed more than {memory / 2**30:.1f} GiB to read the file in a test process "
+            "(corrupt array sizes?); it is not read",
+            path=stage_path,
+        )
     if done.returncode != 0:
         how = f"signal {-done.returncode}" if done.returncode < 0 else f"exit status {done.returncode}"
-        raise SceneFormatError(f"USD crashed ({how}) reading the file in a test process: the file is corrupt; "
-                               "it is not read", path=stage_path)
+        raise SceneFormatError(
+            f"USD crashed ({how}) reading the file in a test process: the file is corrupt; it is not read",
+            path=stage_path,
+        )
 
 
 class _empty:
@@ -455,5 +484,6 @@ def check_stage_confined(stage: Usd.Stage, confine: ConfineRoot) -> None:
             continue
         real = os.path.realpath(_outer_file(layer.realPath))
         if not _inside(real, root):
-            raise ConfinementError(f"layer {layer.identifier} resolves to {real}, outside the confined folder "
-                                   f"{root}", path=shown)
+            raise ConfinementError(
+                f"layer {layer.identifier} resolves to {real}, outside the confined folder {root}", path=shown
+            )

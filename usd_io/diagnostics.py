@@ -94,8 +94,9 @@ def describe_usd_message(text: str, paths: Iterable[str] = (), limit: int = DETA
     for path in sorted({os.fspath(p) for p in paths if p}, key=len, reverse=True):
         text = text.replace(path, os.path.basename(path))
     text = _BRACKETED_PATH.sub(lambda m: os.path.basename(m.group(1)), text)
-    text = _AT_PATH.sub(lambda m: "@" + (os.path.basename(m.group(1)) if os.path.isabs(m.group(1)) else m.group(1))
-                        + "@", text)
+    text = _AT_PATH.sub(
+        lambda m: "@" + (os.path.basename(m.group(1)) if os.path.isabs(m.group(1)) else m.group(1)) + "@", text
+    )
     text = _QUOTED.sub(_shorten_snippet, sanitise_text(text, limit=10 * limit))
     return sanitise_text(_SPACE_BEFORE_STOP.sub(r"\1", text), limit)
 
@@ -192,8 +193,15 @@ class usd_diagnostics(contextlib.ContextDecorator):  # used like a function: `wi
             reported an error without raising. Project errors raised in the block pass through unchanged.
     """
 
-    def __init__(self, path: str | os.PathLike | None, *, failure: str = "USD could not read the file",
-                 error: type[WarpcageError] = SceneFormatError, paths: Iterable[str] = (), errors_fail: bool = True):
+    def __init__(
+        self,
+        path: str | os.PathLike | None,
+        *,
+        failure: str = "USD could not read the file",
+        error: type[WarpcageError] = SceneFormatError,
+        paths: Iterable[str] = (),
+        errors_fail: bool = True,
+    ):
         self.path = None if path is None else os.fspath(path)
         self.errors_fail = errors_fail
         self.failure = failure
@@ -222,8 +230,9 @@ class usd_diagnostics(contextlib.ContextDecorator):  # used like a function: `wi
             if isinstance(exc, Tf.ErrorException):
                 raise self.error(f"{self.failure} ({_error_detail(exc, paths)})", path=self.path) from None
             if isinstance(exc, UnicodeError):
-                raise self.error(f"{self.failure}: it holds a name or text that is not valid UTF-8",
-                                 path=self.path) from None
+                raise self.error(
+                    f"{self.failure}: it holds a name or text that is not valid UTF-8", path=self.path
+                ) from None
             return False
         if captured_errors and self.errors_fail:
             raise self.error(f"{self.failure} ({describe_usd_message(captured_errors[0], paths)})", path=self.path)
@@ -235,6 +244,8 @@ class usd_diagnostics(contextlib.ContextDecorator):  # used like a function: `wi
         for line in seen[:MAX_USD_WARNINGS]:
             warnings.warn(WarpcageWarning(f"USD: {line}", path=self.path), stacklevel=3)
         if len(seen) > MAX_USD_WARNINGS:
-            warnings.warn(WarpcageWarning(f"USD: {len(seen) - MAX_USD_WARNINGS} more warning(s) not shown",
-                                          path=self.path), stacklevel=3)
+            warnings.warn(
+                WarpcageWarning(f"USD: {len(seen) - MAX_USD_WARNINGS} more warning(s) not shown", path=self.path),
+                stacklevel=3,
+            )
         return False

@@ -27,6 +27,7 @@ from warpcage.splats import GaussianSplats, factor_linear_maps
 
 __all__ = ["transform_splats"]
 
+
 def _quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product a ⊗ b of (w, x, y, z) quaternions, broadcasting over leading axes."""
     aw, ax, ay, az = np.moveaxis(a, -1, 0)
@@ -75,6 +76,5 @@ def transform_splats(splats: GaussianSplats, matrix: np.ndarray, *, rotate_colou
         quats = normalize_quats_wxyz(_quat_multiply(q_rot, normalize_quats_wxyz(splats.quats)))
         log_scales = splats.log_scales.astype(np.float64) + np.log(scale)
         return GaussianSplats(means, quats, log_scales, splats.opacity_logits, sh, dict(splats.extra))
-    quats, log_scales, _ = factor_linear_maps(splats.quats, splats.log_scales,
-                                              np.broadcast_to(a, (len(splats), 3, 3)))
+    quats, log_scales, _ = factor_linear_maps(splats.quats, splats.log_scales, np.broadcast_to(a, (len(splats), 3, 3)))
     return GaussianSplats(means, quats, log_scales, splats.opacity_logits, sh, dict(splats.extra))

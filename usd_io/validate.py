@@ -486,8 +486,9 @@ def validate_usd(
                 message = sanitise_text(message, limit=1000)
             else:
                 message = describe_usd_message(message, [path, stage_identifier(stage)], limit=300)
-            issues.append(ValidationIssue(severity, _text(lambda e=error: str(e.GetName())), message, _site_of(error),
-                                          name))
+            issues.append(
+                ValidationIssue(severity, _text(lambda e=error: str(e.GetName())), message, _site_of(error), name)
+            )
         if not find_usd_splat_prims(stage):
             issues.append(
                 ValidationIssue("warning", "NoParticleField", "the stage has no particle field prim", "", "warpcage")

@@ -73,8 +73,10 @@ class Keyframe:
             raise CameraError(f"keyframe camera must be a warpcage Camera, got {type(self.camera).__name__}")
         shape = tuple(getattr(self.target, "shape", None) or np.shape(self.target))
         if shape != (self.camera.height, self.camera.width):
-            raise SketchError(f"keyframe target has shape {shape}, but its camera is "
-                              f"{self.camera.width}x{self.camera.height} (needs shape (H, W))")
+            raise SketchError(
+                f"keyframe target has shape {shape}, but its camera is "
+                f"{self.camera.width}x{self.camera.height} (needs shape (H, W))"
+            )
         if not isinstance(self.name, str):
             raise SketchError(f"keyframe name must be a string, got {type(self.name).__name__}")
 
@@ -115,8 +117,7 @@ def _file_entry(entry: dict, key: str, where: str, path: str) -> str:
     return value
 
 
-def load_keyframes(path: str | os.PathLike, *, confine: str | os.PathLike | None = None
-                   ) -> tuple[list[Keyframe], dict]:
+def load_keyframes(path: str | os.PathLike, *, confine: str | os.PathLike | None = None) -> tuple[list[Keyframe], dict]:
     """Read a keyframe JSON file and the cameras and sketches it names.
 
     Format (paths relative to the JSON file's folder)::
@@ -168,22 +169,24 @@ def load_keyframes(path: str | os.PathLike, *, confine: str | os.PathLike | None
             raise SketchError(f"{where} must be an object, got {_json_value(entry)}", path=path)
         missing = [key for key in ("frame", "camera", "sketch") if key not in entry]
         if missing:
-            raise SketchError(f'{where} needs "frame", "camera" and "sketch" (missing {", ".join(missing)})',
-                              path=path)
+            raise SketchError(f'{where} needs "frame", "camera" and "sketch" (missing {", ".join(missing)})', path=path)
         frame = _frame_number(entry["frame"], f"{where}.frame", path)
         if frame in first_at:
-            raise SketchError(f"{where}.frame {frame:g} repeats keys[{first_at[frame]}].frame (two keys share a "
-                              "frame)", path=path)
+            raise SketchError(
+                f"{where}.frame {frame:g} repeats keys[{first_at[frame]}].frame (two keys share a frame)", path=path
+            )
         if rest_frame is not None and frame == rest_frame:
             raise SketchError(f"{where}.frame {frame:g} is also the rest_frame", path=path)
         first_at[frame] = index
         name = entry.get("name", f"key{index}")
         if not isinstance(name, str):
             raise SketchError(f"{where}.name must be a string, got {_json_value(name)}", path=path)
-        camera_file = resolve_relative_entry(_file_entry(entry, "camera", where, path), path, confine,
-                                             what=f"{where}.camera")
-        sketch_file = resolve_relative_entry(_file_entry(entry, "sketch", where, path), path, confine,
-                                             what=f"{where}.sketch")
+        camera_file = resolve_relative_entry(
+            _file_entry(entry, "camera", where, path), path, confine, what=f"{where}.camera"
+        )
+        sketch_file = resolve_relative_entry(
+            _file_entry(entry, "sketch", where, path), path, confine, what=f"{where}.sketch"
+        )
         parsed.append((frame, camera_file, sketch_file, name))
     cameras: dict[str, Camera] = {}
     keys = []
@@ -213,11 +216,21 @@ class Animation:
     whose cage is the rest cage gives back the rest splats.
     """
 
-    def __init__(self, splats: GaussianSplats, cage, *, kind: Literal["green", "mvc"] = "green",
-                 outside: Literal["error", "rigid", "drop"] | None = None, device=None):
+    def __init__(
+        self,
+        splats: GaussianSplats,
+        cage,
+        *,
+        kind: Literal["green", "mvc"] = "green",
+        outside: Literal["error", "rigid", "drop"] | None = None,
+        device=None,
+    ):
         self.splats = splats
-        self.cage = Cage(np.asarray(cage.vertices, dtype=np.float64), np.asarray(cage.faces, dtype=np.int32),
-                         source_path=getattr(cage, "source_path", None))  # names the cage file in errors
+        self.cage = Cage(
+            np.asarray(cage.vertices, dtype=np.float64),
+            np.asarray(cage.faces, dtype=np.int32),
+            source_path=getattr(cage, "source_path", None),
+        )  # names the cage file in errors
         self.kind, self.outside, self.device = kind, outside, device
         self.keys: dict[float, np.ndarray] = {}
         self.key_cameras: dict[float, tuple[str, Camera]] = {}
@@ -226,8 +239,9 @@ class Animation:
         self._cage_map: CageMap | None = None
 
     # ------------------------------------------------------------------------------------------ keys
-    def add_key(self, frame: float, cage_vertices: np.ndarray | None = None, *, camera: Camera | None = None,
-                name: str = "") -> None:
+    def add_key(
+        self, frame: float, cage_vertices: np.ndarray | None = None, *, camera: Camera | None = None, name: str = ""
+    ) -> None:
         """Set the cage at ``frame`` (default: the rest cage, e.g. a rest frame)."""
         vertices = self.cage.vertices if cage_vertices is None else np.asarray(cage_vertices, dtype=np.float64)
         if vertices.shape != self.cage.vertices.shape:
@@ -237,10 +251,22 @@ class Animation:
             self.key_cameras[float(frame)] = (name or f"key_{frame:g}", camera)
 
     @classmethod
-    def from_keyframes(cls, splats: GaussianSplats, cage, keyframes: Sequence[Keyframe], *,
-                       rest_frame: float | None = 0.0, warm_start: bool = True, mode: str = "dnjf",
-                       iterations: int = 2000, weights: LossWeights = LossWeights(), kind: str = "green",
-                       outside: str | None = None, device=None, progress: bool = True) -> "Animation":
+    def from_keyframes(
+        cls,
+        splats: GaussianSplats,
+        cage,
+        keyframes: Sequence[Keyframe],
+        *,
+        rest_frame: float | None = 0.0,
+        warm_start: bool = True,
+        mode: str = "dnjf",
+        iterations: int = 2000,
+        weights: LossWeights = LossWeights(),  # noqa: B008 - a frozen dataclass
+        kind: str = "green",
+        outside: str | None = None,
+        device=None,
+        progress: bool = True,
+    ) -> "Animation":
         """Optimise every keyframe and return the animation of their cages.
 
         Args:
@@ -262,8 +288,17 @@ class Animation:
             animation.add_key(rest_frame)
         previous = None
         for key in sorted(keyframes, key=lambda k: k.frame):
-            deformer = Deformer(splats, animation.cage, key.camera, key.target, mode=mode, kind=kind,
-                                weights=weights, outside=outside, device=device)
+            deformer = Deformer(
+                splats,
+                animation.cage,
+                key.camera,
+                key.target,
+                mode=mode,
+                kind=kind,
+                weights=weights,
+                outside=outside,
+                device=device,
+            )
             if warm_start and previous is not None:
                 deformer.start_from(previous)
             if progress:
@@ -311,8 +346,14 @@ class Animation:
 
     def _bind(self) -> CageMap:
         """The map of the rest splats to the rest cage, built once for every frame."""
-        return CageMap(self.splats.means, self.cage, kind=self.kind, outside=self.outside, device=self.device,
-                       weights=self.splats.opacities)
+        return CageMap(
+            self.splats.means,
+            self.cage,
+            kind=self.kind,
+            outside=self.outside,
+            device=self.device,
+            weights=self.splats.opacities,
+        )
 
     def frames(self, step: float = 1.0) -> np.ndarray:
         """Time codes from the first to the last key, ``step`` apart (the last key always included).
@@ -329,9 +370,16 @@ class Animation:
         return np.append(codes, last) if len(codes) == 0 or codes[-1] != last else codes
 
     # ------------------------------------------------------------------------------------------ export
-    def export_usd(self, path: str | os.PathLike, *, fps: float = 24.0, step: float = 1.0,
-                   interpolation: Interpolation = "jacobian", ply_sequence: str | os.PathLike | None = None,
-                   up_axis: Literal["Y", "Z"] = "Y") -> np.ndarray:
+    def export_usd(
+        self,
+        path: str | os.PathLike,
+        *,
+        fps: float = 24.0,
+        step: float = 1.0,
+        interpolation: Interpolation = "jacobian",
+        ply_sequence: str | os.PathLike | None = None,
+        up_axis: Literal["Y", "Z"] = "Y",
+    ) -> np.ndarray:
         """Write the animation as one USD stage (``.usda``/``.usdc``/``.usdz``), optionally also a PLY per frame.
 
         The stage holds the rest splats as default values and time samples per frame on positions,
@@ -360,22 +408,43 @@ class Animation:
         if self._cage_map is None:
             self._cage_map = self._bind()
         frames = [deform_with_map(self.splats, self._cage_map, vertices)[0] for vertices in cages]
-        rest = self.splats.subset(self._cage_map.report.kept_index) \
-            if len(self._cage_map.report.kept_index) != len(self.splats) else self.splats
+        rest = (
+            self.splats.subset(self._cage_map.report.kept_index)
+            if len(self._cage_map.report.kept_index) != len(self.splats)
+            else self.splats
+        )
         cameras = {name: camera for name, camera in self.key_cameras.values()}
         if ply_sequence is None:
-            write_usd_animation(path, frames=frames, time_codes=codes, fps=fps, rest_splats=rest,
-                                cage_faces=self.cage.faces, cage_frames=np.stack(cages),
-                                rest_cage_vertices=self.cage.vertices, cameras=cameras or None, up_axis=up_axis)
+            write_usd_animation(
+                path,
+                frames=frames,
+                time_codes=codes,
+                fps=fps,
+                rest_splats=rest,
+                cage_faces=self.cage.faces,
+                cage_frames=np.stack(cages),
+                rest_cage_vertices=self.cage.vertices,
+                cameras=cameras or None,
+                up_axis=up_axis,
+            )
             return codes
         names = ply_frame_names(codes)
         earlier = [n for n in _listdir(ply_sequence) if n.startswith("frame_") and n.endswith(".ply")]
         with OutputFolder(ply_sequence, [*names, *earlier]) as folder:  # the frames land together, or not at all
             for name, splats in zip(names, frames):
                 write_ply(splats, folder.path(name))
-            write_usd_animation(path, frames=frames, time_codes=codes, fps=fps, rest_splats=rest,
-                                cage_faces=self.cage.faces, cage_frames=np.stack(cages),
-                                rest_cage_vertices=self.cage.vertices, cameras=cameras or None, up_axis=up_axis)
+            write_usd_animation(
+                path,
+                frames=frames,
+                time_codes=codes,
+                fps=fps,
+                rest_splats=rest,
+                cage_faces=self.cage.faces,
+                cage_frames=np.stack(cages),
+                rest_cage_vertices=self.cage.vertices,
+                cameras=cameras or None,
+                up_axis=up_axis,
+            )
         return codes
 
 

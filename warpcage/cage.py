@@ -130,9 +130,15 @@ class CageReport:
     @property
     def surface_ok(self) -> bool:
         """The mesh alone is a valid cage (ignoring the splats)."""
-        return (self.num_faces > 0 and self.closed and self.manifold and self.oriented_outward
-                and self.self_intersections == 0 and self.degenerate_faces == 0
-                and self.unreferenced_vertices == 0)
+        return (
+            self.num_faces > 0
+            and self.closed
+            and self.manifold
+            and self.oriented_outward
+            and self.self_intersections == 0
+            and self.degenerate_faces == 0
+            and self.unreferenced_vertices == 0
+        )
 
     @property
     def encloses_required(self) -> bool:
@@ -153,13 +159,19 @@ class CageReport:
         """A multi-line human-readable account of every check, ending with OK or the problems."""
         yes = {True: "yes", False: "NO"}
         lines = [
-            (f"cage: {self.num_vertices} vertices, {self.num_faces} faces, {self.num_components} component(s), "
-             f"volume {self.volume:.6g}"),
-            (f"  closed: {yes[self.closed]} ({self.boundary_edges} boundary edges)   "
-             f"manifold: {yes[self.manifold]} ({self.nonmanifold_edges} edges, {self.nonmanifold_vertices} "
-             f"vertices)   outward: {yes[self.oriented_outward]}"),
-            (f"  self-intersecting face pairs: {self.self_intersections}   degenerate faces: "
-             f"{self.degenerate_faces}   unreferenced vertices: {self.unreferenced_vertices}"),
+            (
+                f"cage: {self.num_vertices} vertices, {self.num_faces} faces, {self.num_components} component(s), "
+                f"volume {self.volume:.6g}"
+            ),
+            (
+                f"  closed: {yes[self.closed]} ({self.boundary_edges} boundary edges)   "
+                f"manifold: {yes[self.manifold]} ({self.nonmanifold_edges} edges, {self.nonmanifold_vertices} "
+                f"vertices)   outward: {yes[self.oriented_outward]}"
+            ),
+            (
+                f"  self-intersecting face pairs: {self.self_intersections}   degenerate faces: "
+                f"{self.degenerate_faces}   unreferenced vertices: {self.unreferenced_vertices}"
+            ),
             f"  triangles: min angle {self.min_angle_deg:.2f} deg, max aspect ratio {self.max_aspect_ratio:.2f}",
         ]
         if self.num_splats:
@@ -169,8 +181,10 @@ class CageReport:
                 f"at least {100 * self.min_inside_fraction:.0f} % demanded); required {self.num_required}, of "
                 f"which {self.required_outside} outside"
             )
-            lines.append(f"  clearance of required centres: min {self.min_clearance:.6g} "
-                         f"(demanded {self.required_clearance:.6g}, {self.too_close} too close)")
+            lines.append(
+                f"  clearance of required centres: min {self.min_clearance:.6g} "
+                f"(demanded {self.required_clearance:.6g}, {self.too_close} too close)"
+            )
         for warning in self.warnings:
             lines.append(f"  warning: {warning}")
         if self.ok:
@@ -210,19 +224,26 @@ class Cage:
         vertices = np.asarray(self.vertices)
         faces = np.asarray(self.faces)
         if vertices.ndim != 2 or vertices.shape[1] != 3 or vertices.dtype.kind not in "fiu":
-            raise CageError(f"cage vertices must be a numeric (V, 3) array, got shape {vertices.shape}, "
-                            f"dtype {vertices.dtype}", path=path)
+            raise CageError(
+                f"cage vertices must be a numeric (V, 3) array, got shape {vertices.shape}, dtype {vertices.dtype}",
+                path=path,
+            )
         if faces.ndim != 2 or faces.shape[1] != 3 or (faces.size and faces.dtype.kind not in "iu"):
-            raise CageError(f"cage faces must be an integer (F, 3) array, got shape {faces.shape}, dtype "
-                            f"{faces.dtype}", path=path)
+            raise CageError(
+                f"cage faces must be an integer (F, 3) array, got shape {faces.shape}, dtype {faces.dtype}", path=path
+            )
         if faces.shape[0] == 0:
             raise CageError("cage has no faces", path=path)
         if not np.all(np.isfinite(vertices)):
-            raise CageError(f"cage has {int((~np.isfinite(vertices)).any(axis=1).sum())} non-finite vertices",
-                            path=path)
+            raise CageError(
+                f"cage has {int((~np.isfinite(vertices)).any(axis=1).sum())} non-finite vertices", path=path
+            )
         if faces.min() < 0 or faces.max() >= vertices.shape[0]:
-            raise CageError(f"cage face indices must lie in [0, {vertices.shape[0]}), got range "
-                            f"[{int(faces.min())}, {int(faces.max())}]", path=path)
+            raise CageError(
+                f"cage face indices must lie in [0, {vertices.shape[0]}), got range "
+                f"[{int(faces.min())}, {int(faces.max())}]",
+                path=path,
+            )
         self.vertices = np.ascontiguousarray(vertices, dtype=np.float64)
         self.faces = np.ascontiguousarray(faces, dtype=np.int32)
         self.build_log = list(self.build_log)
@@ -252,13 +273,20 @@ class Cage:
         except (TypeError, ValueError):
             raise CageError("new cage vertices must be a numeric (V, 3) array", path=self.source_path) from None
         if vertices.shape != self.vertices.shape:
-            raise CageError(f"new cage vertices must have shape {self.vertices.shape}, got {vertices.shape}",
-                            path=self.source_path)
+            raise CageError(
+                f"new cage vertices must have shape {self.vertices.shape}, got {vertices.shape}", path=self.source_path
+            )
         return Cage(vertices, self.faces.copy(), list(self.build_log), source_path=self.source_path)
 
     # ------------------------------------------------------------------ validation
-    def validate(self, splats: GaussianSplats | None = None, *, required: np.ndarray | None = None,
-                 min_clearance: float = 0.0, min_inside_fraction: float = MIN_INSIDE_FRACTION) -> CageReport:
+    def validate(
+        self,
+        splats: GaussianSplats | None = None,
+        *,
+        required: np.ndarray | None = None,
+        min_clearance: float = 0.0,
+        min_inside_fraction: float = MIN_INSIDE_FRACTION,
+    ) -> CageReport:
         """Check that this cage can deform ``splats``: see :class:`CageReport` for every quantity.
 
         Args:
@@ -280,8 +308,11 @@ class Cage:
         except (TypeError, ValueError):
             fraction = clearance = math.nan
         if not (0.0 <= fraction <= 1.0 and clearance >= 0.0):
-            raise CageError(f"min_inside_fraction must lie in [0, 1] and min_clearance be >= 0, got "
-                            f"{min_inside_fraction!r} and {min_clearance!r}", path=self.source_path)
+            raise CageError(
+                f"min_inside_fraction must lie in [0, 1] and min_clearance be >= 0, got "
+                f"{min_inside_fraction!r} and {min_clearance!r}",
+                path=self.source_path,
+            )
         return _validate(self.vertices, self.faces, splats, required, clearance, fraction, self.source_path)
 
     # ------------------------------------------------------------------ files
@@ -324,11 +355,16 @@ class Cage:
             info = os.stat(path)
         except OSError as error:
             missing = isinstance(error, FileNotFoundError)
-            raise CageError("cage file does not exist" if missing else f"cannot open: {error.strerror or error}",
-                            path=path) from None
+            raise CageError(
+                "cage file does not exist" if missing else f"cannot open: {error.strerror or error}", path=path
+            ) from None
         if not stat.S_ISREG(info.st_mode):
-            raise CageError("is a folder, not a cage file" if stat.S_ISDIR(info.st_mode)
-                            else "is not a regular file (a device, pipe or socket)", path=path)
+            raise CageError(
+                "is a folder, not a cage file"
+                if stat.S_ISDIR(info.st_mode)
+                else "is not a regular file (a device, pipe or socket)",
+                path=path,
+            )
         try:
             if ext.startswith(".usd"):
                 from .usd_io import read_usd_cage  # lazy: only USD users need pxr
@@ -339,11 +375,11 @@ class Cage:
                 vertices, faces, note = read_cage_mesh(path, ext)
         except (CageError, LimitError, ConfinementError):
             raise
-        except WarpcageError as exc:    # the USD reader's SceneFormatError: a cage file problem
+        except WarpcageError as exc:  # the USD reader's SceneFormatError: a cage file problem
             raise CageError(exc.reason, path=exc.path or path) from exc
         except OSError as exc:
             raise CageError(f"cannot read: {exc.strerror or _first_line(exc)}", path=path) from None
-        except Exception as exc:        # a parser bug must still be one line naming the file
+        except Exception as exc:  # a parser bug must still be one line naming the file
             raise CageError(f"unreadable cage file: {type(exc).__name__}: {_first_line(exc)}", path=path) from exc
         if len(vertices) == 0:
             raise CageError("cage file has no vertices", path=path)
@@ -358,9 +394,11 @@ class Cage:
         path = pathlib.Path(_path_argument(path, "cage file", CageError))
         ext = path.suffix.lower()
         if ext == ".ply":
-            header = (f"ply\nformat binary_little_endian 1.0\ncomment warpcage cage\nelement vertex "
-                      f"{len(self.vertices)}\nproperty double x\nproperty double y\nproperty double z\n"
-                      f"element face {len(self.faces)}\nproperty list uchar int vertex_indices\nend_header\n")
+            header = (
+                f"ply\nformat binary_little_endian 1.0\ncomment warpcage cage\nelement vertex "
+                f"{len(self.vertices)}\nproperty double x\nproperty double y\nproperty double z\n"
+                f"element face {len(self.faces)}\nproperty list uchar int vertex_indices\nend_header\n"
+            )
             face_rows = np.zeros(len(self.faces), dtype=[("n", "u1"), ("idx", "<i4", (3,))])
             face_rows["n"] = 3
             face_rows["idx"] = self.faces
@@ -371,11 +409,16 @@ class Cage:
         elif ext in (".obj", ".off"):
             verts = "\n".join(f"{x!r} {y!r} {z!r}" for x, y, z in self.vertices.tolist())
             if ext == ".obj":
-                text = ("# warpcage cage\n" + "\n".join("v " + line for line in verts.split("\n")) + "\n"
-                        + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in self.faces.tolist()))
+                text = (
+                    "# warpcage cage\n"
+                    + "\n".join("v " + line for line in verts.split("\n"))
+                    + "\n"
+                    + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in self.faces.tolist())
+                )
             else:
-                text = (f"OFF\n{len(self.vertices)} {len(self.faces)} 0\n{verts}\n"
-                        + "".join(f"3 {a} {b} {c}\n" for a, b, c in self.faces.tolist()))
+                text = f"OFF\n{len(self.vertices)} {len(self.faces)} 0\n{verts}\n" + "".join(
+                    f"3 {a} {b} {c}\n" for a, b, c in self.faces.tolist()
+                )
             with atomic_output(path, "w") as handle:
                 handle.write(text)
         else:
@@ -415,16 +458,22 @@ def _triangle_quality(vertices: np.ndarray, faces: np.ndarray, degenerate: np.nd
     return float(np.degrees(angles.min())), float((circumradius / (2.0 * inradius)).max())
 
 
-def _validate(vertices: np.ndarray, faces: np.ndarray, splats: GaussianSplats | None,
-              required: np.ndarray | None, min_clearance: float, min_inside_fraction: float = MIN_INSIDE_FRACTION,
-              path: str | None = None) -> CageReport:
+def _validate(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    splats: GaussianSplats | None,
+    required: np.ndarray | None,
+    min_clearance: float,
+    min_inside_fraction: float = MIN_INSIDE_FRACTION,
+    path: str | None = None,
+) -> CageReport:
     faces64 = faces.astype(np.int64)
     nv, nf = len(vertices), len(faces)
     boundary, nonmanifold, misoriented = _edge_counts(faces64, nv)
     referenced = np.zeros(nv, dtype=bool)
     referenced[faces64.reshape(-1)] = True
     vertex_ok = igl.is_vertex_manifold(faces64)
-    nonmanifold_vertices = int((~vertex_ok[:nv] & referenced[:len(vertex_ok)]).sum()) if len(vertex_ok) else 0
+    nonmanifold_vertices = int((~vertex_ok[:nv] & referenced[: len(vertex_ok)]).sum()) if len(vertex_ok) else 0
     diag = float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
     area2 = np.linalg.norm(_face_cross(vertices, faces64), axis=1)
     degenerate = area2 <= 1e-12 * max(diag, 1e-30) ** 2
@@ -433,11 +482,20 @@ def _validate(vertices: np.ndarray, faces: np.ndarray, splats: GaussianSplats | 
     found, pairs, _ = igl.predicates.find_self_intersections(vertices, faces64, False)
     min_angle, max_aspect = _triangle_quality(vertices, faces64, degenerate)
     report = CageReport(
-        num_vertices=nv, num_faces=nf, num_components=int(num_components), boundary_edges=boundary,
-        nonmanifold_edges=nonmanifold, nonmanifold_vertices=nonmanifold_vertices, misoriented_edges=misoriented,
-        unreferenced_vertices=int((~referenced).sum()), degenerate_faces=int(degenerate.sum()),
-        self_intersections=len(pairs) if found else 0, volume=float(volumes.sum()),
-        inward_components=int((volumes <= 0.0).sum()), min_angle_deg=min_angle, max_aspect_ratio=max_aspect,
+        num_vertices=nv,
+        num_faces=nf,
+        num_components=int(num_components),
+        boundary_edges=boundary,
+        nonmanifold_edges=nonmanifold,
+        nonmanifold_vertices=nonmanifold_vertices,
+        misoriented_edges=misoriented,
+        unreferenced_vertices=int((~referenced).sum()),
+        degenerate_faces=int(degenerate.sum()),
+        self_intersections=len(pairs) if found else 0,
+        volume=float(volumes.sum()),
+        inward_components=int((volumes <= 0.0).sum()),
+        min_angle_deg=min_angle,
+        max_aspect_ratio=max_aspect,
         required_clearance=min_clearance,
     )
     checks = [
@@ -452,19 +510,28 @@ def _validate(vertices: np.ndarray, faces: np.ndarray, splats: GaussianSplats | 
     ]
     report.problems.extend(f"{count} {what}" for count, what in checks if count)
     if report.min_angle_deg < _MIN_ANGLE_WARN_DEG or report.max_aspect_ratio > _ASPECT_WARN:
-        report.warnings.append(f"poor triangles: min angle {report.min_angle_deg:.2f} deg, max aspect ratio "
-                               f"{report.max_aspect_ratio:.1f}")
+        report.warnings.append(
+            f"poor triangles: min angle {report.min_angle_deg:.2f} deg, max aspect ratio {report.max_aspect_ratio:.1f}"
+        )
     if report.num_components > 1:
-        report.warnings.append(f"{report.num_components} components: a Jacobian-field solve needs one pinned "
-                               "vertex per component")
+        report.warnings.append(
+            f"{report.num_components} components: a Jacobian-field solve needs one pinned vertex per component"
+        )
     if splats is not None:
         _check_enclosure(report, vertices, faces64, splats, required, min_clearance, min_inside_fraction, path)
     return report
 
 
-def _check_enclosure(report: CageReport, vertices: np.ndarray, faces: np.ndarray, splats: GaussianSplats,
-                     required: np.ndarray | None, min_clearance: float, min_inside_fraction: float,
-                     path: str | None) -> None:
+def _check_enclosure(
+    report: CageReport,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    splats: GaussianSplats,
+    required: np.ndarray | None,
+    min_clearance: float,
+    min_inside_fraction: float,
+    path: str | None,
+) -> None:
     if not isinstance(splats, GaussianSplats):
         raise CageError(f"validate needs GaussianSplats, got {type(splats).__name__}", path=path)
     n = len(splats)
@@ -472,8 +539,9 @@ def _check_enclosure(report: CageReport, vertices: np.ndarray, faces: np.ndarray
         required = np.ones(n, dtype=bool)
     required = np.asarray(required)
     if required.dtype != bool or required.shape != (n,):
-        raise CageError(f"required must be a boolean mask of shape ({n},), got {required.dtype} {required.shape}",
-                        path=path)
+        raise CageError(
+            f"required must be a boolean mask of shape ({n},), got {required.dtype} {required.shape}", path=path
+        )
     means = splats.means.astype(np.float64)
     if not np.all(np.isfinite(means)):
         raise SplatDataError("splat centres have non-finite values")
@@ -484,8 +552,7 @@ def _check_enclosure(report: CageReport, vertices: np.ndarray, faces: np.ndarray
     report.inside, report.required = inside, required.copy()
     opacity = splats.opacities.astype(np.float64)
     total = float(opacity.sum())
-    report.inside_opacity_fraction = (float(opacity[inside].sum()) / total if total > 0.0
-                                      else report.inside_fraction)
+    report.inside_opacity_fraction = float(opacity[inside].sum()) / total if total > 0.0 else report.inside_fraction
     report.min_inside_fraction = min_inside_fraction
     report.required_outside = int((required & ~inside).sum())
     near = required & inside
@@ -495,12 +562,17 @@ def _check_enclosure(report: CageReport, vertices: np.ndarray, faces: np.ndarray
         report.min_clearance = float(distance.min())
         report.too_close = int((distance < min_clearance).sum())
     if report.required_outside:
-        report.problems.append(f"{report.required_outside} of {report.num_required} required splat centres "
-                               "are outside the cage")
+        report.problems.append(
+            f"{report.required_outside} of {report.num_required} required splat centres are outside the cage"
+        )
     if report.too_close:
-        report.problems.append(f"{report.too_close} required splat centres are closer than {min_clearance:.4g} "
-                               f"to the cage surface (min {report.min_clearance:.4g})")
+        report.problems.append(
+            f"{report.too_close} required splat centres are closer than {min_clearance:.4g} "
+            f"to the cage surface (min {report.min_clearance:.4g})"
+        )
     if not report.encloses_most:
-        report.problems.append(f"the cage leaves most of the scene outside: only "
-                               f"{100 * report.inside_opacity_fraction:.1f} % of the splats' opacity is inside "
-                               f"(at least {100 * min_inside_fraction:.0f} % must be)")
+        report.problems.append(
+            f"the cage leaves most of the scene outside: only "
+            f"{100 * report.inside_opacity_fraction:.1f} % of the splats' opacity is inside "
+            f"(at least {100 * min_inside_fraction:.0f} % must be)"
+        )

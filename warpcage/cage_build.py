@@ -55,7 +55,6 @@ from .errors import CageError, LimitError, SplatDataError
 from .limits import LIMITS, check_limit
 from .splats import GaussianSplats
 
-
 __all__ = [
     "DEFAULT_DENSITY_THRESHOLD",
     "DEFAULT_MARGIN_FRACTION",
@@ -80,26 +79,33 @@ DEFAULT_OPACITY_THRESHOLD = 0.05
 #: Default smallest component volume kept, as a fraction of the largest component's volume.
 DEFAULT_MIN_COMPONENT_FRACTION = 0.02
 
-_LOWPASS_CELLS = 0.5            # Σ' = Σ + (0.5 h)² I
-_STENCIL_RADII = (1, 2, 3, 4, 6, 8, 12, 16, 24)   # cube stencil half-widths in cells; larger Gaussians are cut
-_CHUNK_ENTRIES = 2_000_000      # splat × stencil entries evaluated per numpy batch
-_OVERSIZED_CELLS = 8.0          # splats with σ above this many cells (1/8 of the scene at 64) are ignored
-_QUANTILE = 1e-3                # grid box: quantile box of the centres …
-_BOX_WIDEN = 0.25               # … widened by this fraction of its size on each side
+_LOWPASS_CELLS = 0.5  # Σ' = Σ + (0.5 h)² I
+_STENCIL_RADII = (1, 2, 3, 4, 6, 8, 12, 16, 24)  # cube stencil half-widths in cells; larger Gaussians are cut
+_CHUNK_ENTRIES = 2_000_000  # splat × stencil entries evaluated per numpy batch
+_OVERSIZED_CELLS = 8.0  # splats with σ above this many cells (1/8 of the scene at 64) are ignored
+_QUANTILE = 1e-3  # grid box: quantile box of the centres …
+_BOX_WIDEN = 0.25  # … widened by this fraction of its size on each side
 
 
 def _splat_covariances(splats: GaussianSplats) -> np.ndarray:
     try:
         covariances = splats.covariances()
-    except ValueError as exc:                       # zero or non-finite quaternions
+    except ValueError as exc:  # zero or non-finite quaternions
         raise SplatDataError(f"cannot build covariances: {exc}") from exc
     if not np.all(np.isfinite(covariances)):
         raise SplatDataError("splat scales give non-finite covariances")
     return covariances
 
 
-def _density_field(means: np.ndarray, covariances: np.ndarray, opacities: np.ndarray, lo: np.ndarray,
-                   hi: np.ndarray, h: float, lowpass: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def _density_field(
+    means: np.ndarray,
+    covariances: np.ndarray,
+    opacities: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    h: float,
+    lowpass: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Σ_i o_i exp(-½ dᵀ Σ_i'⁻¹ d) truncated at 3σ on the nodes of a grid of cell ``h`` covering [lo, hi].
 
     Σ_i' = Σ_i + (lowpass_i)² I, with ``lowpass`` (N,) in world units defaulting to half a cell.
@@ -107,16 +113,16 @@ def _density_field(means: np.ndarray, covariances: np.ndarray, opacities: np.nda
     """
     if lowpass is None:
         lowpass = np.full(len(means), _LOWPASS_CELLS * h)
-    low_passed = covariances + (lowpass ** 2)[:, None, None] * np.eye(3)
+    low_passed = covariances + (lowpass**2)[:, None, None] * np.eye(3)
     precision = np.linalg.inv(low_passed)
     reach = np.ceil(3.0 * np.sqrt(np.diagonal(low_passed, axis1=1, axis2=2)).max(axis=1) / h + 0.5)
     bucket = np.searchsorted(_STENCIL_RADII, np.minimum(reach, _STENCIL_RADII[-1]))
-    pad = 2                                                    # empty cells around [lo, hi]: closed surface
+    pad = 2  # empty cells around [lo, hi]: closed surface
     origin = lo - pad * h
     shape = np.ceil((hi - lo) / h).astype(np.int64) + 2 * pad + 1
     _check_grid(shape)
     centre_cell = np.rint((means - origin) / h).astype(np.int64)
-    centre_offset = origin + centre_cell * h - means          # node minus centre, shape (N, 3)
+    centre_offset = origin + centre_cell * h - means  # node minus centre, shape (N, 3)
     centre_flat = centre_cell[:, 0] + shape[0] * (centre_cell[:, 1] + shape[1] * centre_cell[:, 2])
     field = np.zeros(int(shape.prod()))
     for b, radius in enumerate(_STENCIL_RADII):
@@ -128,18 +134,22 @@ def _density_field(means: np.ndarray, covariances: np.ndarray, opacities: np.nda
         stencil_flat = ox + shape[0] * (oy + shape[1] * oz)
         chunk = max(1, _CHUNK_ENTRIES // ox.size)
         for start in range(0, members.size, chunk):
-            ids = members[start:start + chunk]
+            ids = members[start : start + chunk]
             dx = centre_offset[ids, 0:1] + h * ox
             dy = centre_offset[ids, 1:2] + h * oy
             dz = centre_offset[ids, 2:3] + h * oz
             p = precision[ids]
-            mahalanobis2 = (p[:, 0, 0:1] * dx * dx + p[:, 1, 1:2] * dy * dy + p[:, 2, 2:3] * dz * dz
-                            + 2.0 * (p[:, 0, 1:2] * dx * dy + p[:, 0, 2:3] * dx * dz + p[:, 1, 2:3] * dy * dz))
+            mahalanobis2 = (
+                p[:, 0, 0:1] * dx * dx
+                + p[:, 1, 1:2] * dy * dy
+                + p[:, 2, 2:3] * dz * dz
+                + 2.0 * (p[:, 0, 1:2] * dx * dy + p[:, 0, 2:3] * dx * dz + p[:, 1, 2:3] * dy * dz)
+            )
             within = mahalanobis2 < 9.0
             cells = centre_cell[ids]
-            if np.any(cells - radius < 0) or np.any(cells + radius >= shape):   # stencils leaving the grid
+            if np.any(cells - radius < 0) or np.any(cells + radius >= shape):  # stencils leaving the grid
                 for axis, offsets in enumerate((ox, oy, oz)):
-                    index = cells[:, axis:axis + 1] + offsets
+                    index = cells[:, axis : axis + 1] + offsets
                     within &= (index >= 0) & (index < shape[axis])
             weight = opacities[ids, None] * np.exp(-0.5 * mahalanobis2)
             nodes = centre_flat[ids, None] + stencil_flat
@@ -160,13 +170,16 @@ def _check_grid(shape: np.ndarray) -> None:
     1.5 × the resolution; more means required splats far outside the quantile box) before it is allocated."""
     bound = 2 * LIMITS.max_grid_resolution
     if int(shape.max()) > bound:
-        raise LimitError(f"the density grid would be {' x '.join(str(int(n)) for n in shape)} nodes: more than "
-                         f"2 x max_grid_resolution={LIMITS.max_grid_resolution} along a side (required splats far "
-                         "from the others stretch the grid; raise it with --limit max_grid_resolution=N)")
+        raise LimitError(
+            f"the density grid would be {' x '.join(str(int(n)) for n in shape)} nodes: more than "
+            f"2 x max_grid_resolution={LIMITS.max_grid_resolution} along a side (required splats far "
+            "from the others stretch the grid; raise it with --limit max_grid_resolution=N)"
+        )
 
 
-def _grid_box(means: np.ndarray, required: np.ndarray | None, resolution: int,
-              typical_sigma: float) -> tuple[np.ndarray, np.ndarray, float]:
+def _grid_box(
+    means: np.ndarray, required: np.ndarray | None, resolution: int, typical_sigma: float
+) -> tuple[np.ndarray, np.ndarray, float]:
     """(lo, hi, cell size h) of the density grid.
 
     The box is the quantile box of the centres widened by ``_BOX_WIDEN`` of its size on each side (every
@@ -186,7 +199,7 @@ def _grid_box(means: np.ndarray, required: np.ndarray | None, resolution: int,
 def _marching_cubes(field: np.ndarray, origin: np.ndarray, h: float, iso: float) -> tuple[np.ndarray, np.ndarray]:
     nx, ny, nz = field.shape
     ii, jj, kk = np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij")
-    nodes = np.stack([g.reshape(-1, order="F") for g in (ii, jj, kk)], axis=1) * h + origin   # x fastest
+    nodes = np.stack([g.reshape(-1, order="F") for g in (ii, jj, kk)], axis=1) * h + origin  # x fastest
     # Negated field: igl orients faces toward increasing values, so -density gives outward faces.
     vertices, faces, _ = igl.marching_cubes(-field.reshape(-1, order="F"), nodes, nx, ny, nz, -iso)
     return vertices, faces
@@ -216,9 +229,16 @@ def _outer_shells(vertices: np.ndarray, faces: np.ndarray, component: np.ndarray
     return keep
 
 
-def _core_surface(splats: GaussianSplats, *, resolution: int, density_threshold: float, opacity_threshold: float,
-                  min_component_fraction: float, required: np.ndarray | None, log: list[str]
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def _core_surface(
+    splats: GaussianSplats,
+    *,
+    resolution: int,
+    density_threshold: float,
+    opacity_threshold: float,
+    min_component_fraction: float,
+    required: np.ndarray | None,
+    log: list[str],
+) -> tuple[np.ndarray, np.ndarray]:
     """The density iso-surface (outward) with cavities and floaters dropped."""
     means = splats.means.astype(np.float64)
     opacities = splats.opacities.astype(np.float64)
@@ -227,25 +247,32 @@ def _core_surface(splats: GaussianSplats, *, resolution: int, density_threshold:
         candidate |= required
         opacities = np.where(required, np.maximum(opacities, 2.0 * density_threshold), opacities)
     if not candidate.any():
-        raise CageError(f"no splat has opacity >= {opacity_threshold} (highest {opacities.max():.3g}); "
-                        "lower opacity_threshold")
+        raise CageError(
+            f"no splat has opacity >= {opacity_threshold} (highest {opacities.max():.3g}); lower opacity_threshold"
+        )
     sigma = np.exp(splats.log_scales.astype(np.float64).max(axis=1))
-    lo, hi, h = _grid_box(means[candidate], None if required is None else required[candidate], resolution,
-                          float(np.median(sigma[candidate])))
+    lo, hi, h = _grid_box(
+        means[candidate],
+        None if required is None else required[candidate],
+        resolution,
+        float(np.median(sigma[candidate])),
+    )
     in_box = candidate & np.all((means >= lo) & (means <= hi), axis=1)
     oversized = in_box & (sigma > _OVERSIZED_CELLS * h)
     if required is not None:
         oversized &= ~required
-    if oversized.sum() < in_box.sum():     # haze and background splats would fill the grid with boxes
+    if oversized.sum() < in_box.sum():  # haze and background splats would fill the grid with boxes
         in_box &= ~oversized
     else:
         oversized[:] = False
-    log.append(f"density field: {int(in_box.sum())} of {len(splats)} splats ({int((~candidate).sum())} below "
-               f"opacity {opacity_threshold}, {int((candidate & ~in_box & ~oversized).sum())} far outside the "
-               f"quantile box, {int(oversized.sum())} with sigma > {_OVERSIZED_CELLS} cells)")
+    log.append(
+        f"density field: {int(in_box.sum())} of {len(splats)} splats ({int((~candidate).sum())} below "
+        f"opacity {opacity_threshold}, {int((candidate & ~in_box & ~oversized).sum())} far outside the "
+        f"quantile box, {int(oversized.sum())} with sigma > {_OVERSIZED_CELLS} cells)"
+    )
     covariances = _splat_covariances(splats.subset(in_box))
     lowpass = np.full(int(in_box.sum()), _LOWPASS_CELLS * h)
-    if required is not None:      # required splats, however small or faint, must occupy their nearest nodes
+    if required is not None:  # required splats, however small or faint, must occupy their nearest nodes
         lowpass[required[in_box]] = h
     field, origin = _density_field(means[in_box], covariances, opacities[in_box], lo, hi, h, lowpass)
     iso = density_threshold
@@ -257,21 +284,25 @@ def _core_surface(splats: GaussianSplats, *, resolution: int, density_threshold:
         raise CageError("the density field has no iso-surface (no splat is visible enough)")
     num_components, component, volumes = _components(vertices, faces)
     floater = (volumes > 0.0) & (volumes < min_component_fraction * volumes.max())
-    if required is not None and required.any():      # a component around a required centre is no floater
+    if required is not None and required.any():  # a component around a required centre is no floater
         _, nearest, _ = igl.point_mesh_squared_distance(means[required], vertices, faces)
         floater[component[nearest]] = False
     keep = _outer_shells(vertices, faces, component, ~floater)
-    log.append(f"core surface: grid {field.shape} (cell {h:.4g}), iso {iso:.3g}, {num_components} component(s): "
-               f"kept {int(keep.sum())}, dropped {int(floater.sum())} floaters, filled "
-               f"{int((~keep & ~floater).sum())} cavities or nested shells")
+    log.append(
+        f"core surface: grid {field.shape} (cell {h:.4g}), iso {iso:.3g}, {num_components} component(s): "
+        f"kept {int(keep.sum())}, dropped {int(floater.sum())} floaters, filled "
+        f"{int((~keep & ~floater).sum())} cavities or nested shells"
+    )
     vertices, faces, _, _ = igl.remove_unreferenced(vertices, faces[keep[component]])
     return vertices, faces
 
 
-def _offset_and_decimate(core_v: np.ndarray, core_f: np.ndarray, margin: float, resolution: int,
-                         target_faces: int, log: list[str]) -> tuple[np.ndarray, np.ndarray]:
-    vertices, faces, _, side, _ = igl.offset_surface(core_v, core_f, margin, resolution,
-                                                     igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)
+def _offset_and_decimate(
+    core_v: np.ndarray, core_f: np.ndarray, margin: float, resolution: int, target_faces: int, log: list[str]
+) -> tuple[np.ndarray, np.ndarray]:
+    vertices, faces, _, side, _ = igl.offset_surface(
+        core_v, core_f, margin, resolution, igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER
+    )
     if len(faces) == 0:
         raise CageError(f"offset surface at margin {margin:.4g} is empty")
     message = f"offset surface: margin {margin:.4g}, grid {tuple(int(s) for s in side)}, {len(faces)} faces"
@@ -281,8 +312,9 @@ def _offset_and_decimate(core_v: np.ndarray, core_f: np.ndarray, margin: float, 
         vertices, faces, _, _ = igl.remove_unreferenced(vertices, faces[keep[component]])
         message += f" (filled {int((~keep).sum())} cavities)"
     if len(faces) > target_faces:
-        vertices, faces, _, _ = igl.decimate(np.asfortranarray(vertices), np.asfortranarray(faces, dtype=np.int32),
-                                             target_faces, True)
+        vertices, faces, _, _ = igl.decimate(
+            np.asfortranarray(vertices), np.asfortranarray(faces, dtype=np.int32), target_faces, True
+        )
         vertices, faces, _, _ = igl.remove_unreferenced(np.ascontiguousarray(vertices), np.ascontiguousarray(faces))
         message += f" -> decimated to {len(faces)} faces"
     log.append(message)
@@ -313,17 +345,24 @@ def envelope_cage(cage: Cage, *, edge_length: float | None = None, epsilon: floa
         edge_length = float(np.linalg.norm(edges, axis=2).mean())
     # fTetWild writes "__tracked_surface.stl" into the working directory: run it in a scratch folder.
     with tempfile.TemporaryDirectory(prefix="warpcage_tetwild_") as scratch, contextlib.chdir(scratch):
-        tet_vertices, tets = pytetwild.tetrahedralize(cage.vertices, cage.faces.astype(np.int32),
-                                                      edge_length_abs=edge_length, epsilon=epsilon, coarsen=True,
-                                                      quiet=True)
+        tet_vertices, tets = pytetwild.tetrahedralize(
+            cage.vertices,
+            cage.faces.astype(np.int32),
+            edge_length_abs=edge_length,
+            epsilon=epsilon,
+            coarsen=True,
+            quiet=True,
+        )
     if len(tets) == 0:
         raise CageError("fTetWild envelope produced no tetrahedra")
     boundary, _, _ = igl.boundary_facets(np.asarray(tets, dtype=np.int64))
     vertices, boundary, _, _ = igl.remove_unreferenced(np.asarray(tet_vertices, dtype=np.float64), boundary)
     if _signed_volumes(vertices, boundary).sum() < 0.0:
         boundary = boundary[:, [0, 2, 1]]
-    line = (f"fTetWild envelope: edge length {edge_length:.4g}, epsilon {epsilon:g}, {len(tets)} tets -> "
-            f"{len(boundary)} boundary faces")
+    line = (
+        f"fTetWild envelope: edge length {edge_length:.4g}, epsilon {epsilon:g}, {len(tets)} tets -> "
+        f"{len(boundary)} boundary faces"
+    )
     log = [*cage.build_log, line]
     return Cage(vertices, boundary, log)
 
@@ -397,12 +436,16 @@ def build_cage(
         raise CageError(f"margin must be a positive finite distance, got {margin!r}")
     if min_clearance is not None and not (np.isfinite(_real(min_clearance)) and _real(min_clearance) >= 0.0):
         raise CageError(f"min_clearance must be a finite distance >= 0, got {min_clearance!r}")
-    if (not _real(density_threshold) > 0.0 or not 0.0 <= _real(opacity_threshold) < 1.0
-            or not 0.0 <= _real(min_component_fraction) <= 1.0):
+    if (
+        not _real(density_threshold) > 0.0
+        or not 0.0 <= _real(opacity_threshold) < 1.0
+        or not 0.0 <= _real(min_component_fraction) <= 1.0
+    ):
         raise CageError("density_threshold must be > 0, opacity_threshold in [0, 1), min_component_fraction in [0, 1]")
     if robust not in (True, False, "auto") or on_failure not in ("raise", "return"):
-        raise CageError(f"robust must be True, False or 'auto' and on_failure 'raise' or 'return'; got "
-                        f"{robust!r}, {on_failure!r}")
+        raise CageError(
+            f"robust must be True, False or 'auto' and on_failure 'raise' or 'return'; got {robust!r}, {on_failure!r}"
+        )
     if required is not None:
         required = np.asarray(required)
         if required.dtype != bool or required.shape != (n,):
@@ -413,19 +456,28 @@ def build_cage(
 
     log: list[str] = []
     started = time.perf_counter()
-    core_v, core_f = _core_surface(splats, resolution=resolution, density_threshold=density_threshold,
-                                        opacity_threshold=opacity_threshold,
-                                        min_component_fraction=min_component_fraction, required=required, log=log)
+    core_v, core_f = _core_surface(
+        splats,
+        resolution=resolution,
+        density_threshold=density_threshold,
+        opacity_threshold=opacity_threshold,
+        min_component_fraction=min_component_fraction,
+        required=required,
+        log=log,
+    )
     if margin is None:
         margin = DEFAULT_MARGIN_FRACTION * float(np.linalg.norm(core_v.max(axis=0) - core_v.min(axis=0)))
         log.append(f"margin {margin:.4g} = {DEFAULT_MARGIN_FRACTION} x core bounding-box diagonal")
     if required is None:
         required = splats.opacities >= opacity_threshold
-        distance, _, _, _ = igl.signed_distance(means[required], core_v, core_f,
-                                                igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)
+        distance, _, _, _ = igl.signed_distance(
+            means[required], core_v, core_f, igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER
+        )
         required[np.nonzero(required)[0][distance > 0.5 * margin]] = False
-        log.append(f"required splats: {int(required.sum())} of {n} (the rest: opacity below {opacity_threshold} "
-                   f"or centre more than margin/2 outside the core surface)")
+        log.append(
+            f"required splats: {int(required.sum())} of {n} (the rest: opacity below {opacity_threshold} "
+            f"or centre more than margin/2 outside the core surface)"
+        )
     clearance = 0.2 * margin if min_clearance is None else float(min_clearance)
     log.append(f"field, core surface and required splats took {time.perf_counter() - started:.2f} s")
 
@@ -447,14 +499,13 @@ def build_cage(
         if report.ok:
             break
         log.append(f"attempt {attempt + 1} failed: " + "; ".join(report.problems))
-        if report.surface_ok and report.encloses_required:   # most of the scene is outside: no retry changes that
+        if report.surface_ok and report.encloses_required:  # most of the scene is outside: no retry changes that
             break
         if not report.encloses_required:
             offset_margin *= 1.5
         if not report.surface_ok:
             offset_resolution += 5
-    log.append(f"cage: {len(cage.vertices)} vertices, {len(cage.faces)} faces, "
-               f"{'valid' if report.ok else 'INVALID'}")
+    log.append(f"cage: {len(cage.vertices)} vertices, {len(cage.faces)} faces, {'valid' if report.ok else 'INVALID'}")
     cage.build_log = log
     cage.build_report = report
     if not report.ok and on_failure == "raise":

@@ -40,9 +40,9 @@ import warp as wp
 
 from warpcage.kernels import njf
 
-from .tape import active_tape
 from .errors import CageError, WarpcageError
 from .rotation import matrix_to_quat_wxyz, quat_wxyz_to_matrix
+from .tape import active_tape
 from .types import CageLike, Devicelike
 
 __all__ = [
@@ -100,8 +100,9 @@ def _cage_arrays(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
     extent = float(np.ptp(v[np.unique(f)], axis=0).max())
     degenerate = double_areas <= 1e-12 * max(extent, 1e-300) ** 2
     if np.any(degenerate):
-        raise CageError(f"{int(degenerate.sum())} cage face(s) have zero area, "
-                        f"first is face {int(np.flatnonzero(degenerate)[0])}")
+        raise CageError(
+            f"{int(degenerate.sum())} cage face(s) have zero area, first is face {int(np.flatnonzero(degenerate)[0])}"
+        )
     return v, f
 
 
@@ -130,7 +131,7 @@ def _face_gradients(gradient_operator: scipy.sparse.spmatrix, faces: np.ndarray)
     gradients = np.empty((count, 3, 3))
     rows = np.arange(count)
     for d in range(3):
-        block = operator[d * count:(d + 1) * count]
+        block = operator[d * count : (d + 1) * count]
         for k in range(3):
             gradients[:, k, d] = np.asarray(block[rows, faces[:, k]]).ravel()
     return gradients
@@ -147,7 +148,7 @@ def _face_pairs(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np
     sizes = np.diff(np.r_[starts, len(edges)])
     pairs, pair_edges = [], []
     for start, size in zip(starts[sizes >= 2], sizes[sizes >= 2]):
-        group = owners[start:start + size]
+        group = owners[start : start + size]
         for a in range(size):
             for b in range(a + 1, size):
                 pairs.append((group[a], group[b]))
@@ -173,8 +174,10 @@ def _check_device_array(name: str, array, dtype, shape: tuple[int, ...], device)
     if not isinstance(array, wp.array):
         raise WarpcageError(f"{name} must be a wp.array, got {type(array).__name__}")
     if array.dtype != dtype or array.shape != shape:
-        raise WarpcageError(f"{name} must have shape {shape} and dtype {wp.types.type_repr(dtype)}, got "
-                            f"shape {array.shape} dtype {wp.types.type_repr(array.dtype)}")
+        raise WarpcageError(
+            f"{name} must have shape {shape} and dtype {wp.types.type_repr(dtype)}, got "
+            f"shape {array.shape} dtype {wp.types.type_repr(array.dtype)}"
+        )
     if array.device != device:
         raise WarpcageError(f"{name} is on {array.device}, expected {device}")
 
@@ -217,8 +220,15 @@ class PoissonSolver:
         CageError: malformed arrays, zero-area faces, or a cage too large for the dense inverse.
     """
 
-    def __init__(self, vertices: np.ndarray | CageLike, faces: np.ndarray | None = None, *, device: Devicelike = None, device_inverse: bool = True,
-                 max_dense_vertices: int = 8192):
+    def __init__(
+        self,
+        vertices: np.ndarray | CageLike,
+        faces: np.ndarray | None = None,
+        *,
+        device: Devicelike = None,
+        device_inverse: bool = True,
+        max_dense_vertices: int = 8192,
+    ):
         if device is None:
             device = vertices.device if isinstance(vertices, wp.array) else None
         self.rest_vertices, self.faces = _cage_arrays(vertices, faces)
@@ -239,9 +249,11 @@ class PoissonSolver:
 
         adjacency = scipy.sparse.coo_matrix(
             (np.ones(3 * face_count), (self.faces.ravel(), np.roll(self.faces, 1, axis=1).ravel())),
-            shape=(vertex_count, vertex_count))
+            shape=(vertex_count, vertex_count),
+        )
         self.component_count, self.component_labels = scipy.sparse.csgraph.connected_components(
-            adjacency, directed=False)
+            adjacency, directed=False
+        )
         first = np.unique(self.component_labels, return_index=True)[1]
         self._free = np.setdiff1d(np.arange(vertex_count), first)
         self._rest_means = _component_means(self.rest_vertices, self.component_labels, self.component_count)
@@ -258,8 +270,9 @@ class PoissonSolver:
         # Vertex → (face, corner) CSR, sorted by vertex then face: a fixed summation order.
         corner_vertices = self.faces.ravel()
         order = np.argsort(corner_vertices, kind="stable")
-        self._corner_offsets = wp.array(np.r_[0, np.cumsum(np.bincount(corner_vertices, minlength=vertex_count))],
-                                        dtype=int, device=d)
+        self._corner_offsets = wp.array(
+            np.r_[0, np.cumsum(np.bincount(corner_vertices, minlength=vertex_count))], dtype=int, device=d
+        )
         self._corner_faces = wp.array((order // 3).astype(np.int32), dtype=int, device=d)
         self._corner_slots = wp.array((order % 3).astype(np.int32), dtype=int, device=d)
 
@@ -287,8 +300,10 @@ class PoissonSolver:
     def _build_inverse(self) -> None:
         vertex_count = self.vertex_count
         if vertex_count > self.max_dense_vertices:
-            raise CageError(f"the cage has {vertex_count} vertices; the dense Poisson inverse is limited to "
-                            f"{self.max_dense_vertices} (simplify the cage or raise max_dense_vertices)")
+            raise CageError(
+                f"the cage has {vertex_count} vertices; the dense Poisson inverse is limited to "
+                f"{self.max_dense_vertices} (simplify the cage or raise max_dense_vertices)"
+            )
         inverse = np.zeros((vertex_count, vertex_count))
         for component in range(self.component_count):
             members = np.flatnonzero(self.component_labels == component)
@@ -298,8 +313,9 @@ class PoissonSolver:
             try:
                 factor = scipy.linalg.cho_factor(block[1:, 1:], lower=True, check_finite=False)
             except np.linalg.LinAlgError as error:
-                raise CageError(f"the cage Laplacian is not positive definite ({error}); "
-                                "check for degenerate faces") from error
+                raise CageError(
+                    f"the cage Laplacian is not positive definite ({error}); check for degenerate faces"
+                ) from error
             pinned = np.zeros_like(block)
             pinned[1:, 1:] = scipy.linalg.cho_solve(factor, np.eye(len(members) - 1), check_finite=False)
             pinned = 0.5 * (pinned + pinned.T)
@@ -321,11 +337,22 @@ class PoissonSolver:
     def _multiply_inverse(self, vector: wp.array, base: wp.array, result: wp.array) -> None:
         """result = base + L⁺ vector (all shape [V] vec3), not recorded on the tape."""
         vertex_count = self.vertex_count
-        wp.launch(njf.multiply_symmetric_partial_kernel, dim=(self._partial.shape[0], vertex_count),
-                  inputs=[self.inverse, vector, self._chunk_length, self._read_columns],
-                  outputs=[self._partial], device=self.device, record_tape=False)
-        wp.launch(njf.sum_partials_kernel, dim=vertex_count, inputs=[self._partial, base],
-                  outputs=[result], device=self.device, record_tape=False)
+        wp.launch(
+            njf.multiply_symmetric_partial_kernel,
+            dim=(self._partial.shape[0], vertex_count),
+            inputs=[self.inverse, vector, self._chunk_length, self._read_columns],
+            outputs=[self._partial],
+            device=self.device,
+            record_tape=False,
+        )
+        wp.launch(
+            njf.sum_partials_kernel,
+            dim=vertex_count,
+            inputs=[self._partial, base],
+            outputs=[result],
+            device=self.device,
+            record_tape=False,
+        )
 
     def solve(self, targets: wp.array) -> wp.array:
         """Cage vertices whose per-face Jacobians best fit ``targets`` (device, differentiable).
@@ -344,12 +371,23 @@ class PoissonSolver:
         _check_device_array("targets", targets, wp.mat33, (self.face_count,), self.device)
         if self.inverse is None:
             self._build_inverse()
-        vertices = wp.empty(self.vertex_count, dtype=wp.vec3, device=self.device,
-                            requires_grad=targets.requires_grad)
-        wp.launch(njf.assemble_poisson_rhs_kernel, dim=self.vertex_count,
-                  inputs=[targets, self.rest_jacobians, self.face_gradients, self.face_weights,
-                          self._corner_offsets, self._corner_faces, self._corner_slots],
-                  outputs=[self._rhs], device=self.device, record_tape=False)
+        vertices = wp.empty(self.vertex_count, dtype=wp.vec3, device=self.device, requires_grad=targets.requires_grad)
+        wp.launch(
+            njf.assemble_poisson_rhs_kernel,
+            dim=self.vertex_count,
+            inputs=[
+                targets,
+                self.rest_jacobians,
+                self.face_gradients,
+                self.face_weights,
+                self._corner_offsets,
+                self._corner_faces,
+                self._corner_slots,
+            ],
+            outputs=[self._rhs],
+            device=self.device,
+            record_tape=False,
+        )
         self._multiply_inverse(self._rhs, self.rest_vertices_device, vertices)
         tape = active_tape()
         if tape is not None and targets.requires_grad:
@@ -359,9 +397,14 @@ class PoissonSolver:
     def _solve_adjoint(self, targets: wp.array, vertices: wp.array) -> None:
         """targets.grad += ∂(vertices)/∂(targets)ᵀ vertices.grad (L⁺ is symmetric: the same product)."""
         self._multiply_inverse(vertices.grad, self._zeros, self._adj_rhs)
-        wp.launch(njf.assemble_poisson_rhs_adjoint_kernel, dim=self.face_count,
-                  inputs=[self._adj_rhs, self.faces_device, self.face_gradients, self.face_weights],
-                  outputs=[targets.grad], device=self.device, record_tape=False)
+        wp.launch(
+            njf.assemble_poisson_rhs_adjoint_kernel,
+            dim=self.face_count,
+            inputs=[self._adj_rhs, self.faces_device, self.face_gradients, self.face_weights],
+            outputs=[targets.grad],
+            device=self.device,
+            record_tape=False,
+        )
 
     def solve_numpy(self, targets: np.ndarray) -> np.ndarray:
         """Host float64 solve with the sparse factor: the same least-squares problem and gauge as ``solve``.
@@ -421,8 +464,15 @@ class CageControl:
         CageError: bad cage arrays; WarpcageError: unknown mode or a solver of another cage.
     """
 
-    def __init__(self, vertices: np.ndarray | CageLike, faces: np.ndarray | None = None, *, mode: ControlMode = "dnjf", device: Devicelike = None,
-                 solver: PoissonSolver | None = None):
+    def __init__(
+        self,
+        vertices: np.ndarray | CageLike,
+        faces: np.ndarray | None = None,
+        *,
+        mode: ControlMode = "dnjf",
+        device: Devicelike = None,
+        solver: PoissonSolver | None = None,
+    ):
         if mode not in _MODES:
             raise WarpcageError(f"mode must be one of {_MODES}, got {mode!r}")
         self.mode = mode
@@ -431,7 +481,8 @@ class CageControl:
         else:
             rest, tris = _cage_arrays(vertices, faces)
             if rest.shape != solver.rest_vertices.shape or not (
-                    np.array_equal(rest, solver.rest_vertices) and np.array_equal(tris, solver.faces)):
+                np.array_equal(rest, solver.rest_vertices) and np.array_equal(tris, solver.faces)
+            ):
                 raise WarpcageError("the given PoissonSolver was built for another cage")
             if device is not None and wp.get_device(device) != solver.device:
                 raise WarpcageError(f"the given PoissonSolver lives on {solver.device}, not {device}")
@@ -507,12 +558,21 @@ class CageControl:
             raise WarpcageError("mode 'vertices' has no face targets")
         targets = wp.empty(self.solver.face_count, dtype=wp.mat33, device=self.device, requires_grad=True)
         if self.mode == "dnjf":
-            wp.launch(njf.compose_dnjf_targets_kernel, dim=self.solver.face_count,
-                      inputs=[self.rotations, self.stretches, self.solver.rest_jacobians],
-                      outputs=[targets], device=self.device)
+            wp.launch(
+                njf.compose_dnjf_targets_kernel,
+                dim=self.solver.face_count,
+                inputs=[self.rotations, self.stretches, self.solver.rest_jacobians],
+                outputs=[targets],
+                device=self.device,
+            )
         else:
-            wp.launch(njf.gather_jacobian_rows_kernel, dim=self.solver.face_count,
-                      inputs=[self.jacobian_rows], outputs=[targets], device=self.device)
+            wp.launch(
+                njf.gather_jacobian_rows_kernel,
+                dim=self.solver.face_count,
+                inputs=[self.jacobian_rows],
+                outputs=[targets],
+                device=self.device,
+            )
         return targets
 
     def deformed_vertices(self) -> wp.array:
@@ -523,9 +583,13 @@ class CageControl:
         """
         if self.mode == "vertices":
             vertices = wp.empty(self.solver.vertex_count, dtype=wp.vec3, device=self.device, requires_grad=True)
-            wp.launch(njf.offset_vertices_kernel, dim=self.solver.vertex_count,
-                      inputs=[self.solver.rest_vertices_device, self.offsets], outputs=[vertices],
-                      device=self.device)
+            wp.launch(
+                njf.offset_vertices_kernel,
+                dim=self.solver.vertex_count,
+                inputs=[self.solver.rest_vertices_device, self.offsets],
+                outputs=[vertices],
+                device=self.device,
+            )
             return vertices
         return self.solver.solve(self.face_targets())
 
@@ -550,9 +614,13 @@ class CageControl:
         """
         self._require_mode("rotation smoothness", "dnjf")
         self._check_loss(loss)
-        wp.launch(njf.rotation_smoothness_loss_kernel, dim=self._face_pairs.shape[0],
-                  inputs=[self.rotations, self._face_pairs, self._pair_weights, float(weight)],
-                  outputs=[loss], device=self.device)
+        wp.launch(
+            njf.rotation_smoothness_loss_kernel,
+            dim=self._face_pairs.shape[0],
+            inputs=[self.rotations, self._face_pairs, self._pair_weights, float(weight)],
+            outputs=[loss],
+            device=self.device,
+        )
 
     def add_stretch_penalty(self, loss: wp.array, weight: float = 1.0) -> None:
         """loss[0] += weight · Σ_i (A_i / ΣA) ‖S_i − I‖²_F, the area-weighted mean stretch deviation.
@@ -561,9 +629,13 @@ class CageControl:
         """
         self._require_mode("the stretch penalty", "dnjf")
         self._check_loss(loss)
-        wp.launch(njf.stretch_deviation_loss_kernel, dim=self.solver.face_count,
-                  inputs=[self.stretches, self._area_fractions, float(weight)], outputs=[loss],
-                  device=self.device)
+        wp.launch(
+            njf.stretch_deviation_loss_kernel,
+            dim=self.solver.face_count,
+            inputs=[self.stretches, self._area_fractions, float(weight)],
+            outputs=[loss],
+            device=self.device,
+        )
 
     def add_jacobian_penalty(self, loss: wp.array, weight: float = 1.0) -> None:
         """loss[0] += weight · Σ_i (A_i / ΣA) ‖M_i − J_i‖²_F, the deviation of free Jacobians from rest.
@@ -572,9 +644,13 @@ class CageControl:
         """
         self._require_mode("the Jacobian penalty", "njf")
         self._check_loss(loss)
-        wp.launch(njf.jacobian_deviation_loss_kernel, dim=self.solver.face_count,
-                  inputs=[self.jacobian_rows, self.solver.rest_jacobians, self._area_fractions, float(weight)],
-                  outputs=[loss], device=self.device)
+        wp.launch(
+            njf.jacobian_deviation_loss_kernel,
+            dim=self.solver.face_count,
+            inputs=[self.jacobian_rows, self.solver.rest_jacobians, self._area_fractions, float(weight)],
+            outputs=[loss],
+            device=self.device,
+        )
 
     def add_laplacian_smoothness(self, loss: wp.array, vertices: wp.array, weight: float = 1.0) -> None:
         """loss[0] += weight · Σ_i (A_i / ΣA) ‖∇_i (x − x_rest)‖²_F (any mode).
@@ -589,10 +665,20 @@ class CageControl:
         """
         self._check_loss(loss)
         _check_device_array("vertices", vertices, wp.vec3, (self.solver.vertex_count,), self.device)
-        wp.launch(njf.displacement_dirichlet_loss_kernel, dim=self.solver.face_count,
-                  inputs=[vertices, self.solver.rest_vertices_device, self.solver.faces_device,
-                          self.solver.face_gradients, self._area_fractions, float(weight)],
-                  outputs=[loss], device=self.device)
+        wp.launch(
+            njf.displacement_dirichlet_loss_kernel,
+            dim=self.solver.face_count,
+            inputs=[
+                vertices,
+                self.solver.rest_vertices_device,
+                self.solver.faces_device,
+                self.solver.face_gradients,
+                self._area_fractions,
+                float(weight),
+            ],
+            outputs=[loss],
+            device=self.device,
+        )
 
     def quality(self, vertices: np.ndarray | None = None) -> CageQuality:
         """Quality measures of a deformed cage (default: the current one), host side."""

@@ -61,8 +61,9 @@ def _add_polygon(faces: array.array, corners: list[int], where: str, path: str) 
     if len(corners) < 3:
         raise CageError(f"{where}: a face needs at least 3 vertices, got {len(corners)}", path=path)
     if len(faces) // 3 + len(corners) - 2 > LIMITS.max_cage_faces:
-        check_limit(len(faces) // 3 + len(corners) - 2, "max_cage_faces", "cage faces (after splitting polygons)",
-                    path=path)
+        check_limit(
+            len(faces) // 3 + len(corners) - 2, "max_cage_faces", "cage faces (after splitting polygons)", path=path
+        )
     first = corners[0]
     for k in range(1, len(corners) - 1):
         faces.extend((first, corners[k], corners[k + 1]))
@@ -70,8 +71,11 @@ def _add_polygon(faces: array.array, corners: list[int], where: str, path: str) 
 
 def _finish(coords: array.array, faces: array.array, polygons: int) -> tuple[np.ndarray, np.ndarray, str]:
     note = f", {polygons} polygon(s) split into triangles" if polygons else ""
-    return (np.frombuffer(coords, dtype=np.float64).reshape(-1, 3).copy(),
-            np.frombuffer(faces, dtype=np.int64).reshape(-1, 3).copy(), note)
+    return (
+        np.frombuffer(coords, dtype=np.float64).reshape(-1, 3).copy(),
+        np.frombuffer(faces, dtype=np.int64).reshape(-1, 3).copy(),
+        note,
+    )
 
 
 def _read_obj(handle, path: str) -> tuple[np.ndarray, np.ndarray, str]:
@@ -90,8 +94,11 @@ def _read_obj(handle, path: str) -> tuple[np.ndarray, np.ndarray, str]:
                 index = _integer(word.split(b"/")[0], f"line {number}: face corner", path)
                 resolved = index - 1 if index > 0 else count + index
                 if index == 0 or not 0 <= resolved < count:
-                    raise CageError(f"line {number}: face corner {index} names no vertex ({count} defined so far; "
-                                    "OBJ indices start at 1, negative ones count back)", path=path)
+                    raise CageError(
+                        f"line {number}: face corner {index} names no vertex ({count} defined so far; "
+                        "OBJ indices start at 1, negative ones count back)",
+                        path=path,
+                    )
                 corners.append(resolved)
             polygons += len(corners) > 3
             _add_polygon(faces, corners, f"line {number}", path)
@@ -101,7 +108,7 @@ def _read_obj(handle, path: str) -> tuple[np.ndarray, np.ndarray, str]:
 def _read_off(handle, path: str) -> tuple[np.ndarray, np.ndarray, str]:
     size = os.fstat(handle.fileno()).st_size
     lines = _lines(handle, path)
-    strip = ((n, line[:next((i for i, w in enumerate(line) if w.startswith(b"#")), len(line))]) for n, line in lines)
+    strip = ((n, line[: next((i for i, w in enumerate(line) if w.startswith(b"#")), len(line))]) for n, line in lines)
     lines = ((n, words) for n, words in strip if words)
     number, words = next(lines, (0, [b""]))
     if words[0] != b"OFF":
@@ -114,15 +121,19 @@ def _read_off(handle, path: str) -> tuple[np.ndarray, np.ndarray, str]:
         raise CageError(f"OFF header announces {nv} vertices and {nf} faces", path=path)
     check_limit(nv, "max_cage_vertices", "cage vertices (OFF header)", path=path)
     check_limit(nf, "max_cage_faces", "cage faces (OFF header)", path=path)
-    if 6 * nv + 8 * nf - 1 > size:   # "0 0 0\n" and "3 0 0 0\n" are the shortest lines
-        raise CageError(f"OFF file is truncated: {nv} vertices and {nf} faces announced need at least "
-                        f"{6 * nv + 8 * nf - 1} bytes, the file has {size}", path=path)
+    if 6 * nv + 8 * nf - 1 > size:  # "0 0 0\n" and "3 0 0 0\n" are the shortest lines
+        raise CageError(
+            f"OFF file is truncated: {nv} vertices and {nf} faces announced need at least "
+            f"{6 * nv + 8 * nf - 1} bytes, the file has {size}",
+            path=path,
+        )
     coords, faces, polygons = array.array("d"), array.array("q"), 0
     for i in range(nv + nf):
         number, words = next(lines, (0, None))
         if words is None:
-            raise CageError(f"OFF file is truncated: {nv} vertices and {nf} faces announced, {i} lines follow",
-                            path=path)
+            raise CageError(
+                f"OFF file is truncated: {nv} vertices and {nf} faces announced, {i} lines follow", path=path
+            )
         where = f"line {number}"
         if i < nv:
             if len(words) < 3:
@@ -132,7 +143,7 @@ def _read_off(handle, path: str) -> tuple[np.ndarray, np.ndarray, str]:
         count = _integer(words[0], f"{where}: corner count", path)
         if count < 3 or len(words) < 1 + count:
             raise CageError(f"{where}: OFF face {i - nv} has {count} corners and {len(words) - 1} values", path=path)
-        corners = [_integer(w, f"{where}: face corner", path) for w in words[1:1 + count]]  # then a colour
+        corners = [_integer(w, f"{where}: face corner", path) for w in words[1 : 1 + count]]  # then a colour
         bad = [c for c in corners if not 0 <= c < nv]
         if bad:
             raise CageError(f"{where}: OFF face {i - nv} names vertex {bad[0]}, outside [0, {nv})", path=path)
@@ -155,26 +166,48 @@ def _read_ply_mesh(handle, path: str) -> tuple[np.ndarray, np.ndarray, str]:
     vertex, face = elements.get("vertex"), elements.get("face")
     index = face and next((p for p in face.properties if p.name in ("vertex_indices", "vertex_index")), None)
     axes = {p.name: i for i, p in enumerate(vertex.properties) if p.name in ("x", "y", "z")} if vertex else {}
-    if (not index or index.count_type is None or len(axes) != 3 or _PLY_TYPES[index.type_name][0] not in "iu"
-            or any(p.count_type is not None for p in vertex.properties)):
-        raise CageError("a PLY cage needs a 'vertex' element of scalars x, y, z and a 'face' element with an "
-                        "integer list 'vertex_indices'", path=path)
+    if (
+        not index
+        or index.count_type is None
+        or len(axes) != 3
+        or _PLY_TYPES[index.type_name][0] not in "iu"
+        or any(p.count_type is not None for p in vertex.properties)
+    ):
+        raise CageError(
+            "a PLY cage needs a 'vertex' element of scalars x, y, z and a 'face' element with an "
+            "integer list 'vertex_indices'",
+            path=path,
+        )
     check_limit(vertex.count, "max_cage_vertices", "cage vertices (PLY vertex count)", path=path)
     check_limit(face.count, "max_cage_faces", "cage faces (PLY face count)", path=path)
     body = handle.read()
     binary = header.format != "ascii"
-    least = sum(e.count * (sum(np.dtype(_PLY_TYPES[p.count_type or p.type_name]).itemsize for p in e.properties)
-                           if binary else 2) for e in header.elements) - (not binary)
+    least = sum(
+        e.count
+        * (sum(np.dtype(_PLY_TYPES[p.count_type or p.type_name]).itemsize for p in e.properties) if binary else 2)
+        for e in header.elements
+    ) - (not binary)
     if least > len(body):
-        raise CageError(f"PLY file is truncated: its header needs at least {least} bytes of data, the file has "
-                        f"{len(body)}", path=path)
+        raise CageError(
+            f"PLY file is truncated: its header needs at least {least} bytes of data, the file has {len(body)}",
+            path=path,
+        )
     faces, polygons = array.array("q"), [0]
-    xyz = (_ply_binary_mesh if binary else _ply_ascii_mesh)(body, header, _PLY_FORMATS[header.format] or "",
-                                                            _PLY_TYPES, [axes[a] for a in "xyz"], index, faces,
-                                                            polygons, path)
+    xyz = (_ply_binary_mesh if binary else _ply_ascii_mesh)(
+        body,
+        header,
+        _PLY_FORMATS[header.format] or "",
+        _PLY_TYPES,
+        [axes[a] for a in "xyz"],
+        index,
+        faces,
+        polygons,
+        path,
+    )
     if not np.isfinite(xyz).all():
-        raise CageError(f"{int((~np.isfinite(xyz)).any(axis=1).sum())} PLY vertices have non-finite coordinates",
-                        path=path)
+        raise CageError(
+            f"{int((~np.isfinite(xyz)).any(axis=1).sum())} PLY vertices have non-finite coordinates", path=path
+        )
     return _finish(array.array("d", xyz.tobytes()), faces, polygons[0])
 
 
@@ -183,8 +216,17 @@ def _add_ply_polygon(corners, faces: array.array, polygons: list[int], number: i
     _add_polygon(faces, [int(c) for c in corners], f"face {number}", path)
 
 
-def _ply_binary_mesh(body: bytes, header, endian: str, types: dict, axes: list[int], index, faces: array.array,
-                     polygons: list[int], path: str) -> np.ndarray:
+def _ply_binary_mesh(
+    body: bytes,
+    header,
+    endian: str,
+    types: dict,
+    axes: list[int],
+    index,
+    faces: array.array,
+    polygons: list[int],
+    path: str,
+) -> np.ndarray:
     """Walk the binary elements; return the vertices (V, 3) float64 and append the face triangles."""
     offset, xyz = 0, None
     for element in header.elements:
@@ -201,11 +243,14 @@ def _ply_binary_mesh(body: bytes, header, endian: str, types: dict, axes: list[i
             step = _uniform_ply_faces(body, offset, element.count, endian, types, index, faces, path)
             if step:
                 polygons[0] += element.count * (step > 3)
-                offset += element.count * (np.dtype(types[index.count_type]).itemsize
-                                           + step * np.dtype(types[index.type_name]).itemsize)
+                offset += element.count * (
+                    np.dtype(types[index.count_type]).itemsize + step * np.dtype(types[index.type_name]).itemsize
+                )
                 continue
-        codes = [(p, endian + _STRUCT_CODES[types[p.count_type or p.type_name]], np.dtype(types[p.type_name]))
-                 for p in element.properties]
+        codes = [
+            (p, endian + _STRUCT_CODES[types[p.count_type or p.type_name]], np.dtype(types[p.type_name]))
+            for p in element.properties
+        ]
         for number in range(element.count):
             for p, code, item in codes:
                 if offset + struct.calcsize(code) > len(body):
@@ -215,8 +260,7 @@ def _ply_binary_mesh(body: bytes, header, endian: str, types: dict, axes: list[i
                 if p.count_type is None:
                     continue
                 if count < 0 or offset + count * item.itemsize > len(body):
-                    raise CageError(f"PLY file is truncated in element {element.name!r} (a list of {count})",
-                                    path=path)
+                    raise CageError(f"PLY file is truncated in element {element.name!r} (a list of {count})", path=path)
                 if p is index and element.name == "face":
                     corners = np.frombuffer(body, item.newbyteorder(endian[:1] or "="), count, offset)
                     _add_ply_polygon(corners, faces, polygons, number, path)
@@ -226,8 +270,9 @@ def _ply_binary_mesh(body: bytes, header, endian: str, types: dict, axes: list[i
     return xyz
 
 
-def _uniform_ply_faces(body: bytes, offset: int, count: int, endian: str, types: dict, index, faces: array.array,
-                       path: str) -> int:
+def _uniform_ply_faces(
+    body: bytes, offset: int, count: int, endian: str, types: dict, index, faces: array.array, path: str
+) -> int:
     """Fast path of a face element holding only the index list, every face with the same corner count c >= 3:
     append the fans and return c; return 0 (nothing appended) when the faces differ."""
     count_type = np.dtype(endian + types[index.count_type])
@@ -245,8 +290,17 @@ def _uniform_ply_faces(body: bytes, offset: int, count: int, endian: str, types:
     return corners
 
 
-def _ply_ascii_mesh(body: bytes, header, endian: str, types: dict, axes: list[int], index, faces: array.array,
-                    polygons: list[int], path: str) -> np.ndarray:
+def _ply_ascii_mesh(
+    body: bytes,
+    header,
+    endian: str,
+    types: dict,
+    axes: list[int],
+    index,
+    faces: array.array,
+    polygons: list[int],
+    path: str,
+) -> np.ndarray:
     """Read the ASCII elements (one instance a line); return the vertices (V, 3) and append the face triangles."""
     lines = (words for words in map(bytes.split, body.splitlines()) if words)
     xyz = None
@@ -269,7 +323,7 @@ def _ply_ascii_mesh(body: bytes, header, endian: str, types: dict, axes: list[in
                 if count < 0 or at + 1 + count > len(words):
                     raise CageError(f"{where}: a list of {count} values does not fit the line", path=path)
                 if p is index and element.name == "face":
-                    corners = [_integer(w, where, path) for w in words[at + 1:at + 1 + count]]
+                    corners = [_integer(w, where, path) for w in words[at + 1 : at + 1 + count]]
                     _add_ply_polygon(corners, faces, polygons, number, path)
                 at += 1 + count
         if element.name == "vertex":  # values are in file order: put the columns in x, y, z order
@@ -291,20 +345,24 @@ def _read_stl(handle, path: str) -> tuple[np.ndarray, np.ndarray, str]:
         corners = np.frombuffer(handle.read(50 * count), dtype=_STL_RECORD)["corners"].reshape(-1, 3)
         corners = corners.astype(np.float64)
         if not np.isfinite(corners).all():
-            raise CageError(f"binary STL has {int((~np.isfinite(corners)).any(axis=1).sum())} non-finite corners",
-                            path=path)
+            raise CageError(
+                f"binary STL has {int((~np.isfinite(corners)).any(axis=1).sum())} non-finite corners", path=path
+            )
     elif head.lstrip().startswith(b"solid") and b"\0" not in head:
         handle.seek(0)
         corners = _ascii_stl_corners(handle, path)
     elif count >= 0:
-        raise CageError(f"binary STL header says {count} triangles (84 + 50 x {count} = {84 + 50 * count} bytes), "
-                        f"the file has {size} bytes", path=path)
+        raise CageError(
+            f"binary STL header says {count} triangles (84 + 50 x {count} = {84 + 50 * count} bytes), "
+            f"the file has {size} bytes",
+            path=path,
+        )
     else:
         raise CageError(f"too short for an STL file ({size} bytes; a binary STL has an 84-byte header)", path=path)
     if len(corners) == 0:
         return corners.reshape(0, 3), np.zeros((0, 3), dtype=np.int64), ""
     _, first, inverse = np.unique(corners, axis=0, return_index=True, return_inverse=True)
-    order = np.argsort(first)                   # unique rows in order of first appearance
+    order = np.argsort(first)  # unique rows in order of first appearance
     check_limit(order.size, "max_cage_vertices", "cage vertices (distinct STL corners)", path=path)
     rank = np.empty_like(order)
     rank[order] = np.arange(order.size)

@@ -95,13 +95,18 @@ class Camera:
         if not np.all(np.isfinite(matrix)):
             raise CameraError("world_to_camera has non-finite entries")
         if np.abs(matrix).max() > _MAX_MAGNITUDE:
-            raise CameraError(f"world_to_camera has entries beyond ±{_MAX_MAGNITUDE:g} (a translation that far "
-                              "out overflows projections)")
+            raise CameraError(
+                f"world_to_camera has entries beyond ±{_MAX_MAGNITUDE:g} (a translation that far "
+                "out overflows projections)"
+            )
         if not np.allclose(matrix[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6):
             raise CameraError(f"world_to_camera's last row must be [0, 0, 0, 1], got {matrix[3].tolist()}")
         rot = matrix[:3, :3]
-        if np.abs(rot).max() > 1.0 + 1e-3 or not np.allclose(rot @ rot.T, np.eye(3), atol=1e-4) \
-                or np.linalg.det(rot) < 0:  # (entries of a rotation are within [-1, 1]: no overflow below)
+        if (
+            np.abs(rot).max() > 1.0 + 1e-3
+            or not np.allclose(rot @ rot.T, np.eye(3), atol=1e-4)
+            or np.linalg.det(rot) < 0
+        ):  # (entries of a rotation are within [-1, 1]: no overflow below)
             raise CameraError("world_to_camera's upper 3x3 block must be a rotation (orthonormal, det +1)")
         matrix.setflags(write=False)
         object.__setattr__(self, "world_to_camera", matrix)
@@ -283,8 +288,17 @@ class Camera:
         fov_y = math.radians(fov_y_degrees)
         fov_min = min(fov_y, 2.0 * math.atan(math.tan(fov_y / 2.0) * width / height))
         distance = radius / math.sin(fill * fov_min / 2.0)
-        return cls.orbit(1, centre, distance, up, width, height, fov_y_degrees,
-                         elevation_degrees=elevation_degrees, start_azimuth_degrees=azimuth_degrees)[0]
+        return cls.orbit(
+            1,
+            centre,
+            distance,
+            up,
+            width,
+            height,
+            fov_y_degrees,
+            elevation_degrees=elevation_degrees,
+            start_azimuth_degrees=azimuth_degrees,
+        )[0]
 
     # ---------------------------------------------------------------- JSON
     def to_dict(self) -> dict:
@@ -320,9 +334,16 @@ class Camera:
             if isinstance(data[key], bool) or not isinstance(data[key], (int, float)):
                 raise CameraError(f"{key} must be a number, got {_short(data[key])}", path=path)
         matrix = data["world_to_camera"]
-        if not (isinstance(matrix, list) and len(matrix) == 4 and all(
-                isinstance(row, list) and len(row) == 4 and all(
-                    isinstance(v, (int, float)) and not isinstance(v, bool) for v in row) for row in matrix)):
+        if not (
+            isinstance(matrix, list)
+            and len(matrix) == 4
+            and all(
+                isinstance(row, list)
+                and len(row) == 4
+                and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in row)
+                for row in matrix
+            )
+        ):
             raise CameraError("world_to_camera must be 4x4: a list of 4 rows of 4 numbers", path=path)
         try:
             return cls(**{key: data[key] for key in _JSON_KEYS})

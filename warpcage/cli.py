@@ -84,9 +84,11 @@ def _positive_int(limit_name: str | None = None) -> Callable[[str], int]:
         if value is None or value <= 0:
             raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
         if limit_name is not None and value > getattr(LIMITS, limit_name):
-            raise argparse.ArgumentTypeError(f"{value:,} is above the limit {limit_name}="
-                                             f"{getattr(LIMITS, limit_name):,} (raise it with --limit "
-                                             f"{limit_name}=N)")
+            raise argparse.ArgumentTypeError(
+                f"{value:,} is above the limit {limit_name}="
+                f"{getattr(LIMITS, limit_name):,} (raise it with --limit "
+                f"{limit_name}=N)"
+            )
         return value
 
     return parse
@@ -98,8 +100,11 @@ def _float_in(low: float, high: float, *, low_open: bool = True, high_open: bool
             value = float(text) if text.strip().isascii() else math.nan
         except ValueError:
             value = math.nan
-        ok = math.isfinite(value) and (value > low if low_open else value >= low) and (
-            value < high if high_open else value <= high)
+        ok = (
+            math.isfinite(value)
+            and (value > low if low_open else value >= low)
+            and (value < high if high_open else value <= high)
+        )
         if not ok:
             lo_b, hi_b = ("(" if low_open else "["), (")" if high_open else "]")
             raise argparse.ArgumentTypeError(f"expected a number in {lo_b}{low:g}, {high:g}{hi_b}, got {text!r}")
@@ -220,11 +225,18 @@ def _cmd_camera(args: argparse.Namespace) -> int:
     _check_outputs(args, {"--out": args.out}, _inputs(args, args.scene))
     check_limit(args.width * args.height, "max_image_pixels", "camera pixels (--width × --height)")
     splats = _load_scene(args, args.scene)
-    camera = Camera.framing(splats.means, _UP_AXES[args.up], args.width, args.height, args.fov,
-                            azimuth_degrees=args.azimuth, elevation_degrees=args.elevation, fill=args.fill)
+    camera = Camera.framing(
+        splats.means,
+        _UP_AXES[args.up],
+        args.width,
+        args.height,
+        args.fov,
+        azimuth_degrees=args.azimuth,
+        elevation_degrees=args.elevation,
+        fill=args.fill,
+    )
     camera.to_json(args.out)
-    _say(f"wrote camera {args.width}x{args.height} at {np.array2string(camera.position, precision=4)} "
-         f"to {args.out}")
+    _say(f"wrote camera {args.width}x{args.height} at {np.array2string(camera.position, precision=4)} to {args.out}")
     return 0
 
 
@@ -275,8 +287,7 @@ def _cmd_cage(args: argparse.Namespace) -> int:
     report = cage.build_report if cage.build_report is not None else cage.validate(splats)
     _say(report.summary())
     if not report.ok:
-        raise WarpcageError(f"the cage is not usable (see the report above); {args.out} not written",
-                            path=args.scene)
+        raise WarpcageError(f"the cage is not usable (see the report above); {args.out} not written", path=args.scene)
     cage.save(args.out)
     _say(f"wrote cage V={len(cage.vertices)} F={len(cage.faces)} to {args.out}")
     return 0
@@ -334,9 +345,18 @@ def _cmd_deform(args: argparse.Namespace) -> int:
         from .guidance import prepare_guidance
         from .rasterize import save_png
 
-        guidance = prepare_guidance(splats, cage, camera, target, reference_model=args.reference_model,
-                                    sds_model=args.sds_model, sds_views=args.sds_views, sds_weight=args.sds_weight,
-                                    iterations=args.iterations, device=device)
+        guidance = prepare_guidance(
+            splats,
+            cage,
+            camera,
+            target,
+            reference_model=args.reference_model,
+            sds_model=args.sds_model,
+            sds_views=args.sds_views,
+            sds_weight=args.sds_weight,
+            iterations=args.iterations,
+            device=device,
+        )
         for message in guidance.messages:
             _say(message)
         target, extra_loss = guidance.target, guidance.extra_loss
@@ -345,17 +365,30 @@ def _cmd_deform(args: argparse.Namespace) -> int:
             extra_files["reference.png"] = lambda path: save_png(reference_image, path)
     else:
         _say("diffusion guidance off (no --reference-model / --sds-model): the sketch is the target")
-    deformer = Deformer(splats, cage, camera, target, mode=args.mode, kind=args.kind, lr=args.lr,
-                        outside=args.outside, device=device, extra_loss=extra_loss,
-                        max_anisotropy=args.max_anisotropy)
-    _say(f"optimising {args.mode} for up to {args.iterations} iterations on {deformer.device.alias} "
-         f"({deformer.cage_map.report.summary()})")
+    deformer = Deformer(
+        splats,
+        cage,
+        camera,
+        target,
+        mode=args.mode,
+        kind=args.kind,
+        lr=args.lr,
+        outside=args.outside,
+        device=device,
+        extra_loss=extra_loss,
+        max_anisotropy=args.max_anisotropy,
+    )
+    _say(
+        f"optimising {args.mode} for up to {args.iterations} iterations on {deformer.device.alias} "
+        f"({deformer.cage_map.report.summary()})"
+    )
     result = deformer.run(args.iterations, patience=args.patience, progress=not args.quiet)
-    paths = write_deformation_outputs(args.out, result, splats, camera, target, device=device,
-                                      extra_files=extra_files)
+    paths = write_deformation_outputs(args.out, result, splats, camera, target, device=device, extra_files=extra_files)
     m = result.metrics
-    _say(f"IoU {m['iou_before']:.4f} -> {m['iou_after']:.4f}, silhouette loss {m['sil_loss_before']:.4g} -> "
-         f"{m['sil_loss_after']:.4g}, {m['iterations']} iterations in {m['seconds']:.1f} s")
+    _say(
+        f"IoU {m['iou_before']:.4f} -> {m['iou_after']:.4f}, silhouette loss {m['sil_loss_before']:.4g} -> "
+        f"{m['sil_loss_after']:.4g}, {m['iterations']} iterations in {m['seconds']:.1f} s"
+    )
     _say(f"wrote {len(paths)} files to {os.path.abspath(args.out)}")
     return 0
 
@@ -379,14 +412,24 @@ def _cmd_animate(args: argparse.Namespace) -> int:
     rest_frame = None if args.no_rest_frame else settings["rest_frame"]
     cage = _load_cage(args, args.cage) if args.cage else build_cage(splats, target_faces=args.faces)
     _say(f"{len(keys)} keyframe(s) at {[k.frame for k in keys]}, rest frame {rest_frame}, cage V={len(cage.vertices)}")
-    animation = Animation.from_keyframes(splats, cage, keys, rest_frame=rest_frame, warm_start=not args.from_rest,
-                                         mode=args.mode, iterations=args.iterations, device=device,
-                                         progress=not args.quiet)
+    animation = Animation.from_keyframes(
+        splats,
+        cage,
+        keys,
+        rest_frame=rest_frame,
+        warm_start=not args.from_rest,
+        mode=args.mode,
+        iterations=args.iterations,
+        device=device,
+        progress=not args.quiet,
+    )
     for frame, result in sorted(animation.results.items()):
         _say(f"key {frame:g}: IoU {result.metrics['iou_before']:.4f} -> {result.metrics['iou_after']:.4f}")
     codes = animation.export_usd(args.out, fps=fps, interpolation=args.interp, ply_sequence=args.ply_sequence)
-    _say(f"wrote {len(codes)} frames ({codes[0]:g}..{codes[-1]:g} at {fps:g} fps, {args.interp} in-betweens) to "
-         f"{args.out}" + (f" and PLY frames to {args.ply_sequence}" if args.ply_sequence else ""))
+    _say(
+        f"wrote {len(codes)} frames ({codes[0]:g}..{codes[-1]:g} at {fps:g} fps, {args.interp} in-betweens) to "
+        f"{args.out}" + (f" and PLY frames to {args.ply_sequence}" if args.ply_sequence else "")
+    )
     return 0
 
 
@@ -406,8 +449,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
     _folder_outputs(args.out, [])
     device = _device(args.device)
-    run_demo(args.out, n_splats=args.n, iterations=args.iterations, resolution=args.resolution,
-             mode=args.mode, device=device)
+    run_demo(
+        args.out, n_splats=args.n, iterations=args.iterations, resolution=args.resolution, mode=args.mode, device=device
+    )
     _say(f"open {os.path.join(os.path.abspath(args.out), 'overlay.png')} to compare before | after with the target")
     return 0
 
@@ -418,8 +462,9 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str):  # type: ignore[override]
         command = self.prog.removeprefix("warpcage").strip()
-        self.exit(2, f"warpcage: error: {command + ': ' if command else ''}{_one_line(message)} "
-                     f"(see {self.prog} --help)\n")
+        self.exit(
+            2, f"warpcage: error: {command + ': ' if command else ''}{_one_line(message)} (see {self.prog} --help)\n"
+        )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -456,12 +501,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scene", help="scene file")
     p.add_argument("--out", required=True, help="camera JSON to write")
     p.add_argument("--up", choices=sorted(_UP_AXES), default="z", help="world up axis of the scene (default z)")
-    p.add_argument("--azimuth", type=_float_in(-1e6, 1e6, low_open=False), default=0.0, help="degrees around the up axis (default 0)")
-    p.add_argument("--elevation", type=_float_in(-90.0, 90.0, low_open=False), default=15.0, help="degrees above the horizontal (default 15)")
-    p.add_argument("--width", type=_positive_int("max_image_side"), default=512, help="image width in pixels (default 512)")
-    p.add_argument("--height", type=_positive_int("max_image_side"), default=512, help="image height in pixels (default 512)")
-    p.add_argument("--fov", type=_float_in(0.0, 180.0, high_open=True), default=45.0, help="vertical field of view in degrees (default 45)")
-    p.add_argument("--fill", type=_float_in(0.0, 1.0), default=0.8, help="fraction of the image the scene spans (default 0.8)")
+    p.add_argument(
+        "--azimuth",
+        type=_float_in(-1e6, 1e6, low_open=False),
+        default=0.0,
+        help="degrees around the up axis (default 0)",
+    )
+    p.add_argument(
+        "--elevation",
+        type=_float_in(-90.0, 90.0, low_open=False),
+        default=15.0,
+        help="degrees above the horizontal (default 15)",
+    )
+    p.add_argument(
+        "--width", type=_positive_int("max_image_side"), default=512, help="image width in pixels (default 512)"
+    )
+    p.add_argument(
+        "--height", type=_positive_int("max_image_side"), default=512, help="image height in pixels (default 512)"
+    )
+    p.add_argument(
+        "--fov",
+        type=_float_in(0.0, 180.0, high_open=True),
+        default=45.0,
+        help="vertical field of view in degrees (default 45)",
+    )
+    p.add_argument(
+        "--fill", type=_float_in(0.0, 1.0), default=0.8, help="fraction of the image the scene spans (default 0.8)"
+    )
 
     p = add("render", _cmd_render, "render a scene from a camera to PNG (colour, and optionally alpha and depth)")
     p.add_argument("scene", help="scene file")
@@ -475,18 +541,33 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("cage", _cmd_cage, "build a watertight cage around a scene, print its report, write it")
     p.add_argument("scene", help="scene file")
     p.add_argument("--out", required=True, help="cage mesh to write (.obj, .ply, .off)")
-    p.add_argument("--faces", type=_positive_int("max_cage_faces"), default=1000, help="target face count (default 1000)")
+    p.add_argument(
+        "--faces", type=_positive_int("max_cage_faces"), default=1000, help="target face count (default 1000)"
+    )
     p.add_argument("--margin", type=_POSITIVE, default=None, help="offset from the splats, world units (default: auto)")
-    p.add_argument("--resolution", type=_positive_int("max_grid_resolution"), default=None, help="grid cells along the longest side")
+    p.add_argument(
+        "--resolution",
+        type=_positive_int("max_grid_resolution"),
+        default=None,
+        help="grid cells along the longest side",
+    )
 
-    p = add("silhouette", _cmd_silhouette,
-            "write a scene's current silhouette from a camera as a mask PNG (and an editable SVG / JSON outline)")
+    p = add(
+        "silhouette",
+        _cmd_silhouette,
+        "write a scene's current silhouette from a camera as a mask PNG (and an editable SVG / JSON outline)",
+    )
     p.add_argument("scene", help="scene file")
     p.add_argument("--camera", required=True, help="camera JSON")
     p.add_argument("--out", required=True, help="mask PNG to write")
     p.add_argument("--svg", help="also write the outline as SVG paths (edit in Inkscape, Illustrator, ...)")
     p.add_argument("--json", help="also write the outline as polyline JSON")
-    p.add_argument("--tolerance", type=_float_in(0.0, 1e6, low_open=False), default=0.25, help="outline simplification in pixels (default 0.25)")
+    p.add_argument(
+        "--tolerance",
+        type=_float_in(0.0, 1e6, low_open=False),
+        default=0.25,
+        help="outline simplification in pixels (default 0.25)",
+    )
     p.add_argument("--device", default=None, help="Warp device")
 
     p = add("deform", _cmd_deform, "deform a scene so its silhouette from a camera matches a sketch")
@@ -495,53 +576,110 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sketch", required=True, help="target silhouette: mask PNG, outline drawing, polyline JSON or SVG")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--cage", help="cage mesh (default: built automatically)")
-    p.add_argument("--faces", type=_positive_int("max_cage_faces"), default=1000, help="target faces of an automatic cage (default 1000)")
-    p.add_argument("--mode", choices=["dnjf", "njf", "vertices"], default="dnjf",
-                   help="cage parametrisation (default dnjf, the paper's decomposed NJF)")
+    p.add_argument(
+        "--faces",
+        type=_positive_int("max_cage_faces"),
+        default=1000,
+        help="target faces of an automatic cage (default 1000)",
+    )
+    p.add_argument(
+        "--mode",
+        choices=["dnjf", "njf", "vertices"],
+        default="dnjf",
+        help="cage parametrisation (default dnjf, the paper's decomposed NJF)",
+    )
     p.add_argument("--kind", choices=["green", "mvc"], default="green", help="cage coordinates (default green)")
-    p.add_argument("--iterations", type=_positive_int("max_iterations"), default=2000, help="most Adam iterations (default 2000)")
-    p.add_argument("--patience", type=_positive_int(), default=200, help="stop after this many iterations without progress")
+    p.add_argument(
+        "--iterations", type=_positive_int("max_iterations"), default=2000, help="most Adam iterations (default 2000)"
+    )
+    p.add_argument(
+        "--patience", type=_positive_int(), default=200, help="stop after this many iterations without progress"
+    )
     p.add_argument("--lr", type=_POSITIVE, default=0.002, help="Adam learning rate (default 0.002)")
-    p.add_argument("--outside", choices=["error", "rigid", "drop"], default=None,
-                   help="splats outside the cage: error, follow the nearest face rigidly, or drop (default: rigid, "
-                   "but an error when most of the splats, opacity-weighted, lie outside)")
-    p.add_argument("--max-anisotropy", type=_float_in(1.0, 1e12, low_open=False), default=None,
-                   help="needle guard: bound each splat's max/min scale ratio to this factor over its rest ratio")
-    p.add_argument("--reference-model", help="ControlNet img2img model directory (docs/GUIDANCE.md): its deformed "
-                   "reference image's silhouette becomes the target")
+    p.add_argument(
+        "--outside",
+        choices=["error", "rigid", "drop"],
+        default=None,
+        help="splats outside the cage: error, follow the nearest face rigidly, or drop (default: rigid, "
+        "but an error when most of the splats, opacity-weighted, lie outside)",
+    )
+    p.add_argument(
+        "--max-anisotropy",
+        type=_float_in(1.0, 1e12, low_open=False),
+        default=None,
+        help="needle guard: bound each splat's max/min scale ratio to this factor over its rest ratio",
+    )
+    p.add_argument(
+        "--reference-model",
+        help="ControlNet img2img model directory (docs/GUIDANCE.md): its deformed "
+        "reference image's silhouette becomes the target",
+    )
     p.add_argument("--sds-model", help="Zero123 model directory for 3D-aware score distillation on random views")
-    p.add_argument("--sds-views", type=_positive_int(), default=4, help="random SDS views per iteration (default 4, as the paper)")
-    p.add_argument("--sds-weight", type=_float_in(0.0, 1e30, low_open=False), default=10000.0, help="weight of the SDS term (default 10000)")
+    p.add_argument(
+        "--sds-views", type=_positive_int(), default=4, help="random SDS views per iteration (default 4, as the paper)"
+    )
+    p.add_argument(
+        "--sds-weight",
+        type=_float_in(0.0, 1e30, low_open=False),
+        default=10000.0,
+        help="weight of the SDS term (default 10000)",
+    )
     p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
     p = add("animate", _cmd_animate, "optimise keyframe sketches and export the interpolated animation as USD")
     p.add_argument("scene", help="scene file")
-    p.add_argument("--keyframes", required=True, help='keyframe JSON: {"fps", "rest_frame", "keys": [{"frame", '
-                   '"camera", "sketch"}]}')
+    p.add_argument(
+        "--keyframes",
+        required=True,
+        help='keyframe JSON: {"fps", "rest_frame", "keys": [{"frame", "camera", "sketch"}]}',
+    )
     p.add_argument("--out", required=True, help="animated USD stage (.usda, .usdc, .usdz)")
     p.add_argument("--fps", type=_POSITIVE, default=None, help="time codes per second (default: the JSON's, else 24)")
-    p.add_argument("--interp", choices=["jacobian", "linear"], default="jacobian",
-                   help="in-betweens: per-face rotation/stretch + Poisson solve, or linear vertices")
+    p.add_argument(
+        "--interp",
+        choices=["jacobian", "linear"],
+        default="jacobian",
+        help="in-betweens: per-face rotation/stretch + Poisson solve, or linear vertices",
+    )
     p.add_argument("--ply-sequence", help="also write one PLY per frame into this folder")
     p.add_argument("--cage", help="cage mesh (default: built automatically)")
-    p.add_argument("--faces", type=_positive_int("max_cage_faces"), default=1000, help="target faces of an automatic cage (default 1000)")
+    p.add_argument(
+        "--faces",
+        type=_positive_int("max_cage_faces"),
+        default=1000,
+        help="target faces of an automatic cage (default 1000)",
+    )
     p.add_argument("--mode", choices=["dnjf", "njf", "vertices"], default="dnjf", help="cage parametrisation")
-    p.add_argument("--iterations", type=_positive_int("max_iterations"), default=2000, help="most Adam iterations per key (default 2000)")
+    p.add_argument(
+        "--iterations",
+        type=_positive_int("max_iterations"),
+        default=2000,
+        help="most Adam iterations per key (default 2000)",
+    )
     p.add_argument("--from-rest", action="store_true", help="optimise every key from the rest cage (no warm start)")
     p.add_argument("--no-rest-frame", action="store_true", help="do not hold the JSON's rest frame at the rest pose")
     p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
-    p = add("validate", _cmd_validate, "validate a USD file: OpenUSD's validators plus warpcage's particle-field checks")
+    p = add(
+        "validate", _cmd_validate, "validate a USD file: OpenUSD's validators plus warpcage's particle-field checks"
+    )
     p.add_argument("file", help="USD file (.usd, .usda, .usdc, .usdz)")
     p.add_argument("--no-builtin", action="store_true", help="run only warpcage's own checks")
 
     p = add("demo", _cmd_demo, "run warpcage on the embedded default scene (pyvista's ant) and write the results")
     p.add_argument("--out", default="warpcage_demo", help="output folder (default ./warpcage_demo)")
     p.add_argument("-n", type=int, default=8000, help="number of splats in the demo scene (default 8000)")
-    p.add_argument("--iterations", type=_positive_int("max_iterations"), default=250, help="most Adam iterations (default 250)")
-    p.add_argument("--resolution", type=_positive_int("max_image_side"), default=128, help="sketch image size in pixels (default 128)")
+    p.add_argument(
+        "--iterations", type=_positive_int("max_iterations"), default=250, help="most Adam iterations (default 250)"
+    )
+    p.add_argument(
+        "--resolution",
+        type=_positive_int("max_image_side"),
+        default=128,
+        help="sketch image size in pixels (default 128)",
+    )
     p.add_argument("--mode", choices=["dnjf", "njf", "vertices"], default="dnjf", help="cage parametrisation")
     p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
     return parser
@@ -549,14 +687,27 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _add_common_options(parser: argparse.ArgumentParser, default) -> None:
     """``--debug``, ``--confine`` and ``--limit``, accepted before the command and after it."""
-    parser.add_argument("--debug", action="store_true", default=False if default is None else default,
-                        help="show tracebacks on errors and Warp's log")
-    parser.add_argument("--confine", metavar="DIR", default=default,
-                        help="read only files inside DIR: the arguments and everything they refer to (USD "
-                        "sublayers, references and payloads, keyframe sketches and cameras)")
-    parser.add_argument("--limit", metavar="NAME=N", type=_limit_setting, action="append",
-                        default=[] if default is None else default,
-                        help="raise a size bound of warpcage.limits for this run, e.g. max_image_pixels=100000000")
+    parser.add_argument(
+        "--debug",
+        action="store_true",
+        default=False if default is None else default,
+        help="show tracebacks on errors and Warp's log",
+    )
+    parser.add_argument(
+        "--confine",
+        metavar="DIR",
+        default=default,
+        help="read only files inside DIR: the arguments and everything they refer to (USD "
+        "sublayers, references and payloads, keyframe sketches and cameras)",
+    )
+    parser.add_argument(
+        "--limit",
+        metavar="NAME=N",
+        type=_limit_setting,
+        action="append",
+        default=[] if default is None else default,
+        help="raise a size bound of warpcage.limits for this run, e.g. max_image_pixels=100000000",
+    )
 
 
 def _one_line(text: str) -> str:

@@ -41,8 +41,9 @@ def _inside(path: str, root: str) -> bool:
         return False
 
 
-def check_confined(path: str | os.PathLike, confine: ConfineRoot, *, source: str | os.PathLike | None = None,
-                   what: str = "file") -> str:
+def check_confined(
+    path: str | os.PathLike, confine: ConfineRoot, *, source: str | os.PathLike | None = None, what: str = "file"
+) -> str:
     """Return ``path`` resolved (symlinks followed) after checking that it lies inside ``confine``.
 
     Args:
@@ -88,6 +89,5 @@ def resolve_relative_entry(entry: str, source: str | os.PathLike, confine: Confi
     root = confine_root(confine)
     if root is not None and not _inside(resolved, root):
         how = "climbs out with '..' to" if ".." in entry.replace("\\", "/").split("/") else "resolves to"
-        raise ConfinementError(f"{what} {entry!r} {how} {resolved}, outside the confined folder {root}",
-                               path=source)
+        raise ConfinementError(f"{what} {entry!r} {how} {resolved}, outside the confined folder {root}", path=source)
     return resolved

@@ -27,8 +27,8 @@ from warpcage.kernels import deform as deform_kernels
 from warpcage.kernels import green as green_kernels
 from warpcage.kernels import mvc as mvc_kernels
 
-from .tape import active_tape
 from .errors import CageError, SplatDataError
+from .tape import active_tape
 from .types import CageLike, Devicelike, PointsLike
 
 __all__ = [
@@ -126,26 +126,33 @@ def validate_cage_arrays(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
     scale = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
     degenerate = double_area <= 1e-12 * scale * scale
     if degenerate.any():
-        raise CageError(f"cage has {int(degenerate.sum())} degenerate (zero-area) face(s), "
-                        f"first face {int(np.argmax(degenerate))}")
+        raise CageError(
+            f"cage has {int(degenerate.sum())} degenerate (zero-area) face(s), first face {int(np.argmax(degenerate))}"
+        )
     n = np.int64(len(v))
     directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]).astype(np.int64)
     keys = directed[:, 0] * n + directed[:, 1]
     unique, counts = np.unique(keys, return_counts=True)
     if (counts > 1).any():
         a, b = divmod(int(unique[np.argmax(counts > 1)]), int(n))
-        raise CageError(f"cage is not consistently oriented or not manifold: directed edge ({a}, {b}) "
-                        f"appears in {int(counts.max())} faces")
+        raise CageError(
+            f"cage is not consistently oriented or not manifold: directed edge ({a}, {b}) "
+            f"appears in {int(counts.max())} faces"
+        )
     reverse = directed[:, 1] * n + directed[:, 0]
     missing = ~np.isin(reverse, unique)
     if missing.any():
         a, b = directed[np.argmax(missing)]
-        raise CageError(f"cage is not closed: edge ({int(a)}, {int(b)}) has no opposite face "
-                        f"({int(missing.sum())} boundary or inconsistently oriented edge(s))")
+        raise CageError(
+            f"cage is not closed: edge ({int(a)}, {int(b)}) has no opposite face "
+            f"({int(missing.sum())} boundary or inconsistently oriented edge(s))"
+        )
     volume = float(np.einsum("ij,ij->i", p0, np.cross(p1, p2)).sum()) / 6.0
     if volume <= 0.0:
-        raise CageError(f"cage faces point inward (signed volume {volume:.6g} ≤ 0); "
-                        "faces must be counter-clockwise seen from outside")
+        raise CageError(
+            f"cage faces point inward (signed volume {volume:.6g} ≤ 0); "
+            "faces must be counter-clockwise seen from outside"
+        )
     return v, f
 
 
@@ -170,8 +177,9 @@ def _bbox_diagonal(vertices: np.ndarray) -> float:
     return float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
 
 
-def dense_coordinate_bytes(num_points: int, num_vertices: int, num_faces: int, kind: CoordinateKind = "green",
-                           *, gradients: bool = True) -> int:
+def dense_coordinate_bytes(
+    num_points: int, num_vertices: int, num_faces: int, kind: CoordinateKind = "green", *, gradients: bool = True
+) -> int:
     """Bytes of dense coordinate tables: P·(V + F)·4 floats (×4 with gradients); F counts only for Green."""
     columns = num_vertices + (num_faces if kind == "green" else 0)
     return 4 * num_points * columns * (4 if gradients else 1)
@@ -271,20 +279,28 @@ class CageCoordinates:
         def grads(a):
             return None if a is None else a.numpy().reshape(p, a.shape[1], 3)
 
-        return HostCageCoordinates(self.phi.numpy(), self.psi.numpy(), grads(self.grad_phi), grads(self.grad_psi),
-                                   self.winding.numpy())
+        return HostCageCoordinates(
+            self.phi.numpy(), self.psi.numpy(), grads(self.grad_phi), grads(self.grad_psi), self.winding.numpy()
+        )
 
 
 def _green_faces(vertices: wp.array, faces: wp.array) -> wp.array:
     """Per-face constants of the rest cage for the Green kernels, shape (F,), GreenFace."""
     green_faces = wp.empty(faces.shape[0], dtype=green_kernels.GreenFace, device=faces.device)
-    wp.launch(green_kernels.compute_green_faces_kernel, dim=faces.shape[0], inputs=[vertices, faces],
-              outputs=[green_faces], device=faces.device, record_tape=False)
+    wp.launch(
+        green_kernels.compute_green_faces_kernel,
+        dim=faces.shape[0],
+        inputs=[vertices, faces],
+        outputs=[green_faces],
+        device=faces.device,
+        record_tape=False,
+    )
     return green_faces
 
 
-def _compute_coordinates(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, kind: str, gradients: bool,
-                         device, winding: np.ndarray) -> CageCoordinates:
+def _compute_coordinates(
+    points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, kind: str, gradients: bool, device, winding: np.ndarray
+) -> CageCoordinates:
     count, num_vertices = len(points), len(vertices)
     num_faces = len(faces) if kind == "green" else 0
     phi = wp.zeros((count, num_vertices), dtype=float, device=device)
@@ -292,22 +308,48 @@ def _compute_coordinates(points: np.ndarray, vertices: np.ndarray, faces: np.nda
     grad_shape = (count, num_vertices) if gradients else (0, 0)
     grad_phi = wp.zeros(grad_shape, dtype=wp.vec3, device=device)
     grad_psi = wp.zeros((count, num_faces) if gradients else (0, 0), dtype=wp.vec3, device=device)
-    cage = [wp.array(vertices.astype(np.float32), dtype=wp.vec3, device=device),
-            wp.array(faces, dtype=wp.vec3i, device=device)]
+    cage = [
+        wp.array(vertices.astype(np.float32), dtype=wp.vec3, device=device),
+        wp.array(faces, dtype=wp.vec3i, device=device),
+    ]
     points_wp = wp.array(points, dtype=wp.vec3, device=device)
     if kind == "green":
-        wp.launch(green_kernels.compute_green_coordinates_kernel, dim=count,
-                  inputs=[points_wp, *cage, _green_faces(*cage), int(gradients)],
-                  outputs=[phi, psi, grad_phi, grad_psi], device=device, record_tape=False)
+        wp.launch(
+            green_kernels.compute_green_coordinates_kernel,
+            dim=count,
+            inputs=[points_wp, *cage, _green_faces(*cage), int(gradients)],
+            outputs=[phi, psi, grad_phi, grad_psi],
+            device=device,
+            record_tape=False,
+        )
     else:
-        wp.launch(mvc_kernels.compute_mvc_coordinates_kernel, dim=count, inputs=[points_wp, *cage, int(gradients)],
-                  outputs=[phi, grad_phi], device=device, record_tape=False)
-    return CageCoordinates(kind, phi, psi, grad_phi if gradients else None, grad_psi if gradients else None,
-                           wp.array(winding, dtype=float, device=device))
+        wp.launch(
+            mvc_kernels.compute_mvc_coordinates_kernel,
+            dim=count,
+            inputs=[points_wp, *cage, int(gradients)],
+            outputs=[phi, grad_phi],
+            device=device,
+            record_tape=False,
+        )
+    return CageCoordinates(
+        kind,
+        phi,
+        psi,
+        grad_phi if gradients else None,
+        grad_psi if gradients else None,
+        wp.array(winding, dtype=float, device=device),
+    )
 
 
-def cage_coordinates(points: PointsLike, vertices: PointsLike, faces: np.ndarray, *, kind: CoordinateKind = "green", gradients: bool = True,
-                     device: Devicelike = None) -> CageCoordinates:
+def cage_coordinates(
+    points: PointsLike,
+    vertices: PointsLike,
+    faces: np.ndarray,
+    *,
+    kind: CoordinateKind = "green",
+    gradients: bool = True,
+    device: Devicelike = None,
+) -> CageCoordinates:
     """Dense cage coordinates of points w.r.t. a rest cage, with their gradients, on a Warp device.
 
     One thread per point loops over the faces and accumulates its own row (no atomics). Green coordinates
@@ -339,9 +381,11 @@ def cage_coordinates(points: PointsLike, vertices: PointsLike, faces: np.ndarray
     tolerance = ON_CAGE_TOLERANCE * _bbox_diagonal(v)
     on_cage = distance <= tolerance
     if on_cage.any():
-        raise CageError(f"{int(on_cage.sum())} point(s) lie on the cage surface (within {tolerance:.3g}), first "
-                        f"at index {int(np.argmax(on_cage))}: cage coordinates are singular there; move them off "
-                        "the cage or use CageMap(..., outside='rigid' or 'drop')")
+        raise CageError(
+            f"{int(on_cage.sum())} point(s) lie on the cage surface (within {tolerance:.3g}), first "
+            f"at index {int(np.argmax(on_cage))}: cage coordinates are singular there; move them off "
+            "the cage or use CageMap(..., outside='rigid' or 'drop')"
+        )
     return _compute_coordinates(host, v, f, kind, gradients, device, winding)
 
 
@@ -378,9 +422,11 @@ class CageBindingReport:
 
     def summary(self) -> str:
         """One line for logs and the CLI."""
-        return (f"{self.num_points} point(s): {self.num_inside} inside, {self.num_outside} outside, "
-                f"{self.num_near} within {self.margin:.3g} of the cage; policy {self.policy!r}: "
-                f"{self.num_rigid} rigid, {self.num_dropped} dropped")
+        return (
+            f"{self.num_points} point(s): {self.num_inside} inside, {self.num_outside} outside, "
+            f"{self.num_near} within {self.margin:.3g} of the cage; policy {self.policy!r}: "
+            f"{self.num_rigid} rigid, {self.num_dropped} dropped"
+        )
 
 
 def _point_weights(weights, count: int) -> np.ndarray | None:
@@ -457,10 +503,19 @@ class CageMap:
     inside).
     """
 
-    def __init__(self, points: PointsLike, cage: CageLike, *, kind: CoordinateKind = "green",
-                 outside: OutsidePolicy | None = None, margin: float = DEFAULT_MARGIN, mode: MapMode = "auto",
-                 memory_budget_bytes: int | None = None, device: Devicelike = None,
-                 weights: np.ndarray | None = None):
+    def __init__(
+        self,
+        points: PointsLike,
+        cage: CageLike,
+        *,
+        kind: CoordinateKind = "green",
+        outside: OutsidePolicy | None = None,
+        margin: float = DEFAULT_MARGIN,
+        mode: MapMode = "auto",
+        memory_budget_bytes: int | None = None,
+        device: Devicelike = None,
+        weights: np.ndarray | None = None,
+    ):
         _check_kind(kind)
         if outside not in (None, "error", "rigid", "drop"):
             raise CageError(f"outside must be None, 'error', 'rigid' or 'drop', got {outside!r}")
@@ -486,15 +541,20 @@ class CageMap:
         outside_fraction = _weighted_fraction(is_out, weights)
         if outside == "error" and num_bad:
             first = int(np.argmax(~inside))
-            raise CageError(f"{int(is_out.sum())} point(s) outside the cage and {int(is_near.sum())} within "
-                            f"{margin_abs:.3g} of it (first at index {first}, winding number {winding[first]:.3g},"
-                            f" distance {distance[first]:.3g}); use outside='rigid' or 'drop', or a larger cage",
-                            path=source)
+            raise CageError(
+                f"{int(is_out.sum())} point(s) outside the cage and {int(is_near.sum())} within "
+                f"{margin_abs:.3g} of it (first at index {first}, winding number {winding[first]:.3g},"
+                f" distance {distance[first]:.3g}); use outside='rigid' or 'drop', or a larger cage",
+                path=source,
+            )
         if outside is None and outside_fraction > MAX_OUTSIDE_FRACTION:
             what = "points" if weights is None else "splats (opacity-weighted)"
-            raise CageError(f"{100.0 * outside_fraction:.0f}% of the {what} lie outside the cage "
-                            f"({int(is_out.sum())} of {len(host)}); pass outside='rigid' or 'drop' to deform "
-                            "them anyway", path=source)
+            raise CageError(
+                f"{100.0 * outside_fraction:.0f}% of the {what} lie outside the cage "
+                f"({int(is_out.sum())} of {len(host)}); pass outside='rigid' or 'drop' to deform "
+                "them anyway",
+                path=source,
+            )
         outside = "rigid" if outside is None else outside
         bound = np.nonzero(inside)[0]
         others = np.nonzero(~inside)[0]
@@ -506,9 +566,15 @@ class CageMap:
             kept = np.arange(len(host))
             bound_target = bound
         self.report = CageBindingReport(
-            policy=outside, margin=margin_abs, num_points=len(host), num_inside=len(bound),
-            num_outside=int(is_out.sum()), num_near=int(is_near.sum()),
-            num_rigid=len(others), num_dropped=len(host) - len(kept), kept_index=kept.astype(np.int64),
+            policy=outside,
+            margin=margin_abs,
+            num_points=len(host),
+            num_inside=len(bound),
+            num_outside=int(is_out.sum()),
+            num_near=int(is_near.sum()),
+            num_rigid=len(others),
+            num_dropped=len(host) - len(kept),
+            kept_index=kept.astype(np.int64),
             outside_fraction=outside_fraction,
         )
         self.num_points = len(kept)
@@ -526,25 +592,31 @@ class CageMap:
         dense_bytes = dense_coordinate_bytes(len(bound), len(vertices), len(faces), kind)
         if mode == "auto":
             if memory_budget_bytes is None:
-                memory_budget_bytes = (self.device.free_memory // 2 if self.device.is_cuda
-                                       else DEFAULT_MEMORY_BUDGET_BYTES)
+                memory_budget_bytes = (
+                    self.device.free_memory // 2 if self.device.is_cuda else DEFAULT_MEMORY_BUDGET_BYTES
+                )
             mode = "dense" if dense_bytes <= memory_budget_bytes else "recompute"
         self.mode = mode
         self.coordinates = (
             _compute_coordinates(host[bound], vertices, faces, kind, True, dev, winding[bound])
-            if mode == "dense" else None
+            if mode == "dense"
+            else None
         )
 
     def __repr__(self) -> str:
-        return (f"CageMap(kind={self.kind!r}, mode={self.mode!r}, points={self.num_points}, V={self.num_vertices}, "
-                f"F={self.num_faces}, device={self.device.alias!r})")
+        return (
+            f"CageMap(kind={self.kind!r}, mode={self.mode!r}, points={self.num_points}, V={self.num_vertices}, "
+            f"F={self.num_faces}, device={self.device.alias!r})"
+        )
 
     # ------------------------------------------------------------------------------------------ apply
     def _vertex_array(self, deformed_vertices) -> wp.array:
         if isinstance(deformed_vertices, wp.array):
             if deformed_vertices.dtype != wp.vec3 or deformed_vertices.shape != (self.num_vertices,):
-                raise CageError(f"deformed vertices must be a vec3 array of shape ({self.num_vertices},), got "
-                                f"{deformed_vertices.dtype.__name__} {deformed_vertices.shape}")
+                raise CageError(
+                    f"deformed vertices must be a vec3 array of shape ({self.num_vertices},), got "
+                    f"{deformed_vertices.dtype.__name__} {deformed_vertices.shape}"
+                )
             if deformed_vertices.device != self.device:
                 raise CageError(f"deformed vertices are on {deformed_vertices.device}, the map on {self.device}")
             return deformed_vertices
@@ -576,22 +648,32 @@ class CageMap:
         dev = self.device
         means = wp.zeros(self.num_points, dtype=wp.vec3, device=dev, requires_grad=requires_grad)
         jacobians = wp.zeros(self.num_points, dtype=wp.mat33, device=dev, requires_grad=requires_grad)
-        face_vectors = wp.zeros(self.num_faces if self.kind == "green" else 0, dtype=wp.vec3, device=dev,
-                                requires_grad=requires_grad)
+        face_vectors = wp.zeros(
+            self.num_faces if self.kind == "green" else 0, dtype=wp.vec3, device=dev, requires_grad=requires_grad
+        )
         if self.kind == "green":
-            wp.launch(green_kernels.compute_face_stretch_normals_kernel, dim=self.num_faces,
-                      inputs=[self._rest_vertices, self._faces, dv], outputs=[face_vectors], device=dev,
-                      record_tape=requires_grad)
+            wp.launch(
+                green_kernels.compute_face_stretch_normals_kernel,
+                dim=self.num_faces,
+                inputs=[self._rest_vertices, self._faces, dv],
+                outputs=[face_vectors],
+                device=dev,
+                record_tape=requires_grad,
+            )
         backward = self._launch_forward(dv, face_vectors, means, jacobians)
         tape = active_tape()
         if tape is not None and requires_grad and len(self._bound_points):
             arrays = [dv, means, jacobians] + ([face_vectors] if self.kind == "green" else [])
             tape.record_func(backward=backward, arrays=arrays)
         if len(self._rigid_points):
-            wp.launch(deform_kernels.apply_rigid_face_map_kernel, dim=len(self._rigid_points),
-                      inputs=[self._rigid_points, self._rigid_target, self._rigid_face, self._rest_vertices,
-                              self._faces, dv],
-                      outputs=[means, jacobians], device=dev, record_tape=requires_grad)
+            wp.launch(
+                deform_kernels.apply_rigid_face_map_kernel,
+                dim=len(self._rigid_points),
+                inputs=[self._rigid_points, self._rigid_target, self._rigid_face, self._rest_vertices, self._faces, dv],
+                outputs=[means, jacobians],
+                device=dev,
+                record_tape=requires_grad,
+            )
         return means, jacobians
 
     def _launch_forward(self, dv, face_vectors, means, jacobians):
@@ -602,49 +684,90 @@ class CageMap:
             c = self.coordinates
             tables = [c.phi, c.psi, c.grad_phi, c.grad_psi, self._bound_target]
             lanes = 32 if dev.is_cuda else 1  # one CUDA warp per point: coalesced reads of its table row
-            wp.launch(deform_kernels.apply_dense_map_kernel, dim=(count, lanes),
-                      inputs=tables + [dv, face_vectors, lanes], outputs=[means, jacobians], device=dev,
-                      record_tape=False)
+            wp.launch(
+                deform_kernels.apply_dense_map_kernel,
+                dim=(count, lanes),
+                inputs=tables + [dv, face_vectors, lanes],
+                outputs=[means, jacobians],
+                device=dev,
+                record_tape=False,
+            )
             columns = self.num_vertices + c.psi.shape[1]
 
             def backward():
                 adj_faces = face_vectors.grad if self.kind == "green" else face_vectors
                 if dev.is_cuda:  # columns per thread: coalesced reads, one atomic per chunk
-                    wp.launch(deform_kernels.apply_dense_map_backward_kernel, dim=(chunks, columns),
-                              inputs=tables + [means.grad, jacobians.grad, BACKWARD_CHUNK],
-                              outputs=[dv.grad, adj_faces], device=dev, record_tape=False)
+                    wp.launch(
+                        deform_kernels.apply_dense_map_backward_kernel,
+                        dim=(chunks, columns),
+                        inputs=tables + [means.grad, jacobians.grad, BACKWARD_CHUNK],
+                        outputs=[dv.grad, adj_faces],
+                        device=dev,
+                        record_tape=False,
+                    )
                 else:  # rows per thread: contiguous reads on the CPU
-                    wp.launch(deform_kernels.apply_dense_map_backward_rows_kernel, dim=count,
-                              inputs=tables + [means.grad, jacobians.grad], outputs=[dv.grad, adj_faces],
-                              device=dev, record_tape=False)
+                    wp.launch(
+                        deform_kernels.apply_dense_map_backward_rows_kernel,
+                        dim=count,
+                        inputs=tables + [means.grad, jacobians.grad],
+                        outputs=[dv.grad, adj_faces],
+                        device=dev,
+                        record_tape=False,
+                    )
 
             return backward
         cage = [self._bound_points, self._bound_target, self._rest_vertices, self._faces]
         if self.kind == "green":
             cage.append(self._green_faces)
-            wp.launch(green_kernels.apply_green_map_kernel, dim=count, inputs=cage + [dv, face_vectors],
-                      outputs=[means, jacobians], device=dev, record_tape=False)
+            wp.launch(
+                green_kernels.apply_green_map_kernel,
+                dim=count,
+                inputs=cage + [dv, face_vectors],
+                outputs=[means, jacobians],
+                device=dev,
+                record_tape=False,
+            )
 
             def backward():
-                wp.launch(green_kernels.apply_green_map_backward_kernel, dim=(chunks, self.num_faces),
-                          inputs=cage + [means.grad, jacobians.grad, BACKWARD_CHUNK],
-                          outputs=[dv.grad, face_vectors.grad], device=dev, record_tape=False)
+                wp.launch(
+                    green_kernels.apply_green_map_backward_kernel,
+                    dim=(chunks, self.num_faces),
+                    inputs=cage + [means.grad, jacobians.grad, BACKWARD_CHUNK],
+                    outputs=[dv.grad, face_vectors.grad],
+                    device=dev,
+                    record_tape=False,
+                )
 
             return backward
         weight_sums = wp.empty(count, dtype=float, device=dev)
         weight_sum_grads = wp.empty(count, dtype=wp.vec3, device=dev)
-        wp.launch(mvc_kernels.apply_mvc_map_kernel, dim=count, inputs=cage + [dv],
-                  outputs=[means, jacobians, weight_sums, weight_sum_grads], device=dev, record_tape=False)
+        wp.launch(
+            mvc_kernels.apply_mvc_map_kernel,
+            dim=count,
+            inputs=cage + [dv],
+            outputs=[means, jacobians, weight_sums, weight_sum_grads],
+            device=dev,
+            record_tape=False,
+        )
 
         def backward():
             adj_vector = wp.empty(count, dtype=wp.vec3, device=dev)
             adj_matrix = wp.empty(count, dtype=wp.mat33, device=dev)
-            wp.launch(mvc_kernels.seed_mvc_map_adjoint_kernel, dim=count,
-                      inputs=[self._bound_target, weight_sums, weight_sum_grads, means.grad, jacobians.grad],
-                      outputs=[adj_vector, adj_matrix], device=dev, record_tape=False)
-            wp.launch(mvc_kernels.apply_mvc_map_backward_kernel, dim=(chunks, self.num_faces),
-                      inputs=[self._bound_points, self._rest_vertices, self._faces, adj_vector, adj_matrix,
-                              BACKWARD_CHUNK],
-                      outputs=[dv.grad], device=dev, record_tape=False)
+            wp.launch(
+                mvc_kernels.seed_mvc_map_adjoint_kernel,
+                dim=count,
+                inputs=[self._bound_target, weight_sums, weight_sum_grads, means.grad, jacobians.grad],
+                outputs=[adj_vector, adj_matrix],
+                device=dev,
+                record_tape=False,
+            )
+            wp.launch(
+                mvc_kernels.apply_mvc_map_backward_kernel,
+                dim=(chunks, self.num_faces),
+                inputs=[self._bound_points, self._rest_vertices, self._faces, adj_vector, adj_matrix, BACKWARD_CHUNK],
+                outputs=[dv.grad],
+                device=dev,
+                record_tape=False,
+            )
 
         return backward

@@ -28,6 +28,7 @@ import warp as wp
 from warpcage.kernels import deform as deform_kernels
 from warpcage.kernels import sh_rotation as sh_kernels
 
+from .cage import Cage
 from .coordinates import (
     DEFAULT_MARGIN,
     CageBindingReport,
@@ -36,7 +37,6 @@ from .coordinates import (
     MapMode,
     OutsidePolicy,
 )
-from .cage import Cage
 from .errors import SplatDataError, WarpcageWarning
 from .sh import sh_basis
 from .splats import GaussianSplats, factor_linear_maps
@@ -65,15 +65,17 @@ _CLAMP_TOLERANCE = 1e-5
 
 #: Fixed unit directions at which band l ≤ 3 of a rotated SH function is matched (condition number of every
 #: band's basis matrix ≤ 2.2; found by a seeded random search).
-SH_SAMPLE_DIRECTIONS = np.array([
-    [0.933885, 0.113732, -0.339005],
-    [0.655863, 0.723747, 0.214556],
-    [0.821234, 0.083632, 0.564429],
-    [0.336986, -0.565092, 0.753068],
-    [-0.500193, 0.431301, 0.750857],
-    [-0.294741, -0.135358, 0.945942],
-    [0.177511, -0.957179, -0.228686],
-])
+SH_SAMPLE_DIRECTIONS = np.array(
+    [
+        [0.933885, 0.113732, -0.339005],
+        [0.655863, 0.723747, 0.214556],
+        [0.821234, 0.083632, 0.564429],
+        [0.336986, -0.565092, 0.753068],
+        [-0.500193, 0.431301, 0.750857],
+        [-0.294741, -0.135358, 0.945942],
+        [0.177511, -0.957179, -0.228686],
+    ]
+)
 SH_SAMPLE_DIRECTIONS = SH_SAMPLE_DIRECTIONS / np.linalg.norm(SH_SAMPLE_DIRECTIONS, axis=1, keepdims=True)
 
 
@@ -94,8 +96,10 @@ def sh_band_solve_table() -> np.ndarray:
 @functools.cache
 def _sh_constants(device_alias: str) -> tuple[wp.array, wp.array]:
     """The sample directions (S,) vec3 and the band solve table (15, S) on a device, uploaded once."""
-    return (wp.array(SH_SAMPLE_DIRECTIONS.astype(np.float32), dtype=wp.vec3, device=device_alias),
-            wp.array(sh_band_solve_table(), dtype=float, device=device_alias))
+    return (
+        wp.array(SH_SAMPLE_DIRECTIONS.astype(np.float32), dtype=wp.vec3, device=device_alias),
+        wp.array(sh_band_solve_table(), dtype=float, device=device_alias),
+    )
 
 
 # ---------------------------------------------------------------------------------------------- device pieces
@@ -111,13 +115,24 @@ def deform_covariances(covariances: wp.array, jacobians: wp.array, *, out: wp.ar
         Σ', shape (N,), mat33, on the inputs' device. Gradients flow to both Σ and J.
     """
     if covariances.dtype != wp.mat33 or jacobians.dtype != wp.mat33 or covariances.shape != jacobians.shape:
-        raise SplatDataError(f"covariances and jacobians must be mat33 arrays of one shape (N,), got "
-                             f"{covariances.shape} and {jacobians.shape}")
+        raise SplatDataError(
+            f"covariances and jacobians must be mat33 arrays of one shape (N,), got "
+            f"{covariances.shape} and {jacobians.shape}"
+        )
     if out is None:
-        out = wp.zeros(covariances.shape, dtype=wp.mat33, device=covariances.device,
-                       requires_grad=covariances.requires_grad or jacobians.requires_grad)
-    wp.launch(deform_kernels.deform_covariances_kernel, dim=covariances.shape[0], inputs=[covariances, jacobians],
-              outputs=[out], device=covariances.device)
+        out = wp.zeros(
+            covariances.shape,
+            dtype=wp.mat33,
+            device=covariances.device,
+            requires_grad=covariances.requires_grad or jacobians.requires_grad,
+        )
+    wp.launch(
+        deform_kernels.deform_covariances_kernel,
+        dim=covariances.shape[0],
+        inputs=[covariances, jacobians],
+        outputs=[out],
+        device=covariances.device,
+    )
     return out
 
 
@@ -134,8 +149,14 @@ def polar_rotations(jacobians: wp.array) -> wp.array:
         Rotations, shape (N,), mat33, on the inputs' device.
     """
     rotations = wp.empty(jacobians.shape, dtype=wp.mat33, device=jacobians.device)
-    wp.launch(deform_kernels.polar_rotations_kernel, dim=jacobians.shape[0], inputs=[jacobians], outputs=[rotations],
-              device=jacobians.device, record_tape=False)
+    wp.launch(
+        deform_kernels.polar_rotations_kernel,
+        dim=jacobians.shape[0],
+        inputs=[jacobians],
+        outputs=[rotations],
+        device=jacobians.device,
+        record_tape=False,
+    )
     return rotations
 
 
@@ -159,8 +180,14 @@ def rotate_sh(sh: wp.array, rotations: wp.array) -> wp.array:
         raise SplatDataError(f"rotations must be a mat33 array of shape ({sh.shape[0]},), got {rotations.shape}")
     out = wp.empty(sh.shape, dtype=wp.vec3, device=sh.device)
     dirs, table = _sh_constants(sh.device.alias)
-    wp.launch(sh_kernels.rotate_sh_kernel, dim=sh.shape[0], inputs=[sh, rotations, dirs, table], outputs=[out],
-              device=sh.device, record_tape=False)
+    wp.launch(
+        sh_kernels.rotate_sh_kernel,
+        dim=sh.shape[0],
+        inputs=[sh, rotations, dirs, table],
+        outputs=[out],
+        device=sh.device,
+        record_tape=False,
+    )
     return out
 
 
@@ -190,10 +217,15 @@ class DeformReport:
 
     def summary(self) -> str:
         """One line for logs and the CLI."""
-        guard = ("needle guard off" if self.max_anisotropy is None else
-                 f"needle guard ×{self.max_anisotropy:g}: {self.num_anisotropy_clamped} clamped")
-        return (f"{self.kind}/{self.mode}: {self.binding.summary()}; {guard}; {self.num_needles} needle(s), "
-                f"{self.num_inverted} inverted")
+        guard = (
+            "needle guard off"
+            if self.max_anisotropy is None
+            else f"needle guard ×{self.max_anisotropy:g}: {self.num_anisotropy_clamped} clamped"
+        )
+        return (
+            f"{self.kind}/{self.mode}: {self.binding.summary()}; {guard}; {self.num_needles} needle(s), "
+            f"{self.num_inverted} inverted"
+        )
 
 
 def needle_mask(rest_log_scales: np.ndarray, log_scales: np.ndarray, *, growth: float = NEEDLE_GROWTH) -> np.ndarray:
@@ -222,8 +254,9 @@ def needle_mask(rest_log_scales: np.ndarray, log_scales: np.ndarray, *, growth: 
     return spread(new) - spread(rest) > math.log(growth)
 
 
-def clamp_anisotropy(log_scales: np.ndarray, rest_log_scales: np.ndarray,
-                     max_anisotropy: float) -> tuple[np.ndarray, np.ndarray]:
+def clamp_anisotropy(
+    log_scales: np.ndarray, rest_log_scales: np.ndarray, max_anisotropy: float
+) -> tuple[np.ndarray, np.ndarray]:
     """The needle guard: bound the growth of each splat's max/min scale ratio to ``max_anisotropy``.
 
     Axis k of ``log_scales`` must be the image of rest axis k (as :func:`warpcage.splats.factor_linear_maps`
@@ -269,8 +302,14 @@ def clamp_anisotropy(log_scales: np.ndarray, rest_log_scales: np.ndarray,
     return out, clamped
 
 
-def tangle_summary(rest_vertices: np.ndarray, faces: np.ndarray, deformed_vertices: np.ndarray, *,
-                   num_inverted: int = 0, num_splats: int = 0) -> str | None:
+def tangle_summary(
+    rest_vertices: np.ndarray,
+    faces: np.ndarray,
+    deformed_vertices: np.ndarray,
+    *,
+    num_inverted: int = 0,
+    num_splats: int = 0,
+) -> str | None:
     """One line saying how a deformed cage is tangled, or None when it is not.
 
     Tangled means: face pairs that self-intersect (``Cage.validate``'s exact predicates) beyond those of the
@@ -302,10 +341,19 @@ def tangle_summary(rest_vertices: np.ndarray, faces: np.ndarray, deformed_vertic
     return "the deformed cage is tangled: " + ", ".join(parts) + "; splats fold through each other there"
 
 
-def deform(splats: GaussianSplats, cage: CageLike, deformed_vertices: np.ndarray, *, kind: CoordinateKind = "green",
-           outside: OutsidePolicy | None = None, margin: float = DEFAULT_MARGIN,
-           max_anisotropy: float | None = None, mode: MapMode = "auto", memory_budget_bytes: int | None = None,
-           device: Devicelike = None) -> tuple[GaussianSplats, DeformReport]:
+def deform(
+    splats: GaussianSplats,
+    cage: CageLike,
+    deformed_vertices: np.ndarray,
+    *,
+    kind: CoordinateKind = "green",
+    outside: OutsidePolicy | None = None,
+    margin: float = DEFAULT_MARGIN,
+    max_anisotropy: float | None = None,
+    mode: MapMode = "auto",
+    memory_budget_bytes: int | None = None,
+    device: Devicelike = None,
+) -> tuple[GaussianSplats, DeformReport]:
     """Deform splats by a cage: μ' = f(μ), Σ' = J Σ Jᵀ (J at μ), SH bands 1–3 rotated by J's polar rotation.
 
     Rotations and scales come from the exact factorisation of M = J·R·S (:func:`factor_linear_maps`, float64):
@@ -341,25 +389,41 @@ def deform(splats: GaussianSplats, cage: CageLike, deformed_vertices: np.ndarray
     """
     splats.validate()
     _check_max_anisotropy(max_anisotropy)
-    cage_map = CageMap(splats.means, cage, kind=kind, outside=outside, margin=margin, mode=mode,
-                       memory_budget_bytes=memory_budget_bytes, device=device, weights=splats.opacities)
+    cage_map = CageMap(
+        splats.means,
+        cage,
+        kind=kind,
+        outside=outside,
+        margin=margin,
+        mode=mode,
+        memory_budget_bytes=memory_budget_bytes,
+        device=device,
+        weights=splats.opacities,
+    )
     out, report = deform_with_map(splats, cage_map, deformed_vertices, max_anisotropy=max_anisotropy)
     vertices = deformed_vertices.numpy() if isinstance(deformed_vertices, wp.array) else deformed_vertices
-    tangle = tangle_summary(cage.vertices, cage.faces, np.asarray(vertices, dtype=np.float64).reshape(-1, 3),
-                            num_inverted=report.num_inverted, num_splats=len(out))
+    tangle = tangle_summary(
+        cage.vertices,
+        cage.faces,
+        np.asarray(vertices, dtype=np.float64).reshape(-1, 3),
+        num_inverted=report.num_inverted,
+        num_splats=len(out),
+    )
     if tangle is not None:
         warnings.warn(WarpcageWarning(tangle, path=getattr(cage, "source_path", None)), stacklevel=2)
     return out, report
 
 
 def _check_max_anisotropy(max_anisotropy: float | None) -> None:
-    if max_anisotropy is not None and not (isinstance(max_anisotropy, (int, float))
-                                           and math.isfinite(max_anisotropy) and max_anisotropy >= 1.0):
+    if max_anisotropy is not None and not (
+        isinstance(max_anisotropy, (int, float)) and math.isfinite(max_anisotropy) and max_anisotropy >= 1.0
+    ):
         raise SplatDataError(f"max_anisotropy must be a finite number ≥ 1 or None, got {max_anisotropy!r}")
 
 
-def deform_with_map(splats: GaussianSplats, cage_map: CageMap, deformed_vertices: np.ndarray, *,
-                    max_anisotropy: float | None = None) -> tuple[GaussianSplats, DeformReport]:
+def deform_with_map(
+    splats: GaussianSplats, cage_map: CageMap, deformed_vertices: np.ndarray, *, max_anisotropy: float | None = None
+) -> tuple[GaussianSplats, DeformReport]:
     """:func:`deform` with a prebuilt :class:`CageMap`, for many deformed cages of one rest scene (animation).
 
     Emits no tangle warning (a caller deforming many frames checks its cages once).
@@ -375,8 +439,9 @@ def deform_with_map(splats: GaussianSplats, cage_map: CageMap, deformed_vertices
     """
     _check_max_anisotropy(max_anisotropy)
     if len(splats) != cage_map.report.num_points:
-        raise SplatDataError(f"the cage map was built on {cage_map.report.num_points} points but "
-                             f"{len(splats)} splats were given")
+        raise SplatDataError(
+            f"the cage map was built on {cage_map.report.num_points} points but {len(splats)} splats were given"
+        )
     kept = cage_map.report.kept_index
     rest = splats if len(kept) == len(splats) else splats.subset(kept)
     dev = cage_map.device
@@ -386,16 +451,26 @@ def deform_with_map(splats: GaussianSplats, cage_map: CageMap, deformed_vertices
     if rest.sh_degree > 0 and len(rest):
         rotations = polar_rotations(jacobians)
         sh = rotate_sh(wp.array(rest.sh, dtype=wp.vec3, device=dev), rotations).numpy()
-    quats, log_scales, inverted = factor_linear_maps(rest.quats, rest.log_scales,
-                                                     jacobians.numpy().reshape(-1, 3, 3))
+    quats, log_scales, inverted = factor_linear_maps(rest.quats, rest.log_scales, jacobians.numpy().reshape(-1, 3, 3))
     num_clamped = 0
     if max_anisotropy is not None and len(rest):
         log_scales, clamped = clamp_anisotropy(log_scales, rest.log_scales, max_anisotropy)
         num_clamped = int(clamped.sum())
-    out = GaussianSplats(means.numpy().reshape(-1, 3), quats, log_scales, rest.opacity_logits.copy(),
-                         sh.copy() if sh is rest.sh else sh, {k: v.copy() for k, v in rest.extra.items()})
-    report = DeformReport(binding=cage_map.report, kind=cage_map.kind, mode=cage_map.mode,
-                          max_anisotropy=max_anisotropy, num_anisotropy_clamped=num_clamped,
-                          num_needles=int(needle_mask(rest.log_scales, out.log_scales).sum()),
-                          num_inverted=int(inverted.sum()))
+    out = GaussianSplats(
+        means.numpy().reshape(-1, 3),
+        quats,
+        log_scales,
+        rest.opacity_logits.copy(),
+        sh.copy() if sh is rest.sh else sh,
+        {k: v.copy() for k, v in rest.extra.items()},
+    )
+    report = DeformReport(
+        binding=cage_map.report,
+        kind=cage_map.kind,
+        mode=cage_map.mode,
+        max_anisotropy=max_anisotropy,
+        num_anisotropy_clamped=num_clamped,
+        num_needles=int(needle_mask(rest.log_scales, out.log_scales).sum()),
+        num_inverted=int(inverted.sum()),
+    )
     return out, report

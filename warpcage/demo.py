@@ -26,8 +26,16 @@ from .scene_io import write_ply
 __all__ = ["bend_about_axis", "run_demo"]
 
 
-def bend_about_axis(points: np.ndarray, *, pivot: np.ndarray, axis: np.ndarray, along: np.ndarray,
-                    start: float, end: float, angle_degrees: float) -> np.ndarray:
+def bend_about_axis(
+    points: np.ndarray,
+    *,
+    pivot: np.ndarray,
+    axis: np.ndarray,
+    along: np.ndarray,
+    start: float,
+    end: float,
+    angle_degrees: float,
+) -> np.ndarray:
     """Bend points past a plane: rotation about ``axis`` through ``pivot`` by an angle growing smoothly
     (smoothstep) from 0 at ``start`` to ``angle_degrees`` at ``end``, measured along the unit ``along``.
 
@@ -57,9 +65,18 @@ def bend_about_axis(points: np.ndarray, *, pivot: np.ndarray, axis: np.ndarray, 
     return rotated + np.asarray(pivot, dtype=np.float64)
 
 
-def run_demo(out_dir: str | os.PathLike, *, n_splats: int = 8000, iterations: int = 250, resolution: int = 128,
-             bend_degrees: float = 35.0, cage_faces: int = 600, mode: str = "dnjf", device=None,
-             progress: bool = True) -> dict:
+def run_demo(
+    out_dir: str | os.PathLike,
+    *,
+    n_splats: int = 8000,
+    iterations: int = 250,
+    resolution: int = 128,
+    bend_degrees: float = 35.0,
+    cage_faces: int = 600,
+    mode: str = "dnjf",
+    device=None,
+    progress: bool = True,
+) -> dict:
     """Run the whole pipeline on the embedded ant and write every output into ``out_dir``.
 
     Args:
@@ -92,10 +109,25 @@ def run_demo(out_dir: str | os.PathLike, *, n_splats: int = 8000, iterations: in
     lo, hi = splats.bounds()
     length = hi[2] - lo[2]
     pivot = np.array([0.0, 0.5 * (lo[1] + hi[1]), lo[2] + 0.62 * length])
-    bent_cage = bend_about_axis(cage.vertices, pivot=pivot, axis=[1.0, 0.0, 0.0], along=[0.0, 0.0, 1.0],
-                                start=0.0, end=0.25 * length, angle_degrees=bend_degrees)
-    camera = Camera.framing(np.concatenate([cage.vertices, bent_cage]), (0.0, 1.0, 0.0), resolution, resolution,
-                            40.0, azimuth_degrees=0.0, elevation_degrees=0.0, fill=0.9)
+    bent_cage = bend_about_axis(
+        cage.vertices,
+        pivot=pivot,
+        axis=[1.0, 0.0, 0.0],
+        along=[0.0, 0.0, 1.0],
+        start=0.0,
+        end=0.25 * length,
+        angle_degrees=bend_degrees,
+    )
+    camera = Camera.framing(
+        np.concatenate([cage.vertices, bent_cage]),
+        (0.0, 1.0, 0.0),
+        resolution,
+        resolution,
+        40.0,
+        azimuth_degrees=0.0,
+        elevation_degrees=0.0,
+        fill=0.9,
+    )
     bent_splats, _ = deform(splats, cage, bent_cage, outside="rigid", device=device)
     target = render(bent_splats, camera, device=device).alpha
     target = np.clip(target, 0.0, 1.0)
@@ -106,15 +138,26 @@ def run_demo(out_dir: str | os.PathLike, *, n_splats: int = 8000, iterations: in
     result = deformer.run(iterations, patience=max(iterations // 4, 50), progress=progress)
 
     extra_metrics = {"demo_seconds_total": time.perf_counter() - start, "bend_degrees": bend_degrees}
-    paths = write_deformation_outputs(out_dir, result, splats, camera, target, device=device,
-                                      extra_files={"scene.ply": lambda path: write_ply(splats, path),
-                                                   "camera.json": camera.to_json},
-                                      extra_metrics=extra_metrics)
+    paths = write_deformation_outputs(
+        out_dir,
+        result,
+        splats,
+        camera,
+        target,
+        device=device,
+        extra_files={"scene.ply": lambda path: write_ply(splats, path), "camera.json": camera.to_json},
+        extra_metrics=extra_metrics,
+    )
     metrics = {**result.metrics, **extra_metrics}
-    say(f"[5/5] IoU {metrics['iou_before']:.3f} -> {metrics['iou_after']:.3f}; "
-        f"{metrics['iterations']} iterations, {metrics['demo_seconds_total']:.1f} s in all")
-    described = {**OUTPUT_FILES, "scene.ply": "the rest splats (INRIA 3DGS PLY)",
-                 "camera.json": "the sketch camera (OpenCV, JSON)"}
+    say(
+        f"[5/5] IoU {metrics['iou_before']:.3f} -> {metrics['iou_after']:.3f}; "
+        f"{metrics['iterations']} iterations, {metrics['demo_seconds_total']:.1f} s in all"
+    )
+    described = {
+        **OUTPUT_FILES,
+        "scene.ply": "the rest splats (INRIA 3DGS PLY)",
+        "camera.json": "the sketch camera (OpenCV, JSON)",
+    }
     for name in sorted(paths):
         say(f"      {paths[name]:<40s} {described[name]}")
     return {"paths": paths, "metrics": metrics}

@@ -34,11 +34,12 @@ def printable(text: object, limit: int | None = None) -> str:
     escaped (``\\n``, ``\\x1b``), so a hostile file or path name cannot break a message into lines or send
     terminal escapes; with ``limit``, the middle of a longer text is replaced by ``…``."""
     text = os.fsdecode(text) if isinstance(text, bytes) else str(text)
-    out = "".join(ch if not (ord(ch) < 32 or 127 <= ord(ch) < 160 or ch in "\u2028\u2029")
-                  else repr(ch)[1:-1] for ch in text)
+    out = "".join(
+        ch if not (ord(ch) < 32 or 127 <= ord(ch) < 160 or ch in "\u2028\u2029") else repr(ch)[1:-1] for ch in text
+    )
     if limit is not None and len(out) > limit:
         half = (limit - 1) // 2
-        out = out[:half] + "…" + out[len(out) - half:]
+        out = out[:half] + "…" + out[len(out) - half :]
     return out
 
 

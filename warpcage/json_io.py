@@ -35,8 +35,9 @@ _BIG_NUMBER = re.compile(rb"[eE][+-]?0*\d{3,}|\d{300,}")
 _MAX_INT_DIGITS = 300  # a JSON integer with more digits could overflow a float (10³⁰⁸)
 
 
-def read_json(path: str | os.PathLike, *, what: str, error: type[WarpcageError] = WarpcageError,
-              allow_nonfinite: bool = False) -> Any:
+def read_json(
+    path: str | os.PathLike, *, what: str, error: type[WarpcageError] = WarpcageError, allow_nonfinite: bool = False
+) -> Any:
     """Read and parse a JSON file within the size and nesting limits.
 
     Args:
@@ -86,13 +87,19 @@ def open_input_file(path: str | os.PathLike, *, what: str, error: type[WarpcageE
     except IsADirectoryError:
         raise error(f"{what} is a folder, not a file", path=path) from None
     except (OSError, ValueError, TypeError) as exc:  # ValueError: an embedded NUL byte; TypeError: not a path
-        raise error(f"cannot open the {what}: {getattr(exc, 'strerror', None) or _one_line(exc)}",
-                    path=path) from None
+        raise error(f"cannot open the {what}: {getattr(exc, 'strerror', None) or _one_line(exc)}", path=path) from None
     try:
         mode = os.fstat(fd).st_mode
         if not stat.S_ISREG(mode):
-            kind = "a folder" if stat.S_ISDIR(mode) else "a pipe" if stat.S_ISFIFO(mode) else \
-                "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "not a regular file"
+            kind = (
+                "a folder"
+                if stat.S_ISDIR(mode)
+                else "a pipe"
+                if stat.S_ISFIFO(mode)
+                else "a device"
+                if stat.S_ISCHR(mode) or stat.S_ISBLK(mode)
+                else "not a regular file"
+            )
             raise error(f"{what} is {kind}, not a regular file", path=path)
         if hasattr(os, "set_blocking"):
             os.set_blocking(fd, True)
@@ -102,8 +109,14 @@ def open_input_file(path: str | os.PathLike, *, what: str, error: type[WarpcageE
         raise
 
 
-def parse_json(data: bytes, *, path: str | os.PathLike | None, what: str,
-               error: type[WarpcageError] = WarpcageError, allow_nonfinite: bool = False) -> Any:
+def parse_json(
+    data: bytes,
+    *,
+    path: str | os.PathLike | None,
+    what: str,
+    error: type[WarpcageError] = WarpcageError,
+    allow_nonfinite: bool = False,
+) -> Any:
     """Parse JSON bytes already read (e.g. after sniffing a file's format) with the checks of :func:`read_json`.
 
     Args:
@@ -122,13 +135,13 @@ def parse_json(data: bytes, *, path: str | os.PathLike | None, what: str,
         text = data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         line, column = _line_column(data, exc.start)
-        raise error(f"{what} is not UTF-8 text (invalid byte 0x{data[exc.start]:02x} at line {line} "
-                    f"column {column})", path=path) from None
+        raise error(
+            f"{what} is not UTF-8 text (invalid byte 0x{data[exc.start]:02x} at line {line} column {column})", path=path
+        ) from None
     depth, position = _nesting_depth(data, LIMITS.max_nesting_depth)
     if depth > LIMITS.max_nesting_depth:
         line, column = _line_column(data, position)
-        check_limit(depth, "max_nesting_depth", f"{what} nesting depth (at line {line} column {column})",
-                    path=path)
+        check_limit(depth, "max_nesting_depth", f"{what} nesting depth (at line {line} column {column})", path=path)
 
     def refuse_constant(name: str):
         raise ValueError(f"{name} is not a number JSON allows here")
@@ -139,11 +152,13 @@ def parse_json(data: bytes, *, path: str | os.PathLike | None, what: str,
         return int(digits)
 
     try:
-        value = json.loads(text, parse_constant=None if allow_nonfinite else refuse_constant,
-                           parse_int=None if allow_nonfinite else bounded_int)
+        value = json.loads(
+            text,
+            parse_constant=None if allow_nonfinite else refuse_constant,
+            parse_int=None if allow_nonfinite else bounded_int,
+        )
     except json.JSONDecodeError as exc:
-        raise error(f"{what} is not valid JSON: {exc.msg} (line {exc.lineno} column {exc.colno})",
-                    path=path) from None
+        raise error(f"{what} is not valid JSON: {exc.msg} (line {exc.lineno} column {exc.colno})", path=path) from None
     except (ValueError, RecursionError) as exc:  # NaN/Infinity refused, integers with too many digits
         raise error(f"{what} is not valid JSON: {_one_line(exc)}", path=path) from None
     if not allow_nonfinite and _BIG_NUMBER.search(data) and not _all_finite(value):
@@ -164,9 +179,9 @@ def _line_column(data: bytes, position: int) -> tuple[int, int]:
 def _nesting_depth(data: bytes, limit: int) -> tuple[int, int]:
     """Deepest nesting of ``[``/``{`` outside strings, scanning linearly; stops early above ``limit``.
 
-    Returns (depth, byte position where it was reached, or where it first exceeded ``limit``). A backslash outside a string is invalid JSON that the
-    parser rejects before reaching anything after it, so reading quotes escaped by an odd run of backslashes
-    as escaped everywhere is safe.
+    Returns (depth, byte position where it was reached, or where it first exceeded ``limit``). A backslash
+    outside a string is invalid JSON that the parser rejects before reaching anything after it, so reading
+    quotes escaped by an odd run of backslashes as escaped everywhere is safe.
     """
     depth, deepest, deepest_at, in_string, backslashes = 0, 0, 0, False, 0
     for offset in range(0, len(data), _SCAN_CHUNK):

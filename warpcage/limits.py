@@ -107,5 +107,8 @@ def check_limit(value: int | float, limit_name: str, what: str, *, path: str | o
     """
     bound = getattr(LIMITS, limit_name)
     if value > bound:
-        raise LimitError(f"{what}: {value:,} is above the limit {limit_name}={bound:,} "
-                         f"(raise it with --limit {limit_name}=N or warpcage.limits.set_limits)", path=path)
+        raise LimitError(
+            f"{what}: {value:,} is above the limit {limit_name}={bound:,} "
+            f"(raise it with --limit {limit_name}=N or warpcage.limits.set_limits)",
+            path=path,
+        )

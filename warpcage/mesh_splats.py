@@ -247,8 +247,9 @@ def load_mesh(
         raise
     except Exception as exc:  # trimesh (and PIL for textures) raise many types for unreadable files
         text = (str(exc).strip().splitlines() or [""])[0][:100]
-        raise SceneFormatError(f"cannot read mesh: {type(exc).__name__}{': ' + text if text else ''}",
-                               path=path) from None
+        raise SceneFormatError(
+            f"cannot read mesh: {type(exc).__name__}{': ' + text if text else ''}", path=path
+        ) from None
     return vertices, faces, appearance
 
 

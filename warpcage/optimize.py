@@ -55,8 +55,14 @@ class Adam:
         eps: Denominator offset.
     """
 
-    def __init__(self, params: Sequence[wp.array], *, lr: float = 0.002,
-                 betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8):
+    def __init__(
+        self,
+        params: Sequence[wp.array],
+        *,
+        lr: float = 0.002,
+        betas: tuple[float, float] = (0.9, 0.999),
+        eps: float = 1e-8,
+    ):
         if not params:
             raise WarpcageError("Adam needs at least one parameter array")
         self.device = params[0].device
@@ -74,11 +80,21 @@ class Adam:
     def step(self) -> None:
         """One update of every parameter from its current ``.grad`` (no host synchronisation)."""
         for value, grad, m, v in self._flat:
-            wp.launch(adam_kernels.adam_step_kernel, dim=value.shape[0],
-                      inputs=[grad, self.step_count, self.lr, self.betas[0], self.betas[1], self.eps],
-                      outputs=[m, v, value], device=self.device, record_tape=False)
-        wp.launch(adam_kernels.increment_counter_kernel, dim=1, inputs=[self.step_count], device=self.device,
-                  record_tape=False)
+            wp.launch(
+                adam_kernels.adam_step_kernel,
+                dim=value.shape[0],
+                inputs=[grad, self.step_count, self.lr, self.betas[0], self.betas[1], self.eps],
+                outputs=[m, v, value],
+                device=self.device,
+                record_tape=False,
+            )
+        wp.launch(
+            adam_kernels.increment_counter_kernel,
+            dim=1,
+            inputs=[self.step_count],
+            device=self.device,
+            record_tape=False,
+        )
 
     def reset(self) -> None:
         """Zero the moments and the step counter."""
@@ -188,19 +204,31 @@ class Deformer:
     (self-intersecting, inside out, or inverting splats; :func:`warpcage.deform.tangle_summary`).
     """
 
-    def __init__(self, splats: GaussianSplats, cage: CageLike, camera: Camera, target: np.ndarray, *,
-                 mode: ControlMode = "dnjf", kind: Literal["green", "mvc"] = "green", lr: float = 0.002,
-                 weights: LossWeights = LossWeights(), outside: Literal["error", "rigid", "drop"] | None = None,
-                 coordinates: Literal["auto", "dense", "recompute"] = "auto", device: Devicelike = None,
-                 extra_loss: Callable[["Deformer", wp.array], None] | None = None,
-                 max_anisotropy: float | None = None):
+    def __init__(
+        self,
+        splats: GaussianSplats,
+        cage: CageLike,
+        camera: Camera,
+        target: np.ndarray,
+        *,
+        mode: ControlMode = "dnjf",
+        kind: Literal["green", "mvc"] = "green",
+        lr: float = 0.002,
+        weights: LossWeights = LossWeights(),
+        outside: Literal["error", "rigid", "drop"] | None = None,
+        coordinates: Literal["auto", "dense", "recompute"] = "auto",
+        device: Devicelike = None,
+        extra_loss: Callable[["Deformer", wp.array], None] | None = None,
+        max_anisotropy: float | None = None,
+    ):
         if mode not in ("dnjf", "njf", "vertices"):
             raise WarpcageError(f"mode must be 'dnjf', 'njf' or 'vertices', got {mode!r}")
         splats.validate()
         target = np.asarray(target, dtype=np.float32)
         if target.shape != (camera.height, camera.width):
-            raise SketchError(f"target silhouette has shape {target.shape}, the camera is "
-                              f"{camera.height}x{camera.width} (H x W)")
+            raise SketchError(
+                f"target silhouette has shape {target.shape}, the camera is {camera.height}x{camera.width} (H x W)"
+            )
         if not np.all(np.isfinite(target)) or target.min() < 0.0 or target.max() > 1.0:
             raise SketchError("target silhouette values must be finite and in [0, 1]")
         if target.max() < 0.5:
@@ -216,8 +244,15 @@ class Deformer:
         self.max_anisotropy = max_anisotropy
 
         # the map first: it validates the cage and names its file in errors
-        self.cage_map = CageMap(splats.means, cage, kind=kind, outside=outside, mode=coordinates,
-                                device=self.device, weights=splats.opacities)
+        self.cage_map = CageMap(
+            splats.means,
+            cage,
+            kind=kind,
+            outside=outside,
+            mode=coordinates,
+            device=self.device,
+            weights=splats.opacities,
+        )
         self.control = CageControl(self.rest_cage_vertices, self.faces, mode=mode, device=self.device)
         kept = self.cage_map.report.kept_index
         self.bound_splats = splats if len(kept) == len(splats) else splats.subset(kept)
@@ -267,8 +302,13 @@ class Deformer:
         if self.mode == "vertices":
             return vertices
         moved = wp.empty_like(vertices, requires_grad=True)
-        wp.launch(njf_kernels.translate_vertices_kernel, dim=vertices.shape[0],
-                  inputs=[vertices, self.translation], outputs=[moved], device=self.device)
+        wp.launch(
+            njf_kernels.translate_vertices_kernel,
+            dim=vertices.shape[0],
+            inputs=[vertices, self.translation],
+            outputs=[moved],
+            device=self.device,
+        )
         return moved
 
     def deformed_gaussians(self, cage_vertices: wp.array | None = None) -> tuple[wp.array, wp.array]:
@@ -285,10 +325,14 @@ class Deformer:
         means, jacobians = self.cage_map.apply(cage_vertices)
         return means, deform_covariances(self._rest_covariances, jacobians)
 
-    def render_deformed(self, rasterizer: Rasterizer | None = None, camera: Camera | None = None,
-                        cage_vertices: wp.array | None = None,
-                        background: tuple[float, float, float] = (0.0, 0.0, 0.0),
-                        deformed: tuple[wp.array, wp.array] | None = None):
+    def render_deformed(
+        self,
+        rasterizer: Rasterizer | None = None,
+        camera: Camera | None = None,
+        cage_vertices: wp.array | None = None,
+        background: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        deformed: tuple[wp.array, wp.array] | None = None,
+    ):
         """Deform and render the bound splats (recorded on an active tape).
 
         Args:
@@ -305,9 +349,15 @@ class Deformer:
             depend on colour); :meth:`result` rotates them exactly.
         """
         means, covariances = deformed if deformed is not None else self.deformed_gaussians(cage_vertices)
-        return (rasterizer or self.rasterizer)(means, covariances, self._opacities, self._sh,
-                                               camera or self.camera, sh_degree=self._sh_degree,
-                                               background=background)
+        return (rasterizer or self.rasterizer)(
+            means,
+            covariances,
+            self._opacities,
+            self._sh,
+            camera or self.camera,
+            sh_degree=self._sh_degree,
+            background=background,
+        )
 
     def _forward(self) -> None:
         self.loss.zero_()
@@ -316,11 +366,20 @@ class Deformer:
         self.current_deformed = self.deformed_gaussians(cage_vertices)
         out = self.render_deformed(deformed=self.current_deformed)
         self._alpha = out.alpha
-        wp.launch(loss_kernels.silhouette_loss_kernel, dim=out.alpha.shape,
-                  inputs=[out.alpha, self.target, self.weights.silhouette], outputs=[self.silhouette_loss],
-                  device=self.device)
-        wp.launch(loss_kernels.accumulate_loss_kernel, dim=1, inputs=[self.silhouette_loss], outputs=[self.loss],
-                  device=self.device)
+        wp.launch(
+            loss_kernels.silhouette_loss_kernel,
+            dim=out.alpha.shape,
+            inputs=[out.alpha, self.target, self.weights.silhouette],
+            outputs=[self.silhouette_loss],
+            device=self.device,
+        )
+        wp.launch(
+            loss_kernels.accumulate_loss_kernel,
+            dim=1,
+            inputs=[self.silhouette_loss],
+            outputs=[self.loss],
+            device=self.device,
+        )
         w = self.weights
         if self.mode == "dnjf":
             if w.rotation_smoothness:
@@ -346,11 +405,20 @@ class Deformer:
         if self.translation_optimizer is not None:
             self.translation_optimizer.step()
         self._counts.zero_()
-        wp.launch(loss_kernels.silhouette_overlap_kernel, dim=self._alpha.shape,
-                  inputs=[self._alpha, self.target, 0.5], outputs=[self._counts], device=self.device)
-        wp.launch(loss_kernels.record_history_kernel, dim=1,
-                  inputs=[self.loss, self.silhouette_loss, self._counts, self._iteration],
-                  outputs=[self._loss_history, self._sil_history, self._iou_history], device=self.device)
+        wp.launch(
+            loss_kernels.silhouette_overlap_kernel,
+            dim=self._alpha.shape,
+            inputs=[self._alpha, self.target, 0.5],
+            outputs=[self._counts],
+            device=self.device,
+        )
+        wp.launch(
+            loss_kernels.record_history_kernel,
+            dim=1,
+            inputs=[self.loss, self.silhouette_loss, self._counts, self._iteration],
+            outputs=[self._loss_history, self._sil_history, self._iou_history],
+            device=self.device,
+        )
         wp.launch(adam_kernels.increment_counter_kernel, dim=1, inputs=[self._iteration], device=self.device)
         tape.zero()
 
@@ -365,8 +433,15 @@ class Deformer:
         return self.render_deformed(Rasterizer()).alpha.numpy()
 
     # ------------------------------------------------------------------------------------------ loop
-    def run(self, iterations: int = 2000, *, patience: int = 200, min_improvement: float = 1e-3,
-            check_every: int = 25, progress: bool = True) -> DeformResult:
+    def run(
+        self,
+        iterations: int = 2000,
+        *,
+        patience: int = 200,
+        min_improvement: float = 1e-3,
+        check_every: int = 25,
+        progress: bool = True,
+    ) -> DeformResult:
         """Optimise for up to ``iterations`` Adam steps and return the result.
 
         Every ``check_every`` iterations the history is read back once (one small synchronisation): a progress
@@ -400,8 +475,12 @@ class Deformer:
                 history = self._loss_history.numpy()[:done]
                 if progress:
                     iou = float(self._iou_history.numpy()[done - 1])
-                    print(f"  iter {done:5d}/{iterations}  loss {history[-1]:10.4g}  IoU {iou:.4f}  "
-                          f"{time.perf_counter() - start:6.1f} s", file=sys.stderr, flush=True)
+                    print(
+                        f"  iter {done:5d}/{iterations}  loss {history[-1]:10.4g}  IoU {iou:.4f}  "
+                        f"{time.perf_counter() - start:6.1f} s",
+                        file=sys.stderr,
+                        flush=True,
+                    )
                 if patience and done > patience:
                     if history.min() > history[: done - patience].min() * (1.0 - min_improvement):
                         break
@@ -419,11 +498,13 @@ class Deformer:
             warnings.warn(WarpcageWarning(tangle, path=getattr(self.cage, "source_path", None)), stacklevel=2)
         return result
 
-    def _result(self, iterations: int, seconds: float, sil_before: float,
-                iou_before: float) -> tuple[DeformResult, str | None]:
+    def _result(
+        self, iterations: int, seconds: float, sil_before: float, iou_before: float
+    ) -> tuple[DeformResult, str | None]:
         cage_vertices = self.deformed_cage().numpy().astype(np.float64)
-        deformed, report = deform_with_map(self.rest_splats, self.cage_map, cage_vertices,
-                                           max_anisotropy=self.max_anisotropy)
+        deformed, report = deform_with_map(
+            self.rest_splats, self.cage_map, cage_vertices, max_anisotropy=self.max_anisotropy
+        )
         alpha_after = render(deformed, self.camera, device=self.device).alpha
         target = self.target.numpy()
         metrics = {
@@ -450,8 +531,13 @@ class Deformer:
             "outside_fraction": float(report.binding.outside_fraction),
             "needle_guard_clamped": int(report.num_anisotropy_clamped),
         }
-        tangle = tangle_summary(self.rest_cage_vertices, self.faces, cage_vertices,
-                                num_inverted=report.num_inverted, num_splats=len(deformed))
+        tangle = tangle_summary(
+            self.rest_cage_vertices,
+            self.faces,
+            cage_vertices,
+            num_inverted=report.num_inverted,
+            num_splats=len(deformed),
+        )
 
         def history(array: wp.array | None) -> np.ndarray:
             return np.zeros(0, np.float32) if array is None else array.numpy()[:iterations].copy()

@@ -60,8 +60,9 @@ def _to_uint8(rgb: np.ndarray) -> np.ndarray:
     return (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
 
-def overlay_image(before_rgb: np.ndarray, before_alpha: np.ndarray, after_rgb: np.ndarray,
-                  after_alpha: np.ndarray, target: np.ndarray) -> np.ndarray:
+def overlay_image(
+    before_rgb: np.ndarray, before_alpha: np.ndarray, after_rgb: np.ndarray, after_alpha: np.ndarray, target: np.ndarray
+) -> np.ndarray:
     """Side-by-side before | after renders with the target outline drawn over both.
 
     Pixels where the rendered silhouette (alpha > 0.5) and the target disagree are tinted red.
@@ -96,8 +97,9 @@ def write_loss_plot(result: DeformResult, path: str | os.PathLike) -> None:
     fig, ax_loss = plt.subplots(figsize=(6.4, 3.6), dpi=100)
     it = np.arange(1, len(result.loss_history) + 1)
     ax_loss.semilogy(it, np.maximum(result.loss_history, 1e-12), label="total loss", color="tab:blue")
-    ax_loss.semilogy(it, np.maximum(result.silhouette_loss_history, 1e-12), label="silhouette term",
-                     color="tab:cyan", linestyle="--")
+    ax_loss.semilogy(
+        it, np.maximum(result.silhouette_loss_history, 1e-12), label="silhouette term", color="tab:cyan", linestyle="--"
+    )
     ax_loss.set_xlabel("iteration")
     ax_loss.set_ylabel("loss")
     ax_iou = ax_loss.twinx()
@@ -107,18 +109,27 @@ def write_loss_plot(result: DeformResult, path: str | os.PathLike) -> None:
     lines = ax_loss.get_legend_handles_labels()
     lines2 = ax_iou.get_legend_handles_labels()
     ax_loss.legend(lines[0] + lines2[0], lines[1] + lines2[1], loc="center right")
-    ax_loss.set_title(f"{result.metrics['mode']}: IoU {result.metrics['iou_before']:.3f} → "
-                      f"{result.metrics['iou_after']:.3f}")
+    ax_loss.set_title(
+        f"{result.metrics['mode']}: IoU {result.metrics['iou_before']:.3f} → {result.metrics['iou_after']:.3f}"
+    )
     fig.tight_layout()
     with atomic_output_path(path) as tmp:
         fig.savefig(tmp, format="png")
     plt.close(fig)
 
 
-def write_deformation_outputs(out_dir: str | os.PathLike, result: DeformResult, rest_splats: GaussianSplats,
-                              camera: Camera, target: np.ndarray, *, device: Devicelike = None, usd: bool = True,
-                              extra_files: Mapping[str, Callable[[str], None]] | None = None,
-                              extra_metrics: Mapping[str, object] | None = None) -> dict[str, str]:
+def write_deformation_outputs(
+    out_dir: str | os.PathLike,
+    result: DeformResult,
+    rest_splats: GaussianSplats,
+    camera: Camera,
+    target: np.ndarray,
+    *,
+    device: Devicelike = None,
+    usd: bool = True,
+    extra_files: Mapping[str, Callable[[str], None]] | None = None,
+    extra_metrics: Mapping[str, object] | None = None,
+) -> dict[str, str]:
     """Write every file of :data:`OUTPUT_FILES` into ``out_dir``, all or nothing, and return their paths.
 
     Every file is first written into a hidden staging folder inside ``out_dir``; only when all are written do
@@ -164,8 +175,7 @@ def write_deformation_outputs(out_dir: str | os.PathLike, result: DeformResult, 
         write_loss_plot(result, path["loss.png"])
         metrics = {**result.metrics, **(extra_metrics or {})}
         with atomic_output(path["metrics.json"], "w") as handle:
-            json.dump({k: (v.item() if isinstance(v, np.generic) else v) for k, v in metrics.items()},
-                      handle, indent=2)
+            json.dump({k: (v.item() if isinstance(v, np.generic) else v) for k, v in metrics.items()}, handle, indent=2)
             handle.write("\n")
         if usd:
             from .usd_io import add_usd_cage, add_usd_camera, add_usd_splats, create_usd_stage, save_usd_stage

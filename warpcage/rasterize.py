@@ -41,11 +41,11 @@ from warpcage.kernels import projection as projection_kernels
 from warpcage.kernels import raster as raster_kernels
 from warpcage.kernels import sh as sh_kernels
 
-from .tape import active_tape
 from .atomic_file import atomic_output
 from .camera import Camera
 from .errors import CameraError, SplatDataError, WarpcageError
 from .splats import GaussianSplats
+from .tape import active_tape
 from .types import Devicelike
 
 __all__ = [
@@ -312,8 +312,16 @@ class Rasterizer:
             wp.launch(
                 raster_kernels.gather_sorted_splats_kernel,
                 dim=count,
-                inputs=[self._keys, self._splat_ids, num_tiles, self._means2d, self._conics, self._opacities,
-                        self._colors, self._depths],
+                inputs=[
+                    self._keys,
+                    self._splat_ids,
+                    num_tiles,
+                    self._means2d,
+                    self._conics,
+                    self._opacities,
+                    self._colors,
+                    self._depths,
+                ],
                 outputs=[self._sorted_splats],
                 device=device,
                 record_tape=False,
@@ -335,11 +343,27 @@ class Rasterizer:
             wp.launch(
                 raster_kernels.composite_tiles_backward_kernel,
                 dim=num_threads,
-                inputs=[self._tile_starts, self._sorted_splats, self._splat_ids, background, width, height,
-                        self._tiles_x, self._final_transmittance, self._contributor_end,
-                        self._rgb.grad, self._alpha.grad, self._depth.grad],
-                outputs=[self._means2d.grad, self._conics.grad, self._opacities.grad, self._colors.grad,
-                         self._depths.grad],
+                inputs=[
+                    self._tile_starts,
+                    self._sorted_splats,
+                    self._splat_ids,
+                    background,
+                    width,
+                    height,
+                    self._tiles_x,
+                    self._final_transmittance,
+                    self._contributor_end,
+                    self._rgb.grad,
+                    self._alpha.grad,
+                    self._depth.grad,
+                ],
+                outputs=[
+                    self._means2d.grad,
+                    self._conics.grad,
+                    self._opacities.grad,
+                    self._colors.grad,
+                    self._depths.grad,
+                ],
                 device=device,
                 block_dim=_PIXELS_PER_TILE,
                 record_tape=False,
@@ -347,8 +371,16 @@ class Rasterizer:
 
         tape.record_func(
             backward,
-            [self._rgb, self._alpha, self._depth, self._means2d, self._conics, self._depths, self._opacities,
-             self._colors],
+            [
+                self._rgb,
+                self._alpha,
+                self._depth,
+                self._means2d,
+                self._conics,
+                self._depths,
+                self._opacities,
+                self._colors,
+            ],
         )
 
     # ---------------------------------------------------------------- render
@@ -370,17 +402,23 @@ class Rasterizer:
         self._allocate(n, width, height, device)
         self._generation += 1
         tape = active_tape()
-        wants_grad = n > 0 and tape is not None and any(
-            a.requires_grad for a in (means, covariances, opacities, sh)
-        )
+        wants_grad = n > 0 and tape is not None and any(a.requires_grad for a in (means, covariances, opacities, sh))
         if camera is not self._camera:  # Camera is immutable: convert once per camera object
             self._camera, self._camera_kernel = camera, _camera_struct(camera)
         cam = self._camera_kernel
         num_tiles = self._tiles_x * self._tiles_y
 
         if wants_grad:
-            for array in (self._means2d, self._conics, self._depths, self._opacities, self._colors,
-                          self._rgb, self._alpha, self._depth):
+            for array in (
+                self._means2d,
+                self._conics,
+                self._depths,
+                self._opacities,
+                self._colors,
+                self._rgb,
+                self._alpha,
+                self._depth,
+            ):
                 array.grad.zero_()
 
         # 1–2: projection and colour (recorded on the tape, differentiated by Warp)
@@ -491,8 +529,15 @@ def render(
     """
     splats.validate()
     arrays = splats.to_warp(device)
-    out = rasterize(arrays.means, arrays.covariances, arrays.opacities, arrays.sh, camera,
-                    sh_degree=arrays.sh_degree, background=background)
+    out = rasterize(
+        arrays.means,
+        arrays.covariances,
+        arrays.opacities,
+        arrays.sh,
+        camera,
+        sh_degree=arrays.sh_degree,
+        background=background,
+    )
     return out.numpy()
 
 

@@ -172,16 +172,20 @@ def _read_ply_header(handle, path: str) -> _PlyHeader:
         size += len(raw)
         number += 1
         if size > _MAX_HEADER_BYTES:
-            raise SceneFormatError(f"PLY header has no end_header line in its first {_MAX_HEADER_BYTES} bytes",
-                                   path=path)
+            raise SceneFormatError(
+                f"PLY header has no end_header line in its first {_MAX_HEADER_BYTES} bytes", path=path
+            )
         if not raw.endswith(b"\n"):
             raise SceneFormatError(f"PLY header has no end_header line (the file ends at byte {size})", path=path)
         words = raw.split()
         if not words or words[0] in (b"comment", b"obj_info"):
             continue
         if not _PRINTABLE.match(raw):
-            raise SceneFormatError(f"PLY header line {number} holds bytes that are not printable ASCII "
-                                   f"({_show(raw)}); only comment lines may", path=path)
+            raise SceneFormatError(
+                f"PLY header line {number} holds bytes that are not printable ASCII "
+                f"({_show(raw)}); only comment lines may",
+                path=path,
+            )
         line = raw.decode("ascii").strip()
         words = line.split()
         keyword = words[0]
@@ -189,18 +193,22 @@ def _read_ply_header(handle, path: str) -> _PlyHeader:
             break
         if keyword == "format":
             if len(words) != 3 or words[1] not in _PLY_FORMATS:
-                raise SceneFormatError(f"unsupported PLY format line {_show(line)} (expected ascii, "
-                                       "binary_little_endian or binary_big_endian)", path=path)
+                raise SceneFormatError(
+                    f"unsupported PLY format line {_show(line)} (expected ascii, "
+                    "binary_little_endian or binary_big_endian)",
+                    path=path,
+                )
             if fmt is not None:
                 raise SceneFormatError("PLY header has two format lines", path=path)
             fmt = words[1]
         elif keyword == "element":
             if len(words) != 3 or not _COUNT.match(words[2].encode()):
-                raise SceneFormatError(f"bad PLY element line {_show(line)} (expected 'element NAME COUNT' with "
-                                       "a count of ASCII digits)", path=path)
+                raise SceneFormatError(
+                    f"bad PLY element line {_show(line)} (expected 'element NAME COUNT' with a count of ASCII digits)",
+                    path=path,
+                )
             if len(words[2]) > _MAX_COUNT_DIGITS:
-                raise SceneFormatError(f"element {words[1]!r} declares a count of {len(words[2])} digits",
-                                       path=path)
+                raise SceneFormatError(f"element {words[1]!r} declares a count of {len(words[2])} digits", path=path)
             if words[1] in seen:
                 raise SceneFormatError(f"PLY header declares element {words[1]!r} twice", path=path)
             elements.append(_Element(words[1], int(words[2]), []))
@@ -210,8 +218,7 @@ def _read_ply_header(handle, path: str) -> _PlyHeader:
                 raise SceneFormatError(f"PLY property line {_show(line)} comes before any element", path=path)
             prop = _parse_property(words, line, path)
             if prop.name in seen[elements[-1].name]:
-                raise SceneFormatError(f"element {elements[-1].name!r} has property {prop.name!r} twice",
-                                       path=path)
+                raise SceneFormatError(f"element {elements[-1].name!r} has property {prop.name!r} twice", path=path)
             seen[elements[-1].name].add(prop.name)
             elements[-1].properties.append(prop)
         else:
@@ -226,8 +233,9 @@ def _parse_property(words: list[str], line: str, path: str) -> _Property:
         return _Property(words[2], words[1])
     if len(words) == 5 and words[1] == "list" and words[2] in _PLY_TYPES and words[3] in _PLY_TYPES:
         return _Property(words[4], words[3], count_type=words[2])
-    types = [word for word in (words[2:4] if len(words) > 1 and words[1] == "list" else words[1:2])
-             if word not in _PLY_TYPES]
+    types = [
+        word for word in (words[2:4] if len(words) > 1 and words[1] == "list" else words[1:2]) if word not in _PLY_TYPES
+    ]
     detail = f": unknown type {_show(types[0], 20)}" if types else " (expected 'property TYPE NAME')"
     raise SceneFormatError(f"bad PLY property line {_show(line)}{detail}", path=path)
 
@@ -245,8 +253,9 @@ def _vertex_layout(element: _Element, path: str) -> _VertexLayout:
     by_name = {p.name: p for p in element.properties}
     lists = [p.name for p in element.properties if p.count_type is not None]
     if lists:
-        raise SceneFormatError(f"vertex element has list properties {lists}; the 3DGS layout has scalars only",
-                               path=path)
+        raise SceneFormatError(
+            f"vertex element has list properties {lists}; the 3DGS layout has scalars only", path=path
+        )
     missing = [name for name in _REQUIRED if name not in by_name]
     if missing:
         raise SceneFormatError(f"vertex element lacks required 3DGS properties: {' '.join(missing)}", path=path)
@@ -254,23 +263,33 @@ def _vertex_layout(element: _Element, path: str) -> _VertexLayout:
         family = _INDEXED_FAMILY.match(p.name)
         if family and family.group(2) != str(int(family.group(2))):
             canonical = f"{family.group(1)}_{int(family.group(2))}"
-            raise SceneFormatError(f"property {p.name!r} is ambiguous: its index has a leading zero (is it "
-                                   f"{canonical!r}?{' That property exists too.' if canonical in by_name else ''})",
-                                   path=path)
+            raise SceneFormatError(
+                f"property {p.name!r} is ambiguous: its index has a leading zero (is it "
+                f"{canonical!r}?{' That property exists too.' if canonical in by_name else ''})",
+                path=path,
+            )
     rest_index = {int(m.group(1)): p.name for p in element.properties if (m := _F_REST.match(p.name))}
     if len(rest_index) not in _DEGREE_OF_REST_COUNT or sorted(rest_index) != list(range(len(rest_index))):
-        raise SceneFormatError(f"vertex element has {len(rest_index)} f_rest_* properties; expected "
-                               "f_rest_0.. with 0, 9, 24 or 45 of them (SH degree 0..3)", path=path)
+        raise SceneFormatError(
+            f"vertex element has {len(rest_index)} f_rest_* properties; expected "
+            "f_rest_0.. with 0, 9, 24 or 45 of them (SH degree 0..3)",
+            path=path,
+        )
     rest = [rest_index[i] for i in range(len(rest_index))]
     for name in (*_REQUIRED, *rest):
         if _PLY_TYPES[by_name[name].type_name][0] != "f":
-            raise SceneFormatError(f"property {name} has type {by_name[name].type_name}, expected float "
-                                   "(float, float32, double or float64)", path=path)
+            raise SceneFormatError(
+                f"property {name} has type {by_name[name].type_name}, expected float "
+                "(float, float32, double or float64)",
+                path=path,
+            )
     known = set(_REQUIRED) | set(rest) | set(_NORMALS)
     others = [p for p in element.properties if p.name not in known]
-    return _VertexLayout(rest=rest,
-                         extra=[p.name for p in others if _PLY_TYPES[p.type_name][0] == "f"],
-                         dropped=[p.name for p in others if _PLY_TYPES[p.type_name][0] != "f"])
+    return _VertexLayout(
+        rest=rest,
+        extra=[p.name for p in others if _PLY_TYPES[p.type_name][0] == "f"],
+        dropped=[p.name for p in others if _PLY_TYPES[p.type_name][0] != "f"],
+    )
 
 
 # ============================================================================ PLY data
@@ -311,27 +330,36 @@ def _binary_vertex_table(handle, header: _PlyHeader, vertex_at: int, path: str) 
         size = element.record_size()
         if size is None:
             lists = [p.name for p in element.properties if p.count_type is not None]
-            raise SceneFormatError(f"cannot skip element {element.name!r} before 'vertex': its list properties "
-                                   f"{lists} make its size unknown", path=path)
+            raise SceneFormatError(
+                f"cannot skip element {element.name!r} before 'vertex': its list properties "
+                f"{lists} make its size unknown",
+                path=path,
+            )
         offset += size * element.count
     vertex = header.elements[vertex_at]
     dtype = np.dtype([(p.name, endian + _PLY_TYPES[p.type_name]) for p in vertex.properties])
     vertex_end = offset + dtype.itemsize * vertex.count
     file_size = os.fstat(handle.fileno()).st_size
     if file_size < vertex_end:
-        raise SceneFormatError(f"truncated: the header promises {vertex.count} vertices ({dtype.itemsize} bytes "
-                               f"each) ending at byte {vertex_end}, but the file has {file_size} bytes", path=path)
-    sizes = [element.record_size() for element in header.elements[vertex_at + 1:]]
+        raise SceneFormatError(
+            f"truncated: the header promises {vertex.count} vertices ({dtype.itemsize} bytes "
+            f"each) ending at byte {vertex_end}, but the file has {file_size} bytes",
+            path=path,
+        )
+    sizes = [element.record_size() for element in header.elements[vertex_at + 1 :]]
     if all(size is not None for size in sizes):
-        expected = vertex_end + sum(s * e.count for s, e in zip(sizes, header.elements[vertex_at + 1:]))
+        expected = vertex_end + sum(s * e.count for s, e in zip(sizes, header.elements[vertex_at + 1 :]))
         if file_size < expected:
-            raise SceneFormatError(f"truncated: the header describes {expected} bytes, the file has {file_size}",
-                                   path=path)
+            raise SceneFormatError(
+                f"truncated: the header describes {expected} bytes, the file has {file_size}", path=path
+            )
         trailing = file_size - expected
         if trailing >= dtype.itemsize:
-            raise SceneFormatError(f"{trailing} bytes follow the data the header describes (at least one more "
-                                   f"vertex record of {dtype.itemsize} bytes): the element counts are wrong",
-                                   path=path)
+            raise SceneFormatError(
+                f"{trailing} bytes follow the data the header describes (at least one more "
+                f"vertex record of {dtype.itemsize} bytes): the element counts are wrong",
+                path=path,
+            )
         if trailing:
             handle.seek(expected)
             if handle.read(trailing).strip(b" \t\r\n"):
@@ -351,36 +379,44 @@ def _ascii_vertex_table(handle, header: _PlyHeader, vertex_at: int, path: str) -
     lines = [line for line in handle.read().splitlines() if line.strip()]
     total = sum(element.count for element in header.elements)
     if len(lines) < total:
-        raise SceneFormatError(f"truncated: the header promises {total} element lines, the file has {len(lines)}",
-                               path=path)
+        raise SceneFormatError(
+            f"truncated: the header promises {total} element lines, the file has {len(lines)}", path=path
+        )
     if len(lines) > total:
-        raise SceneFormatError(f"{len(lines) - total} non-empty lines follow the data the header describes: "
-                               "the element counts are wrong", path=path)
+        raise SceneFormatError(
+            f"{len(lines) - total} non-empty lines follow the data the header describes: the element counts are wrong",
+            path=path,
+        )
     start = sum(element.count for element in header.elements[:vertex_at])
     vertex = header.elements[vertex_at]
     width = len(vertex.properties)
     table = np.empty((vertex.count, width), dtype=np.float64)
     for first in range(0, vertex.count, _ASCII_ROWS_PER_CHUNK):
-        chunk = lines[start + first:start + min(first + _ASCII_ROWS_PER_CHUNK, vertex.count)]
+        chunk = lines[start + first : start + min(first + _ASCII_ROWS_PER_CHUNK, vertex.count)]
         rows = [line.split() for line in chunk]
         counts = np.fromiter(map(len, rows), dtype=np.int64, count=len(rows))
         bad = np.nonzero(counts != width)[0]
         if bad.size:
-            raise SceneFormatError(f"{bad.size} vertex row(s) have the wrong number of values; row "
-                                   f"{first + int(bad[0])} has {int(counts[bad[0]])}, expected {width}", path=path)
+            raise SceneFormatError(
+                f"{bad.size} vertex row(s) have the wrong number of values; row "
+                f"{first + int(bad[0])} has {int(counts[bad[0]])}, expected {width}",
+                path=path,
+            )
         flat = [token for row in rows for token in row]
         longest = max(map(len, flat), default=0)
         if longest > _MAX_ASCII_TOKEN:
-            raise SceneFormatError(f"vertex data has a value {longest} characters long (at most "
-                                   f"{_MAX_ASCII_TOKEN})", path=path)
+            raise SceneFormatError(
+                f"vertex data has a value {longest} characters long (at most {_MAX_ASCII_TOKEN})", path=path
+            )
         try:
             if any(b"_" in line for line in chunk):  # Python's float() reads '1_0' as 10; PLY does not
                 raise ValueError("'_' in a number")
             values = np.array(flat, dtype=f"S{max(longest, 1)}").astype(np.float64)
         except ValueError as error:
-            raise SceneFormatError(f"vertex data has a value that is not a number ({_first_line(error)})",
-                                   path=path) from None
-        table[first:first + len(rows)] = values.reshape(len(rows), width)
+            raise SceneFormatError(
+                f"vertex data has a value that is not a number ({_first_line(error)})", path=path
+            ) from None
+        table[first : first + len(rows)] = values.reshape(len(rows), width)
     return table
 
 
@@ -423,8 +459,11 @@ def read_ply(path: str | os.PathLike) -> GaussianSplats:
         header = _read_ply_header(handle, path)
         vertex_at = [i for i, element in enumerate(header.elements) if element.name == "vertex"]
         if len(vertex_at) != 1:
-            raise SceneFormatError(f"expected one 'vertex' element, found {len(vertex_at)} (elements: "
-                                   f"{_show(' '.join(e.name for e in header.elements))})", path=path)
+            raise SceneFormatError(
+                f"expected one 'vertex' element, found {len(vertex_at)} (elements: "
+                f"{_show(' '.join(e.name for e in header.elements))})",
+                path=path,
+            )
         check_limit(header.elements[vertex_at[0]].count, "max_splats", "splats (PLY vertex count)", path=path)
         layout = _vertex_layout(header.elements[vertex_at[0]], path)
         read = _ascii_vertex_table if header.format == "ascii" else _binary_vertex_table
@@ -439,7 +478,7 @@ def read_ply(path: str | os.PathLike) -> GaussianSplats:
         columns = [column_of[name] for name in names]
         with np.errstate(over="ignore"):
             if columns and columns == list(range(columns[0], columns[0] + len(columns))):  # a run: slice (fast)
-                return np.array(table[:, columns[0]:columns[0] + len(columns)], dtype=np.float32)
+                return np.array(table[:, columns[0] : columns[0] + len(columns)], dtype=np.float32)
             return table[:, columns].astype(np.float32)
 
     k = (_DEGREE_OF_REST_COUNT[len(layout.rest)] + 1) ** 2
@@ -465,23 +504,34 @@ def _clean_splats(path: str, *, means, quats, log_scales, opacity_logits, sh, ex
     file_index = np.arange(n)
     if not keep.all():
         first = int(np.argmin(keep))
-        _warn(f"dropped {int((~keep).sum())} of {n} splats with non-finite position, scale or SH, or NaN "
-              f"opacity (first at index {first})", path, stacklevel=4)
+        _warn(
+            f"dropped {int((~keep).sum())} of {n} splats with non-finite position, scale or SH, or NaN "
+            f"opacity (first at index {first})",
+            path,
+            stacklevel=4,
+        )
         means, quats, log_scales = means[keep], quats[keep], log_scales[keep]
         opacity_logits, sh, file_index = opacity_logits[keep], sh[keep], file_index[keep]
         extra = {name: value[keep] for name, value in extra.items()}
     infinite = np.isinf(opacity_logits)
     if infinite.any():
         first = int(file_index[np.argmax(infinite)])
-        _warn(f"clamped {int(infinite.sum())} infinite opacity logit(s) to ±{OPACITY_LOGIT_LIMIT:g} (first at "
-              f"index {first})", path, stacklevel=4)
+        _warn(
+            f"clamped {int(infinite.sum())} infinite opacity logit(s) to ±{OPACITY_LOGIT_LIMIT:g} (first at "
+            f"index {first})",
+            path,
+            stacklevel=4,
+        )
         limit = np.float32(OPACITY_LOGIT_LIMIT)
         opacity_logits = np.where(infinite, np.copysign(limit, opacity_logits), opacity_logits).astype(np.float32)
     norms = np.linalg.norm(quats.astype(np.float64), axis=1)
     bad = ~np.isfinite(norms) | (norms == 0.0)
     if bad.any():
-        raise SceneFormatError(f"{int(bad.sum())} quaternion(s) are zero or non-finite (first at splat index "
-                               f"{int(file_index[np.argmax(bad)])})", path=path)
+        raise SceneFormatError(
+            f"{int(bad.sum())} quaternion(s) are zero or non-finite (first at splat index "
+            f"{int(file_index[np.argmax(bad)])})",
+            path=path,
+        )
     off = np.abs(norms - 1.0) > _QUAT_NORM_TOLERANCE
     if off.any():
         quats = quats.copy()
@@ -500,8 +550,9 @@ def _ply_property_names(splats: GaussianSplats, normals: bool, path: str) -> lis
     reserved = set(_REQUIRED) | set(_NORMALS)
     for name in splats.extra:
         if not re.fullmatch(r"[!-~]+", name):
-            raise SplatDataError(f"extra property name {name!r} is not a PLY token (printable ASCII, no spaces)",
-                                 path=path)
+            raise SplatDataError(
+                f"extra property name {name!r} is not a PLY token (printable ASCII, no spaces)", path=path
+            )
         if name in reserved or _F_REST.match(name):
             raise SplatDataError(f"extra property name {name!r} collides with a 3DGS property", path=path)
     return standard + list(splats.extra)
@@ -537,7 +588,7 @@ def write_ply(splats: GaussianSplats, path: str | os.PathLike, *, binary: bool =
     def put(values: np.ndarray) -> None:
         nonlocal column
         values = values.reshape(n, int(np.prod(values.shape[1:])))
-        table[:, column:column + values.shape[1]] = values
+        table[:, column : column + values.shape[1]] = values
         column += values.shape[1]
 
     put(splats.means)
@@ -588,8 +639,10 @@ def read_splat(path: str | os.PathLike) -> GaussianSplats:
     with _open_for_read(path) as handle:
         size = os.fstat(handle.fileno()).st_size
         if size % _SPLAT_RECORD.itemsize:
-            raise SceneFormatError(f"file size {size} is not a multiple of {_SPLAT_RECORD.itemsize} bytes "
-                                   "(antimatter15 .splat records)", path=path)
+            raise SceneFormatError(
+                f"file size {size} is not a multiple of {_SPLAT_RECORD.itemsize} bytes (antimatter15 .splat records)",
+                path=path,
+            )
         check_limit(size // _SPLAT_RECORD.itemsize, "max_splats", "splats (.splat records)", path=path)
         data = handle.read(size)
     if len(data) != size:
@@ -625,10 +678,14 @@ def _splat_unstorable(splats: GaussianSplats) -> list[tuple[np.ndarray, str]]:
     return [
         (~np.isfinite(splats.means).all(axis=1), "non-finite position"),
         (~np.isfinite(log_scales).all(axis=1), "non-finite log scale"),
-        (np.isfinite(log_scales).all(axis=1) & (log_scales.max(axis=1) > _LOG_FLOAT32_MAX),
-         f"scale above float32's largest value (log scale > {_LOG_FLOAT32_MAX:.2f})"),
-        (np.isfinite(log_scales).all(axis=1) & (log_scales.min(axis=1) < _LOG_FLOAT32_TINY),
-         f"scale below float32's smallest positive value (log scale < {_LOG_FLOAT32_TINY:.2f})"),
+        (
+            np.isfinite(log_scales).all(axis=1) & (log_scales.max(axis=1) > _LOG_FLOAT32_MAX),
+            f"scale above float32's largest value (log scale > {_LOG_FLOAT32_MAX:.2f})",
+        ),
+        (
+            np.isfinite(log_scales).all(axis=1) & (log_scales.min(axis=1) < _LOG_FLOAT32_TINY),
+            f"scale below float32's smallest positive value (log scale < {_LOG_FLOAT32_TINY:.2f})",
+        ),
         (~np.isfinite(splats.sh[:, 0]).all(axis=1), "non-finite DC colour"),
         (np.isnan(splats.opacity_logits), "NaN opacity"),
         (~np.isfinite(norms) | (norms == 0.0), "zero or non-finite quaternion"),
@@ -665,8 +722,11 @@ def write_splat(splats: GaussianSplats, path: str | os.PathLike) -> None:
         raise SplatDataError(f"write_splat needs GaussianSplats, got {type(splats).__name__}", path=path)
     for bad, reason in _splat_unstorable(splats):
         if bad.any():
-            raise SceneFormatError(f"the .splat format cannot store {int(bad.sum())} splat(s) with {reason} "
-                                   f"(first at index {int(np.argmax(bad))}); nothing was written", path=path)
+            raise SceneFormatError(
+                f"the .splat format cannot store {int(bad.sum())} splat(s) with {reason} "
+                f"(first at index {int(np.argmax(bad))}); nothing was written",
+                path=path,
+            )
     dc = splats.sh[:, 0].astype(np.float64)
     quats = splats.quats.astype(np.float64)
     norms = np.linalg.norm(quats, axis=1)
@@ -699,8 +759,9 @@ def write_splat(splats: GaussianSplats, path: str | os.PathLike) -> None:
 def _extension(path: str) -> str:
     ext = pathlib.Path(path).suffix.lower()
     if ext not in SCENE_EXTENSIONS:
-        raise SceneFormatError(f"unknown scene file extension {ext or '(none)'!r}; supported: "
-                               f"{', '.join(SCENE_EXTENSIONS)}", path=path)
+        raise SceneFormatError(
+            f"unknown scene file extension {ext or '(none)'!r}; supported: {', '.join(SCENE_EXTENSIONS)}", path=path
+        )
     return ext
 
 

@@ -79,8 +79,9 @@ def load_sketch(
     Formats (``kind="auto"`` picks by extension ``.json`` / ``.svg``, else by content: ``{`` starts a JSON,
     ``<svg`` an SVG, anything else is read as an image):
 
-    * **Image** (PNG, JPEG, BMP, GIF, TIFF, WebP, PPM/PGM, TGA; other formats are refused). If it has an alpha channel that varies (max − min > 0.5), the alpha is the
-      mask (opaque = object) and colours are ignored. Otherwise its luminance is used, with polarity chosen by
+    * **Image** (PNG, JPEG, BMP, GIF, TIFF, WebP, PPM/PGM, TGA; other formats are refused). If it has an
+      alpha channel that varies (max − min > 0.5), the alpha is the mask (opaque = object) and colours are
+      ignored. Otherwise its luminance is used, with polarity chosen by
       the image border: when the median of the outermost pixel ring is light, the drawing is dark-on-light
       (black shape on white paper) and is inverted. ``invert`` forces the polarity either way. Levels are then
       stretched so the border median becomes 0 and the brightest ink 1 (grey paper scans work).
@@ -150,8 +151,7 @@ def load_sketch(
                 check_limit(size, "max_image_file_bytes", "sketch image size in bytes", path=path)
                 data = head + handle.read(max(size - len(head), 0) + 1)  # read(n) allocates n up front
                 check_limit(len(data), "max_image_file_bytes", "sketch image size in bytes", path=path)
-                coverage = _load_image(io.BytesIO(data), width, height, path, fmt if fmt != "image" else "auto",
-                                       invert)
+                coverage = _load_image(io.BytesIO(data), width, height, path, fmt if fmt != "image" else "auto", invert)
     except OSError as exc:
         raise SketchError(f"cannot read sketch file: {exc.strerror or exc}", path=path) from None
     if fmt == "polyline":
@@ -162,8 +162,11 @@ def load_sketch(
     if not np.any(coverage >= 0.5):
         raise SketchError("the sketch is empty: no pixel is at least half inside the silhouette", path=path)
     if np.all(coverage >= 0.5):
-        raise SketchError("the sketch covers the whole image; a silhouette needs background around it "
-                          "(was a background rectangle drawn, or is the polarity wrong?)", path=path)
+        raise SketchError(
+            "the sketch covers the whole image; a silhouette needs background around it "
+            "(was a background rectangle drawn, or is the polarity wrong?)",
+            path=path,
+        )
     return coverage.astype(np.float32)
 
 
@@ -198,9 +201,11 @@ def _load_image(handle, width: int, height: int, path, kind: str, invert: bool |
                 if (image_w, image_h) != (width, height) and not (
                     abs(image_h - image_w * height / width) <= 1.0 or abs(image_w - image_h * width / height) <= 1.0
                 ):
-                    raise SketchError(f"image is {image_w}x{image_h} but the camera is {width}x{height}, and the "
-                                      "aspect ratios differ; crop or pad the drawing to the camera's aspect ratio",
-                                      path=path)
+                    raise SketchError(
+                        f"image is {image_w}x{image_h} but the camera is {width}x{height}, and the "
+                        "aspect ratios differ; crop or pad the drawing to the camera's aspect ratio",
+                        path=path,
+                    )
                 image.load()
                 values, from_alpha = _image_values(image)
     except WarpcageError:
@@ -208,10 +213,14 @@ def _load_image(handle, width: int, height: int, path, kind: str, invert: bool |
     except Image.DecompressionBombError:  # Pillow refuses > 2·MAX_IMAGE_PIXELS itself, before we see the size
         pillow_bound = 2 * (Image.MAX_IMAGE_PIXELS or 0)
         if LIMITS.max_image_pixels < pillow_bound:
-            raise LimitError(f"sketch image pixels: more than {pillow_bound:,}, above the limit max_image_pixels="
-                             f"{LIMITS.max_image_pixels:,}", path=path) from None
-        raise SketchError(f"image declares more than {pillow_bound:,} pixels, Pillow's decompression-bomb limit",
-                          path=path) from None
+            raise LimitError(
+                f"sketch image pixels: more than {pillow_bound:,}, above the limit max_image_pixels="
+                f"{LIMITS.max_image_pixels:,}",
+                path=path,
+            ) from None
+        raise SketchError(
+            f"image declares more than {pillow_bound:,} pixels, Pillow's decompression-bomb limit", path=path
+        ) from None
     except UnidentifiedImageError:
         raise SketchError(f"not a readable image (supported: {', '.join(_IMAGE_FORMATS)})", path=path) from None
     except Exception as exc:  # a third-party decoder on untrusted bytes: any failure is a bad file
@@ -219,16 +228,20 @@ def _load_image(handle, width: int, height: int, path, kind: str, invert: bool |
     for message in dict.fromkeys(_one_line(w.message) for w in decoder_warnings):  # as warpcage warnings
         warnings.warn(WarpcageWarning(f"image decoder: {message}", path=path), stacklevel=3)
     if values.shape != (image_h, image_w):
-        raise SketchError(f"image decodes to {values.shape[1]}x{values.shape[0]}, not the declared "
-                          f"{image_w}x{image_h}", path=path)
+        raise SketchError(
+            f"image decodes to {values.shape[1]}x{values.shape[0]}, not the declared {image_w}x{image_h}", path=path
+        )
     if invert is None:
         invert = not from_alpha and float(np.median(values[_border_mask(values.shape)])) > 0.5
     if invert:
         values = 1.0 - values
     background, brightest = float(np.median(values[_border_mask(values.shape)])), float(values.max())
     if brightest - background < 0.25:
-        raise SketchError("the image has no shape: nothing differs from the background at the border "
-                          f"(background {background:.2f}, brightest ink {brightest:.2f})", path=path)
+        raise SketchError(
+            "the image has no shape: nothing differs from the background at the border "
+            f"(background {background:.2f}, brightest ink {brightest:.2f})",
+            path=path,
+        )
     values = np.clip((values - background) / (brightest - background), 0.0, 1.0)
     ink = values >= 0.5
     if kind != "mask":
@@ -236,12 +249,18 @@ def _load_image(handle, width: int, height: int, path, kind: str, invert: bool |
         enclosed = ~ink & ~outside
         if kind == "outline" or np.count_nonzero(enclosed) > np.count_nonzero(ink):
             if not enclosed.any():
-                raise SketchError("outline drawing encloses no region: close the strokes (gaps leak the "
-                                  "background flood fill) or pass kind='mask'", path=path)
+                raise SketchError(
+                    "outline drawing encloses no region: close the strokes (gaps leak the "
+                    "background flood fill) or pass kind='mask'",
+                    path=path,
+                )
             values = _fill_outline(ink, outside, enclosed)
         elif not enclosed.any() and _is_thin(ink):
-            raise SketchError("the drawing looks like open outline strokes (thin lines enclosing nothing): "
-                              "close the outline, or pass kind='mask' if it is a thin filled shape", path=path)
+            raise SketchError(
+                "the drawing looks like open outline strokes (thin lines enclosing nothing): "
+                "close the outline, or pass kind='mask' if it is a thin filled shape",
+                path=path,
+            )
     if (image_w, image_h) != (width, height):
         method = Image.Resampling.BOX if image_w > width else Image.Resampling.BILINEAR
         resized = Image.fromarray(values.astype(np.float32)).resize((width, height), method)
@@ -337,8 +356,11 @@ def _load_polyline_json(data: bytes, width: int, height: int, path) -> np.ndarra
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise SketchError(f"polyline JSON needs a numeric {key!r}, got {_short(value)}", path=path)
         if value != expected:
-            raise SketchError(f"polyline JSON is for a {_short(doc.get('width'))}x{_short(doc.get('height'))} "
-                              f"image but the camera is {width}x{height}", path=path)
+            raise SketchError(
+                f"polyline JSON is for a {_short(doc.get('width'))}x{_short(doc.get('height'))} "
+                f"image but the camera is {width}x{height}",
+                path=path,
+            )
     rule = doc.get("fill_rule", "evenodd")
     if not isinstance(rule, str) or rule not in FILL_RULES:
         raise SketchError(f"fill_rule must be one of {FILL_RULES}, got {_short(rule)}", path=path)
@@ -364,8 +386,7 @@ def _load_polyline_json(data: bytes, width: int, height: int, path) -> np.ndarra
             raise SketchError(f"loops[{index}] has coordinates beyond ±{_MAX_COORDINATE:g} pixels", path=path)
         loop = distinct_points(loop)
         if len(loop) < 3:
-            raise SketchError(f"loops[{index}] has {len(loop)} distinct points; a loop needs at least 3",
-                              path=path)
+            raise SketchError(f"loops[{index}] has {len(loop)} distinct points; a loop needs at least 3", path=path)
         loops.append(loop)
     return _coverage([(loops, rule)], width, height)
 
@@ -409,10 +430,15 @@ def mask_outline_loops(mask: np.ndarray, level: float = 0.5, *, tolerance: float
     centre_in = (grid[:-1, :-1] + grid[:-1, 1:] + grid[1:, 1:] + grid[1:, :-1]) / 4 > level
     horizontal_ids = (height + 2) * (width + 1)
     rows, cols = np.nonzero((code != 0) & (code != 15))
-    edge_ids = np.stack([rows * (width + 1) + cols,  # e0 top: nodes (r, c)-(r, c+1)
-                         horizontal_ids + rows * (width + 2) + cols + 1,  # e1 right: (r, c+1)-(r+1, c+1)
-                         (rows + 1) * (width + 1) + cols,  # e2 bottom: (r+1, c)-(r+1, c+1)
-                         horizontal_ids + rows * (width + 2) + cols], axis=1)  # e3 left: (r, c)-(r+1, c)
+    edge_ids = np.stack(
+        [
+            rows * (width + 1) + cols,  # e0 top: nodes (r, c)-(r, c+1)
+            horizontal_ids + rows * (width + 2) + cols + 1,  # e1 right: (r, c+1)-(r+1, c+1)
+            (rows + 1) * (width + 1) + cols,  # e2 bottom: (r+1, c)-(r+1, c+1)
+            horizontal_ids + rows * (width + 2) + cols,
+        ],
+        axis=1,
+    )  # e3 left: (r, c)-(r+1, c)
     sources, targets = [], []
     cell_code, cell_centre = code[rows, cols], centre_in[rows, cols]
     for case, pairs in _SEGMENT_TABLE.items():
@@ -560,18 +586,23 @@ def write_outline_svg(
     width, height = _check_size(width, height, path)
     checked = _check_loops(loops)
     data = " ".join("M " + " L ".join(f"{_fmt(x)} {_fmt(y)}" for x, y in loop) + " Z" for loop in checked)
-    lines = ['<?xml version="1.0" encoding="UTF-8"?>',
-             f'<svg xmlns="http://www.w3.org/2000/svg" xmlns:xlink="http://www.w3.org/1999/xlink" '
-             f'width="{width}" height="{height}" viewBox="0 0 {width} {height}">',
-             "  <!-- warpcage silhouette template: every path is a filled region in camera pixels -->"]
+    lines = [
+        '<?xml version="1.0" encoding="UTF-8"?>',
+        f'<svg xmlns="http://www.w3.org/2000/svg" xmlns:xlink="http://www.w3.org/1999/xlink" '
+        f'width="{width}" height="{height}" viewBox="0 0 {width} {height}">',
+        "  <!-- warpcage silhouette template: every path is a filled region in camera pixels -->",
+    ]
     if reference_image is not None:
         folder = os.path.dirname(os.path.abspath(path))
         href = quoteattr(os.path.relpath(os.path.abspath(reference_image), folder).replace(os.sep, "/"))
-        lines.append(f'  <image href={href} xlink:href={href} x="0" y="0" width="{width}" height="{height}" '
-                     'opacity="0.6"/>')
+        lines.append(
+            f'  <image href={href} xlink:href={href} x="0" y="0" width="{width}" height="{height}" opacity="0.6"/>'
+        )
     if data:
-        lines.append(f'  <path id="silhouette" fill="#1f77b4" fill-opacity="0.4" fill-rule="evenodd" '
-                     f'stroke="#d62728" stroke-width="1" d="{data}"/>')
+        lines.append(
+            f'  <path id="silhouette" fill="#1f77b4" fill-opacity="0.4" fill-rule="evenodd" '
+            f'stroke="#d62728" stroke-width="1" d="{data}"/>'
+        )
     lines.append("</svg>\n")
     with atomic_output(path, "w") as handle:
         handle.write("\n".join(lines))
@@ -587,8 +618,12 @@ def write_polyline_json(loops: Sequence[np.ndarray], width: int, height: int, pa
         path: Output JSON file.
     """
     width, height = _check_size(width, height, path)
-    doc = {"width": width, "height": height, "fill_rule": "evenodd",
-           "loops": [np.round(loop, 4).tolist() for loop in _check_loops(loops)]}
+    doc = {
+        "width": width,
+        "height": height,
+        "fill_rule": "evenodd",
+        "loops": [np.round(loop, 4).tolist() for loop in _check_loops(loops)],
+    }
     with atomic_output(path, "w") as handle:
         json.dump(doc, handle)
         handle.write("\n")

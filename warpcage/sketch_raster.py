@@ -207,8 +207,16 @@ def _snapped(winding: np.ndarray) -> np.ndarray:
     return np.where(np.abs(winding - nearest) < 1e-11, nearest, winding)
 
 
-def _add_areas(area: np.ndarray, row: np.ndarray, xa: np.ndarray, xb: np.ndarray, height: np.ndarray,
-               c0: int, columns: int, width: int) -> None:
+def _add_areas(
+    area: np.ndarray,
+    row: np.ndarray,
+    xa: np.ndarray,
+    xb: np.ndarray,
+    height: np.ndarray,
+    c0: int,
+    columns: int,
+    width: int,
+) -> None:
     """Split sub-row pieces at pixel columns and add each part's signed area to ``area`` [row, column]."""
     lo, hi = np.minimum(xa, xb), np.maximum(xa, xb)
     left = np.clip(np.floor(lo) + 1, 0, width + 1)  # first column boundary strictly inside (lo, hi)
@@ -230,8 +238,16 @@ def _add_areas(area: np.ndarray, row: np.ndarray, xa: np.ndarray, xb: np.ndarray
         _add_parts(area, row[piece], a, b, height[piece] * share, c0, columns, width)
 
 
-def _add_parts(area: np.ndarray, row: np.ndarray, a: np.ndarray, b: np.ndarray, height: np.ndarray,
-               c0: int, columns: int, width: int) -> None:
+def _add_parts(
+    area: np.ndarray,
+    row: np.ndarray,
+    a: np.ndarray,
+    b: np.ndarray,
+    height: np.ndarray,
+    c0: int,
+    columns: int,
+    width: int,
+) -> None:
     """Add parts lying within one column each: the area right of the part to its cell, the rest to the next."""
     middle = np.minimum(np.maximum(a, 0.0), width)  # beyond the image's sides: on the side
     middle += np.minimum(np.maximum(b, 0.0), width)

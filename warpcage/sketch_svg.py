@@ -47,12 +47,24 @@ _MAX_MAGNITUDE = 1e12  # largest SVG number accepted (user units, transform para
 _MAX_PIXEL_COORDINATE = 1e12  # largest shape coordinate accepted once mapped to camera pixels
 #: XML declaration's encoding (ASCII-compatible documents) and the codecs accepted for it.
 _DECLARATION_RE = re.compile(rb"""\s*<\?xml[^>]*?\bencoding\s*=\s*["']([^"']{0,40})["']""")
-_ENCODINGS = {"utf-8": "utf-8", "utf8": "utf-8", "us-ascii": "ascii", "ascii": "ascii", "iso-8859-1": "latin-1",
-              "latin-1": "latin-1", "latin1": "latin-1", "iso-8859-15": "iso8859-15", "windows-1252": "cp1252",
-              "cp1252": "cp1252", "utf-16": "utf-16"}
+_ENCODINGS = {
+    "utf-8": "utf-8",
+    "utf8": "utf-8",
+    "us-ascii": "ascii",
+    "ascii": "ascii",
+    "iso-8859-1": "latin-1",
+    "latin-1": "latin-1",
+    "latin1": "latin-1",
+    "iso-8859-15": "iso8859-15",
+    "windows-1252": "cp1252",
+    "cp1252": "cp1252",
+    "utf-16": "utf-16",
+}
 #: A DOCTYPE without an internal subset (only names the DTD, which is never fetched).
-_SAFE_DOCTYPE_RE = re.compile(r"""<!DOCTYPE\s+[^\s\[>]+(?:\s+(?:PUBLIC\s+(?:"[^"]*"|'[^']*')\s+(?:"[^"]*"|'[^']*')"""
-                              r"""|SYSTEM\s+(?:"[^"]*"|'[^']*')))?\s*>""")
+_SAFE_DOCTYPE_RE = re.compile(
+    r"""<!DOCTYPE\s+[^\s\[>]+(?:\s+(?:PUBLIC\s+(?:"[^"]*"|'[^']*')\s+(?:"[^"]*"|'[^']*')"""
+    r"""|SYSTEM\s+(?:"[^"]*"|'[^']*')))?\s*>"""
+)
 
 
 def svg_shapes(data: bytes, width: int, height: int, path) -> list[tuple[list[np.ndarray], str]]:
@@ -189,8 +201,10 @@ class _SvgReader:
         for subpath in _element_subpaths(attrib, name, _FLATTEN_TOLERANCE_PX / scale, self.budget):
             loop = subpath @ linear.T + ctm[:2, 2]
             if not np.all(np.abs(loop) <= _MAX_PIXEL_COORDINATE):  # also catches inf and nan
-                raise SketchError(f"<{name}> lies beyond ±{_MAX_PIXEL_COORDINATE:g} pixels once transformed "
-                                  "(its numbers or transforms are out of range)")
+                raise SketchError(
+                    f"<{name}> lies beyond ±{_MAX_PIXEL_COORDINATE:g} pixels once transformed "
+                    "(its numbers or transforms are out of range)"
+                )
             loop = distinct_points(loop)
             if len(loop) >= 3:
                 loops.append(loop)
@@ -253,8 +267,7 @@ def _svg_viewport(root: dict, width: int, height: int) -> tuple[float, float, fl
     if view_box is not None:
         numbers = _numbers(view_box, 4)
         if len(numbers) != 4 or numbers[2] <= 0 or numbers[3] <= 0:
-            raise SketchError(f"viewBox must be 'min-x min-y width height' with positive sizes, "
-                              f"got {view_box[:60]!r}")
+            raise SketchError(f"viewBox must be 'min-x min-y width height' with positive sizes, got {view_box[:60]!r}")
         return tuple(numbers)  # type: ignore[return-value]
     if root.get("width") is not None and root.get("height") is not None:
         w, h = _svg_length(root.get("width")), _svg_length(root.get("height"))
@@ -284,8 +297,11 @@ def _svg_style(element: dict) -> dict[str, str]:
 
 def _parse_transform(text: str) -> np.ndarray:
     """An SVG ``transform`` list as a 3×3 matrix (applied right to left, as in SVG)."""
-    matrix, position, arity = np.eye(3), 0, {"matrix": (6,), "translate": (1, 2), "scale": (1, 2),
-                                             "rotate": (1, 3), "skewX": (1,), "skewY": (1,)}
+    matrix, position, arity = (
+        np.eye(3),
+        0,
+        {"matrix": (6,), "translate": (1, 2), "scale": (1, 2), "rotate": (1, 3), "skewX": (1,), "skewY": (1,)},
+    )
     while text[position:].strip():
         match = _TRANSFORM_RE.match(text, position)
         if match is None:
@@ -293,8 +309,10 @@ def _parse_transform(text: str) -> np.ndarray:
         position = match.end()
         name, args = match.group(1), _numbers(match.group(2), 6)
         if len(args) not in arity[name]:
-            raise SketchError(f"SVG transform {name}() takes {' or '.join(map(str, arity[name]))} numbers, "
-                              f"got {len(args) if len(args) <= 6 else 'more'}")
+            raise SketchError(
+                f"SVG transform {name}() takes {' or '.join(map(str, arity[name]))} numbers, "
+                f"got {len(args) if len(args) <= 6 else 'more'}"
+            )
         step, angle = np.eye(3), math.radians(args[0])
         if name == "matrix":
             step[:2, :] = np.array(args).reshape(3, 2).T
@@ -314,6 +332,7 @@ def _parse_transform(text: str) -> np.ndarray:
 
 def _element_subpaths(element: dict, name: str, tolerance: float, budget: _Budget) -> list[np.ndarray]:
     """The closed subpaths of one shape element in its own user space, shape [M, 2] each."""
+
     def get(key: str) -> float:
         return _svg_length(element.get(key))
 
@@ -337,17 +356,23 @@ def _element_subpaths(element: dict, name: str, tolerance: float, budget: _Budge
             budget.take(4)
             return [np.array([[x, y], [x + w, y], [x + w, y + h], [x, y + h]])]
         arc = f"A {rx_v!r} {ry_v!r} 0 0 1"
-        d = (f"M {x + rx_v!r} {y!r} H {x + w - rx_v!r} {arc} {x + w!r} {y + ry_v!r} V {y + h - ry_v!r} {arc} "
-             f"{x + w - rx_v!r} {y + h!r} H {x + rx_v!r} {arc} {x!r} {y + h - ry_v!r} V {y + ry_v!r} {arc} "
-             f"{x + rx_v!r} {y!r} Z")
+        d = (
+            f"M {x + rx_v!r} {y!r} H {x + w - rx_v!r} {arc} {x + w!r} {y + ry_v!r} V {y + h - ry_v!r} {arc} "
+            f"{x + w - rx_v!r} {y + h!r} H {x + rx_v!r} {arc} {x!r} {y + h - ry_v!r} V {y + ry_v!r} {arc} "
+            f"{x + rx_v!r} {y!r} Z"
+        )
         return _parse_path(d, tolerance, budget, check_range=False)
     cx, cy = get("cx"), get("cy")
     rx_v, ry_v = (get("r"), get("r")) if name == "circle" else (get("rx"), get("ry"))
     if rx_v <= 0 or ry_v <= 0:
         return []
     arc = f"A {rx_v!r} {ry_v!r} 0 1 1"
-    return _parse_path(f"M {cx + rx_v!r} {cy!r} {arc} {cx - rx_v!r} {cy!r} {arc} {cx + rx_v!r} {cy!r} Z", tolerance,
-                       budget, check_range=False)
+    return _parse_path(
+        f"M {cx + rx_v!r} {cy!r} {arc} {cx - rx_v!r} {cy!r} {arc} {cx + rx_v!r} {cy!r} Z",
+        tolerance,
+        budget,
+        check_range=False,
+    )
 
 
 class _PathScanner:
@@ -370,7 +395,7 @@ class _PathScanner:
         self.at_end()
         match = _NUMBER_RE.match(self.text, self.position)
         if match is None:
-            raise SketchError(f"bad SVG path data at character {self.position}: {self.text[self.position:][:20]!r}")
+            raise SketchError(f"bad SVG path data at character {self.position}: {self.text[self.position :][:20]!r}")
         self.position = match.end()
         return _number(match.group()) if self.check_range else float(match.group())
 
@@ -424,14 +449,20 @@ def _parse_path(d: str, tolerance: float, budget: _Budget, check_range: bool = T
                 budget.take(1)
                 current.append(target)
             elif upper in "CS":
-                first = (2 * position - control if previous in "CS" else position) if upper == "S" else \
-                    origin + scanner.point()
+                first = (
+                    (2 * position - control if previous in "CS" else position)
+                    if upper == "S"
+                    else origin + scanner.point()
+                )
                 second, target = origin + scanner.point(), origin + scanner.point()
                 current.extend(_flatten_cubic(position, first, second, target, tolerance, budget))
                 control = second
             elif upper in "QT":
-                middle = (2 * position - control if previous in "QT" else position) if upper == "T" else \
-                    origin + scanner.point()
+                middle = (
+                    (2 * position - control if previous in "QT" else position)
+                    if upper == "T"
+                    else origin + scanner.point()
+                )
                 target = origin + scanner.point()
                 current.extend(_flatten_quadratic(position, middle, target, tolerance, budget))
                 control = middle

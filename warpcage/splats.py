@@ -108,8 +108,10 @@ def _frame_to_quat_wxyz(frame: np.ndarray) -> np.ndarray:
         m = r[rows]
         if k == 0:
             s = 2.0 * np.sqrt(np.maximum(1.0 + trace[rows], 0.0))
-            q[rows] = np.stack([0.25 * s, (m[:, 2, 1] - m[:, 1, 2]) / s, (m[:, 0, 2] - m[:, 2, 0]) / s,
-                                (m[:, 1, 0] - m[:, 0, 1]) / s], axis=1)
+            q[rows] = np.stack(
+                [0.25 * s, (m[:, 2, 1] - m[:, 1, 2]) / s, (m[:, 0, 2] - m[:, 2, 0]) / s, (m[:, 1, 0] - m[:, 0, 1]) / s],
+                axis=1,
+            )
             continue
         i, j, l = k - 1, k % 3, (k + 1) % 3
         s = 2.0 * np.sqrt(np.maximum(1.0 + m[:, i, i] - m[:, j, j] - m[:, l, l], 0.0))
@@ -143,8 +145,9 @@ def _orthogonal_to(u: np.ndarray, candidates: list[np.ndarray]) -> np.ndarray:
     return out
 
 
-def factor_linear_maps(quats: np.ndarray, log_scales: np.ndarray,
-                       jacobians: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def factor_linear_maps(
+    quats: np.ndarray, log_scales: np.ndarray, jacobians: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rotation and scales of Gaussians mapped by per-splat linear maps, without forming Σ' = J Σ Jᵀ.
 
     With R the rotation of the normalised rest quaternion and S = diag(scales), the mapped Gaussian is
@@ -184,8 +187,10 @@ def factor_linear_maps(quats: np.ndarray, log_scales: np.ndarray,
     jac = np.asarray(jacobians, dtype=np.float64)
     n = q.shape[0] if q.ndim == 2 else -1
     if q.shape != (n, 4) or ls.shape != (n, 3) or jac.shape != (n, 3, 3):
-        raise SplatDataError(f"factor_linear_maps needs quats (N, 4), log_scales (N, 3) and jacobians (N, 3, 3), "
-                             f"got {q.shape}, {ls.shape} and {jac.shape}")
+        raise SplatDataError(
+            f"factor_linear_maps needs quats (N, 4), log_scales (N, 3) and jacobians (N, 3, 3), "
+            f"got {q.shape}, {ls.shape} and {jac.shape}"
+        )
     for name, array in (("quats", q), ("log_scales", ls), ("jacobians", jac)):
         if not np.all(np.isfinite(array)):
             raise SplatDataError(f"{name} have non-finite values")

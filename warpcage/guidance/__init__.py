@@ -18,7 +18,7 @@ from .models import GuidanceModels, default_providers, describe_graph, load_mode
 from .pipeline import GuidanceSetup, prepare_guidance
 from .reference import PromptEmbeddings, ReferenceGenerator, ReferenceResult, reference_target
 from .schedule import NoiseSchedule
-from .sds import SDSLoss, ScoreDistillation, camera_pose
+from .sds import ScoreDistillation, SDSLoss, camera_pose
 
 __all__ = [
     "GuidanceModels",

@@ -78,8 +78,14 @@ def control_image(mask: np.ndarray, style: str) -> np.ndarray:
     return np.repeat(plane[..., None], 3, axis=2).astype(np.float32)
 
 
-def foreground_mask(image: np.ndarray, *, background: np.ndarray | None = None, low: float = 0.04,
-                    high: float = 0.12, alpha: np.ndarray | None = None) -> np.ndarray:
+def foreground_mask(
+    image: np.ndarray,
+    *,
+    background: np.ndarray | None = None,
+    low: float = 0.04,
+    high: float = 0.12,
+    alpha: np.ndarray | None = None,
+) -> np.ndarray:
     """Soft foreground of a generated image, (H, W) float32 in [0, 1].
 
     With ``alpha`` (an RGBA decoder), that is the mask. Otherwise the background colour b is ``background`` or

@@ -107,10 +107,16 @@ CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 ROLE_CONTRACTS: dict[str, tuple[tuple[str, ...], tuple[str, ...], tuple[str, ...]]] = {
     "vae_encoder": (("sample",), ("latent_parameters",), ()),
     "vae_decoder": (("latent_sample",), ("sample",), ()),
-    "unet": (("sample", "timestep", "encoder_hidden_states"), ("out_sample",),
-             ("text_embeds", "time_ids", "controlnet_cond", "conditioning_scale")),
-    "controlnet": (("sample", "timestep", "encoder_hidden_states", "controlnet_cond"), (),
-                   ("conditioning_scale", "text_embeds", "time_ids")),
+    "unet": (
+        ("sample", "timestep", "encoder_hidden_states"),
+        ("out_sample",),
+        ("text_embeds", "time_ids", "controlnet_cond", "conditioning_scale"),
+    ),
+    "controlnet": (
+        ("sample", "timestep", "encoder_hidden_states", "controlnet_cond"),
+        (),
+        ("conditioning_scale", "text_embeds", "time_ids"),
+    ),
     "image_encoder": (("pixel_values",), ("image_embeds",), ()),
     "camera_projection": (("clip_and_pose",), ("encoder_hidden_states",), ()),
     "text_encoder": (("input_ids",), (), ()),
@@ -332,10 +338,10 @@ def _tensor_specs(reader: _Reader, value: Any, where: str) -> dict[str, TensorSp
         if not isinstance(shape, list):
             reader.fail(f"{where}.{name}.shape must be a list of ints and strings, got {_short(shape)}")
         for dim in shape:
-            if isinstance(dim, bool) or not ((isinstance(dim, int) and 0 <= dim <= _MAX_INT)
-                                             or (isinstance(dim, str) and dim)):
-                reader.fail(f"{where}.{name}.shape has an invalid dim {_short(dim)} (use a non-negative int or "
-                            "a name)")
+            if isinstance(dim, bool) or not (
+                (isinstance(dim, int) and 0 <= dim <= _MAX_INT) or (isinstance(dim, str) and dim)
+            ):
+                reader.fail(f"{where}.{name}.shape has an invalid dim {_short(dim)} (use a non-negative int or a name)")
         dtype = reader.choice(reader.get(entry, "dtype", f"{where}.{name}"), f"{where}.{name}.dtype", DTYPES)
         specs[name] = TensorSpec(name, tuple(shape), dtype)
     return specs
@@ -359,8 +365,10 @@ def _graph_spec(reader: _Reader, directory: pathlib.Path, role: str, value: Any)
     if role not in ("unet",):  # the unet may also take ControlNet residuals; checked against the controlnet
         extra = [n for n in inputs if n not in required_in + optional_in]
         if extra:
-            reader.fail(f"{where}.inputs declares {', '.join(extra)}, which warpcage cannot feed to a {role} "
-                        f"(it feeds {', '.join(required_in + optional_in)})")
+            reader.fail(
+                f"{where}.inputs declares {', '.join(extra)}, which warpcage cannot feed to a {role} "
+                f"(it feeds {', '.join(required_in + optional_in)})"
+            )
     if not path.is_file():
         raise ModelError(f"graph file of role {role!r} (listed in {reader.path}) does not exist", path=path)
     return GraphSpec(role, path, inputs, outputs)
@@ -370,10 +378,12 @@ def _zero123_conditioning(reader: _Reader, value: Any) -> Zero123Conditioning:
     c = reader.obj(value, "conditioning")
     d = Zero123Conditioning()
     result = Zero123Conditioning(
-        camera_projection=reader.choice(c.get("camera_projection", d.camera_projection),
-                                        "conditioning.camera_projection", ("graph", "fused")),
-        image_size=reader.integer(c.get("image_size", d.image_size), "conditioning.image_size", 1,
-                                  LIMITS.max_image_side),
+        camera_projection=reader.choice(
+            c.get("camera_projection", d.camera_projection), "conditioning.camera_projection", ("graph", "fused")
+        ),
+        image_size=reader.integer(
+            c.get("image_size", d.image_size), "conditioning.image_size", 1, LIMITS.max_image_side
+        ),
         image_mean=reader.triple(c.get("image_mean", list(d.image_mean)), "conditioning.image_mean"),
         image_std=reader.triple(c.get("image_std", list(d.image_std)), "conditioning.image_std"),
         fov_degrees=reader.number(c.get("fov_degrees", d.fov_degrees), "conditioning.fov_degrees"),
@@ -391,8 +401,9 @@ def _controlnet_conditioning(reader: _Reader, directory: pathlib.Path, value: An
     c = reader.obj(value, "conditioning")
     d = ControlNetConditioning()
     controlnet = reader.choice(c.get("controlnet", d.controlnet), "conditioning.controlnet", ("fused", "separate"))
-    control_image = reader.choice(c.get("control_image", d.control_image), "conditioning.control_image",
-                                  ("mask", "inverted_mask", "outline"))
+    control_image = reader.choice(
+        c.get("control_image", d.control_image), "conditioning.control_image", ("mask", "inverted_mask", "outline")
+    )
     text = reader.obj(c.get("text", {}), "conditioning.text")
     embeddings = None
     if "embeddings" in text:
@@ -408,21 +419,27 @@ def _controlnet_conditioning(reader: _Reader, directory: pathlib.Path, value: An
         entry = reader.obj(entry, where)
         graph = reader.choice(reader.get(entry, "graph", where), f"{where}.graph", ("text_encoder", "text_encoder_2"))
         pooled = entry.get("pooled_output")
-        encoders.append(TextEncoderSpec(graph, reader.string(reader.get(entry, "hidden_output", where),
-                                                             f"{where}.hidden_output"),
-                                        None if pooled is None else reader.string(pooled, f"{where}.pooled_output")))
+        encoders.append(
+            TextEncoderSpec(
+                graph,
+                reader.string(reader.get(entry, "hidden_output", where), f"{where}.hidden_output"),
+                None if pooled is None else reader.string(pooled, f"{where}.pooled_output"),
+            )
+        )
     prompt_ids: tuple = ()
     negative_ids: tuple = ()
     if encoders:
-        prompt_ids = reader.token_ids(reader.get(text, "prompt_token_ids", "conditioning.text"),
-                                      "conditioning.text.prompt_token_ids")
+        prompt_ids = reader.token_ids(
+            reader.get(text, "prompt_token_ids", "conditioning.text"), "conditioning.text.prompt_token_ids"
+        )
         if "negative_token_ids" in text:
             negative_ids = reader.token_ids(text["negative_token_ids"], "conditioning.text.negative_token_ids")
     return ControlNetConditioning(controlnet, control_image, embeddings, tuple(encoders), prompt_ids, negative_ids)
 
 
-def _check_channels(reader: _Reader, graphs: dict[str, GraphSpec], kind: str, latent: LatentSpec,
-                    resolution: tuple[int, int]) -> None:
+def _check_channels(
+    reader: _Reader, graphs: dict[str, GraphSpec], kind: str, latent: LatentSpec, resolution: tuple[int, int]
+) -> None:
     """Cross-check fixed channel and spatial dims of the declared shapes against the latent description."""
     c = latent.channels
     latent_resolution = (resolution[0] // latent.downsampling, resolution[1] // latent.downsampling)
@@ -443,22 +460,29 @@ def _check_channels(reader: _Reader, graphs: dict[str, GraphSpec], kind: str, la
         ("unet", "out_sample", "outputs", (c,)),
     ]
     spatial = [("vae_encoder", "sample", "inputs", resolution), ("vae_decoder", "sample", "outputs", resolution)]
-    spatial += [(role, tensor, side, latent_resolution) for role, tensor, side, _ in checks
-                if (role, tensor) not in (("vae_encoder", "sample"), ("vae_decoder", "sample"))]
+    spatial += [
+        (role, tensor, side, latent_resolution)
+        for role, tensor, side, _ in checks
+        if (role, tensor) not in (("vae_encoder", "sample"), ("vae_decoder", "sample"))
+    ]
     for role, tensor, side, size in spatial:
         shape = getattr(graphs[role], side)[tensor].shape
         for axis, want in ((2, size[0]), (3, size[1])):
             if len(shape) == 4 and isinstance(shape[axis], int) and shape[axis] != want:
-                reader.fail(f"graphs.{role}.{side}.{tensor} has size {shape[axis]} on axis {axis}, but resolution "
-                            f"{list(resolution)} / downsampling {latent.downsampling} needs {want}")
+                reader.fail(
+                    f"graphs.{role}.{side}.{tensor} has size {shape[axis]} on axis {axis}, but resolution "
+                    f"{list(resolution)} / downsampling {latent.downsampling} needs {want}"
+                )
     for role, tensor, side, allowed in checks:
         spec = getattr(graphs[role], side)[tensor]
         if len(spec.shape) != 4:
             reader.fail(f"graphs.{role}.{side}.{tensor} must be 4-D [B, C, H, W], got shape {list(spec.shape)}")
         value = dim(role, tensor, side, 1)
         if value is not None and value not in allowed:
-            reader.fail(f"graphs.{role}.{side}.{tensor} has {value} channels, expected "
-                        f"{' or '.join(map(str, allowed))} (latent channels {c}, kind {kind})")
+            reader.fail(
+                f"graphs.{role}.{side}.{tensor} has {value} channels, expected "
+                f"{' or '.join(map(str, allowed))} (latent channels {c}, kind {kind})"
+            )
 
 
 def load_manifest(model_dir: str | os.PathLike) -> ModelManifest:
@@ -491,9 +515,11 @@ def load_manifest(model_dir: str | os.PathLike) -> ModelManifest:
     check_limit(resolution[0] * resolution[1], "max_image_pixels", "resolution pixels (H x W)", path=path)
 
     lat = reader.obj(reader.get(data, "latent", "the manifest"), "latent")
-    latent = LatentSpec(reader.integer(reader.get(lat, "channels", "latent"), "latent.channels", 1, 4096),
-                        reader.integer(reader.get(lat, "downsampling", "latent"), "latent.downsampling", 1),
-                        reader.number(reader.get(lat, "scaling_factor", "latent"), "latent.scaling_factor"))
+    latent = LatentSpec(
+        reader.integer(reader.get(lat, "channels", "latent"), "latent.channels", 1, 4096),
+        reader.integer(reader.get(lat, "downsampling", "latent"), "latent.downsampling", 1),
+        reader.number(reader.get(lat, "scaling_factor", "latent"), "latent.scaling_factor"),
+    )
     if latent.scaling_factor <= 0:
         reader.fail(f"latent.scaling_factor must be positive, got {latent.scaling_factor}")
     if resolution[0] % latent.downsampling or resolution[1] % latent.downsampling:
@@ -503,22 +529,26 @@ def load_manifest(model_dir: str | os.PathLike) -> ModelManifest:
     defaults = _SCHEDULE_DEFAULTS
     try:
         schedule = NoiseSchedule(
-            num_train_timesteps=reader.integer(reader.get(sch, "num_train_timesteps", "schedule"),
-                                               "schedule.num_train_timesteps", 2, 2**62),
+            num_train_timesteps=reader.integer(
+                reader.get(sch, "num_train_timesteps", "schedule"), "schedule.num_train_timesteps", 2, 2**62
+            ),
             beta_start=reader.number(reader.get(sch, "beta_start", "schedule"), "schedule.beta_start"),
             beta_end=reader.number(reader.get(sch, "beta_end", "schedule"), "schedule.beta_end"),
-            beta_schedule=reader.choice(reader.get(sch, "beta_schedule", "schedule"), "schedule.beta_schedule",
-                                        BETA_SCHEDULES),
+            beta_schedule=reader.choice(
+                reader.get(sch, "beta_schedule", "schedule"), "schedule.beta_schedule", BETA_SCHEDULES
+            ),
             steps_offset=reader.integer(sch.get("steps_offset", defaults["steps_offset"]), "schedule.steps_offset", 0),
-            set_alpha_to_one=reader.boolean(sch.get("set_alpha_to_one", defaults["set_alpha_to_one"]),
-                                            "schedule.set_alpha_to_one"),
+            set_alpha_to_one=reader.boolean(
+                sch.get("set_alpha_to_one", defaults["set_alpha_to_one"]), "schedule.set_alpha_to_one"
+            ),
         )
     except WarpcageError as exc:
         if exc.path is None:
             raise type(exc)(f"schedule: {exc.reason}", path=path) from None
         raise
-    prediction_type = reader.choice(reader.get(data, "prediction_type", "the manifest"), "prediction_type",
-                                    PREDICTION_TYPES)
+    prediction_type = reader.choice(
+        reader.get(data, "prediction_type", "the manifest"), "prediction_type", PREDICTION_TYPES
+    )
 
     graphs_obj = reader.obj(reader.get(data, "graphs", "the manifest"), "graphs")
     graphs = {role: _graph_spec(reader, directory, role, value) for role, value in graphs_obj.items()}
@@ -540,8 +570,10 @@ def load_manifest(model_dir: str | os.PathLike) -> ModelManifest:
         for encoder in conditioning.text_encoders:
             for name in (encoder.hidden_output, encoder.pooled_output):
                 if name is not None and name not in graphs[encoder.graph].outputs:
-                    reader.fail(f"conditioning.text uses output {name!r} of graphs.{encoder.graph}, "
-                                "which its outputs do not declare")
+                    reader.fail(
+                        f"conditioning.text uses output {name!r} of graphs.{encoder.graph}, "
+                        "which its outputs do not declare"
+                    )
     _check_channels(reader, graphs, kind, latent, resolution)
     _check_unet_inputs(reader, graphs, kind, conditioning)
     return ModelManifest(path, directory, kind, resolution, latent, schedule, prediction_type, graphs, conditioning)
@@ -558,8 +590,9 @@ def _check_unet_inputs(reader: _Reader, graphs: dict[str, GraphSpec], kind: str,
             reader.fail("graphs.controlnet.outputs must declare the residual outputs fed to the unet")
         missing = [name for name in residuals if name not in unet.inputs]
         if missing:
-            reader.fail(f"controlnet output(s) {', '.join(missing)} are not inputs of the unet "
-                        "(residuals are passed by name)")
+            reader.fail(
+                f"controlnet output(s) {', '.join(missing)} are not inputs of the unet (residuals are passed by name)"
+            )
         if "controlnet_cond" in unet.inputs:
             reader.fail("graphs.unet takes controlnet_cond but conditioning.controlnet is 'separate'")
     elif kind == "controlnet_img2img" and "controlnet_cond" not in unet.inputs:

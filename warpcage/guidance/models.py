@@ -46,12 +46,18 @@ def _check_tensor(spec: TensorSpec, actual, path, side: str) -> None:
     if shape is None:
         return  # the graph does not say: nothing to compare
     if len(shape) != len(spec.shape):
-        raise ModelError(f"{side} {spec.name!r} has rank {len(shape)} (shape {shape}), the manifest says rank "
-                         f"{len(spec.shape)} (shape {list(spec.shape)})", path=path)
+        raise ModelError(
+            f"{side} {spec.name!r} has rank {len(shape)} (shape {shape}), the manifest says rank "
+            f"{len(spec.shape)} (shape {list(spec.shape)})",
+            path=path,
+        )
     for axis, (got, want) in enumerate(zip(shape, spec.shape)):
         if isinstance(got, int) and isinstance(want, int) and got != want:
-            raise ModelError(f"{side} {spec.name!r} has size {got} on axis {axis} (shape {shape}), the manifest "
-                             f"says {want} (shape {list(spec.shape)})", path=path)
+            raise ModelError(
+                f"{side} {spec.name!r} has size {got} on axis {axis} (shape {shape}), the manifest "
+                f"says {want} (shape {list(spec.shape)})",
+                path=path,
+            )
 
 
 def describe_graph(path: str | os.PathLike, file: str | None = None) -> dict:
@@ -79,8 +85,11 @@ def describe_graph(path: str | os.PathLike, file: str | None = None) -> dict:
             out[v.name] = {"shape": shape, "dtype": _ORT_TYPES.get(v.type, v.type)}
         return out
 
-    return {"file": os.fspath(file if file is not None else path), "inputs": entries(session.get_inputs()),
-            "outputs": entries(session.get_outputs())}
+    return {
+        "file": os.fspath(file if file is not None else path),
+        "inputs": entries(session.get_inputs()),
+        "outputs": entries(session.get_outputs()),
+    }
 
 
 def open_session(spec: GraphSpec, providers: Sequence[str] | None = None):
@@ -97,8 +106,9 @@ def open_session(spec: GraphSpec, providers: Sequence[str] | None = None):
     options = ort.SessionOptions()
     options.log_severity_level = 3
     try:
-        session = ort.InferenceSession(os.fspath(spec.path), sess_options=options,
-                                       providers=list(providers or default_providers()))
+        session = ort.InferenceSession(
+            os.fspath(spec.path), sess_options=options, providers=list(providers or default_providers())
+        )
     except Exception as exc:  # onnxruntime raises its own (pybind) exception types
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ModelError(f"onnxruntime cannot load the {spec.role} graph: {message}", path=spec.path) from None
@@ -106,17 +116,23 @@ def open_session(spec: GraphSpec, providers: Sequence[str] | None = None):
     actual_outputs = {o.name: o for o in session.get_outputs()}
     for name, tensor in spec.inputs.items():
         if name not in actual_inputs:
-            raise ModelError(f"the manifest declares input {name!r} but the graph's inputs are "
-                             f"{sorted(actual_inputs)}", path=spec.path)
+            raise ModelError(
+                f"the manifest declares input {name!r} but the graph's inputs are {sorted(actual_inputs)}",
+                path=spec.path,
+            )
         _check_tensor(tensor, actual_inputs[name], spec.path, "input")
     undeclared = sorted(set(actual_inputs) - set(spec.inputs))
     if undeclared:
-        raise ModelError(f"graph input(s) {undeclared} are not declared in the manifest (warpcage could not feed "
-                         "them)", path=spec.path)
+        raise ModelError(
+            f"graph input(s) {undeclared} are not declared in the manifest (warpcage could not feed them)",
+            path=spec.path,
+        )
     for name, tensor in spec.outputs.items():
         if name not in actual_outputs:
-            raise ModelError(f"the manifest declares output {name!r} but the graph's outputs are "
-                             f"{sorted(actual_outputs)}", path=spec.path)
+            raise ModelError(
+                f"the manifest declares output {name!r} but the graph's outputs are {sorted(actual_outputs)}",
+                path=spec.path,
+            )
         _check_tensor(tensor, actual_outputs[name], spec.path, "output")
     return session
 
@@ -146,8 +162,9 @@ class GuidanceModels:
         return role in self.sessions
 
     # ------------------------------------------------------------------------------------------ raw run
-    def run(self, role: str, feeds: dict[str, np.ndarray],
-            outputs: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+    def run(
+        self, role: str, feeds: dict[str, np.ndarray], outputs: Sequence[str] | None = None
+    ) -> dict[str, np.ndarray]:
         """Run one graph.
 
         Feeds are cast to the declared dtypes. If the graph's batch axis (axis 0 of its first declared input)
@@ -168,8 +185,10 @@ class GuidanceModels:
         missing = [name for name in spec.inputs if name not in feeds]
         if missing:
             raise ModelError(f"internal: no value fed for input(s) {missing}", path=spec.path)
-        cast = {name: np.ascontiguousarray(np.asarray(feeds[name]).astype(spec.inputs[name].dtype, copy=False))
-                for name in spec.inputs}
+        cast = {
+            name: np.ascontiguousarray(np.asarray(feeds[name]).astype(spec.inputs[name].dtype, copy=False))
+            for name in spec.inputs
+        }
         first = next((spec.inputs[n] for n in _BATCH_INPUTS if n in spec.inputs), next(iter(spec.inputs.values())))
         batch = cast[first.name].shape[0] if cast[first.name].ndim else 1
         fixed = first.shape[0] if first.shape and isinstance(first.shape[0], int) else None
@@ -181,7 +200,7 @@ class GuidanceModels:
             part = {}
             for name, array in cast.items():
                 split = chunk != batch and array.ndim and array.shape[0] == batch
-                part[name] = array[start:start + chunk] if split else array
+                part[name] = array[start : start + chunk] if split else array
             began = time.perf_counter()
             try:
                 values = session.run(names, part)
@@ -218,8 +237,10 @@ class GuidanceModels:
         params = self.run("vae_encoder", {"sample": sample}, ["latent_parameters"])["latent_parameters"]
         c = self.manifest.latent.channels
         if params.shape[1] not in (c, 2 * c):
-            raise ModelError(f"latent_parameters has {params.shape[1]} channels, expected {c} or {2 * c}",
-                             path=self.manifest.graphs["vae_encoder"].path)
+            raise ModelError(
+                f"latent_parameters has {params.shape[1]} channels, expected {c} or {2 * c}",
+                path=self.manifest.graphs["vae_encoder"].path,
+            )
         return params[:, :c]
 
     def decode(self, latents: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
@@ -249,8 +270,9 @@ class GuidanceModels:
             return t.reshape(()) if t.size == 1 else t
         return t.reshape(-1)
 
-    def unet(self, sample: np.ndarray, timesteps: np.ndarray, encoder_hidden_states: np.ndarray,
-             **extra: np.ndarray) -> np.ndarray:
+    def unet(
+        self, sample: np.ndarray, timesteps: np.ndarray, encoder_hidden_states: np.ndarray, **extra: np.ndarray
+    ) -> np.ndarray:
         """One UNet evaluation.
 
         Args:
@@ -265,8 +287,9 @@ class GuidanceModels:
         """
         return self._denoiser("unet", sample, timesteps, encoder_hidden_states, extra)["out_sample"]
 
-    def controlnet(self, sample: np.ndarray, timesteps: np.ndarray, encoder_hidden_states: np.ndarray,
-                   **extra: np.ndarray) -> dict[str, np.ndarray]:
+    def controlnet(
+        self, sample: np.ndarray, timesteps: np.ndarray, encoder_hidden_states: np.ndarray, **extra: np.ndarray
+    ) -> dict[str, np.ndarray]:
         """A separate ControlNet evaluation; returns its residual outputs by name (fed to :meth:`unet`)."""
         return self._denoiser("controlnet", sample, timesteps, encoder_hidden_states, extra)
 
@@ -275,17 +298,25 @@ class GuidanceModels:
         t = np.asarray(timesteps).reshape(-1)
         if len(spec.inputs["timestep"].shape) == 0 and len(np.unique(t)) > 1:
             # a scalar timestep input: evaluate each sample on its own
-            parts = [self._denoiser(role, sample[i:i + 1], t[i:i + 1], hidden[i:i + 1],
-                                    {k: (v[i:i + 1] if np.ndim(v) and np.shape(v)[0] == len(t) else v)
-                                     for k, v in extra.items()}) for i in range(len(t))]
+            parts = [
+                self._denoiser(
+                    role,
+                    sample[i : i + 1],
+                    t[i : i + 1],
+                    hidden[i : i + 1],
+                    {k: (v[i : i + 1] if np.ndim(v) and np.shape(v)[0] == len(t) else v) for k, v in extra.items()},
+                )
+                for i in range(len(t))
+            ]
             return {k: np.concatenate([p[k] for p in parts], axis=0) for k in parts[0]}
         feeds = {"sample": sample, "timestep": self.timestep_feed(role, t), "encoder_hidden_states": hidden}
         for name in spec.inputs:
             if name in feeds:
                 continue
             if name not in extra:
-                raise ModelError(f"the {role} graph needs input {name!r}, which this pipeline does not provide",
-                                 path=spec.path)
+                raise ModelError(
+                    f"the {role} graph needs input {name!r}, which this pipeline does not provide", path=spec.path
+                )
             feeds[name] = extra[name]
         return self.run(role, feeds)
 

@@ -80,8 +80,7 @@ class _Graph:
         return name
 
     def _type(self, dtype: str):
-        return {"float32": self.T.FLOAT, "float16": self.T.FLOAT16, "int64": self.T.INT64,
-                "int32": self.T.INT32}[dtype]
+        return {"float32": self.T.FLOAT, "float16": self.T.FLOAT16, "int64": self.T.INT64, "int32": self.T.INT32}[dtype]
 
     def save(self, path: pathlib.Path) -> None:
         graph = self.helper.make_graph(self.nodes, path.stem, self.inputs, self.outputs, self.inits)
@@ -93,8 +92,9 @@ class _Graph:
 
     def touch(self, value: str, into: str) -> str:
         """``into`` + 0·sum(value): keeps an otherwise unused input in the computation."""
-        zero = self.op("Mul", [self.op("ReduceSum", [self.op("Cast", [value], to=self.T.FLOAT)], keepdims=0),
-                               self.const(0.0)])
+        zero = self.op(
+            "Mul", [self.op("ReduceSum", [self.op("Cast", [value], to=self.T.FLOAT)], keepdims=0), self.const(0.0)]
+        )
         return self.op("Add", [into, zero])
 
 
@@ -110,8 +110,11 @@ def _vae(directory: pathlib.Path, c: int, f: int, res: tuple[int, int]) -> dict:
     pooled = enc.op("AveragePool", [x], kernel_shape=[f, f], strides=[f, f])
     weight = np.zeros((2 * c, 3, 1, 1))
     weight[:c, :, 0, 0] = a
-    enc.output(enc.op("Conv", [pooled, enc.const(weight), enc.const(np.zeros(2 * c))]), "latent_parameters",
-               ["batch", 2 * c, h // f, w // f])
+    enc.output(
+        enc.op("Conv", [pooled, enc.const(weight), enc.const(np.zeros(2 * c))]),
+        "latent_parameters",
+        ["batch", 2 * c, h // f, w // f],
+    )
     enc.save(directory / "vae_encoder" / "model.onnx")
     dec = _Graph()
     z = dec.input("latent_sample", ["batch", c, h // f, w // f])
@@ -120,16 +123,22 @@ def _vae(directory: pathlib.Path, c: int, f: int, res: tuple[int, int]) -> dict:
     dec.output(up, "sample", ["batch", 3, h, w])
     dec.save(directory / "vae_decoder" / "model.onnx")
     return {
-        "vae_encoder": {"file": "vae_encoder/model.onnx", "inputs": {"sample": _spec(["batch", 3, h, w])},
-                        "outputs": {"latent_parameters": _spec(["batch", 2 * c, h // f, w // f])}},
-        "vae_decoder": {"file": "vae_decoder/model.onnx",
-                        "inputs": {"latent_sample": _spec(["batch", c, h // f, w // f])},
-                        "outputs": {"sample": _spec(["batch", 3, h, w])}},
+        "vae_encoder": {
+            "file": "vae_encoder/model.onnx",
+            "inputs": {"sample": _spec(["batch", 3, h, w])},
+            "outputs": {"latent_parameters": _spec(["batch", 2 * c, h // f, w // f])},
+        },
+        "vae_decoder": {
+            "file": "vae_decoder/model.onnx",
+            "inputs": {"latent_sample": _spec(["batch", c, h // f, w // f])},
+            "outputs": {"sample": _spec(["batch", 3, h, w])},
+        },
     }
 
 
-def _prediction(g: _Graph, z: str, x0: str, timestep: str, timestep_dtype: str, schedule: NoiseSchedule,
-                prediction_type: str) -> str:
+def _prediction(
+    g: _Graph, z: str, x0: str, timestep: str, timestep_dtype: str, schedule: NoiseSchedule, prediction_type: str
+) -> str:
     """The model output that corresponds to clean estimate ``x0`` at (z, t)."""
     t = timestep if timestep_dtype == "int64" else g.op("Cast", [timestep], to=g.T.INT64)
     shape = g.const([-1, 1, 1, 1], np.int64)
@@ -208,8 +217,9 @@ def write_oracle_model(
         hidden = unet.input("encoder_hidden_states", ["batch", 1, d])
         unet_inputs.update(sample=_spec(["batch", 2 * c, lh, lw]), encoder_hidden_states=_spec(["batch", 1, d]))
         z = unet.op("Slice", [sample, unet.const([0], np.int64), unet.const([c], np.int64), unet.const([1], np.int64)])
-        ref = unet.op("Slice", [sample, unet.const([c], np.int64), unet.const([2 * c], np.int64),
-                                unet.const([1], np.int64)])
+        ref = unet.op(
+            "Slice", [sample, unet.const([c], np.int64), unet.const([2 * c], np.int64), unet.const([1], np.int64)]
+        )
         k = unet.op("Sign", [unet.op("ReduceMax", [unet.op("Abs", [hidden])], axes=[1, 2], keepdims=0)])
         k = unet.op("Reshape", [k, unet.const([-1, 1, 1, 1], np.int64)])
         clean = np.zeros((1, c, 1, 1))
@@ -221,19 +231,29 @@ def write_oracle_model(
         pix = enc.input("pixel_values", ["batch", 3, image_size, image_size])
         mean = enc.op("Flatten", [enc.op("GlobalAveragePool", [pix])], axis=1)
         proj = np.random.default_rng(7).normal(size=(3, embed_dim))
-        enc.output(enc.op("Add", [enc.op("MatMul", [mean, enc.const(proj)]), enc.const(np.full(embed_dim, 0.1))]),
-                   "image_embeds", ["batch", embed_dim])
+        enc.output(
+            enc.op("Add", [enc.op("MatMul", [mean, enc.const(proj)]), enc.const(np.full(embed_dim, 0.1))]),
+            "image_embeds",
+            ["batch", embed_dim],
+        )
         enc.save(root / "image_encoder" / "model.onnx")
         cam = _Graph()
-        cam.output(cam.op("MatMul", [cam.input("clip_and_pose", ["batch", 1, d]), cam.const(np.eye(d))]),
-                   "encoder_hidden_states", ["batch", 1, d])
+        cam.output(
+            cam.op("MatMul", [cam.input("clip_and_pose", ["batch", 1, d]), cam.const(np.eye(d))]),
+            "encoder_hidden_states",
+            ["batch", 1, d],
+        )
         cam.save(root / "camera_projection" / "model.onnx")
-        graphs["image_encoder"] = {"file": "image_encoder/model.onnx",
-                                   "inputs": {"pixel_values": _spec(["batch", 3, image_size, image_size])},
-                                   "outputs": {"image_embeds": _spec(["batch", embed_dim])}}
-        graphs["camera_projection"] = {"file": "camera_projection/model.onnx",
-                                       "inputs": {"clip_and_pose": _spec(["batch", 1, d])},
-                                       "outputs": {"encoder_hidden_states": _spec(["batch", 1, d])}}
+        graphs["image_encoder"] = {
+            "file": "image_encoder/model.onnx",
+            "inputs": {"pixel_values": _spec(["batch", 3, image_size, image_size])},
+            "outputs": {"image_embeds": _spec(["batch", embed_dim])},
+        }
+        graphs["camera_projection"] = {
+            "file": "camera_projection/model.onnx",
+            "inputs": {"clip_and_pose": _spec(["batch", 1, d])},
+            "outputs": {"encoder_hidden_states": _spec(["batch", 1, d])},
+        }
         conditioning = {"camera_projection": "graph", "image_size": image_size, "fov_degrees": 49.1}
     elif kind == "controlnet_img2img":
         sample = unet.input("sample", ["batch", c, lh, lw])
@@ -247,8 +267,9 @@ def write_oracle_model(
             cond = unet.input("controlnet_cond", ["batch", 3, h, w])
             scale = unet.input("conditioning_scale", [], "float32")
             unet_inputs.update(controlnet_cond=_spec(["batch", 3, h, w]), conditioning_scale=_spec([]))
-            first = unet.op("Slice", [cond, unet.const([0], np.int64), unet.const([1], np.int64),
-                                      unet.const([1], np.int64)])
+            first = unet.op(
+                "Slice", [cond, unet.const([0], np.int64), unet.const([1], np.int64), unet.const([1], np.int64)]
+            )
             m = unet.op("Mul", [unet.op("AveragePool", [first], kernel_shape=[f, f], strides=[f, f]), scale])
         else:
             m = unet.input("mid_block_res_sample", ["batch", 1, lh, lw])
@@ -266,10 +287,14 @@ def write_oracle_model(
             cn.save(root / "controlnet" / "model.onnx")
             graphs["controlnet"] = {
                 "file": "controlnet/model.onnx",
-                "inputs": {"sample": _spec(["batch", c, lh, lw]), "timestep": _spec(["batch"], timestep_dtype),
-                           "encoder_hidden_states": _spec(["batch", 4, embed_dim]),
-                           "controlnet_cond": _spec(["batch", 3, h, w])},
-                "outputs": {"mid_block_res_sample": _spec(["batch", 1, lh, lw])}}
+                "inputs": {
+                    "sample": _spec(["batch", c, lh, lw]),
+                    "timestep": _spec(["batch"], timestep_dtype),
+                    "encoder_hidden_states": _spec(["batch", 4, embed_dim]),
+                    "controlnet_cond": _spec(["batch", 3, h, w]),
+                },
+                "outputs": {"mid_block_res_sample": _spec(["batch", 1, lh, lw])},
+            }
         x0 = unet.op("Add", [unet.const(base), unet.op("Mul", [m, unet.const(gain)])])
         x0 = unet.touch(hidden, x0)
         if added_conditions:
@@ -287,15 +312,25 @@ def write_oracle_model(
         else:
             te = _Graph()
             ids = te.input("input_ids", ["batch", 4], "int64")
-            scaled = te.op("Mul", [te.op("Unsqueeze", [te.op("Cast", [ids], to=te.T.FLOAT), te.const([2], np.int64)]),
-                                   te.const(np.linspace(0.5, 1.5, embed_dim) / 1000.0)])
+            scaled = te.op(
+                "Mul",
+                [
+                    te.op("Unsqueeze", [te.op("Cast", [ids], to=te.T.FLOAT), te.const([2], np.int64)]),
+                    te.const(np.linspace(0.5, 1.5, embed_dim) / 1000.0),
+                ],
+            )
             te.output(scaled, "last_hidden_state", ["batch", 4, embed_dim])
             te.save(root / "text_encoder" / "model.onnx")
-            graphs["text_encoder"] = {"file": "text_encoder/model.onnx",
-                                      "inputs": {"input_ids": _spec(["batch", 4], "int64")},
-                                      "outputs": {"last_hidden_state": _spec(["batch", 4, embed_dim])}}
-            text_spec = {"encoders": [{"graph": "text_encoder", "hidden_output": "last_hidden_state"}],
-                         "prompt_token_ids": [[49406, 320, 1929, 49407]], "negative_token_ids": [[0, 0, 0, 0]]}
+            graphs["text_encoder"] = {
+                "file": "text_encoder/model.onnx",
+                "inputs": {"input_ids": _spec(["batch", 4], "int64")},
+                "outputs": {"last_hidden_state": _spec(["batch", 4, embed_dim])},
+            }
+            text_spec = {
+                "encoders": [{"graph": "text_encoder", "hidden_output": "last_hidden_state"}],
+                "prompt_token_ids": [[49406, 320, 1929, 49407]],
+                "negative_token_ids": [[0, 0, 0, 0]],
+            }
         conditioning = {"controlnet": controlnet, "control_image": "mask", "text": text_spec}
     else:
         raise ModelError(f"kind must be 'zero123' or 'controlnet_img2img', got {kind!r}")
@@ -303,16 +338,24 @@ def write_oracle_model(
     unet.output(out, "out_sample", ["batch", c, lh, lw])
     unet.inputs.sort(key=lambda info: info.name)
     unet.save(root / "unet" / "model.onnx")
-    graphs["unet"] = {"file": "unet/model.onnx", "inputs": unet_inputs,
-                      "outputs": {"out_sample": _spec(["batch", c, lh, lw])}}
+    graphs["unet"] = {
+        "file": "unet/model.onnx",
+        "inputs": unet_inputs,
+        "outputs": {"out_sample": _spec(["batch", c, lh, lw])},
+    }
     manifest = {
         "format": MANIFEST_FORMAT,
         "kind": kind,
         "resolution": [h, w],
         "latent": {"channels": c, "downsampling": f, "scaling_factor": scaling_factor},
-        "schedule": {"num_train_timesteps": schedule.num_train_timesteps, "beta_start": schedule.beta_start,
-                     "beta_end": schedule.beta_end, "beta_schedule": schedule.beta_schedule,
-                     "steps_offset": schedule.steps_offset, "set_alpha_to_one": schedule.set_alpha_to_one},
+        "schedule": {
+            "num_train_timesteps": schedule.num_train_timesteps,
+            "beta_start": schedule.beta_start,
+            "beta_end": schedule.beta_end,
+            "beta_schedule": schedule.beta_schedule,
+            "steps_offset": schedule.steps_offset,
+            "set_alpha_to_one": schedule.set_alpha_to_one,
+        },
         "prediction_type": prediction_type,
         "graphs": graphs,
         "conditioning": conditioning,

@@ -17,9 +17,9 @@ from ..camera import Camera
 from ..errors import SketchError
 from ..rasterize import render
 from ..splats import GaussianSplats
-from .reference import ReferenceGenerator, ReferenceResult
-from .sds import SDSLoss, ScoreDistillation
 from ..types import CageLike, Devicelike
+from .reference import ReferenceGenerator, ReferenceResult
+from .sds import ScoreDistillation, SDSLoss
 
 __all__ = ["GuidanceSetup", "prepare_guidance"]
 
@@ -42,10 +42,20 @@ class GuidanceSetup:
     messages: list[str]
 
 
-def prepare_guidance(splats: GaussianSplats, cage: CageLike, camera: Camera, sketch: np.ndarray, *,
-                     reference_model: str | os.PathLike | None = None, sds_model: str | os.PathLike | None = None,
-                     sds_views: int = 4, sds_weight: float = 10000.0, iterations: int = 2000, seed: int = 0,
-                     device: Devicelike = None) -> GuidanceSetup:
+def prepare_guidance(
+    splats: GaussianSplats,
+    cage: CageLike,
+    camera: Camera,
+    sketch: np.ndarray,
+    *,
+    reference_model: str | os.PathLike | None = None,
+    sds_model: str | os.PathLike | None = None,
+    sds_views: int = 4,
+    sds_weight: float = 10000.0,
+    iterations: int = 2000,
+    seed: int = 0,
+    device: Devicelike = None,
+) -> GuidanceSetup:
     """Build the target silhouette and the score-distillation hook of a sketch-guided deformation.
 
     Args:
@@ -83,9 +93,18 @@ def prepare_guidance(splats: GaussianSplats, cage: CageLike, camera: Camera, ske
     if sds_model is not None:
         vertices = np.asarray(cage.vertices, dtype=np.float64)
         center = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
-        sd = ScoreDistillation(sds_model, reference_image=reference.image, reference_camera=camera, center=center,
-                               views_per_iteration=sds_views, total_iterations=iterations, seed=seed)
+        sd = ScoreDistillation(
+            sds_model,
+            reference_image=reference.image,
+            reference_camera=camera,
+            center=center,
+            views_per_iteration=sds_views,
+            total_iterations=iterations,
+            seed=seed,
+        )
         extra_loss = SDSLoss(sd, weight=sds_weight, seed=seed)
-        messages.append(f"score distillation with {sd.manifest.directory.name}: {sds_views} views per iteration "
-                        f"at {extra_loss.image_size[1]}x{extra_loss.image_size[0]}, weight {sds_weight:g}")
+        messages.append(
+            f"score distillation with {sd.manifest.directory.name}: {sds_views} views per iteration "
+            f"at {extra_loss.image_size[1]}x{extra_loss.image_size[0]}, weight {sds_weight:g}"
+        )
     return GuidanceSetup(reference.silhouette, reference, extra_loss, messages)

@@ -62,8 +62,11 @@ class PromptEmbeddings:
             if not np.all(np.isfinite(value)):
                 raise ModelError(f"{name} has non-finite values")
             object.__setattr__(self, name, value.reshape(like) if like is not None else value)
-        if self.negative_pooled is not None and self.pooled is not None \
-                and self.negative_pooled.shape != self.pooled.shape:
+        if (
+            self.negative_pooled is not None
+            and self.pooled is not None
+            and self.negative_pooled.shape != self.pooled.shape
+        ):
             raise ModelError(f"negative_pooled has shape {self.negative_pooled.shape}, pooled {self.pooled.shape}")
 
     @classmethod
@@ -78,8 +81,12 @@ class PromptEmbeddings:
         if "prompt_embeds" not in arrays:
             raise ModelError(f"prompt embeddings file has no 'prompt_embeds' (keys: {sorted(arrays)})", path=path)
         try:
-            return cls(arrays["prompt_embeds"], arrays.get("pooled_prompt_embeds"),
-                       arrays.get("negative_prompt_embeds"), arrays.get("negative_pooled_prompt_embeds"))
+            return cls(
+                arrays["prompt_embeds"],
+                arrays.get("pooled_prompt_embeds"),
+                arrays.get("negative_prompt_embeds"),
+                arrays.get("negative_pooled_prompt_embeds"),
+            )
         except ModelError as exc:
             raise ModelError(exc.reason, path=path) from None
 
@@ -129,14 +136,26 @@ class ReferenceGenerator:
         models: Already loaded :class:`GuidanceModels` (instead of ``model_dir``).
     """
 
-    def __init__(self, model_dir: str | os.PathLike | None = None, *, steps: int = 30, strength: float = 0.75,
-                 guidance_scale: float = 7.5, controlnet_scale: float = 1.0, eta: float = 0.0, seed: int = 0,
-                 providers: Sequence[str] | None = None, models: GuidanceModels | None = None):
+    def __init__(
+        self,
+        model_dir: str | os.PathLike | None = None,
+        *,
+        steps: int = 30,
+        strength: float = 0.75,
+        guidance_scale: float = 7.5,
+        controlnet_scale: float = 1.0,
+        eta: float = 0.0,
+        seed: int = 0,
+        providers: Sequence[str] | None = None,
+        models: GuidanceModels | None = None,
+    ):
         if models is None and model_dir is not None:
             models = load_models(model_dir, providers=providers)
         if models is not None and models.manifest.kind != "controlnet_img2img":
-            raise ModelError(f"a reference model must be of kind 'controlnet_img2img', this one is "
-                             f"{models.manifest.kind!r}", path=models.manifest.path)
+            raise ModelError(
+                f"a reference model must be of kind 'controlnet_img2img', this one is {models.manifest.kind!r}",
+                path=models.manifest.path,
+            )
         if steps < 1:
             raise WarpcageError(f"steps must be >= 1, got {steps}")
         if not 0.0 <= strength <= 1.0:
@@ -164,8 +183,9 @@ class ReferenceGenerator:
             hidden, pooled = self._encode_text(cond, cond.prompt_token_ids)
             negative = self._encode_text(cond, cond.negative_token_ids) if cond.negative_token_ids else (None, None)
             return PromptEmbeddings(hidden, pooled, negative[0], negative[1])
-        raise ModelError("the model has no prompt embeddings file or text encoder: pass prompt_embeddings",
-                         path=manifest.path)
+        raise ModelError(
+            "the model has no prompt embeddings file or text encoder: pass prompt_embeddings", path=manifest.path
+        )
 
     def _encode_text(self, cond: ControlNetConditioning, token_ids) -> tuple[np.ndarray, np.ndarray | None]:
         ids = np.asarray(token_ids, dtype=np.int64)
@@ -179,8 +199,9 @@ class ReferenceGenerator:
         return np.concatenate(hidden, axis=-1), pooled
 
     # ------------------------------------------------------------------------------------------ generate
-    def generate(self, rendering: np.ndarray, sketch: np.ndarray,
-                 prompt_embeddings: PromptEmbeddings | None = None) -> ReferenceResult:
+    def generate(
+        self, rendering: np.ndarray, sketch: np.ndarray, prompt_embeddings: PromptEmbeddings | None = None
+    ) -> ReferenceResult:
         """Produce the reference image and the target silhouette.
 
         Args:
@@ -195,8 +216,9 @@ class ReferenceGenerator:
         image = check_rgb(rendering, "rendering")
         mask = check_mask(sketch, "sketch", image.shape[:2])
         if self.models is None:
-            return ReferenceResult(image.copy(), mask.copy(), mask.copy(), False,
-                                   "no reference model: the sketch is the target silhouette")
+            return ReferenceResult(
+                image.copy(), mask.copy(), mask.copy(), False, "no reference model: the sketch is the target silhouette"
+            )
         models = self.models
         manifest = models.manifest
         cond: ControlNetConditioning = manifest.conditioning  # type: ignore[assignment]
@@ -222,22 +244,26 @@ class ReferenceGenerator:
             inputs = dict(extra)
             if cond.controlnet == "separate":
                 inputs.update(self._controlnet_residuals(z_in, t_batch, hidden, extra))
-            prediction = models.unet(z_in, t_batch, hidden, **{k: v for k, v in inputs.items()
-                                                              if k in manifest.graphs["unet"].inputs})
+            prediction = models.unet(
+                z_in, t_batch, hidden, **{k: v for k, v in inputs.items() if k in manifest.graphs["unet"].inputs}
+            )
             if use_cfg:
                 prediction = classifier_free_guidance(prediction[:1], prediction[1:], self.guidance_scale)
             alpha_bar = schedule.alpha_bar(np.array([t]))
             x0, eps = x0_and_epsilon(prediction, z, alpha_bar, manifest.prediction_type)
             previous = schedule.alpha_bar(np.array([schedule.previous_timestep(t, self.steps)]))
-            z = ddim_step(x0, eps, alpha_bar, previous, eta=self.eta,
-                          noise=rng.standard_normal(z.shape) if self.eta > 0 else None)
+            z = ddim_step(
+                x0, eps, alpha_bar, previous, eta=self.eta, noise=rng.standard_normal(z.shape) if self.eta > 0 else None
+            )
         rgb, alpha = models.decode(z.astype(np.float32))
         foreground = foreground_mask(rgb[0], alpha=None if alpha is None else alpha[0])
         h, w = mask.shape
         result_image = np.clip(resize_image(rgb[0], (h, w)), 0.0, 1.0)
         silhouette = resize_mask(foreground, (h, w))
-        message = (f"reference image generated with {manifest.directory.name} ({len(timesteps)} DDIM steps, "
-                   f"strength {self.strength}, guidance {self.guidance_scale})")
+        message = (
+            f"reference image generated with {manifest.directory.name} ({len(timesteps)} DDIM steps, "
+            f"strength {self.strength}, guidance {self.guidance_scale})"
+        )
         return ReferenceResult(result_image, silhouette.copy(), silhouette, True, message)
 
     def _extra_inputs(self, control: np.ndarray, pooled: np.ndarray | None, batch: int) -> dict[str, np.ndarray]:
@@ -252,8 +278,9 @@ class ReferenceGenerator:
             extra["controlnet_cond"] = np.repeat(np.transpose(control, (2, 0, 1))[None], batch, axis=0)
         if "text_embeds" in wanted:
             if pooled is None:
-                raise ModelError("the unet takes text_embeds (SDXL) but the prompt has no pooled embedding",
-                                 path=manifest.path)
+                raise ModelError(
+                    "the unet takes text_embeds (SDXL) but the prompt has no pooled embedding", path=manifest.path
+                )
             extra["text_embeds"] = pooled
         if "time_ids" in wanted:  # SDXL micro-conditioning: original size, crop (0, 0), target size
             extra["time_ids"] = np.tile(np.array([[h, w, 0, 0, h, w]], dtype=np.float32), (batch, 1))
@@ -261,12 +288,14 @@ class ReferenceGenerator:
             spec = manifest.graphs.get(role)
             if spec is not None and "conditioning_scale" in spec.inputs:
                 shape = spec.inputs["conditioning_scale"].shape
-                extra["conditioning_scale"] = np.full(tuple(d if isinstance(d, int) else 1 for d in shape),
-                                                      self.controlnet_scale, dtype=np.float32)
+                extra["conditioning_scale"] = np.full(
+                    tuple(d if isinstance(d, int) else 1 for d in shape), self.controlnet_scale, dtype=np.float32
+                )
         return extra
 
-    def _controlnet_residuals(self, z: np.ndarray, t: np.ndarray, hidden: np.ndarray,
-                              extra: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    def _controlnet_residuals(
+        self, z: np.ndarray, t: np.ndarray, hidden: np.ndarray, extra: dict[str, np.ndarray]
+    ) -> dict[str, np.ndarray]:
         spec = self.models.manifest.graphs["controlnet"]
         residuals = self.models.controlnet(z, t, hidden, **{k: v for k, v in extra.items() if k in spec.inputs})
         if "conditioning_scale" not in spec.inputs and self.controlnet_scale != 1.0:
@@ -274,8 +303,9 @@ class ReferenceGenerator:
         return residuals
 
 
-def reference_target(model_dir: str | os.PathLike | pathlib.Path | None, render: np.ndarray, sketch: np.ndarray,
-                     **options) -> np.ndarray:
+def reference_target(
+    model_dir: str | os.PathLike | pathlib.Path | None, render: np.ndarray, sketch: np.ndarray, **options
+) -> np.ndarray:
     """The Deformer's target silhouette from a reference model (or the sketch itself without one).
 
     Args:
@@ -292,6 +322,8 @@ def reference_target(model_dir: str | os.PathLike | pathlib.Path | None, render:
     """
     result = ReferenceGenerator(model_dir, **options).generate(render, sketch)
     if result.silhouette.max() < 0.5:
-        raise SketchError(f"the reference image has no foreground ({result.message}); check the model's "
-                          "control_image style and the white background of the rendering")
+        raise SketchError(
+            f"the reference image has no foreground ({result.message}); check the model's "
+            "control_image style and the white background of the rendering"
+        )
     return result.silhouette

@@ -99,8 +99,11 @@ class NoiseSchedule:
                 raise ModelError(f"{name} must be a number, got {value!r}")
         if not (0.0 < self.beta_start < 1.0 and 0.0 < self.beta_end < 1.0):
             raise ModelError(f"beta_start and beta_end must be in (0, 1), got {self.beta_start}, {self.beta_end}")
-        if isinstance(self.steps_offset, bool) or not isinstance(self.steps_offset, (int, np.integer)) \
-                or not 0 <= self.steps_offset < self.num_train_timesteps:
+        if (
+            isinstance(self.steps_offset, bool)
+            or not isinstance(self.steps_offset, (int, np.integer))
+            or not 0 <= self.steps_offset < self.num_train_timesteps
+        ):
             raise ModelError(f"steps_offset must be an integer in [0, num_train_timesteps), got {self.steps_offset!r}")
         if not isinstance(self.set_alpha_to_one, (bool, np.bool_)):
             raise ModelError(f"set_alpha_to_one must be a bool, got {self.set_alpha_to_one!r}")
@@ -171,16 +174,20 @@ class NoiseSchedule:
     def img2img_timesteps(self, num_inference_steps: int, strength: float) -> np.ndarray:
         """The last ⌊n · strength⌋ of :meth:`ddim_timesteps` (diffusers' img2img): strength 1 starts from
         (almost) pure noise, strength 0 runs no step."""
-        if isinstance(strength, bool) or not isinstance(strength, (int, float, np.integer, np.floating)) \
-                or not 0.0 <= strength <= 1.0:
+        if (
+            isinstance(strength, bool)
+            or not isinstance(strength, (int, float, np.integer, np.floating))
+            or not 0.0 <= strength <= 1.0
+        ):
             raise ModelError(f"strength must be a number in [0, 1], got {strength!r}")
         steps = self.ddim_timesteps(num_inference_steps)
         keep = min(int(num_inference_steps * strength), num_inference_steps)
-        return steps[len(steps) - keep:]
+        return steps[len(steps) - keep :]
 
 
-def x0_and_epsilon(prediction: np.ndarray, z_t: np.ndarray, alpha_bar,
-                   prediction_type: PredictionType) -> tuple[np.ndarray, np.ndarray]:
+def x0_and_epsilon(
+    prediction: np.ndarray, z_t: np.ndarray, alpha_bar, prediction_type: PredictionType
+) -> tuple[np.ndarray, np.ndarray]:
     """Convert a model output to the clean-sample estimate x̂0 and the noise estimate ε̂.
 
     Args:
@@ -230,8 +237,15 @@ def classifier_free_guidance(unconditional: np.ndarray, conditional: np.ndarray,
     return u + float(scale) * (np.asarray(conditional, dtype=np.float64) - u)
 
 
-def ddim_step(x0: np.ndarray, epsilon: np.ndarray, alpha_bar_t, alpha_bar_prev, *, eta: float = 0.0,
-              noise: np.ndarray | None = None) -> np.ndarray:
+def ddim_step(
+    x0: np.ndarray,
+    epsilon: np.ndarray,
+    alpha_bar_t,
+    alpha_bar_prev,
+    *,
+    eta: float = 0.0,
+    noise: np.ndarray | None = None,
+) -> np.ndarray:
     """One DDIM update z_t → z_prev (Song et al. 2021, eq. 12).
 
     σ = η √((1 − ᾱ_prev)/(1 − ᾱ_t)) √(1 − ᾱ_t/ᾱ_prev);  z_prev = √ᾱ_prev x̂0 + √(1 − ᾱ_prev − σ²) ε̂ + σ ξ.
@@ -262,8 +276,9 @@ def ddim_invert_step(x0: np.ndarray, epsilon: np.ndarray, alpha_bar_next) -> np.
     return np.sqrt(ab) * x0 + np.sqrt(1.0 - ab) * epsilon
 
 
-def ddpm_posterior(schedule: NoiseSchedule, x0: np.ndarray, z_t: np.ndarray,
-                   timesteps) -> tuple[np.ndarray, np.ndarray]:
+def ddpm_posterior(
+    schedule: NoiseSchedule, x0: np.ndarray, z_t: np.ndarray, timesteps
+) -> tuple[np.ndarray, np.ndarray]:
     """Mean and variance of q(z_{t−1} | z_t, x0) (Ho et al. 2020, eq. 6–7).
 
     mean = √ᾱ_{t−1} β_t/(1 − ᾱ_t) · x0 + √α_t (1 − ᾱ_{t−1})/(1 − ᾱ_t) · z_t,
@@ -287,9 +302,14 @@ def ddpm_step(schedule: NoiseSchedule, x0: np.ndarray, z_t: np.ndarray, timestep
     return mean + np.sqrt(variance) * noise
 
 
-def annealed_timestep_fraction(iteration: int, total_iterations: int, t_range: tuple[float, float],
-                               schedule: TimestepSchedule, rng: np.random.Generator | None = None,
-                               size: int | None = None) -> np.ndarray | float:
+def annealed_timestep_fraction(
+    iteration: int,
+    total_iterations: int,
+    t_range: tuple[float, float],
+    schedule: TimestepSchedule,
+    rng: np.random.Generator | None = None,
+    size: int | None = None,
+) -> np.ndarray | float:
     """Diffusion time, as a fraction of T, for optimisation step ``iteration`` of ``total_iterations``.
 
     * ``"random"``: uniform in [t_min, t_max] (DreamFusion), drawn from ``rng``.

@@ -111,20 +111,34 @@ class ScoreDistillation:
         models: Already loaded :class:`GuidanceModels` (instead of ``model_dir``).
     """
 
-    def __init__(self, model_dir: str | os.PathLike | None, *, reference_image: np.ndarray, reference_camera: Camera,
-                 center: Sequence[float] = (0.0, 0.0, 0.0), up: Sequence[float] | None = None,
-                 views_per_iteration: int = 4, guidance_scale: float = 5.0,
-                 t_range: tuple[float, float] = (0.02, 0.98), t_schedule: TimestepSchedule = "random",
-                 total_iterations: int = 2000, weighting: Literal["sds", "uniform"] = "sds", refine_steps: int = 0,
-                 seed: int = 0, providers: Sequence[str] | None = None, models: GuidanceModels | None = None):
+    def __init__(
+        self,
+        model_dir: str | os.PathLike | None,
+        *,
+        reference_image: np.ndarray,
+        reference_camera: Camera,
+        center: Sequence[float] = (0.0, 0.0, 0.0),
+        up: Sequence[float] | None = None,
+        views_per_iteration: int = 4,
+        guidance_scale: float = 5.0,
+        t_range: tuple[float, float] = (0.02, 0.98),
+        t_schedule: TimestepSchedule = "random",
+        total_iterations: int = 2000,
+        weighting: Literal["sds", "uniform"] = "sds",
+        refine_steps: int = 0,
+        seed: int = 0,
+        providers: Sequence[str] | None = None,
+        models: GuidanceModels | None = None,
+    ):
         if models is None:
             if model_dir is None:
                 raise ModelError("ScoreDistillation needs a model directory (or loaded models)")
             models = load_models(model_dir, providers=providers)
         manifest = models.manifest
         if manifest.kind != "zero123":
-            raise ModelError(f"score distillation needs a 'zero123' model, this one is {manifest.kind!r}",
-                             path=manifest.path)
+            raise ModelError(
+                f"score distillation needs a 'zero123' model, this one is {manifest.kind!r}", path=manifest.path
+            )
         if not isinstance(reference_camera, Camera):
             raise CameraError(f"reference_camera must be a warpcage Camera, got {type(reference_camera).__name__}")
         if views_per_iteration < 1:
@@ -165,8 +179,9 @@ class ScoreDistillation:
         spec = self.conditioning_spec
         pixels = resize_image(image, (spec.image_size, spec.image_size))
         pixels = (pixels - np.asarray(spec.image_mean, np.float32)) / np.asarray(spec.image_std, np.float32)
-        out = self.models.run("image_encoder", {"pixel_values": np.transpose(pixels, (2, 0, 1))[None]},
-                              ["image_embeds"])["image_embeds"]
+        out = self.models.run(
+            "image_encoder", {"pixel_values": np.transpose(pixels, (2, 0, 1))[None]}, ["image_embeds"]
+        )["image_embeds"]
         return out.reshape(1, 1, -1)
 
     def relative_pose(self, camera: Camera) -> np.ndarray:
@@ -175,8 +190,14 @@ class ScoreDistillation:
         polar, azimuth, radius = camera_pose(camera, self.center, self.up)
         ref_polar, ref_azimuth, ref_radius = self.reference_pose
         d_az = math.radians(self.conditioning_spec.azimuth_sign * (azimuth - ref_azimuth))
-        return np.array([math.radians(polar - ref_polar), math.sin(d_az), math.cos(d_az),
-                         (radius - ref_radius) * self.conditioning_spec.radius_scale])
+        return np.array(
+            [
+                math.radians(polar - ref_polar),
+                math.sin(d_az),
+                math.cos(d_az),
+                (radius - ref_radius) * self.conditioning_spec.radius_scale,
+            ]
+        )
 
     def conditioning(self, cameras: Sequence[Camera]) -> tuple[np.ndarray, np.ndarray]:
         """Cross-attention conditioning of the views: (conditional [V, 1, D′], unconditional = zeros).
@@ -188,15 +209,17 @@ class ScoreDistillation:
         clip = np.repeat(self.reference_embedding, len(cameras), axis=0)
         clip_and_pose = np.concatenate([clip, poses], axis=-1)
         if self.conditioning_spec.camera_projection == "graph":
-            cond = self.models.run("camera_projection", {"clip_and_pose": clip_and_pose},
-                                   ["encoder_hidden_states"])["encoder_hidden_states"]
+            cond = self.models.run("camera_projection", {"clip_and_pose": clip_and_pose}, ["encoder_hidden_states"])[
+                "encoder_hidden_states"
+            ]
         else:
             cond = clip_and_pose
         return cond, np.zeros_like(cond)
 
     # ------------------------------------------------------------------------------------------ denoising
-    def _predict(self, z_t: np.ndarray, timesteps: np.ndarray, cond: np.ndarray,
-                 uncond: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _predict(
+        self, z_t: np.ndarray, timesteps: np.ndarray, cond: np.ndarray, uncond: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(x̂0, ε̂) with classifier-free guidance, float64."""
         v = z_t.shape[0]
         reference = np.repeat(self.reference_latent, v, axis=0)
@@ -205,8 +228,10 @@ class ScoreDistillation:
             sample = np.concatenate([z32, reference], axis=1)
             prediction = self.models.unet(sample, timesteps, cond).astype(np.float64)
         else:
-            sample = np.concatenate([np.concatenate([z32, np.zeros_like(reference)], axis=1),
-                                     np.concatenate([z32, reference], axis=1)], axis=0)
+            sample = np.concatenate(
+                [np.concatenate([z32, np.zeros_like(reference)], axis=1), np.concatenate([z32, reference], axis=1)],
+                axis=0,
+            )
             out = self.models.unet(sample, np.concatenate([timesteps, timesteps]), np.concatenate([uncond, cond]))
             prediction = classifier_free_guidance(out[:v], out[v:], self.guidance_scale)
         alpha_bar = self.manifest.schedule.alpha_bar(timesteps)
@@ -214,12 +239,14 @@ class ScoreDistillation:
 
     def timesteps(self, iteration: int, count: int, rng: np.random.Generator) -> np.ndarray:
         """Integer diffusion timesteps of ``count`` views at ``iteration`` (from ``t_range``/``t_schedule``)."""
-        fractions = annealed_timestep_fraction(iteration, self.total_iterations, self.t_range, self.t_schedule,
-                                               rng, size=count)
+        fractions = annealed_timestep_fraction(
+            iteration, self.total_iterations, self.t_range, self.t_schedule, rng, size=count
+        )
         return self.manifest.schedule.timestep_from_fraction(fractions)
 
-    def targets(self, renders: Sequence[np.ndarray], cameras: Sequence[Camera],
-                iteration: int) -> list[tuple[np.ndarray, float]]:
+    def targets(
+        self, renders: Sequence[np.ndarray], cameras: Sequence[Camera], iteration: int
+    ) -> list[tuple[np.ndarray, float]]:
         """Score-distillation targets of the current renderings.
 
         Args:
@@ -232,8 +259,10 @@ class ScoreDistillation:
             Per view (target image (H, W, 3) float32 in [0, 1] at the render's resolution, weight w(t)).
         """
         if len(renders) != len(cameras) or not renders:
-            raise WarpcageError(f"targets needs one camera per render and at least one, got {len(renders)} "
-                                f"renders and {len(cameras)} cameras")
+            raise WarpcageError(
+                f"targets needs one camera per render and at least one, got {len(renders)} "
+                f"renders and {len(cameras)} cameras"
+            )
         schedule = self.manifest.schedule
         images = [check_rgb(r, f"renders[{k}]") for k, r in enumerate(renders)]
         z = self.models.encode(np.stack([resize_image(x, self.manifest.resolution) for x in images]))
@@ -251,8 +280,10 @@ class ScoreDistillation:
                 z_t = ddim_step(x0, eps, schedule.alpha_bar(current), schedule.alpha_bar(following))
         decoded, _ = self.models.decode(x0.astype(np.float32))
         weights = sds_weight(schedule.alpha_bar(t), self.weighting)
-        return [(np.clip(resize_image(decoded[k], images[k].shape[:2]), 0.0, 1.0).astype(np.float32),
-                 float(weights[k])) for k in range(len(images))]
+        return [
+            (np.clip(resize_image(decoded[k], images[k].shape[:2]), 0.0, 1.0).astype(np.float32), float(weights[k]))
+            for k in range(len(images))
+        ]
 
 
 class SDSLoss:
@@ -284,11 +315,20 @@ class SDSLoss:
         seed: Seeds the camera sampling (call i uses ``default_rng([seed, i])``).
     """
 
-    def __init__(self, score_distillation: ScoreDistillation, *, weight: float = 1.0, views: int | None = None,
-                 radius_range: tuple[float, float] | None = None,
-                 elevation_range: tuple[float, float] | None = None,
-                 azimuth_range: tuple[float, float] = (0.0, 360.0), image_size: tuple[int, int] | None = None,
-                 fov_degrees: float | None = None, every: int = 1, seed: int = 0):
+    def __init__(
+        self,
+        score_distillation: ScoreDistillation,
+        *,
+        weight: float = 1.0,
+        views: int | None = None,
+        radius_range: tuple[float, float] | None = None,
+        elevation_range: tuple[float, float] | None = None,
+        azimuth_range: tuple[float, float] = (0.0, 360.0),
+        image_size: tuple[int, int] | None = None,
+        fov_degrees: float | None = None,
+        every: int = 1,
+        seed: int = 0,
+    ):
         sd = score_distillation
         if not isinstance(sd, ScoreDistillation):
             raise WarpcageError(f"score_distillation must be a ScoreDistillation, got {type(sd).__name__}")
@@ -302,8 +342,9 @@ class SDSLoss:
         ref_polar, _, ref_radius = sd.reference_pose
         ref_elevation = 90.0 - ref_polar
         self.radius_range = tuple(map(float, radius_range or (ref_radius, ref_radius)))
-        self.elevation_range = tuple(map(float, elevation_range or (max(ref_elevation - 30.0, -80.0),
-                                                                    min(ref_elevation + 30.0, 80.0))))
+        self.elevation_range = tuple(
+            map(float, elevation_range or (max(ref_elevation - 30.0, -80.0), min(ref_elevation + 30.0, 80.0)))
+        )
         self.azimuth_range = tuple(map(float, azimuth_range))
         if not 0.0 < self.radius_range[0] <= self.radius_range[1]:
             raise WarpcageError(f"radius_range must satisfy 0 < min <= max, got {self.radius_range}")
@@ -332,8 +373,19 @@ class SDSLoss:
             radius = rng.uniform(*self.radius_range)
             elevation = rng.uniform(*self.elevation_range)
             azimuth = rng.uniform(*self.azimuth_range)
-            cameras.append(Camera.orbit(1, sd.center, radius, sd.up, w, h, self.fov_degrees,
-                                        elevation_degrees=elevation, start_azimuth_degrees=azimuth)[0])
+            cameras.append(
+                Camera.orbit(
+                    1,
+                    sd.center,
+                    radius,
+                    sd.up,
+                    w,
+                    h,
+                    self.fov_degrees,
+                    elevation_degrees=elevation,
+                    start_azimuth_degrees=azimuth,
+                )[0]
+            )
         return cameras
 
     def __call__(self, deformer, loss: wp.array) -> None:
@@ -350,16 +402,20 @@ class SDSLoss:
         deformed = deformer.current_deformed or deformer.deformed_gaussians()
         outputs, renders = [], []
         for k, camera in enumerate(cameras):
-            out = deformer.render_deformed(rasterizer=self._rasterizers[k], camera=camera, deformed=deformed,
-                                           background=WHITE)
+            out = deformer.render_deformed(
+                rasterizer=self._rasterizers[k], camera=camera, deformed=deformed, background=WHITE
+            )
             outputs.append(out)
             renders.append(out.rgb.numpy())  # the one readback per view
         targets = self.score_distillation.targets(renders, cameras, iteration)
         self.last_cameras, self.last_weights = cameras, [w for _, w in targets]
         self.last_targets = [t for t, _ in targets]
         for k, ((target, w), out) in enumerate(zip(targets, outputs)):
-            if k >= len(self._target_arrays) or self._target_arrays[k].shape != out.rgb.shape \
-                    or self._target_arrays[k].device != device:
+            if (
+                k >= len(self._target_arrays)
+                or self._target_arrays[k].shape != out.rgb.shape
+                or self._target_arrays[k].device != device
+            ):
                 array = wp.array(target, dtype=wp.vec3, device=device)
                 if k < len(self._target_arrays):
                     self._target_arrays[k] = array
@@ -367,6 +423,10 @@ class SDSLoss:
                     self._target_arrays.append(array)
             else:
                 self._target_arrays[k].assign(target)
-            wp.launch(loss_kernels.image_target_loss_kernel, dim=out.rgb.shape,
-                      inputs=[out.rgb, self._target_arrays[k], self.weight * w / self.views], outputs=[loss],
-                      device=device)
+            wp.launch(
+                loss_kernels.image_target_loss_kernel,
+                dim=out.rgb.shape,
+                inputs=[out.rgb, self._target_arrays[k], self.weight * w / self.views],
+                outputs=[loss],
+                device=device,
+            )
