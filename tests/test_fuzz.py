@@ -685,7 +685,11 @@ def _usd_call(name: str, path: str, folder: str):
 def _stub_manifest_folder(folder: str, manifest_bytes: bytes, manifest_obj: object) -> None:
     write(folder, "manifest.json", manifest_bytes)
     for name in fz.manifest_graph_files(manifest_obj):
-        if "\x00" in name:  # no such file can exist; the reader must refuse the entry by itself
+        try:
+            os.fsencode(name)
+        except UnicodeError:  # no such file can exist; the reader must refuse the entry by itself
+            continue
+        if "\x00" in name:
             continue
         target = os.path.realpath(os.path.join(folder, name))
         if _inside(target, folder) and target != folder:

@@ -32,7 +32,7 @@ from .deform import deform_with_map
 from .errors import CameraError, SketchError, WarpcageError
 from .json_io import read_json
 from .limits import check_limit
-from .optimize import Deformer, DeformResult, LossWeights
+from .optimize import ControlMode, Deformer, DeformResult, LossWeights
 from .scene_io import write_ply
 from .sketch import load_sketch
 from .splats import GaussianSplats
@@ -162,7 +162,8 @@ def load_keyframes(path: str | os.PathLike, *, confine: str | os.PathLike | None
     if rest_frame is not None:
         checked = _frame_number(rest_frame, "rest_frame", path)
         rest_frame = rest_frame if isinstance(rest_frame, int) else checked  # an int stays an int
-    parsed, first_at = [], {}
+    parsed = []
+    first_at: dict[float, int] = {}
     for index, entry in enumerate(entries):
         where = f"keys[{index}]"
         if not isinstance(entry, dict):
@@ -259,11 +260,11 @@ class Animation:
         *,
         rest_frame: float | None = 0.0,
         warm_start: bool = True,
-        mode: str = "dnjf",
+        mode: ControlMode = "dnjf",
         iterations: int = 2000,
         weights: LossWeights = LossWeights(),  # noqa: B008 - a frozen dataclass
-        kind: str = "green",
-        outside: str | None = None,
+        kind: Literal["green", "mvc"] = "green",
+        outside: Literal["error", "rigid", "drop"] | None = None,
         device=None,
         progress: bool = True,
     ) -> "Animation":

@@ -42,9 +42,10 @@ is not valid (``report.ok`` is False). The grid resolution is bounded by ``LIMIT
 from __future__ import annotations
 
 import contextlib
+import os
 import tempfile
 import time
-from typing import Literal
+from typing import Iterator, Literal
 
 import igl
 import igl.predicates
@@ -85,6 +86,17 @@ _CHUNK_ENTRIES = 2_000_000  # splat × stencil entries evaluated per numpy batch
 _OVERSIZED_CELLS = 8.0  # splats with σ above this many cells (1/8 of the scene at 64) are ignored
 _QUANTILE = 1e-3  # grid box: quantile box of the centres …
 _BOX_WIDEN = 0.25  # … widened by this fraction of its size on each side
+
+
+@contextlib.contextmanager
+def _working_directory(path: str) -> Iterator[None]:
+    """Run the block in ``path``, then go back (``contextlib.chdir`` is Python 3.11+)."""
+    previous = os.getcwd()
+    os.chdir(path)
+    try:
+        yield
+    finally:
+        os.chdir(previous)
 
 
 def _splat_covariances(splats: GaussianSplats) -> np.ndarray:
@@ -344,7 +356,7 @@ def envelope_cage(cage: Cage, *, edge_length: float | None = None, epsilon: floa
         edges = cage.vertices[faces[:, [1, 2, 0]]] - cage.vertices[faces]
         edge_length = float(np.linalg.norm(edges, axis=2).mean())
     # fTetWild writes "__tracked_surface.stl" into the working directory: run it in a scratch folder.
-    with tempfile.TemporaryDirectory(prefix="warpcage_tetwild_") as scratch, contextlib.chdir(scratch):
+    with tempfile.TemporaryDirectory(prefix="warpcage_tetwild_") as scratch, _working_directory(scratch):
         tet_vertices, tets = pytetwild.tetrahedralize(
             cage.vertices,
             cage.faces.astype(np.int32),
@@ -505,6 +517,8 @@ def build_cage(
             offset_margin *= 1.5
         if not report.surface_ok:
             offset_resolution += 5
+    if cage is None or report is None:  # max_retries >= 0: the loop ran at least once
+        raise CageError("no cage was built")
     log.append(f"cage: {len(cage.vertices)} vertices, {len(cage.faces)} faces, {'valid' if report.ok else 'INVALID'}")
     cage.build_log = log
     cage.build_report = report

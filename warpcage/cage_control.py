@@ -155,12 +155,12 @@ def _face_pairs(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np
                 pair_edges.append(edges[start])
     if not pairs:
         return np.zeros((0, 2), np.int32), np.zeros(0)
-    pairs = np.asarray(pairs, np.int32)
-    pair_edges = np.asarray(pair_edges)
-    lengths = np.linalg.norm(vertices[pair_edges[:, 0]] - vertices[pair_edges[:, 1]], axis=1)
+    pair_array = np.asarray(pairs, np.int32)
+    edge_array = np.asarray(pair_edges)
+    lengths = np.linalg.norm(vertices[edge_array[:, 0]] - vertices[edge_array[:, 1]], axis=1)
     centroids = vertices[faces].mean(axis=1)
-    distances = np.linalg.norm(centroids[pairs[:, 0]] - centroids[pairs[:, 1]], axis=1)
-    return pairs, lengths / np.maximum(distances, 1e-12 * lengths.max())
+    distances = np.linalg.norm(centroids[pair_array[:, 0]] - centroids[pair_array[:, 1]], axis=1)
+    return pair_array, lengths / np.maximum(distances, 1e-12 * lengths.max())
 
 
 def _component_means(points: np.ndarray, labels: np.ndarray, count: int) -> np.ndarray:
@@ -711,7 +711,7 @@ def face_jacobians(rest_vertices: np.ndarray, faces: np.ndarray, deformed_vertic
     if deformed.shape != rest.shape:
         raise CageError(f"deformed vertices must have shape {rest.shape}, got {deformed.shape}")
 
-    def frames(points: np.ndarray, fallback: np.ndarray | None) -> np.ndarray:
+    def frames(points: np.ndarray, fallback: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         p0, p1, p2 = (points[faces[:, k]] for k in range(3))
         normal = np.cross(p1 - p0, p2 - p0)
         length = np.linalg.norm(normal, axis=1, keepdims=True)

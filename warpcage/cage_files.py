@@ -168,6 +168,8 @@ def _read_ply_mesh(handle, path: str) -> tuple[np.ndarray, np.ndarray, str]:
     axes = {p.name: i for i, p in enumerate(vertex.properties) if p.name in ("x", "y", "z")} if vertex else {}
     if (
         not index
+        or vertex is None
+        or face is None
         or index.count_type is None
         or len(axes) != 3
         or _PLY_TYPES[index.type_name][0] not in "iu"
@@ -267,6 +269,8 @@ def _ply_binary_mesh(
                 offset += count * item.itemsize
     if body[offset:].strip(b" \t\r\n"):
         raise CageError(f"{len(body) - offset} bytes follow the data the PLY header describes", path=path)
+    if xyz is None:  # the caller checked for a 'vertex' element of scalars
+        raise CageError("a PLY cage needs a 'vertex' element", path=path)
     return xyz
 
 
@@ -330,6 +334,8 @@ def _ply_ascii_mesh(
             xyz = np.frombuffer(values, dtype=np.float64).reshape(element.count, 3)[:, np.argsort(np.argsort(axes))]
     if next(lines, None) is not None:
         raise CageError("lines follow the data the PLY header describes", path=path)
+    if xyz is None:  # the caller checked for a 'vertex' element of scalars
+        raise CageError("a PLY cage needs a 'vertex' element", path=path)
     return xyz
 
 

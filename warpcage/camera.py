@@ -169,9 +169,9 @@ class Camera:
     @classmethod
     def look_at(
         cls,
-        eye: Sequence[float],
-        target: Sequence[float],
-        up: Sequence[float],
+        eye: Sequence[float] | np.ndarray,
+        target: Sequence[float] | np.ndarray,
+        up: Sequence[float] | np.ndarray,
         width: int,
         height: int,
         fov_y_degrees: float,
@@ -186,26 +186,26 @@ class Camera:
             height: Image height, pixels.
             fov_y_degrees: Vertical field of view, degrees in (0, 180). Square pixels, centred principal point.
         """
-        eye = np.asarray(eye, dtype=np.float64)
-        target = np.asarray(target, dtype=np.float64)
-        up = np.asarray(up, dtype=np.float64)
-        if eye.shape != (3,) or target.shape != (3,) or up.shape != (3,):
+        eye_v = np.asarray(eye, dtype=np.float64)
+        target_v = np.asarray(target, dtype=np.float64)
+        up_v = np.asarray(up, dtype=np.float64)
+        if eye_v.shape != (3,) or target_v.shape != (3,) or up_v.shape != (3,):
             raise CameraError("eye, target and up must be 3-vectors")
         if not (0.0 < fov_y_degrees < 180.0):
             raise CameraError(f"fov_y_degrees must be in (0, 180), got {fov_y_degrees}")
-        forward = target - eye
+        forward = target_v - eye_v
         if np.linalg.norm(forward) < 1e-12:
             raise CameraError("eye and target coincide")
         forward /= np.linalg.norm(forward)
-        right = np.cross(forward, up)
-        if np.linalg.norm(right) < 1e-9 * max(np.linalg.norm(up), 1e-300):
+        right = np.cross(forward, up_v)
+        if np.linalg.norm(right) < 1e-9 * max(float(np.linalg.norm(up_v)), 1e-300):
             raise CameraError("up is parallel to the viewing direction")
         right /= np.linalg.norm(right)
         down = np.cross(forward, right)
         rot = np.stack([right, down, forward])
         w2c = np.eye(4)
         w2c[:3, :3] = rot
-        w2c[:3, 3] = -rot @ eye
+        w2c[:3, 3] = -rot @ eye_v
         f = 0.5 * height / math.tan(math.radians(fov_y_degrees) / 2.0)
         return cls(width, height, f, f, width / 2.0, height / 2.0, w2c)
 
@@ -213,9 +213,9 @@ class Camera:
     def orbit(
         cls,
         count: int,
-        target: Sequence[float],
+        target: Sequence[float] | np.ndarray,
         radius: float,
-        up: Sequence[float],
+        up: Sequence[float] | np.ndarray,
         width: int,
         height: int,
         fov_y_degrees: float,
@@ -253,7 +253,7 @@ class Camera:
     def framing(
         cls,
         points: np.ndarray,
-        up: Sequence[float],
+        up: Sequence[float] | np.ndarray,
         width: int,
         height: int,
         fov_y_degrees: float,

@@ -16,7 +16,7 @@ import os
 import sys
 import tempfile
 import warnings
-from typing import Callable, Iterable, Iterator, Sequence
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence, cast
 
 import numpy as np
 
@@ -123,7 +123,7 @@ def _limit_setting(text: str) -> tuple[str, int]:
     return name.strip(), _positive_int()(value)
 
 
-def _check_outputs(args: argparse.Namespace, outputs: dict[str, str | None], inputs: Iterable[str]) -> None:
+def _check_outputs(args: argparse.Namespace, outputs: Mapping[str, str | None], inputs: Iterable[str]) -> None:
     """Refuse outputs that are inputs or cannot be written, before any work; then clean what killed runs left
     in the output folders (stale temporaries, half-moved output folders)."""
     check_outputs(outputs, inputs)
@@ -198,7 +198,7 @@ def _cmd_from_mesh(args: argparse.Namespace) -> int:
 
     _check_outputs(args, {"--out": args.out}, _inputs(args, args.mesh))
     vertices, faces, appearance = load_mesh(args.mesh, confine=args.confine)
-    splats = splats_from_mesh(vertices, faces, n=args.n, seed=args.seed, **appearance)
+    splats = splats_from_mesh(vertices, faces, n=args.n, seed=args.seed, **cast(dict[str, Any], appearance))
     save_scene(splats, args.out)
     _say(f"wrote {len(splats)} splats to {args.out}")
     return 0
@@ -248,7 +248,7 @@ def _parse_rgb(text: str) -> tuple[float, float, float]:
         raise argparse.ArgumentTypeError(f"expected R,G,B floats, got {text!r}") from None
     if len(values) != 3 or not all(math.isfinite(v) for v in values):
         raise argparse.ArgumentTypeError(f"expected three comma-separated finite values, got {text!r}")
-    return values  # type: ignore[return-value]
+    return values
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
@@ -460,7 +460,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 class _Parser(argparse.ArgumentParser):
     """argparse with one-line errors: ``warpcage: error: ...`` and exit status 2, no usage dump."""
 
-    def error(self, message: str):  # type: ignore[override]
+    def error(self, message: str):
         command = self.prog.removeprefix("warpcage").strip()
         self.exit(
             2, f"warpcage: error: {command + ': ' if command else ''}{_one_line(message)} (see {self.prog} --help)\n"

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import os
 
-from .errors import ConfinementError
+from .errors import ConfinementError, WarpcageError
 
 __all__ = ["ConfineRoot", "confine_root", "check_confined", "resolve_relative_entry"]
 
@@ -32,6 +32,14 @@ def confine_root(confine: ConfineRoot) -> str | None:
     if not os.path.isdir(root):
         raise ConfinementError("the confinement folder does not exist or is not a folder", path=os.fspath(confine))
     return root
+
+
+def _realpath(path: str, shown: str | os.PathLike, what: str) -> str:
+    """``os.path.realpath``, with names no file can have (NUL, unencodable characters) as a project error."""
+    try:
+        return os.path.realpath(path)
+    except (ValueError, UnicodeError):
+        raise WarpcageError(f"{what}: not a valid file name (a NUL or an unencodable character)", path=shown) from None
 
 
 def _inside(path: str, root: str) -> bool:
@@ -56,7 +64,7 @@ def check_confined(
     Raises:
         ConfinementError: ``path`` resolves outside ``confine``.
     """
-    resolved = os.path.realpath(os.fspath(path))
+    resolved = _realpath(os.fspath(path), source if source is not None else path, what)
     root = confine_root(confine)
     if root is not None and not _inside(resolved, root):
         if source is None:
@@ -85,7 +93,7 @@ def resolve_relative_entry(entry: str, source: str | os.PathLike, confine: Confi
     if confine is not None and (os.path.isabs(entry) or entry.startswith("~") or "\\" in entry[:2]):
         raise ConfinementError(f"{what} {entry!r} is an absolute path, not allowed when confined", path=source)
     joined = entry if os.path.isabs(entry) else os.path.join(base, entry)
-    resolved = os.path.realpath(joined)
+    resolved = _realpath(joined, source, f"{what} {entry!r}")
     root = confine_root(confine)
     if root is not None and not _inside(resolved, root):
         how = "climbs out with '..' to" if ".." in entry.replace("\\", "/").split("/") else "resolves to"

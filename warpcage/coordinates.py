@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Literal, NamedTuple
+from typing import Literal, NamedTuple, cast
 
 import numpy as np
 import warp as wp
@@ -447,7 +447,7 @@ def _weighted_fraction(mask: np.ndarray, weights: np.ndarray | None) -> float:
     if not len(mask):
         return 0.0
     total = 0.0 if weights is None else float(weights.sum())
-    if total > 0.0:
+    if weights is not None and total > 0.0:
         return float(weights[mask].sum()) / total
     return float(mask.mean())
 
@@ -681,7 +681,7 @@ class CageMap:
         dev, count = self.device, len(self._bound_points)
         chunks = -(-count // BACKWARD_CHUNK)
         if self.mode == "dense":
-            c = self.coordinates
+            c = cast(CageCoordinates, self.coordinates)  # computed in dense mode
             tables = [c.phi, c.psi, c.grad_phi, c.grad_psi, self._bound_target]
             lanes = 32 if dev.is_cuda else 1  # one CUDA warp per point: coalesced reads of its table row
             wp.launch(
@@ -750,7 +750,7 @@ class CageMap:
             record_tape=False,
         )
 
-        def backward():
+        def mvc_backward():
             adj_vector = wp.empty(count, dtype=wp.vec3, device=dev)
             adj_matrix = wp.empty(count, dtype=wp.mat33, device=dev)
             wp.launch(
@@ -770,4 +770,4 @@ class CageMap:
                 record_tape=False,
             )
 
-        return backward
+        return mvc_backward

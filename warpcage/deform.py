@@ -21,6 +21,7 @@ import dataclasses
 import functools
 import math
 import warnings
+from typing import cast
 
 import numpy as np
 import warp as wp
@@ -179,7 +180,7 @@ def rotate_sh(sh: wp.array, rotations: wp.array) -> wp.array:
     if rotations.dtype != wp.mat33 or rotations.shape != (sh.shape[0],):
         raise SplatDataError(f"rotations must be a mat33 array of shape ({sh.shape[0]},), got {rotations.shape}")
     out = wp.empty(sh.shape, dtype=wp.vec3, device=sh.device)
-    dirs, table = _sh_constants(sh.device.alias)
+    dirs, table = _sh_constants(cast(wp.Device, sh.device).alias)  # an array's device is set
     wp.launch(
         sh_kernels.rotate_sh_kernel,
         dim=sh.shape[0],

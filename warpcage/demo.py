@@ -18,7 +18,7 @@ from .cage_build import build_cage
 from .camera import Camera
 from .deform import deform
 from .mesh_splats import demo_mesh, splats_from_mesh
-from .optimize import Deformer
+from .optimize import ControlMode, Deformer
 from .outputs import OUTPUT_FILES, write_deformation_outputs
 from .rasterize import render
 from .scene_io import write_ply
@@ -73,7 +73,7 @@ def run_demo(
     resolution: int = 128,
     bend_degrees: float = 35.0,
     cage_faces: int = 600,
-    mode: str = "dnjf",
+    mode: ControlMode = "dnjf",
     device=None,
     progress: bool = True,
 ) -> dict:
@@ -112,8 +112,8 @@ def run_demo(
     bent_cage = bend_about_axis(
         cage.vertices,
         pivot=pivot,
-        axis=[1.0, 0.0, 0.0],
-        along=[0.0, 0.0, 1.0],
+        axis=np.array([1.0, 0.0, 0.0]),
+        along=np.array([0.0, 0.0, 1.0]),
         start=0.0,
         end=0.25 * length,
         angle_degrees=bend_degrees,

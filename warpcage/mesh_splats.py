@@ -8,7 +8,7 @@ chosen from the sampling density so neighbouring discs overlap and the surface r
 from __future__ import annotations
 
 import os
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -231,7 +231,7 @@ def load_mesh(
         if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
             raise SceneFormatError("file holds no triangle mesh", path=path)
         appearance: dict[str, np.ndarray] = {}
-        visual = mesh.visual
+        visual: Any = mesh.visual  # ColorVisuals or TextureVisuals, told apart by .kind
         if visual.kind == "vertex":
             appearance["colors"] = np.asarray(visual.vertex_colors)
         elif visual.kind == "texture" and getattr(visual, "uv", None) is not None:

@@ -16,7 +16,7 @@ import dataclasses
 import sys
 import time
 import warnings
-from typing import Callable, Literal, Sequence
+from typing import Callable, Literal, Sequence, cast
 
 import numpy as np
 import warp as wp
@@ -277,12 +277,12 @@ class Deformer:
         self.silhouette_loss = wp.zeros(1, dtype=wp.float32, device=self.device, requires_grad=True)
         self._counts = wp.zeros(2, dtype=wp.int32, device=self.device)
         self._iteration = wp.zeros(1, dtype=wp.int32, device=self.device)
-        self._alpha = None
+        self._alpha: wp.array | None = None  # the latest forward pass's alpha
         #: (means, covariances) of the iteration being recorded, for ``extra_loss`` hooks to render more views.
         self.current_deformed: tuple[wp.array, wp.array] | None = None
-        self._loss_history = None
-        self._sil_history = None
-        self._iou_history = None
+        self._loss_history: wp.array | None = None
+        self._sil_history: wp.array | None = None
+        self._iou_history: wp.array | None = None
 
     # ------------------------------------------------------------------------------------------ pieces
     def start_from(self, cage_vertices: np.ndarray) -> None:
@@ -290,7 +290,7 @@ class Deformer:
         keyframe's result); the optimiser's moments are reset."""
         vertices = np.asarray(cage_vertices, dtype=np.float64)
         self.control.set_from_vertices(vertices)
-        if self.mode != "vertices":
+        if self.translation_optimizer is not None:  # mode != "vertices"
             offset = (vertices - self.control.deformed_vertices_numpy()).mean(axis=0)
             self.translation.assign(np.array([offset], dtype=np.float32))
             self.translation_optimizer.reset()
@@ -405,10 +405,11 @@ class Deformer:
         if self.translation_optimizer is not None:
             self.translation_optimizer.step()
         self._counts.zero_()
+        alpha = cast(wp.array, self._alpha)  # set by self._forward()
         wp.launch(
             loss_kernels.silhouette_overlap_kernel,
-            dim=self._alpha.shape,
-            inputs=[self._alpha, self.target, 0.5],
+            dim=alpha.shape,
+            inputs=[alpha, self.target, 0.5],
             outputs=[self._counts],
             device=self.device,
         )
@@ -422,11 +423,13 @@ class Deformer:
         wp.launch(adam_kernels.increment_counter_kernel, dim=1, inputs=[self._iteration], device=self.device)
         tape.zero()
 
-    def _allocate_history(self, iterations: int) -> None:
-        self._loss_history = wp.zeros(max(iterations, 1), dtype=wp.float32, device=self.device)
-        self._sil_history = wp.zeros_like(self._loss_history)
-        self._iou_history = wp.zeros_like(self._loss_history)
+    def _allocate_history(self, iterations: int) -> tuple[wp.array, wp.array, wp.array]:
+        """Fresh (loss, silhouette, IoU) history arrays of ``iterations`` entries; returned as well."""
+        self._loss_history = loss_history = wp.zeros(max(iterations, 1), dtype=wp.float32, device=self.device)
+        self._sil_history = sil_history = wp.zeros_like(loss_history)
+        self._iou_history = iou_history = wp.zeros_like(loss_history)
         self._iteration.zero_()
+        return loss_history, sil_history, iou_history
 
     def current_alpha(self) -> np.ndarray:
         """Rendered coverage of the current cage from the sketch camera, (H, W) float32 (synchronises)."""
@@ -464,7 +467,7 @@ class Deformer:
         alpha_before = self.current_alpha()
         sil_before = float(self.weights.silhouette * np.mean((alpha_before - target) ** 2))
         iou_before = silhouette_iou(alpha_before, target)
-        self._allocate_history(iterations)
+        loss_history, _, iou_history = self._allocate_history(iterations)
         done = 0
         while done < iterations:
             self.step()
@@ -472,9 +475,9 @@ class Deformer:
             if done % check_every == 0 or done == iterations:
                 if self.rasterizer.overflowed():
                     self.rasterizer.reserve(int(self.rasterizer.capacity * 2))
-                history = self._loss_history.numpy()[:done]
+                history = loss_history.numpy()[:done]
                 if progress:
-                    iou = float(self._iou_history.numpy()[done - 1])
+                    iou = float(iou_history.numpy()[done - 1])
                     print(
                         f"  iter {done:5d}/{iterations}  loss {history[-1]:10.4g}  IoU {iou:.4f}  "
                         f"{time.perf_counter() - start:6.1f} s",

@@ -33,6 +33,7 @@ import dataclasses
 import math
 import os
 from collections.abc import Sequence
+from typing import Any, cast
 
 import numpy as np
 import warp as wp
@@ -196,14 +197,14 @@ class Rasterizer:
         self._capacity = int(capacity)
         self._growth = float(growth)
         self._sync_free = bool(sync_free)
-        self._device = None
+        self._device: wp.Device | None = None
         self._n = -1
-        self._image_size = None
+        self._image_size: tuple[int, int] | None = None
         self._pair_buffers_size = 0
         self._generation = 0
-        self._overflow = None
-        self._camera = None
-        self._camera_kernel = None
+        self._overflow: wp.array | None = None
+        self._camera: Camera | None = None
+        self._camera_kernel: Any = None  # the Warp struct of self._camera
 
     # ---------------------------------------------------------------- capacity
     @property
@@ -331,7 +332,7 @@ class Rasterizer:
     def _record_backward(self, tape: wp.Tape, background: wp.vec3, device) -> None:
         """Put the compositing backward on ``tape``; it refuses to run once this Rasterizer rendered again."""
         generation = self._generation
-        width, height = self._image_size
+        width, height = cast(tuple[int, int], self._image_size)  # set by self._allocate()
         num_threads = self._tiles_x * self._tiles_y * _PIXELS_PER_TILE
 
         def backward() -> None:
@@ -453,7 +454,7 @@ class Rasterizer:
         )
 
         # 5: hand-written compositing backward on the tape
-        if wants_grad:
+        if wants_grad and tape is not None:  # wants_grad implies a tape
             self._record_backward(tape, bg, device)
 
         return RasterOutput(

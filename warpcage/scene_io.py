@@ -324,7 +324,7 @@ def _open_for_read(path: str):
 
 def _binary_vertex_table(handle, header: _PlyHeader, vertex_at: int, path: str) -> np.ndarray:
     """Read the vertex element of a binary PLY: shape [N, P] float32, columns in property order."""
-    endian = _PLY_FORMATS[header.format]
+    endian = _PLY_FORMATS[header.format] or ""  # "<" or ">": the format is binary
     offset = header.size
     for element in header.elements[:vertex_at]:
         size = element.record_size()
@@ -347,8 +347,9 @@ def _binary_vertex_table(handle, header: _PlyHeader, vertex_at: int, path: str) 
             path=path,
         )
     sizes = [element.record_size() for element in header.elements[vertex_at + 1 :]]
-    if all(size is not None for size in sizes):
-        expected = vertex_end + sum(s * e.count for s, e in zip(sizes, header.elements[vertex_at + 1 :]))
+    known = [size for size in sizes if size is not None]
+    if len(known) == len(sizes):
+        expected = vertex_end + sum(s * e.count for s, e in zip(known, header.elements[vertex_at + 1 :]))
         if file_size < expected:
             raise SceneFormatError(
                 f"truncated: the header describes {expected} bytes, the file has {file_size}", path=path

@@ -268,7 +268,7 @@ def _load_image(handle, width: int, height: int, path, kind: str, invert: bool |
     return values
 
 
-def _one_line(exc: BaseException) -> str:
+def _one_line(exc: BaseException | str) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
 
 

@@ -157,7 +157,7 @@ def _fold(winding: np.ndarray, rule: str) -> np.ndarray:
     return np.abs(winding - 2.0 * np.rint(winding / 2.0))
 
 
-def _linear(low: np.ndarray, high: np.ndarray, rule: str) -> np.ndarray:
+def _linear(low: np.ndarray | float, high: np.ndarray | float, rule: str) -> np.ndarray | bool:
     """Whether the fold is linear on the winding range [low, high] (so it commutes with the area mean)."""
     linear = high - low <= 1
     return linear | (low >= 1) | (high <= -1) if rule == "nonzero" else linear

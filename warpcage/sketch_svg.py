@@ -111,6 +111,7 @@ def _decoded(data: bytes, path) -> str:
     """The document as text, in the encoding its byte-order mark or XML declaration names (else UTF-8)."""
     if data.startswith((b"\xff\xfe\x00\x00", b"\x00\x00\xfe\xff")):
         raise SketchError("unsupported XML encoding UTF-32 (save the SVG as UTF-8)", path=path)
+    codec: str | None
     if data.startswith((b"\xff\xfe", b"\xfe\xff")):
         codec = "utf-16"
     elif data.startswith(b"\xef\xbb\xbf"):
@@ -287,7 +288,7 @@ def _svg_length(text: str | None, default: float = 0.0) -> float:
 
 
 def _svg_style(element: dict) -> dict[str, str]:
-    style = {key: element.get(key) for key in ("display", "visibility", "fill-rule") if element.get(key)}
+    style: dict[str, str] = {key: element[key] for key in ("display", "visibility", "fill-rule") if element.get(key)}
     for declaration in (element.get("style") or "").split(";"):
         if ":" in declaration:
             key, value = declaration.split(":", 1)
@@ -382,7 +383,9 @@ class _PathScanner:
         self.text, self.position, self.check_range = text, 0, check_range
 
     def at_end(self) -> bool:
-        self.position = _SEPARATORS_RE.match(self.text, self.position).end()
+        separators = _SEPARATORS_RE.match(self.text, self.position)  # [\s,]* matches everywhere
+        if separators is not None:
+            self.position = separators.end()
         return self.position >= len(self.text)
 
     def command(self) -> str | None:

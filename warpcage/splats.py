@@ -405,6 +405,7 @@ class GaussianSplats:
 
     def subset(self, index: np.ndarray | Sequence[int] | slice) -> "GaussianSplats":
         """The splats selected by a boolean mask of length N, an integer index array, or a slice."""
+        sel: np.ndarray | slice
         if isinstance(index, slice):
             sel = index
         else:

@@ -80,7 +80,7 @@ from ..confine import resolve_relative_entry
 from ..errors import ModelError, WarpcageError
 from ..json_io import read_json
 from ..limits import LIMITS, check_limit
-from .schedule import BETA_SCHEDULES, PREDICTION_TYPES, NoiseSchedule
+from .schedule import BETA_SCHEDULES, PREDICTION_TYPES, NoiseSchedule, PredictionType
 
 __all__ = [
     "MANIFEST_FORMAT",
@@ -233,7 +233,7 @@ class ModelManifest:
     resolution: tuple[int, int]
     latent: LatentSpec
     schedule: NoiseSchedule
-    prediction_type: str
+    prediction_type: PredictionType
     graphs: dict[str, GraphSpec]
     conditioning: Zero123Conditioning | ControlNetConditioning
 
@@ -553,6 +553,7 @@ def load_manifest(model_dir: str | os.PathLike) -> ModelManifest:
     graphs_obj = reader.obj(reader.get(data, "graphs", "the manifest"), "graphs")
     graphs = {role: _graph_spec(reader, directory, role, value) for role, value in graphs_obj.items()}
     cond_value = data.get("conditioning", {})
+    conditioning: Zero123Conditioning | ControlNetConditioning
     if kind == "zero123":
         conditioning = _zero123_conditioning(reader, cond_value)
         required = ["vae_encoder", "vae_decoder", "unet", "image_encoder"]
@@ -566,7 +567,7 @@ def load_manifest(model_dir: str | os.PathLike) -> ModelManifest:
     missing = [role for role in required if role not in graphs]
     if missing:
         reader.fail(f"a {kind} model needs graph(s) {', '.join(missing)} under 'graphs'")
-    if kind == "controlnet_img2img":
+    if isinstance(conditioning, ControlNetConditioning):  # kind == "controlnet_img2img"
         for encoder in conditioning.text_encoders:
             for name in (encoder.hidden_output, encoder.pooled_output):
                 if name is not None and name not in graphs[encoder.graph].outputs:

@@ -23,7 +23,7 @@ from __future__ import annotations
 import json
 import os
 import pathlib
-from typing import Literal, Sequence
+from typing import Any, Literal, Sequence
 
 import numpy as np
 
@@ -304,7 +304,7 @@ def write_oracle_model(
         text_spec: dict
         if text == "embeddings":
             rng = np.random.default_rng(3)
-            arrays = {"prompt_embeds": rng.normal(size=(1, 4, embed_dim)).astype(np.float32)}
+            arrays: dict[str, Any] = {"prompt_embeds": rng.normal(size=(1, 4, embed_dim)).astype(np.float32)}
             if added_conditions:
                 arrays["pooled_prompt_embeds"] = rng.normal(size=(1, 6)).astype(np.float32)
             np.savez(root / "prompt_embeds.npz", **arrays)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from typing import cast
 
 import numpy as np
 
@@ -82,7 +83,7 @@ def prepare_guidance(
     needs_render = reference_model is not None or sds_model is not None
     rest = render(splats, camera, device=device, background=(1.0, 1.0, 1.0)).rgb if needs_render else None
     if reference_model is not None:
-        reference = ReferenceGenerator(reference_model, seed=seed).generate(rest, sketch)
+        reference = ReferenceGenerator(reference_model, seed=seed).generate(cast(np.ndarray, rest), sketch)  # rendered
         if reference.silhouette.max() < 0.5:
             raise SketchError(f"the reference image has no foreground ({reference.message})")
     else:

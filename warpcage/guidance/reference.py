@@ -169,13 +169,19 @@ class ReferenceGenerator:
         """True when a model is loaded (False: :meth:`generate` passes the sketch through)."""
         return self.models is not None
 
+    def _loaded(self) -> GuidanceModels:
+        """The loaded models (callers check :attr:`available` first)."""
+        if self.models is None:
+            raise ModelError("no reference model is loaded")
+        return self.models
+
     # ------------------------------------------------------------------------------------------ prompts
     def prompt_embeddings(self, given: PromptEmbeddings | None = None) -> PromptEmbeddings:
         """The text conditioning: ``given``, else the manifest's embeddings file, else its text-encoder graphs
         run on the manifest's token ids."""
         if given is not None:
             return given
-        manifest = self.models.manifest
+        manifest = self._loaded().manifest
         cond: ControlNetConditioning = manifest.conditioning  # type: ignore[assignment]
         if cond.text_embeddings is not None:
             return PromptEmbeddings.load(cond.text_embeddings)
@@ -192,7 +198,7 @@ class ReferenceGenerator:
         hidden, pooled = [], None
         for encoder in cond.text_encoders:
             names = [encoder.hidden_output] + ([encoder.pooled_output] if encoder.pooled_output else [])
-            out = self.models.run(encoder.graph, {"input_ids": ids}, names)
+            out = self._loaded().run(encoder.graph, {"input_ids": ids}, names)
             hidden.append(out[encoder.hidden_output])
             if encoder.pooled_output:
                 pooled = out[encoder.pooled_output]
@@ -268,7 +274,7 @@ class ReferenceGenerator:
 
     def _extra_inputs(self, control: np.ndarray, pooled: np.ndarray | None, batch: int) -> dict[str, np.ndarray]:
         """ControlNet image, conditioning scale and SDXL added conditions for every graph that takes them."""
-        manifest = self.models.manifest
+        manifest = self._loaded().manifest
         wanted = set(manifest.graphs["unet"].inputs)
         if "controlnet" in manifest.graphs:
             wanted |= set(manifest.graphs["controlnet"].inputs)
@@ -296,8 +302,9 @@ class ReferenceGenerator:
     def _controlnet_residuals(
         self, z: np.ndarray, t: np.ndarray, hidden: np.ndarray, extra: dict[str, np.ndarray]
     ) -> dict[str, np.ndarray]:
-        spec = self.models.manifest.graphs["controlnet"]
-        residuals = self.models.controlnet(z, t, hidden, **{k: v for k, v in extra.items() if k in spec.inputs})
+        models = self._loaded()
+        spec = models.manifest.graphs["controlnet"]
+        residuals = models.controlnet(z, t, hidden, **{k: v for k, v in extra.items() if k in spec.inputs})
         if "conditioning_scale" not in spec.inputs and self.controlnet_scale != 1.0:
             residuals = {k: v * np.float32(self.controlnet_scale) for k, v in residuals.items()}
         return residuals

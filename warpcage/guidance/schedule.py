@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 
@@ -88,6 +88,9 @@ class NoiseSchedule:
     beta_schedule: BetaSchedule = "scaled_linear"
     steps_offset: int = 1
     set_alpha_to_one: bool = False
+    # Set per instance by __post_init__; declared ClassVar only to keep them out of the dataclass fields.
+    _betas: ClassVar[np.ndarray]
+    _alphas_cumprod: ClassVar[np.ndarray]
 
     def __post_init__(self) -> None:
         _check_steps(self.num_train_timesteps, "num_train_timesteps", minimum=2)

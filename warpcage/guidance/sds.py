@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 import os
-from typing import Literal, Sequence
+from typing import Literal, Sequence, cast
 
 import numpy as np
 import warp as wp
@@ -49,7 +49,7 @@ __all__ = ["SDSLoss", "ScoreDistillation", "camera_pose", "orbit_basis"]
 WHITE = (1.0, 1.0, 1.0)
 
 
-def orbit_basis(up: Sequence[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def orbit_basis(up: Sequence[float] | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(up, a, b): unit up and the in-plane axes of :meth:`Camera.orbit` (azimuth 0 along a, 90° along b = up × a)."""
     u = np.asarray(up, dtype=np.float64)
     if u.shape != (3,) or not np.all(np.isfinite(u)) or np.linalg.norm(u) == 0:
@@ -61,7 +61,9 @@ def orbit_basis(up: Sequence[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return u, a, np.cross(u, a)
 
 
-def camera_pose(camera: Camera, center: Sequence[float], up: Sequence[float]) -> tuple[float, float, float]:
+def camera_pose(
+    camera: Camera, center: Sequence[float] | np.ndarray, up: Sequence[float] | np.ndarray
+) -> tuple[float, float, float]:
     """Spherical pose of a camera centre about ``center``: (polar°, azimuth°, radius).
 
     Polar is the angle between ``up`` and the direction centre → camera (0° above, 90° on the horizon);
@@ -75,6 +77,11 @@ def camera_pose(camera: Camera, center: Sequence[float], up: Sequence[float]) ->
         raise CameraError("the camera sits on the orbit centre")
     polar = math.degrees(math.acos(float(np.clip(d @ u / radius, -1.0, 1.0))))
     return polar, math.degrees(math.atan2(float(d @ b), float(d @ a))), radius
+
+
+def _float_pair(values: Sequence[float]) -> tuple[float, float]:
+    """A (min, max) range as a tuple of floats."""
+    return cast(tuple[float, float], tuple(map(float, values)))
 
 
 def _world_up_of(camera: Camera) -> np.ndarray:
@@ -341,11 +348,11 @@ class SDSLoss:
             raise WarpcageError(f"every must be >= 1, got {every}")
         ref_polar, _, ref_radius = sd.reference_pose
         ref_elevation = 90.0 - ref_polar
-        self.radius_range = tuple(map(float, radius_range or (ref_radius, ref_radius)))
-        self.elevation_range = tuple(
-            map(float, elevation_range or (max(ref_elevation - 30.0, -80.0), min(ref_elevation + 30.0, 80.0)))
+        self.radius_range = _float_pair(radius_range or (ref_radius, ref_radius))
+        self.elevation_range = _float_pair(
+            elevation_range or (max(ref_elevation - 30.0, -80.0), min(ref_elevation + 30.0, 80.0))
         )
-        self.azimuth_range = tuple(map(float, azimuth_range))
+        self.azimuth_range = _float_pair(azimuth_range)
         if not 0.0 < self.radius_range[0] <= self.radius_range[1]:
             raise WarpcageError(f"radius_range must satisfy 0 < min <= max, got {self.radius_range}")
         if not -90.0 < self.elevation_range[0] <= self.elevation_range[1] < 90.0:
