@@ -8,7 +8,7 @@ matrix M) and ``J_i = I - n nᵀ`` the rest per-face Jacobian. A target Jacobian
 Poisson system ``L x = Gᵀ M vec(T)`` through ``rhs[v] = Σ_(i ∋ v) w_i T_i g_(i,v)`` (Aigerman et al. 2022,
 "Neural Jacobian Fields", eq. 3–5).
 
-Parameter layouts (flat vec3 arrays, so ``warp.optim.Adam`` can update them):
+Parameter layouts (flat vec3 arrays, so the device Adam of ``warpcage.optimize`` can update them):
 
 * 6D rotations (Zhou et al. 2019, "On the continuity of rotation representations"): ``[2F]`` vec3, the
   pair ``(a1, a2)`` of face i at ``2i, 2i + 1``; identity at ``a1 = (1, 0, 0), a2 = (0, 1, 0)``.

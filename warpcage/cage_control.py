@@ -442,7 +442,7 @@ def _identity_stretches(face_count: int) -> np.ndarray:
 class CageControl:
     """Differentiable parameters that position the cage (paper §3.2.2).
 
-    ``parameters`` are flat vec3 arrays with ``requires_grad`` (for ``warp.optim.Adam``):
+    ``parameters`` are flat vec3 arrays with ``requires_grad`` (for :class:`warpcage.optimize.Adam`):
 
     * ``dnjf``: ``[rotations, stretches]``: 6D rotations [2F] vec3 (pair (a1, a2) of face i at 2i, 2i+1,
       identity (1,0,0), (0,1,0)) and symmetric stretches [2F] vec3 (diagonal xx, yy, zz at 2i,
