@@ -97,11 +97,13 @@ def usd_rows() -> list:
         rng.normal(size=(n, 16, 3)).astype(np.float32),
     )
     with tempfile.TemporaryDirectory() as folder:
-        path = os.path.join(folder, "scene.usdc")
-        save_scene(splats, path)
-        size = os.path.getsize(path) / 1e6
-        plain = _seconds(lambda: load_scene(path))
-        confined = _seconds(lambda: load_scene(path, confine=folder))
+        # two copies, each read once and cold (no layer registry, no canary memo): a like-for-like comparison
+        plain_path, confined_path = os.path.join(folder, "plain.usdc"), os.path.join(folder, "confined.usdc")
+        save_scene(splats, plain_path)
+        save_scene(splats, confined_path)
+        size = os.path.getsize(plain_path) / 1e6
+        plain = _seconds(lambda: load_scene(plain_path), repeats=1)
+        confined = _seconds(lambda: load_scene(confined_path, confine=folder), repeats=1)
     return [
         ["USD crate read", f"{n:,} splats SH3 ({size:.0f} MB)", plain, "", "unconfined"],
         ["USD crate read", f"{n:,} splats SH3 ({size:.0f} MB)", confined, "", "confined (crash canary)"],
@@ -120,8 +122,8 @@ def main() -> None:
         "cpu",
         append=not args.no_record,
         notes="Sketch memory is tracemalloc's peak during rasterize_loops; times are medians of 3 runs "
-        "(factorisation: one run). USD reads after the first reuse OpenUSD's layer registry; the confined "
-        "read's extra time is the child process that reads binary layers first.",
+        "(factorisation and USD reads: one cold run each, on two copies of one file). The confined read's "
+        "extra time is the child process that reads binary layers first.",
     )
 
 

@@ -674,6 +674,8 @@ def test_canary_reports_crash_memory_and_lets_good_files_through(tmp_path, rng, 
     write_usd_splats(splats, path)
     np.testing.assert_array_equal(read_usd_splats(path, confine=tmp_path).means, splats.means)
     monkeypatch.setattr(usd_dependencies, "_CANARY", "import os\nos.abort()")
+    assert len(read_usd_splats(path, confine=tmp_path)) == 6  # unchanged since it passed: no second child
+    monkeypatch.setattr(usd_dependencies, "_CANARY_PASSED", set())  # forget it: the child runs (and crashes)
     with pytest.raises(SceneFormatError, match="USD crashed"):
         read_usd_splats(path, confine=tmp_path)
     monkeypatch.setattr(usd_dependencies, "_CANARY", "import sys\nsys.exit(7)")

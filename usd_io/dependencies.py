@@ -44,7 +44,7 @@ from warpcage.limits import LIMITS, check_limit
 
 from .diagnostics import sanitise_text
 
-__all__ = ["check_stage_confined", "crate_canary", "open_checked_layers", "text_nesting_depth"]
+__all__ = ["check_stage_confined", "crate_canary", "open_checked_layers", "outer_file", "text_nesting_depth"]
 
 _CRATE_MAGIC = b"PXR-USDC"
 _ZIP_MAGIC = b"PK\x03\x04"
@@ -57,7 +57,7 @@ def _inside(path: str, root: str) -> bool:
         return False
 
 
-def _outer_file(path: str) -> str:
+def outer_file(path: str) -> str:
     """The filesystem file of a resolved path: the package of a package-relative path, else the path."""
     return Ar.SplitPackageRelativePathOuter(path)[0] if Ar.IsPackageRelativePath(path) else path
 
@@ -68,7 +68,7 @@ def _named(kind: str, entry: str) -> str:
 
 
 def _layer_name(layer: Sdf.Layer) -> str:
-    name = os.path.basename(_outer_file(layer.realPath or layer.identifier))
+    name = os.path.basename(outer_file(layer.realPath or layer.identifier))
     if Ar.IsPackageRelativePath(layer.identifier):
         name += f"[{Ar.SplitPackageRelativePathOuter(layer.identifier)[1]}]"
     return name
@@ -99,7 +99,7 @@ class _Walk:
 
     def sized(self, resolved: str, kind: str, entry: str) -> None:
         """Refuse a text layer above LIMITS.max_text_bytes, and a dependency that is not a regular file."""
-        file = _outer_file(resolved)
+        file = outer_file(resolved)
         if not os.path.isfile(file):
             raise SceneFormatError(f"{_named(kind, entry) or 'the stage'} is not a regular file", path=self.stage_path)
         if Ar.IsPackageRelativePath(resolved):
@@ -156,8 +156,8 @@ class _Walk:
         layer_path = Sdf.Layer.SplitIdentifier(identifier)[0]
         resolved = str(self.resolver.Resolve(layer_path))
         candidate = resolved or layer_path
-        if os.path.isabs(_outer_file(candidate)):
-            self.confined(_outer_file(candidate), kind, entry, layer)
+        if os.path.isabs(outer_file(candidate)):
+            self.confined(outer_file(candidate), kind, entry, layer)
         if not resolved or identifier in self.seen:
             return
         self.sized(resolved, kind, entry)
@@ -200,8 +200,8 @@ class _Walk:
             if kind != "clip template":
                 identifier = Sdf.ComputeAssetPathRelativeToLayer(layer, entry)
                 resolved = str(self.resolver.Resolve(Sdf.Layer.SplitIdentifier(identifier)[0])) or identifier
-                if os.path.isabs(_outer_file(resolved)):
-                    self.confined(_outer_file(resolved), kind, entry, layer)
+                if os.path.isabs(outer_file(resolved)):
+                    self.confined(outer_file(resolved), kind, entry, layer)
                 continue
             folder_part, name_part = os.path.split(entry)
             if "#" in folder_part:
@@ -211,7 +211,7 @@ class _Walk:
             anchored = Sdf.ComputeAssetPathRelativeToLayer(
                 layer, os.path.join(folder_part, "x") if folder_part else "x"
             )
-            folder = os.path.dirname(_outer_file(anchored))
+            folder = os.path.dirname(outer_file(anchored))
             if not os.path.isabs(folder):
                 continue
             self.confined(folder, kind, entry, layer)
@@ -307,6 +307,8 @@ set_limits(**args["limits"])
 from warpcage.usd_io.dependencies import canary_child
 sys.exit(canary_child(args["path"], args["confine"]))
 """
+#: (root file, size, mtime, confinement) of stages the canary has read without trouble in this process.
+_CANARY_PASSED: set[tuple[str, int, int, str | None]] = set()
 #: Exit status of the child when it ran out of its memory bound.
 _CANARY_OUT_OF_MEMORY = 7
 
@@ -375,7 +377,12 @@ def crate_canary(stage_path: str, confine: ConfineRoot) -> None:
         return
     import warpcage
 
-    size = os.path.getsize(_outer_file(os.path.abspath(stage_path)))
+    outer = outer_file(os.path.abspath(stage_path))
+    info = os.stat(outer)
+    size = info.st_size
+    passed_key = (os.path.realpath(outer), info.st_size, info.st_mtime_ns, confine_root(confine))
+    if passed_key in _CANARY_PASSED:  # this file, unchanged, already read safely in a child (one command reads
+        return  # a stage twice: once to list its layers as inputs, once to load it)
     memory = 768 * 2**20 + 32 * size  # heap and anonymous mappings; Python and OpenUSD start at ~160 MiB
     timeout = 120.0 + 10.0 * size / 1e8
     request = {
@@ -412,6 +419,8 @@ def crate_canary(stage_path: str, confine: ConfineRoot) -> None:
             ) from None
         except OSError:
             return  # no child process here: read in this process as without confinement
+    if done.returncode == 0:
+        _CANARY_PASSED.add(passed_key)
     if done.returncode == _CANARY_OUT_OF_MEMORY:
         raise SceneFormatError(
             f"USD needed more than {memory / 2**30:.1f} GiB to read the file in a test process "
@@ -482,7 +491,7 @@ def check_stage_confined(stage: Usd.Stage, confine: ConfineRoot) -> None:
     for layer in stage.GetUsedLayers():
         if layer.anonymous or not layer.realPath:
             continue
-        real = os.path.realpath(_outer_file(layer.realPath))
+        real = os.path.realpath(outer_file(layer.realPath))
         if not _inside(real, root):
             raise ConfinementError(
                 f"layer {layer.identifier} resolves to {real}, outside the confined folder {root}", path=shown

@@ -25,7 +25,7 @@ from warpcage.atomic_file import atomic_output_path
 from warpcage.confine import ConfineRoot
 from warpcage.errors import SceneFormatError
 
-from .dependencies import check_stage_confined, open_checked_layers
+from .dependencies import check_stage_confined, open_checked_layers, outer_file
 from .diagnostics import sanitise_text, usd_diagnostics
 
 __all__ = [
@@ -93,16 +93,19 @@ def usd_layer_files(path: str | os.PathLike, *, confine: ConfineRoot = None) -> 
     (resolved real paths; a ``.usdz`` package counts as one file). Commands treat all of them as inputs, so
     no output may overwrite one.
 
+    The layers are walked and checked one by one as :func:`open_usd_stage` does, without composing the stage.
+
     Raises:
         ConfinementError, LimitError, SceneFormatError: as :func:`open_usd_stage`.
     """
-    stage = open_usd_stage(path, confine=confine)
-    files = {os.path.realpath(os.fspath(path))}
-    with usd_diagnostics(os.fspath(path), failure="not a readable USD layer"):
-        for layer in stage.GetUsedLayers():
-            real = layer.realPath
-            if real:
-                files.add(os.path.realpath(real.split("[", 1)[0]))
+    path = os.fspath(path)
+    _extension(path)
+    files = {os.path.realpath(path)}
+    with usd_diagnostics(path, failure="not a readable USD layer"):
+        _, layers = open_checked_layers(path, confine)
+        for layer in layers:
+            if layer.realPath:
+                files.add(os.path.realpath(outer_file(layer.realPath)))
     return sorted(files)
 
 

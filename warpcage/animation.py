@@ -415,7 +415,8 @@ class Animation:
             else self.splats
         )
         cameras = {name: camera for name, camera in self.key_cameras.values()}
-        if ply_sequence is None:
+
+        def write_stage() -> None:
             write_usd_animation(
                 path,
                 frames=frames,
@@ -428,7 +429,17 @@ class Animation:
                 cameras=cameras or None,
                 up_axis=up_axis,
             )
+
+        if ply_sequence is None:
+            write_stage()
             return codes
+        names = ply_frame_names(codes)
+        earlier = [n for n in _listdir(ply_sequence) if n.startswith("frame_") and n.endswith(".ply")]
+        with OutputFolder(ply_sequence, [*names, *earlier]) as folder:  # the frames land together, or not at all
+            for name, splats in zip(names, frames):
+                write_ply(splats, folder.path(name))
+            write_stage()
+        return codes
         names = ply_frame_names(codes)
         earlier = [n for n in _listdir(ply_sequence) if n.startswith("frame_") and n.endswith(".ply")]
         with OutputFolder(ply_sequence, [*names, *earlier]) as folder:  # the frames land together, or not at all

@@ -123,7 +123,7 @@ def _limit_setting(text: str) -> tuple[str, int]:
     return name.strip(), _positive_int()(value)
 
 
-def _check_outputs(args: argparse.Namespace, outputs: Mapping[str, str | None], inputs: Iterable[str]) -> None:
+def _check_outputs(outputs: Mapping[str, str | None], inputs: Iterable[str]) -> None:
     """Refuse outputs that are inputs or cannot be written, before any work; then clean what killed runs left
     in the output folders (stale temporaries, half-moved output folders)."""
     check_outputs(outputs, inputs)
@@ -196,7 +196,7 @@ def _cmd_from_mesh(args: argparse.Namespace) -> int:
     from .mesh_splats import load_mesh, splats_from_mesh
     from .scene_io import save_scene
 
-    _check_outputs(args, {"--out": args.out}, _inputs(args, args.mesh))
+    _check_outputs({"--out": args.out}, _inputs(args, args.mesh))
     vertices, faces, appearance = load_mesh(args.mesh, confine=args.confine)
     splats = splats_from_mesh(vertices, faces, n=args.n, seed=args.seed, **cast(dict[str, Any], appearance))
     save_scene(splats, args.out)
@@ -208,7 +208,7 @@ def _cmd_from_mesh(args: argparse.Namespace) -> int:
 def _cmd_convert(args: argparse.Namespace) -> int:
     from .scene_io import save_scene
 
-    _check_outputs(args, {"--out": args.out}, _inputs(args, args.scene))
+    _check_outputs({"--out": args.out}, _inputs(args, args.scene))
     splats = _load_scene(args, args.scene)
     save_scene(splats, args.out)
     _say(f"wrote {len(splats)} splats to {args.out}")
@@ -222,7 +222,7 @@ _UP_AXES = {"x": (1, 0, 0), "y": (0, 1, 0), "z": (0, 0, 1), "-x": (-1, 0, 0), "-
 def _cmd_camera(args: argparse.Namespace) -> int:
     from .camera import Camera
 
-    _check_outputs(args, {"--out": args.out}, _inputs(args, args.scene))
+    _check_outputs({"--out": args.out}, _inputs(args, args.scene))
     check_limit(args.width * args.height, "max_image_pixels", "camera pixels (--width × --height)")
     splats = _load_scene(args, args.scene)
     camera = Camera.framing(
@@ -256,7 +256,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
     from .rasterize import depth_to_unit, render, save_png
 
     inputs = _inputs(args, args.scene, args.camera)
-    _check_outputs(args, {"--out": args.out, "--alpha": args.alpha, "--depth": args.depth}, inputs)
+    _check_outputs({"--out": args.out, "--alpha": args.alpha, "--depth": args.depth}, inputs)
     device = _device(args.device)
     camera = Camera.from_json(args.camera, confine=args.confine)
     splats = _load_scene(args, args.scene)
@@ -276,7 +276,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
 def _cmd_cage(args: argparse.Namespace) -> int:
     from .cage_build import build_cage
 
-    _check_outputs(args, {"--out": args.out}, _inputs(args, args.scene))
+    _check_outputs({"--out": args.out}, _inputs(args, args.scene))
     splats = _load_scene(args, args.scene)
     kwargs = {"target_faces": args.faces, "margin": args.margin, "on_failure": "return"}
     if args.resolution:
@@ -300,7 +300,7 @@ def _cmd_silhouette(args: argparse.Namespace) -> int:
     from .sketch import mask_outline_loops, write_mask_png, write_outline_svg, write_polyline_json
 
     inputs = _inputs(args, args.scene, args.camera)
-    _check_outputs(args, {"--out": args.out, "--svg": args.svg, "--json": args.json}, inputs)
+    _check_outputs({"--out": args.out, "--svg": args.svg, "--json": args.json}, inputs)
     device = _device(args.device)
     camera = Camera.from_json(args.camera, confine=args.confine)
     splats = _load_scene(args, args.scene)
@@ -327,7 +327,7 @@ def _cmd_deform(args: argparse.Namespace) -> int:
     from .sketch import load_sketch
 
     inputs = _inputs(args, args.scene, args.camera, args.sketch, args.cage, args.reference_model, args.sds_model)
-    _check_outputs(args, _folder_outputs(args.out, [*OUTPUT_FILES, *OPTIONAL_OUTPUT_FILES]), inputs)
+    _check_outputs(_folder_outputs(args.out, [*OUTPUT_FILES, *OPTIONAL_OUTPUT_FILES]), inputs)
     device = _device(args.device)
     camera = Camera.from_json(args.camera, confine=args.confine)
     target = load_sketch(args.sketch, camera.width, camera.height, confine=args.confine)
@@ -404,7 +404,7 @@ def _cmd_animate(args: argparse.Namespace) -> int:
         if os.path.exists(args.ply_sequence) and not os.path.isdir(args.ply_sequence):
             raise OutputError("is a file, not a folder (--ply-sequence names a folder)", path=args.ply_sequence)
         check_writable_folder(args.ply_sequence)
-    _check_outputs(args, outputs, inputs)
+    _check_outputs(outputs, inputs)
     device = _device(args.device)
     keys, settings = load_keyframes(args.keyframes, confine=args.confine)
     splats = _load_scene(args, args.scene)
