@@ -74,7 +74,7 @@ def main(argv=None) -> int:
         vertices, faces = make_cage(target)
         wp.synchronize_device(device)
         start = time.perf_counter()
-        control = CageControl(vertices, faces, mode="dnjf", device=device)
+        control = CageControl(vertices, faces, control="dnjf", device=device)
         wp.synchronize_device(device)
         construct_s = time.perf_counter() - start
 

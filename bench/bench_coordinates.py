@@ -74,9 +74,9 @@ def main(argv=None) -> int:
 
     # Cold: module compilation + first launch, on a tiny problem.
     start = time.perf_counter()
-    tiny = CageMap(points[:8], cage, kind=args.kind, mode="dense", device=device)
+    tiny = CageMap(points[:8], cage, kind=args.kind, coordinates="dense", device=device)
     tiny.apply(deformed)
-    CageMap(points[:8], cage, kind=args.kind, mode="recompute", device=device).apply(deformed)
+    CageMap(points[:8], cage, kind=args.kind, coordinates="recompute", device=device).apply(deformed)
     wp.synchronize_device(device)
     cold_ms = (time.perf_counter() - start) * 1e3
 
@@ -93,20 +93,22 @@ def main(argv=None) -> int:
     )
 
     maps = {}
-    for mode in ("dense", "recompute"):
+    for coordinates in ("dense", "recompute"):
         start = time.perf_counter()
-        maps[mode] = CageMap(points, cage, kind=args.kind, mode=mode, memory_budget_bytes=1 << 40, device=device)
+        maps[coordinates] = CageMap(
+            points, cage, kind=args.kind, coordinates=coordinates, memory_budget_bytes=1 << 40, device=device
+        )
         wp.synchronize_device(device)
         build_ms = (time.perf_counter() - start) * 1e3
         rows.append(
             [
-                f"CageMap build ({mode})",
+                f"CageMap build ({coordinates})",
                 f"{build_ms:.1f}",
-                f"{dense_bytes / 2**20:.0f} MiB" if mode == "dense" else "0 MiB",
+                f"{dense_bytes / 2**20:.0f} MiB" if coordinates == "dense" else "0 MiB",
             ]
         )
 
-    for mode, cage_map in maps.items():
+    for coordinates, cage_map in maps.items():
 
         def forward(cage_map=cage_map):
             return cage_map.apply(deformed_wp)
@@ -118,10 +120,12 @@ def main(argv=None) -> int:
                 means, jacobians = cage_map.apply(deformed_wp)
             tape.backward(grads={means: adj_means, jacobians: adj_jac})
 
-        rows.append([f"apply forward ({mode})", f"{time_call(forward, device, warmup=1, repeats=repeats):.2f}", ""])
+        rows.append(
+            [f"apply forward ({coordinates})", f"{time_call(forward, device, warmup=1, repeats=repeats):.2f}", ""]
+        )
         rows.append(
             [
-                f"apply forward+backward ({mode})",
+                f"apply forward+backward ({coordinates})",
                 f"{time_call(forward_backward, device, warmup=1, repeats=repeats):.2f}",
                 "",
             ]

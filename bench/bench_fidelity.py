@@ -2,13 +2,14 @@
 
 For each scene, a target silhouette is made by bending the upper/front part of the object's cage by a known
 angle (``warpcage.demo.bend_about_axis``) and rendering it from the side; then the cage is optimised from rest
-with each parametrisation (``dnjf``, ``njf``, ``vertices``). Reported per run: IoU before/after, final
-silhouette loss, cage self-intersections and flipped faces, needle-like splats, seconds per iteration.
+with each parametrisation (``control=``: ``dnjf``, ``njf``, ``vertices``), every run on the scene's one
+``CageRig``. Reported per run: IoU before/after, final silhouette loss, cage self-intersections and flipped faces,
+needle-like splats, seconds per iteration.
 
 Scenes: ``ant`` (the demo: pyvista's bundled ant, 8000 splats) and ``fox`` (``../shared/data/fox_cc0.ply``,
 50,000 captured splats, Z-up), when present.
 
-Run:  python bench/bench_fidelity.py [--scenes ant,fox] [--iterations 300] [--device cpu]
+Run:  python bench/bench_fidelity.py [--scenes ant,fox] [--controls dnjf,njf,vertices] [--iterations 300] [--device cpu]
 """
 
 from __future__ import annotations
@@ -24,16 +25,7 @@ wp.config.quiet = True
 
 from common import report  # noqa: E402
 
-from warpcage import (  # noqa: E402
-    Camera,
-    Deformer,
-    build_cage,
-    deform,
-    demo_mesh,
-    read_ply,
-    render,
-    splats_from_mesh,  # noqa: E402
-)
+from warpcage import CageRig, Camera, Deformer, build_cage, demo_mesh, read_ply, splats_from_mesh  # noqa: E402
 from warpcage.demo import bend_about_axis  # noqa: E402
 
 FOX = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "fox_cc0.ply"
@@ -84,7 +76,7 @@ def fox_problem(resolution: int, device):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", default="ant,fox")
-    parser.add_argument("--modes", default="dnjf,njf,vertices")
+    parser.add_argument("--controls", default="dnjf,njf,vertices", help="cage parametrisations to compare")
     parser.add_argument("--iterations", type=int, default=300)
     parser.add_argument("--resolution", type=int, default=128)
     parser.add_argument("--device", default="cpu")
@@ -106,20 +98,17 @@ def main() -> None:
             elevation_degrees=0.0,
             fill=0.9,
         )
-        target = render(
-            deform(splats, cage, bent, outside="rigid", device=args.device)[0], camera, device=args.device
-        ).alpha
-        for mode in args.modes.split(","):
-            result = Deformer(splats, cage, camera, target, mode=mode, outside="rigid", device=args.device).run(
-                args.iterations, patience=0, progress=False
-            )
+        rig = CageRig(splats, cage, outside="rigid", device=args.device)  # bound once, shared by every control
+        target = rig.render(camera, rig.deform_on_device(bent)[0]).numpy(depth=False).alpha
+        for control in args.controls.split(","):
+            result = Deformer(rig, camera, target, control=control).run(args.iterations, patience=0, progress=False)
             m = result.metrics
             rows.append(
                 (
                     scene,
                     len(splats),
                     len(cage.vertices),
-                    mode,
+                    control,
                     m["iterations"],
                     round(m["iou_before"], 4),
                     round(m["iou_after"], 4),
@@ -137,7 +126,7 @@ def main() -> None:
             "scene",
             "splats",
             "cage V",
-            "mode",
+            "control",
             "iters",
             "IoU before",
             "IoU after",

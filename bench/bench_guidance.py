@@ -7,10 +7,12 @@ image-loss kernel. The oracle models' own time (``GuidanceModels.seconds``, wall
 subtracted; with real Zero123-XL graphs add their measured time per call on top.
 
 Scene: N flat splats sampled on a unit sphere (``splats_from_mesh``), an icosphere cage (162 vertices, 320
-faces), ``dnjf`` mode, sketch camera at distance 4.5. Columns: a plain Deformer step; the step with ``SDSLoss``
-(V views at S×S, guidance scale 5 → batch 2V through the UNet); the oracle model time; overhead = with − plain −
-model; overhead per view; the host part of the targets (numpy, outside onnxruntime). Times are medians
-between device synchronisations (bench/common.time_call).
+faces), ``dnjf`` control, sketch camera at distance 4.5; both deformers share one ``CageRig``. Columns: a plain
+Deformer step; the step with ``loss_terms=[SDSLoss]`` (V views at S×S, guidance scale 5 → batch 2V through the
+UNet); the oracle model time; overhead = with − plain − model; overhead per view; the host part of the targets
+(numpy, outside onnxruntime). Both steps launch kernel by kernel (``cuda_graph=False``: the SDS step cannot be a
+CUDA graph, so the plain one is not either). Times are medians between device synchronisations
+(bench/common.time_call).
 
 Run:  python bench/bench_guidance.py --device cuda:0     (or --device cpu; --no-record to skip RESULTS.md)
 """
@@ -36,6 +38,7 @@ from warpcage.guidance import ScoreDistillation, SDSLoss  # noqa: E402
 from warpcage.guidance.oracle import write_oracle_model  # noqa: E402
 from warpcage.mesh_splats import splats_from_mesh  # noqa: E402
 from warpcage.optimize import Deformer  # noqa: E402
+from warpcage.rig import CageRig  # noqa: E402
 
 #: (splats, views, view size) → repeats of the warm timings.
 CPU_CASES = {(2_000, 1, 64): 5, (2_000, 4, 64): 5, (2_000, 4, 128): 3}
@@ -78,8 +81,9 @@ def run_case(n: int, views: int, size: int, repeats: int, device: str, model_roo
         return result
 
     sd.targets = timed_targets
-    plain = Deformer(splats, cage, camera, target, device=device)
-    guided = Deformer(splats, cage, camera, target, device=device, extra_loss=SDSLoss(sd, weight=1000.0))
+    rig = CageRig(splats, cage, device=device)
+    plain = Deformer(rig, camera, target, cuda_graph=False)
+    guided = Deformer(rig, camera, target, loss_terms=[SDSLoss(sd, weight=1000.0)], cuda_graph=False)
     plain_ms = time_call(plain.step, device, repeats=repeats)
     warmup = 2
     for role in sd.models.seconds:
@@ -127,9 +131,9 @@ def main(argv=None) -> int:
         notes="Overhead = (step + SDS) − plain step − time inside onnxruntime; it covers the extra renders "
         "(forward + backward), one readback per view, host resampling and CFG math, target upload and "
         "the loss kernel. 'host targets' is the part spent in ScoreDistillation.targets outside "
-        "onnxruntime (numpy resampling, feeds, CFG and x̂0 arithmetic). Each view re-applies the cage "
-        "map (Deformer.render_deformed), which dominates the rest. Guidance scale 5 (2V UNet batch), "
-        "dnjf mode, 162-vertex cage.",
+        "onnxruntime (numpy resampling, feeds, CFG and x̂0 arithmetic). Each view renders the iteration's "
+        "deformed splats once more (no second cage map). Guidance scale 5 (2V UNet batch), dnjf control, "
+        "162-vertex cage, both steps without CUDA graph.",
         append=not args.no_record,
     )
     return 0

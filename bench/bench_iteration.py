@@ -3,10 +3,12 @@ silhouette loss → backward → Adam, the per-iteration cost of ``warpcage defo
 
 Scene: N flat splats sampled on a sphere of radius 1 (``splats_from_mesh``), an automatic cage of about F faces
 (``build_cage``; F = 748 gives the paper's 376-vertex cage), a camera 3.2 units away, and the target silhouette
-of the sphere stretched 1.3× along x. Times are medians between device synchronisations of warm iterations;
-the first iteration (module load / compile, allocations) is reported apart.
+of the sphere stretched 1.3× along x. One ``CageRig`` is bound per cage-map mode (``coordinates``) and shared by
+the deformers of every control and CUDA-graph setting. Times are medians between device synchronisations of
+warm iterations; the rig binding (cage map, upload, Poisson factorisation), the Deformer construction and the
+first iteration (module load / compile, allocations, graph capture) are reported apart.
 
-Run:  python bench/bench_iteration.py --device cuda:0                        (GPU: 268k splats, 512²)
+Run:  python bench/bench_iteration.py --device cuda:0                        (GPU: 268k splats, 512², graph on+off)
       python bench/bench_iteration.py --device cpu --splats 8000 --resolution 128
 """
 
@@ -22,7 +24,15 @@ wp.config.quiet = True
 
 from common import report, time_call  # noqa: E402
 
-from warpcage import Camera, Deformer, build_cage, deform, render, splats_from_mesh  # noqa: E402
+from warpcage import CageRig, Camera, Deformer, build_cage, deform, render, splats_from_mesh  # noqa: E402
+
+#: ``--cuda-graph`` choice → the ``Deformer(cuda_graph=...)`` values timed.
+GRAPH_SETTINGS: dict[str, tuple[bool | None, ...]] = {
+    "auto": (None,),
+    "on": (True,),
+    "off": (False,),
+    "both": (False, True),
+}
 
 
 def make_problem(n: int, faces: int, resolution: int, device: str):
@@ -45,12 +55,22 @@ def main() -> None:
     parser.add_argument("--splats", type=int, default=None, help="default 268000 on CUDA, 8000 on CPU")
     parser.add_argument("--faces", type=int, default=748, help="cage target faces (748 → ~376 vertices)")
     parser.add_argument("--resolution", type=int, default=None, help="default 512 on CUDA, 128 on CPU")
-    parser.add_argument("--modes", default="dnjf,njf,vertices")
+    parser.add_argument("--controls", default="dnjf,njf,vertices", help="cage parametrisations to time")
     parser.add_argument("--coordinates", default="dense,recompute", help="cage map modes to time")
+    parser.add_argument(
+        "--cuda-graph",
+        choices=sorted(GRAPH_SETTINGS),
+        default=None,
+        help="time steps replayed from a CUDA graph (on), launched kernel by kernel (off), both, or the "
+        "Deformer's choice (auto); default both on CUDA, off on CPU",
+    )
     parser.add_argument("--repeats", type=int, default=None)
     parser.add_argument("--no-record", action="store_true", help="print only, do not append to RESULTS.md")
     args = parser.parse_args()
     cuda = wp.get_device(args.device).is_cuda
+    graph_choice = args.cuda_graph or ("both" if cuda else "off")
+    if not cuda and graph_choice in ("on", "both"):
+        parser.error(f"--cuda-graph {graph_choice} needs a CUDA device")
     n = args.splats or (268_000 if cuda else 8000)
     resolution = args.resolution or (512 if cuda else 128)
     repeats = args.repeats or (30 if cuda else 5)
@@ -58,36 +78,59 @@ def main() -> None:
     splats, cage, camera, target, cage_seconds = make_problem(n, args.faces, resolution, args.device)
     rows = []
     for coordinates in args.coordinates.split(","):
-        for mode in args.modes.split(","):
-            start = time.perf_counter()
-            deformer = Deformer(
-                splats, cage, camera, target, mode=mode, outside="rigid", coordinates=coordinates, device=args.device
-            )
-            setup = time.perf_counter() - start
-            start = time.perf_counter()
-            deformer.step()
-            wp.synchronize_device(args.device)
-            first = time.perf_counter() - start
-            ms = time_call(deformer.step, args.device, warmup=2, repeats=repeats)
-            rows.append(
-                (
-                    n,
-                    f"{resolution}²",
-                    len(cage.vertices),
-                    mode,
-                    coordinates,
-                    round(setup, 2),
-                    round(first, 2),
-                    round(ms, 3),
+        start = time.perf_counter()
+        rig = CageRig(splats, cage, outside="rigid", coordinates=coordinates, device=args.device)
+        rig.poisson  # noqa: B018 - the factorisation is part of the binding every deformer shares
+        wp.synchronize_device(args.device)
+        rig_seconds = time.perf_counter() - start
+        for control in args.controls.split(","):
+            for cuda_graph in GRAPH_SETTINGS[graph_choice]:
+                start = time.perf_counter()
+                deformer = Deformer(rig, camera, target, control=control, cuda_graph=cuda_graph)
+                setup = time.perf_counter() - start
+                start = time.perf_counter()
+                deformer.step()
+                wp.synchronize_device(args.device)
+                first = time.perf_counter() - start
+                ms = time_call(deformer.step, args.device, warmup=2, repeats=repeats)
+                graph = "on" if deformer.cuda_graph else "off"
+                if deformer.rasterizer.overflowed():
+                    graph += " (pair overflow)"
+                rows.append(
+                    (
+                        n,
+                        f"{resolution}²",
+                        len(cage.vertices),
+                        control,
+                        rig.coordinates,
+                        graph,
+                        round(rig_seconds, 2),
+                        round(setup, 2),
+                        round(first, 2),
+                        round(ms, 3),
+                    )
                 )
-            )
-            print(rows[-1], flush=True)
+                print(rows[-1], flush=True)
     report(
         "Full optimisation iteration (Deformer.step, no guidance)",
-        ["splats", "image", "cage V", "mode", "cage map", "setup s", "first iter s", "ms / iter"],
+        [
+            "splats",
+            "image",
+            "cage V",
+            "control",
+            "cage map",
+            "CUDA graph",
+            "rig s",
+            "setup s",
+            "first iter s",
+            "ms / iter",
+        ],
         rows,
         args.device,
-        notes=f"Cage built in {cage_seconds:.1f} s (host). Target ≤ 10 ms/iter at 268k / 376 V / 512² on an H100.",
+        notes=f"Cage built in {cage_seconds:.1f} s (host). 'rig s': CageRig binding (cage map, device splats, "
+        "Poisson factorisation), once per cage map mode and shared by its rows; 'setup s': Deformer "
+        "construction; 'first iter s' includes the CUDA graph capture when the graph is on. "
+        "Target ≤ 10 ms/iter at 268k / 376 V / 512² on an H100.",
         append=not args.no_record,
     )
 

@@ -29,7 +29,7 @@ wp.config.quiet = True
 from common import report, time_call  # noqa: E402
 
 from warpcage.camera import Camera  # noqa: E402
-from warpcage.rasterize import Rasterizer  # noqa: E402
+from warpcage.rendering import Rasterizer  # noqa: E402
 from warpcage.rotation import quat_wxyz_to_matrix  # noqa: E402
 
 #: (splat count, width, height) → repeats of the warm timings.

@@ -20,7 +20,7 @@ out=${OUT:-/tmp/out}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$out/gpu.txt" 2>&1
 step() { local name=$1 limit=$2; shift 2; echo "== $name" >&2; timeout "$limit" "$@" > "$out/$name.txt" 2>&1; echo "rc=$?" >> "$out/$name.txt"; }
 step raster 180 python3 bench_rasterize.py --device cuda:0 ${GSPLAT:+--gsplat}
-step iteration 140 python3 bench_iteration.py --device cuda:0
+step iteration 240 python3 bench_iteration.py --device cuda:0  # --cuda-graph both (default): 12 rows
 step coordinates 70 python3 bench_coordinates.py --device cuda:0
 step control 30 python3 bench_cage_control.py --device cuda:0
 step guidance 40 python3 bench_guidance.py --device cuda:0

@@ -2,8 +2,9 @@
 
 Each keyframe is a (frame, camera, sketch) triple; here the sketches are generated (the head bent down, then
 raised, then turned) as stand-ins for a user's drawings. Every key is optimised from the previous one, the
-in-betweens interpolate the cages in Jacobian space (rotations slerped, stretches lerped, Poisson solve), and
-the stage carries time samples on the splats, the cage and the key cameras — open it in usdview or Houdini.
+in-betweens interpolate the cages in Jacobian space (rotations slerped, stretches lerped, Poisson solve), all
+on one ``CageRig`` (the splats bound to the rest cage once), and the stage carries time samples on the splats,
+the cage and the key cameras — open it in usdview or Houdini.
 
 Run:
     python examples/example_animation.py --out ant_anim.usda
@@ -32,6 +33,7 @@ def main(argv=None) -> None:
     vertices, faces, colors = wc.demo_mesh()
     splats = wc.splats_from_mesh(vertices, faces, n=4000, colors=colors)
     cage = wc.build_cage(splats, target_faces=500)
+    rig = wc.CageRig(splats, cage, outside="rigid", device=args.device)  # bound once: every key and frame use it
     lo, hi = splats.bounds()
     length = hi[2] - lo[2]
     pivot = [0.0, 0.5 * (lo[1] + hi[1]), lo[2] + 0.62 * length]
@@ -47,16 +49,14 @@ def main(argv=None) -> None:
         bent = bend_about_axis(
             cage.vertices, pivot=pivot, axis=axis, along=[0, 0, 1], start=0.0, end=0.25 * length, angle_degrees=angle
         )
-        return wc.render(wc.deform(splats, cage, bent, outside="rigid")[0], camera).alpha
+        return rig.render(camera, rig.deform_on_device(bent)[0]).numpy(depth=False).alpha
 
     keys = [
         Keyframe(12, side, sketch(side, [1, 0, 0], 30.0), "head_down"),
         Keyframe(24, side, sketch(side, [1, 0, 0], -25.0), "head_up"),
         Keyframe(36, top, sketch(top, [0, 1, 0], 30.0), "head_turned"),
     ]
-    animation = Animation.from_keyframes(
-        splats, cage, keys, rest_frame=0, iterations=args.iterations, device=args.device, progress=False
-    )
+    animation = Animation.from_keyframes(rig, keys, rest_frame=0, iterations=args.iterations, progress=False)
     for frame, result in sorted(animation.results.items()):
         print(f"key {frame:g}: IoU {result.metrics['iou_before']:.3f} -> {result.metrics['iou_after']:.3f}")
     codes = animation.export_usd(args.out, fps=args.fps)

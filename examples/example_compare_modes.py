@@ -1,8 +1,9 @@
 """Example: the paper's ablation — optimise the same sketch with the three cage parametrisations.
 
 ``dnjf`` (per-face rotation × stretch, Poisson solve: the paper's method), ``njf`` (free per-face Jacobians) and
-``vertices`` (cage vertices directly) start from the same rest cage and target; the table reports the final
-silhouette loss, IoU and cage quality (flipped faces, self-intersections) of each.
+``vertices`` (cage vertices directly) — the Deformer's ``control=`` — start from the same rest cage and target,
+on one ``CageRig``; the table reports the final silhouette loss, IoU and cage quality (flipped faces,
+self-intersections) of each.
 
 Run:
     python examples/example_compare_modes.py --iterations 200
@@ -49,17 +50,16 @@ def main(argv=None) -> None:
         elevation_degrees=0.0,
         fill=0.9,
     )
-    target = wc.render(wc.deform(splats, cage, bent, outside="rigid")[0], camera).alpha
+    rig = wc.CageRig(splats, cage, outside="rigid", device=args.device)  # bound once, shared by the three runs
+    target = rig.render(camera, rig.deform_on_device(bent)[0]).numpy(depth=False).alpha
 
-    print(f"{'mode':<9} {'sil loss':>10} {'IoU':>7} {'flipped':>8} {'self-int':>9} {'s/iter':>7}")
-    for mode in ("dnjf", "njf", "vertices"):
-        result = wc.Deformer(splats, cage, camera, target, mode=mode, outside="rigid", device=args.device).run(
-            args.iterations, progress=False
-        )
+    print(f"{'control':<9} {'sil loss':>10} {'IoU':>7} {'flipped':>8} {'self-int':>9} {'s/iter':>7}")
+    for control in ("dnjf", "njf", "vertices"):
+        result = wc.Deformer(rig, camera, target, control=control).run(args.iterations, progress=False)
         report = cage.with_vertices(result.cage_vertices).validate()
         m = result.metrics
         print(
-            f"{mode:<9} {m['sil_loss_after']:10.4g} {m['iou_after']:7.4f} {m['flipped_cage_faces']:8d} "
+            f"{control:<9} {m['sil_loss_after']:10.4g} {m['iou_after']:7.4f} {m['flipped_cage_faces']:8d} "
             f"{report.self_intersections:9d} {m['seconds_per_iteration']:7.3f}"
         )
 

@@ -1,8 +1,8 @@
 """Example: deform a Gaussian splat scene so its silhouette matches a sketch, with the Python API.
 
-Shows: load a scene (or build the bundled ant), frame a camera, load a sketch, build a cage, optimise the cage
-with the decomposed Neural Jacobian Field (the paper's method), and write the deformed PLY, cages, renders and
-metrics.
+Shows: load a scene (or build the bundled ant), frame a camera, load a sketch, build a cage, bind the splats to
+it (``CageRig``), optimise the cage with the decomposed Neural Jacobian Field (the paper's method), and write the
+deformed PLY, cages, renders and metrics.
 
 Run:
     python examples/example_deform_from_sketch.py --out out_sketch                  # ant + a generated sketch
@@ -19,16 +19,21 @@ import warpcage as wc
 from warpcage.demo import bend_about_axis
 
 
-def make_sketch_for_ant(splats: wc.GaussianSplats, cage: wc.Cage, camera: wc.Camera, path: str) -> None:
+def make_sketch_for_ant(rig: wc.CageRig, camera: wc.Camera, path: str) -> None:
     """Stand-in for the user's drawing: the silhouette with the ant's head raised, saved as an SVG outline."""
-    lo, hi = splats.bounds()
+    lo, hi = rig.splats.bounds()
     length = hi[2] - lo[2]
     pivot = np.array([0.0, 0.5 * (lo[1] + hi[1]), lo[2] + 0.62 * length])
     raised = bend_about_axis(
-        cage.vertices, pivot=pivot, axis=[1, 0, 0], along=[0, 0, 1], start=0.0, end=0.25 * length, angle_degrees=-30.0
+        rig.rest_vertices,
+        pivot=pivot,
+        axis=[1, 0, 0],
+        along=[0, 0, 1],
+        start=0.0,
+        end=0.25 * length,
+        angle_degrees=-30.0,
     )
-    edited, _ = wc.deform(splats, cage, raised, outside="rigid")
-    alpha = wc.render(edited, camera).alpha
+    alpha = rig.render(camera, rig.deform_on_device(raised)[0]).numpy(depth=False).alpha
     wc.write_outline_svg(wc.mask_outline_loops(alpha), camera.width, camera.height, path)
 
 
@@ -58,16 +63,17 @@ def main(argv=None) -> None:
 
     cage = wc.build_cage(splats, target_faces=600)  # watertight, validated, encloses the splats
     print(cage.build_report.summary())
+    rig = wc.CageRig(splats, cage, device=args.device)  # the cage map, device splats and Poisson solve, once
 
     sketch_path = args.sketch
     if sketch_path is None:
         sketch_path = f"{args.out}_sketch.svg"
-        make_sketch_for_ant(splats, cage, camera, sketch_path)
+        make_sketch_for_ant(rig, camera, sketch_path)
     target = wc.load_sketch(sketch_path, camera.width, camera.height)  # (H, W) coverage in [0, 1]
 
-    deformer = wc.Deformer(splats, cage, camera, target, mode="dnjf", device=args.device)
+    deformer = wc.Deformer(rig, camera, target, control="dnjf")
     result = deformer.run(args.iterations)
-    wc.write_deformation_outputs(args.out, result, splats, camera, target, device=args.device)
+    wc.write_deformation_outputs(args.out, result, camera, target)
     m = result.metrics
     print(
         f"IoU {m['iou_before']:.3f} -> {m['iou_after']:.3f} in {m['iterations']} iterations "

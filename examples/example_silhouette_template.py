@@ -40,8 +40,10 @@ def main(argv=None) -> None:
         fill=0.7,
     )
 
+    rig = wc.CageRig(splats, wc.build_cage(splats, target_faces=500), device=args.device)  # bind once
+
     # 1. the template: the current silhouette as editable outlines
-    alpha = wc.render(splats, camera, device=args.device).alpha
+    alpha = rig.render(camera).numpy(depth=False).alpha
     loops = wc.mask_outline_loops(alpha, tolerance=0.25)
     template = os.path.join(args.out, "template.svg")
     wc.write_outline_svg(loops, camera.width, camera.height, template)
@@ -54,9 +56,8 @@ def main(argv=None) -> None:
 
     # 3. feed it back as the target
     target = wc.load_sketch(edited, camera.width, camera.height)
-    cage = wc.build_cage(splats, target_faces=500)
-    result = wc.Deformer(splats, cage, camera, target, device=args.device).run(args.iterations)
-    wc.write_deformation_outputs(args.out, result, splats, camera, target, device=args.device)
+    result = wc.Deformer(rig, camera, target).run(args.iterations)
+    wc.write_deformation_outputs(args.out, result, camera, target)
     print(
         f"template {template}, edited {edited}: IoU {result.metrics['iou_before']:.3f} -> "
         f"{result.metrics['iou_after']:.3f}"

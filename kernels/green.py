@@ -1,8 +1,8 @@
 """Green coordinates of a closed triangle cage: per-face closed forms, precomputation and the cage map.
 
-Lipman, Levin, Cohen-Or, "Green Coordinates", SIGGRAPH 2008; closed forms and gradients as in REFERENCE §3.
-For a query x and a face (P0, P1, P2) counter-clockwise about its outward unit normal n, R_k = P_k - x,
-d_k = |R_k|, u_k = R_k / d_k, h = n·R_0, ℓ_k = |P_{k+1} - P_k|, m_k = t̂_k × n:
+Lipman, Levin, Cohen-Or, "Green Coordinates", SIGGRAPH 2008, in closed form with gradients. For a query x
+and a face (P0, P1, P2) counter-clockwise about its outward unit normal n, R_k = P_k - x, d_k = |R_k|,
+u_k = R_k / d_k, h = n·R_0, ℓ_k = |P_{k+1} - P_k|, m_k = t̂_k × n:
 
     Ω   = signed solid angle of the face seen from x (Σ_faces Ω = 4π inside, 0 outside)
     γ_k = ln((d_k + d_{k+1} + ℓ_k) / (d_k + d_{k+1} - ℓ_k))
@@ -222,7 +222,7 @@ def classify_points_kernel(
     faces: wp.array(dtype=wp.vec3i),
     winding: wp.array(dtype=float),
     distance: wp.array(dtype=float),
-    nearest_face: wp.array(dtype=wp.int32),
+    nearest_face: wp.array(dtype=int),
 ):
     """Per point: generalised winding number Σ Ω/4π, distance to the cage surface and the nearest face."""
     p = wp.tid()
@@ -312,7 +312,7 @@ def compute_face_stretch_normals_kernel(
 @wp.kernel(enable_backward=False)
 def apply_green_map_kernel(
     points: wp.array(dtype=wp.vec3),
-    target_index: wp.array(dtype=wp.int32),
+    target_index: wp.array(dtype=int),
     rest_vertices: wp.array(dtype=wp.vec3),
     faces: wp.array(dtype=wp.vec3i),
     green_faces: wp.array(dtype=GreenFace),
@@ -346,7 +346,7 @@ def apply_green_map_kernel(
 @wp.kernel(enable_backward=False)
 def apply_green_map_backward_kernel(
     points: wp.array(dtype=wp.vec3),
-    target_index: wp.array(dtype=wp.int32),
+    target_index: wp.array(dtype=int),
     rest_vertices: wp.array(dtype=wp.vec3),
     faces: wp.array(dtype=wp.vec3i),
     green_faces: wp.array(dtype=GreenFace),
@@ -378,10 +378,10 @@ def apply_green_map_backward_kernel(
         row = target_index[r]
         g_f = adj_means[row]
         g_j = adj_jacobians[row]
-        acc0 += t.phi[0] * g_f + g_j * t.grad_phi[0]
-        acc1 += t.phi[1] * g_f + g_j * t.grad_phi[1]
-        acc2 += t.phi[2] * g_f + g_j * t.grad_phi[2]
-        acc_b += t.psi * g_f + g_j * t.grad_psi
+        acc0 += t.phi[0] * g_f + g_j @ t.grad_phi[0]
+        acc1 += t.phi[1] * g_f + g_j @ t.grad_phi[1]
+        acc2 += t.phi[2] * g_f + g_j @ t.grad_phi[2]
+        acc_b += t.psi * g_f + g_j @ t.grad_psi
     wp.atomic_add(adj_deformed_vertices, f[0], acc0)
     wp.atomic_add(adj_deformed_vertices, f[1], acc1)
     wp.atomic_add(adj_deformed_vertices, f[2], acc2)

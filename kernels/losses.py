@@ -10,15 +10,15 @@ import warp as wp
 
 @wp.kernel
 def silhouette_loss_kernel(
-    alpha: wp.array2d(dtype=wp.float32),
-    target: wp.array2d(dtype=wp.float32),
-    weight: wp.float32,
-    loss: wp.array(dtype=wp.float32),
+    alpha: wp.array2d(dtype=float),
+    target: wp.array2d(dtype=float),
+    weight: float,
+    loss: wp.array(dtype=float),
 ):
     """loss += weight · mean_p (alpha_p − target_p)²; alpha = rendered coverage, target in [0, 1]."""
     i, j = wp.tid()
     d = alpha[i, j] - target[i, j]
-    scale = weight / wp.float32(alpha.shape[0] * alpha.shape[1])
+    scale = weight / float(alpha.shape[0] * alpha.shape[1])
     wp.atomic_add(loss, 0, scale * d * d)
 
 
@@ -26,22 +26,22 @@ def silhouette_loss_kernel(
 def image_target_loss_kernel(
     rgb: wp.array2d(dtype=wp.vec3),
     target: wp.array2d(dtype=wp.vec3),
-    weight: wp.float32,
-    loss: wp.array(dtype=wp.float32),
+    weight: float,
+    loss: wp.array(dtype=float),
 ):
     """loss += weight · ½ · mean_p ‖rgb_p − target_p‖²; ``target`` is a constant (stop-gradient) image."""
     i, j = wp.tid()
     d = rgb[i, j] - target[i, j]
-    scale = 0.5 * weight / wp.float32(rgb.shape[0] * rgb.shape[1])
+    scale = 0.5 * weight / float(rgb.shape[0] * rgb.shape[1])
     wp.atomic_add(loss, 0, scale * wp.dot(d, d))
 
 
 @wp.kernel
 def silhouette_overlap_kernel(
-    alpha: wp.array2d(dtype=wp.float32),
-    target: wp.array2d(dtype=wp.float32),
-    threshold: wp.float32,
-    counts: wp.array(dtype=wp.int32),
+    alpha: wp.array2d(dtype=float),
+    target: wp.array2d(dtype=float),
+    threshold: float,
+    counts: wp.array(dtype=int),
 ):
     """counts[0] += |A ∩ B|, counts[1] += |A ∪ B| for A = {alpha > threshold}, B = {target > threshold}."""
     i, j = wp.tid()
@@ -54,20 +54,20 @@ def silhouette_overlap_kernel(
 
 
 @wp.kernel
-def accumulate_loss_kernel(term: wp.array(dtype=wp.float32), loss: wp.array(dtype=wp.float32)):
+def accumulate_loss_kernel(term: wp.array(dtype=float), loss: wp.array(dtype=float)):
     """loss[0] += term[0] (launched with dim 1): adds a separately kept loss term into the total."""
     wp.atomic_add(loss, 0, term[0])
 
 
 @wp.kernel
 def record_history_kernel(
-    loss: wp.array(dtype=wp.float32),
-    silhouette_loss: wp.array(dtype=wp.float32),
-    counts: wp.array(dtype=wp.int32),
-    step: wp.array(dtype=wp.int32),
-    loss_history: wp.array(dtype=wp.float32),
-    silhouette_history: wp.array(dtype=wp.float32),
-    iou_history: wp.array(dtype=wp.float32),
+    loss: wp.array(dtype=float),
+    silhouette_loss: wp.array(dtype=float),
+    counts: wp.array(dtype=int),
+    step: wp.array(dtype=int),
+    loss_history: wp.array(dtype=float),
+    silhouette_history: wp.array(dtype=float),
+    iou_history: wp.array(dtype=float),
 ):
     """Store this iteration's losses and IoU = |A∩B| / |A∪B| at index step[0] of the history arrays."""
     k = step[0]
@@ -76,6 +76,6 @@ def record_history_kernel(
         silhouette_history[k] = silhouette_loss[0]
         union = counts[1]
         if union > 0:
-            iou_history[k] = wp.float32(counts[0]) / wp.float32(union)
+            iou_history[k] = float(counts[0]) / float(union)
         else:
             iou_history[k] = 1.0

@@ -171,7 +171,7 @@ def compute_mvc_coordinates_kernel(
 @wp.kernel(enable_backward=False)
 def apply_mvc_map_kernel(
     points: wp.array(dtype=wp.vec3),
-    target_index: wp.array(dtype=wp.int32),
+    target_index: wp.array(dtype=int),
     rest_vertices: wp.array(dtype=wp.vec3),
     faces: wp.array(dtype=wp.vec3i),
     deformed_vertices: wp.array(dtype=wp.vec3),
@@ -208,7 +208,7 @@ def apply_mvc_map_kernel(
 
 @wp.kernel(enable_backward=False)
 def seed_mvc_map_adjoint_kernel(
-    target_index: wp.array(dtype=wp.int32),
+    target_index: wp.array(dtype=int),
     weight_sums: wp.array(dtype=float),
     weight_sum_grads: wp.array(dtype=wp.vec3),
     adj_means: wp.array(dtype=wp.vec3),
@@ -253,9 +253,9 @@ def apply_mvc_map_backward_kernel(
         t = mvc_face_terms(points[r], p0, p1, p2)
         g_a = adj_sum_vector[r]
         g_b = adj_sum_matrix[r]
-        acc0 += float(t.weights[0]) * g_a + g_b * wp.vec3(t.grad_weights[0])
-        acc1 += float(t.weights[1]) * g_a + g_b * wp.vec3(t.grad_weights[1])
-        acc2 += float(t.weights[2]) * g_a + g_b * wp.vec3(t.grad_weights[2])
+        acc0 += float(t.weights[0]) * g_a + g_b @ wp.vec3(t.grad_weights[0])
+        acc1 += float(t.weights[1]) * g_a + g_b @ wp.vec3(t.grad_weights[1])
+        acc2 += float(t.weights[2]) * g_a + g_b @ wp.vec3(t.grad_weights[2])
     wp.atomic_add(adj_deformed_vertices, f[0], acc0)
     wp.atomic_add(adj_deformed_vertices, f[1], acc1)
     wp.atomic_add(adj_deformed_vertices, f[2], acc2)

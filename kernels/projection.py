@@ -1,7 +1,7 @@
 """EWA projection of 3D Gaussians into an OpenCV pinhole camera, and their tile footprint.
 
 Conventions (as gsplat / 3DGS, so images compare): camera frame x right, y down, z forward; pixel (i, j)
-has its centre at (i + 0.5, j + 0.5); u = fx·x/z + cx. The 2D covariance is Σ2D = J W Σ Wᵀ Jᵀ + 0.3·I
+has its centre at (i + 0.5, j + 0.5); u = fx·x/z + cx. The 2D covariance is Σ2D = J R Σ Rᵀ Jᵀ + 0.3·I
 (Zwicker et al. 2001 EWA splatting; the +0.3 low-pass is 3DGS's), with the perspective Jacobian J evaluated at
 the centre after clamping x/z and y/z to the field of view widened by 30 % on each side (gsplat's
 ``persp_proj``; 1.3× the half-FOV for a centred principal point).
@@ -24,7 +24,7 @@ LOW_PASS_2D = wp.constant(0.3)
 #: Square tile side, pixels.
 TILE_SIZE = wp.constant(16)
 
-mat23 = wp.types.matrix(shape=(2, 3), dtype=wp.float32)
+mat23 = wp.types.matrix(shape=(2, 3), dtype=float)
 
 
 @wp.struct
@@ -86,8 +86,8 @@ def perspective_jacobian(mean_cam: wp.vec3, camera: PinholeCamera) -> mat23:
 def ewa_covariance_2d(mean_cam: wp.vec3, cov_world: wp.mat33, camera: PinholeCamera) -> wp.mat22:
     """Σ2D = J R Σ Rᵀ Jᵀ + 0.3·I, pixels²."""
     jac = perspective_jacobian(mean_cam, camera)
-    cov_cam = camera.rotation * cov_world * wp.transpose(camera.rotation)
-    cov2d = jac * cov_cam * wp.transpose(jac)
+    cov_cam = camera.rotation @ cov_world @ wp.transpose(camera.rotation)
+    cov2d = jac @ cov_cam @ wp.transpose(jac)
     return cov2d + wp.mat22(LOW_PASS_2D, 0.0, 0.0, LOW_PASS_2D)
 
 
@@ -105,16 +105,16 @@ def pixel_span(center: float, half_extent: float, size: int) -> wp.vec2i:
 
 @wp.kernel
 def project_gaussians_kernel(
-    means: wp.array[wp.vec3],
-    covariances: wp.array[wp.mat33],
-    opacities: wp.array[float],
+    means: wp.array(dtype=wp.vec3),
+    covariances: wp.array(dtype=wp.mat33),
+    opacities: wp.array(dtype=float),
     camera: PinholeCamera,
-    means2d: wp.array[wp.vec2],
-    conics: wp.array[wp.vec3],
-    depths: wp.array[float],
-    visible_opacities: wp.array[float],
-    tile_rects: wp.array[wp.vec4i],
-    tile_counts: wp.array[wp.int32],
+    means2d: wp.array(dtype=wp.vec2),
+    conics: wp.array(dtype=wp.vec3),
+    depths: wp.array(dtype=float),
+    visible_opacities: wp.array(dtype=float),
+    tile_rects: wp.array(dtype=wp.vec4i),
+    tile_counts: wp.array(dtype=int),
 ):
     """Project splat ``i`` and find the tiles it touches.
 
@@ -125,7 +125,7 @@ def project_gaussians_kernel(
     centre inside the α >= 1/255 box. Culled splats get zeros everywhere.
     """
     i = wp.tid()
-    mean_cam = camera.rotation * means[i] + camera.translation
+    mean_cam = camera.rotation @ means[i] + camera.translation
     z = mean_cam[2]
 
     mean2d_out = wp.vec2(0.0, 0.0)

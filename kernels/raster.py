@@ -1,30 +1,29 @@
 """Tile binning and front-to-back alpha compositing of projected Gaussians, forward and hand-written backward.
 
 Compositing (3DGS, Kerbl et al. 2023, with gsplat's conventions): for pixel centre p and the splats of its
-16×16 tile in increasing depth,
+tile (``TILE_SIZE`` × ``TILE_SIZE`` pixels) in increasing depth,
 
     α_i = min(0.999, o_i · exp(−½ dᵢᵀ Σ2D,i⁻¹ dᵢ)),  dᵢ = μ2D,i − p,   splats with α_i < 1/255 are skipped,
     T_0 = 1,  T_{i+1} = T_i (1 − α_i),  and compositing stops before the splat that would make T < 1e-4;
     rgb = Σ α_i T_i c_i + T_final·background,  alpha = 1 − T_final,  depth = Σ α_i T_i z_i.
 
-Warp's automatic adjoint of the loop-carried compositing loop is wrong, so every kernel here is
-forward-only (``enable_backward=False``); ``composite_tiles_backward_kernel`` is the exact adjoint, walking
-each pixel's splats back to front and recovering T_i = T_{i+1} / (1 − α_i).
+Warp's automatic adjoint does not differentiate the loop-carried compositing loop correctly, so every kernel
+here is forward-only (``enable_backward=False``); ``composite_tiles_backward_kernel`` is the exact adjoint,
+walking each pixel's splats back to front and recovering T_i = T_{i+1} / (1 − α_i).
 
-Thread layout of the compositing kernels: one launch of (tiles × 256) threads with ``block_dim=256``; thread
-``tid`` shades pixel ``tid % 256`` (row-major in its tile) of tile ``tid / 256``. On CUDA the backward sums
-each warp's 32 per-pixel gradients with shuffles before one lane does the atomics; on the CPU every thread is
-its own lane 0.
+Thread layout of the compositing kernels: one launch of tiles × ``PIXELS_PER_TILE`` threads with
+``block_dim = PIXELS_PER_TILE``; thread ``tid`` shades pixel ``tid % PIXELS_PER_TILE`` (row-major in its tile)
+of tile ``tid / PIXELS_PER_TILE``. On CUDA the backward sums each warp's 32 per-pixel gradients with shuffles
+before one lane does the atomics; on the CPU every thread is its own lane 0.
 """
 
 import warp as wp
 
 from warpcage.kernels.lanes import lane_index, warp_any, warp_max, warp_sum
+from warpcage.kernels.projection import ALPHA_MIN, TILE_SIZE
 
-from .projection import ALPHA_MIN, TILE_SIZE
-
-#: Threads per tile (= per block) of the compositing kernels.
-PIXELS_PER_TILE = wp.constant(256)
+#: Pixels per tile, also the threads per block of the compositing kernels.
+PIXELS_PER_TILE = wp.constant(TILE_SIZE * TILE_SIZE)
 #: Compositing stops before T would fall below this.
 TRANSMITTANCE_MIN = wp.constant(1.0e-4)
 #: Largest α of one splat.
@@ -90,20 +89,20 @@ def intersection_key(tile: int, depth: float) -> wp.int64:
 @wp.func
 def key_tile(key: wp.int64) -> int:
     """Tile index stored in the high 32 bits of a sort key."""
-    return wp.int32(key >> wp.int64(32))
+    return int(key >> wp.int64(32))
 
 
 # ---------------------------------------------------------------- binning
 @wp.kernel(enable_backward=False)
 def emit_tile_keys_kernel(
-    tile_rects: wp.array[wp.vec4i],
-    tile_ends: wp.array[wp.int32],
-    depths: wp.array[float],
+    tile_rects: wp.array(dtype=wp.vec4i),
+    tile_ends: wp.array(dtype=int),
+    depths: wp.array(dtype=float),
     tiles_x: int,
     capacity: int,
-    keys: wp.array[wp.int64],
-    splat_ids: wp.array[wp.int32],
-    overflow: wp.array[wp.int32],
+    keys: wp.array(dtype=wp.int64),
+    splat_ids: wp.array(dtype=int),
+    overflow: wp.array(dtype=int),
 ):
     """Write one (key, splat id) pair per tile touched by splat ``i`` at [tile_ends[i−1], tile_ends[i]).
 
@@ -130,11 +129,11 @@ def emit_tile_keys_kernel(
 
 @wp.kernel(enable_backward=False)
 def find_tile_ranges_kernel(
-    keys: wp.array[wp.int64],
+    keys: wp.array(dtype=wp.int64),
     count: int,
     num_tiles: int,
-    tile_starts: wp.array[wp.int32],
-    tile_ends: wp.array[wp.int32],
+    tile_starts: wp.array(dtype=int),
+    tile_ends: wp.array(dtype=int),
 ):
     """For sorted keys[0:count], record where each tile's run starts and ends (half-open). Keys whose tile
     index is >= ``num_tiles`` (padding) are ignored; tiles with no pairs keep the zeros they had."""
@@ -154,15 +153,15 @@ def find_tile_ranges_kernel(
 
 @wp.kernel(enable_backward=False)
 def gather_sorted_splats_kernel(
-    keys: wp.array[wp.int64],
-    splat_ids: wp.array[wp.int32],
+    keys: wp.array(dtype=wp.int64),
+    splat_ids: wp.array(dtype=int),
     num_tiles: int,
-    means2d: wp.array[wp.vec2],
-    conics: wp.array[wp.vec3],
-    opacities: wp.array[float],
-    colors: wp.array[wp.vec3],
-    depths: wp.array[float],
-    sorted_splats: wp.array[Splat2D],
+    means2d: wp.array(dtype=wp.vec2),
+    conics: wp.array(dtype=wp.vec3),
+    opacities: wp.array(dtype=float),
+    colors: wp.array(dtype=wp.vec3),
+    depths: wp.array(dtype=float),
+    sorted_splats: wp.array(dtype=Splat2D),
 ):
     """sorted_splats[j] = the projected splat of sorted pair j, so compositing reads records contiguously."""
     j = wp.tid()
@@ -181,18 +180,18 @@ def gather_sorted_splats_kernel(
 # ---------------------------------------------------------------- compositing
 @wp.kernel(enable_backward=False)
 def composite_tiles_forward_kernel(
-    tile_starts: wp.array[wp.int32],
-    tile_ends: wp.array[wp.int32],
-    sorted_splats: wp.array[Splat2D],
+    tile_starts: wp.array(dtype=int),
+    tile_ends: wp.array(dtype=int),
+    sorted_splats: wp.array(dtype=Splat2D),
     background: wp.vec3,
     width: int,
     height: int,
     tiles_x: int,
-    rgb: wp.array2d[wp.vec3],
-    alpha: wp.array2d[float],
-    depth: wp.array2d[float],
-    final_transmittance: wp.array2d[float],
-    contributor_end: wp.array2d[wp.int32],
+    rgb: wp.array2d(dtype=wp.vec3),
+    alpha: wp.array2d(dtype=float),
+    depth: wp.array2d(dtype=float),
+    final_transmittance: wp.array2d(dtype=float),
+    contributor_end: wp.array2d(dtype=int),
 ):
     """Composite one pixel front to back. Besides the images, stores T_final and ``contributor_end`` (one
     past the sorted index of the last splat composited) for the backward pass."""
@@ -231,23 +230,23 @@ def composite_tiles_forward_kernel(
 
 @wp.kernel(enable_backward=False)
 def composite_tiles_backward_kernel(
-    tile_starts: wp.array[wp.int32],
-    sorted_splats: wp.array[Splat2D],
-    splat_ids: wp.array[wp.int32],
+    tile_starts: wp.array(dtype=int),
+    sorted_splats: wp.array(dtype=Splat2D),
+    splat_ids: wp.array(dtype=int),
     background: wp.vec3,
     width: int,
     height: int,
     tiles_x: int,
-    final_transmittance: wp.array2d[float],
-    contributor_end: wp.array2d[wp.int32],
-    adj_rgb: wp.array2d[wp.vec3],
-    adj_alpha: wp.array2d[float],
-    adj_depth: wp.array2d[float],
-    adj_means2d: wp.array[wp.vec2],
-    adj_conics: wp.array[wp.vec3],
-    adj_opacities: wp.array[float],
-    adj_colors: wp.array[wp.vec3],
-    adj_depths: wp.array[float],
+    final_transmittance: wp.array2d(dtype=float),
+    contributor_end: wp.array2d(dtype=int),
+    adj_rgb: wp.array2d(dtype=wp.vec3),
+    adj_alpha: wp.array2d(dtype=float),
+    adj_depth: wp.array2d(dtype=float),
+    adj_means2d: wp.array(dtype=wp.vec2),
+    adj_conics: wp.array(dtype=wp.vec3),
+    adj_opacities: wp.array(dtype=float),
+    adj_colors: wp.array(dtype=wp.vec3),
+    adj_depths: wp.array(dtype=float),
 ):
     """Accumulate ∂L/∂(μ2D, conic, o, c, z) per splat from ∂L/∂(rgb, alpha, depth) per pixel.
 

@@ -26,8 +26,8 @@ SH_C3_5 = wp.constant(1.445305721320277)
 SH_C3_6 = wp.constant(-0.5900435899266435)
 
 
-vec5 = wp.types.vector(length=5, dtype=wp.float32)
-vec7 = wp.types.vector(length=7, dtype=wp.float32)
+vec5 = wp.types.vector(length=5, dtype=float)
+vec7 = wp.types.vector(length=7, dtype=float)
 
 
 @wp.func
@@ -72,7 +72,7 @@ def sh_band3(d: wp.vec3) -> vec7:
 
 
 @wp.func
-def sh_radiance(coeffs: wp.array2d[wp.vec3], i: int, degree: int, d: wp.vec3) -> wp.vec3:
+def sh_radiance(coeffs: wp.array2d(dtype=wp.vec3), i: int, degree: int, d: wp.vec3) -> wp.vec3:
     """Σ_k c_k Y_k(d) for splat ``i`` (without the +0.5 offset and clamp).
 
     Args:
@@ -99,11 +99,11 @@ def sh_radiance(coeffs: wp.array2d[wp.vec3], i: int, degree: int, d: wp.vec3) ->
 
 @wp.kernel
 def evaluate_sh_colors_kernel(
-    means: wp.array[wp.vec3],
-    coeffs: wp.array2d[wp.vec3],
+    means: wp.array(dtype=wp.vec3),
+    coeffs: wp.array2d(dtype=wp.vec3),
     degree: int,
     camera_position: wp.vec3,
-    colors: wp.array[wp.vec3],
+    colors: wp.array(dtype=wp.vec3),
 ):
     """colors[i] = max(Σ_k c_k Y_k(normalise(means[i] − camera_position)) + 0.5, 0), shape [N], vec3.
 

@@ -11,15 +11,16 @@ A splat rotated by R must show in direction d the colour it showed in Rᵀd, so 
 Σ c'_k Y_k(d) = Σ c_k Y_k(Rᵀ d) for every d. Each band is closed under rotation, so it suffices to match the
 function at S ≥ 2l + 1 fixed sample directions d_s: with e_s = Σ_k c_k Y_k(Rᵀ d_s) (old function, rotated
 samples) and B_l = [Y_l(d_1) … Y_l(d_S)], c'_l = pinv(B_lᵀ) e. The pseudo-inverses Q_l = pinv(B_lᵀ) are
-host-precomputed constants (``warpcage.deform``), stacked as the rows 1..15 of one (15, S) table.
+host-precomputed constants (``warpcage.deformation.sh_band_solve_table``), stacked as the rows 1..15 of one
+(15, S) table.
 """
 
 import warp as wp
 
 from warpcage.kernels.sh import sh_band1, sh_band2, sh_band3
 
-mat53 = wp.types.matrix(shape=(5, 3), dtype=wp.float32)
-mat73 = wp.types.matrix(shape=(7, 3), dtype=wp.float32)
+mat53 = wp.types.matrix(shape=(5, 3), dtype=float)
+mat73 = wp.types.matrix(shape=(7, 3), dtype=float)
 
 
 @wp.kernel(enable_backward=False)
@@ -30,7 +31,7 @@ def rotate_sh_kernel(
     band_solve: wp.array2d(dtype=float),
     rotated_sh: wp.array2d(dtype=wp.vec3),
 ):
-    """Rotate each splat's SH (N, K) RGB coefficients by its rotation R (N,) mat33 into ``rotated_sh`` (N, K).
+    """c'_l = Q_l e per band l with e_s = Σ_k c_k Y_k(Rᵀ d_s): SH (N, K) RGB rotated by each splat's R (N,).
 
     ``sample_dirs`` (S,) unit directions d_s; ``band_solve`` (15, S): row k - 1 holds Q_l[k, :] for the
     coefficient k of band l. The DC term (k = 0) is copied. K is 1, 4, 9 or 16.

@@ -401,11 +401,11 @@ def png_seeds() -> tuple[bytes, ...]:
     light), a 1-bit PNG, a 16-bit PNG, a palette GIF, a BMP, a JPEG and a TIFF."""
     from PIL import Image
 
-    from warpcage.sketch import write_mask_png
+    from warpcage.images import write_png
 
     yy, xx = np.mgrid[0:SKETCH_H, 0:SKETCH_W]
     disc = ((xx - SKETCH_W / 2) ** 2 + (yy - SKETCH_H / 2) ** 2 < 16).astype(np.float32)
-    out = [_written("mask.png", lambda p: write_mask_png(disc, p))]
+    out = [_written("mask.png", lambda p: write_png(disc, p))]
 
     def encoded(image, fmt, **kw):
         buffer = io.BytesIO()

@@ -1,6 +1,6 @@
 """Float64 numpy reference of the Gaussian splat rasterizer: dense (every pixel × every splat), depth-sorted.
 
-Same rules as ``warpcage.rasterize`` (and gsplat): OpenCV pinhole, pixel centres at +0.5, EWA projection with
+Same rules as ``warpcage.rendering`` (and gsplat): OpenCV pinhole, pixel centres at +0.5, EWA projection with
 the Jacobian's x/z, y/z clamped to the FOV widened by 30 % per side, +0.3 on the 2D covariance diagonal,
 culling z < 0.01, det <= 0, opacity < 1/255; α = min(0.999, o·exp(−½dᵀΣ⁻¹d)), α < 1/255 skipped, stop before
 T < 1e-4. No tiles: the rasterizer's tile footprint is exact, so the dense loop must give the same image.

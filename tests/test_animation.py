@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 import trimesh
 
-from warpcage import Camera, LimitError, SketchError, WarpcageError, write_mask_png
+from warpcage import Camera, LimitError, SketchError, WarpcageError, write_png
 from warpcage.animation import Animation, Keyframe, load_keyframes, ply_frame_names
 from warpcage.cage import Cage
-from warpcage.deform import deform
 from warpcage.limits import limits_overridden
 from warpcage.mesh_splats import splats_from_mesh
-from warpcage.rasterize import render
+from warpcage.rendering import render
+from warpcage.rig import CageRig, deform
 
 
 def rotation_z(degrees: float) -> np.ndarray:
@@ -34,7 +34,7 @@ def scene():
 
 def test_interpolation_endpoints_equal_keys(scene):
     splats, cage = scene
-    anim = Animation(splats, cage)
+    anim = Animation(CageRig(splats, cage))
     key = cage.vertices @ rotation_z(40).T * 1.1 + [0.2, 0, 0]
     anim.add_key(0)
     anim.add_key(10, key)
@@ -48,7 +48,7 @@ def test_interpolation_endpoints_equal_keys(scene):
 
 def test_jacobian_inbetweens_keep_volume_where_linear_shrinks(scene):
     splats, cage = scene
-    anim = Animation(splats, cage)
+    anim = Animation(CageRig(splats, cage))
     anim.add_key(0)
     anim.add_key(1, cage.vertices @ rotation_z(150).T)
     rest_volume = cage.volume()
@@ -69,7 +69,7 @@ def test_from_keyframes_and_usd_export(scene, tmp_path):
     goal_cage = cage.vertices * [1.3, 1.0, 1.0]
     target = render(deform(splats, cage, goal_cage)[0], camera).alpha
     anim = Animation.from_keyframes(
-        splats, cage, [Keyframe(4.0, camera, target, "wide")], iterations=30, device="cpu", progress=False
+        CageRig(splats, cage, device="cpu"), [Keyframe(4.0, camera, target, "wide")], iterations=30, progress=False
     )
     assert (
         sorted(anim.keys) == [0.0, 4.0]
@@ -106,7 +106,7 @@ def test_load_keyframes(tmp_path):
     camera.to_json(tmp_path / "cam.json")
     mask = np.zeros((16, 16))
     mask[4:12, 5:11] = 1.0
-    write_mask_png(mask, tmp_path / "k.png")
+    write_png(mask, tmp_path / "k.png")
     keys_file = tmp_path / "keys.json"
     keys_file.write_text(
         json.dumps(

@@ -9,7 +9,8 @@ import pytest
 import trimesh
 from conftest import shared_file
 
-from warpcage.cage import Cage, CageReport
+from warpcage import geometry
+from warpcage.cage import Cage, CageReport, cage_arrays
 from warpcage.cage_build import (
     _density_field,  # the field is checked against a brute-force float64 twin
     build_cage,
@@ -433,6 +434,58 @@ def test_cage_constructor_rejects_bad_arrays():
         Cage(v, f).with_vertices(v[:4])
     moved = Cage(v, f).with_vertices(2.0 * v)
     assert moved.volume() == pytest.approx(64.0) and np.array_equal(moved.faces, f)
+
+
+def test_cage_arrays_checks_by_level_and_names_the_file():
+    v, f = cube()
+    vertices, faces = cage_arrays(v, f.astype(np.int64), require="closed")
+    assert vertices.dtype == np.float64 and faces.dtype == np.int32 and np.array_equal(faces, f)
+    collinear_v, collinear_f = np.vstack([v, [[0.0, 1.0, 1.0]]]), np.vstack([f, [[3, 8, 7]]])
+    assert len(cage_arrays(collinear_v, collinear_f, require="arrays")[1]) == 13  # what a Cage may hold
+    with pytest.raises(CageError, match="1 cage face.* zero area, first is face 12"):
+        cage_arrays(collinear_v, collinear_f, require="triangles")
+    with pytest.raises(CageError, match="face 12 repeats a vertex"):
+        cage_arrays(v, np.vstack([f, [[0, 0, 1]]]), require="triangles")
+    cage_arrays(v, f[1:], require="triangles")  # an open surface is fine for the Poisson solve
+    with pytest.raises(CageError, match="not closed"):
+        cage_arrays(v, f[1:], require="closed")
+    with pytest.raises(CageError, match="inward"):
+        cage_arrays(v, f[:, ::-1], require="closed")
+    with pytest.raises(CageError, match="at least 4"):
+        cage_arrays(v[:3], [[0, 1, 2], [0, 2, 1]], require="closed")
+    with pytest.raises(CageError, match="faces must be an integer"):
+        cage_arrays(v, f.astype(float), require="arrays")
+    with pytest.raises(CageError, match="require"):
+        cage_arrays(v, f, require="everything")
+    with pytest.raises(CageError, match="object with .vertices"):
+        cage_arrays(v, require="arrays")
+    cage = Cage(v, f, source_path="box.obj")
+    cage.vertices[2, 1] = np.inf  # a Cage's arrays can be edited after construction
+    with pytest.raises(CageError, match=r"^box\.obj: 1 cage vertices have non-finite coordinates, first is vertex 2"):
+        cage_arrays(cage, require="arrays")
+
+
+def test_geometry_of_a_cube():
+    v, f = cube()
+    np.testing.assert_allclose(geometry.double_areas(v, f), 4.0, atol=1e-12)
+    normals = geometry.unit_face_normals(v, f)
+    np.testing.assert_allclose(np.linalg.norm(geometry.face_normals(v, f), axis=1), 4.0, atol=1e-12)
+    assert np.all(np.einsum("ij,ij->i", normals, v[f].mean(axis=1)) > 0.0)
+    assert geometry.signed_volumes(v, f).sum() == pytest.approx(8.0, abs=1e-12)
+    assert geometry.bbox_diagonal(v) == pytest.approx(2.0 * np.sqrt(3.0))
+    pairs, edges = geometry.edge_adjacent_faces(f)
+    assert pairs.shape == (18, 2) and edges.shape == (18, 2)  # a closed mesh: one pair per edge
+    for (a, b), edge in zip(pairs, edges):
+        assert set(edge) <= set(f[a]) & set(f[b])
+    assert geometry.triangle_quality(v, f) == pytest.approx((45.0, 1.2071), abs=1e-4)
+    # the one degeneracy threshold: 2·area ≤ DEGENERATE_AREA_FRACTION · diagonal²
+    limit = geometry.DEGENERATE_AREA_FRACTION * geometry.bbox_diagonal(v) ** 2
+    thin = np.vstack([v, [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.5, 0.0, 0.0]]])
+    for height, degenerate in [(0.5 * limit, True), (2.0 * limit, False)]:
+        thin[10, 1] = height
+        mask = geometry.degenerate_faces(thin, np.vstack([f, [[8, 9, 10]]]))
+        assert mask[-1] == degenerate and not mask[:-1].any()
+    assert not geometry.unit_face_normals(thin, np.array([[8, 9, 9]])).any()  # zero for zero area
 
 
 # ------------------------------------------------------------------------------------------ files

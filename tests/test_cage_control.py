@@ -16,20 +16,13 @@ import trimesh
 import warp as wp
 import warp.optim
 
-from warpcage.cage_control import (
-    CageControl,
-    PoissonSolver,
-    cage_quality,
-    count_flipped_faces,
-    face_jacobians,
-    interpolate_cages,
-    polar_decompose,
-    slerp_rotations,
-)
+from warpcage.cage_control import CageControl, cage_quality, count_flipped_faces, face_jacobians, polar_decompose
+from warpcage.cage_interpolation import interpolate_cages, slerp_rotations
 from warpcage.errors import CageError, WarpcageError
+from warpcage.poisson import PoissonSolver
 from warpcage.rotation import quat_wxyz_to_matrix
 
-MODES = ["dnjf", "njf", "vertices"]
+CONTROLS = ["dnjf", "njf", "vertices"]
 
 
 # ---------------------------------------------------------------------------------------------- fixtures
@@ -199,9 +192,11 @@ def test_face_gradients_match_formula_and_cotmatrix(cage):
     np.testing.assert_allclose(rest, rest_jacobians_ref(vertices, faces), atol=1e-12)
 
 
-@pytest.mark.parametrize("mode", MODES)
-def test_identity_parameters_reproduce_rest_exactly(cage, solvers, device, mode):
-    control = CageControl(*cage, mode=mode, solver=solvers(device) if mode != "vertices" else None, device=device)
+@pytest.mark.parametrize("parametrisation", CONTROLS)
+def test_identity_parameters_reproduce_rest_exactly(cage, solvers, device, parametrisation):
+    solver = solvers(device) if parametrisation != "vertices" else None
+    control = CageControl(*cage, control=parametrisation, solver=solver, device=device)
+    assert control.control == parametrisation
     deformed = control.deformed_vertices().numpy()
     np.testing.assert_array_equal(deformed, cage[0].astype(np.float32))
     control.set_from_vertices(cage[0] + 0.1)
@@ -274,12 +269,11 @@ def test_two_components_keep_their_own_centroids(device, rng):
     np.testing.assert_allclose(actual[4:].mean(axis=0), vertices[4:].mean(axis=0), atol=1e-5)
 
 
-@pytest.mark.parametrize("mode", MODES)
-def test_gradients_match_finite_differences(cage, solvers, device, rng, mode):
+@pytest.mark.parametrize("parametrisation", CONTROLS)
+def test_gradients_match_finite_differences(cage, solvers, device, rng, parametrisation):
     vertices, faces = cage
-    control = CageControl(
-        vertices, faces, mode=mode, device=device, solver=solvers(device) if mode != "vertices" else None
-    )
+    solver = solvers(device) if parametrisation != "vertices" else None
+    control = CageControl(vertices, faces, control=parametrisation, device=device, solver=solver)
     solve = solver_ref(vertices, faces)
     rest_jacobians = rest_jacobians_ref(vertices, faces)
     weights = rng.normal(size=vertices.shape)  # loss = Σ_v c_v · x_v
@@ -289,9 +283,9 @@ def test_gradients_match_finite_differences(cage, solvers, device, rng, mode):
         array.assign(value.astype(np.float32))
 
     def deformed_ref(values):
-        if mode == "dnjf":
+        if parametrisation == "dnjf":
             return solve(dnjf_targets_ref(values[0], values[1], rest_jacobians))
-        if mode == "njf":
+        if parametrisation == "njf":
             return solve(values[0].reshape(-1, 3, 3))
         return vertices + values[0]
 
@@ -366,7 +360,7 @@ def test_regularizers_values_and_gradients(cage, solvers, device, rng):
         assert _regularizer(dnjf, term, device) == pytest.approx(reference(value), rel=1e-4)
         assert_gradient_close(array.grad.numpy(), finite_difference_gradient(reference, value.copy()))
 
-    free = CageControl(vertices, faces, mode="njf", solver=solvers(device))
+    free = CageControl(vertices, faces, control="njf", solver=solvers(device))
     rows = free.jacobian_rows.numpy() + 0.3 * rng.normal(size=(3 * len(faces), 3))
     free.jacobian_rows.assign(rows.astype(np.float32))
     rest_jacobians = rest_jacobians_ref(vertices, faces)
@@ -388,7 +382,7 @@ def test_regularizers_values_and_gradients(cage, solvers, device, rng):
     shifted = wp.array(vertices + [0.3, -1.0, 2.0], dtype=wp.vec3, device=device, requires_grad=True)
     assert _regularizer(free, "laplacian", device, shifted) == pytest.approx(0.0, abs=1e-8)
 
-    with pytest.raises(WarpcageError, match="needs mode"):
+    with pytest.raises(WarpcageError, match="needs control 'dnjf'"):
         free.add_rotation_smoothness(wp.zeros(1, dtype=float, device=device))
     with pytest.raises(WarpcageError, match="shape"):
         dnjf.add_stretch_penalty(wp.zeros(2, dtype=float, device=device))
@@ -402,10 +396,11 @@ def test_poisson_round_trip(cage, solvers, device, rng):
     gradients = face_jacobians(vertices, faces, shape)
     assert np.all(np.linalg.det(gradients) > 0)
     np.testing.assert_allclose(solver.solve_numpy(gradients), gauge, atol=1e-10)
-    for mode in MODES:
-        control = CageControl(vertices, faces, mode=mode, solver=solver if mode != "vertices" else None, device=device)
+    for parametrisation in CONTROLS:
+        shared = solver if parametrisation != "vertices" else None
+        control = CageControl(vertices, faces, control=parametrisation, solver=shared, device=device)
         control.set_from_vertices(shape)
-        expected = shape if mode == "vertices" else gauge
+        expected = shape if parametrisation == "vertices" else gauge
         np.testing.assert_allclose(control.deformed_vertices_numpy(), expected, atol=5e-5)
 
 
@@ -528,14 +523,14 @@ def test_invalid_input_raises(cage):
         PoissonSolver(np.vstack([vertices, vertices[:1]]), np.vstack([faces, [[0, 1, len(vertices)]]]), device="cpu")
     bad = vertices.copy()
     bad[3, 1] = np.nan
-    with pytest.raises(CageError, match="not finite"):
+    with pytest.raises(CageError, match="non-finite"):
         PoissonSolver(bad, faces, device="cpu")
     with pytest.raises(CageError, match="repeats"):
         PoissonSolver(vertices, np.vstack([faces, [[0, 0, 1]]]), device="cpu")
     with pytest.raises(CageError, match="limited"):
         PoissonSolver(vertices, faces, device="cpu", max_dense_vertices=10)
-    with pytest.raises(WarpcageError, match="mode"):
-        CageControl(vertices, faces, mode="bones")
+    with pytest.raises(WarpcageError, match="control must be one of"):
+        CageControl(vertices, faces, control="bones")
     solver = PoissonSolver(vertices, faces, device="cpu", device_inverse=False)
     with pytest.raises(WarpcageError, match="shape"):
         solver.solve(wp.zeros(3, dtype=wp.mat33, device="cpu"))

@@ -140,6 +140,12 @@ def test_cage_and_deform(workdir):
         str(out_dir),
         "--iterations",
         "3",
+        "--control",
+        "njf",
+        "--coordinates",
+        "recompute",
+        "--outside",
+        "rigid",
         "--quiet",
     )
     for name in (
@@ -164,7 +170,9 @@ def test_cage_and_deform(workdir):
         "iterations",
         "seconds",
         "device",
-        "mode",
+        "control",
+        "coordinates",
+        "cuda_graph",
         "n_gaussians",
         "cage_vertices",
         "flipped_cage_faces",
@@ -172,7 +180,27 @@ def test_cage_and_deform(workdir):
     ):
         assert key in metrics, key
     assert metrics["iou_before"] > 0.9  # the sketch is the scene's own silhouette
+    assert (metrics["control"], metrics["coordinates"]) == ("njf", "recompute")
     assert run_cli("validate", str(out_dir / "deformed.usda"), check=False).returncode == 0
+
+
+def test_flags_speak_the_api_words():
+    """``--control`` offers exactly the API's parametrisations (the CLI spells them out to start fast)."""
+    from typing import get_args
+
+    from warpcage.cage_control import ControlMode
+    from warpcage.cli import _CONTROLS, build_parser
+    from warpcage.coordinates import CoordinatesMode, OutsidePolicy
+
+    assert tuple(_CONTROLS) == get_args(ControlMode)
+    parser = build_parser()
+    for command in ("deform", "animate"):
+        sub = next(a for a in parser._actions if a.dest == "command").choices[command]
+        choices = {a.dest: tuple(a.choices or ()) for a in sub._actions}
+        assert choices["control"] == get_args(ControlMode)
+        assert choices["coordinates"] == get_args(CoordinatesMode)
+        assert choices["outside"] == get_args(OutsidePolicy)
+        assert "mode" not in choices
 
 
 def test_demo_small(tmp_path):

@@ -206,8 +206,8 @@ def test_dense_equals_recompute_and_reference(device, rng, kind):
     f_ref, j_ref = ref(x, cage.vertices, cage.faces, deformed)
     out = {}
     for mode in ("dense", "recompute"):
-        cage_map = CageMap(x, cage, kind=kind, mode=mode, device=device)
-        assert cage_map.mode == mode
+        cage_map = CageMap(x, cage, kind=kind, coordinates=mode, device=device)
+        assert cage_map.coordinates == mode
         means, jacobians = cage_map.apply(deformed)
         out[mode] = means.numpy(), jacobians.numpy()
         np.testing.assert_allclose(out[mode][0], f_ref, atol=2e-6)
@@ -221,7 +221,7 @@ def test_dense_equals_recompute_and_reference(device, rng, kind):
 def test_identity_and_similarity_maps_are_exact(device, rng, kind, mode):
     cage = make_cage("sphere")
     x = interior_points("sphere", 20, rng)
-    cage_map = CageMap(x, cage, kind=kind, mode=mode, device=device)
+    cage_map = CageMap(x, cage, kind=kind, coordinates=mode, device=device)
     means, jacobians = cage_map.apply(cage.vertices)
     np.testing.assert_allclose(means.numpy(), x, atol=1e-6)
     np.testing.assert_allclose(jacobians.numpy(), np.broadcast_to(np.eye(3), (20, 3, 3)), atol=1e-5)
@@ -266,7 +266,7 @@ def test_green_tape_gradient_matches_finite_differences(device, rng, mode):
             d[i, a] = eps
             fd[i, a] = (loss(deformed + d) - loss(deformed - d)) / (2 * eps)
     grad = _tape_gradient(
-        CageMap(x, cage, kind="green", mode=mode, device=device), deformed, weight_f, weight_j, device
+        CageMap(x, cage, kind="green", coordinates=mode, device=device), deformed, weight_f, weight_j, device
     )
     np.testing.assert_allclose(grad, fd, atol=2e-5 * np.abs(fd).max())
 
@@ -280,7 +280,9 @@ def test_mvc_tape_gradient_matches_reference(device, rng, mode):
     weight_f, weight_j = rng.normal(size=(10, 3)), rng.normal(size=(10, 3, 3))
     w, grad_w = mvc_coordinates_ref(x, cage.vertices, cage.faces)
     expected = w.T @ weight_f + np.einsum("pij,pvj->vi", weight_j, grad_w)
-    grad = _tape_gradient(CageMap(x, cage, kind="mvc", mode=mode, device=device), deformed, weight_f, weight_j, device)
+    grad = _tape_gradient(
+        CageMap(x, cage, kind="mvc", coordinates=mode, device=device), deformed, weight_f, weight_j, device
+    )
     np.testing.assert_allclose(grad, expected, atol=2e-5 * np.abs(expected).max())
 
 
@@ -341,7 +343,7 @@ def test_outside_policy_drop(device, rng):
 def test_outside_policy_rigid(device, rng, mode):
     cage = make_cage("cube")
     points, kind_of = _mixed_points(rng)
-    cage_map = CageMap(points, cage, outside="rigid", mode=mode, device=device)
+    cage_map = CageMap(points, cage, outside="rigid", coordinates=mode, device=device)
     r = cage_map.report
     assert (r.num_inside, r.num_rigid, r.num_dropped) == (8, 5, 0)
     np.testing.assert_array_equal(r.kept_index, np.arange(13))
@@ -399,11 +401,11 @@ def test_auto_mode_follows_memory_budget(rng):
     x = interior_points("sphere", 10, rng)
     need = dense_coordinate_bytes(10, 42, 80, "green")
     assert need == 10 * (42 + 80) * 16 and dense_coordinate_bytes(10, 42, 80, "mvc") == 10 * 42 * 16
-    assert CageMap(x, cage, memory_budget_bytes=need, device="cpu").mode == "dense"
+    assert CageMap(x, cage, memory_budget_bytes=need, device="cpu").coordinates == "dense"
     cage_map = CageMap(x, cage, memory_budget_bytes=need - 1, device="cpu")
-    assert cage_map.mode == "recompute" and cage_map.coordinates is None
-    dense = CageMap(x, cage, mode="dense", device="cpu")
-    assert dense.coordinates.nbytes == need
+    assert cage_map.coordinates == "recompute" and cage_map.tables is None
+    dense = CageMap(x, cage, coordinates="dense", device="cpu")
+    assert dense.tables.nbytes == need
 
 
 @pytest.mark.parametrize("kind", ["green", "mvc"])
@@ -414,7 +416,7 @@ def test_zero_and_one_point(device, rng, kind, mode, count):
     x = interior_points("sphere", count, rng)
     coords = cage_coordinates(x, cage.vertices, cage.faces, kind=kind, device=device).numpy()
     assert coords.phi.shape == (count, 42) and coords.grad_phi.shape == (count, 42, 3)
-    cage_map = CageMap(x, cage, kind=kind, mode=mode, device=device)
+    cage_map = CageMap(x, cage, kind=kind, coordinates=mode, device=device)
     deformed = _deformed(cage, rng)
     grad = _tape_gradient(cage_map, deformed, rng.normal(size=(count, 3)), rng.normal(size=(count, 3, 3)), device)
     means, jacobians = cage_map.apply(deformed)

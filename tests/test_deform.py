@@ -18,16 +18,10 @@ from ref_cage import (
     sh_basis_ref,
 )
 
-from warpcage.coordinates import CageMap
-from warpcage.deform import (
-    deform,
-    deform_covariances,
-    deform_with_map,
-    polar_rotations,
-    rotate_sh,
-    sh_band_solve_table,
-)
+from warpcage.deformation import deform_covariances, polar_rotations, rotate_sh
 from warpcage.errors import CageError, SplatDataError
+from warpcage.rig import CageRig, deform
+from warpcage.sh import SH_SAMPLE_DIRECTIONS, sh_band_solve_table
 from warpcage.splats import GaussianSplats
 
 
@@ -98,8 +92,6 @@ def test_rotate_sh_composes_and_keeps_identity(device, rng):
 
 
 def test_sh_band_solve_table_inverts_the_sampled_bases():
-    from warpcage.deform import SH_SAMPLE_DIRECTIONS
-
     basis = sh_basis_ref(SH_SAMPLE_DIRECTIONS, 3)[:, 1:]  # (S, 15)
     table = sh_band_solve_table().astype(np.float64)
     for lo, hi in ((0, 3), (3, 8), (8, 15)):
@@ -185,7 +177,7 @@ def test_deform_matches_reference_for_a_general_cage_deformation(device, rng):
     cov_ref = j_ref @ splats.covariances() @ np.transpose(j_ref, (0, 2, 1))
     np.testing.assert_allclose(out.covariances(), cov_ref, atol=2e-5 * np.abs(cov_ref).max())
     np.testing.assert_allclose(out.sh, rotate_sh_ref(splats.sh, polar_rotation_ref(j_ref)), atol=5e-5)
-    assert report.mode == "dense" and "guard off" in report.summary()
+    assert report.coordinates == "dense" and "guard off" in report.summary()
 
 
 def test_needle_guard_bounds_anisotropy_growth_and_keeps_volume(device, rng):
@@ -231,24 +223,24 @@ def test_deform_outside_policies(device, rng):
     np.testing.assert_allclose(rigid.sh, splats.sh, atol=5e-6)
 
 
-def test_deform_with_a_prebuilt_map_matches_deform(device, rng):
-    """One CageMap reused for several deformed cages (animation frames) gives deform()'s results."""
+def test_deform_with_a_rig_matches_deform(device, rng):
+    """One CageRig reused for several deformed cages (animation frames) gives deform()'s results."""
     cage = make_cage("sphere")
     splats = _random_splats(rng, 15, degree=2)
     splats.means[3] = [0.0, 1.4, 0.0]
-    cage_map = CageMap(splats.means, cage, outside="drop", mode="recompute", device=device)
+    rig = CageRig(splats, cage, outside="drop", coordinates="recompute", device=device)
     for scale in (1.2, 0.7):
         deformed = cage.vertices * np.array([scale, 1.0, 1.0 / scale])
-        frame, report = deform_with_map(splats, cage_map, deformed)
+        frame, report, _ = rig.deform(deformed)
         expected, _ = deform(splats, cage, deformed, outside="drop", device=device)
-        assert len(frame) == 14 and report.binding.num_dropped == 1 and report.mode == "recompute"
+        assert len(frame) == 14 and report.binding.num_dropped == 1 and report.coordinates == "recompute"
         np.testing.assert_allclose(frame.means, expected.means, atol=1e-6)
         np.testing.assert_allclose(
             frame.covariances(), expected.covariances(), atol=1e-5 * np.abs(expected.covariances()).max()
         )  # recompute vs dense
         np.testing.assert_allclose(frame.sh, expected.sh, atol=1e-6)
-    with pytest.raises(SplatDataError, match="built on 15 points"):
-        deform_with_map(splats.subset(slice(0, 5)), cage_map, cage.vertices)
+    with pytest.raises(CageError, match="shape"):
+        rig.deform(cage.vertices[:-1])
 
 
 @pytest.mark.parametrize("count", [0, 1])

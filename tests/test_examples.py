@@ -53,7 +53,7 @@ def test_compare_modes(tmp_path):
         "example_compare_modes.py", "--iterations", "4", "--resolution", "40", "--splats", "1500", cwd=tmp_path
     )
     lines = out.splitlines()
-    header = next(i for i, line in enumerate(lines) if line.startswith("mode"))
+    header = next(i for i, line in enumerate(lines) if line.startswith("control"))
     rows = [
         line.split() for line in lines[header + 1 :] if line.split() and line.split()[0] in ("dnjf", "njf", "vertices")
     ]

@@ -24,10 +24,11 @@ from warpcage import Camera
 from warpcage.animation import Animation
 from warpcage.cage import Cage
 from warpcage.coordinates import MAX_OUTSIDE_FRACTION, CageMap
-from warpcage.deform import NEEDLE_GROWTH, clamp_anisotropy, deform, needle_mask
+from warpcage.deformation import NEEDLE_GROWTH, clamp_anisotropy, needle_mask
 from warpcage.errors import CageError, SplatDataError, WarpcageWarning
 from warpcage.optimize import Deformer, count_needle_splats
-from warpcage.rasterize import render
+from warpcage.rendering import render
+from warpcage.rig import CageRig, deform
 from warpcage.rotation import normalize_quats_wxyz, quat_wxyz_to_matrix
 from warpcage.splats import MIN_MAPPED_SCALE, GaussianSplats, factor_linear_maps
 
@@ -97,7 +98,7 @@ def test_deformer_animation_and_usd_paths_are_lossless_at_rest(flower):
     splats, cage = flower
     camera = Camera.framing(splats.means, up=(0, 0, 1), width=24, height=24, fov_y_degrees=45.0)
     target = render(splats, camera).alpha
-    deformer = Deformer(splats, cage, camera, target, mode="vertices", max_anisotropy=1.5, device="cpu")
+    deformer = Deformer(CageRig(splats, cage, device="cpu"), camera, target, control="vertices", max_anisotropy=1.5)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         result = deformer.run(0, progress=False)
@@ -106,7 +107,7 @@ def test_deformer_animation_and_usd_paths_are_lossless_at_rest(flower):
     assert m["needle_splats"] == 0 and m["needle_guard_clamped"] == 0 and m["inverted_splats"] == 0
     assert m["outside_fraction"] == 0.0
 
-    animation = Animation(splats, cage, device="cpu")
+    animation = Animation(CageRig(splats, cage, device="cpu"))
     animation.add_key(0)
     animation.add_key(8, cage.vertices.copy())
     assert_same_splats(animation.splats_at(3.0), splats)
@@ -299,10 +300,8 @@ def test_a_cage_that_leaves_most_of_the_opacity_outside_is_an_error_naming_it(rn
     camera = Camera.look_at([0, 0, -4], [0, 0, 0], [0, 1, 0], 16, 16, 45.0)
     target = np.ones((16, 16), np.float32)
     with pytest.raises(CageError, match="^wrong_cage.obj: .*opacity-weighted"):
-        Deformer(splats, far, camera, target, device="cpu")
-    with pytest.raises(CageError, match="^wrong_cage.obj: .*opacity-weighted"):
-        Animation(splats, far, device="cpu").splats_at(0.0)
-    Deformer(splats, far, camera, target, outside="rigid", device="cpu")  # explicit: allowed
+        CageRig(splats, far, device="cpu")  # the one binding every Deformer and Animation uses
+    Deformer(CageRig(splats, far, outside="rigid", device="cpu"), camera, target)  # explicit: allowed
 
     # weighted by opacity: 60 % of the splats outside but nearly transparent is fine, 40 % opaque is not
     outside = np.arange(40) < 24
@@ -379,7 +378,7 @@ def test_deformer_run_warns_on_a_tangled_result(rng):
     splats = _sphere_splats(rng, 30)
     camera = Camera.look_at([0, 0, -4], [0, 0, 0], [0, 1, 0], 16, 16, 45.0)
     target = render(splats, camera).alpha
-    deformer = Deformer(splats, cage, camera, target, mode="vertices", device="cpu")
+    deformer = Deformer(CageRig(splats, cage, device="cpu"), camera, target, control="vertices")
     poked = cage.vertices.copy()
     poked[0] = -1.8 * poked[0]
     deformer.start_from(poked)

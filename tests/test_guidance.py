@@ -36,8 +36,9 @@ from warpcage.guidance import (  # noqa: E402
 from warpcage.guidance import schedule as S  # noqa: E402
 from warpcage.guidance.oracle import write_oracle_model  # noqa: E402
 from warpcage.mesh_splats import splats_from_mesh  # noqa: E402
-from warpcage.optimize import Deformer, LossWeights  # noqa: E402
-from warpcage.rasterize import Rasterizer  # noqa: E402
+from warpcage.optimize import Deformer, LossTerm, LossWeights  # noqa: E402
+from warpcage.rendering import Rasterizer  # noqa: E402
+from warpcage.rig import CageRig  # noqa: E402
 
 SD = S.NoiseSchedule()  # Stable Diffusion's scaled-linear schedule
 
@@ -532,15 +533,17 @@ def test_sds_loss_adds_the_image_target_term(oracles, device):
     )
     hook = SDSLoss(sd, weight=50.0, views=2, seed=5)
     weights = LossWeights(silhouette=1.0, rotation_smoothness=0.0, stretch=0.0, laplacian=0.0)
-    plain = Deformer(splats, cage, camera, target, weights=weights, device=device)
-    guided = Deformer(splats, cage, camera, target, weights=weights, device=device, extra_loss=hook)
+    rig = CageRig(splats, cage, device=device)
+    plain = Deformer(rig, camera, target, weights=weights)
+    guided = Deformer(rig, camera, target, weights=weights, loss_terms=[hook])
+    assert not guided.cuda_graph  # SDS runs models on the host: never captured
     with wp.Tape():
         plain._forward()
     with wp.Tape():
         guided._forward()
     expected = 0.0
     for view, w, image_target in zip(hook.last_cameras, hook.last_weights, hook.last_targets):
-        rgb = guided.render_deformed(Rasterizer(), camera=view, background=(1, 1, 1)).rgb.numpy().astype(np.float64)
+        rgb = guided.render(view, rasterizer=Rasterizer(), background=(1, 1, 1)).rgb.numpy().astype(np.float64)
         expected += 50.0 / 2 * w * 0.5 * np.mean(np.sum((rgb - image_target) ** 2, axis=-1))
         np.testing.assert_allclose(image_target, np.broadcast_to([0.8, 0.3, 0.2], image_target.shape), atol=2e-4)
     assert expected > 1e-3
@@ -555,17 +558,17 @@ def test_sds_pulls_the_deformation_towards_the_oracle(oracles):
     """The oracle's target is the splats' colour over the whole frame, so SDS wants more coverage in every view:
     ten iterations with it grow the object (side and sketch views) compared with the same run without it."""
     splats, cage, camera = _sphere_scene()
-    with wp.ScopedDevice("cpu"):
-        start = Deformer(splats, cage, camera, np.ones((32, 32), np.float32), device="cpu").current_alpha()
+    rig = CageRig(splats, cage, device="cpu")
+    start = rig.render(camera).alpha.numpy()
     target = (start > 0.5).astype(np.float32)
     weights = LossWeights(silhouette=100.0)
     side = Camera.look_at([4.5, 0.5, 0], [0, 0, 0], [0, 1, 0], 32, 32, 49.1)
 
-    def run(extra_loss):
-        d = Deformer(splats, cage, camera, target, weights=weights, lr=0.01, device="cpu", extra_loss=extra_loss)
+    def run(loss_terms):
+        d = Deformer(rig, camera, target, weights=weights, lr=0.01, loss_terms=loss_terms)
         for _ in range(10):
             d.step()
-        return d.current_alpha().sum(), d.render_deformed(Rasterizer(), camera=side).alpha.numpy().sum()
+        return d.render().alpha.numpy().sum(), d.render(side, rasterizer=Rasterizer()).alpha.numpy().sum()
 
     sd = ScoreDistillation(
         oracles["zero123"],
@@ -576,8 +579,8 @@ def test_sds_pulls_the_deformation_towards_the_oracle(oracles):
         seed=0,
     )
     hook = SDSLoss(sd, weight=2000.0, views=2, seed=1)
-    front_plain, side_plain = run(None)
-    front_sds, side_sds = run(hook)
+    front_plain, side_plain = run([])
+    front_sds, side_sds = run([hook])
     assert hook.calls == 10
     assert side_sds > side_plain * 1.15, (side_sds, side_plain)  # measured: 384 vs 279
     assert front_sds > front_plain * 1.15, (front_sds, front_plain)  # measured: 401 vs 275
@@ -611,24 +614,23 @@ def test_prepare_guidance(oracles):
     splats, cage, camera = _sphere_scene()
     sketch = np.zeros((32, 32), np.float32)
     sketch[6:26, 10:22] = 1.0
-    plain = prepare_guidance(splats, cage, camera, sketch, device="cpu")
-    assert plain.extra_loss is None and not plain.reference.generated
+    rig = CageRig(splats, cage, device="cpu")
+    plain = prepare_guidance(rig, camera, sketch)
+    assert plain.sds_loss is None and not plain.reference.generated
     np.testing.assert_array_equal(plain.target, sketch)
     setup = prepare_guidance(
-        splats,
-        cage,
+        rig,
         camera,
         sketch,
         reference_model=oracles["cn_fused"],
         sds_model=oracles["zero123"],
         sds_views=3,
         sds_weight=5.0,
-        device="cpu",
     )
     assert setup.reference.generated and len(setup.messages) == 2
     iou = np.sum((setup.target > 0.5) & (sketch > 0.5)) / np.sum((setup.target > 0.5) | (sketch > 0.5))
     assert iou > 0.8  # the oracle ControlNet paints the sketch
-    hook = setup.extra_loss
-    assert hook.views == 3 and hook.weight == 5.0 and hook.image_size == (32, 32)
+    hook = setup.sds_loss
+    assert isinstance(hook, LossTerm) and hook.views == 3 and hook.weight == 5.0 and hook.image_size == (32, 32)
     np.testing.assert_allclose(hook.score_distillation.center, 0.5 * (cage.vertices.min(0) + cage.vertices.max(0)))
     np.testing.assert_allclose(hook.score_distillation.up, [0, 1, 0])  # the sketch camera's look_at up

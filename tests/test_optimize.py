@@ -7,12 +7,12 @@ import pytest
 import trimesh
 import warp as wp
 
-from warpcage import Camera, GaussianSplats, SketchError
+from warpcage import Camera, GaussianSplats, SketchError, WarpcageError
 from warpcage.cage import Cage
-from warpcage.deform import deform
 from warpcage.mesh_splats import splats_from_mesh
 from warpcage.optimize import Adam, Deformer, LossWeights, count_needle_splats
-from warpcage.rasterize import Rasterizer, render
+from warpcage.rendering import Rasterizer, render
+from warpcage.rig import CageRig, deform
 
 
 def adam_reference(x0, grads, lr, b1, b2, eps):
@@ -51,14 +51,29 @@ def scene():
     return _scene()
 
 
-def test_bad_targets_raise(scene):
+@pytest.fixture(scope="module")
+def rig(scene):
+    splats, cage, _ = scene
+    return CageRig(splats, cage, device="cpu")
+
+
+def test_bad_arguments_raise(scene, rig):
     splats, cage, camera = scene
     with pytest.raises(SketchError, match="shape"):
-        Deformer(splats, cage, camera, np.zeros((10, 10)), device="cpu")
+        Deformer(rig, camera, np.zeros((10, 10)))
     with pytest.raises(SketchError, match="empty"):
-        Deformer(splats, cage, camera, np.zeros((40, 40)), device="cpu")
+        Deformer(rig, camera, np.zeros((40, 40)))
     with pytest.raises(SketchError, match="in \\[0, 1\\]"):
-        Deformer(splats, cage, camera, np.full((40, 40), 2.0), device="cpu")
+        Deformer(rig, camera, np.full((40, 40), 2.0))
+    target = render(splats, camera).alpha
+    with pytest.raises(WarpcageError, match="CageRig"):
+        Deformer(splats, camera, target)  # type: ignore[arg-type]
+    with pytest.raises(WarpcageError, match="control must be"):
+        Deformer(rig, camera, target, control="bones")  # type: ignore[arg-type]
+    with pytest.raises(WarpcageError, match="loss terms"):
+        Deformer(rig, camera, target, loss_terms=[lambda deformer, loss: None])  # type: ignore[list-item]
+    with pytest.raises(WarpcageError, match="cuda_graph=True"):
+        Deformer(rig, camera, target, cuda_graph=True)  # the CPU has no graphs
 
 
 def _few_splat_scene():
@@ -80,19 +95,19 @@ def _few_splat_scene():
     return splats, Cage(cage_mesh.vertices, cage_mesh.faces), camera, target
 
 
-@pytest.mark.parametrize("mode", ["dnjf", "njf", "vertices"])
-def test_loss_gradient_matches_finite_differences(mode):
+@pytest.mark.parametrize("control", ["dnjf", "njf", "vertices"])
+def test_loss_gradient_matches_finite_differences(control):
     """d(loss)/d(cage parameters) through control → cage map → J Σ Jᵀ → rasterizer → silhouette loss."""
     splats, cage, camera, target = _few_splat_scene()
     weights = LossWeights(silhouette=1.0, rotation_smoothness=0.0, stretch=0.0, jacobian=0.0, laplacian=0.0)
-    d = Deformer(splats, cage, camera, target, mode=mode, weights=weights, device="cpu")
+    d = Deformer(CageRig(splats, cage, device="cpu"), camera, target, control=control, weights=weights)
     rng = np.random.default_rng(0)
-    params = list(d.control.parameters) + ([d.translation] if mode != "vertices" else [])
+    params = list(d.cage_control.parameters) + ([d.translation] if control != "vertices" else [])
     for p in params:  # a generic point, not the rest pose
         p.assign(p.numpy() + rng.normal(0, 0.02, p.numpy().shape).astype(np.float32))
 
     def loss() -> float:  # the same loss, summed in float64 on the host (float32 atomics are too coarse for FD)
-        alpha = d.render_deformed(Rasterizer()).alpha.numpy().astype(np.float64)
+        alpha = d.render(rasterizer=Rasterizer()).alpha.numpy().astype(np.float64)
         return float(np.mean((alpha - target) ** 2))
 
     tape = wp.Tape()
@@ -125,34 +140,39 @@ def test_loss_gradient_matches_finite_differences(mode):
     assert checked >= 3 and max(np.abs(g).max() for g in analytic) > 1e-3
 
 
-@pytest.mark.parametrize("mode", ["dnjf", "njf", "vertices"])
-def test_modes_recover_a_known_stretch(scene, mode):
+@pytest.mark.parametrize("control", ["dnjf", "njf", "vertices"])
+def test_controls_recover_a_known_stretch(scene, rig, control):
     splats, cage, camera = scene
     goal = deform(splats, cage, cage.vertices * [1.5, 0.75, 1.0])[0]
     target = render(goal, camera).alpha
-    result = Deformer(splats, cage, camera, target, mode=mode, device="cpu").run(100, progress=False)
+    result = Deformer(rig, camera, target, control=control).run(100, progress=False)
     m = result.metrics
     assert m["iou_before"] < 0.85 and m["iou_after"] > 0.95, m
     assert m["sil_loss_after"] < 0.2 * m["sil_loss_before"]
     assert m["flipped_cage_faces"] == 0 and m["needle_splats"] == 0
     assert result.loss_history.shape == (100,) and result.loss_history[-1] < result.loss_history[0]
     assert len(result.splats) == len(splats) and result.cage_vertices.shape == cage.vertices.shape
+    assert m["control"] == control and m["cuda_graph"] is False
+    # the result's renders are the rest and the deformed splats seen from the sketch camera
+    np.testing.assert_allclose(result.before.alpha, render(splats, camera).alpha, atol=1e-5)
+    np.testing.assert_allclose(result.after.alpha, render(result.splats, camera).alpha, atol=2e-3)
+    np.testing.assert_allclose(result.after.rgb, render(result.splats, camera).rgb, atol=2e-3)
 
 
-def test_rest_target_keeps_rest_cage_and_run_is_deterministic(scene):
+def test_rest_target_keeps_rest_cage_and_run_is_deterministic(scene, rig):
     splats, cage, camera = scene
     target = render(splats, camera).alpha
-    runs = [Deformer(splats, cage, camera, target, device="cpu").run(15, progress=False) for _ in range(2)]
+    runs = [Deformer(rig, camera, target).run(15, progress=False) for _ in range(2)]
     np.testing.assert_array_equal(runs[0].cage_vertices, runs[1].cage_vertices)
     np.testing.assert_array_equal(runs[0].loss_history, runs[1].loss_history)
     assert np.abs(runs[0].cage_vertices - cage.vertices).max() < 0.02
     assert runs[0].metrics["iou_after"] > 0.99
 
 
-def test_early_stop_on_plateau(scene):
+def test_early_stop_on_plateau(scene, rig):
     splats, cage, camera = scene
     target = render(splats, camera).alpha
-    result = Deformer(splats, cage, camera, target, device="cpu").run(400, patience=20, check_every=10, progress=False)
+    result = Deformer(rig, camera, target).run(400, patience=20, check_every=10, progress=False)
     assert result.metrics["iterations"] < 400
 
 
@@ -164,11 +184,13 @@ def test_count_needle_splats(scene):
     assert count_needle_splats(splats, splats) == 0
 
 
-def test_needle_guard_is_applied_to_the_result(scene):
+def test_needle_guard_is_applied_to_the_result(scene, rig):
     splats, cage, camera = scene
     goal = deform(splats, cage, cage.vertices * [1.5, 0.75, 1.0])[0]
     target = render(goal, camera).alpha
-    result = Deformer(splats, cage, camera, target, max_anisotropy=1.05, device="cpu").run(20, progress=False)
+    result = Deformer(rig, camera, target, max_anisotropy=1.05).run(20, progress=False)
     assert result.metrics["needle_guard_clamped"] > 0
     spread = lambda s: s.log_scales.max(axis=1) - s.log_scales.min(axis=1)  # noqa: E731
     assert np.all(spread(result.splats) <= spread(splats) + np.log(1.05) + 1e-4)
+    # the after render shows the guarded splats
+    np.testing.assert_allclose(result.after.alpha, render(result.splats, camera).alpha, atol=2e-3)

@@ -9,7 +9,8 @@ from PIL import Image
 from ref_raster import min_threshold_margin, project_ref, rasterize_ref
 
 from warpcage import Camera, GaussianSplats, SplatDataError, WarpcageError
-from warpcage.rasterize import Rasterizer, depth_to_unit, rasterize, render, save_png
+from warpcage.images import depth_to_unit, write_png
+from warpcage.rendering import Rasterizer, rasterize, render
 from warpcage.rotation import quat_wxyz_to_matrix
 
 BACKGROUND = (0.1, 0.25, 0.4)
@@ -640,12 +641,12 @@ def test_render_and_png_helpers(tmp_path):
     cam = camera(30, 20)
     img = render(splats, cam, device="cpu", background=(1.0, 1.0, 1.0))
     assert img.rgb.shape == (20, 30, 3) and img.alpha.shape == (20, 30) and img.depth.shape == (20, 30)
-    save_png(img.rgb, tmp_path / "rgb.png")
+    write_png(img.rgb, tmp_path / "rgb.png")
     unit = depth_to_unit(img.depth, img.alpha)
     covered = img.alpha >= 0.05
     assert unit[~covered].max(initial=0.0) == 0.0
     assert np.isclose(unit[covered].max(), 1.0) and np.isclose(unit[covered].min(), 0.1)
-    save_png(unit, tmp_path / "depth.png", bit_depth=16)
+    write_png(unit, tmp_path / "depth.png", bit_depth=16)
     with Image.open(tmp_path / "rgb.png") as picture:
         assert picture.size == (30, 20) and picture.mode == "RGB"
         np.testing.assert_allclose(np.asarray(picture) / 255.0, np.clip(img.rgb, 0, 1), atol=0.5 / 255 + 1e-6)
@@ -653,4 +654,4 @@ def test_render_and_png_helpers(tmp_path):
         assert picture.size == (30, 20)
         np.testing.assert_allclose(np.asarray(picture) / 65535.0, unit, atol=0.5 / 65535 + 1e-6)
     with pytest.raises(WarpcageError):
-        save_png(np.zeros((4, 4, 3)), tmp_path / "bad.png", bit_depth=16)
+        write_png(np.zeros((4, 4, 3)), tmp_path / "bad.png", bit_depth=16)

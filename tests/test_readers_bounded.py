@@ -24,7 +24,7 @@ from hypothesis import strategies as st
 from PIL import Image
 
 import warpcage.json_io as json_io
-import warpcage.sketch_raster as sketch_module
+import warpcage.sketch.fill as sketch_module
 from warpcage.animation import Keyframe, load_keyframes
 from warpcage.camera import Camera
 from warpcage.errors import (
@@ -37,9 +37,10 @@ from warpcage.errors import (
 )
 from warpcage.guidance import schedule as S
 from warpcage.guidance.manifest import load_manifest
+from warpcage.images import write_png
 from warpcage.json_io import parse_json, read_json
 from warpcage.limits import limits_overridden
-from warpcage.sketch import load_sketch, rasterize_loops, write_mask_png, write_polyline_json
+from warpcage.sketch import load_sketch, rasterize_loops, write_polyline_json
 
 SVG_HEAD = '<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 32 24">'
 TRIANGLE = '<path d="M 4 4 L 28 4 L 16 20 Z"/>'
@@ -257,7 +258,7 @@ def test_images_in_formats_outside_the_list_are_refused(tmp_path):
 def test_requested_size_is_a_positive_int_within_limits(tmp_path, size, error):
     mask = np.zeros((8, 8))
     mask[2:6, 2:6] = 1
-    write_mask_png(mask, tmp_path / "m.png")
+    write_png(mask, tmp_path / "m.png")
     with pytest.raises(error, match="m.png"):
         load_sketch(tmp_path / "m.png", *size)
     with pytest.raises(error):
@@ -581,7 +582,7 @@ def keyframe_folder(folder, keys: list[dict] | None = None, **top) -> str:
     camera.to_json(os.path.join(folder, "cam.json"))
     mask = np.zeros((12, 16))
     mask[3:9, 4:12] = 1.0
-    write_mask_png(mask, os.path.join(folder, "k.png"))
+    write_png(mask, os.path.join(folder, "k.png"))
     write_polyline_json(
         [np.array([[3.0, 2.0], [13.0, 2.5], [12.0, 9.0], [3.5, 10.0]])], 16, 12, os.path.join(folder, "k.json")
     )
@@ -874,7 +875,7 @@ def test_only_project_errors_escape_for_garbage_inputs(tmp_path):
 def test_camera_and_sketch_readers_take_confine(tmp_path):
     from warpcage.camera import Camera
     from warpcage.errors import ConfinementError
-    from warpcage.sketch import load_sketch, write_mask_png
+    from warpcage.sketch import load_sketch
 
     inside, outside = tmp_path / "inside", tmp_path / "outside"
     inside.mkdir()
@@ -883,7 +884,7 @@ def test_camera_and_sketch_readers_take_confine(tmp_path):
     camera.to_json(outside / "cam.json")
     mask = np.zeros((12, 16))
     mask[3:9, 4:12] = 1
-    write_mask_png(mask, outside / "s.png")
+    write_png(mask, outside / "s.png")
     (inside / "cam.json").symlink_to(outside / "cam.json")
     with pytest.raises(ConfinementError, match="outside the confined folder"):
         Camera.from_json(inside / "cam.json", confine=inside)

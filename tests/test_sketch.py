@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 from PIL import Image, ImageDraw
 
-from warpcage.errors import SketchError
+from warpcage.errors import OutputError, SketchError
+from warpcage.images import write_png
 from warpcage.sketch import (
     load_sketch,
     mask_outline_loops,
     rasterize_loops,
     silhouette_iou,
     soft_iou,
-    write_mask_png,
     write_outline_svg,
     write_polyline_json,
 )
@@ -210,7 +210,7 @@ def test_svg_and_json_round_trips(tmp_path, name):
 
 def test_png_round_trip_and_writer(tmp_path):
     mask = disc_mask(48, 40, 22.2, 19.9, 12.5)
-    write_mask_png(mask, tmp_path / "m.png")
+    write_png(mask, tmp_path / "m.png")
     with Image.open(tmp_path / "m.png") as image:
         assert image.mode == "L" and image.size == (48, 40)
         np.testing.assert_array_equal(np.asarray(image), np.round(mask * 255).astype(np.uint8))
@@ -220,7 +220,7 @@ def test_png_round_trip_and_writer(tmp_path):
 
 def test_svg_template_with_reference_image(tmp_path):
     mask = rasterize_loops(SHAPES["disc"], 80, 64)
-    write_mask_png(mask, tmp_path / "render.png")
+    write_png(mask, tmp_path / "render.png")
     write_outline_svg(
         mask_outline_loops(mask, tolerance=0.1),
         80,
@@ -235,8 +235,9 @@ def test_svg_template_with_reference_image(tmp_path):
         load_sketch(tmp_path / "empty.svg", 80, 64)
     with pytest.raises(SketchError):
         write_outline_svg([np.array([[0.0, 0.0], [np.nan, 1.0], [2.0, 0.0]])], 80, 64, tmp_path / "x.svg")
-    with pytest.raises(SketchError):
-        write_mask_png(np.full((4, 4), 1.5), tmp_path / "x.png")
+    with pytest.raises(OutputError, match="non-finite"):
+        write_png(np.full((4, 4), np.nan), tmp_path / "x.png")
+    assert not (tmp_path / "x.png").exists()
 
 
 # ------------------------------------------------------------------------------------------------ images

@@ -119,9 +119,9 @@ def test_quaternion_matrix_roundtrip(rng):
         normalize_quats_wxyz(np.zeros((1, 4)))
 
 
-def test_to_warp(device, rng):
+def test_to_device(device, rng):
     s = random_splats(rng, 6, degree=3)
-    arrays = s.to_warp(device)
+    arrays = s.to_device(device)
     assert len(arrays) == 6 and arrays.sh.shape == (6, 16) and arrays.sh_degree == 3
     assert arrays.means.device == wp.get_device(device)
     np.testing.assert_allclose(arrays.covariances.numpy(), s.covariances(), rtol=1e-5, atol=1e-7)

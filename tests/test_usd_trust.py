@@ -22,8 +22,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pxr import Sdf, Tf, Usd, UsdUtils
 
-from warpcage import Camera, GaussianSplats
+from warpcage import Cage, Camera, GaussianSplats, load_scene
 from warpcage.errors import ConfinementError, LimitError, SceneFormatError, WarpcageError, WarpcageWarning
+from warpcage.formats import format_for
 from warpcage.limits import limits_overridden
 from warpcage.rotation import normalize_quats_wxyz
 from warpcage.usd_io import dependencies as usd_dependencies
@@ -242,6 +243,22 @@ def test_every_reader_takes_confine(tree, reader):
     stage, _ = _escaping_stage("reference", inside, outside, secret)
     with OpenWatch(outside) as watch, pytest.raises(ConfinementError):
         reader(stage, confine=inside)
+    assert not watch.opened
+
+
+@pytest.mark.parametrize("entry", ["load_scene", "Cage.load", "layer_files", "validate"])
+def test_core_entry_points_pass_confine_through_the_format_registry(tree, entry):
+    """The core reaches these readers through ``warpcage.formats``: ``confine`` must travel with the call."""
+    inside, outside, secret = tree
+    stage, _ = _escaping_stage("reference", inside, outside, secret)
+    call = {
+        "load_scene": lambda: load_scene(stage, confine=inside),
+        "Cage.load": lambda: Cage.load(stage, confine=inside),
+        "layer_files": lambda: format_for(stage, needs="layer_files")(stage, confine=inside),
+        "validate": lambda: format_for(stage, needs="validate")(stage, builtin=False, confine=inside),
+    }[entry]
+    with OpenWatch(outside) as watch, pytest.raises(ConfinementError, match="secret.usda"):
+        call()
     assert not watch.opened
 
 

@@ -19,7 +19,22 @@ file, prim and attribute.
 
 Writers save atomically (temporary file beside the target, then rename; ``.usdz`` via
 ``UsdUtils.CreateNewUsdzPackage``).
+
+Importing this package registers the OpenUSD format for ``.usd``/``.usda``/``.usdc``/``.usdz`` with
+:func:`warpcage.formats.register_format`; the core (``load_scene``, ``Cage.load``, ``export_usd``, the CLI)
+reaches these functions only through that registry and never imports this package.
 """
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+
+from warpcage.camera import Camera
+from warpcage.confine import ConfineRoot
+from warpcage.formats import FileFormat, register_format
+from warpcage.splats import GaussianSplats
+from warpcage.types import CageLike
 
 from .animation import iter_usd_frames, read_usd_time_codes, write_usd_animation
 from .cage import add_usd_cage, read_usd_cage
@@ -32,7 +47,7 @@ from .camera import (
     usd_to_opencv_camera,
 )
 from .splats import OPACITY_EPS, add_usd_splats, find_usd_splat_prims, read_usd_splats, write_usd_splats
-from .stage import create_usd_stage, open_usd_stage, save_usd_stage, usd_layer_files
+from .stage import USD_EXTENSIONS, create_usd_stage, open_usd_stage, save_usd_stage, usd_layer_files
 from .transform import transform_splats
 from .validate import ValidationIssue, ValidationReport, validate_usd
 
@@ -62,3 +77,47 @@ __all__ = [
     "write_usd_animation",
     "write_usd_splats",
 ]
+
+
+# ---------------------------------------------------------------- registration with warpcage.formats
+# Thin wrappers that look the public functions up at call time, so a test patching
+# ``warpcage.usd_io.read_usd_splats`` reaches the core's dispatch too.
+def _read_scene(path: str, *, confine: ConfineRoot = None) -> GaussianSplats:
+    return read_usd_splats(path, confine=confine)
+
+
+def _write_scene(splats: GaussianSplats, path: str) -> None:
+    write_usd_splats(splats, path)
+
+
+def _write_deformation_stage(
+    path: str | os.PathLike,
+    *,
+    splats: GaussianSplats,
+    cages: Mapping[str, CageLike],
+    cameras: Mapping[str, Camera],
+) -> None:
+    """Splats at ``/Scene/Splats``, each cage at ``/Scene/<name>`` (guide mesh), each camera at
+    ``/Scene/Cameras/<name>``, in one stage saved atomically at ``path``."""
+    stage = create_usd_stage()
+    add_usd_splats(stage, splats, "/Scene/Splats")
+    for name, cage in cages.items():
+        add_usd_cage(stage, cage, f"/Scene/{name}")
+    for name, camera in cameras.items():
+        add_usd_camera(stage, camera, f"/Scene/Cameras/{name}")
+    save_usd_stage(stage, path)
+
+
+register_format(
+    FileFormat(
+        name="OpenUSD",
+        extensions=USD_EXTENSIONS,
+        read_scene=_read_scene,
+        write_scene=_write_scene,
+        read_cage=read_usd_cage,
+        write_animation=write_usd_animation,
+        write_deformation_stage=_write_deformation_stage,
+        layer_files=usd_layer_files,
+        validate=validate_usd,
+    )
+)

@@ -1,7 +1,8 @@
 """Keyframe animation (paper §4.1, Fig. 1C): optimise a cage per keyframe sketch, interpolate the cages.
 
 A keyframe is a (frame, camera, sketch) triple; each is optimised as in :class:`warpcage.Deformer` — from the
-rest cage, or warm-started from the previous key's cage. In-between frames interpolate the key cages:
+rest cage, or warm-started from the previous key's cage — on one shared :class:`~warpcage.rig.CageRig`.
+In-between frames interpolate the key cages:
 
 * ``"linear"``: vertex positions, linearly;
 * ``"jacobian"``: per-face deformation gradients split into rotation × stretch, rotations slerped on SO(3),
@@ -23,16 +24,16 @@ from typing import Literal, Sequence
 import numpy as np
 
 from .atomic_file import OutputFolder
-from .cage import Cage
-from .cage_control import PoissonSolver, interpolate_cages
+from .cage_control import ControlMode
+from .cage_interpolation import interpolate_cages
 from .camera import Camera
 from .confine import check_confined, resolve_relative_entry
-from .coordinates import CageMap
-from .deform import deform_with_map
 from .errors import CameraError, SketchError, WarpcageError
+from .formats import format_for
 from .json_io import read_json
 from .limits import check_limit
-from .optimize import ControlMode, Deformer, DeformResult, LossWeights
+from .optimize import Deformer, LossWeights, OptimizationResult
+from .rig import CageRig
 from .scene_io import write_ply
 from .sketch import load_sketch
 from .splats import GaussianSplats
@@ -205,45 +206,27 @@ class Animation:
     """Key cages over time and the splats they produce at any frame.
 
     Args:
-        splats: Rest splats.
-        cage: Rest cage (``vertices`` (V, 3), ``faces`` (F, 3), outward).
-        kind: Cage coordinates (``"green"`` or ``"mvc"``).
-        outside: Policy for splats outside the cage (see :class:`warpcage.coordinates.CageMap`); the default
-            None follows strays rigidly but raises :class:`~warpcage.errors.CageError` naming the cage's file
-            when more than half of the opacity lies outside.
-        device: Warp device for the per-frame deformation.
+        rig: The splats bound to their rest cage (:class:`~warpcage.rig.CageRig`): its cage map and Poisson
+            factorisation serve every key's optimisation and every frame, built once.
 
-    Frames are deformed with the exact factorisation of :func:`warpcage.deform.deform_with_map`: a frame
-    whose cage is the rest cage gives back the rest splats.
+    Frames are deformed exactly (:meth:`CageRig.deform <warpcage.rig.CageRig.deform>`): a frame whose cage is
+    the rest cage gives back the rest splats.
     """
 
-    def __init__(
-        self,
-        splats: GaussianSplats,
-        cage,
-        *,
-        kind: Literal["green", "mvc"] = "green",
-        outside: Literal["error", "rigid", "drop"] | None = None,
-        device=None,
-    ):
-        self.splats = splats
-        self.cage = Cage(
-            np.asarray(cage.vertices, dtype=np.float64),
-            np.asarray(cage.faces, dtype=np.int32),
-            source_path=getattr(cage, "source_path", None),
-        )  # names the cage file in errors
-        self.kind, self.outside, self.device = kind, outside, device
+    def __init__(self, rig: CageRig):
+        if not isinstance(rig, CageRig):
+            raise WarpcageError(f"Animation needs a CageRig (warpcage.CageRig(splats, cage)), got {type(rig).__name__}")
+        self.rig = rig
+        self.cage = rig.cage
         self.keys: dict[float, np.ndarray] = {}
         self.key_cameras: dict[float, tuple[str, Camera]] = {}
-        self.results: dict[float, DeformResult] = {}
-        self._solver = PoissonSolver(self.cage.vertices, self.cage.faces, device="cpu", device_inverse=False)
-        self._cage_map: CageMap | None = None
+        self.results: dict[float, OptimizationResult] = {}
 
     # ------------------------------------------------------------------------------------------ keys
     def add_key(
         self, frame: float, cage_vertices: np.ndarray | None = None, *, camera: Camera | None = None, name: str = ""
     ) -> None:
-        """Set the cage at ``frame`` (default: the rest cage, e.g. a rest frame)."""
+        """Set the cage at ``frame`` (default: the rest cage, e.g. a rest frame), vertices (V, 3) world units."""
         vertices = self.cage.vertices if cage_vertices is None else np.asarray(cage_vertices, dtype=np.float64)
         if vertices.shape != self.cage.vertices.shape:
             raise WarpcageError(f"key cage must have shape {self.cage.vertices.shape}, got {vertices.shape}")
@@ -254,52 +237,34 @@ class Animation:
     @classmethod
     def from_keyframes(
         cls,
-        splats: GaussianSplats,
-        cage,
+        rig: CageRig,
         keyframes: Sequence[Keyframe],
         *,
         rest_frame: float | None = 0.0,
         warm_start: bool = True,
-        mode: ControlMode = "dnjf",
+        control: ControlMode = "dnjf",
         iterations: int = 2000,
         weights: LossWeights = LossWeights(),  # noqa: B008 - a frozen dataclass
-        kind: Literal["green", "mvc"] = "green",
-        outside: Literal["error", "rigid", "drop"] | None = None,
-        device=None,
         progress: bool = True,
     ) -> "Animation":
-        """Optimise every keyframe and return the animation of their cages.
+        """Optimise every keyframe on one rig and return the animation of their cages.
 
         Args:
-            splats: Rest splats.
-            cage: Rest cage.
+            rig: The splats bound to their rest cage (shared by every key: coordinate tables built once).
             keyframes: Keys in any order (sorted by frame here).
             rest_frame: A frame held at the rest pose (None for none).
             warm_start: Start each key's optimisation from the previous key's cage (else from rest).
-            mode: Cage parametrisation of the optimisation (``"dnjf"``, ``"njf"``, ``"vertices"``).
+            control: Cage parametrisation of the optimisation (``"dnjf"``, ``"njf"``, ``"vertices"``).
             iterations: Most Adam iterations per key.
             weights: Loss weights.
-            kind: Cage coordinates.
-            outside: Policy for splats outside the cage (None: rigid, unless most of the opacity is outside).
-            device: Warp device.
             progress: Print progress lines.
         """
-        animation = cls(splats, cage, kind=kind, outside=outside, device=device)
+        animation = cls(rig)
         if rest_frame is not None:
             animation.add_key(rest_frame)
         previous = None
         for key in sorted(keyframes, key=lambda k: k.frame):
-            deformer = Deformer(
-                splats,
-                animation.cage,
-                key.camera,
-                key.target,
-                mode=mode,
-                kind=kind,
-                weights=weights,
-                outside=outside,
-                device=device,
-            )
+            deformer = Deformer(rig, key.camera, key.target, control=control, weights=weights)
             if warm_start and previous is not None:
                 deformer.start_from(previous)
             if progress:
@@ -337,24 +302,11 @@ class Animation:
             return self.keys[a].copy()
         if interpolation == "linear":
             return (1.0 - t) * self.keys[a] + t * self.keys[b]
-        return interpolate_cages(self._solver, self.keys[a], self.keys[b], t)
+        return interpolate_cages(self.rig.poisson, self.keys[a], self.keys[b], t)
 
     def splats_at(self, frame: float, *, interpolation: Interpolation = "jacobian") -> GaussianSplats:
-        """The deformed splats at ``frame`` (covariances J Σ Jᵀ, SH rotated), computed on the device."""
-        if self._cage_map is None:
-            self._cage_map = self._bind()
-        return deform_with_map(self.splats, self._cage_map, self.cage_at(frame, interpolation=interpolation))[0]
-
-    def _bind(self) -> CageMap:
-        """The map of the rest splats to the rest cage, built once for every frame."""
-        return CageMap(
-            self.splats.means,
-            self.cage,
-            kind=self.kind,
-            outside=self.outside,
-            device=self.device,
-            weights=self.splats.opacities,
-        )
+        """The deformed splats at ``frame`` (exact host deformation, SH rotated)."""
+        return self.rig.deform(self.cage_at(frame, interpolation=interpolation))[0]
 
     def frames(self, step: float = 1.0) -> np.ndarray:
         """Time codes from the first to the last key, ``step`` apart (the last key always included).
@@ -400,20 +352,13 @@ class Animation:
         Returns:
             The time codes written.
         """
-        from .usd_io import write_usd_animation  # pxr only for USD users
+        write_usd_animation = format_for(path, needs="write_animation")  # warpcage.usd_io's, loaded on first use
 
         if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not (math.isfinite(fps) and fps > 0):
             raise WarpcageError(f"fps must be a positive finite number, got {fps!r}", path=path)
         codes = self.frames(step)
         cages = [self.cage_at(t, interpolation=interpolation) for t in codes]
-        if self._cage_map is None:
-            self._cage_map = self._bind()
-        frames = [deform_with_map(self.splats, self._cage_map, vertices)[0] for vertices in cages]
-        rest = (
-            self.splats.subset(self._cage_map.report.kept_index)
-            if len(self._cage_map.report.kept_index) != len(self.splats)
-            else self.splats
-        )
+        frames = [self.rig.deform(vertices)[0] for vertices in cages]
         cameras = {name: camera for name, camera in self.key_cameras.values()}
 
         def write_stage() -> None:
@@ -422,7 +367,7 @@ class Animation:
                 frames=frames,
                 time_codes=codes,
                 fps=fps,
-                rest_splats=rest,
+                rest_splats=self.rig.bound_splats,
                 cage_faces=self.cage.faces,
                 cage_frames=np.stack(cages),
                 rest_cage_vertices=self.cage.vertices,
@@ -439,24 +384,6 @@ class Animation:
             for name, splats in zip(names, frames):
                 write_ply(splats, folder.path(name))
             write_stage()
-        return codes
-        names = ply_frame_names(codes)
-        earlier = [n for n in _listdir(ply_sequence) if n.startswith("frame_") and n.endswith(".ply")]
-        with OutputFolder(ply_sequence, [*names, *earlier]) as folder:  # the frames land together, or not at all
-            for name, splats in zip(names, frames):
-                write_ply(splats, folder.path(name))
-            write_usd_animation(
-                path,
-                frames=frames,
-                time_codes=codes,
-                fps=fps,
-                rest_splats=rest,
-                cage_faces=self.cage.faces,
-                cage_frames=np.stack(cages),
-                rest_cage_vertices=self.cage.vertices,
-                cameras=cameras or None,
-                up_axis=up_axis,
-            )
         return codes
 
 

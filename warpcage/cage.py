@@ -10,6 +10,9 @@ Cage files (:meth:`Cage.load`) are read by warpcage's own strict parsers (OBJ, O
 against :data:`warpcage.limits.LIMITS` before anything is allocated. Every error names the file
 (:attr:`Cage.source_path`). A cage is usable only when it encloses most of the scene: at least
 :data:`MIN_INSIDE_FRACTION` of the splats' total opacity (:meth:`Cage.validate`).
+
+:func:`cage_arrays` is warpcage's one check of cage arrays: :class:`Cage`, the Poisson solve, the cage control
+and the cage coordinates all call it, each with the level it needs.
 """
 
 from __future__ import annotations
@@ -19,19 +22,24 @@ import math
 import os
 import pathlib
 import stat
+from typing import Literal
 
 import igl
 import igl.predicates
 import numpy as np
+import warp as wp
 
 from .atomic_file import atomic_output
 from .cage_files import read_cage_mesh
 from .confine import ConfineRoot, check_confined
 from .errors import CageError, ConfinementError, LimitError, SplatDataError, WarpcageError
+from .formats import format_for
+from .geometry import degenerate_faces, double_areas, signed_volumes, triangle_quality, unit_face_normals
 from .scene_io import _first_line, _path_argument
 from .splats import GaussianSplats
+from .types import CageLike
 
-__all__ = ["Cage", "CageReport", "CAGE_EXTENSIONS", "MIN_INSIDE_FRACTION"]
+__all__ = ["Cage", "CageCheck", "CageReport", "CAGE_EXTENSIONS", "MIN_INSIDE_FRACTION", "cage_arrays"]
 
 _MIN_ANGLE_WARN_DEG = 2.0
 _ASPECT_WARN = 30.0
@@ -40,6 +48,9 @@ _ASPECT_WARN = 30.0
 CAGE_EXTENSIONS = (".obj", ".off", ".ply", ".stl", ".usd", ".usda", ".usdc", ".usdz")
 #: Smallest opacity-weighted fraction of the splats a usable cage must enclose (:meth:`Cage.validate`).
 MIN_INSIDE_FRACTION = 0.5
+#: How much :func:`cage_arrays` checks: ``"arrays"`` what a :class:`Cage` holds, ``"triangles"`` what the
+#: Poisson solve needs, ``"closed"`` what cage coordinates need.
+CageCheck = Literal["arrays", "triangles", "closed"]
 
 
 # ====================================================================================== report
@@ -55,7 +66,7 @@ class CageReport:
         nonmanifold_vertices: Referenced vertices whose faces do not form a single fan.
         misoriented_edges: Edges shared by two faces that traverse them in the same direction.
         unreferenced_vertices: Vertices used by no face (they would make the NJF Laplacian singular).
-        degenerate_faces: Faces with (near) zero area (below 1e-12 of the squared bbox diagonal).
+        degenerate_faces: Faces with (near) zero area (:func:`warpcage.geometry.degenerate_faces`).
         self_intersections: Pairs of faces that intersect other than at shared vertices or edges.
         volume: Signed enclosed volume, world units³ (positive when outward).
         inward_components: Components with non-positive signed volume.
@@ -209,8 +220,8 @@ class Cage:
         source_path: The file :meth:`load` read the cage from (kept by :meth:`with_vertices`), named by every
             :class:`CageError` about this cage; None for cages made in code. Not part of equality.
 
-    Construction checks shapes, finiteness and index range (raising :class:`CageError`), not topology:
-    purpose-built invalid meshes can be held and validated.
+    Construction checks shapes, finiteness and index range (:func:`cage_arrays` with ``require="arrays"``,
+    raising :class:`CageError`), not the surface: purpose-built invalid meshes can be held and validated.
     """
 
     vertices: np.ndarray
@@ -220,32 +231,8 @@ class Cage:
     source_path: str | None = dataclasses.field(default=None, compare=False)
 
     def __post_init__(self) -> None:
-        path = self.source_path = None if self.source_path is None else os.fspath(self.source_path)
-        vertices = np.asarray(self.vertices)
-        faces = np.asarray(self.faces)
-        if vertices.ndim != 2 or vertices.shape[1] != 3 or vertices.dtype.kind not in "fiu":
-            raise CageError(
-                f"cage vertices must be a numeric (V, 3) array, got shape {vertices.shape}, dtype {vertices.dtype}",
-                path=path,
-            )
-        if faces.ndim != 2 or faces.shape[1] != 3 or (faces.size and faces.dtype.kind not in "iu"):
-            raise CageError(
-                f"cage faces must be an integer (F, 3) array, got shape {faces.shape}, dtype {faces.dtype}", path=path
-            )
-        if faces.shape[0] == 0:
-            raise CageError("cage has no faces", path=path)
-        if not np.all(np.isfinite(vertices)):
-            raise CageError(
-                f"cage has {int((~np.isfinite(vertices)).any(axis=1).sum())} non-finite vertices", path=path
-            )
-        if faces.min() < 0 or faces.max() >= vertices.shape[0]:
-            raise CageError(
-                f"cage face indices must lie in [0, {vertices.shape[0]}), got range "
-                f"[{int(faces.min())}, {int(faces.max())}]",
-                path=path,
-            )
-        self.vertices = np.ascontiguousarray(vertices, dtype=np.float64)
-        self.faces = np.ascontiguousarray(faces, dtype=np.int32)
+        self.source_path = None if self.source_path is None else os.fspath(self.source_path)
+        self.vertices, self.faces = cage_arrays(self, require="arrays")
         self.build_log = list(self.build_log)
 
     def __repr__(self) -> str:
@@ -253,18 +240,16 @@ class Cage:
 
     # ------------------------------------------------------------------ geometry
     def face_normals(self) -> np.ndarray:
-        """Unit outward face normals, shape (F, 3), float64 (zero for degenerate faces)."""
-        cross = _face_cross(self.vertices, self.faces)
-        norm = np.linalg.norm(cross, axis=1, keepdims=True)
-        return np.divide(cross, norm, out=np.zeros_like(cross), where=norm > 0.0)
+        """Unit outward face normals, shape (F, 3), float64 (zero for zero-area faces)."""
+        return unit_face_normals(self.vertices, self.faces)
 
     def face_areas(self) -> np.ndarray:
         """Triangle areas, world units², shape (F,), float64."""
-        return 0.5 * np.linalg.norm(_face_cross(self.vertices, self.faces), axis=1)
+        return 0.5 * double_areas(self.vertices, self.faces)
 
     def volume(self) -> float:
         """Signed enclosed volume Σ_f p0·(p1×p2)/6, world units³ (positive for an outward closed cage)."""
-        return float(_signed_volumes(self.vertices, self.faces).sum())
+        return float(signed_volumes(self.vertices, self.faces).sum())
 
     def with_vertices(self, vertices: np.ndarray) -> Cage:
         """The same topology with new positions (e.g. a deformed cage), shape (V, 3); ``build_log`` is kept."""
@@ -367,9 +352,7 @@ class Cage:
             )
         try:
             if ext.startswith(".usd"):
-                from .usd_io import read_usd_cage  # lazy: only USD users need pxr
-
-                vertices, faces = read_usd_cage(path, confine=confine)
+                vertices, faces = format_for(path, needs="read_cage")(path, confine=confine)  # from warpcage.usd_io
                 note = ", the guide mesh of a USD stage"
             else:
                 vertices, faces, note = read_cage_mesh(path, ext)
@@ -425,14 +408,122 @@ class Cage:
             raise CageError("cannot write this cage format (want .obj, .off or .ply)", path=path)
 
 
-def _face_cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    p0, p1, p2 = (vertices[faces[:, k]] for k in range(3))
-    return np.cross(p1 - p0, p2 - p0)
+# ====================================================================================== arrays
+def cage_arrays(
+    cage_or_vertices: CageLike | np.ndarray | wp.array,
+    faces: np.ndarray | wp.array | None = None,
+    *,
+    require: CageCheck,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A cage's arrays, checked: warpcage's one validator of cage vertices and faces.
+
+    Checks by level (each includes the ones before):
+
+    * ``"arrays"``: vertices a numeric (V, 3) array, faces an integer (F, 3) array with F ≥ 1, every
+      vertex finite, every index in [0, V). What a :class:`Cage` holds (it may still be an invalid surface,
+      for :meth:`Cage.validate` to report).
+    * ``"triangles"``: no face repeats a vertex index or has zero area
+      (:func:`warpcage.geometry.degenerate_faces`). What the NJF Poisson solve and the cage control need.
+    * ``"closed"``: V ≥ 4 and F ≥ 4, every directed edge used once and its reverse once (closed,
+      consistently oriented, edge-manifold), positive signed volume (faces point outward). What cage
+      coordinates need.
+
+    Args:
+        cage_or_vertices: A cage object with ``.vertices`` and ``.faces`` (a :class:`Cage`; leave ``faces``
+            out), or the vertex positions, world units, shape (V, 3) numpy or a Warp vec3 array of shape [V].
+        faces: Vertex indices of each triangle, counter-clockwise seen from outside, shape (F, 3) integer
+            numpy or a Warp vec3i array of shape [F]; None when ``cage_or_vertices`` is a cage object.
+        require: ``"arrays"``, ``"triangles"`` or ``"closed"``, as above.
+
+    Returns:
+        (vertices, faces): contiguous host copies, (V, 3) float64 and (F, 3) int32.
+
+    Raises:
+        CageError: naming what is wrong, and the cage's file when the object has a ``source_path``.
+    """
+    if require not in ("arrays", "triangles", "closed"):
+        raise CageError(f"require must be 'arrays', 'triangles' or 'closed', got {require!r}")
+    source = None
+    if faces is None:
+        if not (hasattr(cage_or_vertices, "vertices") and hasattr(cage_or_vertices, "faces")):
+            raise CageError(
+                "give cage vertices and faces, or an object with .vertices (V, 3) and .faces (F, 3); got "
+                f"{type(cage_or_vertices).__name__}"
+            )
+        source = getattr(cage_or_vertices, "source_path", None)
+        vertices, faces = cage_or_vertices.vertices, cage_or_vertices.faces
+    else:
+        vertices = cage_or_vertices
+    path = None if source is None else os.fspath(source)
+    try:
+        v = np.asarray(vertices.numpy() if isinstance(vertices, wp.array) else vertices)
+        f = np.asarray(faces.numpy() if isinstance(faces, wp.array) else faces)
+    except (TypeError, ValueError):
+        raise CageError("cage vertices and faces must be arrays", path=path) from None
+    if v.dtype.kind not in "fiu" or v.ndim != 2 or v.shape[1] != 3:
+        raise CageError(
+            f"cage vertices must be a numeric (V, 3) array, got shape {v.shape}, dtype {v.dtype}", path=path
+        )
+    if f.ndim != 2 or f.shape[1] != 3 or (len(f) and f.dtype.kind not in "iu"):
+        raise CageError(f"cage faces must be an integer (F, 3) array, got shape {f.shape}, dtype {f.dtype}", path=path)
+    if len(f) == 0:
+        raise CageError("the cage has no faces", path=path)
+    bad = ~np.isfinite(v).all(axis=1)
+    if bad.any():
+        raise CageError(
+            f"{int(bad.sum())} cage vertices have non-finite coordinates, first is vertex {int(np.argmax(bad))}",
+            path=path,
+        )
+    if f.min() < 0 or f.max() >= len(v):
+        raise CageError(f"cage face indices must lie in [0, {len(v)}), got [{int(f.min())}, {int(f.max())}]", path=path)
+    v = np.ascontiguousarray(v, dtype=np.float64)
+    f = np.ascontiguousarray(f, dtype=np.int32)
+    if require == "arrays":
+        return v, f
+    repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0])
+    if repeated.any():
+        raise CageError(f"cage face {int(np.argmax(repeated))} repeats a vertex index", path=path)
+    degenerate = degenerate_faces(v, f)
+    if degenerate.any():
+        raise CageError(
+            f"{int(degenerate.sum())} cage face(s) have zero area, first is face {int(np.argmax(degenerate))}",
+            path=path,
+        )
+    if require == "closed":
+        problem = _closed_surface_problem(v, f)
+        if problem:
+            raise CageError(problem, path=path)
+    return v, f
 
 
-def _signed_volumes(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    p0, p1, p2 = (vertices[faces[:, k]] for k in range(3))
-    return np.einsum("ij,ij->i", p0, np.cross(p1, p2)) / 6.0
+def _closed_surface_problem(vertices: np.ndarray, faces: np.ndarray) -> str | None:
+    """Why the triangles are not a closed, consistently oriented, outward surface; None when they are."""
+    if len(vertices) < 4 or len(faces) < 4:
+        return f"a closed cage needs at least 4 vertices and 4 faces, got {len(vertices)} and {len(faces)}"
+    n = np.int64(len(vertices))
+    directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).astype(np.int64)
+    keys = directed[:, 0] * n + directed[:, 1]
+    unique, counts = np.unique(keys, return_counts=True)
+    if (counts > 1).any():
+        a, b = divmod(int(unique[np.argmax(counts > 1)]), int(n))
+        return (
+            f"cage is not consistently oriented or not manifold: directed edge ({a}, {b}) "
+            f"appears in {int(counts.max())} faces"
+        )
+    missing = ~np.isin(directed[:, 1] * n + directed[:, 0], unique)
+    if missing.any():
+        a, b = directed[np.argmax(missing)]
+        return (
+            f"cage is not closed: edge ({int(a)}, {int(b)}) has no opposite face "
+            f"({int(missing.sum())} boundary or inconsistently oriented edge(s))"
+        )
+    volume = float(signed_volumes(vertices, faces).sum())
+    if volume <= 0.0:
+        return (
+            f"cage faces point inward (signed volume {volume:.6g} ≤ 0); faces must be counter-clockwise seen "
+            "from outside"
+        )
+    return None
 
 
 def _edge_counts(faces: np.ndarray, num_vertices: int) -> tuple[int, int, int]:
@@ -443,19 +534,6 @@ def _edge_counts(faces: np.ndarray, num_vertices: int) -> tuple[int, int, int]:
     _, edge_of, uses = np.unique(lo * num_vertices + hi, return_inverse=True, return_counts=True)
     direction = np.bincount(edge_of.reshape(-1), weights=np.where(tail < head, 1.0, -1.0))
     return int((uses == 1).sum()), int((uses > 2).sum()), int(((uses == 2) & (direction != 0.0)).sum())
-
-
-def _triangle_quality(vertices: np.ndarray, faces: np.ndarray, degenerate: np.ndarray) -> tuple[float, float]:
-    good = faces[~degenerate]
-    if len(good) == 0:
-        return 0.0, math.inf
-    p0, p1, p2 = (vertices[good[:, k]] for k in range(3))
-    a, b, c = (np.linalg.norm(p1 - p2, axis=1), np.linalg.norm(p2 - p0, axis=1), np.linalg.norm(p0 - p1, axis=1))
-    area = 0.5 * np.linalg.norm(np.cross(p1 - p0, p2 - p0), axis=1)
-    angles = igl.internal_angles(vertices, good.astype(np.int64))
-    circumradius = a * b * c / (4.0 * area)
-    inradius = 2.0 * area / (a + b + c)
-    return float(np.degrees(angles.min())), float((circumradius / (2.0 * inradius)).max())
 
 
 def _validate(
@@ -474,13 +552,11 @@ def _validate(
     referenced[faces64.reshape(-1)] = True
     vertex_ok = igl.is_vertex_manifold(faces64)
     nonmanifold_vertices = int((~vertex_ok[:nv] & referenced[: len(vertex_ok)]).sum()) if len(vertex_ok) else 0
-    diag = float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
-    area2 = np.linalg.norm(_face_cross(vertices, faces64), axis=1)
-    degenerate = area2 <= 1e-12 * max(diag, 1e-30) ** 2
+    degenerate = degenerate_faces(vertices, faces64)
     num_components, component = igl.facet_components(faces64)
-    volumes = np.bincount(component, weights=_signed_volumes(vertices, faces64), minlength=num_components)
+    volumes = np.bincount(component, weights=signed_volumes(vertices, faces64), minlength=num_components)
     found, pairs, _ = igl.predicates.find_self_intersections(vertices, faces64, False)
-    min_angle, max_aspect = _triangle_quality(vertices, faces64, degenerate)
+    min_angle, max_aspect = triangle_quality(vertices, faces64[~degenerate])
     report = CageReport(
         num_vertices=nv,
         num_faces=nf,

@@ -51,8 +51,9 @@ import igl
 import igl.predicates
 import numpy as np
 
-from .cage import Cage, _signed_volumes
+from .cage import Cage
 from .errors import CageError, LimitError, SplatDataError
+from .geometry import bbox_diagonal, signed_volumes
 from .limits import LIMITS, check_limit
 from .splats import GaussianSplats
 
@@ -221,13 +222,13 @@ def _marching_cubes(field: np.ndarray, origin: np.ndarray, h: float, iso: float)
 def _components(vertices: np.ndarray, faces: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
     """(count, component id per face (F,), signed volume per component) of a triangle mesh."""
     count, component = igl.facet_components(faces)
-    return int(count), component, np.bincount(component, weights=_signed_volumes(vertices, faces), minlength=count)
+    return int(count), component, np.bincount(component, weights=signed_volumes(vertices, faces), minlength=count)
 
 
 def _outer_shells(vertices: np.ndarray, faces: np.ndarray, component: np.ndarray, keep: np.ndarray) -> np.ndarray:
     """``keep`` (per component) without cavities (non-positive volume) and shells nested inside another
     kept component, so the kept shells bound the filled solid."""
-    volumes = np.bincount(component, weights=_signed_volumes(vertices, faces), minlength=len(keep))
+    volumes = np.bincount(component, weights=signed_volumes(vertices, faces), minlength=len(keep))
     keep = keep & (volumes > 0.0)
     if keep.sum() > 1:
         largest = int(np.argmax(np.where(keep, volumes, -np.inf)))
@@ -369,7 +370,7 @@ def envelope_cage(cage: Cage, *, edge_length: float | None = None, epsilon: floa
         raise CageError("fTetWild envelope produced no tetrahedra")
     boundary, _, _ = igl.boundary_facets(np.asarray(tets, dtype=np.int64))
     vertices, boundary, _, _ = igl.remove_unreferenced(np.asarray(tet_vertices, dtype=np.float64), boundary)
-    if _signed_volumes(vertices, boundary).sum() < 0.0:
+    if signed_volumes(vertices, boundary).sum() < 0.0:
         boundary = boundary[:, [0, 2, 1]]
     line = (
         f"fTetWild envelope: edge length {edge_length:.4g}, epsilon {epsilon:g}, {len(tets)} tets -> "
@@ -478,7 +479,7 @@ def build_cage(
         log=log,
     )
     if margin is None:
-        margin = DEFAULT_MARGIN_FRACTION * float(np.linalg.norm(core_v.max(axis=0) - core_v.min(axis=0)))
+        margin = DEFAULT_MARGIN_FRACTION * bbox_diagonal(core_v)
         log.append(f"margin {margin:.4g} = {DEFAULT_MARGIN_FRACTION} x core bounding-box diagonal")
     if required is None:
         required = splats.opacities >= opacity_threshold

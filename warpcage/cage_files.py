@@ -395,9 +395,6 @@ def _ascii_stl_corners(handle, path: str) -> np.ndarray:
     return np.frombuffer(coords, dtype=np.float64).reshape(-1, 3).copy()
 
 
-# ====================================================================================== validation
-
-
 #: Extension → reader, for the mesh formats warpcage parses itself.
 CAGE_MESH_READERS = {".obj": _read_obj, ".off": _read_off, ".ply": _read_ply_mesh, ".stl": _read_stl}
 

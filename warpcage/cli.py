@@ -23,6 +23,7 @@ import numpy as np
 from .atomic_file import check_outputs, check_writable_folder, recover_output_folder
 from .confine import check_confined
 from .errors import OutputError, WarpcageError
+from .formats import format_for, format_offers
 from .limits import LIMITS, check_limit, set_limits
 
 __all__ = ["main", "build_parser"]
@@ -33,20 +34,15 @@ def _say(message: str) -> None:
     print(message, flush=True)
 
 
-_USD_EXTENSIONS = (".usd", ".usda", ".usdc", ".usdz")
-
-
 def _inputs(args: argparse.Namespace, *paths: str | None) -> list[str]:
-    """The command's input files, each checked against ``--confine``; Nones dropped. A USD input adds every
-    layer it composes (so no output overwrites a sublayer or a referenced asset)."""
+    """The command's input files, each checked against ``--confine``; Nones dropped. An input whose format
+    composes other files (USD) adds every one of them (so no output overwrites a sublayer or a referenced asset)."""
     kept = [p for p in paths if p is not None]
     for path in kept:
         check_confined(path, args.confine, what="input")
     for path in list(kept):
-        if path.lower().endswith(_USD_EXTENSIONS) and os.path.isfile(path):
-            from .usd_io import usd_layer_files
-
-            kept.extend(usd_layer_files(path, confine=args.confine))
+        if os.path.isfile(path) and format_offers(path, "layer_files"):
+            kept.extend(format_for(path, needs="layer_files")(path, confine=args.confine))
     return kept
 
 
@@ -114,6 +110,8 @@ def _float_in(low: float, high: float, *, low_open: bool = True, high_open: bool
 
 
 _POSITIVE = _float_in(0.0, math.inf, high_open=True)
+#: The cage parametrisations (``warpcage.cage_control.ControlMode``; spelled out to keep ``--help`` fast).
+_CONTROLS = ["dnjf", "njf", "vertices"]
 
 
 def _limit_setting(text: str) -> tuple[str, int]:
@@ -253,7 +251,8 @@ def _parse_rgb(text: str) -> tuple[float, float, float]:
 
 def _cmd_render(args: argparse.Namespace) -> int:
     from .camera import Camera
-    from .rasterize import depth_to_unit, render, save_png
+    from .images import depth_to_unit, write_png
+    from .rendering import render
 
     inputs = _inputs(args, args.scene, args.camera)
     _check_outputs({"--out": args.out, "--alpha": args.alpha, "--depth": args.depth}, inputs)
@@ -261,13 +260,13 @@ def _cmd_render(args: argparse.Namespace) -> int:
     camera = Camera.from_json(args.camera, confine=args.confine)
     splats = _load_scene(args, args.scene)
     image = render(splats, camera, device=device, background=args.background)
-    save_png(image.rgb, args.out)
+    write_png(image.rgb, args.out)
     _say(f"wrote {args.out} ({camera.width}x{camera.height}, coverage {image.alpha.mean():.3f})")
     if args.alpha:
-        save_png(image.alpha, args.alpha)
+        write_png(image.alpha, args.alpha)
         _say(f"wrote {args.alpha}")
     if args.depth:
-        save_png(depth_to_unit(image.depth, image.alpha), args.depth, bit_depth=16)
+        write_png(depth_to_unit(cast(np.ndarray, image.depth), image.alpha), args.depth, bit_depth=16)
         _say(f"wrote {args.depth} (16-bit; near = bright, uncovered = 0)")
     return 0
 
@@ -296,8 +295,9 @@ def _cmd_cage(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------------------------------------- silhouette
 def _cmd_silhouette(args: argparse.Namespace) -> int:
     from .camera import Camera
-    from .rasterize import render
-    from .sketch import mask_outline_loops, write_mask_png, write_outline_svg, write_polyline_json
+    from .images import write_png
+    from .rendering import render
+    from .sketch import mask_outline_loops, write_outline_svg, write_polyline_json
 
     inputs = _inputs(args, args.scene, args.camera)
     _check_outputs({"--out": args.out, "--svg": args.svg, "--json": args.json}, inputs)
@@ -305,7 +305,7 @@ def _cmd_silhouette(args: argparse.Namespace) -> int:
     camera = Camera.from_json(args.camera, confine=args.confine)
     splats = _load_scene(args, args.scene)
     alpha = render(splats, camera, device=device).alpha
-    write_mask_png(alpha, args.out)
+    write_png(alpha, args.out)
     _say(f"wrote silhouette mask {args.out} ({camera.width}x{camera.height})")
     if args.svg or args.json:
         loops = mask_outline_loops(alpha, 0.5, tolerance=args.tolerance)
@@ -324,6 +324,7 @@ def _cmd_deform(args: argparse.Namespace) -> int:
     from .camera import Camera
     from .optimize import Deformer
     from .outputs import OPTIONAL_OUTPUT_FILES, OUTPUT_FILES, write_deformation_outputs
+    from .rig import CageRig
     from .sketch import load_sketch
 
     inputs = _inputs(args, args.scene, args.camera, args.sketch, args.cage, args.reference_model, args.sds_model)
@@ -339,15 +340,15 @@ def _cmd_deform(args: argparse.Namespace) -> int:
         _say(f"building a cage around {len(splats)} splats (target {args.faces} faces) ...")
         cage = build_cage(splats, target_faces=args.faces)
         _say(f"cage: V={len(cage.vertices)} F={len(cage.faces)}")
-    extra_loss = None
+    rig = CageRig(splats, cage, kind=args.kind, outside=args.outside, coordinates=args.coordinates, device=device)
+    loss_terms = []
     extra_files = {}
     if args.reference_model or args.sds_model:
         from .guidance import prepare_guidance
-        from .rasterize import save_png
+        from .images import write_png
 
         guidance = prepare_guidance(
-            splats,
-            cage,
+            rig,
             camera,
             target,
             reference_model=args.reference_model,
@@ -355,35 +356,31 @@ def _cmd_deform(args: argparse.Namespace) -> int:
             sds_views=args.sds_views,
             sds_weight=args.sds_weight,
             iterations=args.iterations,
-            device=device,
         )
         for message in guidance.messages:
             _say(message)
-        target, extra_loss = guidance.target, guidance.extra_loss
+        target = guidance.target
+        loss_terms = [guidance.sds_loss] if guidance.sds_loss is not None else []
         if guidance.reference is not None and guidance.reference.generated:
             reference_image = guidance.reference.image
-            extra_files["reference.png"] = lambda path: save_png(reference_image, path)
+            extra_files["reference.png"] = lambda path: write_png(reference_image, path)
     else:
         _say("diffusion guidance off (no --reference-model / --sds-model): the sketch is the target")
     deformer = Deformer(
-        splats,
-        cage,
+        rig,
         camera,
         target,
-        mode=args.mode,
-        kind=args.kind,
+        control=args.control,
         lr=args.lr,
-        outside=args.outside,
-        device=device,
-        extra_loss=extra_loss,
+        loss_terms=loss_terms,
         max_anisotropy=args.max_anisotropy,
     )
     _say(
-        f"optimising {args.mode} for up to {args.iterations} iterations on {deformer.device.alias} "
-        f"({deformer.cage_map.report.summary()})"
+        f"optimising {args.control} for up to {args.iterations} iterations on {deformer.device.alias} "
+        f"({rig.coordinates} {rig.kind} coordinates; {rig.report.summary()})"
     )
     result = deformer.run(args.iterations, patience=args.patience, progress=not args.quiet)
-    paths = write_deformation_outputs(args.out, result, splats, camera, target, device=device, extra_files=extra_files)
+    paths = write_deformation_outputs(args.out, result, camera, target, extra_files=extra_files)
     m = result.metrics
     _say(
         f"IoU {m['iou_before']:.4f} -> {m['iou_after']:.4f}, silhouette loss {m['sil_loss_before']:.4g} -> "
@@ -397,6 +394,7 @@ def _cmd_deform(args: argparse.Namespace) -> int:
 def _cmd_animate(args: argparse.Namespace) -> int:
     from .animation import Animation, load_keyframes
     from .cage_build import build_cage
+    from .rig import CageRig
 
     inputs = _inputs(args, args.scene, args.keyframes, args.cage)
     outputs = {"--out": args.out}
@@ -412,15 +410,14 @@ def _cmd_animate(args: argparse.Namespace) -> int:
     rest_frame = None if args.no_rest_frame else settings["rest_frame"]
     cage = _load_cage(args, args.cage) if args.cage else build_cage(splats, target_faces=args.faces)
     _say(f"{len(keys)} keyframe(s) at {[k.frame for k in keys]}, rest frame {rest_frame}, cage V={len(cage.vertices)}")
+    rig = CageRig(splats, cage, kind=args.kind, outside=args.outside, coordinates=args.coordinates, device=device)
     animation = Animation.from_keyframes(
-        splats,
-        cage,
+        rig,
         keys,
         rest_frame=rest_frame,
         warm_start=not args.from_rest,
-        mode=args.mode,
+        control=args.control,
         iterations=args.iterations,
-        device=device,
         progress=not args.quiet,
     )
     for frame, result in sorted(animation.results.items()):
@@ -435,10 +432,9 @@ def _cmd_animate(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------------------------- validate
 def _cmd_validate(args: argparse.Namespace) -> int:
-    from .usd_io import validate_usd
-
     _inputs(args, args.file)
-    report = validate_usd(args.file, builtin=not args.no_builtin, confine=args.confine)
+    validate = format_for(args.file, needs="validate")
+    report = validate(args.file, builtin=not args.no_builtin, confine=args.confine)
     _say(report.format())
     return 0 if report.ok else 1
 
@@ -450,7 +446,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     _folder_outputs(args.out, [])
     device = _device(args.device)
     run_demo(
-        args.out, n_splats=args.n, iterations=args.iterations, resolution=args.resolution, mode=args.mode, device=device
+        args.out,
+        n_splats=args.n,
+        iterations=args.iterations,
+        resolution=args.resolution,
+        control=args.control,
+        device=device,
     )
     _say(f"open {os.path.join(os.path.abspath(args.out), 'overlay.png')} to compare before | after with the target")
     return 0
@@ -582,13 +583,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=1000,
         help="target faces of an automatic cage (default 1000)",
     )
-    p.add_argument(
-        "--mode",
-        choices=["dnjf", "njf", "vertices"],
-        default="dnjf",
-        help="cage parametrisation (default dnjf, the paper's decomposed NJF)",
-    )
-    p.add_argument("--kind", choices=["green", "mvc"], default="green", help="cage coordinates (default green)")
+    _add_binding_options(p)
     p.add_argument(
         "--iterations", type=_positive_int("max_iterations"), default=2000, help="most Adam iterations (default 2000)"
     )
@@ -596,13 +591,6 @@ def build_parser() -> argparse.ArgumentParser:
         "--patience", type=_positive_int(), default=200, help="stop after this many iterations without progress"
     )
     p.add_argument("--lr", type=_POSITIVE, default=0.002, help="Adam learning rate (default 0.002)")
-    p.add_argument(
-        "--outside",
-        choices=["error", "rigid", "drop"],
-        default=None,
-        help="splats outside the cage: error, follow the nearest face rigidly, or drop (default: rigid, "
-        "but an error when most of the splats, opacity-weighted, lie outside)",
-    )
     p.add_argument(
         "--max-anisotropy",
         type=_float_in(1.0, 1e12, low_open=False),
@@ -650,7 +638,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=1000,
         help="target faces of an automatic cage (default 1000)",
     )
-    p.add_argument("--mode", choices=["dnjf", "njf", "vertices"], default="dnjf", help="cage parametrisation")
+    _add_binding_options(p)
     p.add_argument(
         "--iterations",
         type=_positive_int("max_iterations"),
@@ -680,9 +668,33 @@ def build_parser() -> argparse.ArgumentParser:
         default=128,
         help="sketch image size in pixels (default 128)",
     )
-    p.add_argument("--mode", choices=["dnjf", "njf", "vertices"], default="dnjf", help="cage parametrisation")
+    p.add_argument("--control", choices=_CONTROLS, default="dnjf", help="cage parametrisation (default dnjf)")
     p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
     return parser
+
+
+def _add_binding_options(parser: argparse.ArgumentParser) -> None:
+    """``--control``, ``--kind``, ``--coordinates`` and ``--outside``: the same words as the Python API."""
+    parser.add_argument(
+        "--control",
+        choices=_CONTROLS,
+        default="dnjf",
+        help="cage parametrisation: dnjf (the paper's decomposed NJF, default), njf, or vertices",
+    )
+    parser.add_argument("--kind", choices=["green", "mvc"], default="green", help="cage coordinates (default green)")
+    parser.add_argument(
+        "--coordinates",
+        choices=["auto", "dense", "recompute"],
+        default="auto",
+        help="cage map: precomputed dense tables, recomputed every step, or auto (dense when the tables fit)",
+    )
+    parser.add_argument(
+        "--outside",
+        choices=["auto", "error", "rigid", "drop"],
+        default="auto",
+        help="splats outside the cage: follow the nearest face rigidly (rigid), error, drop, or auto (default: "
+        "rigid, but an error when most of the splats, opacity-weighted, lie outside)",
+    )
 
 
 def _add_common_options(parser: argparse.ArgumentParser, default) -> None:

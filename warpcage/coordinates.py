@@ -27,7 +27,9 @@ from warpcage.kernels import deform as deform_kernels
 from warpcage.kernels import green as green_kernels
 from warpcage.kernels import mvc as mvc_kernels
 
+from .cage import cage_arrays
 from .errors import CageError, SplatDataError
+from .geometry import bbox_diagonal
 from .tape import active_tape
 from .types import CageLike, Devicelike, PointsLike
 
@@ -40,17 +42,18 @@ __all__ = [
     "CageMap",
     "CoordinateKind",
     "HostCageCoordinates",
-    "MapMode",
+    "CoordinatesMode",
     "OutsidePolicy",
     "cage_coordinates",
     "classify_points",
     "dense_coordinate_bytes",
-    "validate_cage_arrays",
 ]
 
 CoordinateKind = Literal["green", "mvc"]
-OutsidePolicy = Literal["error", "rigid", "drop"]
-MapMode = Literal["auto", "dense", "recompute"]
+#: What happens to splats outside the cage (see :class:`CageMap`); ``"auto"`` is the default everywhere.
+OutsidePolicy = Literal["auto", "error", "rigid", "drop"]
+#: How the cage map evaluates coordinates: precomputed tables, recomputed per call, or chosen by memory.
+CoordinatesMode = Literal["auto", "dense", "recompute"]
 
 #: Memory budget of the dense (precomputed) coordinate tables on the CPU, bytes (CUDA: half the free memory).
 DEFAULT_MEMORY_BUDGET_BYTES = 2 * 1024**3
@@ -58,7 +61,7 @@ DEFAULT_MEMORY_BUDGET_BYTES = 2 * 1024**3
 DEFAULT_MARGIN = 1.0e-3
 #: Points closer than this fraction of the bounding-box diagonal are "on the cage" for cage_coordinates().
 ON_CAGE_TOLERANCE = 1.0e-6
-#: With the default outside policy (``outside=None``), the largest weighted fraction of points that may lie
+#: With the default outside policy (``outside="auto"``), the largest weighted fraction of points that may lie
 #: outside the cage (winding number ≤ ½); a cage that leaves more outside is taken for the wrong cage.
 MAX_OUTSIDE_FRACTION = 0.5
 #: Points per thread in the chunked adjoint kernels (one atomic per chunk and cage element).
@@ -97,86 +100,6 @@ def _points_to_host(points, name: str = "points") -> np.ndarray:
     return array
 
 
-def validate_cage_arrays(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
-    """Check a cage and return it as (float64 (V, 3), int32 (F, 3)) host arrays.
-
-    Requires finite vertices, indices in range, non-degenerate faces, and a closed, consistently oriented
-    surface (every directed edge once, its reverse once) with outward faces (positive signed volume).
-
-    Raises:
-        CageError: naming what is wrong.
-    """
-    v = np.asarray(vertices.numpy() if isinstance(vertices, wp.array) else vertices)
-    f = np.asarray(faces.numpy() if isinstance(faces, wp.array) else faces)
-    if v.dtype.kind not in "fiu" or v.ndim != 2 or v.shape[1] != 3:
-        raise CageError(f"cage vertices must be a numeric (V, 3) array, got {v.dtype} {v.shape}")
-    if f.dtype.kind not in "iu" or f.ndim != 2 or f.shape[1] != 3:
-        raise CageError(f"cage faces must be an integer (F, 3) array, got {f.dtype} {f.shape}")
-    v = np.ascontiguousarray(v, dtype=np.float64)
-    if len(v) < 4 or len(f) < 4:
-        raise CageError(f"a closed cage needs at least 4 vertices and 4 faces, got {len(v)} and {len(f)}")
-    if not np.isfinite(v).all():
-        raise CageError("cage vertices have non-finite values")
-    if f.min() < 0 or f.max() >= len(v):
-        raise CageError(f"cage face indices must lie in [0, {len(v)}), got [{int(f.min())}, {int(f.max())}]")
-    f = np.ascontiguousarray(f, dtype=np.int32)
-    p0, p1, p2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    cross = np.cross(p1 - p0, p2 - p0)
-    double_area = np.linalg.norm(cross, axis=1)
-    scale = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
-    degenerate = double_area <= 1e-12 * scale * scale
-    if degenerate.any():
-        raise CageError(
-            f"cage has {int(degenerate.sum())} degenerate (zero-area) face(s), first face {int(np.argmax(degenerate))}"
-        )
-    n = np.int64(len(v))
-    directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]).astype(np.int64)
-    keys = directed[:, 0] * n + directed[:, 1]
-    unique, counts = np.unique(keys, return_counts=True)
-    if (counts > 1).any():
-        a, b = divmod(int(unique[np.argmax(counts > 1)]), int(n))
-        raise CageError(
-            f"cage is not consistently oriented or not manifold: directed edge ({a}, {b}) "
-            f"appears in {int(counts.max())} faces"
-        )
-    reverse = directed[:, 1] * n + directed[:, 0]
-    missing = ~np.isin(reverse, unique)
-    if missing.any():
-        a, b = directed[np.argmax(missing)]
-        raise CageError(
-            f"cage is not closed: edge ({int(a)}, {int(b)}) has no opposite face "
-            f"({int(missing.sum())} boundary or inconsistently oriented edge(s))"
-        )
-    volume = float(np.einsum("ij,ij->i", p0, np.cross(p1, p2)).sum()) / 6.0
-    if volume <= 0.0:
-        raise CageError(
-            f"cage faces point inward (signed volume {volume:.6g} ≤ 0); "
-            "faces must be counter-clockwise seen from outside"
-        )
-    return v, f
-
-
-def _cage_arrays(cage) -> tuple[np.ndarray, np.ndarray]:
-    if not (hasattr(cage, "vertices") and hasattr(cage, "faces")):
-        raise CageError(f"cage must have .vertices (V, 3) and .faces (F, 3), got {type(cage).__name__}")
-    try:
-        return validate_cage_arrays(cage.vertices, cage.faces)
-    except CageError as exc:
-        if exc.path is not None or _cage_source(cage) is None:
-            raise
-        raise CageError(exc.reason, path=_cage_source(cage)) from None
-
-
-def _cage_source(cage) -> str | None:
-    """The file a cage was read from (``Cage.source_path``), for error messages; None when unknown."""
-    source = getattr(cage, "source_path", None)
-    return None if source is None else str(source)
-
-
-def _bbox_diagonal(vertices: np.ndarray) -> float:
-    return float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
-
-
 def dense_coordinate_bytes(
     num_points: int, num_vertices: int, num_faces: int, kind: CoordinateKind = "green", *, gradients: bool = True
 ) -> int:
@@ -206,7 +129,7 @@ def classify_points(points, vertices, faces, *, device=None) -> tuple[np.ndarray
     """
     device = _resolve_device(device, points)
     host = _points_to_host(points)
-    v, f = validate_cage_arrays(vertices, faces)
+    v, f = cage_arrays(vertices, faces, require="closed")
     return _classify(host, v, f, device)
 
 
@@ -376,9 +299,9 @@ def cage_coordinates(
     _check_kind(kind)
     device = _resolve_device(device, points, vertices)
     host = _points_to_host(points)
-    v, f = validate_cage_arrays(vertices, faces)
+    v, f = cage_arrays(vertices, faces, require="closed")
     winding, distance, _ = _classify(host, v, f, device)
-    tolerance = ON_CAGE_TOLERANCE * _bbox_diagonal(v)
+    tolerance = ON_CAGE_TOLERANCE * bbox_diagonal(v)
     on_cage = distance <= tolerance
     if on_cage.any():
         raise CageError(
@@ -395,7 +318,7 @@ class CageBindingReport:
     """How the points of a :class:`CageMap` were bound to the cage.
 
     Attributes:
-        policy: The outside policy applied (``"error"``, ``"rigid"`` or ``"drop"``; the default ``None``
+        policy: The outside policy applied (``"error"``, ``"rigid"`` or ``"drop"``; the default ``"auto"``
             binds as ``"rigid"``).
         margin: Inside margin in world units (points closer to the cage surface count as outside).
         num_points: Points given.
@@ -406,7 +329,7 @@ class CageBindingReport:
         num_dropped: Points removed (policy ``"drop"``).
         kept_index: Indices (into the given points) of the map's output rows, shape (P_out,), int64.
         outside_fraction: Weighted fraction of the points outside the cage (winding number ≤ ½), with the
-            map's ``weights`` (splat opacities from :func:`~warpcage.deform.deform`), else by count.
+            map's ``weights`` (splat opacities from :func:`~warpcage.deformation.deform`), else by count.
     """
 
     policy: str
@@ -459,15 +382,15 @@ class CageMap:
     coordinate tables); :meth:`apply` then evaluates the deformed means and Jacobians for any deformed
     vertices, on the device, differentiably under ``wp.Tape``.
 
-    Modes: ``"dense"`` precomputes φ, ψ and gradients (P·(V+F)·16 bytes; MVC P·V·16) and applies them as
-    sums; ``"recompute"`` evaluates f and J straight from the rest cage on every call (no memory, more
-    arithmetic); ``"auto"`` picks dense when its tables fit ``memory_budget_bytes``. Both give the same
+    Coordinates (``coordinates=``): ``"dense"`` precomputes φ, ψ and gradients (P·(V+F)·16 bytes; MVC P·V·16)
+    and applies them as sums; ``"recompute"`` evaluates f and J straight from the rest cage on every call (no
+    memory, more arithmetic); ``"auto"`` picks dense when its tables fit ``memory_budget_bytes``. Both give the same
     results to float32 rounding.
 
     Outside policy, for points with winding number ≤ ½ or closer than ``margin`` to the cage surface:
     ``"error"`` raises :class:`CageError`; ``"rigid"`` makes them follow their nearest cage face by its
     rotation + translation from rest to deformed (J = that rotation); ``"drop"`` leaves them out of the
-    output (``report.kept_index`` says which points remain). The default ``None`` is ``"rigid"`` for a few
+    output (``report.kept_index`` says which points remain). The default ``"auto"`` is ``"rigid"`` for a few
     strays (floaters an automatic cage left out) but raises :class:`CageError` when the ``weights``-weighted
     fraction of points outside exceeds :data:`MAX_OUTSIDE_FRACTION` (a cage of another scene, or of the wrong
     units or place); pass ``"rigid"`` or ``"drop"`` explicitly to deform such a scene anyway. Cage errors name
@@ -478,10 +401,10 @@ class CageMap:
         cage: Rest cage: any object with ``vertices`` (V, 3) and ``faces`` (F, 3), faces counter-clockwise
             seen from outside. Constant.
         kind: ``"green"`` or ``"mvc"``.
-        outside: Policy for points outside or too close to the cage: None (default: rigid, unless most of the
-            weight is outside), ``"error"``, ``"rigid"`` or ``"drop"``.
+        outside: Policy for points outside or too close to the cage: ``"auto"`` (default: rigid, unless most of
+            the weight is outside), ``"error"``, ``"rigid"`` or ``"drop"``.
         margin: Inside margin as a fraction of the cage's bounding-box diagonal.
-        mode: ``"auto"``, ``"dense"`` or ``"recompute"``.
+        coordinates: ``"auto"``, ``"dense"`` or ``"recompute"``.
         memory_budget_bytes: Budget for the dense tables in ``"auto"`` mode; None means half the free memory
             of a CUDA device, or ``DEFAULT_MEMORY_BUDGET_BYTES`` on the CPU.
         device: Warp device; ``None`` means the device of ``points`` (Warp's default for host arrays).
@@ -491,12 +414,12 @@ class CageMap:
 
     Attributes:
         kind: Coordinate kind.
-        mode: Resolved mode, ``"dense"`` or ``"recompute"``.
+        coordinates: Resolved mode, ``"dense"`` or ``"recompute"``.
         device: The Warp device everything lives on.
         report: :class:`CageBindingReport` (counts, kept indices).
         num_points: Output rows P_out (all points, or the kept ones with ``outside="drop"``).
         num_vertices, num_faces: V and F of the cage.
-        coordinates: :class:`CageCoordinates` of the bound (inside) points in dense mode, else None.
+        tables: :class:`CageCoordinates` of the bound (inside) points in dense mode, else None.
 
     Points just inside the margin use coordinates and points within it the policy, so with ``"rigid"`` the
     map is discontinuous across that thin shell (keep the margin small; the cage builder keeps splats well
@@ -509,31 +432,31 @@ class CageMap:
         cage: CageLike,
         *,
         kind: CoordinateKind = "green",
-        outside: OutsidePolicy | None = None,
+        outside: OutsidePolicy = "auto",
         margin: float = DEFAULT_MARGIN,
-        mode: MapMode = "auto",
+        coordinates: CoordinatesMode = "auto",
         memory_budget_bytes: int | None = None,
         device: Devicelike = None,
         weights: np.ndarray | None = None,
     ):
         _check_kind(kind)
-        if outside not in (None, "error", "rigid", "drop"):
-            raise CageError(f"outside must be None, 'error', 'rigid' or 'drop', got {outside!r}")
-        if mode not in ("auto", "dense", "recompute"):
-            raise CageError(f"mode must be 'auto', 'dense' or 'recompute', got {mode!r}")
+        if outside not in ("auto", "error", "rigid", "drop"):
+            raise CageError(f"outside must be 'auto', 'error', 'rigid' or 'drop', got {outside!r}")
+        if coordinates not in ("auto", "dense", "recompute"):
+            raise CageError(f"coordinates must be 'auto', 'dense' or 'recompute', got {coordinates!r}")
         if not (math.isfinite(margin) and margin >= 0.0):
             raise CageError(f"margin must be a finite non-negative fraction, got {margin!r}")
         self.kind = kind
         self.device = _resolve_device(device, points)
         host = _points_to_host(points)
-        vertices, faces = _cage_arrays(cage)
+        vertices, faces = cage_arrays(cage, require="closed")
         self.num_vertices, self.num_faces = len(vertices), len(faces)
 
         weights = _point_weights(weights, len(host))
-        source = _cage_source(cage)
+        source = getattr(cage, "source_path", None)  # the cage's file, named by the errors below
 
         winding, distance, nearest = _classify(host, vertices, faces, self.device)
-        margin_abs = max(margin, ON_CAGE_TOLERANCE) * _bbox_diagonal(vertices)
+        margin_abs = max(margin, ON_CAGE_TOLERANCE) * bbox_diagonal(vertices)
         is_out = ~(winding > 0.5)
         is_near = ~is_out & (distance <= margin_abs)
         inside = ~is_out & ~is_near
@@ -547,7 +470,7 @@ class CageMap:
                 f" distance {distance[first]:.3g}); use outside='rigid' or 'drop', or a larger cage",
                 path=source,
             )
-        if outside is None and outside_fraction > MAX_OUTSIDE_FRACTION:
+        if outside == "auto" and outside_fraction > MAX_OUTSIDE_FRACTION:
             what = "points" if weights is None else "splats (opacity-weighted)"
             raise CageError(
                 f"{100.0 * outside_fraction:.0f}% of the {what} lie outside the cage "
@@ -555,7 +478,7 @@ class CageMap:
                 "them anyway",
                 path=source,
             )
-        outside = "rigid" if outside is None else outside
+        outside = "rigid" if outside == "auto" else outside
         bound = np.nonzero(inside)[0]
         others = np.nonzero(~inside)[0]
         if outside == "drop":
@@ -590,14 +513,15 @@ class CageMap:
         self._rigid_face = wp.array(nearest[others].astype(np.int32), dtype=wp.int32, device=dev)
 
         dense_bytes = dense_coordinate_bytes(len(bound), len(vertices), len(faces), kind)
+        mode = coordinates
         if mode == "auto":
             if memory_budget_bytes is None:
                 memory_budget_bytes = (
                     self.device.free_memory // 2 if self.device.is_cuda else DEFAULT_MEMORY_BUDGET_BYTES
                 )
             mode = "dense" if dense_bytes <= memory_budget_bytes else "recompute"
-        self.mode = mode
-        self.coordinates = (
+        self.coordinates: str = mode
+        self.tables = (
             _compute_coordinates(host[bound], vertices, faces, kind, True, dev, winding[bound])
             if mode == "dense"
             else None
@@ -605,8 +529,8 @@ class CageMap:
 
     def __repr__(self) -> str:
         return (
-            f"CageMap(kind={self.kind!r}, mode={self.mode!r}, points={self.num_points}, V={self.num_vertices}, "
-            f"F={self.num_faces}, device={self.device.alias!r})"
+            f"CageMap(kind={self.kind!r}, coordinates={self.coordinates!r}, points={self.num_points}, "
+            f"V={self.num_vertices}, F={self.num_faces}, device={self.device.alias!r})"
         )
 
     # ------------------------------------------------------------------------------------------ apply
@@ -627,7 +551,9 @@ class CageMap:
             raise CageError("deformed vertices have non-finite values")
         return wp.array(array.astype(np.float32), dtype=wp.vec3, device=self.device)
 
-    def apply(self, deformed_vertices: PointsLike) -> tuple[wp.array, wp.array]:
+    def apply(
+        self, deformed_vertices: PointsLike, *, out: tuple[wp.array, wp.array] | None = None
+    ) -> tuple[wp.array, wp.array]:
         """Deformed points f(x) and Jacobians J(x) for a deformed cage.
 
         Works inside a ``wp.Tape``: when ``deformed_vertices.requires_grad``, the outputs require grad and
@@ -638,6 +564,9 @@ class CageMap:
         Args:
             deformed_vertices: Deformed cage vertices, world space, shape (V,) Warp vec3 on this map's device
                 (same vertex order as the rest cage), or a (V, 3) numpy array (then not differentiable).
+            out: Preallocated (means (P_out,) vec3, jacobians (P_out,) mat33) on this map's device to write
+                into (an optimisation loop reuses them every step; they need ``requires_grad`` when the
+                vertices have it); None allocates new ones.
 
         Returns:
             means: Deformed points, shape (P_out,), vec3 (rows follow ``report.kept_index``).
@@ -646,8 +575,20 @@ class CageMap:
         dv = self._vertex_array(deformed_vertices)
         requires_grad = dv.requires_grad
         dev = self.device
-        means = wp.zeros(self.num_points, dtype=wp.vec3, device=dev, requires_grad=requires_grad)
-        jacobians = wp.zeros(self.num_points, dtype=wp.mat33, device=dev, requires_grad=requires_grad)
+        if out is None:
+            means = wp.zeros(self.num_points, dtype=wp.vec3, device=dev, requires_grad=requires_grad)
+            jacobians = wp.zeros(self.num_points, dtype=wp.mat33, device=dev, requires_grad=requires_grad)
+        else:
+            means, jacobians = out
+            for array, dtype in ((means, wp.vec3), (jacobians, wp.mat33)):
+                if array.dtype != dtype or array.shape != (self.num_points,) or array.device != dev:
+                    raise CageError(
+                        f"out arrays must be ({self.num_points},) {dtype.__name__} on {dev}, got "
+                        f"{array.dtype.__name__} {array.shape} on {array.device}"
+                    )
+                if requires_grad and not array.requires_grad:
+                    raise CageError("out arrays need requires_grad=True when the deformed vertices have it")
+                array.zero_()
         face_vectors = wp.zeros(
             self.num_faces if self.kind == "green" else 0, dtype=wp.vec3, device=dev, requires_grad=requires_grad
         )
@@ -680,8 +621,8 @@ class CageMap:
         """Launch the coordinate part of the map (not recorded); return its adjoint as a closure."""
         dev, count = self.device, len(self._bound_points)
         chunks = -(-count // BACKWARD_CHUNK)
-        if self.mode == "dense":
-            c = cast(CageCoordinates, self.coordinates)  # computed in dense mode
+        if self.coordinates == "dense":
+            c = cast(CageCoordinates, self.tables)  # computed in dense mode
             tables = [c.phi, c.psi, c.grad_phi, c.grad_psi, self._bound_target]
             lanes = 32 if dev.is_cuda else 1  # one CUDA warp per point: coalesced reads of its table row
             wp.launch(

@@ -15,12 +15,12 @@ import numpy as np
 
 from .atomic_file import check_writable_folder
 from .cage_build import build_cage
+from .cage_control import ControlMode
 from .camera import Camera
-from .deform import deform
 from .mesh_splats import demo_mesh, splats_from_mesh
-from .optimize import ControlMode, Deformer
+from .optimize import Deformer
 from .outputs import OUTPUT_FILES, write_deformation_outputs
-from .rasterize import render
+from .rig import CageRig
 from .scene_io import write_ply
 
 __all__ = ["bend_about_axis", "run_demo"]
@@ -73,7 +73,7 @@ def run_demo(
     resolution: int = 128,
     bend_degrees: float = 35.0,
     cage_faces: int = 600,
-    mode: ControlMode = "dnjf",
+    control: ControlMode = "dnjf",
     device=None,
     progress: bool = True,
 ) -> dict:
@@ -86,7 +86,7 @@ def run_demo(
         resolution: Sketch-camera image size (square), pixels.
         bend_degrees: Bend of the head and antennae about +x (positive bends them down, towards the legs).
         cage_faces: Target face count of the automatic cage.
-        mode: Cage parametrisation (``"dnjf"``, ``"njf"``, ``"vertices"``).
+        control: Cage parametrisation (``"dnjf"``, ``"njf"``, ``"vertices"``).
         device: Warp device (None = Warp's default).
         progress: Print progress.
 
@@ -128,23 +128,21 @@ def run_demo(
         elevation_degrees=0.0,
         fill=0.9,
     )
-    bent_splats, _ = deform(splats, cage, bent_cage, outside="rigid", device=device)
-    target = render(bent_splats, camera, device=device).alpha
-    target = np.clip(target, 0.0, 1.0)
+    rig = CageRig(splats, cage, outside="rigid", device=device)  # one binding: the target and the optimisation
+    bent, _ = rig.deform_on_device(bent_cage)
+    target = np.clip(rig.render(camera, bent).alpha.numpy(), 0.0, 1.0)
     say(f"[3/5] target: the head bent by {bend_degrees:g}° seen from the side ({resolution}x{resolution})")
 
-    say(f"[4/5] optimising the cage ({mode}, up to {iterations} iterations) ...")
-    deformer = Deformer(splats, cage, camera, target, mode=mode, outside="rigid", device=device)
+    say(f"[4/5] optimising the cage ({control}, up to {iterations} iterations) ...")
+    deformer = Deformer(rig, camera, target, control=control)
     result = deformer.run(iterations, patience=max(iterations // 4, 50), progress=progress)
 
     extra_metrics = {"demo_seconds_total": time.perf_counter() - start, "bend_degrees": bend_degrees}
     paths = write_deformation_outputs(
         out_dir,
         result,
-        splats,
         camera,
         target,
-        device=device,
         extra_files={"scene.ply": lambda path: write_ply(splats, path), "camera.json": camera.to_json},
         extra_metrics=extra_metrics,
     )

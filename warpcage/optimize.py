@@ -3,11 +3,13 @@
 One iteration, every array on the device and nothing read back to the host:
 
     cage parameters ──CageControl──▶ V' ──CageMap──▶ μ', J ──JΣJᵀ──▶ Σ' ──rasterize──▶ alpha
-    loss = α · mean_p (alpha_p − target_p)² + regularisers (+ guidance terms through ``extra_loss``)
+    loss = α · mean_p (alpha_p − target_p)² + regularisers (+ :class:`LossTerm` objects: diffusion guidance)
     tape.backward(loss); Adam step on the cage parameters
 
-The loss history and IoU are written into device arrays by kernels and read back only every
-``check_every`` iterations (progress line, plateau test) and at the end.
+The splats, the cage map and the Poisson factorisation come from one :class:`~warpcage.rig.CageRig`; the
+step's outputs are allocated once. The loss history and IoU are written into device arrays by kernels and read
+back only every ``check_every`` iterations (progress line, plateau test) and at the end. On CUDA the iteration
+is captured once as a CUDA graph and replayed.
 """
 
 from __future__ import annotations
@@ -16,28 +18,25 @@ import dataclasses
 import sys
 import time
 import warnings
-from typing import Callable, Literal, Sequence, cast
+from typing import Any, Protocol, Sequence, cast, runtime_checkable
 
 import numpy as np
 import warp as wp
 
 from .cage import Cage
-from .cage_control import CageControl, count_flipped_faces
+from .cage_control import CageControl, ControlMode, count_flipped_faces
 from .camera import Camera
-from .coordinates import CageMap
-from .deform import NEEDLE_GROWTH, deform_covariances, deform_with_map, needle_mask, tangle_summary
+from .deformation import NEEDLE_GROWTH, check_max_anisotropy, needle_mask, tangle_summary
 from .errors import SketchError, WarpcageError, WarpcageWarning
 from .kernels import adam as adam_kernels
 from .kernels import losses as loss_kernels
 from .kernels import njf as njf_kernels
-from .rasterize import Rasterizer, render
+from .rendering import DeviceRender, Rasterizer, RenderedImage
+from .rig import CageRig
 from .sketch import silhouette_iou
-from .splats import GaussianSplats
-from .types import CageLike, Devicelike
+from .splats import DeviceSplats, GaussianSplats
 
-__all__ = ["Adam", "Deformer", "DeformResult", "LossWeights", "count_needle_splats"]
-
-ControlMode = Literal["dnjf", "njf", "vertices"]
+__all__ = ["Adam", "Deformer", "LossTerm", "LossWeights", "OptimizationResult", "count_needle_splats"]
 
 
 # ---------------------------------------------------------------------------------------------- Adam
@@ -104,7 +103,7 @@ class Adam:
         self.step_count.zero_()
 
 
-# ---------------------------------------------------------------------------------------------- result
+# ---------------------------------------------------------------------------------------------- loss
 @dataclasses.dataclass(frozen=True)
 class LossWeights:
     """Weights of the loss terms (the loss is a sum of weight × term).
@@ -114,8 +113,8 @@ class LossWeights:
         rotation_smoothness: ``dnjf``: Σ over adjacent faces of (ℓ_e/d_e)·‖R_i − R_j‖²_F.
         stretch: ``dnjf``: area-weighted mean ‖S_i − I‖²_F.
         jacobian: ``njf``: area-weighted mean ‖M_i − J_i‖²_F.
-        laplacian: every mode: area-weighted mean ‖∇(x − x_rest)‖²_F of the cage displacement (a Dirichlet
-            energy; the only smoothness term of ``vertices`` mode).
+        laplacian: every control: area-weighted mean ‖∇(x − x_rest)‖²_F of the cage displacement (a Dirichlet
+            energy; the only smoothness term of ``vertices`` control).
     """
 
     silhouette: float = 10000.0
@@ -125,20 +124,45 @@ class LossWeights:
     laplacian: float = 200.0
 
 
+@runtime_checkable
+class LossTerm(Protocol):
+    """A further loss term a :class:`Deformer` adds every iteration: the extension point of the loss.
+
+    ``add_to`` runs inside the iteration's ``wp.Tape``; it renders or reads the iteration's deformed splats
+    and adds weight × term into ``loss`` (shape [1] float32) with recorded kernel launches, so the gradient
+    reaches the cage. :class:`warpcage.guidance.SDSLoss` (score distillation) is the worked example.
+
+    Attributes:
+        capturable: True when ``add_to`` only launches kernels on fixed arrays (no host reads, no new
+            uploads): the iteration can then be captured as a CUDA graph. A term that runs a model on the
+            host (SDS) is not capturable.
+    """
+
+    capturable: bool
+
+    def add_to(self, loss: wp.array, splats: DeviceSplats, rig: CageRig) -> None:
+        """Add this term for the iteration's deformed ``splats`` (device arrays of ``rig``'s bound splats;
+        render them with :meth:`CageRig.render <warpcage.rig.CageRig.render>`)."""
+
+
+# ---------------------------------------------------------------------------------------------- result
 @dataclasses.dataclass(frozen=True)
-class DeformResult:
-    """What :meth:`Deformer.run` produced.
+class OptimizationResult:
+    """What :meth:`Deformer.run` produced: the optimised cage, the splats it gives, renders and histories.
 
     Attributes:
         splats: The deformed splats (exact host deformation with SH rotation), world space.
         rest_cage_vertices: Rest cage vertices (V, 3) float64.
         cage_vertices: Optimised cage vertices (V, 3) float64, same order.
         faces: Cage triangles (F, 3) int32.
+        before: Colour render of the rest splats from the sketch camera (host, no depth).
+        after: Colour render of the deformed splats from the sketch camera (host, no depth).
         metrics: Scalar results (``iou_before``, ``iou_after``, ``sil_loss_before``, ``sil_loss_after``,
-            ``iterations``, ``seconds``, ``seconds_per_iteration``, ``device``, ``mode``, ``n_gaussians``,
-            ``cage_vertices``, ``cage_self_intersections``, ``flipped_cage_faces``, ``needle_splats`` (see
-            :func:`count_needle_splats`), ``inverted_splats`` (det J < 0), ``needle_guard_clamped``,
-            ``splats_outside_cage``, ``outside_fraction`` (opacity-weighted), ...).
+            ``iterations``, ``seconds``, ``seconds_per_iteration``, ``device``, ``control``, ``kind``,
+            ``coordinates``, ``cuda_graph``, ``n_gaussians``, ``cage_vertices``, ``cage_self_intersections``,
+            ``flipped_cage_faces``, ``needle_splats`` (see :func:`count_needle_splats`), ``inverted_splats``
+            (det J < 0), ``needle_guard_clamped``, ``splats_outside_cage``, ``outside_fraction``
+            (opacity-weighted), ...).
         loss_history: Total loss per iteration, shape (iterations,).
         silhouette_loss_history: Weighted silhouette term per iteration, shape (iterations,).
         iou_history: Silhouette IoU (threshold 0.5) per iteration, shape (iterations,).
@@ -148,6 +172,8 @@ class DeformResult:
     rest_cage_vertices: np.ndarray
     cage_vertices: np.ndarray
     faces: np.ndarray
+    before: RenderedImage
+    after: RenderedImage
     metrics: dict
     loss_history: np.ndarray
     silhouette_loss_history: np.ndarray
@@ -156,10 +182,10 @@ class DeformResult:
 
 def count_needle_splats(rest: GaussianSplats, deformed: GaussianSplats, *, growth: float = NEEDLE_GROWTH) -> int:
     """Needles the deformation created: splats whose largest/smallest scale ratio is more than ``growth``
-    (default :data:`warpcage.deform.NEEDLE_GROWTH` = 3) times their own rest ratio.
+    (default :data:`warpcage.deformation.NEEDLE_GROWTH` = 3) times their own rest ratio.
 
     Anisotropy a splat had at rest never counts (a flat disc stays a disc, not a needle), nor do rotations or
-    uniform scaling; see :func:`warpcage.deform.needle_mask`.
+    uniform scaling; see :func:`warpcage.deformation.needle_mask`.
 
     Args:
         rest: Rest splats.
@@ -176,54 +202,48 @@ class Deformer:
     """Optimise a cage so the deformed splats' silhouette from ``camera`` matches ``target``.
 
     Args:
-        splats: Rest splats, world space.
-        cage: Rest cage (any object with ``vertices`` (V, 3) and ``faces`` (F, 3), counter-clockwise seen from
-            outside) enclosing the splats.
+        rig: The splats bound to their rest cage (:class:`~warpcage.rig.CageRig`; its kind, outside policy,
+            coordinates mode and device are the deformer's). One rig serves any number of deformers.
         camera: The sketch view (OpenCV pinhole).
         target: Target silhouette coverage, shape (H, W) float in [0, 1] at the camera's resolution
             (``warpcage.sketch.load_sketch``).
-        mode: Cage parametrisation: ``"dnjf"`` (decomposed NJF, the paper's method), ``"njf"`` (free per-face
+        control: Cage parametrisation: ``"dnjf"`` (decomposed NJF, the paper's method), ``"njf"`` (free per-face
             Jacobians) or ``"vertices"`` (cage vertices directly).
-        kind: Cage coordinates, ``"green"`` or ``"mvc"``.
         lr: Adam learning rate (paper: 0.002). Parameters in world units (vertex offsets, the global
             translation of ``dnjf``/``njf``) use it multiplied by the cage's bounding-box diagonal.
         weights: Loss weights (:class:`LossWeights`).
-        outside: Policy for splats outside the cage (see :class:`warpcage.coordinates.CageMap`); the default
-            None lets stray splats (floaters an automatic cage left out) follow their nearest cage face
-            rigidly, but raises :class:`~warpcage.errors.CageError` (naming the cage's file) when more than
-            half of the opacity lies outside: pass ``"rigid"`` or ``"drop"`` to deform such a scene anyway.
-            ``metrics["splats_outside_cage"]`` counts them.
-        coordinates: Cage map mode: ``"auto"``, ``"dense"`` or ``"recompute"``.
-        device: Warp device (``"cpu"``, ``"cuda:0"``); None = Warp's default device.
-        extra_loss: Optional callable ``(deformer, loss)`` that adds further terms into the scalar ``loss``
-            array (shape [1] float32) on the active tape each iteration (the diffusion-guidance hook).
-        max_anisotropy: Needle guard of the final deformation (see :func:`warpcage.deform.deform`): bound each
-            splat's max/min scale ratio to this factor over its rest ratio; None (default) leaves Σ' as is.
+        loss_terms: Further :class:`LossTerm` objects added every iteration (diffusion guidance).
+        max_anisotropy: Needle guard of the final deformation (see :func:`warpcage.deformation.clamp_anisotropy`):
+            bound each splat's max/min scale ratio to this factor over its rest ratio; None (default) off.
+        cuda_graph: Capture :meth:`step` as a CUDA graph and replay it (None: on CUDA when every loss term is
+            capturable and the device has a memory pool; False: launch kernel by kernel).
 
+    Per iteration nothing is read back to the host on CUDA; on the CPU the rasterizer reads one pair count.
     :meth:`run` emits one :class:`~warpcage.errors.WarpcageWarning` when the optimised cage is tangled
-    (self-intersecting, inside out, or inverting splats; :func:`warpcage.deform.tangle_summary`).
+    (self-intersecting, inside out, or inverting splats; :func:`warpcage.deformation.tangle_summary`).
     """
 
     def __init__(
         self,
-        splats: GaussianSplats,
-        cage: CageLike,
+        rig: CageRig,
         camera: Camera,
         target: np.ndarray,
         *,
-        mode: ControlMode = "dnjf",
-        kind: Literal["green", "mvc"] = "green",
+        control: ControlMode = "dnjf",
         lr: float = 0.002,
-        weights: LossWeights = LossWeights(),
-        outside: Literal["error", "rigid", "drop"] | None = None,
-        coordinates: Literal["auto", "dense", "recompute"] = "auto",
-        device: Devicelike = None,
-        extra_loss: Callable[["Deformer", wp.array], None] | None = None,
+        weights: LossWeights = LossWeights(),  # noqa: B008 - a frozen dataclass
+        loss_terms: Sequence[LossTerm] = (),
         max_anisotropy: float | None = None,
+        cuda_graph: bool | None = None,
     ):
-        if mode not in ("dnjf", "njf", "vertices"):
-            raise WarpcageError(f"mode must be 'dnjf', 'njf' or 'vertices', got {mode!r}")
-        splats.validate()
+        if not isinstance(rig, CageRig):
+            raise WarpcageError(f"Deformer needs a CageRig (warpcage.CageRig(splats, cage)), got {type(rig).__name__}")
+        if control not in ("dnjf", "njf", "vertices"):
+            raise WarpcageError(f"control must be 'dnjf', 'njf' or 'vertices', got {control!r}")
+        for term in loss_terms:
+            if not isinstance(term, LossTerm):
+                raise WarpcageError(f"loss terms need add_to() and capturable, got {type(term).__name__}")
+        check_max_anisotropy(max_anisotropy)
         target = np.asarray(target, dtype=np.float32)
         if target.shape != (camera.height, camera.width):
             raise SketchError(
@@ -233,73 +253,66 @@ class Deformer:
             raise SketchError("target silhouette values must be finite and in [0, 1]")
         if target.max() < 0.5:
             raise SketchError("target silhouette is empty (no pixel above 0.5)")
-        self.device = wp.get_device(device)
-        self.mode, self.kind, self.weights, self.camera = mode, kind, weights, camera
-        self.rest_splats = splats
-        self.cage = cage
-        self.rest_cage_vertices = np.asarray(cage.vertices, dtype=np.float64)
-        self.faces = np.asarray(cage.faces, dtype=np.int32)
-        self.outside = outside
-        self.extra_loss = extra_loss
+        self.rig = rig
+        self.device = rig.device
+        self.control, self.weights, self.camera = control, weights, camera
+        self.loss_terms = tuple(loss_terms)
         self.max_anisotropy = max_anisotropy
-
-        # the map first: it validates the cage and names its file in errors
-        self.cage_map = CageMap(
-            splats.means,
-            cage,
-            kind=kind,
-            outside=outside,
-            mode=coordinates,
-            device=self.device,
-            weights=splats.opacities,
-        )
-        self.control = CageControl(self.rest_cage_vertices, self.faces, mode=mode, device=self.device)
-        kept = self.cage_map.report.kept_index
-        self.bound_splats = splats if len(kept) == len(splats) else splats.subset(kept)
-        on_device = self.bound_splats.to_warp(self.device)
-        self._rest_covariances, self._opacities, self._sh = on_device.covariances, on_device.opacities, on_device.sh
-        self._sh_degree = on_device.sh_degree
+        self.cage_control = CageControl(rig.rest_vertices, rig.faces, control=control, solver=rig.poisson)
+        self.target_numpy = target
         self.target = wp.array(target, dtype=wp.float32, device=self.device)
 
         # dnjf/njf fix each component's centroid (the Poisson gauge); a global translation restores that freedom.
         self.translation = wp.zeros(1, dtype=wp.vec3, device=self.device, requires_grad=True)
-        diagonal = float(np.linalg.norm(np.ptp(self.rest_cage_vertices, axis=0)))
-        self.optimizer = Adam(list(self.control.parameters), lr=lr * (diagonal if mode == "vertices" else 1.0))
-        self.translation_optimizer = Adam([self.translation], lr=lr * diagonal) if mode != "vertices" else None
+        diagonal = float(np.linalg.norm(np.ptp(rig.rest_vertices, axis=0)))
+        self.optimizer = Adam(list(self.cage_control.parameters), lr=lr * (diagonal if control == "vertices" else 1.0))
+        self.translation_optimizer = Adam([self.translation], lr=lr * diagonal) if control != "vertices" else None
 
-        # On CUDA the loop's rasterizer never synchronises (fixed pair capacity, overflow flag checked every
-        # ``check_every`` iterations); size it from one counted render of the rest pose, with headroom.
-        self.rasterizer = Rasterizer(sync_free=self.device.is_cuda)
-        if self.device.is_cuda:
-            probe = self.render_deformed(Rasterizer())
-            self.rasterizer.reserve(int(1.5 * probe.num_intersections) + 4096)
+        # per-step outputs, allocated once and rewritten every iteration
+        n = len(rig.rest)
+        self._step_means = wp.zeros(n, dtype=wp.vec3, device=self.device, requires_grad=True)
+        self._step_jacobians = wp.zeros(n, dtype=wp.mat33, device=self.device, requires_grad=True)
+        self._step_covariances = wp.zeros(n, dtype=wp.mat33, device=self.device, requires_grad=True)
         self.loss = wp.zeros(1, dtype=wp.float32, device=self.device, requires_grad=True)
         self.silhouette_loss = wp.zeros(1, dtype=wp.float32, device=self.device, requires_grad=True)
         self._counts = wp.zeros(2, dtype=wp.int32, device=self.device)
         self._iteration = wp.zeros(1, dtype=wp.int32, device=self.device)
-        self._alpha: wp.array | None = None  # the latest forward pass's alpha
-        #: (means, covariances) of the iteration being recorded, for ``extra_loss`` hooks to render more views.
-        self.current_deformed: tuple[wp.array, wp.array] | None = None
-        self._loss_history: wp.array | None = None
-        self._sil_history: wp.array | None = None
-        self._iou_history: wp.array | None = None
+        self._history = wp.zeros((3, 1), dtype=wp.float32, device=self.device)  # loss, silhouette, IoU rows
+        self._tape: wp.Tape | None = None  # the latest iteration's tape (holds its intermediate arrays)
+        self._alpha: wp.array | None = None
+
+        # On CUDA the loop's rasterizer never synchronises (fixed pair capacity, overflow flag checked every
+        # ``check_every`` iterations); size it from one counted render of the rest pose, with headroom, and
+        # render once so its buffers exist before a graph is captured.
+        self.rasterizer = Rasterizer(sync_free=self.device.is_cuda)
+        if self.device.is_cuda:
+            probe = self.render(rasterizer=Rasterizer())
+            self.rasterizer.reserve(int(1.5 * cast(int, probe.num_intersections)) + 4096)
+            self.render()
+        wants_graph = self.device.is_cuda and all(term.capturable for term in self.loss_terms)
+        wants_graph = wants_graph and wp.is_mempool_enabled(self.device)
+        if cuda_graph and not wants_graph:
+            raise WarpcageError("cuda_graph=True needs a CUDA device with a memory pool and capturable loss terms only")
+        self.cuda_graph = wants_graph if cuda_graph is None else bool(cuda_graph)
+        self._graph: Any = None
 
     # ------------------------------------------------------------------------------------------ pieces
     def start_from(self, cage_vertices: np.ndarray) -> None:
         """Warm start: set the parameters so the cage starts at ``cage_vertices`` (V, 3) (e.g. the previous
         keyframe's result); the optimiser's moments are reset."""
         vertices = np.asarray(cage_vertices, dtype=np.float64)
-        self.control.set_from_vertices(vertices)
-        if self.translation_optimizer is not None:  # mode != "vertices"
-            offset = (vertices - self.control.deformed_vertices_numpy()).mean(axis=0)
+        self.cage_control.set_from_vertices(vertices)
+        if self.translation_optimizer is not None:  # control != "vertices"
+            offset = (vertices - self.cage_control.deformed_vertices_numpy()).mean(axis=0)
             self.translation.assign(np.array([offset], dtype=np.float32))
             self.translation_optimizer.reset()
         self.optimizer.reset()
 
     def deformed_cage(self) -> wp.array:
-        """Deformed cage vertices of the current parameters, shape [V], vec3 (recorded on an active tape)."""
-        vertices = self.control.deformed_vertices()
-        if self.mode == "vertices":
+        """Deformed cage vertices of the current parameters, world units, shape [V] vec3 (recorded on an
+        active tape)."""
+        vertices = self.cage_control.deformed_vertices()
+        if self.control == "vertices":
             return vertices
         moved = wp.empty_like(vertices, requires_grad=True)
         wp.launch(
@@ -311,60 +324,35 @@ class Deformer:
         )
         return moved
 
-    def deformed_gaussians(self, cage_vertices: wp.array | None = None) -> tuple[wp.array, wp.array]:
-        """Deformed means μ' = f(μ) and covariances Σ' = J Σ Jᵀ of the bound splats (recorded on an active tape).
+    def deformed_splats(self, cage_vertices: wp.array | None = None) -> DeviceSplats:
+        """The bound splats deformed by ``cage_vertices`` (default: the current parameters' cage), on the
+        device: μ', Σ' = J Σ Jᵀ, rest opacities and SH; recorded on an active tape. New arrays."""
+        return self.rig.deform_on_device(self.deformed_cage() if cage_vertices is None else cage_vertices)[0]
 
-        Args:
-            cage_vertices: Deformed cage, shape [V] vec3 (default: :meth:`deformed_cage` of the current parameters).
-
-        Returns:
-            (means [N] vec3, covariances [N] mat33), world space.
-        """
-        if cage_vertices is None:
-            cage_vertices = self.deformed_cage()
-        means, jacobians = self.cage_map.apply(cage_vertices)
-        return means, deform_covariances(self._rest_covariances, jacobians)
-
-    def render_deformed(
+    def render(
         self,
-        rasterizer: Rasterizer | None = None,
         camera: Camera | None = None,
-        cage_vertices: wp.array | None = None,
+        *,
+        rasterizer: Rasterizer | None = None,
         background: tuple[float, float, float] = (0.0, 0.0, 0.0),
-        deformed: tuple[wp.array, wp.array] | None = None,
-    ):
-        """Deform and render the bound splats (recorded on an active tape).
-
-        Args:
-            rasterizer: Buffers to render into (default: the deformer's own, reused every iteration).
-            camera: View (default: the sketch camera).
-            cage_vertices: Deformed cage, shape [V] vec3 (default: :meth:`deformed_cage` of the current
-                parameters); ignored when ``deformed`` is given.
-            background: RGB composited behind the splats (guidance models expect white).
-            deformed: (means, covariances) from :meth:`deformed_gaussians` to render again from another view
-                (inside an iteration: :attr:`current_deformed`), skipping the cage map.
-
-        Returns:
-            The :class:`warpcage.rasterize.RasterOutput`. SH are not rotated here (the silhouette does not
-            depend on colour); :meth:`result` rotates them exactly.
-        """
-        means, covariances = deformed if deformed is not None else self.deformed_gaussians(cage_vertices)
-        return (rasterizer or self.rasterizer)(
-            means,
-            covariances,
-            self._opacities,
-            self._sh,
+    ) -> DeviceRender:
+        """Render the current cage's deformed splats (SH not rotated) from ``camera`` (default: the sketch
+        view) into ``rasterizer`` (default: the deformer's own, which the next :meth:`step` overwrites)."""
+        return self.rig.render(
             camera or self.camera,
-            sh_degree=self._sh_degree,
+            self.deformed_splats(),
             background=background,
+            rasterizer=rasterizer or self.rasterizer,
         )
 
     def _forward(self) -> None:
         self.loss.zero_()
         self.silhouette_loss.zero_()
         cage_vertices = self.deformed_cage()
-        self.current_deformed = self.deformed_gaussians(cage_vertices)
-        out = self.render_deformed(deformed=self.current_deformed)
+        splats, _ = self.rig.deform_on_device(
+            cage_vertices, out=(self._step_means, self._step_jacobians, self._step_covariances)
+        )
+        out = self.rig.render(self.camera, splats, rasterizer=self.rasterizer)
         self._alpha = out.alpha
         wp.launch(
             loss_kernels.silhouette_loss_kernel,
@@ -380,23 +368,21 @@ class Deformer:
             outputs=[self.loss],
             device=self.device,
         )
-        w = self.weights
-        if self.mode == "dnjf":
+        w, control = self.weights, self.cage_control
+        if self.control == "dnjf":
             if w.rotation_smoothness:
-                self.control.add_rotation_smoothness(self.loss, w.rotation_smoothness)
+                control.add_rotation_smoothness(self.loss, w.rotation_smoothness)
             if w.stretch:
-                self.control.add_stretch_penalty(self.loss, w.stretch)
-        elif self.mode == "njf" and w.jacobian:
-            self.control.add_jacobian_penalty(self.loss, w.jacobian)
+                control.add_stretch_penalty(self.loss, w.stretch)
+        elif self.control == "njf" and w.jacobian:
+            control.add_jacobian_penalty(self.loss, w.jacobian)
         if w.laplacian:
-            self.control.add_laplacian_smoothness(self.loss, cage_vertices, w.laplacian)
-        if self.extra_loss is not None:
-            self.extra_loss(self, self.loss)
+            control.add_laplacian_smoothness(self.loss, cage_vertices, w.laplacian)
+        for term in self.loss_terms:
+            term.add_to(self.loss, splats, self.rig)
 
-    def step(self) -> None:
-        """One optimisation iteration (forward, backward, Adam, history), all on the device."""
-        if self._loss_history is None:
-            self._allocate_history(1)
+    def _record_step(self) -> None:
+        """Forward, backward, Adam and history of one iteration: kernel launches only."""
         tape = wp.Tape()
         with tape:
             self._forward()
@@ -417,23 +403,32 @@ class Deformer:
             loss_kernels.record_history_kernel,
             dim=1,
             inputs=[self.loss, self.silhouette_loss, self._counts, self._iteration],
-            outputs=[self._loss_history, self._sil_history, self._iou_history],
+            outputs=[self._history[0], self._history[1], self._history[2]],
             device=self.device,
         )
         wp.launch(adam_kernels.increment_counter_kernel, dim=1, inputs=[self._iteration], device=self.device)
         tape.zero()
+        self._tape = tape
 
-    def _allocate_history(self, iterations: int) -> tuple[wp.array, wp.array, wp.array]:
-        """Fresh (loss, silhouette, IoU) history arrays of ``iterations`` entries; returned as well."""
-        self._loss_history = loss_history = wp.zeros(max(iterations, 1), dtype=wp.float32, device=self.device)
-        self._sil_history = sil_history = wp.zeros_like(loss_history)
-        self._iou_history = iou_history = wp.zeros_like(loss_history)
+    def step(self) -> None:
+        """One optimisation iteration (forward, backward, Adam, history), all on the device.
+
+        With ``cuda_graph`` the first call captures the iteration and every call replays it.
+        """
+        if not self.cuda_graph:
+            self._record_step()
+            return
+        if self._graph is None:
+            with wp.ScopedCapture(device=self.device) as capture:
+                self._record_step()
+            self._graph = capture.graph
+        wp.capture_launch(self._graph)
+
+    def _allocate_history(self, iterations: int) -> None:
+        """Fresh (loss, silhouette, IoU) history rows of ``iterations`` entries (a new graph is captured)."""
+        self._history = wp.zeros((3, max(iterations, 1)), dtype=wp.float32, device=self.device)
         self._iteration.zero_()
-        return loss_history, sil_history, iou_history
-
-    def current_alpha(self) -> np.ndarray:
-        """Rendered coverage of the current cage from the sketch camera, (H, W) float32 (synchronises)."""
-        return self.render_deformed(Rasterizer()).alpha.numpy()
+        self._graph = None
 
     # ------------------------------------------------------------------------------------------ loop
     def run(
@@ -444,7 +439,7 @@ class Deformer:
         min_improvement: float = 1e-3,
         check_every: int = 25,
         progress: bool = True,
-    ) -> DeformResult:
+    ) -> OptimizationResult:
         """Optimise for up to ``iterations`` Adam steps and return the result.
 
         Every ``check_every`` iterations the history is read back once (one small synchronisation): a progress
@@ -463,95 +458,91 @@ class Deformer:
         if check_every < 1:
             raise WarpcageError(f"check_every must be >= 1, got {check_every}")
         start = time.perf_counter()
-        target = self.target.numpy()
-        alpha_before = self.current_alpha()
-        sil_before = float(self.weights.silhouette * np.mean((alpha_before - target) ** 2))
-        iou_before = silhouette_iou(alpha_before, target)
-        loss_history, _, iou_history = self._allocate_history(iterations)
+        before = self.rig.render(self.camera).numpy(depth=False)
+        sil_before = float(self.weights.silhouette * np.mean((before.alpha - self.target_numpy) ** 2))
+        iou_before = silhouette_iou(before.alpha, self.target_numpy)
+        self._allocate_history(iterations)
         done = 0
+        history = None  # the latest host copy of the history rows
         while done < iterations:
             self.step()
             done += 1
             if done % check_every == 0 or done == iterations:
-                if self.rasterizer.overflowed():
-                    self.rasterizer.reserve(int(self.rasterizer.capacity * 2))
-                history = loss_history.numpy()[:done]
+                if self.rasterizer.overflowed():  # grown: the next iteration captures a new graph
+                    self._graph = None
+                history = self._history.numpy()
+                losses = history[0, :done]
                 if progress:
-                    iou = float(iou_history.numpy()[done - 1])
                     print(
-                        f"  iter {done:5d}/{iterations}  loss {history[-1]:10.4g}  IoU {iou:.4f}  "
+                        f"  iter {done:5d}/{iterations}  loss {losses[-1]:10.4g}  IoU {history[2, done - 1]:.4f}  "
                         f"{time.perf_counter() - start:6.1f} s",
                         file=sys.stderr,
                         flush=True,
                     )
                 if patience and done > patience:
-                    if history.min() > history[: done - patience].min() * (1.0 - min_improvement):
+                    if losses.min() > losses[: done - patience].min() * (1.0 - min_improvement):
                         break
         wp.synchronize_device(self.device)
-        result, tangle = self._result(done, time.perf_counter() - start, sil_before, iou_before)
+        result, tangle = self._result(done, time.perf_counter() - start, before, sil_before, iou_before, history)
         if tangle is not None:
-            warnings.warn(WarpcageWarning(tangle, path=getattr(self.cage, "source_path", None)), stacklevel=2)
-        return result
-
-    def result(self, iterations: int, seconds: float, sil_before: float, iou_before: float) -> DeformResult:
-        """Assemble the :class:`DeformResult` of the current cage (exact host deformation, metrics); warns
-        as :meth:`run` does when the cage is tangled."""
-        result, tangle = self._result(iterations, seconds, sil_before, iou_before)
-        if tangle is not None:
-            warnings.warn(WarpcageWarning(tangle, path=getattr(self.cage, "source_path", None)), stacklevel=2)
+            warnings.warn(WarpcageWarning(tangle, path=self.rig.cage.source_path), stacklevel=2)
         return result
 
     def _result(
-        self, iterations: int, seconds: float, sil_before: float, iou_before: float
-    ) -> tuple[DeformResult, str | None]:
-        cage_vertices = self.deformed_cage().numpy().astype(np.float64)
-        deformed, report = deform_with_map(
-            self.rest_splats, self.cage_map, cage_vertices, max_anisotropy=self.max_anisotropy
-        )
-        alpha_after = render(deformed, self.camera, device=self.device).alpha
-        target = self.target.numpy()
+        self,
+        iterations: int,
+        seconds: float,
+        before: RenderedImage,
+        sil_before: float,
+        iou_before: float,
+        history: np.ndarray | None = None,
+    ) -> tuple[OptimizationResult, str | None]:
+        """The result of the current cage: host splats, renders, metrics (seven host↔device copies; one more
+        when ``history``, the host copy of the history rows after ``iterations`` steps, is not given)."""
+        cage_device = self.deformed_cage()
+        cage_vertices = cage_device.numpy().astype(np.float64)
+        deformed, report, deformed_device = self.rig.deform(cage_device, max_anisotropy=self.max_anisotropy)
+        after = self.rig.render(self.camera, deformed_device).numpy(depth=False)
+        target = self.target_numpy
+        rig, faces = self.rig, self.rig.faces
         metrics = {
             "iou_before": iou_before,
-            "iou_after": silhouette_iou(alpha_after, target),
+            "iou_after": silhouette_iou(after.alpha, target),
             "sil_loss_before": sil_before,
-            "sil_loss_after": float(self.weights.silhouette * np.mean((alpha_after - target) ** 2)),
+            "sil_loss_after": float(self.weights.silhouette * np.mean((after.alpha - target) ** 2)),
             "iterations": iterations,
             "seconds": seconds,
             "seconds_per_iteration": seconds / max(iterations, 1),
             "device": str(self.device.alias),
-            "mode": self.mode,
-            "kind": self.kind,
-            "coordinates": self.cage_map.mode,
-            "n_gaussians": len(self.rest_splats),
+            "control": self.control,
+            "kind": rig.kind,
+            "coordinates": rig.coordinates,
+            "cuda_graph": bool(self.cuda_graph),
+            "n_gaussians": len(rig.splats),
             "n_gaussians_deformed": len(deformed),
-            "cage_vertices": int(len(self.rest_cage_vertices)),
-            "cage_faces": int(len(self.faces)),
-            "flipped_cage_faces": int(count_flipped_faces(self.rest_cage_vertices, self.faces, cage_vertices)),
-            "cage_self_intersections": int(Cage(cage_vertices, self.faces).validate().self_intersections),
-            "needle_splats": count_needle_splats(self.bound_splats, deformed),
+            "cage_vertices": int(len(rig.rest_vertices)),
+            "cage_faces": int(len(faces)),
+            "flipped_cage_faces": int(count_flipped_faces(rig.rest_vertices, faces, cage_vertices)),
+            "cage_self_intersections": int(Cage(cage_vertices, faces).validate().self_intersections),
+            "needle_splats": int(report.num_needles),
             "inverted_splats": int(report.num_inverted),
             "splats_outside_cage": int(report.binding.num_outside + report.binding.num_near),
             "outside_fraction": float(report.binding.outside_fraction),
             "needle_guard_clamped": int(report.num_anisotropy_clamped),
         }
         tangle = tangle_summary(
-            self.rest_cage_vertices,
-            self.faces,
-            cage_vertices,
-            num_inverted=report.num_inverted,
-            num_splats=len(deformed),
+            rig.rest_vertices, faces, cage_vertices, num_inverted=report.num_inverted, num_splats=len(deformed)
         )
-
-        def history(array: wp.array | None) -> np.ndarray:
-            return np.zeros(0, np.float32) if array is None else array.numpy()[:iterations].copy()
-
-        return DeformResult(
+        history = (self._history.numpy() if history is None else history)[:, :iterations].copy()
+        return OptimizationResult(
             splats=deformed,
-            rest_cage_vertices=self.rest_cage_vertices,
+            rest_cage_vertices=rig.rest_vertices,
             cage_vertices=cage_vertices,
-            faces=self.faces,
+            faces=faces,
+            before=before,
+            after=after,
             metrics=metrics,
-            loss_history=history(self._loss_history),
-            silhouette_loss_history=history(self._sil_history),
-            iou_history=history(self._iou_history),
+            loss_history=history[0],
+            silhouette_loss_history=history[1],
+            iou_history=history[2],
         ), tangle

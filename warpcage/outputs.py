@@ -16,11 +16,10 @@ import numpy as np
 from .atomic_file import OutputFolder, atomic_output, atomic_output_path
 from .cage import Cage
 from .camera import Camera
-from .optimize import DeformResult
-from .rasterize import render, save_png
-from .sketch import mask_outline_loops, write_mask_png
-from .splats import GaussianSplats
-from .types import Devicelike
+from .formats import format_for
+from .images import write_png
+from .optimize import OptimizationResult
+from .sketch import mask_outline_loops
 
 __all__ = ["write_deformation_outputs", "overlay_image", "write_loss_plot", "OUTPUT_FILES", "OPTIONAL_OUTPUT_FILES"]
 
@@ -87,7 +86,7 @@ def overlay_image(
     return np.concatenate(panels, axis=1).astype(np.float64) / 255.0
 
 
-def write_loss_plot(result: DeformResult, path: str | os.PathLike) -> None:
+def write_loss_plot(result: OptimizationResult, path: str | os.PathLike) -> None:
     """Plot total loss, silhouette term (log scale) and IoU per iteration into a PNG, atomically."""
     import matplotlib
 
@@ -110,7 +109,7 @@ def write_loss_plot(result: DeformResult, path: str | os.PathLike) -> None:
     lines2 = ax_iou.get_legend_handles_labels()
     ax_loss.legend(lines[0] + lines2[0], lines[1] + lines2[1], loc="center right")
     ax_loss.set_title(
-        f"{result.metrics['mode']}: IoU {result.metrics['iou_before']:.3f} → {result.metrics['iou_after']:.3f}"
+        f"{result.metrics['control']}: IoU {result.metrics['iou_before']:.3f} → {result.metrics['iou_after']:.3f}"
     )
     fig.tight_layout()
     with atomic_output_path(path) as tmp:
@@ -120,12 +119,10 @@ def write_loss_plot(result: DeformResult, path: str | os.PathLike) -> None:
 
 def write_deformation_outputs(
     out_dir: str | os.PathLike,
-    result: DeformResult,
-    rest_splats: GaussianSplats,
+    result: OptimizationResult,
     camera: Camera,
     target: np.ndarray,
     *,
-    device: Devicelike = None,
     usd: bool = True,
     extra_files: Mapping[str, Callable[[str], None]] | None = None,
     extra_metrics: Mapping[str, object] | None = None,
@@ -138,14 +135,13 @@ def write_deformation_outputs(
 
     Args:
         out_dir: Output folder (created if missing).
-        result: The optimisation result.
-        rest_splats: The undeformed splats (for ``before.png``).
-        camera: The sketch camera.
+        result: The optimisation result (its splats, cages, renders, histories and metrics are written; nothing
+            is rendered or moved to the device here).
+        camera: The sketch camera (written into the USD stage).
         target: Target silhouette, (H, W) in [0, 1].
-        device: Warp device for the renders.
         usd: Also write ``deformed.usda`` (needs usd-core).
         extra_files: More files of the run, name → a function that writes that file at the path it is given
-            (e.g. ``{"reference.png": lambda p: save_png(image, p)}``).
+            (e.g. ``{"reference.png": lambda p: write_png(image, p)}``).
         extra_metrics: More entries for ``metrics.json``.
 
     Returns:
@@ -166,26 +162,23 @@ def write_deformation_outputs(
         deformed_cage = Cage(result.cage_vertices, result.faces)
         rest_cage.save(path["cage_rest.obj"])
         deformed_cage.save(path["cage_deformed.obj"])
-        before = render(rest_splats, camera, device=device)
-        after = render(result.splats, camera, device=device)
-        save_png(before.rgb, path["before.png"])
-        save_png(after.rgb, path["after.png"])
-        write_mask_png(target, path["target.png"])
-        save_png(overlay_image(before.rgb, before.alpha, after.rgb, after.alpha, target), path["overlay.png"])
+        before, after = result.before, result.after
+        write_png(before.rgb, path["before.png"])
+        write_png(after.rgb, path["after.png"])
+        write_png(target, path["target.png"])
+        write_png(overlay_image(before.rgb, before.alpha, after.rgb, after.alpha, target), path["overlay.png"])
         write_loss_plot(result, path["loss.png"])
         metrics = {**result.metrics, **(extra_metrics or {})}
         with atomic_output(path["metrics.json"], "w") as handle:
             json.dump({k: (v.item() if isinstance(v, np.generic) else v) for k, v in metrics.items()}, handle, indent=2)
             handle.write("\n")
         if usd:
-            from .usd_io import add_usd_cage, add_usd_camera, add_usd_splats, create_usd_stage, save_usd_stage
-
-            stage = create_usd_stage()
-            add_usd_splats(stage, result.splats, "/Scene/Splats")
-            add_usd_cage(stage, rest_cage, "/Scene/CageRest")
-            add_usd_cage(stage, deformed_cage, "/Scene/CageDeformed")
-            add_usd_camera(stage, camera, "/Scene/Cameras/SketchCamera")
-            save_usd_stage(stage, path["deformed.usda"])
+            format_for(path["deformed.usda"], needs="write_deformation_stage")(
+                path["deformed.usda"],
+                splats=result.splats,
+                cages={"CageRest": rest_cage, "CageDeformed": deformed_cage},
+                cameras={"SketchCamera": camera},
+            )
         for name, write in extra_files.items():
             write(path[name])
     return {name: folder.final_path(name) for name in names}

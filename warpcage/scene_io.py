@@ -36,6 +36,7 @@ from numpy.lib.recfunctions import structured_to_unstructured
 from .atomic_file import atomic_output
 from .confine import ConfineRoot, check_confined
 from .errors import SceneFormatError, SplatDataError, WarpcageWarning
+from .formats import format_for
 from .limits import check_limit
 from .splats import SH_C0, GaussianSplats
 
@@ -769,8 +770,9 @@ def _extension(path: str) -> str:
 def load_scene(path: str | os.PathLike, *, confine: ConfineRoot = None) -> GaussianSplats:
     """Read splats from a scene file, choosing the reader from the extension (case-insensitive).
 
-    ``.ply`` → :func:`read_ply`, ``.splat`` → :func:`read_splat`, ``.usd``/``.usda``/``.usdc``/``.usdz`` →
-    :func:`warpcage.usd_io.read_usd_splats` (which checks every layer the stage composes against ``confine``).
+    ``.ply`` → :func:`read_ply`, ``.splat`` → :func:`read_splat`, ``.usd``/``.usda``/``.usdc``/``.usdz`` → the
+    reader :mod:`warpcage.formats` finds (:func:`warpcage.usd_io.read_usd_splats`, which checks every layer the
+    stage composes against ``confine``).
 
     Args:
         path: The scene file.
@@ -799,9 +801,7 @@ def load_scene(path: str | os.PathLike, *, confine: ConfineRoot = None) -> Gauss
             raise SceneFormatError("is a folder, not a scene file", path=path)
         if not os.path.exists(path):
             raise SceneFormatError("cannot open: No such file or directory", path=path)
-        from warpcage.usd_io import read_usd_splats
-
-        splats = read_usd_splats(path, confine=confine)
+        splats = format_for(path, needs="read_scene")(path, confine=confine)
     if len(splats) == 0:
         raise SceneFormatError("the scene holds no splats (an empty scene, or every splat was dropped)", path=path)
     return splats
@@ -812,7 +812,8 @@ def save_scene(splats: GaussianSplats, path: str | os.PathLike) -> None:
 
     ``.ply`` → :func:`write_ply` (binary, with zero normals; lossless), ``.splat`` → :func:`write_splat` (lossy:
     degree-0 colour, 8-bit colour/opacity/rotation; values it cannot hold are an error before writing),
-    ``.usd``/``.usda``/``.usdc``/``.usdz`` → :func:`warpcage.usd_io.write_usd_splats`.
+    ``.usd``/``.usda``/``.usdc``/``.usdz`` → the writer :mod:`warpcage.formats` finds
+    (:func:`warpcage.usd_io.write_usd_splats`).
 
     Args:
         splats: The splats to write.
@@ -830,6 +831,4 @@ def save_scene(splats: GaussianSplats, path: str | os.PathLike) -> None:
     elif ext == ".splat":
         write_splat(splats, path)
     else:
-        from warpcage.usd_io import write_usd_splats
-
-        write_usd_splats(splats, path)
+        format_for(path, needs="write_scene")(splats, path)

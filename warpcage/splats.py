@@ -19,7 +19,7 @@ from .types import Devicelike
 __all__ = [
     "GaussianSplats",
     "MIN_MAPPED_SCALE",
-    "SplatArrays",
+    "DeviceSplats",
     "SH_C0",
     "factor_linear_maps",
     "sh_coeff_count",
@@ -225,7 +225,7 @@ def factor_linear_maps(
 
 
 @dataclasses.dataclass(frozen=True)
-class SplatArrays:
+class DeviceSplats:
     """Splats on a Warp device, in the form the kernels consume (activated values).
 
     Attributes:
@@ -459,14 +459,14 @@ class GaussianSplats:
         return self.means.min(axis=0).astype(np.float64), self.means.max(axis=0).astype(np.float64)
 
     # ---------------------------------------------------------------- device transfer
-    def to_warp(self, device: Devicelike = None, *, requires_grad: bool = False) -> SplatArrays:
+    def to_device(self, device: Devicelike = None, *, requires_grad: bool = False) -> DeviceSplats:
         """Copy the splats to a Warp device in activated form (covariances, opacities) for the kernels.
 
         Args:
             device: Warp device (``"cpu"``, ``"cuda:0"``, ...); ``None`` means Warp's default device.
             requires_grad: Allocate ``.grad`` on every array (for ``wp.Tape``).
         """
-        return SplatArrays(
+        return DeviceSplats(
             means=wp.array(self.means, dtype=wp.vec3, device=device, requires_grad=requires_grad),
             covariances=wp.array(
                 self.covariances().astype(np.float32), dtype=wp.mat33, device=device, requires_grad=requires_grad

@@ -3,9 +3,9 @@
 * :class:`ReferenceGenerator` (paper §3.4): the sketch view's rendering → ControlNet img2img conditioned on the
   sketched silhouette → reference image and its foreground, the target silhouette. :func:`reference_target`
   is the one-call form; with no model the sketch is the target. :func:`prepare_guidance` builds a Deformer's
-  target and SDS hook in one call (what ``warpcage deform --reference-model/--sds-model`` runs).
+  target and SDS loss term in one call (what ``warpcage deform --reference-model/--sds-model`` runs).
 * :class:`ScoreDistillation` (paper §3.3): Zero123 targets for renderings of random views (one-step x̂0 or
-  a multi-step refined target), and :class:`SDSLoss`, the ``extra_loss`` hook of
+  a multi-step refined target), and :class:`SDSLoss`, a :class:`warpcage.optimize.LossTerm` of
   :class:`warpcage.optimize.Deformer` that renders the views, computes the targets and adds
   ½ · w(t) · mean ‖render − sg(target)‖² on the tape.
 * Models live in a directory with a ``manifest.json`` (:mod:`.manifest`, ``docs/GUIDANCE.md``); loading checks

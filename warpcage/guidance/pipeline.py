@@ -1,7 +1,7 @@
-"""One call that prepares a Deformer's guidance: the target silhouette and the SDS ``extra_loss`` (paper Fig. 2).
+"""One call that prepares a Deformer's guidance: the target silhouette and the SDS loss term (paper Fig. 2).
 
     rest rendering of the sketch view (white) ─ReferenceGenerator(sketch)─▶ reference image, target silhouette
-    reference image + sketch camera ─ScoreDistillation─▶ SDSLoss  (Deformer(..., target, extra_loss=...))
+    reference image + sketch camera ─ScoreDistillation─▶ SDSLoss  (Deformer(rig, camera, target, loss_terms=[...]))
 
 This is what ``warpcage deform --reference-model DIR --sds-model DIR --sds-views N --sds-weight W`` runs.
 """
@@ -16,9 +16,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import SketchError
-from ..rasterize import render
-from ..splats import GaussianSplats
-from ..types import CageLike, Devicelike
+from ..rig import CageRig
 from .reference import ReferenceGenerator, ReferenceResult
 from .sds import ScoreDistillation, SDSLoss
 
@@ -33,19 +31,19 @@ class GuidanceSetup:
         target: Target silhouette for the Deformer, (H, W) float32 in [0, 1] (the sketch without a reference
             model).
         reference: The reference-generation result (``generated`` False without a reference model).
-        extra_loss: The :class:`SDSLoss` hook, or None without an SDS model.
+        sds_loss: The :class:`SDSLoss` term (a :class:`warpcage.optimize.LossTerm`), or None without an SDS
+            model.
         messages: One line per step taken, for the user.
     """
 
     target: np.ndarray
     reference: ReferenceResult
-    extra_loss: SDSLoss | None
+    sds_loss: SDSLoss | None
     messages: list[str]
 
 
 def prepare_guidance(
-    splats: GaussianSplats,
-    cage: CageLike,
+    rig: CageRig,
     camera: Camera,
     sketch: np.ndarray,
     *,
@@ -55,13 +53,12 @@ def prepare_guidance(
     sds_weight: float = 10000.0,
     iterations: int = 2000,
     seed: int = 0,
-    device: Devicelike = None,
 ) -> GuidanceSetup:
-    """Build the target silhouette and the score-distillation hook of a sketch-guided deformation.
+    """Build the target silhouette and the score-distillation loss term of a sketch-guided deformation.
 
     Args:
-        splats: Rest splats, world space.
-        cage: Rest cage (``vertices`` (V, 3)); its bounding-box centre is the SDS orbit centre.
+        rig: The splats bound to their rest cage (rendered from the sketch view on the rig's device); the rest
+            cage's bounding-box centre is the SDS orbit centre.
         camera: The sketch view.
         sketch: The user's silhouette at the camera's resolution, (H, W) float in [0, 1].
         reference_model: ``controlnet_img2img`` model directory, or None (the sketch is the target).
@@ -70,10 +67,9 @@ def prepare_guidance(
         sds_weight: Weight of the SDS term (the Deformer's silhouette weight is 10000 × a per-pixel mean).
         iterations: Planned optimisation length (for annealed timestep schedules).
         seed: Seeds the reference generation, the SDS noise/timesteps and the SDS cameras.
-        device: Warp device of the rest rendering.
 
     Returns:
-        :class:`GuidanceSetup`; pass ``target`` and ``extra_loss`` to :class:`warpcage.optimize.Deformer`.
+        :class:`GuidanceSetup`; pass ``target`` and ``loss_terms=[sds_loss]`` to :class:`warpcage.optimize.Deformer`.
 
     Raises:
         SketchError: the generated reference image has no foreground.
@@ -81,7 +77,7 @@ def prepare_guidance(
     """
     messages = []
     needs_render = reference_model is not None or sds_model is not None
-    rest = render(splats, camera, device=device, background=(1.0, 1.0, 1.0)).rgb if needs_render else None
+    rest = rig.render(camera, background=(1.0, 1.0, 1.0)).numpy(depth=False).rgb if needs_render else None
     if reference_model is not None:
         reference = ReferenceGenerator(reference_model, seed=seed).generate(cast(np.ndarray, rest), sketch)  # rendered
         if reference.silhouette.max() < 0.5:
@@ -90,9 +86,9 @@ def prepare_guidance(
         image = rest if rest is not None else np.ones(np.shape(sketch) + (3,), np.float32)
         reference = ReferenceGenerator().generate(image, sketch)
     messages.append(reference.message)
-    extra_loss = None
+    sds_loss = None
     if sds_model is not None:
-        vertices = np.asarray(cage.vertices, dtype=np.float64)
+        vertices = rig.rest_vertices
         center = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
         sd = ScoreDistillation(
             sds_model,
@@ -103,9 +99,9 @@ def prepare_guidance(
             total_iterations=iterations,
             seed=seed,
         )
-        extra_loss = SDSLoss(sd, weight=sds_weight, seed=seed)
+        sds_loss = SDSLoss(sd, weight=sds_weight, seed=seed)
         messages.append(
             f"score distillation with {sd.manifest.directory.name}: {sds_views} views per iteration "
-            f"at {extra_loss.image_size[1]}x{extra_loss.image_size[0]}, weight {sds_weight:g}"
+            f"at {sds_loss.image_size[1]}x{sds_loss.image_size[0]}, weight {sds_weight:g}"
         )
-    return GuidanceSetup(reference.silhouette, reference, extra_loss, messages)
+    return GuidanceSetup(reference.silhouette, reference, sds_loss, messages)

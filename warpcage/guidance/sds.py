@@ -1,4 +1,4 @@
-"""3D-aware score distillation with Zero123 (paper §3.3) as image-space targets, and the Deformer hook.
+"""3D-aware score distillation with Zero123 (paper §3.3) as image-space targets, and the Deformer loss term.
 
 onnxruntime runs the models forward only, so the SDS gradient is obtained without differentiating them
 (HiFA, Zhu et al. 2023; DreamGaussian stage 2, Tang et al. 2024): with z the VAE latent of a rendering, noise
@@ -31,7 +31,9 @@ from warpcage.kernels import losses as loss_kernels
 
 from ..camera import Camera
 from ..errors import CameraError, ModelError, WarpcageError
-from ..rasterize import Rasterizer
+from ..rendering import Rasterizer
+from ..rig import CageRig
+from ..splats import DeviceSplats
 from .images import check_rgb, resize_image
 from .manifest import Zero123Conditioning
 from .models import GuidanceModels, load_models
@@ -294,9 +296,9 @@ class ScoreDistillation:
 
 
 class SDSLoss:
-    """The ``extra_loss`` hook of :class:`warpcage.optimize.Deformer` that adds score distillation.
+    """Score distillation as a :class:`warpcage.optimize.LossTerm` of a :class:`warpcage.optimize.Deformer`.
 
-    Each call (inside the Deformer's ``wp.Tape``) samples ``views`` cameras on an orbit around
+    Each :meth:`add_to` (inside the Deformer's ``wp.Tape``) samples ``views`` cameras on an orbit around
     ``score_distillation.center``, renders the deformed splats from each on white (one :class:`Rasterizer` per
     view, reused across iterations), reads each RGB image back to the host (**one device→host copy per view
     per iteration**: the models run on the host through onnxruntime anyway), computes the targets with
@@ -395,23 +397,25 @@ class SDSLoss:
             )
         return cameras
 
-    def __call__(self, deformer, loss: wp.array) -> None:
-        """Add the score-distillation term of the deformer's current cage into ``loss`` (on the active tape)."""
+    #: Runs the models on the host every call: an iteration with this term is never a CUDA graph.
+    capturable = False
+
+    def add_to(self, loss: wp.array, splats: DeviceSplats, rig: CageRig) -> None:
+        """Add the score-distillation term of the iteration's deformed ``splats`` into ``loss`` (on the active
+        tape): render ``views`` random views on white, one readback each, targets from the models, one upload
+        each."""
         iteration = self.calls
         self.calls += 1
         if iteration % self.every:
             return
-        device = deformer.device
+        device = rig.device
         while len(self._rasterizers) < self.views:
             self._rasterizers.append(Rasterizer())
         cameras = self.sample_cameras(iteration)
-        # the iteration's deformed Gaussians, already on the tape: each view only adds a render
-        deformed = deformer.current_deformed or deformer.deformed_gaussians()
         outputs, renders = [], []
         for k, camera in enumerate(cameras):
-            out = deformer.render_deformed(
-                rasterizer=self._rasterizers[k], camera=camera, deformed=deformed, background=WHITE
-            )
+            # the iteration's deformed splats are already on the tape: each view only adds a render
+            out = rig.render(camera, splats, rasterizer=self._rasterizers[k], background=WHITE)
             outputs.append(out)
             renders.append(out.rgb.numpy())  # the one readback per view
         targets = self.score_distillation.targets(renders, cameras, iteration)

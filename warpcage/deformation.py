@@ -1,18 +1,17 @@
-"""Deforming Gaussian splats with a cage: μ' = f(μ), Σ' = J Σ Jᵀ, SH rotated by the rotation part of J.
+"""Deforming Gaussian splats by a cage map: μ' = f(μ), Σ' = J Σ Jᵀ, SH rotated by the rotation part of J.
 
 Letters: N splats, V cage vertices, F cage faces, K = (d + 1)² SH coefficients per channel.
 
-On the device (rendering, the optimisation loop) the deformed Gaussians are covariances Σ' = J Σ Jᵀ. The host
-result (:func:`deform`, :func:`deform_with_map`, the optimiser's and the animation's splats) never goes through
-Σ': it factors M = J·R·S (:func:`warpcage.splats.factor_linear_maps`) in float64, so an identity map returns
-every splat as it was — including discs 1e-10 thick — and a similarity returns exactly rotated, scaled splats.
+On the device (rendering, the optimisation loop) the deformed Gaussians are covariances Σ' = J Σ Jᵀ:
+:func:`deform_covariances` (differentiable w.r.t. Σ and J, chained under a ``wp.Tape`` after
+:meth:`CageMap.apply <warpcage.coordinates.CageMap.apply>`), :func:`polar_rotations` and :func:`rotate_sh`
+(not differentiated: the colour's dependence on the rotation is treated as constant).
 
-The device-side pieces are separate so the optimiser can chain them under a ``wp.Tape``:
-:meth:`CageMap.apply <warpcage.coordinates.CageMap.apply>` (means and Jacobians, differentiable w.r.t. the
-deformed cage), :func:`deform_covariances` (differentiable w.r.t. Σ and J), :func:`polar_rotations` and
-:func:`rotate_sh` (not differentiated: the colour's dependence on the rotation is treated as constant).
-:func:`deform` runs the whole chain once and returns host splats; :func:`deform_with_map` does the same with a
-prebuilt :class:`CageMap` (one binding, many deformed cages: animation frames).
+The host result never goes through Σ': :func:`deformed_host_splats` factors M = J·R·S
+(:func:`warpcage.splats.factor_linear_maps`) in float64, so an identity map returns every splat as it was —
+including discs 1e-10 thick — and a similarity returns exactly rotated, scaled splats. The needle guard
+(:func:`needle_mask`, :func:`clamp_anisotropy`) and the tangle check (:func:`tangle_summary`) live here too.
+:class:`warpcage.rig.CageRig` chains these pieces; :func:`warpcage.rig.deform` is the one-shot entry point.
 """
 
 from __future__ import annotations
@@ -20,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import warnings
 from typing import cast
 
 import numpy as np
@@ -30,31 +28,20 @@ from warpcage.kernels import deform as deform_kernels
 from warpcage.kernels import sh_rotation as sh_kernels
 
 from .cage import Cage
-from .coordinates import (
-    DEFAULT_MARGIN,
-    CageBindingReport,
-    CageMap,
-    CoordinateKind,
-    MapMode,
-    OutsidePolicy,
-)
-from .errors import SplatDataError, WarpcageWarning
-from .sh import sh_basis
+from .coordinates import CageBindingReport
+from .errors import SplatDataError
+from .sh import SH_SAMPLE_DIRECTIONS, sh_band_solve_table
 from .splats import GaussianSplats, factor_linear_maps
-from .types import CageLike, Devicelike
 
 __all__ = [
     "NEEDLE_GROWTH",
-    "SH_SAMPLE_DIRECTIONS",
-    "DeformReport",
+    "DeformationReport",
     "clamp_anisotropy",
-    "deform",
     "deform_covariances",
-    "deform_with_map",
+    "deformed_host_splats",
     "needle_mask",
     "polar_rotations",
     "rotate_sh",
-    "sh_band_solve_table",
     "tangle_summary",
 ]
 
@@ -64,41 +51,12 @@ NEEDLE_GROWTH = 3.0
 #: Growth of log(max/min scale) below which the needle guard leaves a splat alone (float32 noise of J).
 _CLAMP_TOLERANCE = 1e-5
 
-#: Fixed unit directions at which band l ≤ 3 of a rotated SH function is matched (condition number of every
-#: band's basis matrix ≤ 2.2; found by a seeded random search).
-SH_SAMPLE_DIRECTIONS = np.array(
-    [
-        [0.933885, 0.113732, -0.339005],
-        [0.655863, 0.723747, 0.214556],
-        [0.821234, 0.083632, 0.564429],
-        [0.336986, -0.565092, 0.753068],
-        [-0.500193, 0.431301, 0.750857],
-        [-0.294741, -0.135358, 0.945942],
-        [0.177511, -0.957179, -0.228686],
-    ]
-)
-SH_SAMPLE_DIRECTIONS = SH_SAMPLE_DIRECTIONS / np.linalg.norm(SH_SAMPLE_DIRECTIONS, axis=1, keepdims=True)
-
-
-@functools.cache
-def sh_band_solve_table() -> np.ndarray:
-    """The (15, S) table of per-band pseudo-inverses Q_l = pinv(B_lᵀ) for :data:`SH_SAMPLE_DIRECTIONS`.
-
-    Row k - 1 belongs to SH coefficient k (bands 1, 2, 3 = rows 0–2, 3–7, 8–14); c'_k = Σ_s Q[k-1, s] e_s where
-    e_s is the band's old function value at Rᵀ d_s (see ``warpcage.kernels.sh_rotation``).
-    """
-    basis = sh_basis(SH_SAMPLE_DIRECTIONS, 3)[:, 1:]  # bands 1–3, (S, 15)
-    table = np.zeros((15, len(SH_SAMPLE_DIRECTIONS)))
-    for lo, hi in ((0, 3), (3, 8), (8, 15)):
-        table[lo:hi] = np.linalg.pinv(basis[:, lo:hi])  # pinv(B_lᵀ) with B_lᵀ = basis[:, band]
-    return table.astype(np.float32)
-
 
 @functools.cache
 def _sh_constants(device_alias: str) -> tuple[wp.array, wp.array]:
     """The sample directions (S,) vec3 and the band solve table (15, S) on a device, uploaded once."""
     return (
-        wp.array(SH_SAMPLE_DIRECTIONS.astype(np.float32), dtype=wp.vec3, device=device_alias),
+        wp.array(SH_SAMPLE_DIRECTIONS.astype(np.float32), dtype=wp.vec3, device=device_alias),  # once per device
         wp.array(sh_band_solve_table(), dtype=float, device=device_alias),
     )
 
@@ -194,13 +152,13 @@ def rotate_sh(sh: wp.array, rotations: wp.array) -> wp.array:
 
 # ---------------------------------------------------------------------------------------------- host entry
 @dataclasses.dataclass(frozen=True)
-class DeformReport:
+class DeformationReport:
     """Counts from one :func:`deform` call.
 
     Attributes:
         binding: How splats were bound to the cage (inside / outside / near counts, policy, kept indices).
         kind: Coordinate kind used.
-        mode: Map mode used (``"dense"`` or ``"recompute"``).
+        coordinates: Coordinates mode used (``"dense"`` or ``"recompute"``).
         max_anisotropy: The needle guard's bound (None when off).
         num_anisotropy_clamped: Splats whose anisotropy growth the guard clamped.
         num_needles: Splats of the result whose max/min scale ratio is more than :data:`NEEDLE_GROWTH` times
@@ -210,7 +168,7 @@ class DeformReport:
 
     binding: CageBindingReport
     kind: str
-    mode: str
+    coordinates: str
     max_anisotropy: float | None
     num_anisotropy_clamped: int
     num_needles: int = 0
@@ -224,7 +182,7 @@ class DeformReport:
             else f"needle guard ×{self.max_anisotropy:g}: {self.num_anisotropy_clamped} clamped"
         )
         return (
-            f"{self.kind}/{self.mode}: {self.binding.summary()}; {guard}; {self.num_needles} needle(s), "
+            f"{self.kind}/{self.coordinates}: {self.binding.summary()}; {guard}; {self.num_needles} needle(s), "
             f"{self.num_inverted} inverted"
         )
 
@@ -283,7 +241,7 @@ def clamp_anisotropy(
     rest = np.asarray(rest_log_scales, dtype=np.float64)
     if rest.shape != new.shape or rest.ndim != 2 or rest.shape[1:] != (3,):
         raise SplatDataError(f"log scales must be two (N, 3) arrays of one shape, got {rest.shape} and {new.shape}")
-    _check_max_anisotropy(max_anisotropy)
+    check_max_anisotropy(max_anisotropy)
     if not len(new):
         return new.copy(), np.zeros(0, dtype=bool)
     allowed = rest.max(axis=1) - rest.min(axis=1) + math.log(max_anisotropy)
@@ -321,7 +279,7 @@ def tangle_summary(
         rest_vertices: Rest cage vertices, shape (V, 3).
         faces: Cage triangles, shape (F, 3).
         deformed_vertices: Deformed cage vertices, shape (V, 3).
-        num_inverted: Splats with det J < 0 (from :class:`DeformReport`).
+        num_inverted: Splats with det J < 0 (from :class:`DeformationReport`).
         num_splats: Splats deformed, for the message.
     """
     rest = Cage(np.asarray(rest_vertices, dtype=np.float64), faces)
@@ -342,133 +300,59 @@ def tangle_summary(
     return "the deformed cage is tangled: " + ", ".join(parts) + "; splats fold through each other there"
 
 
-def deform(
-    splats: GaussianSplats,
-    cage: CageLike,
-    deformed_vertices: np.ndarray,
-    *,
-    kind: CoordinateKind = "green",
-    outside: OutsidePolicy | None = None,
-    margin: float = DEFAULT_MARGIN,
-    max_anisotropy: float | None = None,
-    mode: MapMode = "auto",
-    memory_budget_bytes: int | None = None,
-    device: Devicelike = None,
-) -> tuple[GaussianSplats, DeformReport]:
-    """Deform splats by a cage: μ' = f(μ), Σ' = J Σ Jᵀ (J at μ), SH bands 1–3 rotated by J's polar rotation.
-
-    Rotations and scales come from the exact factorisation of M = J·R·S (:func:`factor_linear_maps`, float64):
-    axis k of a result is the image of rest axis k, an identity map gives back every splat (scales to ~1e-6
-    relative however flat), a similarity gives exactly rotated and scaled splats. Opacities and extra
-    properties are carried unchanged. A deformed cage that self-intersects, turns inside out or inverts splats
-    emits one :class:`~warpcage.errors.WarpcageWarning` naming the cage's file.
-
-    Args:
-        splats: Rest splats (world space), validated first.
-        cage: Rest cage, any object with ``vertices`` (V, 3) and ``faces`` (F, 3) (counter-clockwise seen
-            from outside) enclosing the splat centres; its ``source_path`` (if any) names it in errors.
-        deformed_vertices: Deformed cage vertices, world space, shape (V, 3), same order as the rest cage.
-        kind: ``"green"`` (Green coordinates, the paper's choice) or ``"mvc"`` (mean value coordinates).
-        outside: Policy for centres outside or within ``margin`` of the cage: None (default: ``"rigid"``, but a
-            :class:`CageError` when more than half of the opacity is outside), ``"error"``, ``"rigid"``
-            (follow the nearest cage face rigidly) or ``"drop"`` (remove those splats).
-        margin: Inside margin as a fraction of the cage's bounding-box diagonal.
-        max_anisotropy: Needle guard (≥ 1): bound the growth of each splat's max/min scale ratio over its rest
-            ratio to this factor, keeping volume and rotation (:func:`clamp_anisotropy`); None (default) off.
-        mode: Cage map mode (``"auto"``, ``"dense"``, ``"recompute"``; see :class:`CageMap`).
-        memory_budget_bytes: Budget for dense coordinate tables in ``"auto"`` mode (None: see :class:`CageMap`).
-        device: Warp device for the computation; None means Warp's default device.
-
-    Returns:
-        (deformed splats, :class:`DeformReport`). With ``outside="drop"`` the splats are the subset
-        ``report.binding.kept_index`` of the input, in input order.
-
-    Raises:
-        CageError: malformed cage or deformed vertices, splats outside with ``outside="error"``, or most of
-            the splats outside with the default policy (naming the cage's file).
-        SplatDataError: invalid splats or ``max_anisotropy``.
-    """
-    splats.validate()
-    _check_max_anisotropy(max_anisotropy)
-    cage_map = CageMap(
-        splats.means,
-        cage,
-        kind=kind,
-        outside=outside,
-        margin=margin,
-        mode=mode,
-        memory_budget_bytes=memory_budget_bytes,
-        device=device,
-        weights=splats.opacities,
-    )
-    out, report = deform_with_map(splats, cage_map, deformed_vertices, max_anisotropy=max_anisotropy)
-    vertices = deformed_vertices.numpy() if isinstance(deformed_vertices, wp.array) else deformed_vertices
-    tangle = tangle_summary(
-        cage.vertices,
-        cage.faces,
-        np.asarray(vertices, dtype=np.float64).reshape(-1, 3),
-        num_inverted=report.num_inverted,
-        num_splats=len(out),
-    )
-    if tangle is not None:
-        warnings.warn(WarpcageWarning(tangle, path=getattr(cage, "source_path", None)), stacklevel=2)
-    return out, report
-
-
-def _check_max_anisotropy(max_anisotropy: float | None) -> None:
+def check_max_anisotropy(max_anisotropy: float | None) -> None:
+    """Raise :class:`SplatDataError` unless the needle guard bound is None or a finite number ≥ 1."""
     if max_anisotropy is not None and not (
         isinstance(max_anisotropy, (int, float)) and math.isfinite(max_anisotropy) and max_anisotropy >= 1.0
     ):
         raise SplatDataError(f"max_anisotropy must be a finite number ≥ 1 or None, got {max_anisotropy!r}")
 
 
-def deform_with_map(
-    splats: GaussianSplats, cage_map: CageMap, deformed_vertices: np.ndarray, *, max_anisotropy: float | None = None
-) -> tuple[GaussianSplats, DeformReport]:
-    """:func:`deform` with a prebuilt :class:`CageMap`, for many deformed cages of one rest scene (animation).
-
-    Emits no tangle warning (a caller deforming many frames checks its cages once).
+def deformed_host_splats(
+    rest: GaussianSplats,
+    binding: CageBindingReport,
+    *,
+    means: np.ndarray,
+    jacobians: np.ndarray,
+    sh: np.ndarray | None,
+    kind: str,
+    coordinates: str,
+    max_anisotropy: float | None = None,
+) -> tuple[GaussianSplats, DeformationReport]:
+    """Assemble host splats from a cage map's device results, with the exact factorisation of M = J·R·S.
 
     Args:
-        splats: The rest splats whose centres ``cage_map`` was built on (same count and order).
-        cage_map: The map of those centres to the rest cage (kind, outside policy and mode are its own).
-        deformed_vertices: Deformed cage vertices, world space, shape (V, 3) (numpy or Warp vec3 (V,)).
-        max_anisotropy: Needle guard, as in :func:`deform`.
+        rest: The bound rest splats (the map's output rows, in order), host.
+        binding: The map's :class:`~warpcage.coordinates.CageBindingReport`.
+        means: Deformed centres f(μ), world units, (N, 3).
+        jacobians: The map's Jacobians J at the rest centres, (N, 3, 3).
+        sh: Rotated SH coefficients (N, K, 3), or None to keep the rest ones (degree 0, or not rotated).
+        kind: Coordinate kind, for the report.
+        coordinates: Resolved coordinates mode, for the report.
+        max_anisotropy: Needle guard, as in :func:`clamp_anisotropy`; None off.
 
     Returns:
-        (deformed splats, :class:`DeformReport`); with ``outside="drop"`` the subset ``kept_index``.
+        (deformed splats: quaternions wxyz and log-scales from :func:`~warpcage.splats.factor_linear_maps`,
+        opacities and extra properties copied; :class:`DeformationReport`).
     """
-    _check_max_anisotropy(max_anisotropy)
-    if len(splats) != cage_map.report.num_points:
-        raise SplatDataError(
-            f"the cage map was built on {cage_map.report.num_points} points but {len(splats)} splats were given"
-        )
-    kept = cage_map.report.kept_index
-    rest = splats if len(kept) == len(splats) else splats.subset(kept)
-    dev = cage_map.device
-
-    means, jacobians = cage_map.apply(deformed_vertices)
-    sh = rest.sh
-    if rest.sh_degree > 0 and len(rest):
-        rotations = polar_rotations(jacobians)
-        sh = rotate_sh(wp.array(rest.sh, dtype=wp.vec3, device=dev), rotations).numpy()
-    quats, log_scales, inverted = factor_linear_maps(rest.quats, rest.log_scales, jacobians.numpy().reshape(-1, 3, 3))
+    check_max_anisotropy(max_anisotropy)
+    quats, log_scales, inverted = factor_linear_maps(rest.quats, rest.log_scales, jacobians)
     num_clamped = 0
     if max_anisotropy is not None and len(rest):
         log_scales, clamped = clamp_anisotropy(log_scales, rest.log_scales, max_anisotropy)
         num_clamped = int(clamped.sum())
     out = GaussianSplats(
-        means.numpy().reshape(-1, 3),
+        means,
         quats,
         log_scales,
         rest.opacity_logits.copy(),
-        sh.copy() if sh is rest.sh else sh,
+        rest.sh.copy() if sh is None else sh,
         {k: v.copy() for k, v in rest.extra.items()},
     )
-    report = DeformReport(
-        binding=cage_map.report,
-        kind=cage_map.kind,
-        mode=cage_map.mode,
+    report = DeformationReport(
+        binding=binding,
+        kind=kind,
+        coordinates=coordinates,
         max_anisotropy=max_anisotropy,
         num_anisotropy_clamped=num_clamped,
         num_needles=int(needle_mask(rest.log_scales, out.log_scales).sum()),

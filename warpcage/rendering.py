@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 from collections.abc import Sequence
 from typing import Any, cast
 
@@ -42,7 +41,6 @@ from warpcage.kernels import projection as projection_kernels
 from warpcage.kernels import raster as raster_kernels
 from warpcage.kernels import sh as sh_kernels
 
-from .atomic_file import atomic_output
 from .camera import Camera
 from .errors import CameraError, SplatDataError, WarpcageError
 from .splats import GaussianSplats
@@ -50,20 +48,19 @@ from .tape import active_tape
 from .types import Devicelike
 
 __all__ = [
-    "RasterOutput",
+    "DeviceRender",
     "Rasterizer",
     "RenderedImage",
-    "depth_to_unit",
     "rasterize",
     "render",
-    "save_png",
 ]
 
 #: Splats closer to the camera than this (camera-space z) are culled.
 NEAR_PLANE = 0.01
 #: Splats farther than this are culled.
 FAR_PLANE = 1.0e10
-TILE_SIZE = 16
+#: Image tiles are TILE_SIZE × TILE_SIZE pixels (the kernels' constant).
+TILE_SIZE = int(projection_kernels.TILE_SIZE)
 _PIXELS_PER_TILE = TILE_SIZE * TILE_SIZE
 
 
@@ -74,16 +71,17 @@ class RenderedImage:
     Attributes:
         rgb: Composited colour plus T_final·background, shape (H, W, 3), float32 (not clamped).
         alpha: Coverage 1 − T_final in [0, 1], shape (H, W), float32.
-        depth: Alpha-weighted camera-space depth Σ α_i T_i z_i (not divided by alpha), shape (H, W), float32.
+        depth: Alpha-weighted camera-space depth Σ α_i T_i z_i (not divided by alpha), shape (H, W), float32;
+            None when it was not copied (``DeviceRender.numpy(depth=False)``).
     """
 
     rgb: np.ndarray
     alpha: np.ndarray
-    depth: np.ndarray
+    depth: np.ndarray | None = None
 
 
 @dataclasses.dataclass(eq=False)
-class RasterOutput:
+class DeviceRender:
     """Device outputs of :func:`rasterize` (views of the owning :class:`Rasterizer`'s buffers).
 
     Attributes:
@@ -108,12 +106,16 @@ class RasterOutput:
     tile_counts: wp.array
     num_intersections: int | None
 
-    def numpy(self) -> RenderedImage:
-        """Copy the images to the host (synchronises)."""
+    def numpy(self, *, depth: bool = True) -> RenderedImage:
+        """Copy the images to the host (synchronises): two or three device→host copies.
+
+        Args:
+            depth: Copy the depth image too (else ``RenderedImage.depth`` is None).
+        """
         return RenderedImage(
             rgb=self.rgb.numpy().reshape(self.rgb.shape + (3,)),
             alpha=self.alpha.numpy(),
-            depth=self.depth.numpy(),
+            depth=self.depth.numpy() if depth else None,
         )
 
 
@@ -220,7 +222,7 @@ class Rasterizer:
         """True if a sync-free call since the last check dropped pairs (synchronises). When it did, the
         capacity is grown to ``growth`` × the last call's pair count, so one re-render gives the correct
         image."""
-        if self._overflow is None:
+        if self._overflow is None or not self._sync_free:  # a counted call never drops pairs
             return False
         flag = bool(self._overflow.numpy()[0])
         if flag:
@@ -395,7 +397,7 @@ class Rasterizer:
         *,
         sh_degree: int,
         background: Sequence[float] = (0.0, 0.0, 0.0),
-    ) -> RasterOutput:
+    ) -> DeviceRender:
         """Render; same arguments and result as :func:`rasterize`."""
         n, bg = _check_inputs(means, covariances, opacities, sh, camera, sh_degree, background)
         device = means.device
@@ -457,7 +459,7 @@ class Rasterizer:
         if wants_grad and tape is not None:  # wants_grad implies a tape
             self._record_backward(tape, bg, device)
 
-        return RasterOutput(
+        return DeviceRender(
             rgb=self._rgb,
             alpha=self._alpha,
             depth=self._depth,
@@ -480,7 +482,7 @@ def rasterize(
     sh_degree: int,
     background: Sequence[float] = (0.0, 0.0, 0.0),
     device: Devicelike = None,
-) -> RasterOutput:
+) -> DeviceRender:
     """Render splats into ``camera`` with differentiable front-to-back alpha compositing.
 
     Conventions are gsplat's / 3DGS's: OpenCV pinhole, pixel centres at +0.5, EWA projection with the Jacobian
@@ -500,7 +502,7 @@ def rasterize(
         device: Must be None or the inputs' device (kept for API symmetry; the inputs' device is used).
 
     Returns:
-        A :class:`RasterOutput` with ``rgb`` (H, W) vec3, ``alpha`` (H, W) and ``depth`` (H, W) float32 (the
+        A :class:`DeviceRender` with ``rgb`` (H, W) vec3, ``alpha`` (H, W) and ``depth`` (H, W) float32 (the
         alpha-weighted camera-space z, not normalised by alpha), plus the projected splats. Under an active
         ``wp.Tape`` whose inputs require grad, ``tape.backward`` fills their ``.grad`` from the gradients of all
         three images.
@@ -529,7 +531,7 @@ def render(
         :class:`RenderedImage` with rgb (H, W, 3), alpha (H, W) and alpha-weighted depth (H, W), float32.
     """
     splats.validate()
-    arrays = splats.to_warp(device)
+    arrays = splats.to_device(device)
     out = rasterize(
         arrays.means,
         arrays.covariances,
@@ -540,44 +542,3 @@ def render(
         background=background,
     )
     return out.numpy()
-
-
-def depth_to_unit(depth: np.ndarray, alpha: np.ndarray, *, min_alpha: float = 0.05) -> np.ndarray:
-    """Depth image for viewing: expected depth depth/alpha mapped linearly to [0.1, 1] (near = 1, far = 0.1)
-    over the pixels with alpha >= ``min_alpha``; other pixels are 0. Shape (H, W), float32."""
-    depth = np.asarray(depth, dtype=np.float64)
-    alpha = np.asarray(alpha, dtype=np.float64)
-    if depth.shape != alpha.shape or depth.ndim != 2:
-        raise WarpcageError(f"depth and alpha must be (H, W) arrays of one shape, got {depth.shape}, {alpha.shape}")
-    covered = alpha >= min_alpha
-    out = np.zeros(depth.shape, dtype=np.float32)
-    if covered.any():
-        expected = depth[covered] / alpha[covered]
-        lo, hi = expected.min(), expected.max()
-        t = (expected - lo) / (hi - lo) if hi > lo else np.zeros_like(expected)
-        out[covered] = (1.0 - 0.9 * t).astype(np.float32)
-    return out
-
-
-def save_png(image: np.ndarray, path: str | os.PathLike, *, bit_depth: int = 8) -> None:
-    """Write an image with values in [0, 1] (clipped) as a PNG, atomically.
-
-    Args:
-        image: (H, W, 3) RGB or (H, W) grayscale, float.
-        path: Destination ``.png`` file.
-        bit_depth: 8, or 16 (grayscale only, e.g. for depth).
-    """
-    from PIL import Image
-
-    array = np.asarray(image, dtype=np.float64)
-    if not (array.ndim == 2 or (array.ndim == 3 and array.shape[2] == 3)):
-        raise WarpcageError(f"image must be (H, W) or (H, W, 3), got shape {array.shape}", path=path)
-    if bit_depth not in (8, 16) or (bit_depth == 16 and array.ndim != 2):
-        raise WarpcageError("bit_depth must be 8, or 16 for a grayscale image", path=path)
-    array = np.nan_to_num(np.clip(array, 0.0, 1.0))
-    if bit_depth == 8:
-        picture = Image.fromarray(np.round(array * 255.0).astype(np.uint8))
-    else:
-        picture = Image.fromarray(np.round(array * 65535.0).astype(np.uint16))
-    with atomic_output(path, "wb") as handle:
-        picture.save(handle, format="PNG")

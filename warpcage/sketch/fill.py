@@ -1,10 +1,16 @@
-"""Sketch rasterisation: closed loops (pixel coordinates) → anti-aliased coverage, in O(pixels + edges) memory.
+"""Filling: closed loops and outline drawings → coverage masks.
 
-Each pixel row is cut into :data:`_SUBROWS` sub-rows; every edge adds, per sub-row it crosses, the exact
-integral of its winding-number step to the pixels it passes, and a running sum along the row gives the winding
-number's coverage per pixel, folded by the fill rule (``evenodd`` or ``nonzero``). Where loops cross or overlap
-(three or more winding values in a pixel) the work is refined per sub-row cell. Work is done in bands with a
-bounded number of cells and edge pieces, so memory stays O(H·W + E) whatever the vertex count.
+Polygons (:func:`rasterize_loops`) are filled with anti-aliasing in O(pixels + edges) memory. Each pixel row is
+cut into :data:`_SUBROWS` sub-rows; every edge adds, per sub-row it crosses, the exact integral of its
+winding-number step to the pixels it passes, and a running sum along the row gives the winding number's
+coverage per pixel, folded by the fill rule (``evenodd`` or ``nonzero``). Where loops cross or overlap (three or
+more winding values in a pixel) the work is refined per sub-row cell. Work is done in bands with a bounded number
+of cells and edge pieces, so memory stays O(H·W + E) whatever the vertex count.
+
+Outline drawings (images of closed strokes) are filled by a 4-connected flood fill of the background from the
+image border; strokes are split along their centre line (:func:`_fill_outline`).
+
+The checks of sizes, loops and masks shared by the sketch modules live here too.
 """
 
 from __future__ import annotations
@@ -14,12 +20,13 @@ from typing import Literal, Sequence
 
 import numpy as np
 
-from .errors import SketchError
-from .limits import check_limit
-from .sketch_svg import FILL_RULES
+from ..errors import SketchError
+from ..limits import check_limit
 
-__all__ = ["FillRule", "rasterize_loops"]
+__all__ = ["FILL_RULES", "FillRule", "distinct_points", "rasterize_loops"]
 
+#: Fill rules of closed loops (SVG's names).
+FILL_RULES = ("evenodd", "nonzero")
 FillRule = Literal["evenodd", "nonzero"]
 
 _MAX_COORDINATE = 1e12  # loop coordinates beyond this many pixels are refused (no shape is that far out)
@@ -28,16 +35,7 @@ _BAND_CELLS = 1 << 20  # rasteriser cells per band of sub-rows (8 MiB of float64
 _BAND_PIECES = 1 << 16  # edge pieces per band of sub-rows and per vectorised batch
 
 
-def _check_size(width: int, height: int, path=None) -> tuple[int, int]:
-    """Width and height as ints, positive and within ``LIMITS`` (errors name ``path`` when given)."""
-    for name, value in (("width", width), ("height", height)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
-            raise SketchError(f"{name} must be a positive integer, got {value!r}", path=path)
-        check_limit(int(value), "max_image_side", f"sketch {name} in pixels", path=path)
-    check_limit(int(width) * int(height), "max_image_pixels", "sketch pixels (width x height)", path=path)
-    return int(width), int(height)
-
-
+# ================================================================================================ polygons
 def rasterize_loops(
     loops: Sequence[np.ndarray], width: int, height: int, *, fill_rule: FillRule = "evenodd"
 ) -> np.ndarray:
@@ -314,6 +312,77 @@ def _chunks(counts: np.ndarray, size: int):
         begin = end
 
 
+# ================================================================================================ outline drawings
+def _border_mask(shape: tuple[int, int]) -> np.ndarray:
+    mask = np.zeros(shape, dtype=bool)
+    mask[0, :] = mask[-1, :] = mask[:, 0] = mask[:, -1] = True
+    return mask
+
+
+def _run_labels(free: np.ndarray) -> tuple[np.ndarray, int]:
+    """Label the horizontal runs of ``free`` pixels (−1 elsewhere); returns labels [h, w] and the run count."""
+    starts = free.copy()
+    starts[:, 1:] &= ~free[:, :-1]
+    labels = np.cumsum(starts.ravel()).reshape(free.shape) - 1
+    return np.where(free, labels, -1), int(np.count_nonzero(starts))
+
+
+def _flood(free: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+    """Pixels of ``free`` 4-connected to ``seeds``, by alternating row-run and column-run spreading."""
+    rows, row_count = _run_labels(free)
+    cols_t, col_count = _run_labels(free.T)
+    cols = cols_t.T
+    reached = free & seeds
+    count, previous = int(np.count_nonzero(reached)), -1
+    while count != previous:
+        for labels, runs in ((rows, row_count), (cols, col_count)):
+            hit = np.bincount(labels[reached], minlength=runs) > 0
+            reached = free & hit[np.maximum(labels, 0)]
+        count, previous = int(np.count_nonzero(reached)), count
+    return reached
+
+
+def _steps_into(ink: np.ndarray, region: np.ndarray, max_steps: int | None = None) -> np.ndarray:
+    """4-neighbour step count from ``region`` through ``ink`` pixels (0 on the region, inf if unreachable)."""
+    steps = np.where(region, 0.0, np.inf)
+    frontier, step = region, 0
+    while frontier.any() and (max_steps is None or step < max_steps):
+        step += 1
+        grown = np.zeros_like(frontier)
+        grown[1:, :] |= frontier[:-1, :]
+        grown[:-1, :] |= frontier[1:, :]
+        grown[:, 1:] |= frontier[:, :-1]
+        grown[:, :-1] |= frontier[:, 1:]
+        frontier = grown & ink & np.isinf(steps)
+        steps[frontier] = step
+    return steps
+
+
+def _fill_outline(ink: np.ndarray, outside: np.ndarray, enclosed: np.ndarray) -> np.ndarray:
+    """Enclosed pixels inside, strokes split along their centre line: coverage ½ + (d_out − d_in)/2."""
+    d_out, d_in = _steps_into(ink, outside), _steps_into(ink, enclosed)
+    with np.errstate(invalid="ignore"):
+        split = np.clip(0.5 + 0.5 * (d_out - d_in), 0.0, 1.0)
+    return np.where(enclosed, 1.0, np.where(ink, np.nan_to_num(split, nan=0.0), 0.0))
+
+
+def _is_thin(ink: np.ndarray) -> bool:
+    """True when ≥ 90 % of the ink lies within 2 pixels of non-ink (strokes, not a filled shape)."""
+    depth = _steps_into(ink, ~ink, max_steps=3)
+    return bool(ink.any() and np.count_nonzero(ink & (depth > 2)) <= 0.1 * np.count_nonzero(ink))
+
+
+# ================================================================================================ checks
+def _check_size(width: int, height: int, path=None) -> tuple[int, int]:
+    """Width and height as ints, positive and within ``LIMITS`` (errors name ``path`` when given)."""
+    for name, value in (("width", width), ("height", height)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
+            raise SketchError(f"{name} must be a positive integer, got {value!r}", path=path)
+        check_limit(int(value), "max_image_side", f"sketch {name} in pixels", path=path)
+    check_limit(int(width) * int(height), "max_image_pixels", "sketch pixels (width x height)", path=path)
+    return int(width), int(height)
+
+
 def _check_loops(loops: Sequence[np.ndarray]) -> list[np.ndarray]:
     checked, total = [], 0
     for index, loop in enumerate(loops):
@@ -333,4 +402,22 @@ def _check_loops(loops: Sequence[np.ndarray]) -> list[np.ndarray]:
     return checked
 
 
-# ================================================================================================ contours
+def _check_mask(mask: np.ndarray, name: str) -> np.ndarray:
+    if not isinstance(mask, np.ndarray) and hasattr(mask, "numpy"):
+        mask = mask.numpy()
+    try:
+        values = np.asarray(mask, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise SketchError(f"{name} must be a numeric [H, W] array") from None
+    if values.ndim != 2:
+        raise SketchError(f"{name} must have shape [H, W], got {values.shape}")
+    if not np.all(np.isfinite(values)):
+        raise SketchError(f"{name} has non-finite values")
+    if values.size and (values.min() < -1e-6 or values.max() > 1.0 + 1e-6):
+        raise SketchError(f"{name} values must lie in [0, 1], got [{values.min():g}, {values.max():g}]")
+    return np.clip(values, 0.0, 1.0)
+
+
+def distinct_points(loop: np.ndarray) -> np.ndarray:
+    """Drop consecutive repeated points of a closed loop [M, 2], the repeated closing point included."""
+    return loop[np.any(loop != np.roll(loop, 1, axis=0), axis=1)] if len(loop) > 1 else loop

@@ -23,13 +23,11 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 
-from .errors import SketchError, WarpcageError
-from .limits import LIMITS, check_limit
+from ..errors import SketchError, WarpcageError
+from ..limits import LIMITS, check_limit
+from .fill import FILL_RULES, distinct_points
 
-__all__ = ["svg_shapes", "distinct_points", "FILL_RULES"]
-
-#: Fill rules of closed loops (SVG's names).
-FILL_RULES = ("evenodd", "nonzero")
+__all__ = ["svg_shapes"]
 
 _FLATTEN_TOLERANCE_PX = 0.02  # largest distance between a curve and its flattened polyline, pixels
 _MAX_CURVE_SEGMENTS = 4096
@@ -540,8 +538,3 @@ def _flatten_arc(p0, rx, ry, angle_deg, large, sweep, p1, tolerance: float, budg
     points = np.stack([rx * np.cos(theta), ry * np.sin(theta)], axis=1) @ rotation.T + centre
     points[-1] = p1
     return list(points)
-
-
-def distinct_points(loop: np.ndarray) -> np.ndarray:
-    """Drop consecutive repeated points of a closed loop [M, 2], the repeated closing point included."""
-    return loop[np.any(loop != np.roll(loop, 1, axis=0), axis=1)] if len(loop) > 1 else loop
