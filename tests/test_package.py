@@ -32,7 +32,8 @@ def test_public_names_are_documented_and_typed(module, name):
         else [
             member
             for attr, member in vars(obj).items()
-            if inspect.isfunction(member) and (not attr.startswith("_") or attr == "__init__")
+            if inspect.isfunction(member)
+            and (not attr.startswith("_") or (attr == "__init__" and member.__name__ == "__init__"))  # not Protocol's
         ]
     )
     for function in functions:

@@ -28,6 +28,7 @@ from .cage_control import CageControl, ControlMode, count_flipped_faces
 from .camera import Camera
 from .deformation import NEEDLE_GROWTH, check_max_anisotropy, needle_mask, tangle_summary
 from .errors import SketchError, WarpcageError, WarpcageWarning
+from .geometry import bbox_diagonal
 from .kernels import adam as adam_kernels
 from .kernels import losses as loss_kernels
 from .kernels import njf as njf_kernels
@@ -264,7 +265,7 @@ class Deformer:
 
         # dnjf/njf fix each component's centroid (the Poisson gauge); a global translation restores that freedom.
         self.translation = wp.zeros(1, dtype=wp.vec3, device=self.device, requires_grad=True)
-        diagonal = float(np.linalg.norm(np.ptp(rig.rest_vertices, axis=0)))
+        diagonal = bbox_diagonal(rig.rest_vertices)
         self.optimizer = Adam(list(self.cage_control.parameters), lr=lr * (diagonal if control == "vertices" else 1.0))
         self.translation_optimizer = Adam([self.translation], lr=lr * diagonal) if control != "vertices" else None
 
