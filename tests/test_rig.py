@@ -11,7 +11,7 @@ import trimesh
 import warp as wp
 
 import warpcage.coordinates as coordinates_module
-from warpcage import CageError, Camera, Deformer, OutputError
+from warpcage import CageError, Camera, Deformer, OutputError, WarpcageError, WarpcageWarning
 from warpcage.animation import Animation, Keyframe
 from warpcage.cage import Cage
 from warpcage.mesh_splats import splats_from_mesh
@@ -184,3 +184,34 @@ def test_cuda_graph_step_matches_eager_launches(scene):
     assert graph.metrics["cuda_graph"] and not eager.metrics["cuda_graph"]
     np.testing.assert_allclose(graph.loss_history, eager.loss_history, rtol=1e-4)
     np.testing.assert_allclose(graph.cage_vertices, eager.cage_vertices, atol=1e-5)
+
+
+def test_a_failed_automatic_graph_capture_falls_back_to_launches(scene, monkeypatch):
+    """If capturing the step fails (an old driver, a term that syncs), the automatic choice warns once and the
+    run goes on launch by launch with the same result; an explicit ``cuda_graph=True`` raises instead."""
+    splats, cage, camera = scene
+    rig = CageRig(splats, cage, device="cpu")
+    target = render(deform(splats, cage, cage.vertices * [1.2, 1.0, 1.0])[0], camera).alpha
+    expected = Deformer(rig, camera, target).run(5, progress=False)
+
+    class FailingCapture:
+        def __init__(self, *args, **kwargs):
+            pass
+
+        def __enter__(self):
+            raise RuntimeError("capture not supported here")
+
+        def __exit__(self, *exc):
+            return False
+
+    monkeypatch.setattr(wp, "ScopedCapture", FailingCapture)
+    deformer = Deformer(rig, camera, target)
+    deformer.cuda_graph = True  # as chosen automatically on a CUDA device
+    with pytest.warns(WarpcageWarning, match="CUDA graph capture failed"):
+        result = deformer.run(5, progress=False)
+    assert not deformer.cuda_graph and result.metrics["cuda_graph"] is False
+    np.testing.assert_array_equal(result.loss_history, expected.loss_history)
+    forced = Deformer(rig, camera, target)
+    forced.cuda_graph, forced._graph_chosen_automatically = True, False  # as with cuda_graph=True on CUDA
+    with pytest.raises(WarpcageError, match="CUDA graph"):
+        forced.step()

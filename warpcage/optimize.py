@@ -295,6 +295,7 @@ class Deformer:
         if cuda_graph and not wants_graph:
             raise WarpcageError("cuda_graph=True needs a CUDA device with a memory pool and capturable loss terms only")
         self.cuda_graph = wants_graph if cuda_graph is None else bool(cuda_graph)
+        self._graph_chosen_automatically = cuda_graph is None
         self._graph: Any = None
 
     # ------------------------------------------------------------------------------------------ pieces
@@ -420,8 +421,19 @@ class Deformer:
             self._record_step()
             return
         if self._graph is None:
-            with wp.ScopedCapture(device=self.device) as capture:
+            try:
+                with wp.ScopedCapture(device=self.device) as capture:
+                    self._record_step()
+            except Exception as exc:  # noqa: BLE001 - any capture failure: fall back to plain launches
+                if not self._graph_chosen_automatically:
+                    raise WarpcageError(f"capturing the iteration as a CUDA graph failed: {exc}") from exc
+                warnings.warn(
+                    WarpcageWarning(f"CUDA graph capture failed ({exc}); iterating launch by launch instead"),
+                    stacklevel=2,
+                )
+                self.cuda_graph = False
                 self._record_step()
+                return
             self._graph = capture.graph
         wp.capture_launch(self._graph)
 
