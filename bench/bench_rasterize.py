@@ -1,7 +1,8 @@
 """Benchmark of the differentiable splat rasterizer (forward, forward+backward), optionally against gsplat.
 
 Scenes are random splats in the cube [-1, 1]³ seen from 3 units away with a 50° vertical FOV (so the cube fills
-the image): linear scales log-uniform in [0.004, 0.02], random unit quaternions, opacities sigmoid(U(-2, 2)),
+the image): linear scales log-uniform in [σ/5, σ] (σ = 0.02, and 0.05 for the dense 1M-splat case), random unit
+quaternions, opacities sigmoid(U(-2, 2)),
 degree-3 SH with DC ~ N(0, 0.5) and higher bands ~ N(0, 0.1). Times are medians between device
 synchronisations of a reused ``Rasterizer`` (the optimisation-loop path, one int32 read back per call); the
 first call (module load / compile) is reported apart. Forward+backward = tape forward + ``tape.backward`` with
@@ -29,21 +30,34 @@ wp.config.quiet = True
 from common import report, time_call  # noqa: E402
 
 from warpcage.camera import Camera  # noqa: E402
-from warpcage.rendering import Rasterizer  # noqa: E402
+from warpcage.rendering import Rasterizer, rasterize  # noqa: E402
 from warpcage.rotation import quat_wxyz_to_matrix  # noqa: E402
 
-#: (splat count, width, height) → repeats of the warm timings.
-CPU_CASES = {(20_000, 256, 256): 3, (20_000, 512, 512): 3, (100_000, 256, 256): 2, (100_000, 512, 512): 2}
-GPU_CASES = {(100_000, 512, 512): 50, (268_000, 512, 512): 50, (268_000, 1024, 1024): 30, (1_000_000, 1920, 1080): 20}
+#: (splat count, width, height, largest linear scale) → repeats of the warm timings. The last GPU case is the dense
+#: one: 2.5× larger splats, tens of millions of (tile, splat) pairs.
+CPU_CASES = {
+    (20_000, 256, 256, 0.02): 3,
+    (20_000, 512, 512, 0.02): 3,
+    (100_000, 256, 256, 0.02): 2,
+    (100_000, 512, 512, 0.02): 2,
+}
+GPU_CASES = {
+    (100_000, 512, 512, 0.02): 50,
+    (268_000, 512, 512, 0.02): 50,
+    (268_000, 1024, 1024, 0.02): 30,
+    (1_000_000, 1920, 1080, 0.02): 20,
+    (1_000_000, 1920, 1080, 0.05): 10,
+}
 SH_DEGREE = 3
 
 
-def random_scene(n: int, seed: int = 0) -> dict:
-    """Host float32 arrays of a random splat scene in [-1, 1]³ (see the module docstring)."""
+def random_scene(n: int, seed: int = 0, largest_scale: float = 0.02) -> dict:
+    """Host float32 arrays of a random splat scene in [-1, 1]³ (see the module docstring; linear scales
+    log-uniform in [largest_scale / 5, largest_scale])."""
     rng = np.random.default_rng(seed)
     quats = rng.normal(size=(n, 4))
     quats /= np.linalg.norm(quats, axis=1, keepdims=True)
-    scales = np.exp(rng.uniform(np.log(0.004), np.log(0.02), (n, 3)))
+    scales = np.exp(rng.uniform(np.log(largest_scale / 5.0), np.log(largest_scale), (n, 3)))
     rot = quat_wxyz_to_matrix(quats)
     covs = np.einsum("nij,nj,nkj->nik", rot, scales**2, rot)
     sh = rng.normal(size=(n, (SH_DEGREE + 1) ** 2, 3)) * 0.1
@@ -85,6 +99,9 @@ class WarpCase:
     def forward(self):
         return self.plan(*self.inputs, self.cam, sh_degree=SH_DEGREE)
 
+    def one_shot_forward(self):
+        return rasterize(*self.inputs, self.cam, sh_degree=SH_DEGREE)
+
     def forward_backward(self) -> None:
         tape = wp.Tape()
         with tape:
@@ -111,7 +128,9 @@ def graph_time(case: WarpCase, device: str, repeats: int) -> str:
     return f"{time_call(lambda: wp.capture_launch(capture.graph), device, repeats=repeats):.3f}"
 
 
-def gsplat_times(scene: dict, cam: Camera, warp_rgb: np.ndarray, repeats: int, mode: str) -> tuple[float, float, float]:
+def gsplat_times(
+    scene: dict, cam: Camera, warp_rgb: np.ndarray, repeats: int, mode: str, packed: bool
+) -> tuple[float, float, float]:
     """(forward ms, forward+backward ms, max |rgb_gsplat − rgb_warp|) for gsplat on the same scene."""
     import gsplat
     import torch
@@ -138,6 +157,7 @@ def gsplat_times(scene: dict, cam: Camera, warp_rgb: np.ndarray, repeats: int, m
             cam.height,
             sh_degree=SH_DEGREE,
             render_mode=mode,
+            packed=packed,
         )
 
     def forward_backward():
@@ -178,12 +198,18 @@ def main(argv=None) -> int:
     cases = GPU_CASES if is_cuda else CPU_CASES
     if args.cases:
         default_repeats = 20 if is_cuda else 2
-        cases = {tuple(int(v) for v in item.split("x")): default_repeats for item in args.cases.split(",")}
+        cases = {}
+        for item in args.cases.split(","):
+            n, w, h, *scale = item.split("x")
+            cases[(int(n), int(w), int(h), float(scale[0]) if scale else 0.02)] = default_repeats
 
     rows = []
-    for (n, width, height), repeats in cases.items():
-        scene = random_scene(n)
+    for (n, width, height, largest_scale), repeats in cases.items():
+        scene = random_scene(n, largest_scale=largest_scale)
         cam = scene_camera(width, height)
+        if is_cuda:
+            wp.synchronize_device(device)
+            base_mem = wp.get_mempool_used_mem_current(device)
         case = WarpCase(scene, cam, device)
         wp.synchronize_device(device)
         start = time.perf_counter()
@@ -196,24 +222,63 @@ def main(argv=None) -> int:
         cold_ms += (time.perf_counter() - start) * 1e3
         fwd = time_call(case.forward, device, warmup=1, repeats=repeats)
         fwd_bwd = time_call(case.forward_backward, device, warmup=1, repeats=repeats)
+        one_shot = time_call(case.one_shot_forward, device, warmup=1, repeats=repeats)
         out = case.forward()
         pairs = out.num_intersections
         warp_rgb = out.numpy().rgb
+        peak = f"{(wp.get_mempool_used_mem_high(device) - base_mem) / 2**20:.0f}" if is_cuda else "n/a"
         graph = graph_time(WarpCase(scene, cam, device, sync_free=True), device, repeats)
-        row = [f"{n:,}", f"{width}×{height}", f"{pairs:,}", f"{cold_ms:.0f}", fwd, fwd_bwd, graph]
+        row = [
+            f"{n:,}",
+            f"{width}×{height}",
+            f"{largest_scale:g}",
+            f"{pairs:,}",
+            f"{cold_ms:.0f}",
+            fwd,
+            fwd_bwd,
+            graph,
+            one_shot,
+            peak,
+        ]
         if args.gsplat:
-            g_fwd, g_fwd_bwd, diff = gsplat_times(scene, cam, warp_rgb, repeats, args.gsplat_mode)
-            row += [g_fwd, g_fwd_bwd, f"{fwd_bwd / g_fwd_bwd:.2f}", f"{diff:.1e}"]
+            best = None
+            for packed in (True, False):
+                g_fwd, g_fwd_bwd, diff = gsplat_times(scene, cam, warp_rgb, repeats, args.gsplat_mode, packed)
+                row += [g_fwd, g_fwd_bwd]
+                if best is None or g_fwd_bwd < best[1]:
+                    best = (g_fwd, g_fwd_bwd, diff)
+            assert best is not None
+            row += [f"{fwd / best[0]:.2f}", f"{fwd_bwd / best[1]:.2f}", f"{best[2]:.1e}"]
         rows.append(row)
         print(" | ".join(str(v) for v in row), flush=True)
         if args.breakdown and is_cuda:
             wp.timing_begin(cuda_filter=wp.TIMING_ALL)
             case.forward_backward()
             wp.timing_print(wp.timing_end())
+        del case, out
 
-    columns = ["N", "image", "pairs", "first call ms", "fwd ms", "fwd+bwd ms", "graph fwd+bwd ms"]
+    columns = [
+        "N",
+        "image",
+        "largest σ",
+        "pairs",
+        "first call ms",
+        "fwd ms",
+        "fwd+bwd ms",
+        "graph fwd+bwd ms",
+        "one-shot rasterize() fwd ms",
+        "peak MiB",
+    ]
     if args.gsplat:
-        columns += ["gsplat fwd ms", "gsplat fwd+bwd ms", "fwd+bwd / gsplat", "max |Δrgb|"]
+        columns += [
+            "gsplat packed fwd ms",
+            "gsplat packed fwd+bwd ms",
+            "gsplat unpacked fwd ms",
+            "gsplat unpacked fwd+bwd ms",
+            "fwd / gsplat best",
+            "fwd+bwd / gsplat best",
+            "max |Δrgb|",
+        ]
     report(
         "Rasterizer (bench_rasterize.py)",
         columns,
@@ -221,7 +286,10 @@ def main(argv=None) -> int:
         device,
         notes="Random splats in [-1,1]³, SH degree 3, camera 3 units away, 50° FOV. 'first call' = first "
         "forward + first forward+backward (includes module load/compile). fwd/fwd+bwd: reused "
-        "Rasterizer, one int32 readback per call. 'graph' = sync-free Rasterizer, CUDA-graph replay.",
+        "Rasterizer, one int32 readback per call. 'graph' = sync-free Rasterizer, CUDA-graph replay. "
+        "'one-shot' = warpcage.rasterize() per call. 'peak MiB' = Warp mempool high-water mark above the "
+        "scene's own arrays (CUDA). gsplat 1.5.3 runs in the same process with packed=True and packed=False at "
+        "the same SH degree; the ratios are against the faster of the two (by fwd+bwd).",
         append=not args.no_record,
     )
     return 0

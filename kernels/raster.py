@@ -28,6 +28,8 @@ PIXELS_PER_TILE = wp.constant(TILE_SIZE * TILE_SIZE)
 TRANSMITTANCE_MIN = wp.constant(1.0e-4)
 #: Largest α of one splat.
 ALPHA_MAX = wp.constant(0.999)
+#: ln(1/255): below this exponent α = o·exp(exponent) < 1/255 for every opacity o <= 1, so exp is skipped.
+LOG_ALPHA_MIN = wp.constant(-5.541263545158426)
 
 
 @wp.struct
@@ -80,37 +82,58 @@ def tile_pixel(tid: int, tiles_x: int) -> wp.vec3i:
     return wp.vec3i(tile, px, py)
 
 
-@wp.func
-def intersection_key(tile: int, depth: float) -> wp.int64:
-    """Sort key of a (tile, splat) pair: tile index in the high 32 bits, the float bits of depth (> 0) low."""
-    return (wp.int64(tile) << wp.int64(32)) | wp.int64(float_bits(depth))
-
-
-@wp.func
-def key_tile(key: wp.int64) -> int:
-    """Tile index stored in the high 32 bits of a sort key."""
-    return int(key >> wp.int64(32))
-
-
 # ---------------------------------------------------------------- binning
+# Pairs are ordered by (tile, depth) in two stable radix sorts: the splats by depth (N keys of 32 bits), then
+# the pairs, emitted in that depth order, by tile index alone (a few bits each), which keeps the depth order
+# inside every tile. Ties in depth keep the splats' index order.
+@wp.kernel(enable_backward=False)
+def depth_sort_keys_kernel(
+    depths: wp.array(dtype=float),
+    tile_counts: wp.array(dtype=int),
+    keys: wp.array(dtype=int),
+    order: wp.array(dtype=int),
+):
+    """keys[i] = the float bits of splat i's depth (> 0, so they sort like the depths; culled splats last),
+    order[i] = i."""
+    i = wp.tid()
+    key = int(0x7F800000)  # +inf
+    if tile_counts[i] > 0:
+        key = float_bits(depths[i])
+    keys[i] = key
+    order[i] = i
+
+
+@wp.kernel(enable_backward=False)
+def gather_tile_counts_kernel(
+    order: wp.array(dtype=int),
+    tile_counts: wp.array(dtype=int),
+    ordered_counts: wp.array(dtype=int),
+):
+    """ordered_counts[k] = tile count of the k-th nearest splat."""
+    k = wp.tid()
+    ordered_counts[k] = tile_counts[order[k]]
+
+
 @wp.kernel(enable_backward=False)
 def emit_tile_keys_kernel(
+    order: wp.array(dtype=int),
     tile_rects: wp.array(dtype=wp.vec4i),
-    tile_ends: wp.array(dtype=int),
-    depths: wp.array(dtype=float),
+    ordered_ends: wp.array(dtype=int),
     tiles_x: int,
     capacity: int,
-    keys: wp.array(dtype=wp.int64),
+    keys: wp.array(dtype=int),
     splat_ids: wp.array(dtype=int),
     overflow: wp.array(dtype=int),
 ):
-    """Write one (key, splat id) pair per tile touched by splat ``i`` at [tile_ends[i−1], tile_ends[i]).
+    """For the k-th nearest splat i = order[k], write one (tile index, i) pair per tile it touches at
+    [ordered_ends[k−1], ordered_ends[k]).
 
-    ``tile_ends`` is the inclusive prefix sum of the tile counts. Pairs past ``capacity`` are dropped and
-    ``overflow[0]`` is set to 1.
+    ``ordered_ends`` is the inclusive prefix sum of the tile counts in depth order. Pairs past ``capacity``
+    are dropped and ``overflow[0]`` is set to 1.
     """
-    i = wp.tid()
-    end = tile_ends[i]
+    k = wp.tid()
+    i = order[k]
+    end = ordered_ends[k]
     rect = tile_rects[i]
     count = (rect[2] - rect[0]) * (rect[3] - rect[1])
     if count <= 0:
@@ -118,42 +141,41 @@ def emit_tile_keys_kernel(
     if end > capacity:
         overflow[0] = 1
     slot = end - count
-    depth = depths[i]
     for ty in range(rect[1], rect[3]):
         for tx in range(rect[0], rect[2]):
             if slot < capacity:
-                keys[slot] = intersection_key(ty * tiles_x + tx, depth)
+                keys[slot] = ty * tiles_x + tx
                 splat_ids[slot] = i
             slot += 1
 
 
 @wp.kernel(enable_backward=False)
 def find_tile_ranges_kernel(
-    keys: wp.array(dtype=wp.int64),
+    keys: wp.array(dtype=int),
     count: int,
     num_tiles: int,
     tile_starts: wp.array(dtype=int),
     tile_ends: wp.array(dtype=int),
 ):
-    """For sorted keys[0:count], record where each tile's run starts and ends (half-open). Keys whose tile
-    index is >= ``num_tiles`` (padding) are ignored; tiles with no pairs keep the zeros they had."""
+    """For the tile indices keys[0:count], sorted, record where each tile's run starts and ends (half-open).
+    Keys >= ``num_tiles`` (padding) are ignored; tiles with no pairs keep the zeros they had."""
     j = wp.tid()
-    tile = key_tile(keys[j])
+    tile = keys[j]
     if tile >= num_tiles:
         return
     if j == 0:
         tile_starts[tile] = j
-    elif key_tile(keys[j - 1]) != tile:
+    elif keys[j - 1] != tile:
         tile_starts[tile] = j
     if j == count - 1:
         tile_ends[tile] = j + 1
-    elif key_tile(keys[j + 1]) != tile:
+    elif keys[j + 1] != tile:
         tile_ends[tile] = j + 1
 
 
 @wp.kernel(enable_backward=False)
 def gather_sorted_splats_kernel(
-    keys: wp.array(dtype=wp.int64),
+    keys: wp.array(dtype=int),
     splat_ids: wp.array(dtype=int),
     num_tiles: int,
     means2d: wp.array(dtype=wp.vec2),
@@ -165,7 +187,7 @@ def gather_sorted_splats_kernel(
 ):
     """sorted_splats[j] = the projected splat of sorted pair j, so compositing reads records contiguously."""
     j = wp.tid()
-    if key_tile(keys[j]) >= num_tiles:
+    if keys[j] >= num_tiles:
         return
     i = splat_ids[j]
     s = Splat2D()
@@ -187,6 +209,7 @@ def composite_tiles_forward_kernel(
     width: int,
     height: int,
     tiles_x: int,
+    with_color: int,
     rgb: wp.array2d(dtype=wp.vec3),
     alpha: wp.array2d(dtype=float),
     depth: wp.array2d(dtype=float),
@@ -194,7 +217,8 @@ def composite_tiles_forward_kernel(
     contributor_end: wp.array2d(dtype=int),
 ):
     """Composite one pixel front to back. Besides the images, stores T_final and ``contributor_end`` (one
-    past the sorted index of the last splat composited) for the backward pass."""
+    past the sorted index of the last splat composited) for the backward pass. With ``with_color`` = 0 only
+    coverage is composited: ``rgb`` and ``depth`` are neither read nor written (the colours need not exist)."""
     where = tile_pixel(wp.tid(), tiles_x)
     tile = where[0]
     px = where[1]
@@ -210,20 +234,24 @@ def composite_tiles_forward_kernel(
     for j in range(start, tile_ends[tile]):
         s = sorted_splats[j]
         power = gaussian_exponent(s.conic, s.mean - pixel)
+        if power > 0.0 or power < LOG_ALPHA_MIN:
+            continue
         a = wp.min(ALPHA_MAX, s.opacity * wp.exp(power))
-        if power > 0.0 or a < ALPHA_MIN:
+        if a < ALPHA_MIN:
             continue
         next_transmittance = transmittance * (1.0 - a)
         if next_transmittance < TRANSMITTANCE_MIN:
             break
-        weight = a * transmittance
-        color += weight * s.color
-        z += weight * s.depth
+        if with_color != 0:
+            weight = a * transmittance
+            color += weight * s.color
+            z += weight * s.depth
         transmittance = next_transmittance
         end_used = j + 1
-    rgb[py, px] = color + transmittance * background
+    if with_color != 0:
+        rgb[py, px] = color + transmittance * background
+        depth[py, px] = z
     alpha[py, px] = 1.0 - transmittance
-    depth[py, px] = z
     final_transmittance[py, px] = transmittance
     contributor_end[py, px] = end_used
 
@@ -237,6 +265,7 @@ def composite_tiles_backward_kernel(
     width: int,
     height: int,
     tiles_x: int,
+    with_color: int,
     final_transmittance: wp.array2d(dtype=float),
     contributor_end: wp.array2d(dtype=int),
     adj_rgb: wp.array2d(dtype=wp.vec3),
@@ -252,7 +281,8 @@ def composite_tiles_backward_kernel(
 
     With S_i the colour composited behind splat i (including T_final·background),
     ∂rgb/∂α_i = c_i T_i − S_i / (1 − α_i), ∂alpha/∂α_i = T_final / (1 − α_i), ∂depth/∂α_i likewise with z and
-    no background; ∂α/∂o = G and ∂α/∂(exponent) = α unless α was clamped at 0.999.
+    no background; ∂α/∂o = G and ∂α/∂(exponent) = α unless α was clamped at 0.999. With ``with_color`` = 0
+    (an alpha-only render) ``adj_rgb`` and ``adj_depth`` are not read and no colour or depth gradient is added.
     Every lane of a warp runs the same iterations (no early exit) because of the warp reductions.
     """
     where = tile_pixel(wp.tid(), tiles_x)
@@ -271,9 +301,10 @@ def composite_tiles_backward_kernel(
     if inside:
         end_used = contributor_end[py, px]
         t_final = final_transmittance[py, px]
-        g_rgb = adj_rgb[py, px]
         g_alpha = adj_alpha[py, px]
-        g_depth = adj_depth[py, px]
+        if with_color != 0:
+            g_rgb = adj_rgb[py, px]
+            g_depth = adj_depth[py, px]
 
     lane = lane_index()
     transmittance = t_final
@@ -284,7 +315,9 @@ def composite_tiles_backward_kernel(
         s = sorted_splats[j]
         offset = s.mean - pixel
         power = gaussian_exponent(s.conic, offset)
-        gauss = wp.exp(power)
+        gauss = float(0.0)
+        if power >= LOG_ALPHA_MIN:
+            gauss = wp.exp(power)
         a = wp.min(ALPHA_MAX, s.opacity * gauss)
         valid = inside and j < end_used and power <= 0.0 and a >= ALPHA_MIN
 
@@ -321,13 +354,15 @@ def composite_tiles_backward_kernel(
             v_mean = wp.vec2(warp_sum(v_mean[0]), warp_sum(v_mean[1]))
             v_conic = wp.vec3(warp_sum(v_conic[0]), warp_sum(v_conic[1]), warp_sum(v_conic[2]))
             v_opacity = warp_sum(v_opacity)
-            v_color = wp.vec3(warp_sum(v_color[0]), warp_sum(v_color[1]), warp_sum(v_color[2]))
-            v_depth = warp_sum(v_depth)
+            if with_color != 0:
+                v_color = wp.vec3(warp_sum(v_color[0]), warp_sum(v_color[1]), warp_sum(v_color[2]))
+                v_depth = warp_sum(v_depth)
             if lane == 0:
                 i = splat_ids[j]
                 wp.atomic_add(adj_means2d, i, v_mean)
                 wp.atomic_add(adj_conics, i, v_conic)
                 wp.atomic_add(adj_opacities, i, v_opacity)
-                wp.atomic_add(adj_colors, i, v_color)
-                wp.atomic_add(adj_depths, i, v_depth)
+                if with_color != 0:
+                    wp.atomic_add(adj_colors, i, v_color)
+                    wp.atomic_add(adj_depths, i, v_depth)
         j -= 1

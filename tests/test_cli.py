@@ -330,3 +330,32 @@ def test_warp_stays_quiet_and_warnings_are_one_line_each(workdir, tmp_path):
         timeout=600,
     )
     assert "Warp " in debug.stdout + debug.stderr  # --debug shows Warp's banner
+
+
+def test_deform_says_when_it_recomputes_and_when_it_uses_a_proxy(workdir, tmp_path):
+    """A budget the dense tables exceed gives one ``note`` line; ``--proxy on`` one line naming the proxy."""
+    from warpcage import splats_from_mesh, write_ply
+
+    v, f, c = demo_mesh()
+    write_ply(splats_from_mesh(v, f, n=9000, colors=c, seed=3), tmp_path / "big.ply")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONWARNINGS"}
+    env["WARP_QUIET"] = "1"
+    args = ["--camera", str(workdir / "cam.json"), "--sketch", str(workdir / "sil.svg"), "--iterations", "2"]
+    proc = subprocess.run(
+        [sys.executable, "-m", "warpcage", "deform", str(tmp_path / "big.ply"), *args, "--out", str(tmp_path / "a")]
+        + ["--memory-budget", "0.000001", "--proxy", "on", "--faces", "300", "--quiet"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr
+    notes = [line for line in proc.stderr.splitlines() if line.startswith("warpcage: note: ")]
+    assert len(notes) == 1 and "recomputed every step" in notes[0] and "--memory-budget" in notes[0], proc.stderr
+    assert "proxy: " in proc.stdout and "of 9,000 splats" in proc.stdout, proc.stdout
+    metrics = json.loads((tmp_path / "a" / "metrics.json").read_text())
+    assert metrics["coordinates"] == "recompute" and 0 < metrics["proxy_splats"] <= 4500
+    assert metrics["n_gaussians_deformed"] == 9000
+    off = run_cli("deform", str(workdir / "scene.ply"), *args, "--out", str(tmp_path / "b"), "--proxy", "off")
+    assert "proxy: " not in off.stdout
+    assert json.loads((tmp_path / "b" / "metrics.json").read_text())["proxy_splats"] == 0

@@ -3,6 +3,8 @@ finite-difference gradients, dense == recompute, Tape adjoints, outside policies
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import warp as wp
@@ -21,8 +23,15 @@ from ref_cage import (
     winding_numbers_ref,
 )
 
-from warpcage.coordinates import CageMap, cage_coordinates, classify_points, dense_coordinate_bytes
-from warpcage.errors import CageError, SplatDataError
+from warpcage.coordinates import (
+    CageMap,
+    available_memory_bytes,
+    cage_coordinates,
+    classify_points,
+    default_memory_budget_bytes,
+    dense_coordinate_bytes,
+)
+from warpcage.errors import CageError, SplatDataError, WarpcageNotice
 
 
 def _face_normals(cage: SimpleCage) -> np.ndarray:
@@ -401,11 +410,24 @@ def test_auto_mode_follows_memory_budget(rng):
     x = interior_points("sphere", 10, rng)
     need = dense_coordinate_bytes(10, 42, 80, "green")
     assert need == 10 * (42 + 80) * 16 and dense_coordinate_bytes(10, 42, 80, "mvc") == 10 * 42 * 16
-    assert CageMap(x, cage, memory_budget_bytes=need, device="cpu").coordinates == "dense"
-    cage_map = CageMap(x, cage, memory_budget_bytes=need - 1, device="cpu")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no notice when the tables fit
+        assert CageMap(x, cage, memory_budget_bytes=need, device="cpu").coordinates == "dense"
+    with pytest.warns(WarpcageNotice, match=r"recomputed every step.*budget") as notices:
+        cage_map = CageMap(x, cage, memory_budget_bytes=need - 1, device="cpu")
+    assert len(notices) == 1
     assert cage_map.coordinates == "recompute" and cage_map.tables is None
-    dense = CageMap(x, cage, coordinates="dense", device="cpu")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # an explicit choice says nothing
+        dense = CageMap(x, cage, coordinates="dense", device="cpu")
+        CageMap(x, cage, coordinates="recompute", device="cpu")
     assert dense.tables.nbytes == need
+
+
+def test_default_budget_is_half_the_available_memory():
+    available = available_memory_bytes("cpu")
+    assert 0 < available < 2**50
+    assert default_memory_budget_bytes("cpu") == pytest.approx(available / 2, rel=0.05)
 
 
 @pytest.mark.parametrize("kind", ["green", "mvc"])

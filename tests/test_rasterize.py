@@ -617,6 +617,79 @@ def test_reusing_a_rasterizer_before_backward_raises(device):
         tape.backward(grads={out.rgb: wp.ones((16, 16), dtype=wp.vec3, device=device)})
 
 
+def test_alpha_only_render_has_the_same_coverage_and_coverage_gradients(device):
+    rng = np.random.default_rng(21)
+    host = host_inputs(random_splats(rng, 80))
+    cam = camera(40, 32)
+    results = []
+    for alpha_only in (False, True):
+        arrays = device_inputs(host, device, requires_grad=True)
+        tape = wp.Tape()
+        with tape:
+            out = rasterize(*arrays, cam, sh_degree=3, background=BACKGROUND, alpha_only=alpha_only)
+        weights = np.linspace(0.5, 1.5, 32 * 40, dtype=np.float32).reshape(32, 40)
+        tape.backward(grads={out.alpha: wp.array(weights, dtype=float, device=device)})
+        results.append((out.alpha.numpy().copy(), [a.grad.numpy().copy() for a in arrays[:3]], out))
+    (alpha, grads, full), (alpha_a, grads_a, coverage) = results
+    np.testing.assert_array_equal(alpha_a, alpha)
+    for g, g_a in zip(grads, grads_a):
+        assert np.abs(g).max() > 0.0
+        np.testing.assert_allclose(g_a, g, rtol=1e-6, atol=1e-7 * np.abs(g).max())
+    assert full.rgb is not None and coverage.rgb is None and coverage.depth is None
+    with pytest.raises(WarpcageError, match="alpha_only"):
+        coverage.numpy()
+
+
+def test_blending_weights_add_up_to_the_coverage(device):
+    """Σ_i Σ_p α_i T_i = Σ_p (1 − T_final): the weights of all splats make exactly the rendered alpha."""
+    rng = np.random.default_rng(22)
+    host = host_inputs(random_splats(rng, 120))
+    plan = Rasterizer()
+    out = plan(*device_inputs(host, device), camera(40, 32), sh_degree=3)
+    weights = plan.blending_weights().numpy()
+    assert weights.shape == (120,) and weights.min() >= 0.0
+    assert weights.sum() == pytest.approx(float(out.alpha.numpy().astype(np.float64).sum()), rel=1e-4)
+    culled = out.tile_counts.numpy() == 0
+    assert np.all(weights[culled] == 0.0)
+    plan(*device_inputs(host, device), camera(40, 32), sh_degree=3, alpha_only=True)
+    with pytest.raises(WarpcageError, match="blending_weights"):
+        plan.blending_weights()
+
+
+def test_one_shot_rasterize_reuses_buffers_only_when_free(device):
+    from warpcage import rendering
+
+    rendering.clear_rasterize_cache()
+    rng = np.random.default_rng(23)
+    host = host_inputs(random_splats(rng, 40))
+    cam_a, cam_b = camera(40, 32), camera(40, 32, eye=(1.0, 0.0, -4.0))
+    arrays = device_inputs(host, device)
+    first = rasterize(*arrays, cam_a, sh_degree=3)
+    kept = first.alpha.numpy().copy()
+    second = rasterize(*arrays, cam_b, sh_degree=3)  # the first result is alive: other buffers
+    np.testing.assert_array_equal(first.alpha.numpy(), kept)
+    assert not np.array_equal(second.alpha.numpy(), kept)
+    key = (str(wp.get_device(device)), 40, 32)
+    assert len(rendering._rasterize_cache[key]) == 2
+    del first, second
+    for _ in range(3):
+        np.testing.assert_array_equal(rasterize(*arrays, cam_a, sh_degree=3).alpha.numpy(), kept)
+    assert len(rendering._rasterize_cache[key]) == 2  # freed buffers are reused, none added
+    rendering.clear_rasterize_cache()
+    assert not rendering._rasterize_cache
+
+
+def test_host_images_do_not_change_when_the_rasterizer_renders_again(device):
+    rng = np.random.default_rng(24)
+    arrays = device_inputs(host_inputs(random_splats(rng, 30)), device)
+    plan = Rasterizer()
+    image = plan(*arrays, camera(16, 16), sh_degree=3).numpy()
+    kept = image.alpha.copy(), image.rgb.copy()
+    plan(*arrays, camera(16, 16, eye=(1.0, 0.0, -4.0)), sh_degree=3)
+    np.testing.assert_array_equal(image.alpha, kept[0])
+    np.testing.assert_array_equal(image.rgb, kept[1])
+
+
 # ---------------------------------------------------------------- validation and host helpers
 def test_bad_inputs_raise_clear_errors():
     host = host_inputs(random_splats(np.random.default_rng(13), 4, degree=1))

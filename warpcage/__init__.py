@@ -48,6 +48,7 @@ from .errors import (
     SketchError,
     SplatDataError,
     WarpcageError,
+    WarpcageNotice,
     WarpcageWarning,
 )
 from .images import write_png
@@ -96,6 +97,7 @@ __all__ = [
     "DeviceSplats",
     "SplatDataError",
     "WarpcageError",
+    "WarpcageNotice",
     "WarpcageWarning",
     "build_cage",
     "cage_coordinates",

@@ -245,6 +245,7 @@ class Animation:
         control: ControlMode = "dnjf",
         iterations: int = 2000,
         weights: LossWeights = LossWeights(),  # noqa: B008 - a frozen dataclass
+        proxy: bool | None = None,
         progress: bool = True,
     ) -> "Animation":
         """Optimise every keyframe on one rig and return the animation of their cages.
@@ -257,6 +258,8 @@ class Animation:
             control: Cage parametrisation of the optimisation (``"dnjf"``, ``"njf"``, ``"vertices"``).
             iterations: Most Adam iterations per key.
             weights: Loss weights.
+            proxy: Iterate each key on a silhouette proxy of its view (see :class:`~warpcage.optimize.Deformer`;
+                None: on the CPU).
             progress: Print progress lines.
         """
         animation = cls(rig)
@@ -264,7 +267,7 @@ class Animation:
             animation.add_key(rest_frame)
         previous = None
         for key in sorted(keyframes, key=lambda k: k.frame):
-            deformer = Deformer(rig, key.camera, key.target, control=control, weights=weights)
+            deformer = Deformer(rig, key.camera, key.target, control=control, weights=weights, proxy=proxy)
             if warm_start and previous is not None:
                 deformer.start_from(previous)
             if progress:

@@ -22,7 +22,7 @@ import numpy as np
 
 from .atomic_file import check_outputs, check_writable_folder, recover_output_folder
 from .confine import check_confined
-from .errors import OutputError, WarpcageError
+from .errors import OutputError, WarpcageError, WarpcageNotice
 from .formats import format_for, format_offers
 from .limits import LIMITS, check_limit, set_limits
 
@@ -110,6 +110,8 @@ def _float_in(low: float, high: float, *, low_open: bool = True, high_open: bool
 
 
 _POSITIVE = _float_in(0.0, math.inf, high_open=True)
+#: ``--proxy`` → the ``Deformer(proxy=...)`` value.
+_PROXY_CHOICES: dict[str, bool | None] = {"auto": None, "on": True, "off": False}
 #: The cage parametrisations (``warpcage.cage_control.ControlMode``; spelled out to keep ``--help`` fast).
 _CONTROLS = ["dnjf", "njf", "vertices"]
 
@@ -318,13 +320,39 @@ def _cmd_silhouette(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------------------------- binding
+def _bind(args: argparse.Namespace, splats, cage, device):
+    """The CageRig of ``--kind``, ``--outside``, ``--coordinates`` and ``--memory-budget``."""
+    from .rig import CageRig
+
+    budget = None if args.memory_budget is None else int(args.memory_budget * 2**30)
+    return CageRig(
+        splats,
+        cage,
+        kind=args.kind,
+        outside=args.outside,
+        coordinates=args.coordinates,
+        memory_budget_bytes=budget,
+        device=device,
+    )
+
+
+def _say_proxy(deformer) -> None:
+    proxy = deformer.proxy
+    if proxy is not None:
+        _say(
+            f"proxy: {proxy.num_splats:,} of {len(deformer.rig.rest):,} splats keep the sketch view's silhouette "
+            f"(rest IoU {proxy.rest_iou:.3f}, inflated {proxy.inflation:g}x); the result deforms all of them "
+            "(--proxy off iterates on all)"
+        )
+
+
 # ---------------------------------------------------------------------------------------------- deform
 def _cmd_deform(args: argparse.Namespace) -> int:
     from .cage_build import build_cage
     from .camera import Camera
     from .optimize import Deformer
     from .outputs import OPTIONAL_OUTPUT_FILES, OUTPUT_FILES, write_deformation_outputs
-    from .rig import CageRig
     from .sketch import load_sketch
 
     inputs = _inputs(args, args.scene, args.camera, args.sketch, args.cage, args.reference_model, args.sds_model)
@@ -340,7 +368,7 @@ def _cmd_deform(args: argparse.Namespace) -> int:
         _say(f"building a cage around {len(splats)} splats (target {args.faces} faces) ...")
         cage = build_cage(splats, target_faces=args.faces)
         _say(f"cage: V={len(cage.vertices)} F={len(cage.faces)}")
-    rig = CageRig(splats, cage, kind=args.kind, outside=args.outside, coordinates=args.coordinates, device=device)
+    rig = _bind(args, splats, cage, device)
     loss_terms = []
     extra_files = {}
     if args.reference_model or args.sds_model:
@@ -374,7 +402,9 @@ def _cmd_deform(args: argparse.Namespace) -> int:
         lr=args.lr,
         loss_terms=loss_terms,
         max_anisotropy=args.max_anisotropy,
+        proxy=_PROXY_CHOICES[args.proxy],
     )
+    _say_proxy(deformer)
     _say(
         f"optimising {args.control} for up to {args.iterations} iterations on {deformer.device.alias} "
         f"({rig.coordinates} {rig.kind} coordinates; {rig.report.summary()})"
@@ -394,7 +424,6 @@ def _cmd_deform(args: argparse.Namespace) -> int:
 def _cmd_animate(args: argparse.Namespace) -> int:
     from .animation import Animation, load_keyframes
     from .cage_build import build_cage
-    from .rig import CageRig
 
     inputs = _inputs(args, args.scene, args.keyframes, args.cage)
     outputs = {"--out": args.out}
@@ -410,7 +439,7 @@ def _cmd_animate(args: argparse.Namespace) -> int:
     rest_frame = None if args.no_rest_frame else settings["rest_frame"]
     cage = _load_cage(args, args.cage) if args.cage else build_cage(splats, target_faces=args.faces)
     _say(f"{len(keys)} keyframe(s) at {[k.frame for k in keys]}, rest frame {rest_frame}, cage V={len(cage.vertices)}")
-    rig = CageRig(splats, cage, kind=args.kind, outside=args.outside, coordinates=args.coordinates, device=device)
+    rig = _bind(args, splats, cage, device)
     animation = Animation.from_keyframes(
         rig,
         keys,
@@ -418,6 +447,7 @@ def _cmd_animate(args: argparse.Namespace) -> int:
         warm_start=not args.from_rest,
         control=args.control,
         iterations=args.iterations,
+        proxy=_PROXY_CHOICES[args.proxy],
         progress=not args.quiet,
     )
     for frame, result in sorted(animation.results.items()):
@@ -674,7 +704,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _add_binding_options(parser: argparse.ArgumentParser) -> None:
-    """``--control``, ``--kind``, ``--coordinates`` and ``--outside``: the same words as the Python API."""
+    """``--control``, ``--kind``, ``--coordinates``, ``--memory-budget``, ``--outside`` and ``--proxy``: the same
+    words as the Python API."""
     parser.add_argument(
         "--control",
         choices=_CONTROLS,
@@ -686,7 +717,23 @@ def _add_binding_options(parser: argparse.ArgumentParser) -> None:
         "--coordinates",
         choices=["auto", "dense", "recompute"],
         default="auto",
-        help="cage map: precomputed dense tables, recomputed every step, or auto (dense when the tables fit)",
+        help="cage map: precomputed dense tables, recomputed every step, or auto (dense when the tables fit "
+        "the memory budget; a note says when they do not)",
+    )
+    parser.add_argument(
+        "--memory-budget",
+        metavar="GIB",
+        type=_POSITIVE,
+        default=None,
+        help="memory the dense cage tables may take with --coordinates auto, GiB (default: half of what the "
+        "device or host has available)",
+    )
+    parser.add_argument(
+        "--proxy",
+        choices=list(_PROXY_CHOICES),
+        default="auto",
+        help="optimise against the few splats that keep the sketch view's silhouette, then deform all of them "
+        "once: auto (default: on the CPU), on, or off",
     )
     parser.add_argument(
         "--outside",
@@ -742,8 +789,10 @@ def _error_text(exc: BaseException) -> str:
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
-    """Warnings as ``warpcage: warning: FILE: ...`` lines, without Python's source location."""
-    print(f"warpcage: warning: {_one_line(str(message))}", file=sys.stderr, flush=True)
+    """Warnings as ``warpcage: warning: FILE: ...`` lines (notices as ``warpcage: note: ...``), without Python's
+    source location."""
+    label = "note" if issubclass(category, WarpcageNotice) else "warning"
+    print(f"warpcage: {label}: {_one_line(str(message))}", file=sys.stderr, flush=True)
 
 
 @contextlib.contextmanager

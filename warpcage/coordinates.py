@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import warnings
 from typing import Literal, NamedTuple, cast
 
 import numpy as np
@@ -28,7 +30,7 @@ from warpcage.kernels import green as green_kernels
 from warpcage.kernels import mvc as mvc_kernels
 
 from .cage import cage_arrays
-from .errors import CageError, SplatDataError
+from .errors import CageError, SplatDataError, WarpcageNotice
 from .geometry import bbox_diagonal
 from .tape import active_tape
 from .types import CageLike, Devicelike, PointsLike
@@ -36,7 +38,9 @@ from .types import CageLike, Devicelike, PointsLike
 __all__ = [
     "DEFAULT_MARGIN",
     "MAX_OUTSIDE_FRACTION",
-    "DEFAULT_MEMORY_BUDGET_BYTES",
+    "MEMORY_BUDGET_FRACTION",
+    "available_memory_bytes",
+    "default_memory_budget_bytes",
     "CageBindingReport",
     "CageCoordinates",
     "CageMap",
@@ -55,8 +59,10 @@ OutsidePolicy = Literal["auto", "error", "rigid", "drop"]
 #: How the cage map evaluates coordinates: precomputed tables, recomputed per call, or chosen by memory.
 CoordinatesMode = Literal["auto", "dense", "recompute"]
 
-#: Memory budget of the dense (precomputed) coordinate tables on the CPU, bytes (CUDA: half the free memory).
-DEFAULT_MEMORY_BUDGET_BYTES = 2 * 1024**3
+#: Share of the memory available when a map is built that its dense tables may take in ``"auto"`` mode.
+MEMORY_BUDGET_FRACTION = 0.5
+#: Available host memory assumed where the system does not say (bytes).
+_UNKNOWN_HOST_MEMORY_BYTES = 4 * 1024**3
 #: Default inside margin, as a fraction of the cage's bounding-box diagonal.
 DEFAULT_MARGIN = 1.0e-3
 #: Points closer than this fraction of the bounding-box diagonal are "on the cage" for cage_coordinates().
@@ -106,6 +112,32 @@ def dense_coordinate_bytes(
     """Bytes of dense coordinate tables: P·(V + F)·4 floats (×4 with gradients); F counts only for Green."""
     columns = num_vertices + (num_faces if kind == "green" else 0)
     return 4 * num_points * columns * (4 if gradients else 1)
+
+
+def available_memory_bytes(device: Devicelike = None) -> int:
+    """Memory free for new arrays on ``device``, bytes: a CUDA device's free memory, or the host's available
+    memory (``MemAvailable`` of ``/proc/meminfo``, else free pages from ``os.sysconf``; 4 GiB where neither
+    exists)."""
+    dev = wp.get_device(device)
+    if dev.is_cuda:
+        return int(dev.free_memory)
+    try:
+        with open("/proc/meminfo", encoding="ascii") as handle:
+            for line in handle:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, OSError, ValueError):
+        return _UNKNOWN_HOST_MEMORY_BYTES
+
+
+def default_memory_budget_bytes(device: Devicelike = None) -> int:
+    """The dense tables' budget of ``coordinates="auto"``: :data:`MEMORY_BUDGET_FRACTION` of
+    :func:`available_memory_bytes` on ``device``, bytes."""
+    return int(MEMORY_BUDGET_FRACTION * available_memory_bytes(device))
 
 
 def _check_kind(kind: str) -> None:
@@ -405,8 +437,9 @@ class CageMap:
             the weight is outside), ``"error"``, ``"rigid"`` or ``"drop"``.
         margin: Inside margin as a fraction of the cage's bounding-box diagonal.
         coordinates: ``"auto"``, ``"dense"`` or ``"recompute"``.
-        memory_budget_bytes: Budget for the dense tables in ``"auto"`` mode; None means half the free memory
-            of a CUDA device, or ``DEFAULT_MEMORY_BUDGET_BYTES`` on the CPU.
+        memory_budget_bytes: Budget for the dense tables in ``"auto"`` mode; None means
+            :func:`default_memory_budget_bytes` (half the memory the device or host has available now).
+            When ``"auto"`` picks ``"recompute"`` it emits one :class:`~warpcage.errors.WarpcageNotice`.
         device: Warp device; ``None`` means the device of ``points`` (Warp's default for host arrays).
         weights: Non-negative weight of each point for the outside fraction of the default policy, shape
             (P,): the splats' activated opacities (so transparent haze outside counts little; the error message
@@ -516,10 +549,17 @@ class CageMap:
         mode = coordinates
         if mode == "auto":
             if memory_budget_bytes is None:
-                memory_budget_bytes = (
-                    self.device.free_memory // 2 if self.device.is_cuda else DEFAULT_MEMORY_BUDGET_BYTES
-                )
+                memory_budget_bytes = default_memory_budget_bytes(dev)
             mode = "dense" if dense_bytes <= memory_budget_bytes else "recompute"
+            if mode == "recompute":
+                warnings.warn(
+                    WarpcageNotice(
+                        f"cage coordinates are recomputed every step (slower): their dense tables would take "
+                        f"{dense_bytes / 2**30:.2f} GiB, over the {memory_budget_bytes / 2**30:.2f} GiB budget "
+                        f"(--memory-budget / memory_budget_bytes; --coordinates dense forces them)"
+                    ),
+                    stacklevel=3,
+                )
         self.coordinates: str = mode
         self.tables = (
             _compute_coordinates(host[bound], vertices, faces, kind, True, dev, winding[bound])

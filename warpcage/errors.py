@@ -22,6 +22,7 @@ __all__ = [
     "ConfinementError",
     "OutputError",
     "WarpcageWarning",
+    "WarpcageNotice",
 ]
 
 
@@ -111,3 +112,8 @@ class WarpcageWarning(UserWarning):
         self.path = None if path is None else os.fspath(path)
         self.reason, text = _describe(message, self.path)
         super().__init__(text)
+
+
+class WarpcageNotice(UserWarning):
+    """A choice warpcage made for you that costs speed or memory (the recompute cage map, say), and how to
+    choose otherwise. The CLI prints these as one ``warpcage: note: ...`` line each."""

@@ -32,6 +32,7 @@ from .geometry import bbox_diagonal
 from .kernels import adam as adam_kernels
 from .kernels import losses as loss_kernels
 from .kernels import njf as njf_kernels
+from .proxy import SilhouetteProxy, silhouette_proxy
 from .rendering import DeviceRender, Rasterizer, RenderedImage
 from .rig import CageRig
 from .sketch import silhouette_iou
@@ -218,8 +219,17 @@ class Deformer:
             bound each splat's max/min scale ratio to this factor over its rest ratio; None (default) off.
         cuda_graph: Capture :meth:`step` as a CUDA graph and replay it (None: on CUDA when every loss term is
             capturable and the device has a memory pool; False: launch kernel by kernel).
+        proxy: Iterate on a :mod:`silhouette proxy <warpcage.proxy>` of the rig (the few splats that keep
+            the sketch view's silhouette) and apply the final cage once to every splat: None (default) on the
+            CPU, True on any device, False never, or a :class:`~warpcage.proxy.SilhouetteProxy` of this rig
+            and camera to use. No proxy is used when none is smaller than half the rig.
 
-    Per iteration nothing is read back to the host on CUDA; on the CPU the rasterizer reads one pair count.
+    The loop renders coverage only (``alpha_only``). Per iteration nothing is read back to the host on CUDA; on
+    the CPU the rasterizer reads one pair count.
+
+    Attributes:
+        proxy: The :class:`~warpcage.proxy.SilhouetteProxy` iterated on, or None (all splats).
+        loop_rig: The rig each iteration deforms: ``proxy.rig``, or ``rig``.
     :meth:`run` emits one :class:`~warpcage.errors.WarpcageWarning` when the optimised cage is tangled
     (self-intersecting, inside out, or inverting splats; :func:`warpcage.deformation.tangle_summary`).
     """
@@ -236,6 +246,7 @@ class Deformer:
         loss_terms: Sequence[LossTerm] = (),
         max_anisotropy: float | None = None,
         cuda_graph: bool | None = None,
+        proxy: bool | SilhouetteProxy | None = None,
     ):
         if not isinstance(rig, CageRig):
             raise WarpcageError(f"Deformer needs a CageRig (warpcage.CageRig(splats, cage)), got {type(rig).__name__}")
@@ -262,6 +273,14 @@ class Deformer:
         self.cage_control = CageControl(rig.rest_vertices, rig.faces, control=control, solver=rig.poisson)
         self.target_numpy = target
         self.target = wp.array(target, dtype=wp.float32, device=self.device)
+        if isinstance(proxy, SilhouetteProxy):
+            if proxy.parent is not rig or proxy.camera != camera:
+                raise WarpcageError("the SilhouetteProxy was made for another rig or camera")
+            self.proxy: SilhouetteProxy | None = proxy
+        else:
+            wants_proxy = (not self.device.is_cuda) if proxy is None else bool(proxy)
+            self.proxy = silhouette_proxy(rig, camera) if wants_proxy else None
+        self.loop_rig = rig if self.proxy is None else self.proxy.rig
 
         # dnjf/njf fix each component's centroid (the Poisson gauge); a global translation restores that freedom.
         self.translation = wp.zeros(1, dtype=wp.vec3, device=self.device, requires_grad=True)
@@ -270,7 +289,7 @@ class Deformer:
         self.translation_optimizer = Adam([self.translation], lr=lr * diagonal) if control != "vertices" else None
 
         # per-step outputs, allocated once and rewritten every iteration
-        n = len(rig.rest)
+        n = len(self.loop_rig.rest)
         self._step_means = wp.zeros(n, dtype=wp.vec3, device=self.device, requires_grad=True)
         self._step_jacobians = wp.zeros(n, dtype=wp.mat33, device=self.device, requires_grad=True)
         self._step_covariances = wp.zeros(n, dtype=wp.mat33, device=self.device, requires_grad=True)
@@ -287,9 +306,10 @@ class Deformer:
         # render once so its buffers exist before a graph is captured.
         self.rasterizer = Rasterizer(sync_free=self.device.is_cuda)
         if self.device.is_cuda:
-            probe = self.render(rasterizer=Rasterizer())
+            loop_splats = self.loop_rig.deform_on_device(self.deformed_cage())[0]
+            probe = self.loop_rig.render(camera, loop_splats, alpha_only=True)
             self.rasterizer.reserve(int(1.5 * cast(int, probe.num_intersections)) + 4096)
-            self.render()
+            self.loop_rig.render(camera, loop_splats, rasterizer=self.rasterizer, alpha_only=True)
         wants_graph = self.device.is_cuda and all(term.capturable for term in self.loss_terms)
         wants_graph = wants_graph and wp.is_mempool_enabled(self.device)
         if cuda_graph and not wants_graph:
@@ -327,8 +347,8 @@ class Deformer:
         return moved
 
     def deformed_splats(self, cage_vertices: wp.array | None = None) -> DeviceSplats:
-        """The bound splats deformed by ``cage_vertices`` (default: the current parameters' cage), on the
-        device: μ', Σ' = J Σ Jᵀ, rest opacities and SH; recorded on an active tape. New arrays."""
+        """All bound splats of the rig deformed by ``cage_vertices`` (default: the current parameters' cage),
+        on the device: μ', Σ' = J Σ Jᵀ, rest opacities and SH; recorded on an active tape. New arrays."""
         return self.rig.deform_on_device(self.deformed_cage() if cage_vertices is None else cage_vertices)[0]
 
     def render(
@@ -338,23 +358,20 @@ class Deformer:
         rasterizer: Rasterizer | None = None,
         background: tuple[float, float, float] = (0.0, 0.0, 0.0),
     ) -> DeviceRender:
-        """Render the current cage's deformed splats (SH not rotated) from ``camera`` (default: the sketch
-        view) into ``rasterizer`` (default: the deformer's own, which the next :meth:`step` overwrites)."""
+        """Render all splats deformed by the current cage (SH not rotated) from ``camera`` (default: the
+        sketch view), in colour, into ``rasterizer`` (default: a new one)."""
         return self.rig.render(
-            camera or self.camera,
-            self.deformed_splats(),
-            background=background,
-            rasterizer=rasterizer or self.rasterizer,
+            camera or self.camera, self.deformed_splats(), background=background, rasterizer=rasterizer
         )
 
     def _forward(self) -> None:
         self.loss.zero_()
         self.silhouette_loss.zero_()
         cage_vertices = self.deformed_cage()
-        splats, _ = self.rig.deform_on_device(
+        splats, _ = self.loop_rig.deform_on_device(
             cage_vertices, out=(self._step_means, self._step_jacobians, self._step_covariances)
         )
-        out = self.rig.render(self.camera, splats, rasterizer=self.rasterizer)
+        out = self.loop_rig.render(self.camera, splats, rasterizer=self.rasterizer, alpha_only=True)
         self._alpha = out.alpha
         wp.launch(
             loss_kernels.silhouette_loss_kernel,
@@ -381,7 +398,7 @@ class Deformer:
         if w.laplacian:
             control.add_laplacian_smoothness(self.loss, cage_vertices, w.laplacian)
         for term in self.loss_terms:
-            term.add_to(self.loss, splats, self.rig)
+            term.add_to(self.loss, splats, self.loop_rig)
 
     def _record_step(self) -> None:
         """Forward, backward, Adam and history of one iteration: kernel launches only."""
@@ -542,6 +559,9 @@ class Deformer:
             "splats_outside_cage": int(report.binding.num_outside + report.binding.num_near),
             "outside_fraction": float(report.binding.outside_fraction),
             "needle_guard_clamped": int(report.num_anisotropy_clamped),
+            "proxy_splats": 0 if self.proxy is None else self.proxy.num_splats,
+            "proxy_rest_iou": None if self.proxy is None else self.proxy.rest_iou,
+            "proxy_inflation": None if self.proxy is None else self.proxy.inflation,
         }
         tangle = tangle_summary(
             rig.rest_vertices, faces, cage_vertices, num_inverted=report.num_inverted, num_splats=len(deformed)

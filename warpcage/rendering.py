@@ -5,8 +5,10 @@ Stages, each a kernel in ``warpcage.kernels``:
 1. ``projection.project_gaussians_kernel``: EWA projection, culling and tile footprint (taped: Warp's
    autodiff differentiates it).
 2. ``sh.evaluate_sh_colors_kernel``: view-dependent colour from SH (taped).
-3. Binning: prefix sum of tile counts, one (tile|depth, splat) pair per touched tile, radix sort, tile ranges,
-   and a gather of the projected splats into sorted order.
+3. Binning: a radix sort of the splats by depth, the prefix sum of their tile counts in that order, one
+   (tile, splat) pair per touched tile, a radix sort of the pairs by tile index only (stable, so each tile's
+   pairs stay in depth order; a few bits a pair instead of tile + 32 depth bits), tile ranges, and a gather
+   of the projected splats into sorted order.
 4. ``raster.composite_tiles_forward_kernel``: per-pixel front-to-back compositing.
 5. Backward: ``raster.composite_tiles_backward_kernel`` is inserted on the active ``wp.Tape`` with
    ``Tape.record_func``; the Tape then runs the adjoints of stages 2 and 1.
@@ -29,8 +31,10 @@ fixed-capacity buffer instead (check :meth:`Rasterizer.overflowed` from time to 
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
+import sys
 from collections.abc import Sequence
 from typing import Any, cast
 
@@ -51,6 +55,7 @@ __all__ = [
     "DeviceRender",
     "Rasterizer",
     "RenderedImage",
+    "clear_rasterize_cache",
     "rasterize",
     "render",
 ]
@@ -85,20 +90,21 @@ class DeviceRender:
     """Device outputs of :func:`rasterize` (views of the owning :class:`Rasterizer`'s buffers).
 
     Attributes:
-        rgb: Colour, shape (H, W), vec3.
+        rgb: Colour, shape (H, W), vec3; None for an ``alpha_only`` render.
         alpha: 1 − T_final, shape (H, W), float32.
-        depth: Alpha-weighted camera-space z (not normalised by alpha), shape (H, W), float32.
+        depth: Alpha-weighted camera-space z (not normalised by alpha), shape (H, W), float32; None for an
+            ``alpha_only`` render.
         means2d: Projected centres (u, v) in pixels, shape [N], vec2 (zero for culled splats).
         conics: Inverse 2D covariances (xx, xy, yy), shape [N], vec3 (zero for culled splats).
         depths: Camera-space z of the centres, shape [N], float32 (zero for culled splats).
-        colors: View-dependent RGB from SH, shape [N], vec3.
+        colors: View-dependent RGB from SH, shape [N], vec3 (not evaluated by an ``alpha_only`` render).
         tile_counts: Number of 16×16 tiles each splat touches, shape [N], int32 (0 = culled).
         num_intersections: Total (tile, splat) pairs, or None in sync-free mode (not read back).
     """
 
-    rgb: wp.array
+    rgb: wp.array | None
     alpha: wp.array
-    depth: wp.array
+    depth: wp.array | None
     means2d: wp.array
     conics: wp.array
     depths: wp.array
@@ -107,15 +113,22 @@ class DeviceRender:
     num_intersections: int | None
 
     def numpy(self, *, depth: bool = True) -> RenderedImage:
-        """Copy the images to the host (synchronises): two or three device→host copies.
+        """Copy the images to the host (synchronises): two or three device→host copies, which later renders
+        into the same :class:`Rasterizer` leave as they are.
 
         Args:
             depth: Copy the depth image too (else ``RenderedImage.depth`` is None).
+
+        Raises:
+            WarpcageError: for an ``alpha_only`` render (it has no colour image).
         """
+        if self.rgb is None or self.depth is None:
+            raise WarpcageError("an alpha_only render has no colour or depth image; read .alpha.numpy() instead")
         return RenderedImage(
-            rgb=self.rgb.numpy().reshape(self.rgb.shape + (3,)),
-            alpha=self.alpha.numpy(),
-            depth=self.depth.numpy() if depth else None,
+            # copies: on the CPU .numpy() is a view that the Rasterizer's next call would overwrite
+            rgb=self.rgb.numpy().reshape(self.rgb.shape + (3,)).copy(),
+            alpha=self.alpha.numpy().copy(),
+            depth=self.depth.numpy().copy() if depth else None,
         )
 
 
@@ -207,6 +220,7 @@ class Rasterizer:
         self._overflow: wp.array | None = None
         self._camera: Camera | None = None
         self._camera_kernel: Any = None  # the Warp struct of self._camera
+        self._last_with_color = False
 
     # ---------------------------------------------------------------- capacity
     @property
@@ -226,7 +240,7 @@ class Rasterizer:
             return False
         flag = bool(self._overflow.numpy()[0])
         if flag:
-            needed = int(self._tile_offsets[self._n - 1 : self._n].numpy()[0]) if self._n > 0 else 0
+            needed = int(self._ordered_offsets[self._n - 1 : self._n].numpy()[0]) if self._n > 0 else 0
             self._capacity = max(self._capacity, int(math.ceil(max(needed, 1) * self._growth)))
             self._overflow.zero_()
         return flag
@@ -250,7 +264,10 @@ class Rasterizer:
             self._colors = wp.zeros(n, dtype=wp.vec3, **grad)
             self._tile_rects = wp.zeros(n, dtype=wp.vec4i, device=device)
             self._tile_counts = wp.zeros(n, dtype=wp.int32, device=device)
-            self._tile_offsets = wp.zeros(n, dtype=wp.int32, device=device)
+            self._depth_keys = wp.zeros(2 * n, dtype=wp.int32, device=device)  # radix sort needs 2× room
+            self._depth_order = wp.zeros(2 * n, dtype=wp.int32, device=device)
+            self._ordered_counts = wp.zeros(n, dtype=wp.int32, device=device)
+            self._ordered_offsets = wp.zeros(n, dtype=wp.int32, device=device)
         if (width, height) != self._image_size:
             self._image_size = (width, height)
             self._tiles_x = (width + TILE_SIZE - 1) // TILE_SIZE
@@ -266,26 +283,49 @@ class Rasterizer:
             self._contributor_end = wp.zeros((height, width), dtype=wp.int32, device=device)
         if self._pair_buffers_size < self._capacity:
             self._pair_buffers_size = self._capacity
-            self._keys = wp.zeros(2 * self._capacity, dtype=wp.int64, device=device)
+            self._keys = wp.zeros(2 * self._capacity, dtype=wp.int32, device=device)
             self._splat_ids = wp.zeros(2 * self._capacity, dtype=wp.int32, device=device)
             self._sorted_splats = wp.zeros(self._capacity, dtype=raster_kernels.Splat2D, device=device)
 
+    def _outputs_in_use(self) -> bool:
+        """True while anything besides this Rasterizer (a DeviceRender, a tape, a variable) refers to an output
+        array of its latest call."""
+        if self._image_size is None:
+            return False
+        names = ("_rgb", "_alpha", "_depth", "_means2d", "_conics", "_depths", "_colors", "_tile_counts")
+        # two references are this object's attribute and getrefcount's own argument
+        return any(sys.getrefcount(getattr(self, name)) > 2 for name in names)
+
     def _bin(self, n: int, width: int, height: int, device) -> int:
-        """Prefix-sum the tile counts, emit (tile|depth, splat) pairs, sort them, find each tile's range and
+        """Sort the splats by depth, prefix-sum their tile counts in that order, emit one (tile, splat) pair per
+        touched tile, sort the pairs by tile (stable: depth order within each tile), find each tile's range and
         gather the projected splats in sorted order. Returns the number of sorted entries."""
         num_tiles = self._tiles_x * self._tiles_y
         self._tile_starts.zero_()
         self._tile_ends.zero_()
+        if n > 0:
+            launch = {"device": device, "record_tape": False}
+            wp.launch(
+                raster_kernels.depth_sort_keys_kernel,
+                dim=n,
+                inputs=[self._depths, self._tile_counts],
+                outputs=[self._depth_keys, self._depth_order],
+                **launch,
+            )
+            wp.utils.radix_sort_pairs(self._depth_keys, self._depth_order, n, 0, 31)  # positive float bits
+            wp.launch(
+                raster_kernels.gather_tile_counts_kernel,
+                dim=n,
+                inputs=[self._depth_order, self._tile_counts],
+                outputs=[self._ordered_counts],
+                **launch,
+            )
+            wp.utils.array_scan(self._ordered_counts, self._ordered_offsets, inclusive=True)
         if self._sync_free:
             count = self._capacity
-            self._keys[:count].fill_(num_tiles << 32)  # padding keys sort last and are skipped
-            if n > 0:
-                wp.utils.array_scan(self._tile_counts, self._tile_offsets, inclusive=True)
+            self._keys[:count].fill_(num_tiles)  # padding keys sort last and are skipped
         else:
-            count = 0
-            if n > 0:
-                wp.utils.array_scan(self._tile_counts, self._tile_offsets, inclusive=True)
-                count = int(self._tile_offsets[n - 1 : n].numpy()[0])  # the one host synchronisation
+            count = int(self._ordered_offsets[n - 1 : n].numpy()[0]) if n > 0 else 0  # the one host sync
             if count < 0:
                 raise WarpcageError("more than 2^31 tile intersections: render at a lower resolution or fewer splats")
             if count > self._capacity:
@@ -295,15 +335,21 @@ class Rasterizer:
             wp.launch(
                 raster_kernels.emit_tile_keys_kernel,
                 dim=n,
-                inputs=[self._tile_rects, self._tile_offsets, self._depths, self._tiles_x, self._capacity],
+                inputs=[
+                    self._depth_order,
+                    self._tile_rects,
+                    self._ordered_offsets,
+                    self._tiles_x,
+                    self._capacity,
+                ],
                 outputs=[self._keys, self._splat_ids, self._overflow],
                 device=device,
                 record_tape=False,
             )
         if count > 0:
-            # keys hold tile ids < 2^(tile_bits) above 32 bits of depth: sort only those bits
+            # tile indices (and the padding key num_tiles) fit in tile_bits bits: sort only those
             tile_bits = max(1, int(num_tiles).bit_length())
-            wp.utils.radix_sort_pairs(self._keys, self._splat_ids, count, 0, 32 + tile_bits)
+            wp.utils.radix_sort_pairs(self._keys, self._splat_ids, count, 0, tile_bits)
             wp.launch(
                 raster_kernels.find_tile_ranges_kernel,
                 dim=count,
@@ -331,7 +377,7 @@ class Rasterizer:
             )
         return count
 
-    def _record_backward(self, tape: wp.Tape, background: wp.vec3, device) -> None:
+    def _record_backward(self, tape: wp.Tape, background: wp.vec3, with_color: bool, device) -> None:
         """Put the compositing backward on ``tape``; it refuses to run once this Rasterizer rendered again."""
         generation = self._generation
         width, height = cast(tuple[int, int], self._image_size)  # set by self._allocate()
@@ -354,6 +400,7 @@ class Rasterizer:
                     width,
                     height,
                     self._tiles_x,
+                    int(with_color),
                     self._final_transmittance,
                     self._contributor_end,
                     self._rgb.grad,
@@ -372,19 +419,52 @@ class Rasterizer:
                 record_tape=False,
             )
 
-        tape.record_func(
-            backward,
-            [
-                self._rgb,
-                self._alpha,
-                self._depth,
-                self._means2d,
-                self._conics,
-                self._depths,
-                self._opacities,
-                self._colors,
+        images = [self._rgb, self._alpha, self._depth] if with_color else [self._alpha]
+        tape.record_func(backward, images + [self._means2d, self._conics, self._depths, self._opacities, self._colors])
+
+    def blending_weights(self) -> wp.array:
+        """Per splat, Σ_p α_i T_i over the pixels of the latest render: how much of the image each splat makes
+        (0 for culled, occluded or off-screen splats). Shape [N] float32, a new array; no tape involved.
+
+        Raises:
+            WarpcageError: before any render, or after an ``alpha_only`` one (it keeps no depth record).
+        """
+        if self._image_size is None or not self._last_with_color:
+            raise WarpcageError("blending_weights() needs a previous colour (not alpha_only) render")
+        width, height = self._image_size
+        n, device = max(self._n, 0), self._device
+        weights = wp.zeros(n, dtype=wp.float32, device=device)
+        image = (height, width)
+        wp.launch(
+            raster_kernels.composite_tiles_backward_kernel,
+            dim=self._tiles_x * self._tiles_y * _PIXELS_PER_TILE,
+            inputs=[
+                self._tile_starts,
+                self._sorted_splats,
+                self._splat_ids,
+                wp.vec3(0.0, 0.0, 0.0),
+                width,
+                height,
+                self._tiles_x,
+                1,
+                self._final_transmittance,
+                self._contributor_end,
+                wp.zeros(image, dtype=wp.vec3, device=device),
+                wp.zeros(image, dtype=wp.float32, device=device),
+                wp.ones(image, dtype=wp.float32, device=device),  # ∂depth/∂z_i = Σ_p α_i T_i
             ],
+            outputs=[
+                wp.zeros(n, dtype=wp.vec2, device=device),
+                wp.zeros(n, dtype=wp.vec3, device=device),
+                wp.zeros(n, dtype=wp.float32, device=device),
+                wp.zeros(n, dtype=wp.vec3, device=device),
+                weights,
+            ],
+            device=device,
+            block_dim=_PIXELS_PER_TILE,
+            record_tape=False,
         )
+        return weights
 
     # ---------------------------------------------------------------- render
     def __call__(
@@ -397,6 +477,7 @@ class Rasterizer:
         *,
         sh_degree: int,
         background: Sequence[float] = (0.0, 0.0, 0.0),
+        alpha_only: bool = False,
     ) -> DeviceRender:
         """Render; same arguments and result as :func:`rasterize`."""
         n, bg = _check_inputs(means, covariances, opacities, sh, camera, sh_degree, background)
@@ -411,17 +492,11 @@ class Rasterizer:
         cam = self._camera_kernel
         num_tiles = self._tiles_x * self._tiles_y
 
+        with_color = not alpha_only
+        self._last_with_color = with_color
         if wants_grad:
-            for array in (
-                self._means2d,
-                self._conics,
-                self._depths,
-                self._opacities,
-                self._colors,
-                self._rgb,
-                self._alpha,
-                self._depth,
-            ):
+            images = (self._rgb, self._alpha, self._depth) if with_color else (self._alpha,)
+            for array in (self._means2d, self._conics, self._depths, self._opacities, self._colors) + images:
                 array.grad.zero_()
 
         # 1–2: projection and colour (recorded on the tape, differentiated by Warp)
@@ -432,13 +507,14 @@ class Rasterizer:
             outputs=[self._means2d, self._conics, self._depths, self._opacities, self._tile_rects, self._tile_counts],
             device=device,
         )
-        wp.launch(
-            sh_kernels.evaluate_sh_colors_kernel,
-            dim=n,
-            inputs=[means, sh, int(sh_degree), cam.position],
-            outputs=[self._colors],
-            device=device,
-        )
+        if with_color:
+            wp.launch(
+                sh_kernels.evaluate_sh_colors_kernel,
+                dim=n,
+                inputs=[means, sh, int(sh_degree), cam.position],
+                outputs=[self._colors],
+                device=device,
+            )
 
         # 3: binning
         count = self._bin(n, width, height, device)
@@ -448,7 +524,16 @@ class Rasterizer:
         wp.launch(
             raster_kernels.composite_tiles_forward_kernel,
             dim=num_tiles * _PIXELS_PER_TILE,
-            inputs=[self._tile_starts, self._tile_ends, self._sorted_splats, bg, width, height, self._tiles_x],
+            inputs=[
+                self._tile_starts,
+                self._tile_ends,
+                self._sorted_splats,
+                bg,
+                width,
+                height,
+                self._tiles_x,
+                int(with_color),
+            ],
             outputs=[self._rgb, self._alpha, self._depth, self._final_transmittance, self._contributor_end],
             device=device,
             block_dim=_PIXELS_PER_TILE,
@@ -457,12 +542,12 @@ class Rasterizer:
 
         # 5: hand-written compositing backward on the tape
         if wants_grad and tape is not None:  # wants_grad implies a tape
-            self._record_backward(tape, bg, device)
+            self._record_backward(tape, bg, with_color, device)
 
         return DeviceRender(
-            rgb=self._rgb,
+            rgb=self._rgb if with_color else None,
             alpha=self._alpha,
-            depth=self._depth,
+            depth=self._depth if with_color else None,
             means2d=self._means2d,
             conics=self._conics,
             depths=self._depths,
@@ -470,6 +555,33 @@ class Rasterizer:
             tile_counts=self._tile_counts,
             num_intersections=num_intersections,
         )
+
+
+#: Most (device, width, height) keys whose buffers :func:`rasterize` keeps between calls (least recently used
+#: first out).
+RASTERIZE_CACHE_KEYS = 4
+_rasterize_cache: collections.OrderedDict[tuple[str, int, int], list[Rasterizer]] = collections.OrderedDict()
+
+
+def _cached_rasterizer(device: wp.Device, width: int, height: int) -> Rasterizer:
+    """A cached Rasterizer for this device and image size whose previous outputs nobody holds any more (no
+    DeviceRender, array or tape refers to them), else a new one added to the cache."""
+    key = (str(device), int(width), int(height))
+    pool = _rasterize_cache.pop(key, [])
+    _rasterize_cache[key] = pool  # most recently used last
+    while len(_rasterize_cache) > RASTERIZE_CACHE_KEYS:
+        _rasterize_cache.popitem(last=False)
+    for rasterizer in pool:
+        if not rasterizer._outputs_in_use():
+            return rasterizer
+    rasterizer = Rasterizer()
+    pool.append(rasterizer)
+    return rasterizer
+
+
+def clear_rasterize_cache() -> None:
+    """Drop the buffers :func:`rasterize` keeps between calls (they are freed once nothing else holds them)."""
+    _rasterize_cache.clear()
 
 
 def rasterize(
@@ -481,6 +593,7 @@ def rasterize(
     *,
     sh_degree: int,
     background: Sequence[float] = (0.0, 0.0, 0.0),
+    alpha_only: bool = False,
     device: Devicelike = None,
 ) -> DeviceRender:
     """Render splats into ``camera`` with differentiable front-to-back alpha compositing.
@@ -489,6 +602,11 @@ def rasterize(
     clamped to 1.3× the half-FOV and +0.3 on the 2D covariance diagonal, α = min(0.999, o·exp(−½dᵀΣ2D⁻¹d)),
     α < 1/255 skipped, compositing stops before T < 1e-4, 16×16 tiles. Splats with z < 0.01, non-finite data,
     det Σ2D <= 0, opacity < 1/255, or no pixel in reach are culled (they get zero gradients).
+
+    The buffers are cached per device and image size (:data:`RASTERIZE_CACHE_KEYS` sizes, least recently used
+    dropped; :func:`clear_rasterize_cache` frees them): a call reuses them only when nothing holds the
+    outputs of their previous call any more, so several renders can live on one tape at once. A loop that
+    renders one view repeatedly is as fast with a :class:`Rasterizer` of its own.
 
     Args:
         means: Splat centres in world space, shape [N], vec3.
@@ -499,6 +617,8 @@ def rasterize(
         camera: OpenCV pinhole camera (its width × height is the image size).
         sh_degree: SH degree used, 0..3.
         background: RGB added with weight T_final.
+        alpha_only: Composite coverage only (no SH evaluation, no colour or depth image: ``rgb`` and ``depth``
+            of the result are None); what a silhouette loss needs, and cheaper.
         device: Must be None or the inputs' device (kept for API symmetry; the inputs' device is used).
 
     Returns:
@@ -509,7 +629,13 @@ def rasterize(
     """
     if device is not None and isinstance(means, wp.array) and wp.get_device(device) != means.device:
         raise SplatDataError(f"device {device} differs from the inputs' device {means.device}")
-    return Rasterizer()(means, covariances, opacities, sh, camera, sh_degree=sh_degree, background=background)
+    if not isinstance(means, wp.array) or not isinstance(camera, Camera):
+        rasterizer = Rasterizer()  # let the call report the bad input
+    else:
+        rasterizer = _cached_rasterizer(means.device, camera.width, camera.height)
+    return rasterizer(
+        means, covariances, opacities, sh, camera, sh_degree=sh_degree, background=background, alpha_only=alpha_only
+    )
 
 
 def render(

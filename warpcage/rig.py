@@ -39,7 +39,7 @@ from .deformation import (
     rotate_sh,
     tangle_summary,
 )
-from .errors import WarpcageWarning
+from .errors import WarpcageError, WarpcageWarning
 from .poisson import PoissonSolver
 from .rendering import DeviceRender, Rasterizer
 from .splats import DeviceSplats, GaussianSplats
@@ -64,12 +64,15 @@ class CageRig:
         memory_budget_bytes: Budget of the dense tables for ``coordinates="auto"`` (None: see
             :class:`~warpcage.coordinates.CageMap`).
         device: Warp device of everything on the device; None = Warp's default device.
+        poisson: A Poisson factorisation of this same rest cage on this device to share (a proxy rig shares
+            its parent's); None builds one on first use.
 
     Attributes:
         splats: The rest splats given (host, all of them).
         bound_splats: The splats the map outputs (all, or the kept ones with ``outside="drop"``), host.
         cage: The rest cage as a :class:`~warpcage.cage.Cage` (vertices float64, faces int32).
         cage_map: The :class:`~warpcage.coordinates.CageMap` of the rest centres.
+        margin: The inside margin, a fraction of the cage's bounding-box diagonal.
         rest: ``bound_splats`` on the device (:class:`~warpcage.splats.DeviceSplats`, activated values).
         device: The Warp device.
     """
@@ -85,9 +88,11 @@ class CageRig:
         margin: float = DEFAULT_MARGIN,
         memory_budget_bytes: int | None = None,
         device: Devicelike = None,
+        poisson: PoissonSolver | None = None,
     ):
         splats.validate()
         self.device = wp.get_device(device)
+        self.margin = float(margin)
         self.splats = splats
         self.cage = (
             cage
@@ -109,6 +114,10 @@ class CageRig:
         kept = self.cage_map.report.kept_index
         self.bound_splats = splats if len(kept) == len(splats) else splats.subset(kept)
         self.rest: DeviceSplats = self.bound_splats.to_device(self.device)
+        if poisson is not None:
+            if poisson.device != self.device or poisson.vertex_count != len(self.cage.vertices):
+                raise WarpcageError("the shared Poisson factorisation belongs to another cage or device")
+            self.__dict__["poisson"] = poisson  # the cached property's slot
 
     def __repr__(self) -> str:
         return f"CageRig({self.cage_map!r}, sh_degree={self.rest.sh_degree})"
@@ -183,6 +192,7 @@ class CageRig:
         *,
         background: tuple[float, float, float] = (0.0, 0.0, 0.0),
         rasterizer: Rasterizer | None = None,
+        alpha_only: bool = False,
     ) -> DeviceRender:
         """Render device splats of this rig (default: the rest pose) from ``camera``, on the device.
 
@@ -191,13 +201,21 @@ class CageRig:
             splats: Deformed splats from :meth:`deform_on_device`; None renders ``rest``.
             background: Linear RGB behind the splats.
             rasterizer: Buffers to render into (reuse one per view in a loop); None makes one.
+            alpha_only: Coverage only (see :func:`~warpcage.rendering.rasterize`).
 
         Returns:
             The :class:`~warpcage.rendering.DeviceRender` (recorded on an active tape).
         """
         s = self.rest if splats is None else splats
         return (rasterizer or Rasterizer())(
-            s.means, s.covariances, s.opacities, s.sh, camera, sh_degree=s.sh_degree, background=background
+            s.means,
+            s.covariances,
+            s.opacities,
+            s.sh,
+            camera,
+            sh_degree=s.sh_degree,
+            background=background,
+            alpha_only=alpha_only,
         )
 
     # ------------------------------------------------------------------------------------------ host

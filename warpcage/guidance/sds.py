@@ -415,16 +415,17 @@ class SDSLoss:
         outputs, renders = [], []
         for k, camera in enumerate(cameras):
             # the iteration's deformed splats are already on the tape: each view only adds a render
-            out = rig.render(camera, splats, rasterizer=self._rasterizers[k], background=WHITE)
-            outputs.append(out)
-            renders.append(out.rgb.numpy())  # the one readback per view
+            rgb = rig.render(camera, splats, rasterizer=self._rasterizers[k], background=WHITE).rgb
+            assert rgb is not None  # a colour render
+            outputs.append(rgb)
+            renders.append(rgb.numpy())  # the one readback per view
         targets = self.score_distillation.targets(renders, cameras, iteration)
         self.last_cameras, self.last_weights = cameras, [w for _, w in targets]
         self.last_targets = [t for t, _ in targets]
-        for k, ((target, w), out) in enumerate(zip(targets, outputs)):
+        for k, ((target, w), rgb) in enumerate(zip(targets, outputs)):
             if (
                 k >= len(self._target_arrays)
-                or self._target_arrays[k].shape != out.rgb.shape
+                or self._target_arrays[k].shape != rgb.shape
                 or self._target_arrays[k].device != device
             ):
                 array = wp.array(target, dtype=wp.vec3, device=device)
@@ -436,8 +437,8 @@ class SDSLoss:
                 self._target_arrays[k].assign(target)
             wp.launch(
                 loss_kernels.image_target_loss_kernel,
-                dim=out.rgb.shape,
-                inputs=[out.rgb, self._target_arrays[k], self.weight * w / self.views],
+                dim=rgb.shape,
+                inputs=[rgb, self._target_arrays[k], self.weight * w / self.views],
                 outputs=[loss],
                 device=device,
             )
