@@ -1,16 +1,20 @@
 #!/usr/bin/env bash
-# Issue 12's GPU runs, one call on the device machine (warp wheel parts: ../shared/device/README.md).
+# Issue 12's GPU runs on the device machine (warp wheel parts: ../shared/device/README.md), in two calls.
 #
 # Here:   bash ../shared/device/prepare-warp-parts.sh 1.20.1                  (.wA .wB .wC .wD)
 #         pip download --no-deps -d .wE gsplat==1.5.3; pip download --no-deps --only-binary=:all: \
 #           --python-version 3.12 --implementation cp --platform manylinux_2_28_x86_64 -d .wE libigl==2.6.3 trimesh
-#         (add /.wE/ to .git/info/exclude)
+#         git archive --format=tar --prefix=base/ <baseline commit> > .wE/base.tar     (add /.wE/ to .git/info/exclude)
 # Calls, back to back (the machine stays warm 30 s): carry .wA: `mkdir -p /tmp/parts && cp .wA/* /tmp/parts/`,
 # the same for .wB and .wC; then carry [.wD, .wE] and run
 #   cp .wD/* /tmp/parts/ && W=$(cat .wD/WHEEL_NAME) && cat /tmp/parts/warp.part.0* > /tmp/parts/$W &&
 #   python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site /tmp/parts/$W .wE/*.whl &&
-#   python3 -m pip install -q --no-index --no-deps --no-build-isolation --target /tmp/site . && bash bench/gpu_issue12.sh
-# STEPS (default "raster tests iteration") picks what runs. Logs go to $OUT; a short table is printed last.
+#   python3 -m pip install -q --no-index --no-deps --no-build-isolation --target /tmp/site . &&
+#   mkdir -p /tmp/base /tmp/basepkg && tar -xf .wE/base.tar -C /tmp/base && cp -r /tmp/base/base/warpcage /tmp/basepkg/ &&
+#   cp -r /tmp/base/base/kernels /tmp/basepkg/warpcage/kernels && cp -r /tmp/base/base/usd_io /tmp/basepkg/warpcage/usd_io &&
+#   STEPS="raster base" bash bench/gpu_issue12.sh
+# and at once a last call (no carry): STEPS="tests iteration memory" bash bench/gpu_issue12.sh
+# STEPS picks what runs; RECORD=1 appends the tables to bench/RESULTS.md (copied to $OUT). A short table is printed last.
 set -u
 export PYTHONUNBUFFERED=1 PYTHONPATH=/tmp/site TORCH_CUDA_ARCH_LIST=9.0 MAX_JOBS=16
 out=${OUT:-/tmp/out}
@@ -20,16 +24,18 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$out/gpu.txt" 
 python3 -c "import warp; print('warp', warp.__version__)" >> "$out/gpu.txt" 2>&1
 rec=--no-record; [ -n "${RECORD:-}" ] && rec=""
 step() { local name=$1 limit=$2; shift 2; echo "== $name $(date +%T)"; (cd "$root/bench" && timeout "$limit" "$@") > "$out/$name.txt" 2>&1; echo "rc=$?" >> "$out/$name.txt"; }
-for s in ${STEPS:-raster tests iteration}; do
+for s in ${STEPS:-raster base tests iteration memory}; do
   case $s in
-    raster) step raster 270 python3 bench_rasterize.py --device cuda:0 --gsplat --breakdown $rec ;;
-    tests) (cd "$root" && timeout 100 python3 -m pytest -q -x -p no:cacheprovider tests/test_rig.py \
-        tests/test_rasterize.py tests/test_deform.py tests/test_coordinates.py -k "cuda or graph") > "$out/tests.txt" 2>&1
-        echo "rc=$?" >> "$out/tests.txt" ;;
-    iteration) step iteration 150 python3 bench_iteration.py --device cuda:0 --controls dnjf \
+    raster) step raster 300 python3 bench_rasterize.py --device cuda:0 --gsplat --breakdown $rec ;;
+    base) (cd /tmp/base/base/bench && PYTHONPATH=/tmp/basepkg:/tmp/site timeout 150 python3 bench_rasterize.py \
+        --device cuda:0 --no-record) > "$out/base.txt" 2>&1; echo "rc=$?" >> "$out/base.txt" ;;
+    tests) (cd "$root" && timeout 120 python3 -m pytest -q -x -p no:cacheprovider tests/test_rig.py \
+        tests/test_rasterize.py tests/test_proxy.py tests/test_deform.py tests/test_coordinates.py -k "cuda or graph") \
+        > "$out/tests.txt" 2>&1; echo "rc=$?" >> "$out/tests.txt" ;;
+    iteration) step iteration 200 python3 bench_iteration.py --device cuda:0 --controls dnjf \
         --coordinates dense,recompute --cuda-graph both $rec ;;
-    coordinates) step coordinates 90 python3 bench_coordinates.py --device cuda:0 $rec ;;
+    memory) step memory 250 python3 bench_memory.py --device cuda:0 --splats 1000000 --iterations 200 --no-usd $rec ;;
   esac
 done
 [ -n "${RECORD:-}" ] && cp "$root/bench/RESULTS.md" "$out/RESULTS.md"
-for f in "$out"/*.txt; do echo "=== $f"; grep -v "^Warp\|^Module" "$f" | tail -n 40; done
+for f in "$out"/*.txt; do echo "=== $f"; grep -v "^Warp\|^Module\|^ \|^$" "$f" | tail -n 30; done

@@ -106,3 +106,26 @@ def test_proxy_choice_and_its_checks(scene):
     assert isinstance(proxy, SilhouetteProxy)
     with pytest.raises(WarpcageError, match="another rig or camera"):
         Deformer(rig, other, target, proxy=proxy)
+
+
+def test_automatic_proxy_only_for_the_sketch_view_alone(scene, monkeypatch):
+    """A guidance term renders other views, which a proxy of the sketch view does not keep: no automatic proxy."""
+    import warpcage.optimize as optimize
+
+    rig, camera, target = scene
+    calls = []
+    monkeypatch.setattr(optimize, "silhouette_proxy", lambda *a, **k: calls.append(a) or None)
+
+    class NoTerm:
+        capturable = True
+
+        def add_to(self, loss, splats, rig):
+            pass
+
+    Deformer(rig, camera, target)
+    assert len(calls) == 1  # on the CPU the automatic choice looks for one
+    Deformer(rig, camera, target, loss_terms=[NoTerm()])
+    Deformer(rig, camera, target, proxy=False)
+    assert len(calls) == 1
+    Deformer(rig, camera, target, loss_terms=[NoTerm()], proxy=True)
+    assert len(calls) == 2

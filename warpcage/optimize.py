@@ -221,7 +221,8 @@ class Deformer:
             capturable and the device has a memory pool; False: launch kernel by kernel).
         proxy: Iterate on a :mod:`silhouette proxy <warpcage.proxy>` of the rig (the few splats that keep
             the sketch view's silhouette) and apply the final cage once to every splat: None (default) on the
-            CPU, True on any device, False never, or a :class:`~warpcage.proxy.SilhouetteProxy` of this rig
+            CPU when there are no ``loss_terms`` (the proxy keeps the sketch view only; guidance renders other
+            views), True on any device, False never, or a :class:`~warpcage.proxy.SilhouetteProxy` of this rig
             and camera to use. No proxy is used when none is smaller than half the rig.
 
     The loop renders coverage only (``alpha_only``). Per iteration nothing is read back to the host on CUDA; on
@@ -278,7 +279,8 @@ class Deformer:
                 raise WarpcageError("the SilhouetteProxy was made for another rig or camera")
             self.proxy: SilhouetteProxy | None = proxy
         else:
-            wants_proxy = (not self.device.is_cuda) if proxy is None else bool(proxy)
+            # automatic: on the CPU, and only for the sketch view's loss (the proxy keeps that view alone)
+            wants_proxy = (not self.device.is_cuda and not self.loss_terms) if proxy is None else bool(proxy)
             self.proxy = silhouette_proxy(rig, camera) if wants_proxy else None
         self.loop_rig = rig if self.proxy is None else self.proxy.rig
 

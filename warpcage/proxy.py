@@ -8,9 +8,9 @@ pose from the sketch camera:
   Σ_p α_i T_i in that render) — occluded and off-screen splats score 0 and are never chosen;
 * the ``min_splats`` best splats are kept; then, while the proxy's rest silhouette (coverage > 0.5) matches
   the full one with IoU < ``min_iou``, the best-scoring splats not kept yet whose centre falls where the
-  proxy misses coverage (grown by a pixel) are added, ``min_splats / 4`` at a time;
-* the kept splats are inflated by one common factor s (Σ·s², s in 1.0–1.5, the best IoU) to cover what the
-  dropped ones covered.
+  proxy misses coverage (grown by a pixel) are added, an eighth more each round (at least ``min_splats / 4``);
+* at each size the kept splats are inflated by one common factor s (Σ·s², the best IoU over s in 1–2.5, refined)
+  to cover what the dropped ones covered.
 
 The proxy is a :class:`~warpcage.rig.CageRig` of its own over the same rest cage (its own small cage map,
 the parent's Poisson factorisation); :class:`~warpcage.optimize.Deformer` iterates on it and applies the
@@ -36,8 +36,11 @@ __all__ = ["DEFAULT_MIN_IOU", "DEFAULT_MIN_SPLATS", "SilhouetteProxy", "silhouet
 DEFAULT_MIN_IOU = 0.985
 #: Smallest proxy tried; scenes with fewer bound splats than twice this are not worth a proxy.
 DEFAULT_MIN_SPLATS = 4096
-#: The common inflation factors of the kept splats' standard deviations that are tried (1.0, 1.05, …, 1.5).
-INFLATION_FACTORS = tuple(1.0 + 0.05 * k for k in range(11))
+#: The common inflation factors of the kept splats' standard deviations tried first (geometric, 1 to 2.5); the best
+#: is then refined by :data:`INFLATION_REFINEMENT` on either side.
+INFLATION_FACTORS = tuple(float(f) for f in np.geomspace(1.0, 2.5, 9))
+#: Relative steps of the refinement around the best coarse factor.
+INFLATION_REFINEMENT = (0.94, 0.97, 1.03, 1.06)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,13 +92,16 @@ def _calibrate(
     covariances: np.ndarray,
     full_alpha: np.ndarray,
 ) -> tuple[float, float, np.ndarray]:
-    """(best IoU, its inflation factor, its coverage) of the splats ``index`` over :data:`INFLATION_FACTORS`."""
+    """(best IoU, its inflation factor, its coverage) of the splats ``index`` over :data:`INFLATION_FACTORS`,
+    refined by :data:`INFLATION_REFINEMENT` around the best."""
     splats = rig.bound_splats
     means = wp.array(splats.means[index], dtype=wp.vec3, device=rig.device)
     opacities = wp.array(splats.opacities[index], dtype=wp.float32, device=rig.device)
     sh = wp.array(splats.sh[index, :1], dtype=wp.vec3, device=rig.device)
     best: tuple[float, float, np.ndarray] = (-1.0, 1.0, full_alpha)
-    for factor in INFLATION_FACTORS:
+
+    def trial(factor: float) -> None:
+        nonlocal best
         alpha = rasterizer(
             means,
             _scaled_covariances(covariances[index], factor, rig.device),
@@ -108,6 +114,13 @@ def _calibrate(
         iou = silhouette_iou(alpha, full_alpha)
         if iou > best[0]:
             best = (iou, factor, alpha.copy())
+
+    for factor in INFLATION_FACTORS:
+        trial(factor)
+    coarse = best[1]
+    for step in INFLATION_REFINEMENT:
+        if coarse * step >= 1.0:
+            trial(coarse * step)
     return best
 
 
@@ -126,7 +139,8 @@ def silhouette_proxy(
         rig: The full rig (its rest pose is rendered once from ``camera``).
         camera: The sketch view, at the sketch resolution.
         min_iou: Rest-silhouette IoU the proxy must reach, in (0, 1].
-        min_splats: First proxy size tried (grown by ``min_splats / 4`` at a time until ``min_iou`` is reached).
+        min_splats: First proxy size tried (grown by an eighth, at least ``min_splats / 4``, until ``min_iou``
+            is reached).
         max_splats: Largest proxy size tried (default: half the rig's bound splats).
 
     Returns:
@@ -179,7 +193,8 @@ def silhouette_proxy(
         if not len(candidates):
             return None
         hits = candidates[missing[pixel[candidates, 1], pixel[candidates, 0]]]
-        added = hits[: min(batch, room)] if len(hits) else candidates[: min(batch, room)]
+        grow = min(max(batch, len(index) // 8), room)  # at least an eighth more each round
+        added = hits[:grow] if len(hits) else candidates[:grow]
         chosen[added] = True
 
     kept = rig.bound_splats.subset(index)

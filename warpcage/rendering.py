@@ -304,13 +304,13 @@ class Rasterizer:
         self._tile_starts.zero_()
         self._tile_ends.zero_()
         if n > 0:
-            launch = {"device": device, "record_tape": False}
             wp.launch(
                 raster_kernels.depth_sort_keys_kernel,
                 dim=n,
                 inputs=[self._depths, self._tile_counts],
                 outputs=[self._depth_keys, self._depth_order],
-                **launch,
+                device=device,
+                record_tape=False,
             )
             wp.utils.radix_sort_pairs(self._depth_keys, self._depth_order, n, 0, 31)  # positive float bits
             wp.launch(
@@ -318,7 +318,8 @@ class Rasterizer:
                 dim=n,
                 inputs=[self._depth_order, self._tile_counts],
                 outputs=[self._ordered_counts],
-                **launch,
+                device=device,
+                record_tape=False,
             )
             wp.utils.array_scan(self._ordered_counts, self._ordered_offsets, inclusive=True)
         if self._sync_free:
