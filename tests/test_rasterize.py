@@ -168,6 +168,26 @@ def test_opaque_stack_clamps_alpha_and_stops_early(device):
     assert 0.999 < out.numpy().alpha.max() <= 1.0 - 1e-4 + 1e-7
 
 
+def test_equal_depths_composite_in_index_order(device):
+    """Splats at one depth composite in index order, across tiles (the binning sorts by depth, then by tile,
+    both stably), as in the reference."""
+    rng = np.random.default_rng(31)
+    n = 12
+    means = np.c_[rng.uniform(-0.6, 0.6, (n, 2)), np.zeros(n)]  # all at depth 4 from the camera
+    host = {
+        "means": means,
+        "covs": np.repeat((np.eye(3) * 0.25**2)[None], n, axis=0),
+        "opacities": np.full(n, 0.7),
+        "sh": rng.normal(size=(n, 1, 3)),
+    }
+    cam = camera(40, 40, eye=(0.0, 0.0, -4.0))
+    out = rasterize(*device_inputs(host, device), cam, sh_degree=0, background=BACKGROUND)
+    depths = out.depths.numpy()
+    assert np.ptp(depths[depths > 0]) == 0.0  # the ties are exact
+    ref, _ = reference(host, cam, 0)
+    assert_images_close(out, ref)
+
+
 # ---------------------------------------------------------------- edge cases
 def test_degenerate_and_out_of_view_splats_are_safe(device):
     rng = np.random.default_rng(4)
