@@ -175,6 +175,46 @@ def apply_rigid_face_map_kernel(
 
 
 @wp.kernel
+def hold_static_points_kernel(
+    points: wp.array(dtype=wp.vec3),
+    target_index: wp.array(dtype=int),
+    means: wp.array(dtype=wp.vec3),
+    jacobians: wp.array(dtype=wp.mat33),
+):
+    """Points outside the cage under the ``"static"`` policy stay where they are: x' = x, J = I."""
+    r = wp.tid()
+    means[target_index[r]] = points[r]
+    jacobians[target_index[r]] = wp.identity(n=3, dtype=float)
+
+
+@wp.kernel
+def blend_into_band_kernel(
+    points: wp.array(dtype=wp.vec3),
+    target_index: wp.array(dtype=int),
+    band_weights: wp.array(dtype=float),
+    band_gradients: wp.array(dtype=wp.vec3),
+    mapped_means: wp.array(dtype=wp.vec3),
+    mapped_jacobians: wp.array(dtype=wp.mat33),
+    means: wp.array(dtype=wp.vec3),
+    jacobians: wp.array(dtype=wp.mat33),
+):
+    """The transition band of the ``"static"`` policy: x' = x + w (f(x) − x), J' = I + w (J − I) + (f(x) − x) ∇wᵀ.
+
+    w rises smoothly from 0 at the cage surface to 1 at the band's inner edge (``band_weights``, ∇w in
+    ``band_gradients``), so the map meets the static outside without a seam. Loop-free: the Tape
+    differentiates it.
+    """
+    r = wp.tid()
+    t = target_index[r]
+    x = points[r]
+    w = band_weights[r]
+    shift = mapped_means[t] - x
+    identity = wp.identity(n=3, dtype=float)
+    means[t] = x + w * shift
+    jacobians[t] = identity + w * (mapped_jacobians[t] - identity) + wp.outer(shift, band_gradients[r])
+
+
+@wp.kernel
 def deform_covariances_kernel(
     covariances: wp.array(dtype=wp.mat33),
     jacobians: wp.array(dtype=wp.mat33),

@@ -314,3 +314,36 @@ def test_rigidly_rotated_cage_renders_like_a_rotated_camera():
     np.testing.assert_allclose(image.rgb, reference.rgb, atol=2e-3)
     unrotated = render(dataclasses.replace(moved, sh=splats.sh.copy()), moved_camera)
     assert np.abs(unrotated.rgb - reference.rgb).max() > 0.05
+
+
+@pytest.mark.parametrize("coordinates", ["dense", "recompute"])
+def test_static_policy_keeps_the_rest_of_the_scene_bit_for_bit(rng, coordinates):
+    """A cage around part of a scene: with outside="static" every splat outside comes back exactly as it was
+    (means, rotations, scales, opacities, SH), splats deep inside follow the cage, the band blends between."""
+    cage = make_cage("cube")  # |x| < 0.5
+    splats = _random_splats(rng, 300, degree=3, cage_name="cube")
+    splats = GaussianSplats(
+        np.concatenate([splats.means * 2.0]),  # half of them now lie outside the cube
+        splats.quats,
+        splats.log_scales,
+        splats.opacity_logits,
+        splats.sh,
+        splats.extra,
+    )
+    bent = cage.vertices * np.array([1.3, 0.8, 1.0]) + 0.1 * np.sin(3.0 * cage.vertices[:, [1, 2, 0]])
+    rig = CageRig(splats, cage, outside="static", coordinates=coordinates, device="cpu")
+    out, report, _ = rig.deform(bent)
+    binding = report.binding
+    static = binding.static_index
+    assert binding.policy == "static" and 50 < len(static) < 300 and binding.num_band > 0
+    assert len(out) == len(splats)
+    for name in ("means", "quats", "log_scales", "opacity_logits", "sh"):
+        np.testing.assert_array_equal(getattr(out, name)[static], getattr(splats, name)[static], err_msg=name)
+    np.testing.assert_array_equal(out.extra["tag"], splats.extra["tag"])
+    moved = np.linalg.norm(out.means - splats.means, axis=1)
+    deep = np.max(np.abs(splats.means), axis=1) < 0.3
+    assert deep.any() and np.all(moved[deep] > 1e-4)
+    # the rest cage gives back every splat
+    same, _, _ = rig.deform(cage.vertices)
+    np.testing.assert_allclose(same.means, splats.means, atol=2e-6)
+    np.testing.assert_array_equal(same.means[static], splats.means[static])

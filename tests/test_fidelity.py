@@ -288,7 +288,7 @@ def test_a_cage_that_leaves_most_of_the_opacity_outside_is_an_error_naming_it(rn
     with pytest.raises(
         CageError,
         match=r"^wrong_cage\.obj: \d+% of the splats \(opacity-weighted\) lie outside "
-        r"the cage .*pass outside='rigid' or 'drop'",
+        r"the cage .*pass outside='rigid', 'drop' or 'static'",
     ) as caught:
         deform(splats, far, far.vertices, device="cpu")
     assert "\n" not in str(caught.value) and caught.value.path == "wrong_cage.obj"

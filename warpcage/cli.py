@@ -737,10 +737,11 @@ def _add_binding_options(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--outside",
-        choices=["auto", "error", "rigid", "drop"],
+        choices=["auto", "error", "rigid", "drop", "static"],
         default="auto",
-        help="splats outside the cage: follow the nearest face rigidly (rigid), error, drop, or auto (default: "
-        "rigid, but an error when most of the splats, opacity-weighted, lie outside)",
+        help="splats outside the cage: follow the nearest face rigidly (rigid), error, drop, stay exactly where "
+        "they are with a smooth transition band inside the cage (static), or auto (default: rigid, but an error "
+        "when most of the splats, opacity-weighted, lie outside)",
     )
 
 

@@ -55,7 +55,7 @@ __all__ = [
 
 CoordinateKind = Literal["green", "mvc"]
 #: What happens to splats outside the cage (see :class:`CageMap`); ``"auto"`` is the default everywhere.
-OutsidePolicy = Literal["auto", "error", "rigid", "drop"]
+OutsidePolicy = Literal["auto", "error", "rigid", "drop", "static"]
 #: How the cage map evaluates coordinates: precomputed tables, recomputed per call, or chosen by memory.
 CoordinatesMode = Literal["auto", "dense", "recompute"]
 
@@ -65,6 +65,9 @@ MEMORY_BUDGET_FRACTION = 0.5
 _UNKNOWN_HOST_MEMORY_BYTES = 4 * 1024**3
 #: Default inside margin, as a fraction of the cage's bounding-box diagonal.
 DEFAULT_MARGIN = 1.0e-3
+#: Default depth of the ``"static"`` policy's transition band inside the cage surface, as a fraction of the
+#: cage's bounding-box diagonal.
+DEFAULT_BAND = 0.03
 #: Points closer than this fraction of the bounding-box diagonal are "on the cage" for cage_coordinates().
 ON_CAGE_TOLERANCE = 1.0e-6
 #: With the default outside policy (``outside="auto"``), the largest weighted fraction of points that may lie
@@ -162,7 +165,8 @@ def classify_points(points, vertices, faces, *, device=None) -> tuple[np.ndarray
     device = _resolve_device(device, points)
     host = _points_to_host(points)
     v, f = cage_arrays(vertices, faces, require="closed")
-    return _classify(host, v, f, device)
+    winding, distance, nearest, _ = _classify(host, v, f, device)
+    return winding, distance, nearest
 
 
 def _classify(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, device) -> tuple:
@@ -170,6 +174,7 @@ def _classify(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, devic
     winding = wp.empty(count, dtype=float, device=device)
     distance = wp.empty(count, dtype=float, device=device)
     nearest = wp.empty(count, dtype=wp.int32, device=device)
+    nearest_point = wp.empty(count, dtype=wp.vec3, device=device)
     wp.launch(
         green_kernels.classify_points_kernel,
         dim=count,
@@ -178,11 +183,11 @@ def _classify(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, devic
             wp.array(vertices.astype(np.float32), dtype=wp.vec3, device=device),
             wp.array(faces, dtype=wp.vec3i, device=device),
         ],
-        outputs=[winding, distance, nearest],
+        outputs=[winding, distance, nearest, nearest_point],
         device=device,
         record_tape=False,
     )
-    return winding.numpy(), distance.numpy(), nearest.numpy()
+    return winding.numpy(), distance.numpy(), nearest.numpy(), nearest_point.numpy().reshape(-1, 3)
 
 
 # ---------------------------------------------------------------------------------------------- coordinates
@@ -332,7 +337,7 @@ def cage_coordinates(
     device = _resolve_device(device, points, vertices)
     host = _points_to_host(points)
     v, f = cage_arrays(vertices, faces, require="closed")
-    winding, distance, _ = _classify(host, v, f, device)
+    winding, distance, _, _ = _classify(host, v, f, device)
     tolerance = ON_CAGE_TOLERANCE * bbox_diagonal(v)
     on_cage = distance <= tolerance
     if on_cage.any():
@@ -350,8 +355,8 @@ class CageBindingReport:
     """How the points of a :class:`CageMap` were bound to the cage.
 
     Attributes:
-        policy: The outside policy applied (``"error"``, ``"rigid"`` or ``"drop"``; the default ``"auto"``
-            binds as ``"rigid"``).
+        policy: The outside policy applied (``"error"``, ``"rigid"``, ``"drop"`` or ``"static"``; the default
+            ``"auto"`` binds as ``"rigid"``).
         margin: Inside margin in world units (points closer to the cage surface count as outside).
         num_points: Points given.
         num_inside: Points bound by cage coordinates (winding number > ½ and farther than ``margin``).
@@ -360,6 +365,9 @@ class CageBindingReport:
         num_rigid: Points that follow their nearest cage face rigidly (policy ``"rigid"``).
         num_dropped: Points removed (policy ``"drop"``).
         kept_index: Indices (into the given points) of the map's output rows, shape (P_out,), int64.
+        static_index: Output rows that stay exactly where they are (policy ``"static"``: outside or within
+            ``margin``), shape (S,), int64; empty for the other policies.
+        num_band: Bound points in the ``"static"`` policy's transition band (blended towards staying still).
         outside_fraction: Weighted fraction of the points outside the cage (winding number ≤ ½), with the
             map's ``weights`` (splat opacities from :func:`~warpcage.deformation.deform`), else by count.
     """
@@ -374,13 +382,24 @@ class CageBindingReport:
     num_dropped: int
     kept_index: np.ndarray
     outside_fraction: float = 0.0
+    static_index: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    num_band: int = 0
+
+    @property
+    def num_static(self) -> int:
+        """Points that stay exactly where they are (policy ``"static"``)."""
+        return int(len(self.static_index))
 
     def summary(self) -> str:
         """One line for logs and the CLI."""
         return (
             f"{self.num_points} point(s): {self.num_inside} inside, {self.num_outside} outside, "
             f"{self.num_near} within {self.margin:.3g} of the cage; policy {self.policy!r}: "
-            f"{self.num_rigid} rigid, {self.num_dropped} dropped"
+            + (
+                f"{self.num_static} static, {self.num_band} in the transition band"
+                if self.policy == "static"
+                else f"{self.num_rigid} rigid, {self.num_dropped} dropped"
+            )
         )
 
 
@@ -419,14 +438,17 @@ class CageMap:
     memory, more arithmetic); ``"auto"`` picks dense when its tables fit ``memory_budget_bytes``. Both give the same
     results to float32 rounding.
 
-    Outside policy, for points with winding number ≤ ½ or closer than ``margin`` to the cage surface:
-    ``"error"`` raises :class:`CageError`; ``"rigid"`` makes them follow their nearest cage face by its
-    rotation + translation from rest to deformed (J = that rotation); ``"drop"`` leaves them out of the
-    output (``report.kept_index`` says which points remain). The default ``"auto"`` is ``"rigid"`` for a few
-    strays (floaters an automatic cage left out) but raises :class:`CageError` when the ``weights``-weighted
-    fraction of points outside exceeds :data:`MAX_OUTSIDE_FRACTION` (a cage of another scene, or of the wrong
-    units or place); pass ``"rigid"`` or ``"drop"`` explicitly to deform such a scene anyway. Cage errors name
-    the cage's file (``cage.source_path``) when it has one.
+    Outside policy, for points with winding number ≤ ½ or closer than ``margin`` to the cage surface: ``"error"``
+    raises :class:`CageError`; ``"rigid"`` makes them follow their nearest cage face by its rotation + translation
+    from rest to deformed (J = that rotation); ``"drop"`` leaves them out of the output (``report.kept_index`` says
+    which points remain); ``"static"`` keeps them exactly where they are (x' = x, J = I: a ground or background does
+    not move) and blends the bound points within ``band`` of the cage surface towards staying still, x' = x + w
+    (f(x) − x) with w a smoothstep of the depth below the surface (0 at the margin, 1 at the band's inner edge), so
+    there is no seam. The default ``"auto"`` is ``"rigid"`` for a few strays (floaters an automatic cage left out)
+    but raises :class:`CageError` when the ``weights``-weighted fraction of points outside exceeds
+    :data:`MAX_OUTSIDE_FRACTION` (a cage of another scene, or of the wrong units or place); pass ``"rigid"`` or
+    ``"drop"`` explicitly to deform such a scene anyway. Cage errors name the cage's file (``cage.source_path``)
+    when it has one.
 
     Args:
         points: Rest points (splat centres), world space, shape (P, 3) numpy or (P,) Warp vec3. Constant.
@@ -437,6 +459,8 @@ class CageMap:
             the weight is outside), ``"error"``, ``"rigid"`` or ``"drop"``.
         margin: Inside margin as a fraction of the cage's bounding-box diagonal.
         coordinates: ``"auto"``, ``"dense"`` or ``"recompute"``.
+        band: Depth of the ``"static"`` policy's transition band below the cage surface, as a fraction of the
+            cage's bounding-box diagonal (> ``margin``; ignored by the other policies).
         memory_budget_bytes: Budget for the dense tables in ``"auto"`` mode; None means
             :func:`default_memory_budget_bytes` (half the memory the device or host has available now).
             When ``"auto"`` picks ``"recompute"`` it emits one :class:`~warpcage.errors.WarpcageNotice`.
@@ -471,10 +495,13 @@ class CageMap:
         memory_budget_bytes: int | None = None,
         device: Devicelike = None,
         weights: np.ndarray | None = None,
+        band: float = DEFAULT_BAND,
     ):
         _check_kind(kind)
-        if outside not in ("auto", "error", "rigid", "drop"):
-            raise CageError(f"outside must be 'auto', 'error', 'rigid' or 'drop', got {outside!r}")
+        if outside not in ("auto", "error", "rigid", "drop", "static"):
+            raise CageError(f"outside must be 'auto', 'error', 'rigid', 'drop' or 'static', got {outside!r}")
+        if not (math.isfinite(band) and band > margin):
+            raise CageError(f"band must be a finite fraction larger than the margin {margin:g}, got {band!r}")
         if coordinates not in ("auto", "dense", "recompute"):
             raise CageError(f"coordinates must be 'auto', 'dense' or 'recompute', got {coordinates!r}")
         if not (math.isfinite(margin) and margin >= 0.0):
@@ -488,7 +515,7 @@ class CageMap:
         weights = _point_weights(weights, len(host))
         source = getattr(cage, "source_path", None)  # the cage's file, named by the errors below
 
-        winding, distance, nearest = _classify(host, vertices, faces, self.device)
+        winding, distance, nearest, nearest_point = _classify(host, vertices, faces, self.device)
         margin_abs = max(margin, ON_CAGE_TOLERANCE) * bbox_diagonal(vertices)
         is_out = ~(winding > 0.5)
         is_near = ~is_out & (distance <= margin_abs)
@@ -500,20 +527,21 @@ class CageMap:
             raise CageError(
                 f"{int(is_out.sum())} point(s) outside the cage and {int(is_near.sum())} within "
                 f"{margin_abs:.3g} of it (first at index {first}, winding number {winding[first]:.3g},"
-                f" distance {distance[first]:.3g}); use outside='rigid' or 'drop', or a larger cage",
+                f" distance {distance[first]:.3g}); use outside='rigid', 'drop' or 'static', or a larger cage",
                 path=source,
             )
         if outside == "auto" and outside_fraction > MAX_OUTSIDE_FRACTION:
             what = "points" if weights is None else "splats (opacity-weighted)"
             raise CageError(
                 f"{100.0 * outside_fraction:.0f}% of the {what} lie outside the cage "
-                f"({int(is_out.sum())} of {len(host)}); pass outside='rigid' or 'drop' to deform "
+                f"({int(is_out.sum())} of {len(host)}); pass outside='rigid', 'drop' or 'static' to deform "
                 "them anyway",
                 path=source,
             )
         outside = "rigid" if outside == "auto" else outside
         bound = np.nonzero(inside)[0]
         others = np.nonzero(~inside)[0]
+        static = others[:0]
         if outside == "drop":
             kept = bound
             bound_target = np.arange(len(bound))
@@ -521,6 +549,23 @@ class CageMap:
         else:
             kept = np.arange(len(host))
             bound_target = bound
+        if outside == "static":
+            static, others = others, others[:0]
+        # the transition band of "static": w = smoothstep((d − margin) / (band − margin)), ∇w along ∇d
+        band_weights = np.ones(len(bound), dtype=np.float32)
+        band_gradients = np.zeros((len(bound), 3), dtype=np.float32)
+        num_band = 0
+        if outside == "static":
+            band_abs = band * bbox_diagonal(vertices)
+            depth = distance[bound].astype(np.float64)
+            t = np.clip((depth - margin_abs) / (band_abs - margin_abs), 0.0, 1.0)
+            in_band = t < 1.0
+            num_band = int(in_band.sum())
+            band_weights = (t * t * (3.0 - 2.0 * t)).astype(np.float32)
+            away = host[bound].astype(np.float64) - nearest_point[bound]  # ∇d: from the surface inwards
+            away /= np.maximum(depth, 1e-30)[:, None]
+            slope = 6.0 * t * (1.0 - t) / (band_abs - margin_abs)
+            band_gradients = (slope[:, None] * away).astype(np.float32)
         self.report = CageBindingReport(
             policy=outside,
             margin=margin_abs,
@@ -532,6 +577,8 @@ class CageMap:
             num_dropped=len(host) - len(kept),
             kept_index=kept.astype(np.int64),
             outside_fraction=outside_fraction,
+            static_index=static.astype(np.int64),
+            num_band=num_band,
         )
         self.num_points = len(kept)
 
@@ -544,6 +591,14 @@ class CageMap:
         self._rigid_points = wp.array(host[others], dtype=wp.vec3, device=dev)
         self._rigid_target = wp.array(others.astype(np.int32), dtype=wp.int32, device=dev)
         self._rigid_face = wp.array(nearest[others].astype(np.int32), dtype=wp.int32, device=dev)
+        self._static_points = wp.array(host[static], dtype=wp.vec3, device=dev)
+        self._static_target = wp.array(static.astype(np.int32), dtype=wp.int32, device=dev)
+        self._band: tuple[wp.array, wp.array] | None = None
+        if num_band:
+            self._band = (
+                wp.array(band_weights, dtype=wp.float32, device=dev),
+                wp.array(band_gradients, dtype=wp.vec3, device=dev),
+            )
 
         dense_bytes = dense_coordinate_bytes(len(bound), len(vertices), len(faces), kind)
         mode = coordinates
@@ -641,11 +696,33 @@ class CageMap:
                 device=dev,
                 record_tape=requires_grad,
             )
-        backward = self._launch_forward(dv, face_vectors, means, jacobians)
+        # with a transition band the coordinate part writes into its own rows, blended into the outputs below
+        mapped = (means, jacobians)
+        if self._band is not None:
+            mapped = (wp.zeros_like(means), wp.zeros_like(jacobians))
+        backward = self._launch_forward(dv, face_vectors, *mapped)
         tape = active_tape()
         if tape is not None and requires_grad and len(self._bound_points):
-            arrays = [dv, means, jacobians] + ([face_vectors] if self.kind == "green" else [])
+            arrays = [dv, *mapped] + ([face_vectors] if self.kind == "green" else [])
             tape.record_func(backward=backward, arrays=arrays)
+        if self._band is not None:
+            wp.launch(
+                deform_kernels.blend_into_band_kernel,
+                dim=len(self._bound_points),
+                inputs=[self._bound_points, self._bound_target, *self._band, *mapped],
+                outputs=[means, jacobians],
+                device=dev,
+                record_tape=requires_grad,
+            )
+        if len(self._static_points):
+            wp.launch(
+                deform_kernels.hold_static_points_kernel,
+                dim=len(self._static_points),
+                inputs=[self._static_points, self._static_target],
+                outputs=[means, jacobians],
+                device=dev,
+                record_tape=False,
+            )
         if len(self._rigid_points):
             wp.launch(
                 deform_kernels.apply_rigid_face_map_kernel,

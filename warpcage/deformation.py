@@ -341,12 +341,21 @@ def deformed_host_splats(
     if max_anisotropy is not None and len(rest):
         log_scales, clamped = clamp_anisotropy(log_scales, rest.log_scales, max_anisotropy)
         num_clamped = int(clamped.sum())
+    sh = rest.sh.copy() if sh is None else sh
+    static = binding.static_index
+    if len(static):  # splats the "static" policy holds still come back bit for bit
+        means = np.array(means, dtype=np.float32)
+        means[static] = rest.means[static]
+        quats[static] = rest.quats[static]
+        log_scales[static] = rest.log_scales[static]
+        inverted[static] = False
+        sh[static] = rest.sh[static]
     out = GaussianSplats(
         means,
         quats,
         log_scales,
         rest.opacity_logits.copy(),
-        rest.sh.copy() if sh is None else sh,
+        sh,
         {k: v.copy() for k, v in rest.extra.items()},
     )
     report = DeformationReport(

@@ -164,7 +164,8 @@ class OptimizationResult:
             ``coordinates``, ``cuda_graph``, ``n_gaussians``, ``cage_vertices``, ``cage_self_intersections``,
             ``flipped_cage_faces``, ``needle_splats`` (see :func:`count_needle_splats`), ``inverted_splats``
             (det J < 0), ``needle_guard_clamped``, ``splats_outside_cage``, ``outside_fraction``
-            (opacity-weighted), ...).
+            (opacity-weighted), ``splats_static`` / ``splats_in_band`` (``outside="static"``: held still /
+            blended), ``proxy_splats``, ...).
         loss_history: Total loss per iteration, shape (iterations,).
         silhouette_loss_history: Weighted silhouette term per iteration, shape (iterations,).
         iou_history: Silhouette IoU (threshold 0.5) per iteration, shape (iterations,).
@@ -560,6 +561,8 @@ class Deformer:
             "inverted_splats": int(report.num_inverted),
             "splats_outside_cage": int(report.binding.num_outside + report.binding.num_near),
             "outside_fraction": float(report.binding.outside_fraction),
+            "splats_static": int(report.binding.num_static),
+            "splats_in_band": int(report.binding.num_band),
             "needle_guard_clamped": int(report.num_anisotropy_clamped),
             "proxy_splats": 0 if self.proxy is None else self.proxy.num_splats,
             "proxy_rest_iou": None if self.proxy is None else self.proxy.rest_iou,

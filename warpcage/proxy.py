@@ -203,8 +203,10 @@ def silhouette_proxy(
         kept,
         rig.cage,
         kind=rig.kind,  # type: ignore[arg-type]  # a CoordinateKind
-        outside="rigid",  # the parent rig has applied its outside policy already
+        # the parent applied its policy already: only "static" must hold the same splats still
+        outside="static" if rig.report.policy == "static" else "rigid",
         margin=rig.margin,
+        band=rig.band,
         device=rig.device,
         poisson=rig.poisson,
     )

@@ -29,7 +29,15 @@ import warp as wp
 
 from .cage import Cage
 from .camera import Camera
-from .coordinates import DEFAULT_MARGIN, CageBindingReport, CageMap, CoordinateKind, CoordinatesMode, OutsidePolicy
+from .coordinates import (
+    DEFAULT_BAND,
+    DEFAULT_MARGIN,
+    CageBindingReport,
+    CageMap,
+    CoordinateKind,
+    CoordinatesMode,
+    OutsidePolicy,
+)
 from .deformation import (
     DeformationReport,
     check_max_anisotropy,
@@ -58,9 +66,12 @@ class CageRig:
         kind: Cage coordinates, ``"green"`` (the paper's) or ``"mvc"``.
         outside: Splats outside (or within ``margin`` of) the cage: ``"auto"`` (default: they follow their
             nearest cage face rigidly, but a :class:`~warpcage.errors.CageError` when more than half of the
-            opacity is outside — the wrong cage), ``"error"``, ``"rigid"`` or ``"drop"``.
+            opacity is outside — the wrong cage), ``"error"``, ``"rigid"``, ``"drop"`` or ``"static"`` (they
+            stay bit for bit where they are, and the splats within ``band`` inside the cage surface blend into
+            them smoothly: deform part of a scene, keep the rest still).
         coordinates: ``"auto"`` (dense tables when they fit the memory budget), ``"dense"`` or ``"recompute"``.
         margin: Inside margin as a fraction of the cage's bounding-box diagonal.
+        band: Depth of the ``"static"`` policy's transition band, a fraction of the cage's bounding-box diagonal.
         memory_budget_bytes: Budget of the dense tables for ``coordinates="auto"`` (None: see
             :class:`~warpcage.coordinates.CageMap`).
         device: Warp device of everything on the device; None = Warp's default device.
@@ -73,6 +84,7 @@ class CageRig:
         cage: The rest cage as a :class:`~warpcage.cage.Cage` (vertices float64, faces int32).
         cage_map: The :class:`~warpcage.coordinates.CageMap` of the rest centres.
         margin: The inside margin, a fraction of the cage's bounding-box diagonal.
+        band: The ``"static"`` policy's transition band, a fraction of the cage's bounding-box diagonal.
         rest: ``bound_splats`` on the device (:class:`~warpcage.splats.DeviceSplats`, activated values).
         device: The Warp device.
     """
@@ -86,6 +98,7 @@ class CageRig:
         outside: OutsidePolicy = "auto",
         coordinates: CoordinatesMode = "auto",
         margin: float = DEFAULT_MARGIN,
+        band: float = DEFAULT_BAND,
         memory_budget_bytes: int | None = None,
         device: Devicelike = None,
         poisson: PoissonSolver | None = None,
@@ -93,6 +106,7 @@ class CageRig:
         splats.validate()
         self.device = wp.get_device(device)
         self.margin = float(margin)
+        self.band = float(band)
         self.splats = splats
         self.cage = (
             cage
@@ -107,6 +121,7 @@ class CageRig:
             outside=outside,
             coordinates=coordinates,
             margin=margin,
+            band=band,
             memory_budget_bytes=memory_budget_bytes,
             device=self.device,
             weights=splats.opacities,
@@ -265,6 +280,7 @@ def deform(
     outside: OutsidePolicy = "auto",
     coordinates: CoordinatesMode = "auto",
     margin: float = DEFAULT_MARGIN,
+    band: float = DEFAULT_BAND,
     max_anisotropy: float | None = None,
     memory_budget_bytes: int | None = None,
     device: Devicelike = None,
@@ -282,7 +298,7 @@ def deform(
         cage: Rest cage (``vertices`` (V, 3), ``faces`` (F, 3), counter-clockwise seen from outside) enclosing
             the splat centres; its ``source_path`` (if any) names it in errors.
         deformed_vertices: Deformed cage vertices, world units, (V, 3), same order as the rest cage.
-        kind, outside, coordinates, margin, memory_budget_bytes, device: As for :class:`CageRig`.
+        kind, outside, coordinates, margin, band, memory_budget_bytes, device: As for :class:`CageRig`.
         max_anisotropy: Needle guard (≥ 1): bound the growth of each splat's max/min scale ratio over its rest
             ratio to this factor, keeping volume and rotation; None (default) off.
 
@@ -303,6 +319,7 @@ def deform(
         outside=outside,
         coordinates=coordinates,
         margin=margin,
+        band=band,
         memory_budget_bytes=memory_budget_bytes,
         device=device,
     )
