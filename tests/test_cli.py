@@ -359,3 +359,37 @@ def test_deform_says_when_it_recomputes_and_when_it_uses_a_proxy(workdir, tmp_pa
     off = run_cli("deform", str(workdir / "scene.ply"), *args, "--out", str(tmp_path / "b"), "--proxy", "off")
     assert "proxy: " not in off.stdout
     assert json.loads((tmp_path / "b" / "metrics.json").read_text())["proxy_splats"] == 0
+
+
+def test_up_takes_a_negative_axis_as_its_own_word(workdir, tmp_path):
+    """``--up -y`` means the same as ``--up=-y`` (argparse alone reads ``-y`` as an option)."""
+    scene = str(workdir / "scene.ply")
+    run_cli("camera", scene, "--out", str(tmp_path / "a.json"), "--up", "-y")
+    run_cli("camera", scene, "--out", str(tmp_path / "b.json"), "--up=-y")
+    assert json.loads((tmp_path / "a.json").read_text()) == json.loads((tmp_path / "b.json").read_text())
+    from warpcage.cli import _attach_axis_values
+
+    assert _attach_axis_values(["camera", "s.ply", "--up", "-z", "--up", "x"]) == [
+        "camera",
+        "s.ply",
+        "--up=-z",
+        "--up=x",
+    ]
+    assert _attach_axis_values(["camera", "--up", "--width", "9"]) == ["camera", "--up", "--width", "9"]
+
+
+def test_info_tells_the_effective_sh_degree(workdir, tmp_path):
+    from warpcage import GaussianSplats, write_ply
+
+    splats = read_ply(workdir / "scene.ply")
+    sh = np.zeros((len(splats), 16, 3), dtype=np.float32)
+    sh[:, 0] = splats.sh[:, 0]
+    flat = GaussianSplats(splats.means, splats.quats, splats.log_scales, splats.opacity_logits, sh)
+    write_ply(flat, tmp_path / "sh3.ply")
+    out = run_cli("info", str(tmp_path / "sh3.ply")).stdout
+    assert "SH degree:    3 (16 coefficients per channel), 0 effective (higher bands all zero)" in out
+    sh[5, 6] = 0.1  # one band-2 coefficient
+    write_ply(
+        GaussianSplats(splats.means, splats.quats, splats.log_scales, splats.opacity_logits, sh), tmp_path / "b.ply"
+    )
+    assert "2 effective" in run_cli("info", str(tmp_path / "b.ply")).stdout

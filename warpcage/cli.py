@@ -165,6 +165,14 @@ def _scene_problems(splats) -> list[str]:
     return problems
 
 
+def _effective_sh_degree(splats) -> int:
+    """The highest SH band with a non-zero coefficient in any splat (0 when only the DC term is used)."""
+    for degree in range(splats.sh_degree, 0, -1):
+        if np.any(splats.sh[:, degree * degree : (degree + 1) ** 2] != 0.0):
+            return degree
+    return 0
+
+
 def _cmd_info(args: argparse.Namespace) -> int:
     _inputs(args, args.scene)
     with warnings.catch_warnings(record=True) as caught:
@@ -173,7 +181,11 @@ def _cmd_info(args: argparse.Namespace) -> int:
     lo, hi = splats.bounds()
     _say(f"scene:        {args.scene}")
     _say(f"splats:       {len(splats)}")
-    _say(f"SH degree:    {splats.sh_degree} ({splats.sh.shape[1]} coefficients per channel)")
+    effective = _effective_sh_degree(splats)
+    _say(
+        f"SH degree:    {splats.sh_degree} ({splats.sh.shape[1]} coefficients per channel)"
+        + ("" if effective == splats.sh_degree else f", {effective} effective (higher bands all zero)")
+    )
     if splats.extra:
         _say(f"extra props:  {', '.join(sorted(splats.extra))}")
     if len(splats):
@@ -217,6 +229,20 @@ def _cmd_convert(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------------------------- camera
 _UP_AXES = {"x": (1, 0, 0), "y": (0, 1, 0), "z": (0, 0, 1), "-x": (-1, 0, 0), "-y": (0, -1, 0), "-z": (0, 0, -1)}
+
+
+def _attach_axis_values(argv: list[str]) -> list[str]:
+    """``--up -y`` → ``--up=-y``: argparse would read a value that starts with ``-`` as the next option."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        if argv[i] == "--up" and i + 1 < len(argv) and argv[i + 1] in _UP_AXES:
+            out.append(f"--up={argv[i + 1]}")
+            i += 2
+        else:
+            out.append(argv[i])
+            i += 1
+    return out
 
 
 def _cmd_camera(args: argparse.Namespace) -> int:
@@ -831,7 +857,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     Every failure is one ``warpcage: error: ...`` line on stderr and status 1 (130 when interrupted);
     ``--debug`` shows tracebacks instead.
     """
-    argv = list(sys.argv[1:] if argv is None else argv)
+    argv = _attach_axis_values(list(sys.argv[1:] if argv is None else argv))
     # --limit first, so the bounds it raises apply to the other flags' checks too
     early = _Parser(add_help=False)
     early.add_argument("--limit", type=_limit_setting, action="append", default=[])
