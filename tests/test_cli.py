@@ -393,3 +393,16 @@ def test_info_tells_the_effective_sh_degree(workdir, tmp_path):
         GaussianSplats(splats.means, splats.quats, splats.log_scales, splats.opacity_logits, sh), tmp_path / "b.ply"
     )
     assert "2 effective" in run_cli("info", str(tmp_path / "b.ply")).stdout
+
+
+def test_convert_records_the_up_axis_in_usd_only(workdir, tmp_path):
+    from pxr import Usd, UsdGeom
+
+    scene = str(workdir / "scene.ply")
+    run_cli("convert", scene, "--out", str(tmp_path / "z.usda"), "--up", "z")
+    assert UsdGeom.GetStageUpAxis(Usd.Stage.Open(str(tmp_path / "z.usda"))) == "Z"
+    run_cli("convert", scene, "--out", str(tmp_path / "y.usda"))
+    assert UsdGeom.GetStageUpAxis(Usd.Stage.Open(str(tmp_path / "y.usda"))) == "Y"
+    proc = run_cli("convert", scene, "--out", str(tmp_path / "a.ply"), "--up", "-y", check=False)
+    assert proc.returncode == 1 and "record no up axis" in proc.stderr
+    assert not (tmp_path / "a.ply").exists()

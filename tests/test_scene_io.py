@@ -653,7 +653,9 @@ def test_load_and_save_scene_dispatch_on_extension(tmp_path, rng, monkeypatch):
         lambda p, confine=None: calls.append(("read", p, confine)) or splats,
         raising=False,
     )
-    monkeypatch.setattr(warpcage.usd_io, "write_usd_splats", lambda s, p: calls.append(("write", p)), raising=False)
+    monkeypatch.setattr(
+        warpcage.usd_io, "write_usd_splats", lambda s, p, **options: calls.append(("write", p)), raising=False
+    )
     for ext in (".usd", ".usda", ".usdc", ".USDZ"):
         path = tmp_path / f"scene{ext}"
         path.write_bytes(b"")  # load_scene checks that the file exists before handing it to the USD reader

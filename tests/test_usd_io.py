@@ -549,3 +549,36 @@ def test_read_errors_name_the_file(tmp_path, rng):
     assert len(read_usd_splats(two, prim_path="/Scene/B")) == 3
     with pytest.raises(SceneFormatError, match="no particle field prim at or under /Scene/C"):
         read_usd_splats(two, prim_path="/Scene/C")
+
+
+@pytest.mark.parametrize("up", ["y", "z", "-y", "-z", "x", "-x"])
+def test_up_axis_stands_the_scene_upright(tmp_path, rng, up):
+    """A stage records the data's up axis: ``upAxis`` for y and z, plus a turn on the root prim otherwise, so
+    the scene's up lands on the stage's up axis; splats, cage and cameras turn together."""
+    from warpcage.camera import UP_AXES
+    from warpcage.usd_io.stage import stage_up_rotation
+
+    splats = random_splats(rng, 20, 1)
+    cam = random_camera(rng)
+    vertices, faces = cube_cage()
+    path = tmp_path / "up.usda"
+    write_usd_splats(splats, path, up_axis=up, cameras={"view": cam}, cage=(vertices, faces))
+    stage = Usd.Stage.Open(str(path))
+    stage_up = UsdGeom.GetStageUpAxis(stage)
+    assert stage_up == ("Z" if up in ("z", "-z") else "Y")
+    turn = stage_up_rotation(up)
+    np.testing.assert_allclose(turn @ np.array(UP_AXES[up], float), [0, 0, 1] if stage_up == "Z" else [0, 1, 0])
+    back = read_usd_splats(path)
+    np.testing.assert_allclose(back.means, splats.means @ turn.T, atol=1e-6)
+    if up in ("y", "z"):
+        assert_splats_match(back, splats)  # metadata only: the data comes back as written
+    # the camera sees the turned splats where the original camera saw the original ones
+    points = rng.normal(size=(30, 3)) * 0.5
+    uv, depth = cam.project(points)
+    uv_back, depth_back = read_usd_cameras(path)["view"].project(points @ turn.T)
+    np.testing.assert_allclose(uv_back, uv, atol=1e-3)
+    np.testing.assert_allclose(depth_back, depth, atol=1e-6)
+    cage_back, _ = read_usd_cage(path)
+    np.testing.assert_allclose(cage_back, vertices @ turn.T, atol=1e-6)
+    with pytest.raises(SceneFormatError, match="up_axis"):
+        write_usd_splats(splats, tmp_path / "bad.usda", up_axis="up")

@@ -47,7 +47,15 @@ from .camera import (
     usd_to_opencv_camera,
 )
 from .splats import OPACITY_EPS, add_usd_splats, find_usd_splat_prims, read_usd_splats, write_usd_splats
-from .stage import USD_EXTENSIONS, create_usd_stage, open_usd_stage, save_usd_stage, usd_layer_files
+from .stage import (
+    USD_EXTENSIONS,
+    camera_in_stage_world,
+    create_usd_stage,
+    open_usd_stage,
+    save_usd_stage,
+    stage_up_rotation,
+    usd_layer_files,
+)
 from .transform import transform_splats
 from .validate import ValidationIssue, ValidationReport, validate_usd
 
@@ -86,8 +94,8 @@ def _read_scene(path: str, *, confine: ConfineRoot = None) -> GaussianSplats:
     return read_usd_splats(path, confine=confine)
 
 
-def _write_scene(splats: GaussianSplats, path: str) -> None:
-    write_usd_splats(splats, path)
+def _write_scene(splats: GaussianSplats, path: str, *, up: str = "y") -> None:
+    write_usd_splats(splats, path, up_axis=up)
 
 
 def _write_deformation_stage(
@@ -96,15 +104,18 @@ def _write_deformation_stage(
     splats: GaussianSplats,
     cages: Mapping[str, CageLike],
     cameras: Mapping[str, Camera],
+    up: str = "y",
 ) -> None:
     """Splats at ``/Scene/Splats``, each cage at ``/Scene/<name>`` (guide mesh), each camera at
-    ``/Scene/Cameras/<name>``, in one stage saved atomically at ``path``."""
-    stage = create_usd_stage()
+    ``/Scene/Cameras/<name>``, in one stage saved atomically at ``path``; ``up`` is the data's up axis
+    (:func:`~warpcage.usd_io.stage.create_usd_stage`)."""
+    stage = create_usd_stage(up_axis=up)
+    turn = stage_up_rotation(up)
     add_usd_splats(stage, splats, "/Scene/Splats")
     for name, cage in cages.items():
         add_usd_cage(stage, cage, f"/Scene/{name}")
     for name, camera in cameras.items():
-        add_usd_camera(stage, camera, f"/Scene/Cameras/{name}")
+        add_usd_camera(stage, camera_in_stage_world(camera, turn), f"/Scene/Cameras/{name}")
     save_usd_stage(stage, path)
 
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterator, Mapping, Sequence
-from typing import Literal
 
 import numpy as np
 from pxr import Usd, UsdGeom
@@ -44,12 +43,14 @@ from .splats import (
 )
 from .stage import (
     as_prim_path,
+    camera_in_stage_world,
     create_usd_stage,
     describe_name,
     save_usd_stage,
     source_name,
     stage_from_source,
     stage_identifier,
+    stage_up_rotation,
 )
 
 __all__ = ["iter_usd_frames", "read_usd_time_codes", "write_usd_animation"]
@@ -123,7 +124,7 @@ def write_usd_animation(
     rest_cage_vertices: np.ndarray | None = None,
     cameras: Mapping[str, Camera | Sequence[Camera]] | None = None,
     prim_path: str = "/Scene/Splats",
-    up_axis: Literal["Y", "Z"] = "Y",
+    up_axis: str = "y",
     meters_per_unit: float = 1.0,
 ) -> None:
     """Write deformed splats (and optionally the cage and cameras) per frame as one time-sampled stage.
@@ -145,7 +146,8 @@ def write_usd_animation(
         rest_cage_vertices: Rest cage vertices [V, 3], authored as the default ``points``.
         cameras: Cameras by name: a ``Camera`` is static, a sequence of T cameras is time-sampled.
         prim_path: Particle field prim; the cage is its sibling ``Cage``, cameras go to sibling ``Cameras``.
-        up_axis: Stage ``upAxis`` metadata.
+        up_axis: The data's up axis (``x`` … ``-z``, or ``"Y"``, ``"Z"``; see
+            :func:`~warpcage.usd_io.stage.create_usd_stage`).
         meters_per_unit: Stage ``metersPerUnit`` metadata.
 
     Raises:
@@ -163,6 +165,7 @@ def write_usd_animation(
     stage = create_usd_stage(
         up_axis=up_axis, meters_per_unit=meters_per_unit, default_prim=str(target.GetPrefixes()[0])
     )
+    turn = stage_up_rotation(up_axis)
     stage.SetTimeCodesPerSecond(float(fps))
     stage.SetFramesPerSecond(float(fps))
     stage.SetStartTimeCode(float(times[0]))
@@ -175,13 +178,13 @@ def write_usd_animation(
     for name, value in camera_prim_names(cameras).items():
         camera_path = str(parent.AppendChild("Cameras").AppendChild(name))
         if isinstance(value, Camera):
-            add_usd_camera(stage, value, camera_path)
+            add_usd_camera(stage, camera_in_stage_world(value, turn), camera_path)
             continue
         sequence = list(value)
         if len(sequence) != len(times) or not all(isinstance(c, Camera) for c in sequence):
             raise CameraError(f"camera {name!r} must be a Camera or a sequence of {len(times)} Cameras")
         for camera, t in zip(sequence, times):
-            add_usd_camera(stage, camera, camera_path, time=float(t))
+            add_usd_camera(stage, camera_in_stage_world(camera, turn), camera_path, time=float(t))
     save_usd_stage(stage, path)
 
 

@@ -27,7 +27,6 @@ from __future__ import annotations
 import os
 import warnings
 from collections.abc import Iterable, Mapping
-from typing import Literal
 
 import numpy as np
 from pxr import Sdf, Usd, UsdVol, Vt
@@ -45,6 +44,7 @@ from .diagnostics import usd_diagnostics
 from .stage import (
     as_prim_path,
     authored_type,
+    camera_in_stage_world,
     create_usd_stage,
     define_ancestors,
     describe_name,
@@ -53,6 +53,7 @@ from .stage import (
     source_name,
     stage_from_source,
     stage_identifier,
+    stage_up_rotation,
     time_code,
     world_matrix,
 )
@@ -266,7 +267,7 @@ def write_usd_splats(
     path: str | os.PathLike,
     *,
     prim_path: str = "/Scene/Splats",
-    up_axis: Literal["Y", "Z"] = "Y",
+    up_axis: str = "y",
     meters_per_unit: float = 1.0,
     cage: CageLike | None = None,
     cameras: Mapping[str, Camera] | None = None,
@@ -281,7 +282,8 @@ def write_usd_splats(
         splats: The splats, world space.
         path: ``.usda``, ``.usdc``, ``.usd`` or ``.usdz`` file.
         prim_path: Absolute path of the particle field prim, at least two levels (``/Scene/Splats``).
-        up_axis: Stage up axis metadata, ``"Y"`` or ``"Z"`` (data is not rotated).
+        up_axis: The data's up axis, ``x`` ``y`` ``z`` ``-x`` ``-y`` ``-z`` (or ``"Y"``, ``"Z"``): see
+            :func:`~warpcage.usd_io.stage.create_usd_stage` (a turn on the root prim for x, -x, -y, -z).
         meters_per_unit: Stage linear unit metadata.
         cage: Optional cage mesh (outward, counter-clockwise faces).
         cameras: Optional OpenCV cameras by name.
@@ -299,7 +301,11 @@ def write_usd_splats(
     if cage is not None:
         add_usd_cage(stage, cage, str(parent.AppendChild("Cage")))
     for name, camera in camera_prim_names(cameras).items():
-        add_usd_camera(stage, camera, str(parent.AppendChild("Cameras").AppendChild(name)))
+        add_usd_camera(
+            stage,
+            camera_in_stage_world(camera, stage_up_rotation(up_axis)),
+            str(parent.AppendChild("Cameras").AppendChild(name)),
+        )
     save_usd_stage(stage, path)
 
 

@@ -14,14 +14,15 @@ the next run). A failed write never leaves a half-written file at the target pat
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
-from typing import Literal
 
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdUtils
 
 from warpcage.atomic_file import atomic_output_path
+from warpcage.camera import UP_AXES, Camera, up_to_y_rotation
 from warpcage.confine import ConfineRoot
 from warpcage.errors import SceneFormatError
 
@@ -30,6 +31,7 @@ from .diagnostics import sanitise_text, usd_diagnostics
 
 __all__ = [
     "USD_EXTENSIONS",
+    "camera_in_stage_world",
     "create_usd_stage",
     "open_usd_stage",
     "save_usd_stage",
@@ -37,6 +39,7 @@ __all__ = [
     "usd_layer_files",
     "stage_from_source",
     "stage_identifier",
+    "stage_up_rotation",
 ]
 
 #: File extensions the readers and writers accept (``.usd`` is written in the binary crate format).
@@ -131,34 +134,66 @@ def stage_from_source(source: str | os.PathLike | Usd.Stage, confine: ConfineRoo
     return open_usd_stage(source, confine=confine)
 
 
+def stage_up_rotation(up_axis: str) -> np.ndarray:
+    """The rotation (3, 3) float64 from the data's frame to the world of a stage made by
+    :func:`create_usd_stage` with this ``up_axis``: the identity for y and z (``upAxis`` says it all), a half
+    turn about x for -z, the turn that takes the up axis to +y for x, -x and -y.
+
+    Raises:
+        SceneFormatError: an unknown up axis.
+    """
+    word = {"Y": "y", "Z": "z"}.get(up_axis, up_axis)
+    if word not in UP_AXES:
+        raise SceneFormatError(f"up_axis must be one of {', '.join(UP_AXES)}, got {up_axis!r}")
+    if word in ("y", "z"):
+        return np.eye(3)
+    return np.diag([1.0, -1.0, -1.0]) if word == "-z" else up_to_y_rotation(word)
+
+
+def camera_in_stage_world(camera: Camera, rotation: np.ndarray) -> Camera:
+    """``camera`` (posed in the data's frame) posed in a stage world that is the data turned by ``rotation``."""
+    if np.array_equal(rotation, np.eye(3)):
+        return camera
+    turn_back = np.eye(4)
+    turn_back[:3, :3] = np.asarray(rotation, dtype=np.float64).T  # x_data = Rᵀ x_world
+    return dataclasses.replace(camera, world_to_camera=np.asarray(camera.world_to_camera) @ turn_back)
+
+
 def create_usd_stage(
     *,
-    up_axis: Literal["Y", "Z"] = "Y",
+    up_axis: str = "Y",
     meters_per_unit: float = 1.0,
     default_prim: str = "/Scene",
 ) -> Usd.Stage:
     """A new in-memory stage with the stage metadata every warpcage file carries.
 
     Args:
-        up_axis: ``"Y"`` or ``"Z"``: the stage's ``upAxis`` metadata. Data is not rotated; it only states
-            which world axis is up.
+        up_axis: The data's up axis. ``"y"`` / ``"Y"`` and ``"z"`` / ``"Z"`` only set the stage's ``upAxis``
+            metadata (data not rotated). ``"-z"`` sets ``upAxis`` Z, and ``"x"``, ``"-x"``, ``"-y"`` set Y, with a
+            half or quarter turn on the root prim that takes the data's up to the stage's: every USD tool (and
+            warpcage's reader, which applies prim transforms) sees the scene upright.
         meters_per_unit: The stage's ``metersPerUnit`` (1.0: world units are metres; 0.01: centimetres).
         default_prim: Absolute path of a root prim, defined as a ``UsdGeom.Xform`` and set as ``defaultPrim``.
 
     Raises:
         SceneFormatError: an invalid argument (up axis, unit, prim path).
     """
-    if up_axis not in ("Y", "Z"):
-        raise SceneFormatError(f"up_axis must be 'Y' or 'Z', got {up_axis!r}")
+    rotation = stage_up_rotation(up_axis)
     if not (np.isfinite(meters_per_unit) and meters_per_unit > 0):
         raise SceneFormatError(f"meters_per_unit must be a positive number, got {meters_per_unit!r}")
     root = as_prim_path(default_prim)
     if root.pathElementCount != 1:
         raise SceneFormatError(f"default_prim must be a root prim path such as '/Scene', got {default_prim!r}")
     stage = Usd.Stage.CreateInMemory()
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y if up_axis == "Y" else UsdGeom.Tokens.z)
+    z_up = {"Y": "y", "Z": "z"}.get(up_axis, up_axis) in ("z", "-z")
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z if z_up else UsdGeom.Tokens.y)
     UsdGeom.SetStageMetersPerUnit(stage, float(meters_per_unit))
-    stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, root).GetPrim())
+    xform = UsdGeom.Xform.Define(stage, root)
+    if not np.array_equal(rotation, np.eye(3)):
+        matrix = np.eye(4)
+        matrix[:3, :3] = rotation.T  # USD transforms row vectors: p' = p · M
+        xform.AddTransformOp(opSuffix="upAxis").Set(Gf.Matrix4d(matrix.tolist()))
+    stage.SetDefaultPrim(xform.GetPrim())
     return stage
 
 

@@ -334,7 +334,7 @@ class Animation:
         step: float = 1.0,
         interpolation: Interpolation = "jacobian",
         ply_sequence: str | os.PathLike | None = None,
-        up_axis: Literal["Y", "Z"] = "Y",
+        up_axis: str = "y",
     ) -> np.ndarray:
         """Write the animation as one USD stage (``.usda``/``.usdc``/``.usdz``), optionally also a PLY per frame.
 
@@ -350,7 +350,9 @@ class Animation:
             ply_sequence: Folder for one PLY per frame (for tools without USD; names from :func:`ply_frame_names`),
                 or None. The folder is written all or nothing, and ``frame_*.ply`` files of an earlier run that
                 this one does not write are removed, so it holds exactly this animation's frames.
-            up_axis: Stage up axis metadata.
+            up_axis: The scene's up axis, ``x`` ``y`` ``z`` ``-x`` ``-y`` ``-z`` (``"Y"``/``"Z"`` too): the stage's
+                ``upAxis``, with a turn on the root prim when the up axis is not +y or +z (see
+                :func:`warpcage.usd_io.stage.create_usd_stage`).
 
         Returns:
             The time codes written.

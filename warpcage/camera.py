@@ -11,7 +11,7 @@ import dataclasses
 import json
 import math
 import os
-from typing import Sequence
+from typing import Literal, Sequence
 
 import numpy as np
 
@@ -21,7 +21,36 @@ from .errors import CameraError, WarpcageError
 from .json_io import read_json
 from .limits import check_limit
 
-__all__ = ["Camera"]
+__all__ = ["UP_AXES", "Camera", "UpAxis", "up_to_y_rotation"]
+
+#: A scene's up axis, as the CLI's ``--up`` and the USD writers spell it.
+UpAxis = Literal["x", "y", "z", "-x", "-y", "-z"]
+#: Each up axis word → its unit vector.
+UP_AXES: dict[str, tuple[int, int, int]] = {
+    "x": (1, 0, 0),
+    "y": (0, 1, 0),
+    "z": (0, 0, 1),
+    "-x": (-1, 0, 0),
+    "-y": (0, -1, 0),
+    "-z": (0, 0, -1),
+}
+
+
+def up_to_y_rotation(up: str) -> np.ndarray:
+    """The proper rotation (3, 3) float64, a quarter or half turn, that takes the ``up`` axis to +y (the
+    identity for ``"y"``): R @ UP_AXES[up] = (0, 1, 0)."""
+    if up not in UP_AXES:
+        raise ValueError(f"up must be one of {', '.join(UP_AXES)}, got {up!r}")
+    u = np.asarray(UP_AXES[up], dtype=np.float64)
+    y = np.array([0.0, 1.0, 0.0])
+    if np.allclose(u, y):
+        return np.eye(3)
+    if np.allclose(u, -y):
+        return np.diag([1.0, -1.0, -1.0])  # half turn about x
+    axis = np.cross(u, y)  # a quarter turn about u × y
+    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return np.eye(3) + k + k @ k  # Rodrigues at 90°: sin = 1, 1 − cos = 1
+
 
 _JSON_KEYS = ("width", "height", "fx", "fy", "cx", "cy", "world_to_camera")
 _MAX_MAGNITUDE = 1e12  # largest intrinsic (pixels) or pose entry (scene units) accepted

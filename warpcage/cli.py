@@ -21,6 +21,7 @@ from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence, cast
 import numpy as np
 
 from .atomic_file import check_outputs, check_writable_folder, recover_output_folder
+from .camera import UP_AXES
 from .confine import check_confined
 from .errors import OutputError, WarpcageError, WarpcageNotice
 from .formats import format_for, format_offers
@@ -222,13 +223,12 @@ def _cmd_convert(args: argparse.Namespace) -> int:
 
     _check_outputs({"--out": args.out}, _inputs(args, args.scene))
     splats = _load_scene(args, args.scene)
-    save_scene(splats, args.out)
+    save_scene(splats, args.out, up=args.up)
     _say(f"wrote {len(splats)} splats to {args.out}")
     return 0
 
 
 # ---------------------------------------------------------------------------------------------- camera
-_UP_AXES = {"x": (1, 0, 0), "y": (0, 1, 0), "z": (0, 0, 1), "-x": (-1, 0, 0), "-y": (0, -1, 0), "-z": (0, 0, -1)}
 
 
 def _attach_axis_values(argv: list[str]) -> list[str]:
@@ -236,7 +236,7 @@ def _attach_axis_values(argv: list[str]) -> list[str]:
     out: list[str] = []
     i = 0
     while i < len(argv):
-        if argv[i] == "--up" and i + 1 < len(argv) and argv[i + 1] in _UP_AXES:
+        if argv[i] == "--up" and i + 1 < len(argv) and argv[i + 1] in UP_AXES:
             out.append(f"--up={argv[i + 1]}")
             i += 2
         else:
@@ -253,7 +253,7 @@ def _cmd_camera(args: argparse.Namespace) -> int:
     splats = _load_scene(args, args.scene)
     camera = Camera.framing(
         splats.means,
-        _UP_AXES[args.up],
+        UP_AXES[args.up],
         args.width,
         args.height,
         args.fov,
@@ -436,7 +436,7 @@ def _cmd_deform(args: argparse.Namespace) -> int:
         f"({rig.coordinates} {rig.kind} coordinates; {rig.report.summary()})"
     )
     result = deformer.run(args.iterations, patience=args.patience, progress=not args.quiet)
-    paths = write_deformation_outputs(args.out, result, camera, target, extra_files=extra_files)
+    paths = write_deformation_outputs(args.out, result, camera, target, up=args.up or "y", extra_files=extra_files)
     m = result.metrics
     _say(
         f"IoU {m['iou_before']:.4f} -> {m['iou_after']:.4f}, silhouette loss {m['sil_loss_before']:.4g} -> "
@@ -478,7 +478,9 @@ def _cmd_animate(args: argparse.Namespace) -> int:
     )
     for frame, result in sorted(animation.results.items()):
         _say(f"key {frame:g}: IoU {result.metrics['iou_before']:.4f} -> {result.metrics['iou_after']:.4f}")
-    codes = animation.export_usd(args.out, fps=fps, interpolation=args.interp, ply_sequence=args.ply_sequence)
+    codes = animation.export_usd(
+        args.out, fps=fps, interpolation=args.interp, ply_sequence=args.ply_sequence, up_axis=args.up or "y"
+    )
     _say(
         f"wrote {len(codes)} frames ({codes[0]:g}..{codes[-1]:g} at {fps:g} fps, {args.interp} in-betweens) to "
         f"{args.out}" + (f" and PLY frames to {args.ply_sequence}" if args.ply_sequence else "")
@@ -553,11 +555,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("convert", _cmd_convert, "convert a scene between PLY, .splat and USD (chosen by the extensions)")
     p.add_argument("scene", help="input scene")
     p.add_argument("--out", required=True, help="output scene (.ply, .splat, .usd/.usda/.usdc/.usdz)")
+    _add_up_option(p, "the scene's up axis, recorded in a USD output (upAxis, and a turn for x, -x, -y, -z)")
 
     p = add("camera", _cmd_camera, "write a camera JSON that frames a scene from a chosen direction")
     p.add_argument("scene", help="scene file")
     p.add_argument("--out", required=True, help="camera JSON to write")
-    p.add_argument("--up", choices=sorted(_UP_AXES), default="z", help="world up axis of the scene (default z)")
+    p.add_argument("--up", choices=sorted(UP_AXES), default="z", help="world up axis of the scene (default z)")
     p.add_argument(
         "--azimuth",
         type=_float_in(-1e6, 1e6, low_open=False),
@@ -629,6 +632,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("deform", _cmd_deform, "deform a scene so its silhouette from a camera matches a sketch")
     p.add_argument("scene", help="scene file")
+    _add_up_option(p, "the scene's up axis, recorded in deformed.usda (default y)")
     p.add_argument("--camera", required=True, help="camera JSON of the sketch view")
     p.add_argument("--sketch", required=True, help="target silhouette: mask PNG, outline drawing, polyline JSON or SVG")
     p.add_argument("--out", required=True, help="output folder")
@@ -673,6 +677,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("animate", _cmd_animate, "optimise keyframe sketches and export the interpolated animation as USD")
     p.add_argument("scene", help="scene file")
+    _add_up_option(p, "the scene's up axis, recorded in the USD stage (default y)")
     p.add_argument(
         "--keyframes",
         required=True,
@@ -727,6 +732,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--control", choices=_CONTROLS, default="dnjf", help="cage parametrisation (default dnjf)")
     p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
     return parser
+
+
+def _add_up_option(parser: argparse.ArgumentParser, help_text: str) -> None:
+    """``--up``: a scene's up axis, x, y, z, -x, -y or -z (``--up -y`` works: see :func:`_attach_axis_values`)."""
+    parser.add_argument("--up", choices=list(UP_AXES), default=None, help=help_text)
 
 
 def _add_binding_options(parser: argparse.ArgumentParser) -> None:

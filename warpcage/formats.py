@@ -10,7 +10,8 @@ files.
 Contract of each :class:`FileFormat` entry (paths are ``str``; ``confine`` as in :mod:`warpcage.confine`):
 
 * ``read_scene(path, *, confine)`` → :class:`~warpcage.splats.GaussianSplats` (world space, raw 3DGS values).
-* ``write_scene(splats, path)`` → None, written atomically.
+* ``write_scene(splats, path, *, up=...)`` → None, written atomically; ``up`` (the scene's up axis word) only
+  where the format records one.
 * ``read_cage(path, *, confine)`` → (vertices [V, 3] float64, faces [F, 3] int32), faces counter-clockwise seen
   from outside, world space.
 * ``write_animation(path, **options)`` → None: one time-sampled file; options as

@@ -124,6 +124,7 @@ def write_deformation_outputs(
     target: np.ndarray,
     *,
     usd: bool = True,
+    up: str = "y",
     extra_files: Mapping[str, Callable[[str], None]] | None = None,
     extra_metrics: Mapping[str, object] | None = None,
 ) -> dict[str, str]:
@@ -140,6 +141,8 @@ def write_deformation_outputs(
         camera: The sketch camera (written into the USD stage).
         target: Target silhouette, (H, W) in [0, 1].
         usd: Also write ``deformed.usda`` (needs usd-core).
+        up: The scene's up axis for the USD stage (``x`` … ``-z``; see
+            :func:`warpcage.usd_io.stage.create_usd_stage`).
         extra_files: More files of the run, name → a function that writes that file at the path it is given
             (e.g. ``{"reference.png": lambda p: write_png(image, p)}``).
         extra_metrics: More entries for ``metrics.json``.
@@ -178,6 +181,7 @@ def write_deformation_outputs(
                 splats=result.splats,
                 cages={"CageRest": rest_cage, "CageDeformed": deformed_cage},
                 cameras={"SketchCamera": camera},
+                up=up,
             )
         for name, write in extra_files.items():
             write(path[name])

@@ -807,7 +807,7 @@ def load_scene(path: str | os.PathLike, *, confine: ConfineRoot = None) -> Gauss
     return splats
 
 
-def save_scene(splats: GaussianSplats, path: str | os.PathLike) -> None:
+def save_scene(splats: GaussianSplats, path: str | os.PathLike, *, up: str | None = None) -> None:
     """Write splats to a scene file, choosing the writer from the extension (case-insensitive), atomically.
 
     ``.ply`` → :func:`write_ply` (binary, with zero normals; lossless), ``.splat`` → :func:`write_splat` (lossy:
@@ -818,17 +818,24 @@ def save_scene(splats: GaussianSplats, path: str | os.PathLike) -> None:
     Args:
         splats: The splats to write.
         path: Destination file.
+        up: The scene's up axis (``x`` ``y`` ``z`` ``-x`` ``-y`` ``-z``), recorded by USD stages (``upAxis``, and a
+            turn on the root prim when it is not +y or +z); None means +y. PLY and ``.splat`` files have no
+            place for it: giving one for them is an error.
 
     Raises:
-        SceneFormatError: an unknown extension (the message lists the supported ones), or values the target
-            format cannot hold.
+        SceneFormatError: an unknown extension (the message lists the supported ones), values the target
+            format cannot hold, or ``up`` for a format without an up axis.
         SplatDataError: ``splats`` is not a :class:`GaussianSplats`.
     """
     path = _path_argument(path, "scene file")
     ext = _extension(path)
+    if up is not None and ext in (".ply", ".splat"):
+        raise SceneFormatError(f"{ext} files record no up axis; the up axis applies to USD outputs", path=path)
     if ext == ".ply":
         write_ply(splats, path)
     elif ext == ".splat":
         write_splat(splats, path)
-    else:
+    elif up is None:
         format_for(path, needs="write_scene")(splats, path)
+    else:
+        format_for(path, needs="write_scene")(splats, path, up=up)
