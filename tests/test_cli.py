@@ -21,6 +21,7 @@ COMMANDS = [
     "render",
     "cage",
     "silhouette",
+    "select",
     "deform",
     "animate",
     "validate",
@@ -406,3 +407,42 @@ def test_convert_records_the_up_axis_in_usd_only(workdir, tmp_path):
     proc = run_cli("convert", scene, "--out", str(tmp_path / "a.ply"), "--up", "-y", check=False)
     assert proc.returncode == 1 and "record no up axis" in proc.stderr
     assert not (tmp_path / "a.ply").exists()
+
+
+def test_select_then_deform_keeps_the_rest_still(workdir, tmp_path):
+    """``select --box`` → ``deform --select``: the cage wraps the selected part, everything outside it comes back
+    bit for bit in deformed.ply, and the metrics count the selected and static splats."""
+    splats = read_ply(workdir / "scene.ply")
+    lo, hi = splats.means.min(axis=0), splats.means.max(axis=0)
+    cut = lo[2] + 0.6 * (hi[2] - lo[2])  # the front 40 % along z
+    box = [*(lo - 1.0), hi[0] + 1.0, hi[1] + 1.0, hi[2] + 1.0]
+    box[2] = cut
+    sel = tmp_path / "sel.json"
+    out = run_cli("select", str(workdir / "scene.ply"), "--out", str(sel), "--box", *[f"{v:.6f}" for v in box])
+    count = int((splats.means[:, 2] >= np.float32(f"{cut:.6f}")).sum())
+    assert f"selected {count:,} of {len(splats):,} splats" in out.stdout
+    args = ["--camera", str(workdir / "cam.json"), "--sketch", str(workdir / "sil.svg"), "--iterations", "3"]
+    run_cli(
+        "deform",
+        str(workdir / "scene.ply"),
+        *args,
+        "--select",
+        str(sel),
+        "--faces",
+        "300",
+        "--out",
+        str(tmp_path / "d"),
+    )
+    metrics = json.loads((tmp_path / "d" / "metrics.json").read_text())
+    assert metrics["splats_selected"] == count and metrics["splats_static"] > 0.3 * len(splats)
+    deformed = read_ply(tmp_path / "d" / "deformed.ply")
+    moved = np.any(deformed.means != splats.means, axis=1)
+    assert moved.sum() <= len(splats) - metrics["splats_static"]
+    behind = splats.means[:, 2] < cut - 0.2 * (hi[2] - lo[2])  # well outside the cage around the front part
+    assert behind.any() and not moved[behind].any()
+    np.testing.assert_array_equal(deformed.quats[behind], splats.quats[behind])
+    np.testing.assert_array_equal(deformed.log_scales[behind], splats.log_scales[behind])
+    wrong = run_cli(
+        "cage", str(workdir / "scene.ply"), "--select", str(workdir / "sil.json"), "--out", "c.obj", check=False
+    )
+    assert wrong.returncode == 1 and "not a selection file" in wrong.stderr

@@ -74,6 +74,7 @@ from warpcage.errors import ConfinementError, WarpcageError, WarpcageWarning  # 
 from warpcage.guidance.manifest import load_manifest  # noqa: E402
 from warpcage.limits import limits_overridden  # noqa: E402
 from warpcage.scene_io import load_scene  # noqa: E402
+from warpcage.selection import Selection  # noqa: E402
 from warpcage.sketch import load_sketch  # noqa: E402
 
 usd_io = pytest.importorskip("warpcage.usd_io")
@@ -717,6 +718,10 @@ _POLY_SEED = json.loads(fz.polyline_seed())
 
 
 # ============================================================================================ seeds are valid
+#: A valid selection file: 40 splats, three runs selected.
+_SELECTION_SEED = {"format": "warpcage-selection", "version": 1, "splats": 40, "ranges": [[0, 5], [9, 20], [33, 40]]}
+
+
 def _seed_cases():
     """(name, setup): ``setup(folder)`` writes the seed's files and returns the zero-argument read."""
 
@@ -746,6 +751,10 @@ def _seed_cases():
         ("keyframes", keyframes),
         ("manifest", manifest),
         ("polyline", reading(sketch, "p.json", fz.polyline_seed())),
+        (
+            "selection",
+            reading(lambda p, f: confined(Selection.load, f)(p), "sel.json", json.dumps(_SELECTION_SEED).encode()),
+        ),
         ("svg", reading(sketch, "s.svg", fz.SVG_SEED)),
     ]
     cases += [(f"image{i}", reading(sketch, "sketch.img", data)) for i, data in enumerate(fz.png_seeds())]
@@ -927,6 +936,24 @@ def test_usd_dependencies_inside_the_folder_are_fine(ws):
             path = write(folder, "stage.usda", seed.encode())
             outcome = read_guarded(ws, folder, _usd_call(reader, path, folder), reader)
         assert outcome.error is None, outcome.error
+
+
+# ============================================================================================ selection files
+
+
+@examples(200)
+@given(
+    data=fz.blobs(
+        st.one_of(
+            fz.json_file_mutations(_SELECTION_SEED),
+            fz.json_mutations(_SELECTION_SEED, extra_values=fz.HOSTILE_JSON_VALUES),
+        )
+    )
+)
+def test_selection_reader(ws, data):
+    with ws.example() as folder:
+        path = write(folder, "sel.json", data)
+        read_guarded(ws, folder, lambda: confined(Selection.load, folder)(path), "Selection.load")
 
 
 # ============================================================================================ camera JSON

@@ -303,8 +303,12 @@ def _cmd_render(args: argparse.Namespace) -> int:
 def _cmd_cage(args: argparse.Namespace) -> int:
     from .cage_build import build_cage
 
-    _check_outputs({"--out": args.out}, _inputs(args, args.scene))
+    _check_outputs({"--out": args.out}, _inputs(args, args.scene, args.select))
     splats = _load_scene(args, args.scene)
+    selection = _load_selection(args, splats)
+    if selection is not None:
+        _say(f"cage around the {selection.count:,} selected of {len(splats):,} splats")
+        splats = splats.subset(selection.mask)
     kwargs = {"target_faces": args.faces, "margin": args.margin, "on_failure": "return"}
     if args.resolution:
         kwargs["resolution"] = args.resolution
@@ -317,6 +321,42 @@ def _cmd_cage(args: argparse.Namespace) -> int:
         raise WarpcageError(f"the cage is not usable (see the report above); {args.out} not written", path=args.scene)
     cage.save(args.out)
     _say(f"wrote cage V={len(cage.vertices)} F={len(cage.faces)} to {args.out}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- select
+def _load_selection(args: argparse.Namespace, splats):
+    """The ``--select`` file checked against the scene, or None."""
+    if not getattr(args, "select", None):
+        return None
+    from .selection import Selection
+
+    selection = Selection.load(args.select, confine=args.confine)
+    selection.check_scene(splats, path=args.select)
+    return selection
+
+
+def _cmd_select(args: argparse.Namespace) -> int:
+    from .camera import Camera
+    from .selection import select_box, select_lasso
+    from .sketch import load_sketch
+
+    if (args.box is None) == (args.lasso is None):
+        raise WarpcageError("give exactly one of --box and --lasso")
+    if args.lasso is not None and args.camera is None:
+        raise WarpcageError("--lasso needs --camera (the view the lasso is drawn in)")
+    _check_outputs({"--out": args.out}, _inputs(args, args.scene, args.lasso, args.camera))
+    splats = _load_scene(args, args.scene)
+    if args.box is not None:
+        selection = select_box(splats, args.box[:3], args.box[3:])
+    else:
+        camera = Camera.from_json(args.camera, confine=args.confine)
+        region = load_sketch(args.lasso, camera.width, camera.height, confine=args.confine)
+        selection = select_lasso(splats, camera, region, front_only=args.front, device=_device(args.device))
+    if not selection.count:
+        raise WarpcageError("the selection is empty: nothing of the scene lies in it", path=args.scene)
+    selection.save(args.out)
+    _say(f"selected {selection.count:,} of {len(splats):,} splats; wrote {args.out}")
     return 0
 
 
@@ -381,18 +421,24 @@ def _cmd_deform(args: argparse.Namespace) -> int:
     from .outputs import OPTIONAL_OUTPUT_FILES, OUTPUT_FILES, write_deformation_outputs
     from .sketch import load_sketch
 
-    inputs = _inputs(args, args.scene, args.camera, args.sketch, args.cage, args.reference_model, args.sds_model)
+    inputs = _inputs(
+        args, args.scene, args.camera, args.sketch, args.cage, args.select, args.reference_model, args.sds_model
+    )
     _check_outputs(_folder_outputs(args.out, [*OUTPUT_FILES, *OPTIONAL_OUTPUT_FILES]), inputs)
     device = _device(args.device)
     camera = Camera.from_json(args.camera, confine=args.confine)
     target = load_sketch(args.sketch, camera.width, camera.height, confine=args.confine)
     splats = _load_scene(args, args.scene)
+    selection = _load_selection(args, splats)
+    if selection is not None and args.outside == "auto":
+        args.outside = "static"  # a selection deforms part of the scene: the rest stays where it is
     if args.cage:
         cage = _load_cage(args, args.cage)
         _say(f"cage {args.cage}: V={len(cage.vertices)} F={len(cage.faces)}")
     else:
-        _say(f"building a cage around {len(splats)} splats (target {args.faces} faces) ...")
-        cage = build_cage(splats, target_faces=args.faces)
+        around = splats if selection is None else splats.subset(selection.mask)
+        _say(f"building a cage around {len(around)} splats (target {args.faces} faces) ...")
+        cage = build_cage(around, target_faces=args.faces)
         _say(f"cage: V={len(cage.vertices)} F={len(cage.faces)}")
     rig = _bind(args, splats, cage, device)
     loss_terms = []
@@ -436,7 +482,10 @@ def _cmd_deform(args: argparse.Namespace) -> int:
         f"({rig.coordinates} {rig.kind} coordinates; {rig.report.summary()})"
     )
     result = deformer.run(args.iterations, patience=args.patience, progress=not args.quiet)
-    paths = write_deformation_outputs(args.out, result, camera, target, up=args.up or "y", extra_files=extra_files)
+    selected = {} if selection is None else {"splats_selected": selection.count}
+    paths = write_deformation_outputs(
+        args.out, result, camera, target, up=args.up or "y", extra_files=extra_files, extra_metrics=selected
+    )
     m = result.metrics
     _say(
         f"IoU {m['iou_before']:.4f} -> {m['iou_after']:.4f}, silhouette loss {m['sil_loss_before']:.4g} -> "
@@ -611,6 +660,22 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="grid cells along the longest side",
     )
+    p.add_argument("--select", metavar="SEL.json", help="build the cage around these splats only (warpcage select)")
+
+    p = add("select", _cmd_select, "choose the splats to deform: a box, or a lasso drawn from a camera")
+    p.add_argument("scene", help="scene file")
+    p.add_argument("--out", required=True, help="selection file to write (JSON)")
+    p.add_argument(
+        "--box",
+        nargs=6,
+        type=_float_in(-1e12, 1e12, low_open=False),
+        metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
+        help="splat centres inside this world-axis box (lower and upper corner)",
+    )
+    p.add_argument("--lasso", metavar="SKETCH", help="splat centres inside this region drawn from --camera")
+    p.add_argument("--camera", help="camera JSON of the lasso's view")
+    p.add_argument("--front", action="store_true", help="with --lasso: only splats on the visible front surface")
+    p.add_argument("--device", default=None, help="Warp device for --front, e.g. cpu or cuda:0")
 
     p = add(
         "silhouette",
@@ -632,6 +697,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("deform", _cmd_deform, "deform a scene so its silhouette from a camera matches a sketch")
     p.add_argument("scene", help="scene file")
+    p.add_argument(
+        "--select",
+        metavar="SEL.json",
+        help="deform only these splats (warpcage select): the cage is built around them and the rest stays "
+        "exactly where it is (--outside static unless given)",
+    )
     _add_up_option(p, "the scene's up axis, recorded in deformed.usda (default y)")
     p.add_argument("--camera", required=True, help="camera JSON of the sketch view")
     p.add_argument("--sketch", required=True, help="target silhouette: mask PNG, outline drawing, polyline JSON or SVG")
