@@ -92,11 +92,12 @@ def gather_jacobian_rows_kernel(
 def offset_vertices_kernel(
     rest_vertices: wp.array(dtype=wp.vec3),
     offsets: wp.array(dtype=wp.vec3),
+    free: wp.array(dtype=float),
     vertices: wp.array(dtype=wp.vec3),
 ):
-    """Direct vertex control: x_v = rest_v + offset_v, one thread per vertex."""
+    """Direct vertex control: x_v = rest_v + free_v · offset_v (free_v = 0 pins vertex v), one thread per vertex."""
     v = wp.tid()
-    vertices[v] = rest_vertices[v] + offsets[v]
+    vertices[v] = rest_vertices[v] + free[v] * offsets[v]
 
 
 @wp.kernel

@@ -241,6 +241,57 @@ def test_solve_matches_dense_least_squares(cage, solvers, device, rng):
     np.testing.assert_allclose(actual, expected, atol=2e-5 * np.abs(expected).max())
 
 
+def pinned_solver_ref(vertices, faces, pinned):
+    """x(T) with the pinned vertices held at rest: weighted least squares over the free vertices (dense lstsq)."""
+    g = gradients_ref(vertices, faces)
+    weights = np.linalg.norm(
+        np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]]), axis=1
+    )
+    vertex_count, face_count = len(vertices), len(faces)
+    operator = np.zeros((face_count, 3, vertex_count))
+    for k in range(3):
+        np.add.at(operator, (np.arange(face_count), slice(None), faces[:, k]), g[:, k])
+    operator = operator.reshape(3 * face_count, vertex_count) * np.repeat(np.sqrt(weights), 3)[:, None]
+    free = np.setdiff1d(np.arange(vertex_count), pinned)
+
+    def solve(targets):
+        rhs = targets.transpose(0, 2, 1).reshape(3 * face_count, 3) * np.repeat(np.sqrt(weights), 3)[:, None]
+        rhs = rhs - operator[:, pinned] @ vertices[pinned]
+        x = vertices.copy()
+        x[free] = np.linalg.lstsq(operator[:, free], rhs, rcond=None)[0]
+        return x
+
+    return solve
+
+
+def test_pinned_vertices_stay_exactly_at_rest(cage, device, rng):
+    """A hard constraint: pinned vertices never move, the free ones solve the constrained least squares, and
+    the device adjoint matches finite differences through the pinned solve."""
+    vertices, faces = cage
+    pinned = np.flatnonzero(vertices[:, 2] < np.percentile(vertices[:, 2], 25))  # the bottom quarter
+    solver = PoissonSolver(vertices, faces, device=device, pinned=pinned)
+    np.testing.assert_array_equal(solver.pinned, pinned)
+    targets = rng.normal(size=(len(faces), 3, 3))
+    expected = pinned_solver_ref(vertices, faces, pinned)(targets)
+    host = solver.solve_numpy(targets)
+    np.testing.assert_allclose(host, expected, atol=1e-9)
+    np.testing.assert_array_equal(host[pinned], vertices[pinned])
+    device_targets = wp.array(targets, dtype=wp.mat33, device=device, requires_grad=True)
+    tape = wp.Tape()
+    with tape:
+        moved = solver.solve(device_targets)
+    actual = moved.numpy()
+    np.testing.assert_allclose(actual, expected, atol=2e-5 * np.abs(expected).max())
+    np.testing.assert_allclose(actual[pinned], vertices[pinned], atol=1e-6)
+    weights = rng.normal(size=(len(vertices), 3))
+    tape.backward(grads={moved: wp.array(weights, dtype=wp.vec3, device=device)})
+    solve = pinned_solver_ref(vertices, faces, pinned)
+    fd = finite_difference_gradient(lambda t: float(np.sum(weights * solve(t))), targets.copy(), step=1e-4)
+    assert_gradient_close(device_targets.grad.numpy(), fd)
+    with pytest.raises(CageError, match="pinned vertex indices"):
+        PoissonSolver(vertices, faces, pinned=[len(vertices)])
+
+
 def test_product_layouts_agree(cage, device, rng):
     """The CUDA layout (column reads, short chunks) and the CPU one (row reads, one chunk) on any device."""
     vertices, faces = cage

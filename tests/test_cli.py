@@ -446,3 +446,32 @@ def test_select_then_deform_keeps_the_rest_still(workdir, tmp_path):
         "cage", str(workdir / "scene.ply"), "--select", str(workdir / "sil.json"), "--out", "c.obj", check=False
     )
     assert wrong.returncode == 1 and "not a selection file" in wrong.stderr
+
+
+def test_deform_pins_the_cage_vertices_in_a_box(workdir, tmp_path):
+    import trimesh
+
+    cage = trimesh.load(workdir / "cage.obj", process=False)
+    lo, hi = cage.vertices.min(axis=0), cage.vertices.max(axis=0)
+    top = lo[1] + 0.3 * (hi[1] - lo[1])  # the bottom 30 % along y
+    box = [f"{v:.6f}" for v in (*(lo - 1.0), hi[0] + 1.0, top, hi[2] + 1.0)]
+    args = ["--camera", str(workdir / "cam.json"), "--sketch", str(workdir / "sil.svg"), "--iterations", "5"]
+    out = run_cli(
+        "deform",
+        str(workdir / "scene.ply"),
+        *args,
+        "--cage",
+        str(workdir / "cage.obj"),
+        "--outside",
+        "rigid",
+        "--pin-box",
+        *box,
+        "--out",
+        str(tmp_path / "d"),
+    )
+    pinned = cage.vertices[:, 1] <= np.float64(box[4])
+    assert f"pinning {int(pinned.sum())} of {len(cage.vertices)} cage vertices" in out.stdout
+    metrics = json.loads((tmp_path / "d" / "metrics.json").read_text())
+    assert metrics["pinned_cage_vertices"] == int(pinned.sum()) > 0
+    deformed = trimesh.load(tmp_path / "d" / "cage_deformed.obj", process=False)
+    np.testing.assert_allclose(deformed.vertices[pinned], cage.vertices[pinned], atol=1e-5)

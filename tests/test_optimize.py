@@ -159,6 +159,24 @@ def test_controls_recover_a_known_stretch(scene, rig, control):
     np.testing.assert_allclose(result.after.rgb, render(result.splats, camera).rgb, atol=2e-3)
 
 
+@pytest.mark.parametrize("control", ["dnjf", "njf", "vertices"])
+def test_pinned_cage_vertices_never_move(scene, rig, control):
+    """Pins are hard: the bottom of the cage stays at rest while the rest of it stretches to the target."""
+    splats, cage, camera = scene
+    goal = deform(splats, cage, cage.vertices * [1.5, 0.75, 1.0])[0]
+    target = render(goal, camera).alpha
+    pinned = np.flatnonzero(cage.vertices[:, 1] < -0.9)
+    assert 0 < len(pinned) < len(cage.vertices) // 3
+    deformer = Deformer(rig, camera, target, control=control, pinned=pinned)
+    assert deformer.translation_optimizer is None and rig.pinned_poisson(pinned) is deformer.cage_control.solver
+    result = deformer.run(40, progress=False, patience=0)
+    np.testing.assert_allclose(result.cage_vertices[pinned], cage.vertices[pinned], atol=1e-6)
+    free = np.setdiff1d(np.arange(len(cage.vertices)), pinned)
+    assert np.abs(result.cage_vertices[free] - cage.vertices[free]).max() > 0.05
+    assert result.metrics["pinned_cage_vertices"] == len(pinned)
+    assert result.metrics["iou_after"] > result.metrics["iou_before"]
+
+
 def test_rest_target_keeps_rest_cage_and_run_is_deterministic(scene, rig):
     splats, cage, camera = scene
     target = render(splats, camera).alpha

@@ -130,6 +130,9 @@ class CageControl:
                 raise WarpcageError(f"the given PoissonSolver lives on {solver.device}, not {device}")
         self.solver = solver
         self.device = solver.device
+        free = np.ones(solver.vertex_count, dtype=np.float32)
+        free[solver.pinned] = 0.0  # the solver's pins hold in every parametrisation
+        self._free = wp.array(free, dtype=float, device=self.device)
         self.rest_vertices = solver.rest_vertices
         self.faces = solver.faces
 
@@ -228,7 +231,7 @@ class CageControl:
             wp.launch(
                 njf.offset_vertices_kernel,
                 dim=self.solver.vertex_count,
-                inputs=[self.solver.rest_vertices_device, self.offsets],
+                inputs=[self.solver.rest_vertices_device, self.offsets, self._free],
                 outputs=[vertices],
                 device=self.device,
             )

@@ -441,6 +441,13 @@ def _cmd_deform(args: argparse.Namespace) -> int:
         cage = build_cage(around, target_faces=args.faces)
         _say(f"cage: V={len(cage.vertices)} F={len(cage.faces)}")
     rig = _bind(args, splats, cage, device)
+    pinned = None
+    if args.pin_box is not None:
+        lo, hi = np.asarray(args.pin_box[:3]), np.asarray(args.pin_box[3:])
+        if np.any(lo > hi):
+            raise WarpcageError(f"--pin-box: the lower corner {lo.tolist()} exceeds the upper corner {hi.tolist()}")
+        pinned = np.flatnonzero(np.all((cage.vertices >= lo) & (cage.vertices <= hi), axis=1))
+        _say(f"pinning {len(pinned)} of {len(cage.vertices)} cage vertices inside --pin-box")
     loss_terms = []
     extra_files = {}
     if args.reference_model or args.sds_model:
@@ -475,6 +482,7 @@ def _cmd_deform(args: argparse.Namespace) -> int:
         loss_terms=loss_terms,
         max_anisotropy=args.max_anisotropy,
         proxy=_PROXY_CHOICES[args.proxy],
+        pinned=pinned,
     )
     _say_proxy(deformer)
     _say(
@@ -702,6 +710,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="SEL.json",
         help="deform only these splats (warpcage select): the cage is built around them and the rest stays "
         "exactly where it is (--outside static unless given)",
+    )
+    p.add_argument(
+        "--pin-box",
+        nargs=6,
+        type=_float_in(-1e12, 1e12, low_open=False),
+        metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
+        help="hold the cage vertices inside this world-axis box exactly at rest (e.g. where a statue meets its "
+        "pedestal)",
     )
     _add_up_option(p, "the scene's up axis, recorded in deformed.usda (default y)")
     p.add_argument("--camera", required=True, help="camera JSON of the sketch view")

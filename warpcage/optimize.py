@@ -225,6 +225,9 @@ class Deformer:
             CPU when there are no ``loss_terms`` (the proxy keeps the sketch view only; guidance renders other
             views), True on any device, False never, or a :class:`~warpcage.proxy.SilhouetteProxy` of this rig
             and camera to use. No proxy is used when none is smaller than half the rig.
+        pinned: Cage vertices (indices, or a (V,) bool mask) held exactly at rest — a hard constraint of the
+            Poisson solve (``dnjf``/``njf``) or of the vertex offsets (``vertices``), e.g. where a statue meets
+            its pedestal. With pins the global translation of ``dnjf``/``njf`` is off (it would move them).
 
     The loop renders coverage only (``alpha_only``). Per iteration nothing is read back to the host on CUDA; on
     the CPU the rasterizer reads one pair count.
@@ -249,6 +252,7 @@ class Deformer:
         max_anisotropy: float | None = None,
         cuda_graph: bool | None = None,
         proxy: bool | SilhouetteProxy | None = None,
+        pinned: np.ndarray | None = None,
     ):
         if not isinstance(rig, CageRig):
             raise WarpcageError(f"Deformer needs a CageRig (warpcage.CageRig(splats, cage)), got {type(rig).__name__}")
@@ -272,7 +276,9 @@ class Deformer:
         self.control, self.weights, self.camera = control, weights, camera
         self.loss_terms = tuple(loss_terms)
         self.max_anisotropy = max_anisotropy
-        self.cage_control = CageControl(rig.rest_vertices, rig.faces, control=control, solver=rig.poisson)
+        solver = rig.poisson if pinned is None else rig.pinned_poisson(pinned)
+        self.pinned = solver.pinned
+        self.cage_control = CageControl(rig.rest_vertices, rig.faces, control=control, solver=solver)
         self.target_numpy = target
         self.target = wp.array(target, dtype=wp.float32, device=self.device)
         if isinstance(proxy, SilhouetteProxy):
@@ -289,7 +295,8 @@ class Deformer:
         self.translation = wp.zeros(1, dtype=wp.vec3, device=self.device, requires_grad=True)
         diagonal = bbox_diagonal(rig.rest_vertices)
         self.optimizer = Adam(list(self.cage_control.parameters), lr=lr * (diagonal if control == "vertices" else 1.0))
-        self.translation_optimizer = Adam([self.translation], lr=lr * diagonal) if control != "vertices" else None
+        translating = control != "vertices" and not len(self.pinned)  # a translation would move the pins
+        self.translation_optimizer = Adam([self.translation], lr=lr * diagonal) if translating else None
 
         # per-step outputs, allocated once and rewritten every iteration
         n = len(self.loop_rig.rest)
@@ -327,7 +334,7 @@ class Deformer:
         keyframe's result); the optimiser's moments are reset."""
         vertices = np.asarray(cage_vertices, dtype=np.float64)
         self.cage_control.set_from_vertices(vertices)
-        if self.translation_optimizer is not None:  # control != "vertices"
+        if self.translation_optimizer is not None:  # control != "vertices" and no pins
             offset = (vertices - self.cage_control.deformed_vertices_numpy()).mean(axis=0)
             self.translation.assign(np.array([offset], dtype=np.float32))
             self.translation_optimizer.reset()
@@ -564,6 +571,7 @@ class Deformer:
             "splats_static": int(report.binding.num_static),
             "splats_in_band": int(report.binding.num_band),
             "needle_guard_clamped": int(report.num_anisotropy_clamped),
+            "pinned_cage_vertices": int(len(self.pinned)),
             "proxy_splats": 0 if self.proxy is None else self.proxy.num_splats,
             "proxy_rest_iou": None if self.proxy is None else self.proxy.rest_iou,
             "proxy_inflation": None if self.proxy is None else self.proxy.inflation,

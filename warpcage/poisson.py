@@ -11,7 +11,12 @@ the targets; its device kernels are in :mod:`warpcage.kernels.njf`.
 
 Gauge. L is singular: its null space is the constants on each connected component (translation).
 The solve returns the least-squares solution whose per-component *vertex mean* equals the rest cage's,
-i.e. the rest centroid (unweighted mean of the vertices) of every component is pinned. On the device,
+i.e. the rest centroid (unweighted mean of the vertices) of every component is pinned.
+
+Pins. Vertices given as ``pinned`` stay at their rest positions exactly — a hard constraint, not a penalty:
+the free vertices solve L_ff x_f = rhs_f − L_fp x_p, and a component with a pinned vertex needs no gauge.
+The device inverse then holds L_ff⁻¹ on the free rows and columns and zeros on the pinned ones (still
+symmetric, so the adjoint is the same product). On the device,
 x = x_rest + L⁺ (rhs(T) − rhs(J)), where L⁺ = P K P is the pseudo-inverse (K the inverse of L with one
 vertex per component pinned, P the per-component centring projector), factored once on the host in
 float64 and stored dense in float32. Identity parameters give rhs(T) − rhs(J) = 0 exactly, so they
@@ -39,7 +44,7 @@ from .geometry import double_areas, unit_face_normals
 from .tape import active_tape
 from .types import CageLike, Devicelike
 
-__all__ = ["PoissonSolver"]
+__all__ = ["PoissonSolver", "pinned_indices"]
 
 #: Rows per chunk of the dense product on CUDA (more chunks → more threads; summed in a fixed order).
 _CUDA_CHUNK_LENGTH = 64
@@ -55,6 +60,23 @@ def _check_device_array(name: str, array, dtype, shape: tuple[int, ...], device)
         )
     if array.device != device:
         raise WarpcageError(f"{name} is on {array.device}, expected {device}")
+
+
+def pinned_indices(pinned, vertex_count: int) -> np.ndarray:
+    """Validated pinned vertex indices (from indices or a (V,) bool mask), increasing and unique, int64."""
+    if pinned is None:
+        return np.zeros(0, dtype=np.int64)
+    index = np.asarray(pinned)
+    if index.dtype == bool:
+        if index.shape != (vertex_count,):
+            raise CageError(f"a pin mask must have shape ({vertex_count},), got {index.shape}")
+        index = np.flatnonzero(index)
+    if index.ndim != 1 or (len(index) and index.dtype.kind not in "iu"):
+        raise CageError(f"pinned must be vertex indices or a (V,) bool mask, got {index.dtype} {index.shape}")
+    index = np.unique(index.astype(np.int64))
+    if len(index) and (index[0] < 0 or index[-1] >= vertex_count):
+        raise CageError(f"pinned vertex indices must lie in [0, {vertex_count}), got {index[0]}..{index[-1]}")
+    return index
 
 
 def _face_gradients(gradient_operator: scipy.sparse.spmatrix, faces: np.ndarray) -> np.ndarray:
@@ -89,6 +111,8 @@ class PoissonSolver:
             Warp's default device.
         device_inverse: Build the dense device inverse now (``True``) or on the first ``solve`` call.
         max_dense_vertices: Largest V for which the dense V×V inverse may be built (memory 4·V² bytes).
+        pinned: Indices of vertices held at their rest positions by every solve (see Pins in the module
+            docstring); None or empty for none.
 
     Attributes:
         rest_vertices: Rest vertices (V, 3) float64; ``faces``: (F, 3) int32.
@@ -98,6 +122,7 @@ class PoissonSolver:
         rest_jacobians_numpy: J_i = I − n_i n_iᵀ, (F, 3, 3) float64.
         component_count, component_labels: Connected components of the cage (an unreferenced vertex is
             one of its own and stays at rest).
+        pinned: The pinned vertex indices, increasing, int64 (empty for none).
         rest_vertices_device, faces_device, face_gradients, face_weights, rest_jacobians: The same on
             ``device`` (vec3, vec3i, mat33, float32, mat33); ``inverse``: L⁺, (V, V) float32 (4·V² bytes,
             61 MiB at V = 4000).
@@ -114,10 +139,12 @@ class PoissonSolver:
         device: Devicelike = None,
         device_inverse: bool = True,
         max_dense_vertices: int = 8192,
+        pinned: np.ndarray | None = None,
     ):
         if device is None:
             device = vertices.device if isinstance(vertices, wp.array) else None
         self.rest_vertices, self.faces = cage_arrays(vertices, faces, require="triangles")
+        self.pinned = pinned_indices(pinned, len(self.rest_vertices))
         self.device = wp.get_device(device)
         self.max_dense_vertices = int(max_dense_vertices)
         vertex_count, face_count = len(self.rest_vertices), len(self.faces)
@@ -141,7 +168,10 @@ class PoissonSolver:
             adjacency, directed=False
         )
         first = np.unique(self.component_labels, return_index=True)[1]
-        self._free = np.setdiff1d(np.arange(vertex_count), first)
+        self._pinned_component = np.zeros(self.component_count, dtype=bool)
+        self._pinned_component[self.component_labels[self.pinned]] = True
+        gauge = first[~self._pinned_component[self.component_labels[first]]]  # one per unpinned component
+        self._free = np.setdiff1d(np.arange(vertex_count), np.union1d(gauge, self.pinned))
         self._rest_means = self.component_means(self.rest_vertices)
         if len(self._free):
             pinned = self.laplacian[self._free][:, self._free].tocsc()
@@ -209,6 +239,17 @@ class PoissonSolver:
             if len(members) < 2:
                 continue
             block = self.laplacian[members][:, members].toarray()
+            if self._pinned_component[component]:  # L_ff⁻¹ on the free vertices, zeros on the pinned ones
+                free = members[~np.isin(members, self.pinned)]
+                if len(free):
+                    inner = self.laplacian[free][:, free].toarray()
+                    try:
+                        factor = scipy.linalg.cho_factor(inner, lower=True, check_finite=False)
+                    except np.linalg.LinAlgError as error:
+                        raise CageError(f"the pinned cage Laplacian is not positive definite ({error})") from error
+                    solved = scipy.linalg.cho_solve(factor, np.eye(len(free)), check_finite=False)
+                    inverse[np.ix_(free, free)] = 0.5 * (solved + solved.T)
+                continue
             try:
                 factor = scipy.linalg.cho_factor(block[1:, 1:], lower=True, check_finite=False)
             except np.linalg.LinAlgError as error:
@@ -319,6 +360,11 @@ class PoissonSolver:
             raise WarpcageError(f"targets must have shape ({self.face_count}, 3, 3), got {targets.shape}")
         rhs = self._grad_t_mass @ targets.transpose(2, 0, 1).reshape(3 * self.face_count, 3)
         vertices = np.zeros((self.vertex_count, 3))
+        vertices[self.pinned] = self.rest_vertices[self.pinned]
+        if len(self.pinned):
+            rhs = rhs - self.laplacian[:, self.pinned] @ self.rest_vertices[self.pinned]
         if len(self._free):
             vertices[self._free] = self._host_factor.solve(np.ascontiguousarray(rhs[self._free]))
-        return vertices - self.component_means(vertices) + self._rest_means
+        gauged = ~self._pinned_component[self.component_labels]  # components without pins: the mean gauge
+        vertices[gauged] += (self._rest_means - self.component_means(vertices))[gauged]
+        return vertices

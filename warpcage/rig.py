@@ -48,7 +48,7 @@ from .deformation import (
     tangle_summary,
 )
 from .errors import WarpcageError, WarpcageWarning
-from .poisson import PoissonSolver
+from .poisson import PoissonSolver, pinned_indices
 from .rendering import DeviceRender, Rasterizer
 from .splats import DeviceSplats, GaussianSplats
 from .types import CageLike, Devicelike, PointsLike
@@ -162,6 +162,22 @@ class CageRig:
     def faces(self) -> np.ndarray:
         """Cage triangles (F, 3) int32, counter-clockwise seen from outside."""
         return self.cage.faces
+
+    def pinned_poisson(self, pinned: np.ndarray) -> PoissonSolver:
+        """A Poisson factorisation of the rest cage whose ``pinned`` vertices (indices, or a (V,) bool mask)
+        stay at rest in every solve (built once per pin set, on first use)."""
+        key = tuple(pinned_indices(pinned, len(self.cage.vertices)).tolist())
+        if not key:
+            return self.poisson
+        if key not in self._pinned_solvers:
+            self._pinned_solvers[key] = PoissonSolver(
+                self.cage, device=self.device, device_inverse=False, pinned=np.array(key, dtype=np.int64)
+            )
+        return self._pinned_solvers[key]
+
+    @functools.cached_property
+    def _pinned_solvers(self) -> dict[tuple[int, ...], PoissonSolver]:
+        return {}
 
     @functools.cached_property
     def poisson(self) -> PoissonSolver:
