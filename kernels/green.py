@@ -223,32 +223,26 @@ def classify_points_kernel(
     winding: wp.array(dtype=float),
     distance: wp.array(dtype=float),
     nearest_face: wp.array(dtype=int),
-    nearest_point: wp.array(dtype=wp.vec3),
 ):
-    """Per point: generalised winding number Σ Ω/4π, distance to the cage surface, the nearest face and the
-    nearest point on it."""
+    """Per point: generalised winding number Σ Ω/4π, distance to the cage surface and the nearest face."""
     p = wp.tid()
     x = points[p]
     omega_sum = float(0.0)
     best = float(1.0e30)
     best_face = int(-1)
-    best_point = x
     for j in range(faces.shape[0]):
         f = faces[j]
         a = vertices[f[0]]
         b = vertices[f[1]]
         c = vertices[f[2]]
         omega_sum += signed_solid_angle(a - x, b - x, c - x)
-        closest = closest_point_on_triangle(x, a, b, c)
-        dist = wp.length(closest - x)
+        dist = wp.length(closest_point_on_triangle(x, a, b, c) - x)
         if dist < best:
             best = dist
             best_face = j
-            best_point = closest
     winding[p] = omega_sum * INV_FOUR_PI
     distance[p] = best
     nearest_face[p] = best_face
-    nearest_point[p] = best_point
 
 
 @wp.kernel(enable_backward=False)

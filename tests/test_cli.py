@@ -206,7 +206,17 @@ def test_flags_speak_the_api_words():
 
 def test_demo_small(tmp_path):
     out = run_cli(
-        "demo", "--out", str(tmp_path / "demo"), "-n", "1500", "--iterations", "8", "--resolution", "48"
+        "demo",
+        "--scene",
+        "ant",
+        "--out",
+        str(tmp_path / "demo"),
+        "-n",
+        "1500",
+        "--iterations",
+        "8",
+        "--resolution",
+        "48",
     ).stdout
     assert "IoU" in out and "overlay.png" in out
     metrics = json.loads((tmp_path / "demo" / "metrics.json").read_text())

@@ -404,19 +404,19 @@ def test_rigid_points_tape_gradient(device, rng):
     np.testing.assert_allclose(grad, fd, atol=2e-5 * np.abs(fd).max())
 
 
-def _static_band_ref(points, cage, deformed, margin, band):
-    """Float64 reference of the "static" policy on the unit cube: the cube's distance to its surface is
-    0.5 − max|x_k| (for points nearest a face's interior), so w and ∇w are analytic."""
-    diag = np.sqrt(3.0)
-    m, b = margin * diag, band * diag
+def _static_band_ref(points, static_points, cage, deformed, band):
+    """Float64 reference of the "static" policy's band: w = smoothstep(d / (band · diagonal)), d the distance
+    to the nearest static point, x' = x + w (f − x), J' = I + w (J − I) + (f − x) ∇wᵀ."""
+    b = band * np.sqrt(3.0)  # the unit cube's diagonal
     f, jac = green_map_ref(points, cage.vertices, cage.faces, deformed)
-    axis = np.argmax(np.abs(points), axis=1)
-    depth = 0.5 - np.abs(points)[np.arange(len(points)), axis]
-    grad_depth = np.zeros_like(points)
-    grad_depth[np.arange(len(points)), axis] = -np.sign(points[np.arange(len(points)), axis])
-    t = np.clip((depth - m) / (b - m), 0.0, 1.0)
+    offsets = points[:, None, :] - static_points[None, :, :]
+    distances = np.linalg.norm(offsets, axis=2)
+    nearest = np.argmin(distances, axis=1)
+    depth = distances[np.arange(len(points)), nearest]
+    grad_depth = offsets[np.arange(len(points)), nearest] / depth[:, None]
+    t = np.clip(depth / b, 0.0, 1.0)
     w = t * t * (3.0 - 2.0 * t)
-    grad_w = (6.0 * t * (1.0 - t) / (b - m))[:, None] * grad_depth
+    grad_w = (6.0 * t * (1.0 - t) / b)[:, None] * grad_depth
     shift = f - points
     f_out = points + w[:, None] * shift
     j_out = np.eye(3) + w[:, None, None] * (jac - np.eye(3)) + np.einsum("pi,pj->pij", shift, grad_w)
@@ -425,13 +425,13 @@ def _static_band_ref(points, cage, deformed, margin, band):
 
 @pytest.mark.parametrize("mode", ["dense", "recompute"])
 def test_outside_policy_static(device, rng, mode):
-    """Outside (and near) points stay bit for bit; inside points blend smoothly into them across the band."""
+    """Outside (and near) points stay bit for bit; inside points near them blend smoothly into them."""
     cage = make_cage("cube")
     points, kind_of = _mixed_points(rng)
-    band_points = np.array([[0.42, 0.05, -0.1], [0.1, -0.45, 0.2], [-0.2, 0.1, 0.38], [0.0, 0.0, 0.0]])
+    band_points = np.array([[0.42, 0.05, -0.1], [0.1, -0.45, 0.2], [0.3, 0.25, 0.4], [0.0, 0.0, 0.0]])
     points = np.concatenate([points, band_points])
     kind_of = np.concatenate([kind_of, ["in"] * 4])
-    cage_map = CageMap(points, cage, outside="static", band=0.1, coordinates=mode, device=device)
+    cage_map = CageMap(points, cage, outside="static", band=0.3, coordinates=mode, device=device)
     r = cage_map.report
     static = kind_of != "in"
     np.testing.assert_array_equal(r.static_index, np.nonzero(static)[0])
@@ -442,7 +442,7 @@ def test_outside_policy_static(device, rng, mode):
     means, jacobians = means.numpy(), jacobians.numpy()
     np.testing.assert_array_equal(means[static], points[static].astype(np.float32))
     np.testing.assert_array_equal(jacobians[static], np.broadcast_to(np.eye(3, dtype=np.float32), (5, 3, 3)))
-    f_ref, j_ref = _static_band_ref(points[~static], cage, deformed, 1e-3, 0.1)
+    f_ref, j_ref = _static_band_ref(points[~static], points[static], cage, deformed, 0.3)
     np.testing.assert_allclose(means[~static], f_ref, atol=3e-6)
     np.testing.assert_allclose(jacobians[~static], j_ref, atol=3e-5)
     # the rest cage is the identity everywhere, band included
@@ -454,7 +454,7 @@ def test_outside_policy_static(device, rng, mode):
     weight_f, weight_j = rng.normal(size=(len(points), 3)), rng.normal(size=(len(points), 3, 3))
 
     def loss(vd):
-        f, jac = _static_band_ref(points[~static], cage, vd, 1e-3, 0.1)
+        f, jac = _static_band_ref(points[~static], points[static], cage, vd, 0.3)
         return np.sum(weight_f[~static] * f) + np.sum(weight_j[~static] * jac)
 
     eps = 1e-6
@@ -467,7 +467,7 @@ def test_outside_policy_static(device, rng, mode):
     grad = _tape_gradient(cage_map, deformed, weight_f, weight_j, device)
     np.testing.assert_allclose(grad, fd, atol=3e-5 * np.abs(fd).max())
     with pytest.raises(CageError, match="band"):
-        CageMap(points, cage, outside="static", band=1e-4, device=device)
+        CageMap(points, cage, outside="static", band=0.0, device=device)
 
 
 # ---------------------------------------------------------------------------------------------- modes, edge cases

@@ -331,7 +331,7 @@ def test_static_policy_keeps_the_rest_of_the_scene_bit_for_bit(rng, coordinates)
         splats.extra,
     )
     bent = cage.vertices * np.array([1.3, 0.8, 1.0]) + 0.1 * np.sin(3.0 * cage.vertices[:, [1, 2, 0]])
-    rig = CageRig(splats, cage, outside="static", coordinates=coordinates, device="cpu")
+    rig = CageRig(splats, cage, outside="static", band=0.3, coordinates=coordinates, device="cpu")
     out, report, _ = rig.deform(bent)
     binding = report.binding
     static = binding.static_index

@@ -562,6 +562,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     device = _device(args.device)
     run_demo(
         args.out,
+        scene=args.scene,
         n_splats=args.n,
         iterations=args.iterations,
         resolution=args.resolution,
@@ -804,17 +805,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file", help="USD file (.usd, .usda, .usdc, .usdz)")
     p.add_argument("--no-builtin", action="store_true", help="run only warpcage's own checks")
 
-    p = add("demo", _cmd_demo, "run warpcage on the embedded default scene (pyvista's ant) and write the results")
+    p = add(
+        "demo",
+        _cmd_demo,
+        "run warpcage on an embedded scene (default: lean the CC0 fox statue, pedestal kept still) and write the "
+        "results",
+    )
     p.add_argument("--out", default="warpcage_demo", help="output folder (default ./warpcage_demo)")
-    p.add_argument("-n", type=int, default=8000, help="number of splats in the demo scene (default 8000)")
+    p.add_argument("--scene", choices=["fox", "ant"], default="fox", help="fox (a real capture, default) or ant")
+    p.add_argument("-n", type=int, default=8000, help="--scene ant: splats sampled on the ant (default 8000)")
     p.add_argument(
-        "--iterations", type=_positive_int("max_iterations"), default=250, help="most Adam iterations (default 250)"
+        "--iterations",
+        type=_positive_int("max_iterations"),
+        default=None,
+        help="most Adam iterations (default 300 for the fox, 250 for the ant)",
     )
     p.add_argument(
         "--resolution",
         type=_positive_int("max_image_side"),
-        default=128,
-        help="sketch image size in pixels (default 128)",
+        default=None,
+        help="sketch image size in pixels (default 256 for the fox, 128 for the ant)",
     )
     p.add_argument("--control", choices=_CONTROLS, default="dnjf", help="cage parametrisation (default dnjf)")
     p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")

@@ -23,6 +23,7 @@ import warnings
 from typing import Literal, NamedTuple, cast
 
 import numpy as np
+import scipy.spatial
 import warp as wp
 
 from warpcage.kernels import deform as deform_kernels
@@ -65,8 +66,8 @@ MEMORY_BUDGET_FRACTION = 0.5
 _UNKNOWN_HOST_MEMORY_BYTES = 4 * 1024**3
 #: Default inside margin, as a fraction of the cage's bounding-box diagonal.
 DEFAULT_MARGIN = 1.0e-3
-#: Default depth of the ``"static"`` policy's transition band inside the cage surface, as a fraction of the
-#: cage's bounding-box diagonal.
+#: Default width of the ``"static"`` policy's transition band: bound points closer than this to a static point
+#: blend towards staying still (a fraction of the cage's bounding-box diagonal).
 DEFAULT_BAND = 0.03
 #: Points closer than this fraction of the bounding-box diagonal are "on the cage" for cage_coordinates().
 ON_CAGE_TOLERANCE = 1.0e-6
@@ -165,8 +166,7 @@ def classify_points(points, vertices, faces, *, device=None) -> tuple[np.ndarray
     device = _resolve_device(device, points)
     host = _points_to_host(points)
     v, f = cage_arrays(vertices, faces, require="closed")
-    winding, distance, nearest, _ = _classify(host, v, f, device)
-    return winding, distance, nearest
+    return _classify(host, v, f, device)
 
 
 def _classify(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, device) -> tuple:
@@ -174,7 +174,6 @@ def _classify(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, devic
     winding = wp.empty(count, dtype=float, device=device)
     distance = wp.empty(count, dtype=float, device=device)
     nearest = wp.empty(count, dtype=wp.int32, device=device)
-    nearest_point = wp.empty(count, dtype=wp.vec3, device=device)
     wp.launch(
         green_kernels.classify_points_kernel,
         dim=count,
@@ -183,11 +182,11 @@ def _classify(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, devic
             wp.array(vertices.astype(np.float32), dtype=wp.vec3, device=device),
             wp.array(faces, dtype=wp.vec3i, device=device),
         ],
-        outputs=[winding, distance, nearest, nearest_point],
+        outputs=[winding, distance, nearest],
         device=device,
         record_tape=False,
     )
-    return winding.numpy(), distance.numpy(), nearest.numpy(), nearest_point.numpy().reshape(-1, 3)
+    return winding.numpy(), distance.numpy(), nearest.numpy()
 
 
 # ---------------------------------------------------------------------------------------------- coordinates
@@ -337,7 +336,7 @@ def cage_coordinates(
     device = _resolve_device(device, points, vertices)
     host = _points_to_host(points)
     v, f = cage_arrays(vertices, faces, require="closed")
-    winding, distance, _, _ = _classify(host, v, f, device)
+    winding, distance, _ = _classify(host, v, f, device)
     tolerance = ON_CAGE_TOLERANCE * bbox_diagonal(v)
     on_cage = distance <= tolerance
     if on_cage.any():
@@ -438,17 +437,17 @@ class CageMap:
     memory, more arithmetic); ``"auto"`` picks dense when its tables fit ``memory_budget_bytes``. Both give the same
     results to float32 rounding.
 
-    Outside policy, for points with winding number ≤ ½ or closer than ``margin`` to the cage surface: ``"error"``
-    raises :class:`CageError`; ``"rigid"`` makes them follow their nearest cage face by its rotation + translation
-    from rest to deformed (J = that rotation); ``"drop"`` leaves them out of the output (``report.kept_index`` says
-    which points remain); ``"static"`` keeps them exactly where they are (x' = x, J = I: a ground or background does
-    not move) and blends the bound points within ``band`` of the cage surface towards staying still, x' = x + w
-    (f(x) − x) with w a smoothstep of the depth below the surface (0 at the margin, 1 at the band's inner edge), so
-    there is no seam. The default ``"auto"`` is ``"rigid"`` for a few strays (floaters an automatic cage left out)
+    Outside policy, for points with winding number ≤ ½ or closer than ``margin`` to the cage surface: ``"error"`` raises
+    :class:`CageError`; ``"rigid"`` makes them follow their nearest cage face by its rotation + translation from rest to
+    deformed (J = that rotation); ``"drop"`` leaves them out of the output (``report.kept_index`` says which points
+    remain); ``"static"`` keeps them exactly where they are (x' = x, J = I: a ground or background does not move) and
+    blends the bound points within ``band`` of a static point towards staying still, x' = x + w (f(x) − x) with w a
+    smoothstep of that distance (0 at a static point, 1 from ``band`` away), so there is no seam where the deformed part
+    meets the still one. The default ``"auto"`` is ``"rigid"`` for a few strays (floaters an automatic cage left out)
     but raises :class:`CageError` when the ``weights``-weighted fraction of points outside exceeds
     :data:`MAX_OUTSIDE_FRACTION` (a cage of another scene, or of the wrong units or place); pass ``"rigid"`` or
-    ``"drop"`` explicitly to deform such a scene anyway. Cage errors name the cage's file (``cage.source_path``)
-    when it has one.
+    ``"drop"`` explicitly to deform such a scene anyway. Cage errors name the cage's file (``cage.source_path``) when it
+    has one.
 
     Args:
         points: Rest points (splat centres), world space, shape (P, 3) numpy or (P,) Warp vec3. Constant.
@@ -459,8 +458,8 @@ class CageMap:
             the weight is outside), ``"error"``, ``"rigid"`` or ``"drop"``.
         margin: Inside margin as a fraction of the cage's bounding-box diagonal.
         coordinates: ``"auto"``, ``"dense"`` or ``"recompute"``.
-        band: Depth of the ``"static"`` policy's transition band below the cage surface, as a fraction of the
-            cage's bounding-box diagonal (> ``margin``; ignored by the other policies).
+        band: Width of the ``"static"`` policy's transition band around the static points, as a fraction of the
+            cage's bounding-box diagonal (> 0; ignored by the other policies).
         memory_budget_bytes: Budget for the dense tables in ``"auto"`` mode; None means
             :func:`default_memory_budget_bytes` (half the memory the device or host has available now).
             When ``"auto"`` picks ``"recompute"`` it emits one :class:`~warpcage.errors.WarpcageNotice`.
@@ -500,8 +499,8 @@ class CageMap:
         _check_kind(kind)
         if outside not in ("auto", "error", "rigid", "drop", "static"):
             raise CageError(f"outside must be 'auto', 'error', 'rigid', 'drop' or 'static', got {outside!r}")
-        if not (math.isfinite(band) and band > margin):
-            raise CageError(f"band must be a finite fraction larger than the margin {margin:g}, got {band!r}")
+        if not (math.isfinite(band) and band > 0.0):
+            raise CageError(f"band must be a finite positive fraction, got {band!r}")
         if coordinates not in ("auto", "dense", "recompute"):
             raise CageError(f"coordinates must be 'auto', 'dense' or 'recompute', got {coordinates!r}")
         if not (math.isfinite(margin) and margin >= 0.0):
@@ -515,7 +514,7 @@ class CageMap:
         weights = _point_weights(weights, len(host))
         source = getattr(cage, "source_path", None)  # the cage's file, named by the errors below
 
-        winding, distance, nearest, nearest_point = _classify(host, vertices, faces, self.device)
+        winding, distance, nearest = _classify(host, vertices, faces, self.device)
         margin_abs = max(margin, ON_CAGE_TOLERANCE) * bbox_diagonal(vertices)
         is_out = ~(winding > 0.5)
         is_near = ~is_out & (distance <= margin_abs)
@@ -551,21 +550,20 @@ class CageMap:
             bound_target = bound
         if outside == "static":
             static, others = others, others[:0]
-        # the transition band of "static": w = smoothstep((d − margin) / (band − margin)), ∇w along ∇d
+        # the transition band of "static": w = smoothstep(d / band), d the distance to the nearest static point
         band_weights = np.ones(len(bound), dtype=np.float32)
         band_gradients = np.zeros((len(bound), 3), dtype=np.float32)
         num_band = 0
-        if outside == "static":
+        if outside == "static" and len(static) and len(bound):
             band_abs = band * bbox_diagonal(vertices)
-            depth = distance[bound].astype(np.float64)
-            t = np.clip((depth - margin_abs) / (band_abs - margin_abs), 0.0, 1.0)
-            in_band = t < 1.0
-            num_band = int(in_band.sum())
+            bound_points = host[bound].astype(np.float64)
+            static_points = host[static].astype(np.float64)
+            depth, nearest_static = scipy.spatial.cKDTree(static_points).query(bound_points)
+            t = np.clip(depth / band_abs, 0.0, 1.0)
+            num_band = int((t < 1.0).sum())
             band_weights = (t * t * (3.0 - 2.0 * t)).astype(np.float32)
-            away = host[bound].astype(np.float64) - nearest_point[bound]  # ∇d: from the surface inwards
-            away /= np.maximum(depth, 1e-30)[:, None]
-            slope = 6.0 * t * (1.0 - t) / (band_abs - margin_abs)
-            band_gradients = (slope[:, None] * away).astype(np.float32)
+            away = (bound_points - static_points[nearest_static]) / np.maximum(depth, 1e-30)[:, None]  # ∇d
+            band_gradients = ((6.0 * t * (1.0 - t) / band_abs)[:, None] * away).astype(np.float32)
         self.report = CageBindingReport(
             policy=outside,
             margin=margin_abs,

@@ -67,11 +67,12 @@ class CageRig:
         outside: Splats outside (or within ``margin`` of) the cage: ``"auto"`` (default: they follow their
             nearest cage face rigidly, but a :class:`~warpcage.errors.CageError` when more than half of the
             opacity is outside — the wrong cage), ``"error"``, ``"rigid"``, ``"drop"`` or ``"static"`` (they
-            stay bit for bit where they are, and the splats within ``band`` inside the cage surface blend into
-            them smoothly: deform part of a scene, keep the rest still).
+            stay bit for bit where they are, and the splats within ``band`` of them blend into them smoothly:
+            deform part of a scene, keep the rest still).
         coordinates: ``"auto"`` (dense tables when they fit the memory budget), ``"dense"`` or ``"recompute"``.
         margin: Inside margin as a fraction of the cage's bounding-box diagonal.
-        band: Depth of the ``"static"`` policy's transition band, a fraction of the cage's bounding-box diagonal.
+        band: Width of the ``"static"`` policy's transition band around the static splats, a fraction of the
+            cage's bounding-box diagonal.
         memory_budget_bytes: Budget of the dense tables for ``coordinates="auto"`` (None: see
             :class:`~warpcage.coordinates.CageMap`).
         device: Warp device of everything on the device; None = Warp's default device.

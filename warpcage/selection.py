@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -124,11 +125,11 @@ class Selection:
 
 def select_box(
     splats: GaussianSplats,
-    lower: np.ndarray,
-    upper: np.ndarray,
+    lower: Sequence[float] | np.ndarray,
+    upper: Sequence[float] | np.ndarray,
     *,
     rotation: np.ndarray | None = None,
-    centre: np.ndarray | None = None,
+    centre: Sequence[float] | np.ndarray | None = None,
 ) -> Selection:
     """The splats whose centres lie in a box (bounds inclusive).
 
