@@ -980,3 +980,83 @@ def escape_entry(how: str, folder: str, sentinel: str, *, base: str | None = Non
             os.symlink(os.path.dirname(sentinel), link)
         return os.path.relpath(os.path.join(link, os.path.basename(sentinel)), base)
     raise ValueError(how)
+
+
+def compressed_ply_bytes(
+    means: np.ndarray,
+    quats: np.ndarray,
+    log_scales: np.ndarray,
+    rgb: np.ndarray,
+    alpha: np.ndarray,
+    *,
+    colour_ranges: bool = True,
+    sh_bytes: np.ndarray | None = None,
+) -> bytes:
+    """A SuperSplat compressed PLY of these splats (quantised the way the format does; wxyz quaternions,
+    colours and alpha in [0, 1]); ``sh_bytes`` (N, 9|24|45) uint8 adds an ``sh`` element."""
+    n = len(means)
+    chunks = -(-n // 256)
+    names = ["min_x", "min_y", "min_z", "max_x", "max_y", "max_z"]
+    names += ["min_scale_x", "min_scale_y", "min_scale_z", "max_scale_x", "max_scale_y", "max_scale_z"]
+    names += ["min_r", "min_g", "min_b", "max_r", "max_g", "max_b"] if colour_ranges else []
+    chunk_rows = np.zeros((chunks, len(names)), dtype="<f4")
+    packed = np.zeros((n, 4), dtype="<u4")
+
+    def quantise(values, lo, hi, bits):
+        span = np.where(hi > lo, hi - lo, 1.0)
+        return np.round(np.clip((values - lo) / span, 0.0, 1.0) * ((1 << bits) - 1)).astype(np.uint32)
+
+    def pack_111011(values, lo, hi):
+        return (
+            (quantise(values[:, 0], lo[0], hi[0], 11) << 21)
+            | (quantise(values[:, 1], lo[1], hi[1], 10) << 11)
+            | (quantise(values[:, 2], lo[2], hi[2], 11))
+        )
+
+    for c in range(chunks):
+        rows = slice(256 * c, min(256 * (c + 1), n))
+        m, s, col = means[rows], log_scales[rows], rgb[rows]
+        ranges = [m.min(0), m.max(0), s.min(0), s.max(0)] + ([col.min(0), col.max(0)] if colour_ranges else [])
+        chunk_rows[c] = np.concatenate(ranges)
+        packed[rows, 0] = pack_111011(m, m.min(0), m.max(0))
+        packed[rows, 2] = pack_111011(s, s.min(0), s.max(0))
+        q = quats[rows] / np.linalg.norm(quats[rows], axis=1, keepdims=True)
+        largest = np.argmax(np.abs(q), axis=1)
+        q = q * np.sign(q[np.arange(len(q)), largest])[:, None]
+        word = largest.astype(np.uint32) << 30
+        for k, shift in enumerate((20, 10, 0)):
+            other = np.array([[j for j in range(4) if j != big][k] for big in largest])
+            value = q[np.arange(len(q)), other] / np.sqrt(2.0) + 0.5
+            word |= np.round(np.clip(value, 0, 1) * 1023).astype(np.uint32) << shift
+        packed[rows, 1] = word
+        lo, hi = (col.min(0), col.max(0)) if colour_ranges else (np.zeros(3), np.ones(3))
+        channels = [quantise(col[:, k], lo[k], hi[k], 8) for k in range(3)]
+        a = np.round(np.clip(alpha[rows], 0, 1) * 255).astype(np.uint32)
+        packed[rows, 3] = (channels[0] << 24) | (channels[1] << 16) | (channels[2] << 8) | a
+    header = ["ply", "format binary_little_endian 1.0", f"element chunk {chunks}"]
+    header += [f"property float {name}" for name in names]
+    header += [f"element vertex {n}"] + [
+        f"property uint {name}" for name in ("packed_position", "packed_rotation", "packed_scale", "packed_color")
+    ]
+    if sh_bytes is not None:
+        header += [f"element sh {n}"] + [f"property uchar f_rest_{k}" for k in range(sh_bytes.shape[1])]
+    header += ["end_header"]
+    body = chunk_rows.tobytes() + packed.tobytes()
+    if sh_bytes is not None:
+        body += np.ascontiguousarray(sh_bytes, dtype=np.uint8).tobytes()
+    return ("\n".join(header) + "\n").encode() + body
+
+
+@functools.lru_cache(maxsize=None)
+def compressed_ply_seed() -> bytes:
+    """300 random splats (two chunks) with colour ranges and SH degree 1 bytes."""
+    rng = np.random.default_rng(7)
+    n = 300
+    return compressed_ply_bytes(
+        rng.normal(size=(n, 3)),
+        rng.normal(size=(n, 4)),
+        rng.uniform(-6, -2, (n, 3)),
+        rng.uniform(0, 1, (n, 3)),
+        rng.uniform(0, 1, n),
+        sh_bytes=rng.integers(0, 256, (n, 9), dtype=np.uint8),
+    )

@@ -747,6 +747,7 @@ def _seed_cases():
         ("ply_ascii", reading(scene, "s.ply", fz.ply_seed(binary=False))),
         ("ply_degree0", reading(scene, "s.ply", fz.ply_seed(degree=0, extra=False))),
         ("splat", reading(scene, "s.splat", fz.splat_seed())),
+        ("compressed_ply", reading(scene, "s.compressed.ply", fz.compressed_ply_seed())),
         ("camera_json", reading(lambda p, f: Camera.from_json(p), "cam.json", fz.camera_seed())),
         ("keyframes", keyframes),
         ("manifest", manifest),
@@ -853,6 +854,16 @@ def _ply_strategy():
         st.binary(max_size=512).map(lambda b: b"ply\nformat binary_little_endian 1.0\n" + b),
         st.binary(max_size=256),
     )
+
+
+@examples(200)
+@given(
+    data=fz.blobs(st.one_of(fz.ply_mutations(fz.compressed_ply_seed()), fz.byte_mutations(fz.compressed_ply_seed())))
+)
+def test_compressed_ply_reader(ws, data):
+    with ws.example() as folder:
+        path = write(folder, "scene.compressed.ply", data)
+        read_guarded(ws, folder, lambda: load_scene(path), "load_scene(compressed .ply)")
 
 
 @examples(500)

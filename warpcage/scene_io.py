@@ -34,6 +34,7 @@ import numpy as np
 from numpy.lib.recfunctions import structured_to_unstructured
 
 from .atomic_file import atomic_output
+from .compressed_ply import is_compressed_ply, read_compressed_ply
 from .confine import ConfineRoot, check_confined
 from .errors import SceneFormatError, SplatDataError, WarpcageWarning
 from .formats import format_for
@@ -431,7 +432,9 @@ def read_ply(path: str | os.PathLike) -> GaussianSplats:
     Those properties may be ``float``/``float32``/``double``/``float64`` and are converted to float32. Further
     float properties go to ``extra``; further non-float ones are dropped with a :class:`SceneDataWarning`.
     Other elements before the vertex element are skipped (in a binary file only when they have no list
-    properties); elements after it are ignored, but must be complete when their size is known.
+    properties); elements after it are ignored, but must be complete when their size is known. A file with a
+    ``chunk`` element is a SuperSplat / PlayCanvas compressed PLY and is decoded by
+    :mod:`warpcage.compressed_ply` (quantised: positions and scales to 1/2047 of their chunk's range).
 
     Counts: fewer bytes or lines than the header promises is an error. Binary bytes after the described data:
     whitespace shorter than one vertex record (a stray newline) is ignored, other bytes shorter than a record give
@@ -459,6 +462,9 @@ def read_ply(path: str | os.PathLike) -> GaussianSplats:
     path = _path_argument(path, "scene file")
     with _open_for_read(path) as handle:
         header = _read_ply_header(handle, path)
+        if is_compressed_ply(header):
+            arrays = read_compressed_ply(handle, header, path)
+            return _clean_splats(path, **arrays, extra={})
         vertex_at = [i for i, element in enumerate(header.elements) if element.name == "vertex"]
         if len(vertex_at) != 1:
             raise SceneFormatError(
