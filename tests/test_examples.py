@@ -26,6 +26,8 @@ def test_every_example_is_tested():
         "example_silhouette_template.py",
         "example_compare_modes.py",
         "example_animation.py",
+        "example_fountain_lean.py",
+        "example_donut_squash.py",
     }
     present = {p.name for p in EXAMPLES.glob("example_*.py")}
     assert present <= tested, present - tested
@@ -66,3 +68,46 @@ def test_animation(tmp_path):
         "example_animation.py", "--out", "anim.usda", "--iterations", "4", "--resolution", "40", cwd=tmp_path
     )
     assert (tmp_path / "anim.usda").is_file() and "frames" in out
+
+
+def test_fountain_lean_keeps_the_lower_tiers(tmp_path):
+    from conftest import shared_file
+
+    scene = shared_file("winter_fountain.splat")
+    out = run_example(
+        "example_fountain_lean.py",
+        "--scene",
+        str(scene),
+        "--out",
+        "o",
+        "--iterations",
+        "15",
+        "--resolution",
+        "96",
+        cwd=tmp_path,
+    )
+    assert "IoU" in out
+    metrics = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert metrics["splats_static"] > 50_000 and metrics["pinned_cage_vertices"] > 0
+    assert metrics["iou_after"] > metrics["iou_before"]
+
+
+def test_donut_squash(tmp_path):
+    from conftest import shared_file
+
+    scene = shared_file("donut.ply")
+    out = run_example(
+        "example_donut_squash.py",
+        "--scene",
+        str(scene),
+        "--out",
+        "o",
+        "--iterations",
+        "15",
+        "--resolution",
+        "96",
+        cwd=tmp_path,
+    )
+    assert "IoU" in out
+    metrics = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert metrics["iou_after"] > metrics["iou_before"] and metrics["n_gaussians"] == 45_624
