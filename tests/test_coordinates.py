@@ -240,6 +240,17 @@ def test_identity_and_similarity_maps_are_exact(device, rng, kind, mode):
     np.testing.assert_allclose(jacobians.numpy(), np.broadcast_to(scale * rot, (20, 3, 3)), atol=2e-5)
 
 
+def _central_differences(loss, deformed: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    """∂loss/∂v' by float64 central differences over every coordinate of the deformed vertices."""
+    fd = np.zeros_like(deformed)
+    for i in range(len(deformed)):
+        for a in range(3):
+            d = np.zeros_like(deformed)
+            d[i, a] = eps
+            fd[i, a] = (loss(deformed + d) - loss(deformed - d)) / (2 * eps)
+    return fd
+
+
 def _tape_gradient(cage_map: CageMap, deformed: np.ndarray, weight_f: np.ndarray, weight_j: np.ndarray, device):
     """∂/∂v' of L = Σ weight_f·f + Σ weight_j:J through CageMap.apply on a wp.Tape."""
     dv = wp.array(deformed.astype(np.float32), dtype=wp.vec3, device=device, requires_grad=True)
@@ -267,13 +278,7 @@ def test_green_tape_gradient_matches_finite_differences(device, rng, mode):
         f, j = green_map_ref(x, cage.vertices, cage.faces, vd)
         return np.sum(weight_f * f) + np.sum(weight_j * j)
 
-    eps = 1e-6
-    fd = np.zeros_like(deformed)
-    for i in range(len(deformed)):
-        for a in range(3):
-            d = np.zeros_like(deformed)
-            d[i, a] = eps
-            fd[i, a] = (loss(deformed + d) - loss(deformed - d)) / (2 * eps)
+    fd = _central_differences(loss, deformed)
     grad = _tape_gradient(
         CageMap(x, cage, kind="green", coordinates=mode, device=device), deformed, weight_f, weight_j, device
     )
@@ -393,13 +398,7 @@ def test_rigid_points_tape_gradient(device, rng):
         jac = np.concatenate([rots[j], j_in])
         return np.sum(weight_f * f) + np.sum(weight_j * jac)
 
-    eps = 1e-6
-    fd = np.zeros_like(deformed)
-    for i in range(len(deformed)):
-        for a in range(3):
-            d = np.zeros_like(deformed)
-            d[i, a] = eps
-            fd[i, a] = (loss(deformed + d) - loss(deformed - d)) / (2 * eps)
+    fd = _central_differences(loss, deformed)
     grad = _tape_gradient(cage_map, deformed, weight_f, weight_j, device)
     np.testing.assert_allclose(grad, fd, atol=2e-5 * np.abs(fd).max())
 
@@ -457,13 +456,7 @@ def test_outside_policy_static(device, rng, mode):
         f, jac = _static_band_ref(points[~static], points[static], cage, vd, 0.3)
         return np.sum(weight_f[~static] * f) + np.sum(weight_j[~static] * jac)
 
-    eps = 1e-6
-    fd = np.zeros_like(deformed)
-    for i in range(len(deformed)):
-        for a in range(3):
-            d = np.zeros_like(deformed)
-            d[i, a] = eps
-            fd[i, a] = (loss(deformed + d) - loss(deformed - d)) / (2 * eps)
+    fd = _central_differences(loss, deformed)
     grad = _tape_gradient(cage_map, deformed, weight_f, weight_j, device)
     np.testing.assert_allclose(grad, fd, atol=3e-5 * np.abs(fd).max())
     with pytest.raises(CageError, match="band"):

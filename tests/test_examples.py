@@ -70,44 +70,22 @@ def test_animation(tmp_path):
     assert (tmp_path / "anim.usda").is_file() and "frames" in out
 
 
-def test_fountain_lean_keeps_the_lower_tiers(tmp_path):
+def _run_capture_example(name: str, data: str, tmp_path) -> dict:
+    """Run an example on a capture of ../shared/data (skipped when absent) at tiny settings; its metrics."""
     from conftest import shared_file
 
-    scene = shared_file("winter_fountain.splat")
-    out = run_example(
-        "example_fountain_lean.py",
-        "--scene",
-        str(scene),
-        "--out",
-        "o",
-        "--iterations",
-        "15",
-        "--resolution",
-        "96",
-        cwd=tmp_path,
-    )
-    assert "IoU" in out
+    args = ["--scene", str(shared_file(data)), "--out", "o", "--iterations", "15", "--resolution", "96"]
+    assert "IoU" in run_example(name, *args, cwd=tmp_path)
     metrics = json.loads((tmp_path / "o" / "metrics.json").read_text())
-    assert metrics["splats_static"] > 50_000 and metrics["pinned_cage_vertices"] > 0
     assert metrics["iou_after"] > metrics["iou_before"]
+    return metrics
+
+
+def test_fountain_lean_keeps_the_lower_tiers(tmp_path):
+    metrics = _run_capture_example("example_fountain_lean.py", "winter_fountain.splat", tmp_path)
+    assert metrics["splats_static"] > 50_000 and metrics["pinned_cage_vertices"] > 0
 
 
 def test_donut_squash(tmp_path):
-    from conftest import shared_file
-
-    scene = shared_file("donut.ply")
-    out = run_example(
-        "example_donut_squash.py",
-        "--scene",
-        str(scene),
-        "--out",
-        "o",
-        "--iterations",
-        "15",
-        "--resolution",
-        "96",
-        cwd=tmp_path,
-    )
-    assert "IoU" in out
-    metrics = json.loads((tmp_path / "o" / "metrics.json").read_text())
-    assert metrics["iou_after"] > metrics["iou_before"] and metrics["n_gaussians"] == 45_624
+    metrics = _run_capture_example("example_donut_squash.py", "donut.ply", tmp_path)
+    assert metrics["n_gaussians"] == 45_624
