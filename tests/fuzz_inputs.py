@@ -1060,3 +1060,77 @@ def compressed_ply_seed() -> bytes:
         rng.uniform(0, 1, n),
         sh_bytes=rng.integers(0, 256, (n, 9), dtype=np.uint8),
     )
+
+
+def spz_bytes(
+    means: np.ndarray,
+    quats: np.ndarray,
+    log_scales: np.ndarray,
+    alpha: np.ndarray,
+    sh: np.ndarray,
+    *,
+    version: int = 3,
+    fractional_bits: int = 12,
+) -> bytes:
+    """An SPZ file of these splats (warpcage's frame, wxyz quaternions, activated alpha, sh (N, K, 3) raw),
+    quantised as the format does and turned into SPZ's RUB axes; version 2/3 gzip, 4 zstd streams."""
+    import gzip
+    import struct
+
+    from warpcage.sh import rotate_sh_numpy
+
+    n, k = len(means), sh.shape[1]
+    degree = int(round(np.sqrt(k))) - 1
+    flip = np.diag([1.0, -1.0, -1.0])
+    p = np.asarray(means, np.float64) @ flip.T
+    q = np.asarray(quats, np.float64)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    xyzw = np.stack([q[:, 1], -q[:, 2], -q[:, 3], q[:, 0]], axis=1)
+    coefficients = rotate_sh_numpy(sh, flip) if degree else np.asarray(sh, np.float32)
+    fixed = np.round(p * (1 << fractional_bits)).astype(np.int64) & 0xFFFFFF
+    positions = np.stack([fixed & 0xFF, (fixed >> 8) & 0xFF, (fixed >> 16) & 0xFF], axis=-1).astype(np.uint8)
+    alphas = np.clip(np.round(np.asarray(alpha) * 255), 0, 255).astype(np.uint8)
+    colours = np.clip(np.round(coefficients[:, 0] * (0.15 * 255) + 127.5), 0, 255).astype(np.uint8)
+    scales = np.clip(np.round((np.asarray(log_scales) + 10.0) * 16.0), 0, 255).astype(np.uint8)
+    if version >= 3:
+        largest = np.argmax(np.abs(xyzw), axis=1)
+        sign = np.where(xyzw[np.arange(n), largest] < 0, -1.0, 1.0)
+        word = largest.astype(np.uint64)
+        for i in range(4):
+            use = largest != i
+            v = xyzw[:, i] * sign
+            magnitude = np.round(511 * np.abs(v) / np.sqrt(0.5)).astype(np.uint64)
+            field = ((v < 0).astype(np.uint64) << np.uint64(9)) | magnitude
+            word = np.where(use, (word << np.uint64(10)) | field, word)
+        rotations = np.stack([(word >> np.uint64(8 * b)) & np.uint64(0xFF) for b in range(4)], axis=1).astype(np.uint8)
+    else:
+        v = xyzw[:, :3] * np.where(xyzw[:, 3:] < 0, -1.0, 1.0)
+        rotations = np.clip(np.round((v + 1.0) * 127.5), 0, 255).astype(np.uint8)
+    rest = np.clip(np.round(coefficients[:, 1:] * 128.0 + 128.0), 0, 255).astype(np.uint8)
+    streams = [positions.tobytes(), alphas.tobytes(), colours.tobytes(), scales.tobytes(), rotations.tobytes()]
+    streams += [rest.tobytes()] if degree else []
+    if version < 4:
+        header = b"NGSP" + struct.pack("<IIBBBB", version, n, degree, fractional_bits, 0, 0)
+        return gzip.compress(header + b"".join(streams))
+    import zstandard
+
+    packed = [zstandard.ZstdCompressor().compress(s) for s in streams]
+    header = b"NGSP" + struct.pack("<IIBBBBI", 4, n, degree, fractional_bits, 0, len(packed), 32) + bytes(12)
+    table = b"".join(struct.pack("<QQ", len(c), len(s)) for c, s in zip(packed, streams))
+    return header + table + b"".join(packed)
+
+
+@functools.lru_cache(maxsize=None)
+def spz_seed(version: int = 3) -> bytes:
+    """40 random splats of SH degree 1 as an SPZ file of this version."""
+    rng = np.random.default_rng(11)
+    n = 40
+    sh = rng.normal(0, 0.3, (n, 4, 3))
+    return spz_bytes(
+        rng.normal(size=(n, 3)),
+        rng.normal(size=(n, 4)),
+        rng.uniform(-6, -2, (n, 3)),
+        rng.uniform(0, 1, n),
+        sh,
+        version=version,
+    )

@@ -748,6 +748,8 @@ def _seed_cases():
         ("ply_degree0", reading(scene, "s.ply", fz.ply_seed(degree=0, extra=False))),
         ("splat", reading(scene, "s.splat", fz.splat_seed())),
         ("compressed_ply", reading(scene, "s.compressed.ply", fz.compressed_ply_seed())),
+        ("spz_v3", reading(scene, "s.spz", fz.spz_seed(3))),
+        ("spz_v4", reading(scene, "s.spz", fz.spz_seed(4))),
         ("camera_json", reading(lambda p, f: Camera.from_json(p), "cam.json", fz.camera_seed())),
         ("keyframes", keyframes),
         ("manifest", manifest),
@@ -864,6 +866,22 @@ def test_compressed_ply_reader(ws, data):
     with ws.example() as folder:
         path = write(folder, "scene.compressed.ply", data)
         read_guarded(ws, folder, lambda: load_scene(path), "load_scene(compressed .ply)")
+
+
+@examples(200)
+@given(
+    data=fz.blobs(
+        st.one_of(
+            fz.byte_mutations(fz.spz_seed(3)),
+            fz.byte_mutations(fz.spz_seed(4)),
+            st.binary(max_size=200).map(lambda b: b"NGSP\x04\x00\x00\x00" + b),
+        )
+    )
+)
+def test_spz_reader(ws, data):
+    with ws.example() as folder:
+        path = write(folder, "scene.spz", data)
+        read_guarded(ws, folder, lambda: load_scene(path), "load_scene(.spz)")
 
 
 @examples(500)

@@ -40,6 +40,7 @@ from .errors import SceneFormatError, SplatDataError, WarpcageWarning
 from .formats import format_for
 from .limits import check_limit
 from .splats import SH_C0, GaussianSplats
+from .spz import read_spz_arrays
 
 __all__ = [
     "OPACITY_LOGIT_LIMIT",
@@ -48,6 +49,7 @@ __all__ = [
     "load_scene",
     "read_ply",
     "read_splat",
+    "read_spz",
     "save_scene",
     "write_ply",
     "write_splat",
@@ -57,7 +59,7 @@ __all__ = [
 OPACITY_LOGIT_LIMIT = 20.0
 
 #: File extensions :func:`load_scene` and :func:`save_scene` understand (lower case).
-SCENE_EXTENSIONS = (".ply", ".splat", ".usd", ".usda", ".usdc", ".usdz")
+SCENE_EXTENSIONS = (".ply", ".splat", ".spz", ".usd", ".usda", ".usdc", ".usdz")
 
 #: Quaternions within this distance of unit norm are left untouched on read.
 _QUAT_NORM_TOLERANCE = 1e-6
@@ -764,6 +766,20 @@ def write_splat(splats: GaussianSplats, path: str | os.PathLike) -> None:
 # ============================================================================ dispatch
 
 
+def read_spz(path: str | os.PathLike) -> GaussianSplats:
+    """Read a Niantic SPZ file (versions 2 and 3: gzip; 4: zstd streams), turned from SPZ's RUB axes into the
+    INRIA frame (see :mod:`warpcage.spz`); quantised values, then the module's reading rules.
+
+    Raises:
+        SceneFormatError: not an SPZ file, an unsupported version, inconsistent sizes, corrupt streams.
+        LimitError: more points than ``LIMITS.max_splats``.
+    """
+    path = _path_argument(path, "scene file")
+    with _open_for_read(path):  # the same checks (exists, regular file, readable) as the other readers
+        pass
+    return _clean_splats(path, **read_spz_arrays(path), extra={})
+
+
 def _extension(path: str) -> str:
     ext = pathlib.Path(path).suffix.lower()
     if ext not in SCENE_EXTENSIONS:
@@ -776,9 +792,9 @@ def _extension(path: str) -> str:
 def load_scene(path: str | os.PathLike, *, confine: ConfineRoot = None) -> GaussianSplats:
     """Read splats from a scene file, choosing the reader from the extension (case-insensitive).
 
-    ``.ply`` → :func:`read_ply`, ``.splat`` → :func:`read_splat`, ``.usd``/``.usda``/``.usdc``/``.usdz`` → the
-    reader :mod:`warpcage.formats` finds (:func:`warpcage.usd_io.read_usd_splats`, which checks every layer the
-    stage composes against ``confine``).
+    ``.ply`` → :func:`read_ply`, ``.splat`` → :func:`read_splat`, ``.spz`` → :func:`read_spz`,
+    ``.usd``/``.usda``/``.usdc``/``.usdz`` → the reader :mod:`warpcage.formats` finds
+    (:func:`warpcage.usd_io.read_usd_splats`, which checks every layer the stage composes against ``confine``).
 
     Args:
         path: The scene file.
@@ -802,6 +818,8 @@ def load_scene(path: str | os.PathLike, *, confine: ConfineRoot = None) -> Gauss
         splats = read_ply(path)
     elif ext == ".splat":
         splats = read_splat(path)
+    elif ext == ".spz":
+        splats = read_spz(path)
     else:
         if os.path.isdir(path):  # the USD reader opens stages by name: say what is wrong before it tries
             raise SceneFormatError("is a folder, not a scene file", path=path)
