@@ -1134,3 +1134,63 @@ def spz_seed(version: int = 3) -> bytes:
         sh,
         version=version,
     )
+
+
+def sog_folder(folder: str, n: int = 20, *, meta: dict | None = None, seed: int = 5) -> str:
+    """Write a small SOG v2 scene (meta.json and lossless WebP images, SH bands 1) into ``folder``; returns
+    the meta.json path. ``meta`` replaces the generated meta.json contents."""
+    import json
+    import os
+
+    from PIL import Image
+
+    os.makedirs(folder, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    side = int(np.ceil(np.sqrt(n)))
+
+    def save(name: str, texels: np.ndarray, width: int | None = None) -> None:
+        width = width or side
+        rows = -(-len(texels) // width)
+        full = np.zeros((rows * width, 4), dtype=np.uint8)
+        full[: len(texels)] = texels
+        Image.fromarray(full.reshape(rows, width, 4), "RGBA").save(os.path.join(folder, name), "WEBP", lossless=True)
+
+    texels = lambda: rng.integers(0, 256, (n, 4), dtype=np.uint8)  # noqa: E731
+    quats = texels()
+    quats[:, 3] = rng.integers(252, 256, n)
+    labels = np.zeros((n, 4), dtype=np.uint8)
+    labels[:, 0] = rng.integers(0, 64, n)
+    for name, data in (("means_l.webp", texels()), ("means_u.webp", texels()), ("quats.webp", quats),
+                       ("scales.webp", texels()), ("sh0.webp", texels()), ("shN_labels.webp", labels)):  # fmt: skip
+        save(name, data)
+    save("shN_centroids.webp", rng.integers(0, 256, (64 * 3, 4), dtype=np.uint8), width=64 * 3)
+    codebook = lambda lo, hi: sorted(float(v) for v in rng.uniform(lo, hi, 256))  # noqa: E731
+    content = meta or {
+        "version": 2,
+        "count": n,
+        "means": {"mins": [-1.0, -1.0, -1.0], "maxs": [1.0, 1.0, 1.0], "files": ["means_l.webp", "means_u.webp"]},
+        "scales": {"codebook": codebook(-8, -2), "files": ["scales.webp"]},
+        "quats": {"files": ["quats.webp"]},
+        "sh0": {"codebook": codebook(-2, 2), "files": ["sh0.webp"]},
+        "shN": {
+            "count": 64,
+            "bands": 1,
+            "codebook": codebook(-1, 1),
+            "files": ["shN_centroids.webp", "shN_labels.webp"],
+        },
+    }
+    path = os.path.join(folder, "meta.json")
+    with open(path, "w", encoding="utf-8") as handle:
+        json.dump(content, handle)
+    return path
+
+
+@functools.lru_cache(maxsize=None)
+def sog_seed_meta() -> dict:
+    """The meta.json contents :func:`sog_folder` writes (n = 20, seed 5)."""
+    import json
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as folder:
+        with open(sog_folder(folder, n=20), encoding="utf-8") as handle:
+            return json.load(handle)

@@ -967,6 +967,17 @@ def test_usd_dependencies_inside_the_folder_are_fine(ws):
         assert outcome.error is None, outcome.error
 
 
+# ============================================================================================ SOG scenes
+@examples(120)
+@given(data=fz.blobs(fz.json_file_mutations(fz.sog_seed_meta())))
+def test_sog_reader(ws, data):
+    """A SOG meta.json mutated beside valid images: bounded, confined to its folder, one clear error."""
+    with ws.example() as folder:
+        path = fz.sog_folder(folder, n=20)
+        write(folder, "meta.json", data)
+        read_guarded(ws, folder, lambda: confined(load_scene, folder)(path), "load_scene(SOG meta.json)")
+
+
 # ============================================================================================ selection files
 
 

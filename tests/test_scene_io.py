@@ -671,7 +671,8 @@ def test_load_and_save_scene_dispatch_on_extension(tmp_path, rng, monkeypatch):
 @pytest.mark.parametrize("name", ["scene.obj", "scene", "scene.ply.gz"])
 def test_unknown_scene_extension_lists_supported_ones(tmp_path, rng, name):
     path = tmp_path / name
-    with raises_format_error(path, r"unknown scene file extension.*\.ply, \.splat, \.usd, \.usda, \.usdc, \.usdz"):
+    supported = r"\.ply, \.splat, \.spz, \.json, \.usd, \.usda, \.usdc, \.usdz"
+    with raises_format_error(path, r"unknown scene file extension.*" + supported):
         load_scene(path)
     with raises_format_error(path, "unknown scene file extension"):
         save_scene(random_splats(rng, 1, 0), path)

@@ -166,10 +166,11 @@ def read_compressed_ply(handle, header, path: str) -> dict[str, np.ndarray]:
         if rest:
             t = np.where(sh_bytes == 0, 0.0, np.where(sh_bytes == 255, 1.0, (sh_bytes + 0.5) / 256.0))
             sh[:, 1:] = ((t - 0.5) * 8.0).reshape(n, 3, k - 1).transpose(0, 2, 1)
-    return {
-        "means": means.astype(np.float32),
-        "quats": quats.astype(np.float32),
-        "log_scales": log_scales.astype(np.float32),
-        "opacity_logits": opacity_logits.astype(np.float32),
-        "sh": sh.astype(np.float32),
-    }
+    with np.errstate(over="ignore"):  # beyond float32: ±inf, dropped by the reading rules
+        return {
+            "means": means.astype(np.float32),
+            "quats": quats.astype(np.float32),
+            "log_scales": log_scales.astype(np.float32),
+            "opacity_logits": opacity_logits.astype(np.float32),
+            "sh": sh.astype(np.float32),
+        }

@@ -39,6 +39,7 @@ from .confine import ConfineRoot, check_confined
 from .errors import SceneFormatError, SplatDataError, WarpcageWarning
 from .formats import format_for
 from .limits import check_limit
+from .sog import read_sog_arrays
 from .splats import SH_C0, GaussianSplats
 from .spz import read_spz_arrays
 
@@ -59,7 +60,7 @@ __all__ = [
 OPACITY_LOGIT_LIMIT = 20.0
 
 #: File extensions :func:`load_scene` and :func:`save_scene` understand (lower case).
-SCENE_EXTENSIONS = (".ply", ".splat", ".spz", ".usd", ".usda", ".usdc", ".usdz")
+SCENE_EXTENSIONS = (".ply", ".splat", ".spz", ".json", ".usd", ".usda", ".usdc", ".usdz")
 
 #: Quaternions within this distance of unit norm are left untouched on read.
 _QUAT_NORM_TOLERANCE = 1e-6
@@ -792,9 +793,10 @@ def _extension(path: str) -> str:
 def load_scene(path: str | os.PathLike, *, confine: ConfineRoot = None) -> GaussianSplats:
     """Read splats from a scene file, choosing the reader from the extension (case-insensitive).
 
-    ``.ply`` → :func:`read_ply`, ``.splat`` → :func:`read_splat`, ``.spz`` → :func:`read_spz`,
-    ``.usd``/``.usda``/``.usdc``/``.usdz`` → the reader :mod:`warpcage.formats` finds
-    (:func:`warpcage.usd_io.read_usd_splats`, which checks every layer the stage composes against ``confine``).
+    ``.ply`` → :func:`read_ply`, ``.splat`` → :func:`read_splat`, ``.spz`` → :func:`read_spz`, ``.json`` → a SOG
+    v2 ``meta.json`` (:mod:`warpcage.sog`; its images must lie beside it), ``.usd``/``.usda``/``.usdc``/``.usdz`` →
+    the reader :mod:`warpcage.formats` finds (:func:`warpcage.usd_io.read_usd_splats`, which checks every layer the
+    stage composes against ``confine``).
 
     Args:
         path: The scene file.
@@ -820,6 +822,8 @@ def load_scene(path: str | os.PathLike, *, confine: ConfineRoot = None) -> Gauss
         splats = read_splat(path)
     elif ext == ".spz":
         splats = read_spz(path)
+    elif ext == ".json":  # PlayCanvas SOG v2, unbundled: its meta.json beside the WebP images
+        splats = _clean_splats(path, **read_sog_arrays(path, confine=confine), extra={})
     else:
         if os.path.isdir(path):  # the USD reader opens stages by name: say what is wrong before it tries
             raise SceneFormatError("is a folder, not a scene file", path=path)
