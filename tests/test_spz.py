@@ -92,3 +92,34 @@ def test_biker_spz_matches_its_compressed_ply():
     assert np.percentile(np.abs(spz.sh[:, 0] - ply.sh[:, 0]), 99) < 0.02
     scale_gap = np.abs(spz.log_scales - ply.log_scales)
     assert np.mean(scale_gap < 0.04) > 0.99  # SPZ's 1/16 log steps; a few tiny splats clamp at −10
+
+
+def test_write_spz_round_trip(tmp_path, rng):
+    from warpcage import GaussianSplats, save_scene
+
+    source = _source(rng, 300, 3)
+    splats = GaussianSplats(
+        source["means"],
+        source["quats"] / np.linalg.norm(source["quats"], axis=1, keepdims=True),
+        source["log_scales"],
+        np.log(source["alpha"] / (1 - source["alpha"])),
+        source["sh"],
+    )
+    path = tmp_path / "out.spz"
+    save_scene(splats, path)
+    back = load_scene(path)
+    assert path.read_bytes()[:8] == b"NGSP\x04\x00\x00\x00" and len(back) == 300 and back.sh_degree == 3
+    np.testing.assert_allclose(back.means, splats.means, atol=0.5 / 4096 + 1e-6)
+    np.testing.assert_allclose(back.log_scales, splats.log_scales, atol=0.5 / 16 + 1e-6)
+    np.testing.assert_allclose(back.opacities, splats.opacities, atol=0.5 / 255 + 1e-6)
+    assert np.abs(np.sum(back.quats * splats.quats, axis=1)).min() > 0.9995
+    np.testing.assert_allclose(back.sh[:, 0], splats.sh[:, 0], atol=0.5 / (0.15 * 255) + 1e-6)
+    # what SPZ decoded, encoded again, decodes to itself
+    save_scene(back, tmp_path / "again.spz")
+    again = load_scene(tmp_path / "again.spz")
+    np.testing.assert_allclose(again.means, back.means, atol=1e-6)
+    np.testing.assert_allclose(again.sh, back.sh, atol=1e-5)
+    with pytest.raises(SceneFormatError, match="fixed-point range|beyond SPZ"):
+        far = GaussianSplats(splats.means * 1e4, splats.quats, splats.log_scales, splats.opacity_logits, splats.sh)
+        save_scene(far, tmp_path / "far.spz")
+    assert not (tmp_path / "far.spz").exists()

@@ -41,7 +41,7 @@ from .formats import format_for
 from .limits import check_limit
 from .sog import read_sog_arrays
 from .splats import SH_C0, GaussianSplats
-from .spz import read_spz_arrays
+from .spz import read_spz_arrays, spz_bytes
 
 __all__ = [
     "OPACITY_LOGIT_LIMIT",
@@ -51,6 +51,7 @@ __all__ = [
     "read_ply",
     "read_splat",
     "read_spz",
+    "write_spz",
     "save_scene",
     "write_ply",
     "write_splat",
@@ -781,6 +782,25 @@ def read_spz(path: str | os.PathLike) -> GaussianSplats:
     return _clean_splats(path, **read_spz_arrays(path), extra={})
 
 
+def write_spz(splats: GaussianSplats, path: str | os.PathLike) -> None:
+    """Write splats as a Niantic SPZ version 4 file (zstd streams, SPZ's RUB axes; lossy: see
+    :func:`warpcage.spz.spz_bytes`), atomically.
+
+    Raises:
+        SplatDataError: invalid splats. SceneFormatError: positions beyond SPZ's fixed-point range.
+    """
+    if not isinstance(splats, GaussianSplats):
+        raise SplatDataError(f"expected GaussianSplats, got {type(splats).__name__}")
+    splats.validate()
+    path = _path_argument(path, "SPZ file")
+    try:
+        data = spz_bytes(splats.means, splats.quats, splats.log_scales, splats.opacities, splats.sh)
+    except SceneFormatError as error:
+        raise SceneFormatError(error.reason, path=path) from None
+    with atomic_output(path) as handle:
+        handle.write(data)
+
+
 def _extension(path: str) -> str:
     ext = pathlib.Path(path).suffix.lower()
     if ext not in SCENE_EXTENSIONS:
@@ -840,6 +860,7 @@ def save_scene(splats: GaussianSplats, path: str | os.PathLike, *, up: str | Non
 
     ``.ply`` → :func:`write_ply` (binary, with zero normals; lossless), ``.splat`` → :func:`write_splat` (lossy:
     degree-0 colour, 8-bit colour/opacity/rotation; values it cannot hold are an error before writing),
+    ``.spz`` → :func:`write_spz` (lossy, SPZ version 4),
     ``.usd``/``.usda``/``.usdc``/``.usdz`` → the writer :mod:`warpcage.formats` finds
     (:func:`warpcage.usd_io.write_usd_splats`).
 
@@ -857,12 +878,16 @@ def save_scene(splats: GaussianSplats, path: str | os.PathLike, *, up: str | Non
     """
     path = _path_argument(path, "scene file")
     ext = _extension(path)
-    if up is not None and ext in (".ply", ".splat"):
+    if up is not None and ext in (".ply", ".splat", ".spz"):
         raise SceneFormatError(f"{ext} files record no up axis; the up axis applies to USD outputs", path=path)
     if ext == ".ply":
         write_ply(splats, path)
     elif ext == ".splat":
         write_splat(splats, path)
+    elif ext == ".spz":
+        write_spz(splats, path)
+    elif ext == ".json":
+        raise SceneFormatError("SOG scenes are read, not written; write .ply, .splat, .spz or USD", path=path)
     elif up is None:
         format_for(path, needs="write_scene")(splats, path)
     else:

@@ -32,7 +32,7 @@ from .errors import SceneFormatError
 from .limits import check_limit
 from .sh import rotate_sh_numpy
 
-__all__ = ["SPZ_MAGIC", "read_spz_arrays"]
+__all__ = ["SPZ_MAGIC", "read_spz_arrays", "spz_bytes"]
 
 #: The 4 bytes every SPZ header starts with ("NGSP" read as a little-endian uint32).
 SPZ_MAGIC = b"NGSP"
@@ -193,3 +193,72 @@ def read_spz_arrays(path: str | os.PathLike) -> dict[str, np.ndarray]:
         "opacity_logits": opacity_logits.astype(np.float32),
         "sh": np.asarray(sh, dtype=np.float32),
     }
+
+
+def spz_bytes(
+    means: np.ndarray,
+    quats: np.ndarray,
+    log_scales: np.ndarray,
+    opacities: np.ndarray,
+    sh: np.ndarray,
+    *,
+    fractional_bits: int = 12,
+) -> bytes:
+    """The SPZ version 4 encoding (zstd streams) of splats in warpcage's frame: positions to 1/2^fractional_bits,
+    log σ to 1/16 in [−10, 5.94], opacities and colours to bytes, quaternions in 4 bytes, SH to 1/128 in [−1, 1).
+
+    Args:
+        means: Centres (N, 3), world units, within ±2^(23 − fractional_bits).
+        quats: Rotations (N, 4) wxyz (normalised here).
+        log_scales: Log σ (N, 3).
+        opacities: Activated opacities (N,) in [0, 1].
+        sh: Raw SH (N, K, 3), K = (d + 1)², d <= 3.
+
+    Raises:
+        SceneFormatError: positions beyond the fixed-point range, or a degree above 3.
+    """
+    import zstandard
+
+    n, k = len(means), sh.shape[1]
+    degree = int(round(math.sqrt(k))) - 1
+    if degree > 3 or (degree + 1) ** 2 != k:
+        raise SceneFormatError(f"SPZ holds SH degrees 0 to 3, not {k} coefficients a channel")
+    p = np.asarray(means, dtype=np.float64) @ _HALF_TURN_X.T  # the INRIA frame → RUB
+    fixed = np.round(p * float(1 << fractional_bits))
+    if n and np.abs(fixed).max() >= 1 << 23:
+        raise SceneFormatError(
+            f"positions reach {np.abs(p).max():.4g}, beyond SPZ's ±{2.0 ** (23 - fractional_bits):g} at "
+            f"{fractional_bits} fractional bits"
+        )
+    fixed_bits = fixed.astype(np.int64) & 0xFFFFFF
+    positions = np.stack([(fixed_bits >> shift) & 0xFF for shift in (0, 8, 16)], axis=-1).astype(np.uint8)
+    q = np.asarray(quats, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    xyzw = np.stack([q[:, 1], -q[:, 2], -q[:, 3], q[:, 0]], axis=1)  # f q f⁻¹ for the half turn, then xyzw
+    largest = np.argmax(np.abs(xyzw), axis=1)
+    xyzw *= np.where(xyzw[np.arange(n), largest] < 0, -1.0, 1.0)[:, None]  # −q is the same rotation
+    word = largest.astype(np.uint64)
+    for i in range(4):  # ascending index: the last one lands in the lowest bits
+        field = (xyzw[:, i] < 0).astype(np.uint64) << np.uint64(9)
+        field |= np.round(np.abs(xyzw[:, i]) / math.sqrt(0.5) * 511.0).astype(np.uint64)
+        word = np.where(largest != i, (word << np.uint64(10)) | field, word)
+    rotations = np.stack([(word >> np.uint64(8 * b)) & np.uint64(0xFF) for b in range(4)], axis=1).astype(np.uint8)
+
+    def to_bytes(values: np.ndarray) -> np.ndarray:
+        return np.clip(np.round(values), 0, 255).astype(np.uint8)
+
+    coefficients = rotate_sh_numpy(sh, _HALF_TURN_X) if degree else np.asarray(sh, dtype=np.float64)
+    streams = [
+        positions.tobytes(),
+        to_bytes(np.asarray(opacities, dtype=np.float64) * 255.0).tobytes(),
+        to_bytes(coefficients[:, 0] * (_COLOUR_SCALE * 255.0) + 127.5).tobytes(),
+        to_bytes((np.asarray(log_scales, dtype=np.float64) + 10.0) * 16.0).tobytes(),
+        rotations.tobytes(),
+        to_bytes(coefficients[:, 1:] * 128.0 + 128.0).tobytes(),
+    ]
+    streams = [s for s in streams if s]
+    compressor = zstandard.ZstdCompressor(level=12)
+    packed = [compressor.compress(s) for s in streams]
+    header = SPZ_MAGIC + struct.pack("<IIBBBBI", 4, n, degree, fractional_bits, 0, len(packed), 32) + bytes(12)
+    table = b"".join(struct.pack("<QQ", len(c), len(s)) for c, s in zip(packed, streams))
+    return header + table + b"".join(packed)
