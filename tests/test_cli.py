@@ -485,3 +485,39 @@ def test_deform_pins_the_cage_vertices_in_a_box(workdir, tmp_path):
     assert metrics["pinned_cage_vertices"] == int(pinned.sum()) > 0
     deformed = trimesh.load(tmp_path / "d" / "cage_deformed.obj", process=False)
     np.testing.assert_allclose(deformed.vertices[pinned], cage.vertices[pinned], atol=1e-5)
+
+
+def test_info_reports_quaternions_normalised_on_reading(workdir, tmp_path):
+    from warpcage import GaussianSplats, write_ply
+
+    splats = read_ply(workdir / "scene.ply")
+    quats = splats.quats.copy()
+    quats[:10] *= 2.0  # written as is: a file with unnormalised quaternions
+    raw = GaussianSplats(splats.means, splats.quats, splats.log_scales, splats.opacity_logits, splats.sh)
+    raw.quats[:] = quats  # bypass the constructor's checks only for the file content
+    write_ply(raw, tmp_path / "q.ply")
+    out = run_cli("info", str(tmp_path / "q.ply")).stdout
+    assert "note:         10 of 1,500 quaternions were not unit length in the file (norms 1 to 2)" in out
+    assert "quaternions were not unit length" not in run_cli("info", str(workdir / "scene.ply")).stdout
+
+
+def test_animate_a_selected_part_with_pins(workdir, tmp_path):
+    splats = read_ply(workdir / "scene.ply")
+    lo, hi = splats.means.min(axis=0), splats.means.max(axis=0)
+    cut = lo[2] + 0.6 * (hi[2] - lo[2])
+    sel = tmp_path / "sel.json"
+    box = [f"{v:.6f}" for v in (lo[0] - 1, lo[1] - 1, cut, hi[0] + 1, hi[1] + 1, hi[2] + 1)]
+    run_cli("select", str(workdir / "scene.ply"), "--out", str(sel), "--box", *box)
+    keys = {"fps": 12, "rest_frame": 0, "keys": [{"frame": 2, "camera": "cam.json", "sketch": "sil.svg"}]}
+    (workdir / "keys_part.json").write_text(json.dumps(keys))
+    pin = [f"{v:.6f}" for v in (lo[0] - 2, lo[1] - 2, lo[2] - 2, hi[0] + 2, hi[1] + 2, cut + 0.05 * (hi[2] - lo[2]))]
+    out = run_cli(
+        "animate", str(workdir / "scene.ply"), "--keyframes", str(workdir / "keys_part.json"),
+        "--out", str(tmp_path / "anim.usda"), "--iterations", "3", "--faces", "300", "--select", str(sel),
+        "--pin-box", *pin, "--ply-sequence", str(tmp_path / "frames"), "--quiet",
+    ).stdout  # fmt: skip
+    assert "pinning" in out and "wrote 3 frames" in out
+    last = read_ply(sorted((tmp_path / "frames").glob("frame_*.ply"))[-1])
+    behind = splats.means[:, 2] < cut - 0.2 * (hi[2] - lo[2])
+    assert behind.any()
+    np.testing.assert_array_equal(last.means[behind], splats.means[behind])

@@ -246,6 +246,7 @@ class Animation:
         iterations: int = 2000,
         weights: LossWeights = LossWeights(),  # noqa: B008 - a frozen dataclass
         proxy: bool | None = None,
+        pinned: np.ndarray | None = None,
         progress: bool = True,
     ) -> "Animation":
         """Optimise every keyframe on one rig and return the animation of their cages.
@@ -260,6 +261,7 @@ class Animation:
             weights: Loss weights.
             proxy: Iterate each key on a silhouette proxy of its view (see :class:`~warpcage.optimize.Deformer`;
                 None: on the CPU).
+            pinned: Cage vertices held exactly at rest in every key (see :class:`~warpcage.optimize.Deformer`).
             progress: Print progress lines.
         """
         animation = cls(rig)
@@ -267,7 +269,9 @@ class Animation:
             animation.add_key(rest_frame)
         previous = None
         for key in sorted(keyframes, key=lambda k: k.frame):
-            deformer = Deformer(rig, key.camera, key.target, control=control, weights=weights, proxy=proxy)
+            deformer = Deformer(
+                rig, key.camera, key.target, control=control, weights=weights, proxy=proxy, pinned=pinned
+            )
             if warm_start and previous is not None:
                 deformer.start_from(previous)
             if progress:

@@ -176,7 +176,9 @@ def _effective_sh_degree(splats) -> int:
 
 def _cmd_info(args: argparse.Namespace) -> int:
     _inputs(args, args.scene)
-    with warnings.catch_warnings(record=True) as caught:
+    from .scene_io import reading_notes
+
+    with warnings.catch_warnings(record=True) as caught, reading_notes() as notes:
         warnings.simplefilter("always")
         splats = _load_scene(args, args.scene)
     lo, hi = splats.bounds()
@@ -197,6 +199,8 @@ def _cmd_info(args: argparse.Namespace) -> int:
         _say("opacity:      min {:.4g}  p5 {:.4g}  median {:.4g}  p95 {:.4g}  max {:.4g}".format(*q))
         q = np.percentile(splats.scales.max(axis=1), [0, 5, 50, 95, 100])
         _say("largest σ:    min {:.4g}  p5 {:.4g}  median {:.4g}  p95 {:.4g}  max {:.4g}".format(*q))
+    for note in notes:
+        _say(f"note:         {note}")
     problems = [_one_line(str(w.message)) for w in caught] + _scene_problems(splats)
     _say("problems:     " + ("none found" if not problems else ""))
     for p in problems:
@@ -403,6 +407,18 @@ def _bind(args: argparse.Namespace, splats, cage, device):
     )
 
 
+def _pinned_vertices(args: argparse.Namespace, cage):
+    """Indices of the cage vertices inside ``--pin-box`` (said in one line), or None without the flag."""
+    if getattr(args, "pin_box", None) is None:
+        return None
+    lo, hi = np.asarray(args.pin_box[:3]), np.asarray(args.pin_box[3:])
+    if np.any(lo > hi):
+        raise WarpcageError(f"--pin-box: the lower corner {lo.tolist()} exceeds the upper corner {hi.tolist()}")
+    pinned = np.flatnonzero(np.all((cage.vertices >= lo) & (cage.vertices <= hi), axis=1))
+    _say(f"pinning {len(pinned)} of {len(cage.vertices)} cage vertices inside --pin-box")
+    return pinned
+
+
 def _say_proxy(deformer) -> None:
     proxy = deformer.proxy
     if proxy is not None:
@@ -441,13 +457,7 @@ def _cmd_deform(args: argparse.Namespace) -> int:
         cage = build_cage(around, target_faces=args.faces)
         _say(f"cage: V={len(cage.vertices)} F={len(cage.faces)}")
     rig = _bind(args, splats, cage, device)
-    pinned = None
-    if args.pin_box is not None:
-        lo, hi = np.asarray(args.pin_box[:3]), np.asarray(args.pin_box[3:])
-        if np.any(lo > hi):
-            raise WarpcageError(f"--pin-box: the lower corner {lo.tolist()} exceeds the upper corner {hi.tolist()}")
-        pinned = np.flatnonzero(np.all((cage.vertices >= lo) & (cage.vertices <= hi), axis=1))
-        _say(f"pinning {len(pinned)} of {len(cage.vertices)} cage vertices inside --pin-box")
+    pinned = _pinned_vertices(args, cage)
     loss_terms = []
     extra_files = {}
     if args.reference_model or args.sds_model:
@@ -508,7 +518,7 @@ def _cmd_animate(args: argparse.Namespace) -> int:
     from .animation import Animation, load_keyframes
     from .cage_build import build_cage
 
-    inputs = _inputs(args, args.scene, args.keyframes, args.cage)
+    inputs = _inputs(args, args.scene, args.keyframes, args.cage, args.select)
     outputs = {"--out": args.out}
     if args.ply_sequence:
         if os.path.exists(args.ply_sequence) and not os.path.isdir(args.ply_sequence):
@@ -520,7 +530,11 @@ def _cmd_animate(args: argparse.Namespace) -> int:
     splats = _load_scene(args, args.scene)
     fps = args.fps if args.fps is not None else settings["fps"]
     rest_frame = None if args.no_rest_frame else settings["rest_frame"]
-    cage = _load_cage(args, args.cage) if args.cage else build_cage(splats, target_faces=args.faces)
+    selection = _load_selection(args, splats)
+    if selection is not None and args.outside == "auto":
+        args.outside = "static"  # a selection animates part of the scene: the rest stays where it is
+    around = splats if selection is None else splats.subset(selection.mask)
+    cage = _load_cage(args, args.cage) if args.cage else build_cage(around, target_faces=args.faces)
     _say(f"{len(keys)} keyframe(s) at {[k.frame for k in keys]}, rest frame {rest_frame}, cage V={len(cage.vertices)}")
     rig = _bind(args, splats, cage, device)
     animation = Animation.from_keyframes(
@@ -531,6 +545,7 @@ def _cmd_animate(args: argparse.Namespace) -> int:
         control=args.control,
         iterations=args.iterations,
         proxy=_PROXY_CHOICES[args.proxy],
+        pinned=_pinned_vertices(args, cage),
         progress=not args.quiet,
     )
     for frame, result in sorted(animation.results.items()):
@@ -706,20 +721,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("deform", _cmd_deform, "deform a scene so its silhouette from a camera matches a sketch")
     p.add_argument("scene", help="scene file")
-    p.add_argument(
-        "--select",
-        metavar="SEL.json",
-        help="deform only these splats (warpcage select): the cage is built around them and the rest stays "
-        "exactly where it is (--outside static unless given)",
-    )
-    p.add_argument(
-        "--pin-box",
-        nargs=6,
-        type=_float_in(-1e12, 1e12, low_open=False),
-        metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
-        help="hold the cage vertices inside this world-axis box exactly at rest (e.g. where a statue meets its "
-        "pedestal)",
-    )
+    _add_part_options(p)
     _add_up_option(p, "the scene's up axis, recorded in deformed.usda (default y)")
     p.add_argument("--camera", required=True, help="camera JSON of the sketch view")
     p.add_argument("--sketch", required=True, help="target silhouette: mask PNG, outline drawing, polyline JSON or SVG")
@@ -766,6 +768,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("animate", _cmd_animate, "optimise keyframe sketches and export the interpolated animation as USD")
     p.add_argument("scene", help="scene file")
     _add_up_option(p, "the scene's up axis, recorded in the USD stage (default y)")
+    _add_part_options(p)
     p.add_argument(
         "--keyframes",
         required=True,
@@ -829,6 +832,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--control", choices=_CONTROLS, default="dnjf", help="cage parametrisation (default dnjf)")
     p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
     return parser
+
+
+def _add_part_options(parser: argparse.ArgumentParser) -> None:
+    """``--select`` and ``--pin-box``: deform part of a scene, hold part of the cage."""
+    parser.add_argument(
+        "--select",
+        metavar="SEL.json",
+        help="deform only these splats (warpcage select): the cage is built around them and the rest stays "
+        "exactly where it is (--outside static unless given)",
+    )
+    parser.add_argument(
+        "--pin-box",
+        nargs=6,
+        type=_float_in(-1e12, 1e12, low_open=False),
+        metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
+        help="hold the cage vertices inside this world-axis box exactly at rest (e.g. where a statue meets its "
+        "pedestal)",
+    )
 
 
 def _add_up_option(parser: argparse.ArgumentParser, help_text: str) -> None:

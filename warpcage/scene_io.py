@@ -23,12 +23,15 @@ every warning is a :class:`SceneDataWarning` naming the file.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import dataclasses
 import os
 import pathlib
 import re
 import stat
 import warnings
+from collections.abc import Iterator
 
 import numpy as np
 from numpy.lib.recfunctions import structured_to_unstructured
@@ -51,6 +54,7 @@ __all__ = [
     "read_ply",
     "read_splat",
     "read_spz",
+    "reading_notes",
     "write_spz",
     "save_scene",
     "write_ply",
@@ -508,6 +512,22 @@ def read_ply(path: str | os.PathLike) -> GaussianSplats:
     )
 
 
+_READING_NOTES: contextvars.ContextVar[list[str] | None] = contextvars.ContextVar("reading_notes", default=None)
+
+
+@contextlib.contextmanager
+def reading_notes() -> Iterator[list[str]]:
+    """Collect, while active, what the readers did to the data that is no problem but worth knowing (quaternions
+    normalised, with the range of their norms in the file): ``with reading_notes() as notes: load_scene(...)``.
+    ``warpcage info`` prints them."""
+    notes: list[str] = []
+    token = _READING_NOTES.set(notes)
+    try:
+        yield notes
+    finally:
+        _READING_NOTES.reset(token)
+
+
 def _clean_splats(path: str, *, means, quats, log_scales, opacity_logits, sh, extra) -> GaussianSplats:
     """Apply the module's reading rules (drop non-finite, clamp ±inf logits, normalise quaternions)."""
     n = means.shape[0]
@@ -545,6 +565,12 @@ def _clean_splats(path: str, *, means, quats, log_scales, opacity_logits, sh, ex
             path=path,
         )
     off = np.abs(norms - 1.0) > _QUAT_NORM_TOLERANCE
+    collector = _READING_NOTES.get()
+    if off.any() and collector is not None:
+        collector.append(
+            f"{int(off.sum()):,} of {len(norms):,} quaternions were not unit length in the file (norms "
+            f"{norms.min():.3g} to {norms.max():.3g}); normalised on reading"
+        )
     if off.any():
         quats = quats.copy()
         quats[off] = (quats[off] / norms[off, None]).astype(np.float32)
