@@ -29,9 +29,9 @@ for s in ${STEPS:-raster base tests iteration memory}; do
     raster) step raster 300 python3 bench_rasterize.py --device cuda:0 --gsplat --breakdown $rec ;;
     base) (cd /tmp/base/base/bench && PYTHONPATH=/tmp/basepkg:/tmp/site timeout 150 python3 bench_rasterize.py \
         --device cuda:0 --no-record) > "$out/base.txt" 2>&1; echo "rc=$?" >> "$out/base.txt" ;;
-    tests) (cd "$root" && timeout 120 python3 -m pytest -q -x -p no:cacheprovider tests/test_rig.py \
-        tests/test_rasterize.py tests/test_proxy.py tests/test_deform.py tests/test_coordinates.py -k "cuda or graph") \
-        > "$out/tests.txt" 2>&1; echo "rc=$?" >> "$out/tests.txt" ;;
+    tests) (cd "$root/tests" && timeout 120 python3 -m pytest -q -x -p no:cacheprovider test_rig.py test_rasterize.py \
+        test_proxy.py test_deform.py test_coordinates.py test_cage_control.py -k "cuda or graph") \
+        > "$out/tests.txt" 2>&1; echo "rc=$?" >> "$out/tests.txt" ;;  # from tests/: the repo root's warpcage/ lacks kernels/
     iteration) step iteration 200 python3 bench_iteration.py --device cuda:0 --controls dnjf \
         --coordinates dense,recompute --cuda-graph both $rec ;;
     memory) step memory 250 python3 bench_memory.py --device cuda:0 --splats 1000000 --iterations 200 --no-usd $rec ;;
