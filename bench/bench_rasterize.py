@@ -180,7 +180,9 @@ def gsplat_times(
 
     with torch.no_grad():
         rgb = forward()[0][0, ..., :3].cpu().numpy()
-    return timed(lambda: forward()), timed(forward_backward), float(np.abs(rgb - warp_rgb).max())
+    with torch.no_grad():  # gsplat's fastest forward (warpcage's forward runs without a tape too)
+        forward_ms = timed(forward)
+    return forward_ms, timed(forward_backward), float(np.abs(rgb - warp_rgb).max())
 
 
 def main(argv=None) -> int:
@@ -241,14 +243,12 @@ def main(argv=None) -> int:
             peak,
         ]
         if args.gsplat:
-            best = None
-            for packed in (True, False):
-                g_fwd, g_fwd_bwd, diff = gsplat_times(scene, cam, warp_rgb, repeats, args.gsplat_mode, packed)
+            timings = [gsplat_times(scene, cam, warp_rgb, repeats, args.gsplat_mode, p) for p in (True, False)]
+            for g_fwd, g_fwd_bwd, _ in timings:
                 row += [g_fwd, g_fwd_bwd]
-                if best is None or g_fwd_bwd < best[1]:
-                    best = (g_fwd, g_fwd_bwd, diff)
-            assert best is not None
-            row += [f"{fwd / best[0]:.2f}", f"{fwd_bwd / best[1]:.2f}", f"{best[2]:.1e}"]
+            best_fwd = min(t[0] for t in timings)  # each ratio against gsplat's faster setting for that pass
+            best_fwd_bwd = min(t[1] for t in timings)
+            row += [f"{fwd / best_fwd:.2f}", f"{fwd_bwd / best_fwd_bwd:.2f}", f"{timings[0][2]:.1e}"]
         rows.append(row)
         print(" | ".join(str(v) for v in row), flush=True)
         if args.breakdown and is_cuda:
@@ -289,7 +289,8 @@ def main(argv=None) -> int:
         "Rasterizer, one int32 readback per call. 'graph' = sync-free Rasterizer, CUDA-graph replay. "
         "'one-shot' = warpcage.rasterize() per call. 'peak MiB' = Warp mempool high-water mark above the "
         "scene's own arrays (CUDA). gsplat 1.5.3 runs in the same process with packed=True and packed=False at "
-        "the same SH degree; the ratios are against the faster of the two (by fwd+bwd).",
+        "the same SH degree (its forward under torch.no_grad); each ratio is against the faster of the two for that "
+        "pass.",
         append=not args.no_record,
     )
     return 0

@@ -695,6 +695,10 @@ def test_one_shot_rasterize_reuses_buffers_only_when_free(device):
     for _ in range(3):
         np.testing.assert_array_equal(rasterize(*arrays, cam_a, sh_degree=3).alpha.numpy(), kept)
     assert len(rendering._rasterize_cache[key]) == 2  # freed buffers are reused, none added
+    alive = [rasterize(*arrays, cam_a, sh_degree=3) for _ in range(rendering.RASTERIZE_CACHE_DEPTH + 2)]
+    assert len(rendering._rasterize_cache[key]) == rendering.RASTERIZE_CACHE_DEPTH  # bounded, however many live
+    np.testing.assert_array_equal(alive[-1].alpha.numpy(), kept)
+    del alive
     rendering.clear_rasterize_cache()
     assert not rendering._rasterize_cache
 

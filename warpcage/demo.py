@@ -235,11 +235,7 @@ def _run_fox(
     side_after = render(result.splats, side, device=device)
     say("[5/6] second view and turntable renders ...")
     frame_points = np.concatenate([cage.vertices, result.cage_vertices])
-    extra_metrics = {
-        "demo_seconds_total": 0.0,
-        "lean_degrees": lean_degrees,
-        "splats_selected": selection.count,
-    }
+    extra_metrics: dict[str, object] = {"lean_degrees": lean_degrees, "splats_selected": selection.count}
     extra_files = {
         "camera.json": camera.to_json,
         "selection.json": selection.save,
@@ -247,7 +243,7 @@ def _run_fox(
         "second_view_after.png": lambda path: write_png(np.clip(side_after.rgb, 0.0, 1.0), path),
         "turntable.gif": lambda path: _turntable_gif(splats, result.splats, frame_points, path, device),
     }
-    extra_metrics["demo_seconds_total"] = time.perf_counter() - start
+    extra_metrics["demo_seconds_total"] = time.perf_counter() - start  # the export's own seconds excluded
     paths = write_deformation_outputs(
         out_dir, result, camera, target, up="z", extra_files=extra_files, extra_metrics=extra_metrics
     )

@@ -561,12 +561,15 @@ class Rasterizer:
 #: Most (device, width, height) keys whose buffers :func:`rasterize` keeps between calls (least recently used
 #: first out).
 RASTERIZE_CACHE_KEYS = 4
+#: Most cached Rasterizers per key; past it, a call whose cached buffers are all in use gets uncached ones.
+RASTERIZE_CACHE_DEPTH = 4
 _rasterize_cache: collections.OrderedDict[tuple[str, int, int], list[Rasterizer]] = collections.OrderedDict()
 
 
 def _cached_rasterizer(device: wp.Device, width: int, height: int) -> Rasterizer:
     """A cached Rasterizer for this device and image size whose previous outputs nobody holds any more (no
-    DeviceRender, array or tape refers to them), else a new one added to the cache."""
+    DeviceRender, array or tape refers to them), else a new one (cached while the key holds fewer than
+    :data:`RASTERIZE_CACHE_DEPTH`)."""
     key = (str(device), int(width), int(height))
     pool = _rasterize_cache.pop(key, [])
     _rasterize_cache[key] = pool  # most recently used last
@@ -576,7 +579,8 @@ def _cached_rasterizer(device: wp.Device, width: int, height: int) -> Rasterizer
         if not rasterizer._outputs_in_use():
             return rasterizer
     rasterizer = Rasterizer()
-    pool.append(rasterizer)
+    if len(pool) < RASTERIZE_CACHE_DEPTH:
+        pool.append(rasterizer)
     return rasterizer
 
 

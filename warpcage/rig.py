@@ -108,6 +108,7 @@ class CageRig:
         self.device = wp.get_device(device)
         self.margin = float(margin)
         self.band = float(band)
+        self._pinned_solvers: dict[tuple[int, ...], PoissonSolver] = {}  # by pin set, built on first use
         self.splats = splats
         self.cage = (
             cage
@@ -175,10 +176,6 @@ class CageRig:
                 self.cage, device=self.device, device_inverse=False, pinned=np.array(key, dtype=np.int64)
             )
         return self._pinned_solvers[key]
-
-    @functools.cached_property
-    def _pinned_solvers(self) -> dict[tuple[int, ...], PoissonSolver]:
-        return {}
 
     @functools.cached_property
     def poisson(self) -> PoissonSolver:

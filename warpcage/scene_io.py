@@ -803,9 +803,9 @@ def read_spz(path: str | os.PathLike) -> GaussianSplats:
         LimitError: more points than ``LIMITS.max_splats``.
     """
     path = _path_argument(path, "scene file")
-    with _open_for_read(path):  # the same checks (exists, regular file, readable) as the other readers
-        pass
-    return _clean_splats(path, **read_spz_arrays(path), extra={})
+    with _open_for_read(path) as handle:  # the same checks (exists, regular file, readable) as the other readers
+        arrays = read_spz_arrays(handle, path)
+    return _clean_splats(path, **arrays, extra={})
 
 
 def write_spz(splats: GaussianSplats, path: str | os.PathLike) -> None:

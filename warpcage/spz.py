@@ -124,19 +124,18 @@ def _v4_streams(data: bytes, path: str) -> tuple[int, int, int, int, bytes]:
     return version, n, degree, fractional_bits, b"".join(parts)
 
 
-def read_spz_arrays(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """Decode an SPZ file into raw 3DGS arrays in warpcage's frame (``means``, ``quats`` wxyz, ``log_scales``,
-    ``opacity_logits``, ``sh``; float32), for :mod:`warpcage.scene_io`'s reading rules.
+def read_spz_arrays(handle, path: str) -> dict[str, np.ndarray]:
+    """Decode an SPZ file, open for reading as ``handle``, into raw 3DGS arrays in warpcage's frame (``means``,
+    ``quats`` wxyz, ``log_scales``, ``opacity_logits``, ``sh``; float32), for :mod:`warpcage.scene_io`'s
+    reading rules. ``path`` names the file in errors.
 
     Raises:
         SceneFormatError: not an SPZ file, a version other than 2–4, inconsistent sizes, corrupt streams.
-        LimitError: more points than ``LIMITS.max_splats``.
+        LimitError: a file larger than ``LIMITS.max_text_bytes`` (it is read whole) or more points than
+            ``LIMITS.max_splats``.
     """
-    path = os.fspath(path)
-    size = os.path.getsize(path)
-    check_limit(size, "max_text_bytes", "bytes of an SPZ file", path=path)  # read whole, like a text file
-    with open(path, "rb") as handle:
-        data = handle.read()
+    check_limit(os.fstat(handle.fileno()).st_size, "max_text_bytes", "bytes of an SPZ file", path=path)
+    data = handle.read()
     if data[:4] == SPZ_MAGIC:
         version, n, degree, fractional_bits, body = _v4_streams(data, path)
     elif data[:2] == b"\x1f\x8b":
