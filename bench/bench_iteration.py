@@ -15,6 +15,7 @@ Run:  python bench/bench_iteration.py --device cuda:0                        (GP
 from __future__ import annotations
 
 import argparse
+import itertools
 import time
 
 import numpy as np
@@ -65,6 +66,13 @@ def main() -> None:
         "Deformer's choice (auto); default both on CUDA, off on CPU",
     )
     parser.add_argument("--repeats", type=int, default=None)
+    parser.add_argument("--breakdown", action="store_true", help="print per-kernel CUDA times of one step")
+    parser.add_argument(
+        "--proxy",
+        default="off",
+        help="silhouette proxy settings to time, comma separated: off (all splats), on (the proxy's splats; the "
+        "final cage then deforms all of them once, timed apart)",
+    )
     parser.add_argument("--no-record", action="store_true", help="print only, do not append to RESULTS.md")
     args = parser.parse_args()
     cuda = wp.get_device(args.device).is_cuda
@@ -83,34 +91,49 @@ def main() -> None:
         rig.poisson  # noqa: B018 - the factorisation is part of the binding every deformer shares
         wp.synchronize_device(args.device)
         rig_seconds = time.perf_counter() - start
-        for control in args.controls.split(","):
-            for cuda_graph in GRAPH_SETTINGS[graph_choice]:
-                start = time.perf_counter()
-                deformer = Deformer(rig, camera, target, control=control, cuda_graph=cuda_graph)
-                setup = time.perf_counter() - start
-                start = time.perf_counter()
+        for control, proxy, cuda_graph in itertools.product(
+            args.controls.split(","), args.proxy.split(","), GRAPH_SETTINGS[graph_choice]
+        ):
+            start = time.perf_counter()
+            deformer = Deformer(rig, camera, target, control=control, cuda_graph=cuda_graph, proxy=proxy == "on")
+            setup = time.perf_counter() - start
+            start = time.perf_counter()
+            deformer.step()
+            wp.synchronize_device(args.device)
+            first = time.perf_counter() - start
+            ms = time_call(deformer.step, args.device, warmup=2, repeats=repeats)
+            if args.breakdown and cuda and not deformer.cuda_graph:
+                wp.timing_begin(cuda_filter=wp.TIMING_ALL)
                 deformer.step()
-                wp.synchronize_device(args.device)
-                first = time.perf_counter() - start
-                ms = time_call(deformer.step, args.device, warmup=2, repeats=repeats)
-                graph = "on" if deformer.cuda_graph else "off"
-                if deformer.rasterizer.overflowed():
-                    graph += " (pair overflow)"
-                rows.append(
-                    (
-                        n,
-                        f"{resolution}²",
-                        len(cage.vertices),
-                        control,
-                        rig.coordinates,
-                        graph,
-                        round(rig_seconds, 2),
-                        round(setup, 2),
-                        round(first, 2),
-                        round(ms, 3),
-                    )
+                print(f"per-kernel CUDA times of one step, {control}, {rig.coordinates} cage map, proxy {proxy}:")
+                wp.timing_print(wp.timing_end())
+            graph = "on" if deformer.cuda_graph else "off"
+            if deformer.rasterizer.overflowed():
+                graph += " (pair overflow)"
+            # with a proxy, the final cage deforms every splat once (the rig's own cage map)
+            final_ms = "n/a"
+            if deformer.proxy is not None:
+                cage_now = deformer.deformed_cage()
+                final_ms = round(time_call(lambda: deformer.deformed_splats(cage_now), args.device, repeats=3), 2)
+            rows.append(
+                (
+                    n,
+                    f"{resolution}²",
+                    len(cage.vertices),
+                    control,
+                    rig.coordinates,
+                    "off"
+                    if deformer.proxy is None
+                    else f"{deformer.proxy.num_splats:,} ({deformer.loop_rig.coordinates})",
+                    graph,
+                    round(rig_seconds, 2),
+                    round(setup, 2),
+                    round(first, 2),
+                    round(ms, 3),
+                    final_ms,
                 )
-                print(rows[-1], flush=True)
+            )
+            print(rows[-1], flush=True)
     report(
         "Full optimisation iteration (Deformer.step, no guidance)",
         [
@@ -119,17 +142,21 @@ def main() -> None:
             "cage V",
             "control",
             "cage map",
+            "proxy splats (its cage map)",
             "CUDA graph",
             "rig s",
             "setup s",
             "first iter s",
             "ms / iter",
+            "final deform of all splats ms",
         ],
         rows,
         args.device,
         notes=f"Cage built in {cage_seconds:.1f} s (host). 'rig s': CageRig binding (cage map, device splats, "
         "Poisson factorisation), once per cage map mode and shared by its rows; 'setup s': Deformer "
-        "construction; 'first iter s' includes the CUDA graph capture when the graph is on. "
+        "construction (with the proxy: its selection and binding); 'first iter s' includes the CUDA graph capture "
+        "when the graph is on; with a proxy each iteration deforms and renders the proxy's splats only, and the "
+        "final cage deforms all splats once ('final deform'). "
         "Target ≤ 10 ms/iter at 268k / 376 V / 512² on an H100.",
         append=not args.no_record,
     )

@@ -14,7 +14,8 @@
 #   cp -r /tmp/base/base/kernels /tmp/basepkg/warpcage/kernels && cp -r /tmp/base/base/usd_io /tmp/basepkg/warpcage/usd_io &&
 #   STEPS="raster base" bash bench/gpu_issue12.sh
 # and at once a last call (no carry): STEPS="tests iteration memory" bash bench/gpu_issue12.sh
-# STEPS picks what runs; RECORD=1 appends the tables to bench/RESULTS.md (copied to $OUT). A short table is printed last.
+# STEPS picks what runs (raster base tests iteration memory, and big: 1M splats / ~1000-vertex cage / 1024²,
+# breakdown: per-kernel times of one iteration); RECORD=1 appends the tables to bench/RESULTS.md (copied to $OUT). A short table is printed last.
 set -u
 export PYTHONUNBUFFERED=1 PYTHONPATH=/tmp/site TORCH_CUDA_ARCH_LIST=9.0 MAX_JOBS=16
 out=${OUT:-/tmp/out}
@@ -34,6 +35,11 @@ for s in ${STEPS:-raster base tests iteration memory}; do
         > "$out/tests.txt" 2>&1; echo "rc=$?" >> "$out/tests.txt" ;;  # from tests/: the repo root's warpcage/ lacks kernels/
     iteration) step iteration 200 python3 bench_iteration.py --device cuda:0 --controls dnjf \
         --coordinates dense,recompute --cuda-graph both $rec ;;
+    big) step big 300 python3 bench_iteration.py --device cuda:0 --splats 1000000 --faces 1996 --resolution 1024 \
+        --controls dnjf --coordinates recompute --proxy off,on --cuda-graph both --repeats 10 $rec ;;
+    breakdown) step breakdown 200 python3 bench_iteration.py --device cuda:0 --controls dnjf \
+        --coordinates dense,recompute --cuda-graph off --breakdown --no-record ;;
+    hostprof) (cd "$root" && timeout 120 python3 .wprof/host_profile.py) > "$out/hostprof.txt" 2>&1 ;;  # ad hoc, carried
     memory) step memory 250 python3 bench_memory.py --device cuda:0 --splats 1000000 --iterations 200 --no-usd $rec ;;
   esac
 done

@@ -1,7 +1,10 @@
-"""CUDA warp-lane helpers: lane index, warp-wide sum / max / any through shuffles and ballots.
+"""CUDA warp-lane and thread-block helpers: lane index, warp-wide sum / max / any through shuffles and ballots,
+block-wide barriers, ``and`` and ``max``, and loads and stores through a block's shared memory.
 
-On the CPU every thread is a warp of one: the lane index is 0 and the reductions are the identity, so a kernel
-written with them gives the same result on both devices (launch it with one lane per item on the CPU).
+On the CPU every thread is a warp of one and a block of one: the lane index is 0, the reductions are the
+identity and the barriers do nothing, so a kernel written with them gives the same result on both devices
+(launch it with one lane per item on the CPU). Shared memory exists only on CUDA: :func:`on_cuda` tells a
+kernel which path to take.
 """
 
 import warp as wp
@@ -66,3 +69,131 @@ def warp_max(x: int) -> int:
 )
 def warp_any(flag: bool) -> bool:
     """True on every lane when ``flag`` is true on any lane of the warp (identity on the CPU)."""
+
+
+@wp.func_native(
+    """
+#if defined(__CUDA_ARCH__)
+    return true;
+#else
+    return false;
+#endif
+"""
+)
+def on_cuda() -> bool:
+    """True when the kernel runs on a CUDA device, False on the CPU."""
+
+
+@wp.func_native(
+    """
+#if defined(__CUDA_ARCH__)
+    __syncthreads();
+#endif
+"""
+)
+def block_sync():
+    """Barrier of the thread block (no-op on the CPU). Every thread of the block must reach it."""
+
+
+@wp.func_native(
+    """
+#if defined(__CUDA_ARCH__)
+    return __syncthreads_and(flag ? 1 : 0) != 0;
+#else
+    return flag;
+#endif
+"""
+)
+def block_all(flag: bool) -> bool:
+    """True on every thread when ``flag`` is true on all threads of the block; also a barrier (identity on the
+    CPU). Every thread of the block must call it."""
+
+
+@wp.func_native(
+    """
+#if defined(__CUDA_ARCH__)
+    __shared__ int block_maximum;
+    int v = x;
+    for (int offset = 16; offset > 0; offset >>= 1) {
+        int other = __shfl_xor_sync(0xffffffffu, v, offset);
+        v = other > v ? other : v;
+    }
+    if (threadIdx.x == 0)
+        block_maximum = v;
+    __syncthreads();
+    if ((threadIdx.x & 31u) == 0u && threadIdx.x != 0u)
+        atomicMax(&block_maximum, v);
+    __syncthreads();
+    int result = block_maximum;
+    __syncthreads();
+    return result;
+#else
+    return x;
+#endif
+"""
+)
+def block_max(x: int) -> int:
+    """Maximum of ``x`` over the thread block, returned to every thread (identity on the CPU). Every thread of
+    the block must call it; the block size must be a multiple of 32."""
+
+
+@wp.func_native(
+    """
+#if defined(__CUDA_ARCH__)
+    ((float*)stage)[index] = value;
+#endif
+"""
+)
+def shared_store(stage: wp.uint64, index: int, value: float):
+    """Write ``value`` at float ``index`` of a shared-memory buffer whose address is ``stage`` (CUDA only)."""
+
+
+@wp.func_native(
+    """
+#if defined(__CUDA_ARCH__)
+    return ((const float*)stage)[index];
+#else
+    return 0.0f;
+#endif
+"""
+)
+def shared_load(stage: wp.uint64, index: int) -> float:
+    """The float at ``index`` of a shared-memory buffer whose address is ``stage`` (CUDA only; 0 on the CPU)."""
+
+
+@wp.func_native(
+    """
+#if defined(__CUDA_ARCH__)
+    ((int*)stage)[index] = value;
+#endif
+"""
+)
+def shared_store_int(stage: wp.uint64, index: int, value: int):
+    """Write the int ``value`` at slot ``index`` of a shared-memory buffer at ``stage`` (CUDA only)."""
+
+
+@wp.func_native(
+    """
+#if defined(__CUDA_ARCH__)
+    return ((const int*)stage)[index];
+#else
+    return 0;
+#endif
+"""
+)
+def shared_load_int(stage: wp.uint64, index: int) -> int:
+    """The int at slot ``index`` of a shared-memory buffer at ``stage`` (CUDA only; 0 on the CPU)."""
+
+
+@wp.func_native(
+    """
+#if defined(__CUDA_ARCH__)
+    return __shfl_sync(0xffffffffu, x, lane);
+#else
+    return x;
+#endif
+"""
+)
+def warp_broadcast(x: int, lane: int) -> int:
+    """The value of ``x`` held by lane ``lane`` of the warp, returned to every lane (identity on the CPU).
+    Every lane of the warp must call it."""

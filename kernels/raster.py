@@ -13,13 +13,29 @@ walking each pixel's splats back to front and recovering T_i = T_{i+1} / (1 − 
 
 Thread layout of the compositing kernels: one launch of tiles × ``PIXELS_PER_TILE`` threads with
 ``block_dim = PIXELS_PER_TILE``; thread ``tid`` shades pixel ``tid % PIXELS_PER_TILE`` (row-major in its tile)
-of tile ``tid / PIXELS_PER_TILE``. On CUDA the backward sums each warp's 32 per-pixel gradients with shuffles
-before one lane does the atomics; on the CPU every thread is its own lane 0.
+of tile ``tid / PIXELS_PER_TILE``. A tile's sorted splats are read in batches of ``PIXELS_PER_TILE``: on CUDA the
+block first stages a batch in shared memory, one splat per thread, so each record is read from global memory
+once per tile; on the CPU each thread reads the records itself. On CUDA the backward sums each warp's 32
+per-pixel gradients with shuffles before one lane does the atomics; on the CPU every thread is its own lane 0.
 """
 
 import warp as wp
 
-from warpcage.kernels.lanes import lane_index, warp_any, warp_max, warp_sum
+from warpcage.kernels.lanes import (
+    block_all,
+    block_max,
+    block_sync,
+    lane_index,
+    on_cuda,
+    shared_load,
+    shared_load_int,
+    shared_store,
+    shared_store_int,
+    warp_any,
+    warp_broadcast,
+    warp_max,
+    warp_sum,
+)
 from warpcage.kernels.projection import ALPHA_MIN, TILE_SIZE
 
 #: Pixels per tile, also the threads per block of the compositing kernels.
@@ -34,7 +50,7 @@ LOG_ALPHA_MIN = wp.constant(-5.541263545158426)
 
 @wp.struct
 class Splat2D:
-    """One projected splat as the compositing loop reads it (one record per tile intersection).
+    """One projected splat as the compositing loop reads it.
 
     Attributes:
         mean: Pixel position of the centre (u, v).
@@ -114,11 +130,39 @@ def gather_tile_counts_kernel(
     ordered_counts[k] = tile_counts[order[k]]
 
 
+@wp.func
+def emit_splat_pairs(
+    i: int,
+    end: int,
+    rect: wp.vec4i,
+    first: int,
+    stride: int,
+    tiles_x: int,
+    capacity: int,
+    keys: wp.array(dtype=int),
+    splat_ids: wp.array(dtype=int),
+):
+    """Write pairs ``first``, ``first + stride``, … of splat ``i`` (row-major over its tile rectangle ``rect``,
+    ending at slot ``end``); slots past ``capacity`` are dropped."""
+    columns = rect[2] - rect[0]
+    rows = rect[3] - rect[1]
+    count = int(0)
+    if columns > 0 and rows > 0:
+        count = columns * rows
+    for local in range(first, count, stride):
+        slot = end - count + local
+        if slot < capacity:
+            row = local / columns
+            keys[slot] = (rect[1] + row) * tiles_x + rect[0] + local - row * columns
+            splat_ids[slot] = i
+
+
 @wp.kernel(enable_backward=False)
 def emit_tile_keys_kernel(
     order: wp.array(dtype=int),
     tile_rects: wp.array(dtype=wp.vec4i),
     ordered_ends: wp.array(dtype=int),
+    n: int,
     tiles_x: int,
     capacity: int,
     keys: wp.array(dtype=int),
@@ -129,24 +173,41 @@ def emit_tile_keys_kernel(
     [ordered_ends[k−1], ordered_ends[k]).
 
     ``ordered_ends`` is the inclusive prefix sum of the tile counts in depth order. Pairs past ``capacity``
-    are dropped and ``overflow[0]`` is set to 1.
+    are dropped and ``overflow[0]`` is set to 1. Launch with n rounded up to a multiple of 32 threads: on CUDA
+    the 32 lanes of a warp write the pairs of each of their 32 splats together (coalesced stores, no lane
+    waiting for the warp's largest splat); on the CPU each thread writes its own splat's pairs.
     """
     k = wp.tid()
-    i = order[k]
-    end = ordered_ends[k]
-    rect = tile_rects[i]
-    count = (rect[2] - rect[0]) * (rect[3] - rect[1])
-    if count <= 0:
-        return
-    if end > capacity:
-        overflow[0] = 1
-    slot = end - count
-    for ty in range(rect[1], rect[3]):
-        for tx in range(rect[0], rect[2]):
-            if slot < capacity:
-                keys[slot] = ty * tiles_x + tx
-                splat_ids[slot] = i
-            slot += 1
+    i = int(0)
+    end = int(0)
+    rect = wp.vec4i(0, 0, 0, 0)
+    if k < n:
+        i = order[k]
+        end = ordered_ends[k]
+        rect = tile_rects[i]
+        if end > capacity:
+            overflow[0] = 1
+    if on_cuda():
+        lane = lane_index()
+        for source in range(32):
+            emit_splat_pairs(
+                warp_broadcast(i, source),
+                warp_broadcast(end, source),
+                wp.vec4i(
+                    warp_broadcast(rect[0], source),
+                    warp_broadcast(rect[1], source),
+                    warp_broadcast(rect[2], source),
+                    warp_broadcast(rect[3], source),
+                ),
+                lane,
+                32,
+                tiles_x,
+                capacity,
+                keys,
+                splat_ids,
+            )
+    elif k < n:
+        emit_splat_pairs(i, end, rect, 0, 1, tiles_x, capacity, keys, splat_ids)
 
 
 @wp.kernel(enable_backward=False)
@@ -185,7 +246,8 @@ def gather_sorted_splats_kernel(
     depths: wp.array(dtype=float),
     sorted_splats: wp.array(dtype=Splat2D),
 ):
-    """sorted_splats[j] = the projected splat of sorted pair j, so compositing reads records contiguously."""
+    """sorted_splats[j] = the projected splat of sorted pair j, so that CPU compositing reads the records of a tile
+    one after another (on CUDA, the tile's block stages them in shared memory instead)."""
     j = wp.tid()
     if keys[j] >= num_tiles:
         return
@@ -199,11 +261,126 @@ def gather_sorted_splats_kernel(
     sorted_splats[j] = s
 
 
+# ---------------------------------------------------------------- batches of a tile's splats
+# A tile's sorted splats are composited in batches of PIXELS_PER_TILE. On CUDA each thread of the tile's block
+# gathers one splat of the batch into shared memory (field-major: field f of slot k at f·PIXELS_PER_TILE + k),
+# then every thread reads the whole batch from there; on the CPU each thread reads the records that
+# gather_sorted_splats_kernel laid out in sorted order.
+#: Float fields of one staged splat: mean (2), conic (3), opacity, colour (3), depth, splat index (an int).
+STAGE_FIELDS = 11
+
+
+@wp.func_native(
+    f"""
+#if defined(__CUDA_ARCH__)
+    __shared__ float stage[{STAGE_FIELDS * TILE_SIZE * TILE_SIZE}];
+    return (uint64_t)stage;
+#else
+    return 0;
+#endif
+"""
+)
+def splat_stage() -> wp.uint64:
+    """Address of this block's shared buffer for one batch of splats (CUDA; 0 on the CPU)."""
+
+
+@wp.func
+def stage_splat(
+    stage: wp.uint64,
+    slot: int,
+    i: int,
+    means2d: wp.array(dtype=wp.vec2),
+    conics: wp.array(dtype=wp.vec3),
+    opacities: wp.array(dtype=float),
+    colors: wp.array(dtype=wp.vec3),
+    depths: wp.array(dtype=float),
+    with_color: int,
+):
+    """Copy splat ``i`` into batch slot ``slot`` of the shared buffer (colour and depth only ``with_color``)."""
+    mean = means2d[i]
+    conic = conics[i]
+    shared_store(stage, 0 * PIXELS_PER_TILE + slot, mean[0])
+    shared_store(stage, 1 * PIXELS_PER_TILE + slot, mean[1])
+    shared_store(stage, 2 * PIXELS_PER_TILE + slot, conic[0])
+    shared_store(stage, 3 * PIXELS_PER_TILE + slot, conic[1])
+    shared_store(stage, 4 * PIXELS_PER_TILE + slot, conic[2])
+    shared_store(stage, 5 * PIXELS_PER_TILE + slot, opacities[i])
+    if with_color != 0:
+        color = colors[i]
+        shared_store(stage, 6 * PIXELS_PER_TILE + slot, color[0])
+        shared_store(stage, 7 * PIXELS_PER_TILE + slot, color[1])
+        shared_store(stage, 8 * PIXELS_PER_TILE + slot, color[2])
+        shared_store(stage, 9 * PIXELS_PER_TILE + slot, depths[i])
+    shared_store_int(stage, 10 * PIXELS_PER_TILE + slot, i)
+
+
+@wp.func
+def stage_batch(
+    stage: wp.uint64,
+    rank: int,
+    first: int,
+    count: int,
+    splat_ids: wp.array(dtype=int),
+    means2d: wp.array(dtype=wp.vec2),
+    conics: wp.array(dtype=wp.vec3),
+    opacities: wp.array(dtype=float),
+    colors: wp.array(dtype=wp.vec3),
+    depths: wp.array(dtype=float),
+    with_color: int,
+):
+    """On CUDA, thread ``rank`` of the block stages sorted entry ``first + rank`` (if below ``count``) and the
+    block waits until the batch is in shared memory. Nothing on the CPU."""
+    if on_cuda():
+        if rank < count:
+            stage_splat(stage, rank, splat_ids[first + rank], means2d, conics, opacities, colors, depths, with_color)
+        block_sync()
+
+
+@wp.func
+def batch_splat(
+    stage: wp.uint64, slot: int, j: int, sorted_splats: wp.array(dtype=Splat2D), with_color: int
+) -> Splat2D:
+    """The splat of sorted entry ``j``, batch slot ``slot``: from shared memory on CUDA, from the sorted records
+    on the CPU."""
+    s = Splat2D()
+    if on_cuda():
+        s.mean = wp.vec2(shared_load(stage, 0 * PIXELS_PER_TILE + slot), shared_load(stage, 1 * PIXELS_PER_TILE + slot))
+        s.conic = wp.vec3(
+            shared_load(stage, 2 * PIXELS_PER_TILE + slot),
+            shared_load(stage, 3 * PIXELS_PER_TILE + slot),
+            shared_load(stage, 4 * PIXELS_PER_TILE + slot),
+        )
+        s.opacity = shared_load(stage, 5 * PIXELS_PER_TILE + slot)
+        if with_color != 0:
+            s.color = wp.vec3(
+                shared_load(stage, 6 * PIXELS_PER_TILE + slot),
+                shared_load(stage, 7 * PIXELS_PER_TILE + slot),
+                shared_load(stage, 8 * PIXELS_PER_TILE + slot),
+            )
+            s.depth = shared_load(stage, 9 * PIXELS_PER_TILE + slot)
+        return s
+    return sorted_splats[j]
+
+
+@wp.func
+def batch_splat_id(stage: wp.uint64, slot: int, j: int, splat_ids: wp.array(dtype=int)) -> int:
+    """The splat index of sorted entry ``j``, batch slot ``slot`` (from shared memory on CUDA)."""
+    if on_cuda():
+        return shared_load_int(stage, 10 * PIXELS_PER_TILE + slot)
+    return splat_ids[j]
+
+
 # ---------------------------------------------------------------- compositing
 @wp.kernel(enable_backward=False)
 def composite_tiles_forward_kernel(
     tile_starts: wp.array(dtype=int),
     tile_ends: wp.array(dtype=int),
+    splat_ids: wp.array(dtype=int),
+    means2d: wp.array(dtype=wp.vec2),
+    conics: wp.array(dtype=wp.vec3),
+    opacities: wp.array(dtype=float),
+    colors: wp.array(dtype=wp.vec3),
+    depths: wp.array(dtype=float),
     sorted_splats: wp.array(dtype=Splat2D),
     background: wp.vec3,
     width: int,
@@ -218,49 +395,68 @@ def composite_tiles_forward_kernel(
 ):
     """Composite one pixel front to back. Besides the images, stores T_final and ``contributor_end`` (one
     past the sorted index of the last splat composited) for the backward pass. With ``with_color`` = 0 only
-    coverage is composited: ``rgb`` and ``depth`` are neither read nor written (the colours need not exist)."""
-    where = tile_pixel(wp.tid(), tiles_x)
+    coverage is composited: ``rgb`` and ``depth`` are neither read nor written (the colours need not exist).
+    A block stops when all its pixels are done."""
+    tid = wp.tid()
+    where = tile_pixel(tid, tiles_x)
     tile = where[0]
     px = where[1]
     py = where[2]
-    if px >= width or py >= height:
-        return
+    rank = tid % PIXELS_PER_TILE
     pixel = wp.vec2(float(px) + 0.5, float(py) + 0.5)
     start = tile_starts[tile]
+    end = tile_ends[tile]
+    stage = splat_stage()
     transmittance = float(1.0)
     color = wp.vec3(0.0, 0.0, 0.0)
     z = float(0.0)
     end_used = start
-    for j in range(start, tile_ends[tile]):
-        s = sorted_splats[j]
-        power = gaussian_exponent(s.conic, s.mean - pixel)
-        if power > 0.0 or power < LOG_ALPHA_MIN:
-            continue
-        a = wp.min(ALPHA_MAX, s.opacity * wp.exp(power))
-        if a < ALPHA_MIN:
-            continue
-        next_transmittance = transmittance * (1.0 - a)
-        if next_transmittance < TRANSMITTANCE_MIN:
+    done = px >= width or py >= height
+    first = start
+    while first < end:
+        if block_all(done):
             break
+        count = wp.min(PIXELS_PER_TILE, end - first)
+        stage_batch(stage, rank, first, count, splat_ids, means2d, conics, opacities, colors, depths, with_color)
+        if not done:
+            for k in range(count):
+                s = batch_splat(stage, k, first + k, sorted_splats, with_color)
+                power = gaussian_exponent(s.conic, s.mean - pixel)
+                if power > 0.0 or power < LOG_ALPHA_MIN:
+                    continue
+                a = wp.min(ALPHA_MAX, s.opacity * wp.exp(power))
+                if a < ALPHA_MIN:
+                    continue
+                next_transmittance = transmittance * (1.0 - a)
+                if next_transmittance < TRANSMITTANCE_MIN:
+                    done = True
+                    break
+                if with_color != 0:
+                    weight = a * transmittance
+                    color += weight * s.color
+                    z += weight * s.depth
+                transmittance = next_transmittance
+                end_used = first + k + 1
+        first += PIXELS_PER_TILE  # block_all() above is the barrier before the next batch is staged
+    if px < width and py < height:
         if with_color != 0:
-            weight = a * transmittance
-            color += weight * s.color
-            z += weight * s.depth
-        transmittance = next_transmittance
-        end_used = j + 1
-    if with_color != 0:
-        rgb[py, px] = color + transmittance * background
-        depth[py, px] = z
-    alpha[py, px] = 1.0 - transmittance
-    final_transmittance[py, px] = transmittance
-    contributor_end[py, px] = end_used
+            rgb[py, px] = color + transmittance * background
+            depth[py, px] = z
+        alpha[py, px] = 1.0 - transmittance
+        final_transmittance[py, px] = transmittance
+        contributor_end[py, px] = end_used
 
 
 @wp.kernel(enable_backward=False)
 def composite_tiles_backward_kernel(
     tile_starts: wp.array(dtype=int),
-    sorted_splats: wp.array(dtype=Splat2D),
     splat_ids: wp.array(dtype=int),
+    means2d: wp.array(dtype=wp.vec2),
+    conics: wp.array(dtype=wp.vec3),
+    opacities: wp.array(dtype=float),
+    colors: wp.array(dtype=wp.vec3),
+    depths: wp.array(dtype=float),
+    sorted_splats: wp.array(dtype=Splat2D),
     background: wp.vec3,
     width: int,
     height: int,
@@ -283,15 +479,19 @@ def composite_tiles_backward_kernel(
     ∂rgb/∂α_i = c_i T_i − S_i / (1 − α_i), ∂alpha/∂α_i = T_final / (1 − α_i), ∂depth/∂α_i likewise with z and
     no background; ∂α/∂o = G and ∂α/∂(exponent) = α unless α was clamped at 0.999. With ``with_color`` = 0
     (an alpha-only render) ``adj_rgb`` and ``adj_depth`` are not read and no colour or depth gradient is added.
-    Every lane of a warp runs the same iterations (no early exit) because of the warp reductions.
+    The splats are walked back to front in batches, from the last one any pixel of the block composited; every
+    lane of a warp runs the same iterations (no early exit) because of the warp reductions.
     """
-    where = tile_pixel(wp.tid(), tiles_x)
+    tid = wp.tid()
+    where = tile_pixel(tid, tiles_x)
     tile = where[0]
     px = where[1]
     py = where[2]
+    rank = tid % PIXELS_PER_TILE
     inside = px < width and py < height
     pixel = wp.vec2(float(px) + 0.5, float(py) + 0.5)
     start = tile_starts[tile]
+    stage = splat_stage()
 
     end_used = start
     t_final = float(1.0)
@@ -307,62 +507,72 @@ def composite_tiles_backward_kernel(
             g_depth = adj_depth[py, px]
 
     lane = lane_index()
+    warp_end = warp_max(end_used)
     transmittance = t_final
     behind_rgb = t_final * background
     behind_depth = float(0.0)
-    j = warp_max(end_used) - 1
-    while j >= start:
-        s = sorted_splats[j]
-        offset = s.mean - pixel
-        power = gaussian_exponent(s.conic, offset)
-        gauss = float(0.0)
-        if power >= LOG_ALPHA_MIN:
-            gauss = wp.exp(power)
-        a = wp.min(ALPHA_MAX, s.opacity * gauss)
-        valid = inside and j < end_used and power <= 0.0 and a >= ALPHA_MIN
+    last = block_max(end_used)
+    while last > start:
+        first = wp.max(start, last - PIXELS_PER_TILE)
+        stage_batch(stage, rank, first, last - first, splat_ids, means2d, conics, opacities, colors, depths, with_color)
+        for step in range(last - first):
+            k = last - first - 1 - step
+            j = first + k
+            if j >= warp_end:
+                continue
+            s = batch_splat(stage, k, j, sorted_splats, with_color)
+            offset = s.mean - pixel
+            power = gaussian_exponent(s.conic, offset)
+            gauss = float(0.0)
+            if power >= LOG_ALPHA_MIN:
+                gauss = wp.exp(power)
+            a = wp.min(ALPHA_MAX, s.opacity * gauss)
+            valid = inside and j < end_used and power <= 0.0 and a >= ALPHA_MIN
 
-        v_mean = wp.vec2(0.0, 0.0)
-        v_conic = wp.vec3(0.0, 0.0, 0.0)
-        v_opacity = float(0.0)
-        v_color = wp.vec3(0.0, 0.0, 0.0)
-        v_depth = float(0.0)
-        if valid:
-            inv_one_minus = 1.0 / (1.0 - a)
-            t_before = transmittance * inv_one_minus
-            weight = a * t_before
-            v_color = weight * g_rgb
-            v_depth = weight * g_depth
-            v_alpha = (
-                wp.dot(g_rgb, t_before * s.color - inv_one_minus * behind_rgb)
-                + g_depth * (t_before * s.depth - inv_one_minus * behind_depth)
-                + g_alpha * t_final * inv_one_minus
-            )
-            behind_rgb += weight * s.color
-            behind_depth += weight * s.depth
-            transmittance = t_before
-            if s.opacity * gauss <= ALPHA_MAX:
-                v_opacity = gauss * v_alpha
-                v_power = a * v_alpha
-                v_conic = v_power * wp.vec3(
-                    -0.5 * offset[0] * offset[0], -offset[0] * offset[1], -0.5 * offset[1] * offset[1]
+            v_mean = wp.vec2(0.0, 0.0)
+            v_conic = wp.vec3(0.0, 0.0, 0.0)
+            v_opacity = float(0.0)
+            v_color = wp.vec3(0.0, 0.0, 0.0)
+            v_depth = float(0.0)
+            if valid:
+                inv_one_minus = 1.0 / (1.0 - a)
+                t_before = transmittance * inv_one_minus
+                weight = a * t_before
+                v_color = weight * g_rgb
+                v_depth = weight * g_depth
+                v_alpha = (
+                    wp.dot(g_rgb, t_before * s.color - inv_one_minus * behind_rgb)
+                    + g_depth * (t_before * s.depth - inv_one_minus * behind_depth)
+                    + g_alpha * t_final * inv_one_minus
                 )
-                v_mean = -v_power * wp.vec2(
-                    s.conic[0] * offset[0] + s.conic[1] * offset[1], s.conic[1] * offset[0] + s.conic[2] * offset[1]
-                )
+                behind_rgb += weight * s.color
+                behind_depth += weight * s.depth
+                transmittance = t_before
+                if s.opacity * gauss <= ALPHA_MAX:
+                    v_opacity = gauss * v_alpha
+                    v_power = a * v_alpha
+                    v_conic = v_power * wp.vec3(
+                        -0.5 * offset[0] * offset[0], -offset[0] * offset[1], -0.5 * offset[1] * offset[1]
+                    )
+                    v_mean = -v_power * wp.vec2(
+                        s.conic[0] * offset[0] + s.conic[1] * offset[1],
+                        s.conic[1] * offset[0] + s.conic[2] * offset[1],
+                    )
 
-        if warp_any(valid):
-            v_mean = wp.vec2(warp_sum(v_mean[0]), warp_sum(v_mean[1]))
-            v_conic = wp.vec3(warp_sum(v_conic[0]), warp_sum(v_conic[1]), warp_sum(v_conic[2]))
-            v_opacity = warp_sum(v_opacity)
-            if with_color != 0:
-                v_color = wp.vec3(warp_sum(v_color[0]), warp_sum(v_color[1]), warp_sum(v_color[2]))
-                v_depth = warp_sum(v_depth)
-            if lane == 0:
-                i = splat_ids[j]
-                wp.atomic_add(adj_means2d, i, v_mean)
-                wp.atomic_add(adj_conics, i, v_conic)
-                wp.atomic_add(adj_opacities, i, v_opacity)
+            if warp_any(valid):
+                v_mean = wp.vec2(warp_sum(v_mean[0]), warp_sum(v_mean[1]))
+                v_conic = wp.vec3(warp_sum(v_conic[0]), warp_sum(v_conic[1]), warp_sum(v_conic[2]))
+                v_opacity = warp_sum(v_opacity)
                 if with_color != 0:
-                    wp.atomic_add(adj_colors, i, v_color)
-                    wp.atomic_add(adj_depths, i, v_depth)
-        j -= 1
+                    v_color = wp.vec3(warp_sum(v_color[0]), warp_sum(v_color[1]), warp_sum(v_color[2]))
+                    v_depth = warp_sum(v_depth)
+                if lane == 0:
+                    i = batch_splat_id(stage, k, j, splat_ids)
+                    wp.atomic_add(adj_means2d, i, v_mean)
+                    wp.atomic_add(adj_conics, i, v_conic)
+                    wp.atomic_add(adj_opacities, i, v_opacity)
+                    if with_color != 0:
+                        wp.atomic_add(adj_colors, i, v_color)
+                        wp.atomic_add(adj_depths, i, v_depth)
+        block_sync()  # the batch is read before the next one overwrites it
+        last = first

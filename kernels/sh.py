@@ -4,8 +4,10 @@ Basis and band order are those of the reference 3DGS code (Kerbl et al. 2023, ``
 ``computeColorFromSH``): index 0 is the DC term, band 1 is ordered (−y, +z, −x), bands 2 and 3 follow the
 same real-SH convention. Coefficients are raw: colour = max(Σ_k c_k Y_k(dir) + 0.5, 0).
 
-The kernel here is loop-free, so ``wp.Tape`` differentiates it (gradients flow to the coefficients and, through
-the view direction, to the splat centres).
+The colour kernel has a hand-written adjoint, ``evaluate_sh_colors_backward_kernel`` (gradients flow to the
+coefficients and, through the view direction, to the splat centres): each thread owns its splat's row of
+coefficients, so it accumulates their gradients with plain loads and stores instead of the atomics of Warp's
+generated adjoint.
 """
 
 import warp as wp
@@ -72,6 +74,63 @@ def sh_band3(d: wp.vec3) -> vec7:
 
 
 @wp.func
+def sh_band1_gradient(d: wp.vec3, w: wp.vec3) -> wp.vec3:
+    """Σ_k w_k ∇Y_k(d) over band 1 (k = 1 … 3), the gradient with respect to d of the weighted basis."""
+    return wp.vec3(-SH_C1 * w[2], -SH_C1 * w[0], SH_C1 * w[1])
+
+
+@wp.func
+def sh_band2_gradient(d: wp.vec3, w: vec5) -> wp.vec3:
+    """Σ_k w_k ∇Y_k(d) over band 2 (k = 4 … 8)."""
+    x = d[0]
+    y = d[1]
+    z = d[2]
+    return (
+        w[0] * SH_C2_0 * wp.vec3(y, x, 0.0)
+        + w[1] * SH_C2_1 * wp.vec3(0.0, z, y)
+        + w[2] * SH_C2_2 * wp.vec3(-2.0 * x, -2.0 * y, 4.0 * z)
+        + w[3] * SH_C2_3 * wp.vec3(z, 0.0, x)
+        + w[4] * SH_C2_4 * wp.vec3(2.0 * x, -2.0 * y, 0.0)
+    )
+
+
+@wp.func
+def sh_band3_gradient(d: wp.vec3, w: vec7) -> wp.vec3:
+    """Σ_k w_k ∇Y_k(d) over band 3 (k = 9 … 15)."""
+    x = d[0]
+    y = d[1]
+    z = d[2]
+    xx = x * x
+    yy = y * y
+    zz = z * z
+    return (
+        w[0] * SH_C3_0 * wp.vec3(6.0 * x * y, 3.0 * xx - 3.0 * yy, 0.0)
+        + w[1] * SH_C3_1 * wp.vec3(y * z, x * z, x * y)
+        + w[2] * SH_C3_2 * wp.vec3(-2.0 * x * y, 4.0 * zz - xx - 3.0 * yy, 8.0 * y * z)
+        + w[3] * SH_C3_3 * wp.vec3(-6.0 * x * z, -6.0 * y * z, 6.0 * zz - 3.0 * xx - 3.0 * yy)
+        + w[4] * SH_C3_4 * wp.vec3(4.0 * zz - 3.0 * xx - yy, -2.0 * x * y, 8.0 * x * z)
+        + w[5] * SH_C3_5 * wp.vec3(2.0 * x * z, -2.0 * y * z, xx - yy)
+        + w[6] * SH_C3_6 * wp.vec3(3.0 * xx - 3.0 * yy, -6.0 * x * y, 0.0)
+    )
+
+
+@wp.func
+def view_direction(mean: wp.vec3, camera_position: wp.vec3) -> wp.vec3:
+    """normalise(mean − camera_position); +z for a splat exactly at the camera centre."""
+    offset = mean - camera_position
+    distance = wp.length(offset)
+    if distance > 1.0e-20:
+        return offset / distance
+    return wp.vec3(0.0, 0.0, 1.0)
+
+
+@wp.func
+def add_to_coefficient(adj_coeffs: wp.array2d(dtype=wp.vec3), i: int, k: int, value: wp.vec3):
+    """adj_coeffs[i, k] += value, non-atomically (the calling thread owns row i)."""
+    adj_coeffs[i, k] = adj_coeffs[i, k] + value
+
+
+@wp.func
 def sh_radiance(coeffs: wp.array2d(dtype=wp.vec3), i: int, degree: int, d: wp.vec3) -> wp.vec3:
     """Σ_k c_k Y_k(d) for splat ``i`` (without the +0.5 offset and clamp).
 
@@ -97,7 +156,7 @@ def sh_radiance(coeffs: wp.array2d(dtype=wp.vec3), i: int, degree: int, d: wp.ve
     return result
 
 
-@wp.kernel
+@wp.kernel(enable_backward=False)
 def evaluate_sh_colors_kernel(
     means: wp.array(dtype=wp.vec3),
     coeffs: wp.array2d(dtype=wp.vec3),
@@ -110,10 +169,56 @@ def evaluate_sh_colors_kernel(
     A splat exactly at the camera centre uses the direction +z (its colour is never seen: it is culled).
     """
     i = wp.tid()
-    offset = means[i] - camera_position
-    distance = wp.length(offset)
-    direction = wp.vec3(0.0, 0.0, 1.0)
-    if distance > 1.0e-20:
-        direction = offset / distance
+    direction = view_direction(means[i], camera_position)
     rgb = sh_radiance(coeffs, i, degree, direction) + wp.vec3(0.5, 0.5, 0.5)
     colors[i] = wp.vec3(wp.max(rgb[0], 0.0), wp.max(rgb[1], 0.0), wp.max(rgb[2], 0.0))
+
+
+@wp.kernel(enable_backward=False)
+def evaluate_sh_colors_backward_kernel(
+    means: wp.array(dtype=wp.vec3),
+    coeffs: wp.array2d(dtype=wp.vec3),
+    degree: int,
+    camera_position: wp.vec3,
+    colors: wp.array(dtype=wp.vec3),
+    adj_colors: wp.array(dtype=wp.vec3),
+    adj_means: wp.array(dtype=wp.vec3),
+    adj_coeffs: wp.array2d(dtype=wp.vec3),
+):
+    """Adjoint of :func:`evaluate_sh_colors_kernel`: adds ∂L/∂c_k = Y_k(d) g and ∂L/∂mean = (I − d dᵀ) ∇_d / |mean −
+    camera| to the gradients, with g = ∂L/∂colour where the colour was not clamped at 0 and
+    ∇_d = Σ_k (c_k · g) ∇Y_k(d). The camera position gets no gradient."""
+    i = wp.tid()
+    offset = means[i] - camera_position
+    distance = wp.length(offset)
+    direction = view_direction(means[i], camera_position)
+    color = colors[i]
+    g = adj_colors[i]
+    g = wp.vec3(
+        wp.where(color[0] > 0.0, g[0], 0.0), wp.where(color[1] > 0.0, g[1], 0.0), wp.where(color[2] > 0.0, g[2], 0.0)
+    )
+    add_to_coefficient(adj_coeffs, i, 0, SH_C0 * g)
+    grad_direction = wp.vec3(0.0, 0.0, 0.0)
+    if degree > 0:
+        band1 = sh_band1(direction)
+        w1 = wp.vec3(0.0)
+        for k in range(3):
+            add_to_coefficient(adj_coeffs, i, 1 + k, band1[k] * g)
+            w1[k] = wp.dot(coeffs[i, 1 + k], g)
+        grad_direction += sh_band1_gradient(direction, w1)
+        if degree > 1:
+            band2 = sh_band2(direction)
+            w2 = vec5(0.0)
+            for k in range(5):
+                add_to_coefficient(adj_coeffs, i, 4 + k, band2[k] * g)
+                w2[k] = wp.dot(coeffs[i, 4 + k], g)
+            grad_direction += sh_band2_gradient(direction, w2)
+            if degree > 2:
+                band3 = sh_band3(direction)
+                w3 = vec7(0.0)
+                for k in range(7):
+                    add_to_coefficient(adj_coeffs, i, 9 + k, band3[k] * g)
+                    w3[k] = wp.dot(coeffs[i, 9 + k], g)
+                grad_direction += sh_band3_gradient(direction, w3)
+    if distance > 1.0e-20:
+        adj_means[i] = adj_means[i] + (grad_direction - direction * wp.dot(direction, grad_direction)) / distance

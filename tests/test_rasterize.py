@@ -322,6 +322,47 @@ def test_gradients_match_finite_differences(device, outputs):
     _check_gradients(host, grads, cam, 3, weights, rng)
 
 
+@pytest.mark.parametrize("wall", [False, True])
+def test_tiles_of_several_batches_match_the_reference(device, wall):
+    """Over 256 splats per tile, so compositing walks several batches (staged in shared memory on CUDA); with a
+    wall of opaque splats behind the first 300, pixels stop early in the second batch."""
+    rng = np.random.default_rng(11)
+    n = 640
+    splats = random_splats(rng, n, degree=1, spread=1.0, scale=(0.3, 0.6), logit=(-4.5, -3.5))
+    host = host_inputs(splats)
+    cam = camera(16, 16)  # one tile
+    if wall:  # splats 300.. sit behind the rest (3.8 units from the eye, the others ~4) and are nearly opaque
+        order = np.argsort(-(host["means"] @ np.array([0.3, 0.2, -4.0])))  # nearest first
+        host["means"] = host["means"][order]
+        host["covs"] = host["covs"][order]
+        host["sh"] = host["sh"][order]
+        host["opacities"] = host["opacities"].copy()
+        host["opacities"][300:] = 0.9
+    h, w = cam.height, cam.width
+    weights = {"rgb": rng.normal(size=(h, w, 3)), "alpha": rng.normal(size=(h, w)), "depth": rng.normal(size=(h, w))}
+    arrays = device_inputs(host, device, requires_grad=True)
+    tape = wp.Tape()
+    with tape:
+        out = rasterize(*arrays, cam, sh_degree=1, background=BACKGROUND)
+    assert out.num_intersections > 2 * 256  # the tile holds more than two batches
+    ref, _ = reference(host, cam, 1)
+    assert_images_close(out, ref, atol=5e-5)
+    if wall:  # the wall saturates the centre: compositing stops early (T >= 1e-4), past the first batch
+        centre = ref["alpha"][4:12, 4:12]
+        assert centre.min() > 0.999 and centre.max() <= 0.9999 and np.mean(centre > 0.9998) > 0.25
+    dtype = {"rgb": wp.vec3, "alpha": wp.float32, "depth": wp.float32}
+    tape.backward(
+        grads={getattr(out, k): wp.array(weights[k].astype(np.float32), dtype=dtype[k], device=device) for k in weights}
+    )
+    grads = {
+        "means": arrays[0].grad.numpy().astype(np.float64),
+        "covs": arrays[1].grad.numpy().astype(np.float64),
+        "opacities": arrays[2].grad.numpy().astype(np.float64),
+        "sh": arrays[3].grad.numpy().astype(np.float64),
+    }
+    _check_gradients(host, grads, cam, 1, weights, rng, directions=2, entries=3)
+
+
 def test_gradients_with_clamped_alpha_and_early_stop(device):
     n = 6
     rng = np.random.default_rng(6)

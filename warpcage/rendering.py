@@ -4,14 +4,16 @@ Stages, each a kernel in ``warpcage.kernels``:
 
 1. ``projection.project_gaussians_kernel``: EWA projection, culling and tile footprint (taped: Warp's
    autodiff differentiates it).
-2. ``sh.evaluate_sh_colors_kernel``: view-dependent colour from SH (taped).
+2. ``sh.evaluate_sh_colors_kernel``: view-dependent colour from SH (its hand-written adjoint runs after the
+   compositing backward).
 3. Binning: a radix sort of the splats by depth, the prefix sum of their tile counts in that order, one
    (tile, splat) pair per touched tile, a radix sort of the pairs by tile index only (stable, so each tile's
-   pairs stay in depth order; a few bits a pair instead of tile + 32 depth bits), tile ranges, and a gather
-   of the projected splats into sorted order.
-4. ``raster.composite_tiles_forward_kernel``: per-pixel front-to-back compositing.
-5. Backward: ``raster.composite_tiles_backward_kernel`` is inserted on the active ``wp.Tape`` with
-   ``Tape.record_func``; the Tape then runs the adjoints of stages 2 and 1.
+   pairs stay in depth order; a few bits a pair instead of tile + 32 depth bits), tile ranges and, on the CPU,
+   a gather of the projected splats into sorted order.
+4. ``raster.composite_tiles_forward_kernel``: per-pixel front-to-back compositing, reading each tile's splats
+   in batches (on CUDA staged through shared memory, one splat per thread of the tile's block).
+5. Backward: ``raster.composite_tiles_backward_kernel`` and ``sh.evaluate_sh_colors_backward_kernel`` are
+   inserted on the active ``wp.Tape`` with ``Tape.record_func``; the Tape then runs the adjoint of stage 1.
 
 Inside ``with wp.Tape() as tape:``, ``tape.backward(grads={out.rgb: ..., out.alpha: ..., out.depth: ...})`` (or
 the backward of any further taped Warp kernels that read the outputs) accumulates into ``.grad`` of the means,
@@ -221,6 +223,7 @@ class Rasterizer:
         self._camera: Camera | None = None
         self._camera_kernel: Any = None  # the Warp struct of self._camera
         self._last_with_color = False
+        self._scratch_gradients: dict[tuple[Any, tuple[int, ...]], wp.array] = {}
 
     # ---------------------------------------------------------------- capacity
     @property
@@ -285,7 +288,9 @@ class Rasterizer:
             self._pair_buffers_size = self._capacity
             self._keys = wp.zeros(2 * self._capacity, dtype=wp.int32, device=device)
             self._splat_ids = wp.zeros(2 * self._capacity, dtype=wp.int32, device=device)
-            self._sorted_splats = wp.zeros(self._capacity, dtype=raster_kernels.Splat2D, device=device)
+            # the CPU composites from sorted copies of the records; CUDA stages them in shared memory instead
+            records = 0 if device.is_cuda else self._capacity
+            self._sorted_splats = wp.zeros(records, dtype=raster_kernels.Splat2D, device=device)
 
     def _outputs_in_use(self) -> bool:
         """True while anything besides this Rasterizer (a DeviceRender, a tape, a variable) refers to an output
@@ -298,8 +303,8 @@ class Rasterizer:
 
     def _bin(self, n: int, width: int, height: int, device) -> int:
         """Sort the splats by depth, prefix-sum their tile counts in that order, emit one (tile, splat) pair per
-        touched tile, sort the pairs by tile (stable: depth order within each tile), find each tile's range and
-        gather the projected splats in sorted order. Returns the number of sorted entries."""
+        touched tile, sort the pairs by tile (stable: depth order within each tile), find each tile's range and,
+        on the CPU, gather the projected splats in sorted order. Returns the number of sorted entries."""
         num_tiles = self._tiles_x * self._tiles_y
         self._tile_starts.zero_()
         self._tile_ends.zero_()
@@ -335,11 +340,12 @@ class Rasterizer:
         if n > 0:
             wp.launch(
                 raster_kernels.emit_tile_keys_kernel,
-                dim=n,
+                dim=(n + 31) // 32 * 32,  # whole warps: their lanes share the work of each splat
                 inputs=[
                     self._depth_order,
                     self._tile_rects,
                     self._ordered_offsets,
+                    n,
                     self._tiles_x,
                     self._capacity,
                 ],
@@ -359,27 +365,46 @@ class Rasterizer:
                 device=device,
                 record_tape=False,
             )
-            wp.launch(
-                raster_kernels.gather_sorted_splats_kernel,
-                dim=count,
-                inputs=[
-                    self._keys,
-                    self._splat_ids,
-                    num_tiles,
-                    self._means2d,
-                    self._conics,
-                    self._opacities,
-                    self._colors,
-                    self._depths,
-                ],
-                outputs=[self._sorted_splats],
-                device=device,
-                record_tape=False,
-            )
+            if not device.is_cuda:
+                wp.launch(
+                    raster_kernels.gather_sorted_splats_kernel,
+                    dim=count,
+                    inputs=[
+                        self._keys,
+                        self._splat_ids,
+                        num_tiles,
+                        self._means2d,
+                        self._conics,
+                        self._opacities,
+                        self._colors,
+                        self._depths,
+                    ],
+                    outputs=[self._sorted_splats],
+                    device=device,
+                    record_tape=False,
+                )
         return count
 
-    def _record_backward(self, tape: wp.Tape, background: wp.vec3, with_color: bool, device) -> None:
-        """Put the compositing backward on ``tape``; it refuses to run once this Rasterizer rendered again."""
+    def _projected_splats(self) -> list[wp.array]:
+        """The compositing kernels' view of the splats: the sorted pairs' splat indices, the projected means,
+        conics, opacities, colours and depths they index (what CUDA stages), and the sorted records (CPU)."""
+        return [
+            self._splat_ids,
+            self._means2d,
+            self._conics,
+            self._opacities,
+            self._colors,
+            self._depths,
+            self._sorted_splats,
+        ]
+
+    def _record_backward(
+        self, tape: wp.Tape, background: wp.vec3, with_color: bool, means: wp.array, sh: wp.array, sh_degree: int
+    ) -> None:
+        """Put the compositing backward, then the colours' (SH) backward, on ``tape``; it refuses to run once this
+        Rasterizer rendered again."""
+        device = means.device
+        camera_position = self._camera_kernel.position
         generation = self._generation
         width, height = cast(tuple[int, int], self._image_size)  # set by self._allocate()
         num_threads = self._tiles_x * self._tiles_y * _PIXELS_PER_TILE
@@ -395,8 +420,7 @@ class Rasterizer:
                 dim=num_threads,
                 inputs=[
                     self._tile_starts,
-                    self._sorted_splats,
-                    self._splat_ids,
+                    *self._projected_splats(),
                     background,
                     width,
                     height,
@@ -419,9 +443,30 @@ class Rasterizer:
                 block_dim=_PIXELS_PER_TILE,
                 record_tape=False,
             )
+            if with_color:
+                wp.launch(
+                    sh_kernels.evaluate_sh_colors_backward_kernel,
+                    dim=means.shape[0],
+                    inputs=[means, sh, int(sh_degree), camera_position, self._colors, self._colors.grad],
+                    outputs=[self._gradient_of(means), self._gradient_of(sh)],
+                    device=device,
+                    record_tape=False,
+                )
 
         images = [self._rgb, self._alpha, self._depth] if with_color else [self._alpha]
-        tape.record_func(backward, images + [self._means2d, self._conics, self._depths, self._opacities, self._colors])
+        projected = [self._means2d, self._conics, self._depths, self._opacities, self._colors]
+        inputs = [a for a in (means, sh) if with_color and a.requires_grad]  # what the colours' backward adds to
+        tape.record_func(backward, images + projected + inputs)
+
+    def _gradient_of(self, array: wp.array) -> wp.array:
+        """``array.grad``, or a scratch array of its shape when it takes no gradient (the colours' backward
+        writes both the means' and the SH gradients)."""
+        if array.requires_grad:
+            return array.grad
+        key = (array.dtype, tuple(array.shape))
+        if key not in self._scratch_gradients:
+            self._scratch_gradients[key] = wp.empty(array.shape, dtype=array.dtype, device=array.device)
+        return self._scratch_gradients[key]
 
     def blending_weights(self) -> wp.array:
         """Per splat, Σ_p α_i T_i over the pixels of the latest render: how much of the image each splat makes
@@ -441,8 +486,7 @@ class Rasterizer:
             dim=self._tiles_x * self._tiles_y * _PIXELS_PER_TILE,
             inputs=[
                 self._tile_starts,
-                self._sorted_splats,
-                self._splat_ids,
+                *self._projected_splats(),
                 wp.vec3(0.0, 0.0, 0.0),
                 width,
                 height,
@@ -515,6 +559,7 @@ class Rasterizer:
                 inputs=[means, sh, int(sh_degree), cam.position],
                 outputs=[self._colors],
                 device=device,
+                record_tape=False,  # its backward runs in the compositing backward
             )
 
         # 3: binning
@@ -528,7 +573,7 @@ class Rasterizer:
             inputs=[
                 self._tile_starts,
                 self._tile_ends,
-                self._sorted_splats,
+                *self._projected_splats(),
                 bg,
                 width,
                 height,
@@ -543,7 +588,7 @@ class Rasterizer:
 
         # 5: hand-written compositing backward on the tape
         if wants_grad and tape is not None:  # wants_grad implies a tape
-            self._record_backward(tape, bg, with_color, device)
+            self._record_backward(tape, bg, with_color, means, sh, sh_degree)
 
         return DeviceRender(
             rgb=self._rgb if with_color else None,
