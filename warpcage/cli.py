@@ -537,17 +537,20 @@ def _cmd_animate(args: argparse.Namespace) -> int:
     cage = _load_cage(args, args.cage) if args.cage else build_cage(around, target_faces=args.faces)
     _say(f"{len(keys)} keyframe(s) at {[k.frame for k in keys]}, rest frame {rest_frame}, cage V={len(cage.vertices)}")
     rig = _bind(args, splats, cage, device)
-    animation = Animation.from_keyframes(
-        rig,
-        keys,
-        rest_frame=rest_frame,
-        warm_start=not args.from_rest,
-        control=args.control,
-        iterations=args.iterations,
-        proxy=_PROXY_CHOICES[args.proxy],
-        pinned=_pinned_vertices(args, cage),
-        progress=not args.quiet,
-    )
+    if args.executor is not None:  # each key a resumable task from the rest cage (warpcage.batch)
+        animation = _solve_keys_on_executor(args, rig, keys, rest_frame, _pinned_vertices(args, cage))
+    else:
+        animation = Animation.from_keyframes(
+            rig,
+            keys,
+            rest_frame=rest_frame,
+            warm_start=not args.from_rest,
+            control=args.control,
+            iterations=args.iterations,
+            proxy=_PROXY_CHOICES[args.proxy],
+            pinned=_pinned_vertices(args, cage),
+            progress=not args.quiet,
+        )
     for frame, result in sorted(animation.results.items()):
         _say(f"key {frame:g}: IoU {result.metrics['iou_before']:.4f} -> {result.metrics['iou_after']:.4f}")
     codes = animation.export_usd(
@@ -557,6 +560,66 @@ def _cmd_animate(args: argparse.Namespace) -> int:
         f"wrote {len(codes)} frames ({codes[0]:g}..{codes[-1]:g} at {fps:g} fps, {args.interp} in-betweens) to "
         f"{args.out}" + (f" and PLY frames to {args.ply_sequence}" if args.ply_sequence else "")
     )
+    return 0
+
+
+def _solve_keys_on_executor(args: argparse.Namespace, rig, keys, rest_frame, pinned):
+    """``animate --executor``: every key a task from the rest cage, kept in ``--keys-dir`` (warpcage.batch)."""
+    from .batch import solve_keyframes
+    from .executors import make_executor
+    from .solve import KeyStore, SolveOptions
+
+    keys_dir = args.keys_dir or os.path.splitext(args.out)[0] + "_keys"
+    check_writable_folder(keys_dir)
+    if not args.from_rest:
+        _say(f"--executor {args.executor}: every key is solved from the rest cage (as with --from-rest)")
+    options = SolveOptions(
+        control=args.control,
+        iterations=args.iterations,
+        kind=args.kind,
+        outside=args.outside,
+        coordinates=args.coordinates,
+        memory_budget_bytes=None if args.memory_budget is None else int(args.memory_budget * 2**30),
+        proxy=_PROXY_CHOICES[args.proxy],
+        pinned=None if pinned is None else tuple(int(i) for i in pinned),
+    )
+    executor = make_executor(args.executor, address=args.ray_address)
+    return solve_keyframes(
+        rig, keys, options, executor, KeyStore(keys_dir), rest_frame=rest_frame, progress=not args.quiet, say=_say
+    )
+
+
+# ---------------------------------------------------------------------------------------------- batch
+def _cmd_batch(args: argparse.Namespace) -> int:
+    import shlex
+
+    from .batch import read_jobs, run_batch, task_commands
+    from .executors import make_executor
+
+    _inputs(args, args.jobs)
+    jobs = read_jobs(args.jobs, confine=args.confine)
+    if args.tasks:  # a render farm's submission: one solve-key per key, then the dependent merge
+        extra = ["--confine", args.confine] if args.confine else []
+        extra += ["--device", args.device] if args.device else []
+        for name, value in args.limit:
+            extra += ["--limit", f"{name}={value}"]
+        for command in task_commands(jobs, extra=extra):
+            _say(shlex.join(command))
+        return 0
+    device = _device(args.device)
+    executor = None
+    if not args.merge_only:
+        executor = make_executor(args.executor, retries=args.retries, device=device, address=args.ray_address)
+    run_batch(jobs, executor, device=device, solve=not args.merge_only, progress=not args.quiet, say=_say)
+    return 0
+
+
+def _cmd_solve_key(args: argparse.Namespace) -> int:
+    from .batch import read_jobs, solve_task
+
+    _inputs(args, args.jobs)
+    jobs = read_jobs(args.jobs, confine=args.confine)
+    solve_task(jobs, args.shot, args.key, device=_device(args.device), say=_say)
     return 0
 
 
@@ -801,6 +864,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-rest-frame", action="store_true", help="do not hold the JSON's rest frame at the rest pose")
     p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument(
+        "--executor",
+        choices=["local", "processes", "ray"],
+        default=None,
+        help="solve each key from the rest cage as a resumable task: in this process (local), a pool of one "
+        "process per device (processes) or on Ray (ray); default: in this process, warm-started",
+    )
+    p.add_argument("--ray-address", metavar="A", help="--executor ray: ray://HOST:PORT (default: a local cluster)")
+    p.add_argument("--keys-dir", metavar="DIR", help="--executor: finished keys kept here (default OUT_keys)")
+
+    p = add("batch", _cmd_batch, "solve every key of every shot of a JOBS.json on an executor, then write each shot")
+    p.add_argument("jobs", help="jobs JSON: shots, each with scene, cage, keyframes and output stage (docs/FARM.md)")
+    p.add_argument("--executor", choices=["local", "processes", "ray"], default="local", help="where keys are solved")
+    p.add_argument("--ray-address", metavar="A", help="--executor ray: ray://HOST:PORT (default: a local cluster)")
+    p.add_argument("--retries", type=int, choices=range(0, 11), default=2, metavar="N", help="retries of a failed key")
+    p.add_argument("--merge-only", action="store_true", help="only write the shots from solved keys (farm merge job)")
+    p.add_argument("--tasks", action="store_true", help="print one solve-key command per key and the merge command")
+    p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+
+    p = add("solve-key", _cmd_solve_key, "solve one key of a JOBS.json and keep it (what a render farm runs per task)")
+    p.add_argument("jobs", help="jobs JSON (docs/FARM.md)")
+    p.add_argument("--shot", required=True, help="the shot's name")
+    p.add_argument("--key", required=True, help="the key's name in the shot's keyframes file (default names key0, ...)")
+    p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
 
     p = add(
         "validate", _cmd_validate, "validate a USD file: OpenUSD's validators plus warpcage's particle-field checks"
@@ -831,6 +919,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--control", choices=_CONTROLS, default="dnjf", help="cage parametrisation (default dnjf)")
     p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
+
+    from .studio import cli as studio_cli  # flags only: the server stack loads when the command runs
+
+    p = add("studio", studio_cli.run, "a local web app: look, sketch, deform, compare, animate and export")
+    studio_cli.add_arguments(p)
     return parser
 
 

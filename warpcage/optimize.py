@@ -14,11 +14,12 @@ is captured once as a CUDA graph and replayed.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import sys
 import time
 import warnings
-from typing import Any, Protocol, Sequence, cast, runtime_checkable
+from typing import Any, Callable, ContextManager, Protocol, Sequence, cast, runtime_checkable
 
 import numpy as np
 import warp as wp
@@ -479,6 +480,8 @@ class Deformer:
         min_improvement: float = 1e-3,
         check_every: int = 25,
         progress: bool = True,
+        on_step: Callable[[int, np.ndarray | None], None] | None = None,
+        lock: ContextManager | None = None,
     ) -> OptimizationResult:
         """Optimise for up to ``iterations`` Adam steps and return the result.
 
@@ -492,25 +495,37 @@ class Deformer:
             min_improvement: Relative loss improvement that counts as progress over the window.
             check_every: Iterations between host reads of the history.
             progress: Print progress lines to stderr.
+            on_step: Called after every step, outside ``lock``, with the number of steps done and the host copy
+                of the (loss, silhouette loss, IoU) history rows read at that step (None between reads):
+                progress displays and previews; an exception it raises ends the run (nothing is returned).
+            lock: Held around the run's device work (the rest render, each step, the result): a program that
+                renders this rig from other threads meanwhile passes the lock it renders under.
         """
         if iterations < 0:
             raise WarpcageError(f"iterations must be >= 0, got {iterations}")
         if check_every < 1:
             raise WarpcageError(f"check_every must be >= 1, got {check_every}")
+        guard = contextlib.nullcontext() if lock is None else lock
         start = time.perf_counter()
-        before = self.rig.render(self.camera).numpy(depth=False)
+        with guard:
+            before = self.rig.render(self.camera).numpy(depth=False)
+            self._allocate_history(iterations)
         sil_before = float(self.weights.silhouette * np.mean((before.alpha - self.target_numpy) ** 2))
         iou_before = silhouette_iou(before.alpha, self.target_numpy)
-        self._allocate_history(iterations)
         done = 0
         history = None  # the latest host copy of the history rows
         while done < iterations:
-            self.step()
-            done += 1
-            if done % check_every == 0 or done == iterations:
-                if self.rasterizer.overflowed():  # grown: the next iteration captures a new graph
-                    self._graph = None
-                history = self._history.numpy()
+            checking = (done + 1) % check_every == 0 or done + 1 == iterations
+            with guard:
+                self.step()
+                done += 1
+                if checking:
+                    if self.rasterizer.overflowed():  # grown: the next iteration captures a new graph
+                        self._graph = None
+                    history = self._history.numpy()
+            if on_step is not None:
+                on_step(done, history if checking else None)
+            if checking and history is not None:
                 losses = history[0, :done]
                 if progress:
                     print(
@@ -522,8 +537,9 @@ class Deformer:
                 if patience and done > patience:
                     if losses.min() > losses[: done - patience].min() * (1.0 - min_improvement):
                         break
-        wp.synchronize_device(self.device)
-        result, tangle = self._result(done, time.perf_counter() - start, before, sil_before, iou_before, history)
+        with guard:
+            wp.synchronize_device(self.device)
+            result, tangle = self._result(done, time.perf_counter() - start, before, sil_before, iou_before, history)
         if tangle is not None:
             warnings.warn(WarpcageWarning(tangle, path=self.rig.cage.source_path), stacklevel=2)
         return result

@@ -1,0 +1,267 @@
+"""The studio's JSON API, called directly through Starlette's test client on a tiny scene (Warp CPU)."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("starlette")
+pytest.importorskip("httpx")
+
+import warnings  # noqa: E402
+
+from PIL import Image  # noqa: E402
+
+with warnings.catch_warnings():  # Starlette >= 1.0 suggests httpx2 for its test client; httpx still works
+    warnings.simplefilter("ignore")
+    from starlette.testclient import TestClient  # noqa: E402
+
+from warpcage import Cage, Camera, load_scene, save_scene, splats_from_mesh  # noqa: E402
+from warpcage.animation import load_keyframes  # noqa: E402
+from warpcage.mesh_splats import demo_mesh  # noqa: E402
+from warpcage.selection import Selection  # noqa: E402
+from warpcage.sketch import load_sketch  # noqa: E402
+from warpcage.studio import Project, StudioSession, create_app  # noqa: E402
+from warpcage.studio.server import MAX_BODY_BYTES  # noqa: E402
+
+TOKEN = "test-token-0123456789"
+HEADERS = {"X-Warpcage-Token": TOKEN}
+
+
+def png_bytes(mask: np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    Image.fromarray(np.round(np.clip(mask, 0, 1) * 255).astype(np.uint8)).save(buffer, format="PNG")
+    return buffer.getvalue()
+
+
+def wait_job(client: TestClient, timeout: float = 60.0) -> dict:
+    start = time.time()
+    while time.time() - start < timeout:
+        job = client.get("/api/job", headers=HEADERS).json()
+        if job["status"] != "running":
+            return job
+        time.sleep(0.05)
+    raise AssertionError("the job did not finish")
+
+
+@pytest.fixture(scope="module")
+def studio(tmp_path_factory):
+    """A project on a 2,000-splat ant with a 64² sketch view, its cage built through the API."""
+    folder = tmp_path_factory.mktemp("studio")
+    vertices, faces, colors = demo_mesh()
+    save_scene(splats_from_mesh(vertices, faces, n=2000, colors=colors, seed=0), folder / "scene.ply")
+    project = Project(folder / "project", folder / "scene.ply")
+    project.update_settings({"up": "y", "iterations": 12, "faces": 200})
+    session = StudioSession(project, device="cpu")
+    client = TestClient(create_app(session, TOKEN))
+    state = client.get("/api/state", headers=HEADERS).json()
+    view = {
+        "azimuth": 0,
+        "elevation": 0,
+        "distance": 3.2 * state["scene"]["radius"],
+        "target": state["scene"]["center"],
+        "fov": 45,
+    }
+    response = client.put("/api/sketch-camera", headers=HEADERS, json={"view": view, "width": 64, "height": 64})
+    assert response.status_code == 200, response.text
+    job = client.post("/api/cage/rebuild", headers=HEADERS, json={"faces": 200})
+    assert job.status_code == 202 and job.json()["kind"] == "cage"
+    assert wait_job(client)["status"] == "done"
+    return folder, session, client, view
+
+
+def test_token_required(studio):
+    _, _, client, _ = studio
+    assert client.get("/api/state").status_code == 401
+    assert client.get("/api/state", headers={"X-Warpcage-Token": "wrong"}).status_code == 403
+    assert client.get("/api/state", headers={"Authorization": "Bearer wrong"}).status_code == 403
+    assert client.get(f"/api/state?token={TOKEN}").status_code == 200
+    assert client.get("/api/state", headers={"Authorization": f"Bearer {TOKEN}"}).status_code == 200
+    denied = client.post("/api/deform", json={})
+    assert denied.status_code == 401 and "token" in denied.json()["error"]
+    assert client.get("/").status_code == 200  # the page itself holds no data
+
+
+def test_path_escapes_refused(studio):
+    folder, _, client, _ = studio
+    (folder / "secret.txt").write_text("outside the project")
+    for path in ("../secret.txt", "..%2Fsecret.txt", "keys/../../secret.txt", "%2Fetc%2Fpasswd"):
+        response = client.get(f"/api/files/{path}", headers=HEADERS)
+        assert response.status_code in (400, 403, 404), (path, response.status_code)
+        assert "outside the project" not in response.text
+    (folder / "project" / "link.txt").symlink_to(folder / "secret.txt")
+    response = client.get("/api/files/link.txt", headers=HEADERS)
+    assert response.status_code == 403 and "outside" in response.json()["error"]
+    assert client.get("/api/files/camera.json", headers=HEADERS).json()["width"] == 64
+
+
+def test_oversized_and_bad_bodies_refused(studio):
+    _, _, client, view = studio
+    big = b"\x89PNG" + b"0" * (MAX_BODY_BYTES + 10)
+    response = client.put("/api/sketch", headers={**HEADERS, "Content-Type": "image/png"}, content=big)
+    assert response.status_code == 413 and "limit" in response.json()["error"]
+    response = client.post("/api/render", headers=HEADERS, json={"view": view, "width": 5000, "height": 64})
+    assert response.status_code == 413 and "limit" in response.json()["error"]
+    response = client.post("/api/render", headers=HEADERS, json={"view": view, "width": 1024, "height": 1024})
+    assert response.status_code == 413
+    response = client.post("/api/render", headers={**HEADERS, "Content-Type": "application/json"}, content=b"{oops")
+    assert response.status_code == 400 and "\n" not in response.json()["error"]
+    response = client.put("/api/sketch", headers={**HEADERS, "Content-Type": "image/png"}, content=b"not a png")
+    assert response.status_code == 400 and "sketch" in response.json()["error"]
+    assert client.put("/api/settings", headers=HEADERS, json={"up": "w"}).status_code == 400
+
+
+def test_render_views_and_poses(studio):
+    _, _, client, view = studio
+    response = client.post("/api/render", headers=HEADERS, json={"view": view, "width": 48, "height": 32})
+    assert response.status_code == 200 and response.headers["content-type"] == "image/png"
+    image = np.asarray(Image.open(io.BytesIO(response.content)))
+    assert image.shape == (32, 48, 3) and image.max() > 100  # the ant's colours are there
+    camera = Camera.from_dict(json.loads(response.headers["X-Warpcage-Camera"]))
+    assert (camera.width, camera.height) == (48, 32)
+    turned = client.post(
+        "/api/render",
+        headers=HEADERS,
+        json={"view": {**view, "azimuth": 90}, "width": 48, "height": 32, "format": "jpeg"},
+    )
+    assert turned.headers["content-type"] == "image/jpeg"
+    assert np.abs(np.asarray(Image.open(io.BytesIO(turned.content))).astype(float) - image).mean() > 1.0
+    response = client.post("/api/render", headers=HEADERS, json={"view": view, "pose": "frame", "frame": 3})
+    assert response.status_code == 400 and "animation" in response.json()["error"]
+
+
+def test_sketch_selection_pins_deform_cancel_export_keyframes_reopen(studio):
+    folder, session, client, view = studio
+    project = folder / "project"
+    camera = Camera.from_json(project / "camera.json")
+    rest = client.post("/api/render", headers=HEADERS, json={"camera": camera.to_dict()})
+    assert rest.status_code == 200
+    silhouette = client.get("/api/outline?source=silhouette", headers=HEADERS).json()
+    assert silhouette["width"] == 64 and len(silhouette["loops"]) >= 1
+    # the target: the rest silhouette, widened to the right
+    alpha = session.render(camera).alpha
+    target = np.maximum(alpha, np.roll(alpha, 4, axis=1)) >= 0.5
+    response = client.put("/api/sketch", headers={**HEADERS, "Content-Type": "image/png"}, content=png_bytes(target))
+    assert response.status_code == 200 and response.json()["file"] == "sketch.png"
+    np.testing.assert_array_equal(load_sketch(project / "sketch.png", 64, 64) >= 0.5, target)  # what deform reads
+    mask = np.asarray(Image.open(io.BytesIO(client.get("/api/sketch/mask.png", headers=HEADERS).content)))
+    assert mask.shape[:2] == (64, 64) and (mask[..., 0] > 127).sum() == target.sum()
+    # a polyline JSON sketch is accepted too, and replaces the PNG
+    loops = client.get("/api/outline?source=sketch", headers=HEADERS).json()
+    response = client.put(
+        "/api/sketch", headers={**HEADERS, "Content-Type": "application/json"}, content=json.dumps(loops).encode()
+    )
+    assert response.status_code == 200 and (project / "sketch.json").is_file() and not (project / "sketch.png").exists()
+    client.put("/api/sketch", headers={**HEADERS, "Content-Type": "image/png"}, content=png_bytes(target))
+
+    # selection by lasso: everything in the view; pins: a box around nothing → 0 pinned
+    lasso = {"camera": camera.to_dict(), "loops": [[[0, 0], [64, 0], [64, 64], [0, 64]]]}
+    count = client.put("/api/selection", headers=HEADERS, json={"lasso": lasso}).json()["count"]
+    assert count == len(session.splats)
+    assert Selection.load(project / "selection.json").count == count
+    assert client.put("/api/selection", headers=HEADERS, json={"clear": True}).json()["count"] == 0
+    pins = client.put("/api/pins", headers=HEADERS, json={"box": [90, 90, 90, 91, 91, 91]}).json()
+    assert pins["pinned"] == 0
+    assert client.put("/api/pins", headers=HEADERS, json={"box": [1, 0, 0, 0, 1, 1]}).status_code == 400
+    client.put("/api/pins", headers=HEADERS, json={"box": None})
+    cage = client.get("/api/cage", headers=HEADERS).json()
+    assert len(cage["vertices"]) == len(Cage.load(project / "cage.obj").vertices) and cage["deformed"] is None
+
+    # deform, then cancel a second run: the first run's files stay
+    job = client.post("/api/deform", headers=HEADERS, json={"iterations": 12})
+    assert job.status_code == 202
+    busy = client.post("/api/deform", headers=HEADERS, json={})
+    assert busy.status_code == 409 or busy.json().get("status") != "running"
+    done = wait_job(client)
+    assert done["status"] == "done", done
+    assert done["iteration"] == 12 and len(done["loss"]) == 12 and len(done["iou"]) == 12
+    assert done["result"]["iou_after"] > done["result"]["iou_before"]
+    events = client.get("/api/events?once=1", headers=HEADERS)
+    assert events.headers["content-type"].startswith("text/event-stream")
+    assert json.loads(events.text.removeprefix("data: "))["status"] == "done"
+    assert client.get("/api/job/preview.png", headers=HEADERS).content.startswith(b"\x89PNG")
+    first = (project / "deform" / "deformed.ply").read_bytes()
+    before = client.post("/api/render", headers=HEADERS, json={"camera": camera.to_dict()}).content
+    after = client.post("/api/render", headers=HEADERS, json={"camera": camera.to_dict(), "pose": "deformed"}).content
+    assert before != after
+
+    assert client.post("/api/deform", headers=HEADERS, json={"iterations": 5000}).status_code == 202
+    while client.get("/api/job", headers=HEADERS).json()["iteration"] < 2:
+        time.sleep(0.02)
+    assert client.post("/api/job/cancel", headers=HEADERS).status_code == 200
+    cancelled = wait_job(client)
+    assert cancelled["status"] == "cancelled" and cancelled["iteration"] < 5000
+    assert (project / "deform" / "deformed.ply").read_bytes() == first
+    assert client.post("/api/job/cancel", headers=HEADERS).status_code == 409
+    client.put("/api/settings", headers=HEADERS, json={"iterations": 12})
+
+    # exports load back with warpcage's readers
+    files = client.post("/api/export", headers=HEADERS, json={"formats": ["ply", "spz", "usd", "cage"]}).json()
+    assert files["files"] == [
+        "export/deformed.ply",
+        "export/deformed.spz",
+        "export/deformed.usda",
+        "export/cage_deformed.obj",
+    ]
+    exported = load_scene(project / "export" / "deformed.ply")
+    np.testing.assert_allclose(exported.means, session.deformed.means, atol=1e-6)
+    assert len(load_scene(project / "export" / "deformed.spz")) == len(exported)
+    assert len(load_scene(project / "export" / "deformed.usda")) == len(exported)
+    np.testing.assert_allclose(
+        Cage.load(project / "export" / "cage_deformed.obj").vertices, session.deformed_cage, atol=1e-5
+    )
+    assert client.post("/api/export", headers=HEADERS, json={"formats": ["anim"]}).status_code == 400
+
+    # keyframes: the CLI's keyframes.json; solve, scrub, export the animation
+    assert client.post("/api/keyframes", headers=HEADERS, json={"frame": 0}).status_code == 400
+    keys = client.post("/api/keyframes", headers=HEADERS, json={"frame": 6}).json()
+    assert [k["frame"] for k in keys] == [6]
+    parsed, settings = load_keyframes(project / "keyframes.json", confine=project)
+    assert parsed[0].frame == 6 and parsed[0].camera.to_dict() == camera.to_dict() and settings["rest_frame"] == 0
+    assert client.post("/api/animate", headers=HEADERS, json={"iterations": 8}).status_code == 202
+    assert wait_job(client)["status"] == "done"
+    mid = client.post("/api/render", headers=HEADERS, json={"camera": camera.to_dict(), "pose": "frame", "frame": 3})
+    end = client.post("/api/render", headers=HEADERS, json={"camera": camera.to_dict(), "pose": "frame", "frame": 6})
+    assert mid.status_code == end.status_code == 200 and mid.content != end.content
+    files = client.post("/api/export", headers=HEADERS, json={"formats": ["anim"]}).json()["files"]
+    assert "export/anim.usda" in files and len(list((project / "export" / "frames").glob("frame_*.ply"))) == 7
+
+    # reopen: a new session on the folder finds it all
+    state_before = client.get("/api/state", headers=HEADERS).json()
+    reopened = StudioSession(Project(project), device="cpu")
+    state = reopened.state()
+    for key in ("sketch_camera", "sketch", "cage", "keyframes", "settings"):
+        assert state[key] == state_before[key], key
+    assert state["deformed"]["metrics"]["iou_after"] == pytest.approx(done["result"]["iou_after"])
+    assert state["animation"]["keys"] == [0.0, 6.0]
+    np.testing.assert_allclose(reopened.deformed.means, session.deformed.means, atol=1e-6)
+    np.testing.assert_allclose(reopened.deformed_cage, session.deformed_cage, atol=1e-5)
+
+
+def test_core_imports_no_studio_stack():
+    code = (
+        "import sys, warpcage, warpcage.cli; warpcage.cli.build_parser(); "
+        "bad = [m for m in sys.modules if m.split('.')[0] in ('starlette', 'uvicorn', 'httpx', 'anyio')"
+        " or m in ('warpcage.studio.server', 'warpcage.studio.session')]; print(bad); sys.exit(1 if bad else 0)"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_studio_command_refuses_bad_arguments(tmp_path):
+    env = dict(os.environ, PYTHONWARNINGS="ignore")
+    proc = subprocess.run(
+        [sys.executable, "-m", "warpcage", "studio", "--project", str(tmp_path / "empty")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
+    assert proc.returncode == 1 and proc.stderr.count("\n") == 1 and "records none" in proc.stderr
