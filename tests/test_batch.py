@@ -159,6 +159,20 @@ def test_animate_on_an_executor_equals_batch_and_resumes(workdir, capsys):
     assert _frames(workdir / "exec_frames") == _frames(workdir / "sh010_frames")
 
 
+def test_a_ray_address_without_the_ray_executor_is_refused_before_any_work(workdir, capsys):
+    common = ["--ray-address", "ray://127.0.0.1:10001", "--quiet"]
+    out = workdir / "never.usda"
+    keys = ["--keyframes", str(workdir / "keys_a.json"), "--out", str(out)]
+    assert main(["animate", str(workdir / "scene.ply"), *keys, *common]) == 1
+    assert main(["batch", str(workdir / "jobs.json"), "--executor", "processes", *common]) == 1
+    errors = capsys.readouterr().err.splitlines()
+    assert errors == [
+        "warpcage: error: --ray-address needs --executor ray (got --executor none)",
+        "warpcage: error: --ray-address needs --executor ray (got --executor processes)",
+    ]
+    assert not out.exists()
+
+
 def test_solve_key_and_merge_only_as_farm_jobs(workdir, tmp_path):
     farm = tmp_path / "farm"
     shutil.copytree(workdir, farm, ignore=shutil.ignore_patterns("keys", "*_frames", "*.usda"))

@@ -111,6 +111,9 @@ def test_oversized_and_bad_bodies_refused(studio):
     assert response.status_code == 413 and "limit" in response.json()["error"]
     response = client.post("/api/render", headers=HEADERS, json={"view": view, "width": 1024, "height": 1024})
     assert response.status_code == 413
+    huge = Camera.look_at([0.0, 0.0, -4.0], [0.0, 0.0, 0.0], [0.0, -1.0, 0.0], 8000, 8000, 45.0)
+    response = client.post("/api/render", headers=HEADERS, json={"camera": huge.to_dict()})
+    assert response.status_code == 413 and "limit" in response.json()["error"]  # a given camera is bounded too
     response = client.post("/api/render", headers={**HEADERS, "Content-Type": "application/json"}, content=b"{oops")
     assert response.status_code == 400 and "\n" not in response.json()["error"]
     response = client.put("/api/sketch", headers={**HEADERS, "Content-Type": "image/png"}, content=b"not a png")

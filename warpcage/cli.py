@@ -514,10 +514,17 @@ def _cmd_deform(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------------------------- animate
+def _check_ray_address(args: argparse.Namespace) -> None:
+    """``--ray-address`` means nothing without ``--executor ray``: refuse it before any work."""
+    if args.ray_address is not None and args.executor != "ray":
+        raise WarpcageError(f"--ray-address needs --executor ray (got --executor {args.executor or 'none'})")
+
+
 def _cmd_animate(args: argparse.Namespace) -> int:
     from .animation import Animation, load_keyframes
     from .cage_build import build_cage
 
+    _check_ray_address(args)
     inputs = _inputs(args, args.scene, args.keyframes, args.cage, args.select)
     outputs = {"--out": args.out}
     if args.ply_sequence:
@@ -596,6 +603,7 @@ def _cmd_batch(args: argparse.Namespace) -> int:
     from .batch import read_jobs, run_batch, task_commands
     from .executors import make_executor
 
+    _check_ray_address(args)
     _inputs(args, args.jobs)
     jobs = read_jobs(args.jobs, confine=args.confine)
     if args.tasks:  # a render farm's submission: one solve-key per key, then the dependent merge

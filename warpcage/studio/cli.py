@@ -34,11 +34,13 @@ def run(args: argparse.Namespace) -> int:
     if args.scene is None and args.project is None:
         raise WarpcageError("give a SCENE, or --project DIR of an existing project")
     folder = args.project or f"{os.path.splitext(os.path.basename(args.scene))[0]}_studio"
-    if args.scene is not None and args.confine is not None:
-        from ..confine import check_confined
+    from ..confine import check_confined
 
+    if args.scene is not None and args.confine is not None:
         check_confined(args.scene, args.confine, what="scene file")
     project = Project(folder, args.scene)
+    if args.confine is not None:  # also the scene a reopened project.json names
+        check_confined(project.scene_path, args.confine, what="scene file")
     session = StudioSession(project, device=args.device)
     token = new_token()
     config = uvicorn.Config(

@@ -137,7 +137,9 @@ def create_app(session: StudioSession, token: str) -> Starlette:
 
     def camera_of(body: dict[str, Any], default_size: tuple[int, int] = (256, 256)) -> Camera:
         if "camera" in body:
-            return Camera.from_dict(body["camera"])
+            camera = Camera.from_dict(body["camera"])
+            check_view_size(camera.width, camera.height)  # a given camera is bounded like a named view
+            return camera
         width, height = body.get("width", default_size[0]), body.get("height", default_size[1])
         check_view_size(width, height)
         return session.view_camera(body.get("view"), width, height)

@@ -92,7 +92,8 @@ class StudioSession:
         self.device = wp.get_device(device)
         self.lock = threading.RLock()  # every Warp call of a render or a job step holds it
         self.jobs = JobRunner()
-        self.splats: GaussianSplats = load_scene(project.scene_path)
+        # server mode: a USD scene's composition stays inside the scene's folder tree
+        self.splats: GaussianSplats = load_scene(project.scene_path, confine=os.path.dirname(project.scene_path))
         self._poses: dict[Any, DeviceSplats] = {}
         self._rasterizers: dict[tuple[int, int], Rasterizer] = {}
         self._rig: tuple[Any, CageRig] | None = None
