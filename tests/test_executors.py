@@ -4,6 +4,7 @@ is missing; the core never imports Ray."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import os
 import subprocess
@@ -102,6 +103,13 @@ def test_ray_equals_local_bit_for_bit_and_puts_the_scene_once(case, local_cages,
         assert outcomes[name].ok, outcomes[name].error
         np.testing.assert_array_equal(outcomes[name].result.cage_vertices, cage)
     assert ray_cluster.is_initialized()  # a cluster the executor did not start is left running
+
+
+def test_a_key_is_solved_only_on_its_device_kind(case):
+    scene, specs = case
+    on_gpu = dataclasses.replace(specs[0], device="cuda:0")
+    with pytest.raises(WarpcageError, match="a cuda key cannot be solved on cpu"):
+        solve_key(on_gpu, scene, device="cpu")  # its digest names CUDA results: refused before any work
 
 
 @pytest.mark.parametrize("kind", ["local", "processes", "ray"])

@@ -23,12 +23,13 @@ with warnings.catch_warnings():  # Starlette >= 1.0 suggests httpx2 for its test
     warnings.simplefilter("ignore")
     from starlette.testclient import TestClient  # noqa: E402
 
-from warpcage import Cage, Camera, load_scene, save_scene, splats_from_mesh  # noqa: E402
+from warpcage import Cage, Camera, ConfinementError, load_scene, save_scene, splats_from_mesh  # noqa: E402
 from warpcage.animation import load_keyframes  # noqa: E402
 from warpcage.mesh_splats import demo_mesh  # noqa: E402
 from warpcage.selection import Selection  # noqa: E402
 from warpcage.sketch import load_sketch  # noqa: E402
 from warpcage.studio import Project, StudioSession, create_app  # noqa: E402
+from warpcage.studio.project import key_name  # noqa: E402
 from warpcage.studio.server import MAX_BODY_BYTES  # noqa: E402
 
 TOKEN = "test-token-0123456789"
@@ -102,6 +103,27 @@ def test_path_escapes_refused(studio):
     assert client.get("/api/files/camera.json", headers=HEADERS).json()["width"] == 64
 
 
+def test_writes_never_follow_a_link_out_of_the_project(tmp_path):
+    vertices, faces, colors = demo_mesh()
+    save_scene(splats_from_mesh(vertices, faces, n=200, colors=colors, seed=0), tmp_path / "scene.ply")
+    project = Project(tmp_path / "project", tmp_path / "scene.ply")
+    outside = tmp_path / "outside.txt"
+    outside.write_text("not the studio's")
+    (tmp_path / "project" / "camera.json").symlink_to(outside)
+    camera = Camera.look_at([0.0, 0.0, -4.0], [0.0, 0.0, 0.0], [0.0, -1.0, 0.0], 64, 64, 45.0)
+    with pytest.raises(ConfinementError, match="outside"):
+        project.path("camera.json")
+    session = StudioSession(project, device="cpu")
+    with pytest.raises(ConfinementError):
+        session.set_sketch_camera(camera)
+    assert outside.read_text() == "not the studio's"
+
+
+def test_key_names_are_distinct_for_distinct_frames():
+    assert [key_name(f) for f in (12, 12.0, 12.5, -3, 1_000_000)] == ["12", "12", "12.5", "-3", "1000000"]
+    assert key_name(1_000_000) != key_name(1_000_001) and key_name(12.345678) != key_name(12.3456789)
+
+
 def test_oversized_and_bad_bodies_refused(studio):
     _, _, client, view = studio
     big = b"\x89PNG" + b"0" * (MAX_BODY_BYTES + 10)
@@ -119,6 +141,11 @@ def test_oversized_and_bad_bodies_refused(studio):
     response = client.put("/api/sketch", headers={**HEADERS, "Content-Type": "image/png"}, content=b"not a png")
     assert response.status_code == 400 and "sketch" in response.json()["error"]
     assert client.put("/api/settings", headers=HEADERS, json={"up": "w"}).status_code == 400
+    for body in ({"up": ["y"]}, {"control": {}}, {"interpolation": 3}):  # wrong types: 400, never a 500
+        assert client.put("/api/settings", headers=HEADERS, json=body).status_code == 400
+    assert client.put("/api/selection", headers=HEADERS, json={"lasso": 5}).status_code == 400
+    response = client.post("/api/render", headers=HEADERS, json={"view": view, "quality": [1]})
+    assert response.status_code == 400 and "quality" in response.json()["error"]
 
 
 def test_render_views_and_poses(studio):

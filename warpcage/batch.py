@@ -33,6 +33,7 @@ from .camera import UP_AXES
 from .confine import check_confined, resolve_relative_entry
 from .errors import OutputError, WarpcageError, WarpcageWarning
 from .executors import Executor, LocalExecutor, TaskOutcome
+from .formats import input_files
 from .json_io import read_json
 from .limits import check_limit
 from .rig import CageRig
@@ -478,7 +479,7 @@ def _check_batch_outputs(jobs: Jobs) -> None:
     folders: dict[str, str] = {os.path.realpath(jobs.keys_dir): "keys_dir"}
     for index, shot in enumerate(jobs.shots):
         outputs[f"shots[{index}].out"] = shot.out
-        inputs += [shot.scene, shot.cage, shot.keyframes]
+        inputs += input_files([shot.scene, shot.cage, shot.keyframes], confine=jobs.confine)  # USD layers too
         if shot.ply_sequence is not None:
             where = f"shots[{index}].ply_sequence"
             other = folders.setdefault(os.path.realpath(shot.ply_sequence), where)

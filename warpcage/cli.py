@@ -22,9 +22,8 @@ import numpy as np
 
 from .atomic_file import check_outputs, check_writable_folder, recover_output_folder
 from .camera import UP_AXES
-from .confine import check_confined
 from .errors import OutputError, WarpcageError, WarpcageNotice
-from .formats import format_for, format_offers
+from .formats import format_for, input_files
 from .limits import LIMITS, check_limit, set_limits
 
 __all__ = ["main", "build_parser"]
@@ -38,13 +37,7 @@ def _say(message: str) -> None:
 def _inputs(args: argparse.Namespace, *paths: str | None) -> list[str]:
     """The command's input files, each checked against ``--confine``; Nones dropped. An input whose format
     composes other files (USD) adds every one of them (so no output overwrites a sublayer or a referenced asset)."""
-    kept = [p for p in paths if p is not None]
-    for path in kept:
-        check_confined(path, args.confine, what="input")
-    for path in list(kept):
-        if os.path.isfile(path) and format_offers(path, "layer_files"):
-            kept.extend(format_for(path, needs="layer_files")(path, confine=args.confine))
-    return kept
+    return input_files(paths, confine=args.confine)
 
 
 def _load_scene(args: argparse.Namespace, path: str):
@@ -531,6 +524,8 @@ def _cmd_animate(args: argparse.Namespace) -> int:
         if os.path.exists(args.ply_sequence) and not os.path.isdir(args.ply_sequence):
             raise OutputError("is a file, not a folder (--ply-sequence names a folder)", path=args.ply_sequence)
         check_writable_folder(args.ply_sequence)
+    if args.executor is not None:
+        check_writable_folder(_keys_dir(args))
     _check_outputs(outputs, inputs)
     device = _device(args.device)
     keys, settings = load_keyframes(args.keyframes, confine=args.confine)
@@ -570,14 +565,18 @@ def _cmd_animate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _keys_dir(args: argparse.Namespace) -> str:
+    """``animate --executor``'s folder of finished keys: ``--keys-dir``, or OUT without extension + ``_keys``."""
+    return args.keys_dir or os.path.splitext(args.out)[0] + "_keys"
+
+
 def _solve_keys_on_executor(args: argparse.Namespace, rig, keys, rest_frame, pinned):
     """``animate --executor``: every key a task from the rest cage, kept in ``--keys-dir`` (warpcage.batch)."""
     from .batch import solve_keyframes
     from .executors import make_executor
     from .solve import KeyStore, SolveOptions
 
-    keys_dir = args.keys_dir or os.path.splitext(args.out)[0] + "_keys"
-    check_writable_folder(keys_dir)
+    keys_dir = _keys_dir(args)
     if not args.from_rest:
         _say(f"--executor {args.executor}: every key is solved from the rest cage (as with --from-rest)")
     options = SolveOptions(

@@ -373,9 +373,9 @@ class RayExecutor:
 
             def submit(spec: KeySolve):
                 gpu = spec.device_kind == "cuda"
-                options = remote.options(
-                    num_gpus=1 if gpu else 0, num_cpus=1, max_retries=self.retries, retry_exceptions=False
-                )
+                # the driver counts every attempt (a raised error or a lost worker) and resubmits: Ray's own
+                # retries stay off, so a key runs at most retries + 1 times
+                options = remote.options(num_gpus=1 if gpu else 0, num_cpus=1, max_retries=0, retry_exceptions=False)
                 return options.remote(self.task, spec, refs[spec.scene], limits)
 
             attempts = dict.fromkeys(range(len(specs)), 1)

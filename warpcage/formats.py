@@ -27,7 +27,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import os
-from typing import TYPE_CHECKING, Any, Callable, Literal, Protocol
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Literal, Protocol
 
 from .errors import SceneFormatError, WarpcageError
 
@@ -41,6 +41,7 @@ __all__ = [
     "ValidationResult",
     "format_for",
     "format_offers",
+    "input_files",
     "register_format",
 ]
 
@@ -172,3 +173,22 @@ def format_offers(path: str | os.PathLike, needs: FormatNeed) -> bool:
     shown = os.fspath(path)
     file_format = _registered(os.path.splitext(shown)[1].lower(), shown)
     return file_format is not None and getattr(file_format, needs) is not None
+
+
+def input_files(paths: Iterable[str | os.PathLike | None], *, confine: str | os.PathLike | None = None) -> list[str]:
+    """The files a command reads: ``paths`` (Nones dropped), each checked against ``confine``, plus every file an
+    input of a composing format (USD sublayers, references, payloads) brings in, so that no output of the command
+    can overwrite any of them (:func:`~warpcage.atomic_file.check_outputs`).
+
+    Raises:
+        ConfinementError: a path, or a file it composes, lies outside ``confine``.
+    """
+    from .confine import check_confined
+
+    kept = [os.fspath(p) for p in paths if p is not None]
+    for path in kept:
+        check_confined(path, confine, what="input")
+    for path in list(kept):
+        if os.path.isfile(path) and format_offers(path, "layer_files"):
+            kept.extend(format_for(path, needs="layer_files")(path, confine=confine))
+    return kept

@@ -406,6 +406,8 @@ class Rasterizer:
         device = means.device
         camera_position = self._camera_kernel.position
         generation = self._generation
+        # where the colours' backward adds: allocated now, not in the backward (which a CUDA graph may capture)
+        adj_means, adj_sh = (self._gradient_of(means), self._gradient_of(sh)) if with_color else (None, None)
         width, height = cast(tuple[int, int], self._image_size)  # set by self._allocate()
         num_threads = self._tiles_x * self._tiles_y * _PIXELS_PER_TILE
 
@@ -448,7 +450,7 @@ class Rasterizer:
                     sh_kernels.evaluate_sh_colors_backward_kernel,
                     dim=means.shape[0],
                     inputs=[means, sh, int(sh_degree), camera_position, self._colors, self._colors.grad],
-                    outputs=[self._gradient_of(means), self._gradient_of(sh)],
+                    outputs=[adj_means, adj_sh],
                     device=device,
                     record_tape=False,
                 )

@@ -347,12 +347,17 @@ def solve_key(spec: KeySolve, scene: SceneInputs, device: str | None = None) -> 
         WarpcageError: ``scene`` is not the one the spec names, or the solve's inputs are unusable (an empty
             target, bad pins, ...).
     """
+    import warp as wp
+
     from .optimize import Deformer
 
     if scene.digest != spec.scene:
         raise WarpcageError(f"key {spec.label}: given the scene {scene.digest[:12]}, but it needs {spec.scene[:12]}")
     options = spec.options
-    rig = bind_rig(scene, options, spec.device if device is None else device)
+    device = spec.device if device is None else device
+    if ("cuda" if wp.get_device(device).is_cuda else "cpu") != spec.device_kind:  # results differ by kind
+        raise WarpcageError(f"key {spec.label}: a {spec.device_kind} key cannot be solved on {device}")
+    rig = bind_rig(scene, options, device)
     pinned = None if options.pinned is None else np.asarray(options.pinned, dtype=np.int64)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

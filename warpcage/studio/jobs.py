@@ -109,6 +109,12 @@ class JobRunner:
         self._guard = threading.Lock()
         self._thread: threading.Thread | None = None
 
+    def check_free(self) -> None:
+        """Raise :class:`JobBusyError` while a job is running (before a request changes anything for a new one)."""
+        current = self.current
+        if current is not None and current.status == "running":
+            raise JobBusyError(f"a {current.kind} job is running; cancel it or wait for it to finish")
+
     def start(self, kind: str, work: Callable[[Job], dict[str, Any]]) -> Job:
         """Start ``work(job)`` in a thread; its returned dict becomes ``job.result``.
 
@@ -116,8 +122,7 @@ class JobRunner:
             JobBusyError: a job is still running.
         """
         with self._guard:
-            if self.current is not None and self.current.status == "running":
-                raise JobBusyError(f"a {self.current.kind} job is running; cancel it or wait for it to finish")
+            self.check_free()
             job = Job(kind)
             self.current = job
             self._thread = threading.Thread(target=self._run, args=(job, work), name=f"studio-{kind}", daemon=True)

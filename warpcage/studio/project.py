@@ -53,8 +53,10 @@ _CONTROLS = ("dnjf", "njf", "vertices")
 
 
 def key_name(frame: float) -> str:
-    """The file stem of a keyframe's files: ``12`` for frame 12, ``12.5`` for 12.5 (no sign games: ``-3``)."""
-    return f"{frame:g}"
+    """The file stem of a keyframe's files, distinct for distinct frames: ``12`` for frame 12, ``12.5`` for 12.5,
+    ``-3`` for −3 (integers in full, other frames as the shortest float text that reads back exactly)."""
+    value = float(frame)
+    return str(int(value)) if value.is_integer() else repr(value)
 
 
 class Project:
@@ -93,8 +95,16 @@ class Project:
 
     # ------------------------------------------------------------------------------------------ paths
     def path(self, relative: str) -> str:
-        """The absolute path of ``relative`` inside the project (no check; see :meth:`inside`)."""
-        return os.path.join(self.root, relative)
+        """The absolute path of the project file ``relative`` (a name of the studio's own), confined: a link that
+        leads out of the project folder is refused, so nothing is read or written outside it.
+
+        Raises:
+            ConfinementError: the path resolves outside the project folder.
+        """
+        joined = os.path.join(self.root, relative)
+        if not os.path.isdir(self.root):  # a project not created yet holds no links
+            return joined
+        return check_confined(joined, self.root, what="project file")
 
     def inside(self, relative: str, *, what: str = "project file") -> str:
         """``relative`` resolved inside the project folder (symlinks followed).
@@ -105,12 +115,15 @@ class Project:
         """
         if not relative or os.path.isabs(relative) or relative.startswith("~") or "\x00" in relative:
             raise WarpcageError(f"{what}: {relative!r} is not a path relative to the project folder")
-        return check_confined(self.path(relative), self.root, what=what)
+        return check_confined(os.path.join(self.root, relative), self.root, what=what)
 
     # ------------------------------------------------------------------------------------------ settings
     @staticmethod
     def check_settings(settings: dict[str, Any], *, path: str | None = None) -> None:
         """Raise :class:`WarpcageError` for a setting of the wrong type or value (naming ``path``)."""
+        for key in ("up", "control", "interpolation"):
+            if not isinstance(settings[key], str):
+                raise WarpcageError(f"{key} must be a string, got {settings[key]!r}", path=path)
         if settings["up"] not in UP_AXES:
             raise WarpcageError(f"up must be one of {', '.join(UP_AXES)}, got {settings['up']!r}", path=path)
         if settings["control"] not in _CONTROLS:

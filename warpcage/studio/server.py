@@ -153,10 +153,13 @@ def create_app(session: StudioSession, token: str) -> Starlette:
         frame = body.get("frame")
         if frame is not None and (isinstance(frame, bool) or not isinstance(frame, (int, float))):
             raise _HTTPError(400, "frame must be a number")
+        quality = body.get("quality", 85)
+        if isinstance(quality, bool) or not isinstance(quality, (int, float)):
+            raise _HTTPError(400, "quality must be a number in [1, 95]")
 
         def draw() -> bytes:
             image = session.render(camera, body.get("pose", "rest"), frame)
-            return encode_image(image.rgb, fmt, min(max(int(body.get("quality", 85)), 1), 95))
+            return encode_image(image.rgb, fmt, min(max(int(quality), 1), 95))
 
         data = await work(draw)
         header = json.dumps(camera.to_dict(), separators=(",", ":"))

@@ -16,14 +16,15 @@ from typing import Any, Literal
 import numpy as np
 
 from ..animation import Animation
-from ..atomic_file import check_outputs
+from ..atomic_file import atomic_output, check_outputs
 from ..cage import Cage
 from ..cage_build import build_cage
 from ..camera import UP_AXES, Camera
 from ..errors import LimitError, OutputError, SketchError, WarpcageError
+from ..formats import input_files
 from ..limits import check_limit
 from ..optimize import Deformer
-from ..outputs import write_deformation_outputs
+from ..outputs import OPTIONAL_OUTPUT_FILES, OUTPUT_FILES, write_deformation_outputs
 from ..rendering import Rasterizer, RenderedImage
 from ..rig import CageRig
 from ..scene_io import load_scene, save_scene
@@ -97,11 +98,31 @@ class StudioSession:
         self._poses: dict[Any, DeviceSplats] = {}
         self._rasterizers: dict[tuple[int, int], Rasterizer] = {}
         self._rig: tuple[Any, CageRig] | None = None
-        self.deformed: GaussianSplats | None = None
+        self._deformed: GaussianSplats | None = None
         self.deformed_cage: np.ndarray | None = None
         self.metrics: dict[str, Any] | None = None
-        self.animation: Animation | None = None
+        self._animation: Animation | None = None
         self._restore()
+
+    @property
+    def deformed(self) -> GaussianSplats | None:
+        """The latest deformation of the whole scene, or None."""
+        return self._deformed
+
+    @deformed.setter
+    def deformed(self, value: GaussianSplats | None) -> None:
+        self._deformed = value
+        self._poses.pop("deformed", None)  # its device copy is stale
+
+    @property
+    def animation(self) -> Animation | None:
+        """The solved animation, or None."""
+        return self._animation
+
+    @animation.setter
+    def animation(self, value: Animation | None) -> None:
+        self._animation = value
+        self._poses = {key: splats for key, splats in self._poses.items() if key in ("rest", "deformed")}
 
     # ------------------------------------------------------------------------------------------ state
     def _restore(self) -> None:
@@ -204,19 +225,19 @@ class StudioSession:
         elif pose == "deformed":
             if self.deformed is None:
                 raise WarpcageError("there is no deformation yet: press Deform first")
-            key, host = ("deformed", id(self.deformed)), self.deformed
+            key, host = "deformed", self.deformed
         elif pose == "frame":
             if self.animation is None:
                 raise WarpcageError("there is no solved animation yet: add keyframes and solve them")
             if frame is None or not np.isfinite(frame):
                 raise WarpcageError("a frame render needs a finite frame number")
-            key = ("frame", id(self.animation), round(float(frame), 3))
+            key = ("frame", round(float(frame), 3))
             host = None
         else:
             raise WarpcageError(f"pose must be rest, deformed or frame, got {pose!r}")
         if key not in self._poses:
             if len(self._poses) > 8:
-                self._poses = {k: v for k, v in self._poses.items() if k == "rest"}
+                self._poses = {k: v for k, v in self._poses.items() if k in ("rest", "deformed")}
             if host is None:
                 assert self.animation is not None
                 host = self.animation.splats_at(float(frame))  # type: ignore[arg-type]
@@ -304,18 +325,18 @@ class StudioSession:
             selection = select_box(self.splats, box[:3], box[3:])
         elif "lasso" in request:
             lasso = request["lasso"]
+            if not isinstance(lasso, dict):
+                raise WarpcageError('lasso must be an object {"camera": {...}, "loops": [[[x, y], ...], ...]}')
             camera = Camera.from_dict(lasso.get("camera"))
             check_view_size(camera.width, camera.height)
             raw = lasso.get("loops")
             if not isinstance(raw, list) or not raw:
                 raise WarpcageError('a lasso needs "loops": a list of [[x, y], ...] polygons')
-            check_limit(
-                sum(len(loop) for loop in raw if isinstance(loop, list)), "max_polyline_vertices", "lasso vertices"
-            )
-            try:
+            try:  # the request body is bounded, so are these arrays
                 loops = [np.asarray(loop, dtype=np.float64).reshape(-1, 2) for loop in raw]
             except (TypeError, ValueError):
                 raise WarpcageError("lasso loops must be lists of [x, y] pixel coordinates") from None
+            check_limit(sum(len(loop) for loop in loops), "max_polyline_vertices", "lasso vertices")
             if any(len(loop) < 3 or not np.all(np.isfinite(loop)) for loop in loops):
                 raise WarpcageError("each lasso loop needs at least 3 finite points")
             region = rasterize_loops(loops, camera.width, camera.height)
@@ -355,8 +376,13 @@ class StudioSession:
         return self._rig[1]
 
     # ------------------------------------------------------------------------------------------ jobs
+    def _inputs(self) -> list[str]:
+        """The files the session reads (the scene and what it composes): no output may be one of them."""
+        return input_files([self.project.scene_path], confine=os.path.dirname(self.project.scene_path))
+
     def start_cage(self, faces: int | None = None) -> Job:
         """Start a job that builds the cage around the selection (or the scene) and writes ``cage.obj``."""
+        self.jobs.check_free()
         if faces is not None:
             self.project.update_settings({"faces": faces})
 
@@ -387,12 +413,15 @@ class StudioSession:
     def start_deform(self, iterations: int | None = None, control: str | None = None) -> Job:
         """Start a deformation job of the project's scene, sketch, cage, selection and pins; it writes
         ``deform/`` (the files of ``warpcage deform``) when it finishes."""
+        self.jobs.check_free()
         changes = {k: v for k, v in (("iterations", iterations), ("control", control)) if v is not None}
         if changes:
             self.project.update_settings(changes)
         camera = self._require_camera()
         target = self.sketch_mask()
         settings = dict(self.project.settings)
+        deform_files = [*OUTPUT_FILES, *OPTIONAL_OUTPUT_FILES]
+        check_outputs({n: self.project.path(f"deform/{n}") for n in deform_files}, self._inputs())
 
         def work(job: Job) -> dict[str, Any]:
             job.stage = "binding the cage"
@@ -406,7 +435,6 @@ class StudioSession:
             job.stage = "writing deform/"
             selection = self.project.selection()
             extra = {} if selection is None else {"splats_selected": selection.count}
-            check_outputs({"deform/deformed.ply": self.project.path("deform/deformed.ply")}, [self.project.scene_path])
             write_deformation_outputs(
                 self.project.path("deform"), result, camera, target, up=settings["up"], extra_metrics=extra
             )
@@ -442,7 +470,8 @@ class StudioSession:
         sketch_rel = f"keys/{name}_sketch{extension}"
         os.makedirs(self.project.path("keys"), exist_ok=True)
         camera.to_json(self.project.path(camera_rel))
-        shutil.copyfile(sketch, self.project.path(sketch_rel))
+        with open(sketch, "rb") as source, atomic_output(self.project.path(sketch_rel)) as copy:
+            shutil.copyfileobj(source, copy)
         keys = [k for k in self.project.keyframes() if float(k["frame"]) != frame]
         keys.append({"frame": int(frame) if frame == int(frame) else frame, "camera": camera_rel, "sketch": sketch_rel})
         self.project.write_keyframes(keys)
@@ -461,6 +490,7 @@ class StudioSession:
         writes the key cages to ``anim/``; the animation can then be scrubbed and exported."""
         from ..animation import load_keyframes
 
+        self.jobs.check_free()
         if iterations is not None:
             self.project.update_settings({"iterations": iterations})
         if not self.project.keyframes():
@@ -511,7 +541,7 @@ class StudioSession:
         if "anim" in formats and self.animation is None:
             raise WarpcageError("there is no solved animation to export yet")
         outputs = {EXPORTS[f]: self.project.path(f"export/{EXPORTS[f]}") for f in formats}
-        check_outputs(outputs, [self.project.scene_path])
+        check_outputs(outputs, self._inputs())
         up = self.project.settings["up"]
         written = []
         with self.lock:
