@@ -260,8 +260,7 @@ def pinned_in_box(cage: Cage, box: Sequence[float] | None) -> tuple[int, ...] | 
     """Indices of the cage vertices inside a world-axis box (x0, y0, z0, x1, y1, z1), or None without a box."""
     if box is None:
         return None
-    lo, hi = np.asarray(box[:3], dtype=np.float64), np.asarray(box[3:], dtype=np.float64)
-    return tuple(int(i) for i in np.flatnonzero(np.all((cage.vertices >= lo) & (cage.vertices <= hi), axis=1)))
+    return tuple(int(i) for i in cage.vertices_in_box(box))
 
 
 def key_specs(

@@ -22,7 +22,7 @@ import math
 import os
 import pathlib
 import stat
-from typing import Literal
+from typing import Literal, Sequence
 
 import igl
 import igl.predicates
@@ -250,6 +250,23 @@ class Cage:
     def volume(self) -> float:
         """Signed enclosed volume Σ_f p0·(p1×p2)/6, world units³ (positive for an outward closed cage)."""
         return float(signed_volumes(self.vertices, self.faces).sum())
+
+    def vertices_in_box(self, box: Sequence[float]) -> np.ndarray:
+        """Indices of the vertices inside the world-axis box ``box`` = (x0, y0, z0, x1, y1, z1), bounds included
+        (what ``--pin-box`` pins), ascending int64.
+
+        Raises:
+            CageError: ``box`` is not 6 finite numbers, or its lower corner exceeds the upper one.
+        """
+        try:
+            corners = np.asarray(box, dtype=np.float64).reshape(2, 3)
+        except (TypeError, ValueError):
+            raise CageError("a box is 6 numbers X0 Y0 Z0 X1 Y1 Z1") from None
+        lower, upper = corners
+        if not np.isfinite(corners).all() or np.any(lower > upper):
+            raise CageError(f"the box's lower corner {lower.tolist()} exceeds its upper corner {upper.tolist()}")
+        inside = np.all((self.vertices >= lower) & (self.vertices <= upper), axis=1)
+        return np.flatnonzero(inside).astype(np.int64)
 
     def with_vertices(self, vertices: np.ndarray) -> Cage:
         """The same topology with new positions (e.g. a deformed cage), shape (V, 3); ``build_log`` is kept."""

@@ -22,7 +22,7 @@ import numpy as np
 
 from .atomic_file import check_outputs, check_writable_folder, recover_output_folder
 from .camera import UP_AXES
-from .errors import OutputError, WarpcageError, WarpcageNotice
+from .errors import CageError, OutputError, WarpcageError, WarpcageNotice, failure_line, one_line
 from .formats import format_for, input_files
 from .limits import LIMITS, check_limit, set_limits
 
@@ -194,7 +194,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
         _say("largest σ:    min {:.4g}  p5 {:.4g}  median {:.4g}  p95 {:.4g}  max {:.4g}".format(*q))
     for note in notes:
         _say(f"note:         {note}")
-    problems = [_one_line(str(w.message)) for w in caught] + _scene_problems(splats)
+    problems = [one_line(str(w.message)) for w in caught] + _scene_problems(splats)
     _say("problems:     " + ("none found" if not problems else ""))
     for p in problems:
         _say(f"  - {p}")
@@ -404,10 +404,10 @@ def _pinned_vertices(args: argparse.Namespace, cage):
     """Indices of the cage vertices inside ``--pin-box`` (said in one line), or None without the flag."""
     if getattr(args, "pin_box", None) is None:
         return None
-    lo, hi = np.asarray(args.pin_box[:3]), np.asarray(args.pin_box[3:])
-    if np.any(lo > hi):
-        raise WarpcageError(f"--pin-box: the lower corner {lo.tolist()} exceeds the upper corner {hi.tolist()}")
-    pinned = np.flatnonzero(np.all((cage.vertices >= lo) & (cage.vertices <= hi), axis=1))
+    try:
+        pinned = cage.vertices_in_box(args.pin_box)
+    except CageError as exc:
+        raise CageError(f"--pin-box: {exc}") from None
     _say(f"pinning {len(pinned)} of {len(cage.vertices)} cage vertices inside --pin-box")
     return pinned
 
@@ -665,7 +665,7 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message: str):
         command = self.prog.removeprefix("warpcage").strip()
         self.exit(
-            2, f"warpcage: error: {command + ': ' if command else ''}{_one_line(message)} (see {self.prog} --help)\n"
+            2, f"warpcage: error: {command + ': ' if command else ''}{one_line(message)} (see {self.prog} --help)\n"
         )
 
 
@@ -1024,30 +1024,11 @@ def _add_common_options(parser: argparse.ArgumentParser, default) -> None:
     )
 
 
-def _one_line(text: str) -> str:
-    """A message folded onto one line (control characters become spaces)."""
-    return " ".join("".join(c if c.isprintable() else " " for c in text).split())
-
-
-def _error_text(exc: BaseException) -> str:
-    if isinstance(exc, WarpcageError):
-        return str(exc)
-    if isinstance(exc, MemoryError):
-        return "out of memory (the input is too large for this machine; see --limit)"
-    if isinstance(exc, RecursionError):
-        return "the input is nested too deeply"
-    if isinstance(exc, OSError):
-        what = (exc.strerror or str(exc)).rstrip(".")
-        what = what[:1].lower() + what[1:]
-        return f"{exc.filename}: {what}" if exc.filename else what
-    return f"internal error: {type(exc).__name__}: {exc} (run with --debug for the traceback)"
-
-
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
     """Warnings as ``warpcage: warning: FILE: ...`` lines (notices as ``warpcage: note: ...``), without Python's
     source location."""
     label = "note" if issubclass(category, WarpcageNotice) else "warning"
-    print(f"warpcage: {label}: {_one_line(str(message))}", file=sys.stderr, flush=True)
+    print(f"warpcage: {label}: {one_line(str(message))}", file=sys.stderr, flush=True)
 
 
 @contextlib.contextmanager
@@ -1092,7 +1073,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         set_limits(**dict(early.parse_known_args(argv)[0].limit))
     except WarpcageError as exc:
-        print(f"warpcage: error: {_one_line(str(exc))}", file=sys.stderr)
+        print(f"warpcage: error: {one_line(str(exc))}", file=sys.stderr)
         return 2
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -1116,7 +1097,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as exc:  # noqa: BLE001 - every failure becomes one line
         if debug:
             raise
-        print(f"warpcage: error: {_one_line(_error_text(exc))}", file=sys.stderr)
+        print(f"warpcage: error: {failure_line(exc)}", file=sys.stderr)
         return 1
     finally:
         warnings.showwarning = previous_showwarning

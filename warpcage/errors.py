@@ -23,6 +23,8 @@ __all__ = [
     "OutputError",
     "WarpcageWarning",
     "WarpcageNotice",
+    "one_line",
+    "failure_line",
 ]
 
 
@@ -117,3 +119,26 @@ class WarpcageWarning(UserWarning):
 class WarpcageNotice(UserWarning):
     """A choice warpcage made for you that costs speed or memory (the recompute cage map, say), and how to
     choose otherwise. The CLI prints these as one ``warpcage: note: ...`` line each."""
+
+
+def one_line(text: str) -> str:
+    """``text`` folded onto one line (control characters become spaces, runs of blanks one space)."""
+    return " ".join("".join(c if c.isprintable() else " " for c in text).split())
+
+
+def failure_line(exc: BaseException) -> str:
+    """The one line a user is shown for any failure: a :class:`WarpcageError`'s message, plain words for
+    exhausted memory, deep nesting and OS errors (with the file), else "internal error: ..." (a bug)."""
+    if isinstance(exc, WarpcageError):
+        text = str(exc)
+    elif isinstance(exc, MemoryError):
+        text = "out of memory (the input is too large for this machine; see --limit)"
+    elif isinstance(exc, RecursionError):
+        text = "the input is nested too deeply"
+    elif isinstance(exc, OSError):
+        what = (exc.strerror or str(exc)).rstrip(".")
+        what = what[:1].lower() + what[1:]
+        text = f"{exc.filename}: {what}" if exc.filename else what
+    else:
+        text = f"internal error: {type(exc).__name__}: {exc} (run with --debug for the traceback)"
+    return one_line(text)

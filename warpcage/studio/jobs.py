@@ -18,7 +18,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..deformation import tangle_summary
-from ..errors import WarpcageError
+from ..errors import WarpcageError, failure_line
 from ..optimize import Deformer, OptimizationResult
 
 __all__ = ["Job", "JobRunner", "JobBusyError", "JobCancelled", "optimize_with_progress"]
@@ -137,9 +137,7 @@ class JobRunner:
         except JobCancelled:
             job.status, job.stage = "cancelled", "cancelled; nothing written"
         except Exception as exc:  # noqa: BLE001 - every failure is one line on the page
-            from ..cli import _error_text, _one_line
-
-            job.error = _one_line(_error_text(exc))
+            job.error = failure_line(exc)
             job.status = "error"
         finally:
             job.finished = time.time()

@@ -193,10 +193,7 @@ class Project:
     def pinned_vertices(self, cage: Cage) -> np.ndarray | None:
         """Indices of the cage vertices inside the pin box (as ``deform --pin-box``), or None without one."""
         box = self.settings["pin_box"]
-        if box is None:
-            return None
-        lo, hi = np.asarray(box[:3], dtype=np.float64), np.asarray(box[3:], dtype=np.float64)
-        return np.flatnonzero(np.all((cage.vertices >= lo) & (cage.vertices <= hi), axis=1))
+        return None if box is None else cage.vertices_in_box(box)
 
     def keyframes(self) -> list[dict[str, Any]]:
         """The entries of ``keyframes.json`` (``frame``, ``camera``, ``sketch``), sorted by frame; [] when none."""

@@ -22,7 +22,7 @@ from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
 from ..camera import Camera
-from ..errors import ConfinementError, LimitError, WarpcageError
+from ..errors import ConfinementError, LimitError, WarpcageError, failure_line, one_line
 from ..json_io import parse_json
 from .jobs import JobBusyError
 from .session import StudioSession, check_view_size, encode_image
@@ -97,7 +97,6 @@ def create_app(session: StudioSession, token: str) -> Starlette:
         session: The studio session (project, scene, jobs).
         token: The secret every API request must carry.
     """
-    from ..cli import _error_text, _one_line
 
     def guarded(handler: Handler) -> Handler:
         async def endpoint(request: Request) -> Response:
@@ -116,7 +115,7 @@ def create_app(session: StudioSession, token: str) -> Starlette:
                 status = _status_of(exc)
                 if status == 400 and not isinstance(exc, (WarpcageError, _HTTPError, OSError, ValueError)):
                     status = 500
-                return _error(status, _one_line(_error_text(exc) if not isinstance(exc, _HTTPError) else str(exc)))
+                return _error(status, one_line(str(exc)) if isinstance(exc, _HTTPError) else failure_line(exc))
 
         return endpoint
 

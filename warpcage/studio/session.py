@@ -327,7 +327,7 @@ class StudioSession:
             lasso = request["lasso"]
             if not isinstance(lasso, dict):
                 raise WarpcageError('lasso must be an object {"camera": {...}, "loops": [[[x, y], ...], ...]}')
-            camera = Camera.from_dict(lasso.get("camera"))
+            camera = Camera.from_dict(lasso.get("camera") or {})
             check_view_size(camera.width, camera.height)
             raw = lasso.get("loops")
             if not isinstance(raw, list) or not raw:
