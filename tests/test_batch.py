@@ -181,6 +181,7 @@ def test_solve_key_and_merge_only_as_farm_jobs(workdir, tmp_path):
     commands = task_commands(jobs)
     assert [c[1] for c in commands] == ["solve-key"] * 4 + ["batch"] and commands[-1][-1] == "--merge-only"
     assert commands[1][3:] == ["--shot", "sh010", "--key", "up"]
+    assert all(os.path.isabs(c[2]) and os.path.samefile(c[2], jobs_path) for c in commands)  # runs from any folder
     with pytest.raises(WarpcageError, match="4 key\\(s\\) not solved yet: sh010/key0, sh010/up, sh020"):
         run_batch(jobs, solve=False, progress=False, say=lambda line: None)
     env = dict(os.environ, PYTHONWARNINGS="ignore")

@@ -638,12 +638,13 @@ def solve_task(
 
 def task_commands(jobs: Jobs, *, extra: Sequence[str] = ()) -> list[list[str]]:
     """The per-key ``warpcage solve-key`` command lines of a jobs file (for a render farm's submission script),
-    and last the dependent merge, ``warpcage batch JOBS --merge-only``. Reads every keyframes file (not the
-    scenes)."""
+    and last the dependent merge, ``warpcage batch JOBS --merge-only``, with the jobs file as an absolute path.
+    Reads every keyframes file (not the scenes)."""
+    jobs_file = os.path.abspath(jobs.path)  # a farm task runs in another folder
     commands = []
     for shot in jobs.shots:
         keys, _ = load_keyframes(shot.keyframes, confine=jobs.confine)
         for key in sorted(keys, key=lambda k: k.frame):
-            commands.append(["warpcage", "solve-key", jobs.path, "--shot", shot.name, "--key", key.name, *extra])
-    commands.append(["warpcage", "batch", jobs.path, "--merge-only", *extra])
+            commands.append(["warpcage", "solve-key", jobs_file, "--shot", shot.name, "--key", key.name, *extra])
+    commands.append(["warpcage", "batch", jobs_file, "--merge-only", *extra])
     return commands

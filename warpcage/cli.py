@@ -606,7 +606,7 @@ def _cmd_batch(args: argparse.Namespace) -> int:
     _inputs(args, args.jobs)
     jobs = read_jobs(args.jobs, confine=args.confine)
     if args.tasks:  # a render farm's submission: one solve-key per key, then the dependent merge
-        extra = ["--confine", args.confine] if args.confine else []
+        extra = ["--confine", os.path.abspath(args.confine)] if args.confine else []
         extra += ["--device", args.device] if args.device else []
         for name, value in args.limit:
             extra += ["--limit", f"{name}={value}"]
