@@ -207,8 +207,6 @@ def test_sketch_selection_pins_deform_cancel_export_keyframes_reopen(studio):
     # deform, then cancel a second run: the first run's files stay
     job = client.post("/api/deform", headers=HEADERS, json={"iterations": 12})
     assert job.status_code == 202
-    busy = client.post("/api/deform", headers=HEADERS, json={})
-    assert busy.status_code == 409 or busy.json().get("status") != "running"
     done = wait_job(client)
     assert done["status"] == "done", done
     assert done["iteration"] == 12 and len(done["loss"]) == 12 and len(done["iou"]) == 12
@@ -223,8 +221,14 @@ def test_sketch_selection_pins_deform_cancel_export_keyframes_reopen(studio):
     assert before != after
 
     assert client.post("/api/deform", headers=HEADERS, json={"iterations": 5000}).status_code == 202
+    deadline = time.time() + 120
     while client.get("/api/job", headers=HEADERS).json()["iteration"] < 2:
+        assert time.time() < deadline, "the deform job made no progress"
         time.sleep(0.02)
+    settings_before = (project / "project.json").read_bytes()
+    busy = client.post("/api/deform", headers=HEADERS, json={"iterations": 7})  # one job at a time
+    assert busy.status_code == 409 and "running" in busy.json()["error"]
+    assert (project / "project.json").read_bytes() == settings_before  # a refused request changes nothing
     assert client.post("/api/job/cancel", headers=HEADERS).status_code == 200
     cancelled = wait_job(client)
     assert cancelled["status"] == "cancelled" and cancelled["iteration"] < 5000
@@ -273,6 +277,11 @@ def test_sketch_selection_pins_deform_cancel_export_keyframes_reopen(studio):
     assert state["animation"]["keys"] == [0.0, 6.0]
     np.testing.assert_allclose(reopened.deformed.means, session.deformed.means, atol=1e-6)
     np.testing.assert_allclose(reopened.deformed_cage, session.deformed_cage, atol=1e-5)
+    # the keys changed since the solve (another key's camera): the old cages are not passed off as the animation
+    keys_file = json.loads((project / "keyframes.json").read_text())
+    keys_file["keys"][-1]["camera"] = keys_file["keys"][0]["camera"]
+    (project / "keyframes.json").write_text(json.dumps(keys_file))
+    assert StudioSession(Project(project), device="cpu").state()["animation"] is None
 
 
 def test_core_imports_no_studio_stack():

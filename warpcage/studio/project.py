@@ -18,6 +18,7 @@ Every file is written atomically and read back confined to the folder (:mod:`war
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -216,9 +217,40 @@ class Project:
             json.dump(data, handle, indent=2)
             handle.write("\n")
 
+    def animation_inputs_digest(self) -> str:
+        """SHA-256 (hex) of what the key solves depend on: the rest cage, the keyframe file and each key's camera
+        and sketch files (their bytes), the scene's path, the selection and the solve settings."""
+        digest = hashlib.sha256()
+        settings = {k: self.settings[k] for k in ("control", "iterations", "pin_box", "up")}
+        digest.update(json.dumps([self.scene_path, settings], sort_keys=True).encode())
+        files = ["cage.obj", "keyframes.json", "selection.json"]
+        files += [key[name] for key in self.keyframes() for name in ("camera", "sketch") if isinstance(key[name], str)]
+        for relative in files:
+            path = self.path(relative)
+            digest.update(relative.encode() + b"\0")
+            if os.path.isfile(path):
+                with open(path, "rb") as handle:
+                    digest.update(hashlib.sha256(handle.read()).digest())
+        return digest.hexdigest()
+
+    def write_key_cages(self, cage: Cage, solved: dict[float, np.ndarray], inputs_digest: str) -> None:
+        """Write the solved key cages (``anim/key_<frame>.obj``) and the digest of the inputs they were solved
+        from (``anim/inputs.sha256``, written last: :meth:`key_cages` trusts the cages only when it matches)."""
+        for frame, vertices in solved.items():
+            cage.with_vertices(vertices).save(self.path(f"anim/key_{key_name(frame)}.obj"))
+        with atomic_output(self.path("anim/inputs.sha256"), "w") as handle:
+            handle.write(inputs_digest + "\n")
+
     def key_cages(self, cage: Cage) -> dict[float, np.ndarray]:
-        """The solved key cages (``anim/key_<frame>.obj``) of the current keys with this rest cage's shape."""
+        """The solved key cages (``anim/key_<frame>.obj``) of the current keys with this rest cage's shape, when
+        they were solved from the project's current inputs (:meth:`animation_inputs_digest`); else none."""
         out: dict[float, np.ndarray] = {}
+        stamp = self.path("anim/inputs.sha256")
+        if not os.path.isfile(stamp) or os.path.getsize(stamp) > 100:
+            return out
+        with open(stamp, encoding="ascii", errors="replace") as handle:
+            if handle.read().strip() != self.animation_inputs_digest():
+                return out  # a key, the cage or a setting changed since: solve again
         for key in self.keyframes():
             file = self.path(os.path.join("anim", f"key_{key_name(key['frame'])}.obj"))
             if os.path.isfile(file):

@@ -497,6 +497,7 @@ class StudioSession:
             raise WarpcageError("add a keyframe first")
         keys, _ = load_keyframes(self.project.path("keyframes.json"), confine=self.project.root)
         settings = dict(self.project.settings)
+        inputs_digest = self.project.animation_inputs_digest()  # of what the keys are solved from, now
 
         def work(job: Job) -> dict[str, Any]:
             rig = self.rig()
@@ -520,8 +521,7 @@ class StudioSession:
                 )
                 solved[key.frame] = previous = result.cage_vertices
                 ious[f"{key.frame:g}"] = result.metrics["iou_after"]
-            for frame, vertices in solved.items():
-                rig.cage.with_vertices(vertices).save(self.project.path(f"anim/key_{key_name(frame)}.obj"))
+            self.project.write_key_cages(rig.cage, solved, inputs_digest)
             with self.lock:
                 self.animation = self._animation_from(solved)
             return {"keys": sorted(solved), "iou_after": ious}
