@@ -16,13 +16,15 @@ import os
 import sys
 import tempfile
 import warnings
-from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence, cast
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence, cast, get_args
 
 import numpy as np
 
 from .atomic_file import check_outputs, check_writable_folder, recover_output_folder
+from .cage_control import ControlMode
 from .camera import UP_AXES
 from .errors import CageError, OutputError, WarpcageError, WarpcageNotice, failure_line, one_line
+from .executors import EXECUTORS
 from .formats import format_for, input_files
 from .limits import LIMITS, check_limit, set_limits
 
@@ -107,7 +109,7 @@ _POSITIVE = _float_in(0.0, math.inf, high_open=True)
 #: ``--proxy`` → the ``Deformer(proxy=...)`` value.
 _PROXY_CHOICES: dict[str, bool | None] = {"auto": None, "on": True, "off": False}
 #: The cage parametrisations (``warpcage.cage_control.ControlMode``; spelled out to keep ``--help`` fast).
-_CONTROLS = ["dnjf", "njf", "vertices"]
+_CONTROLS = list(get_args(ControlMode))
 
 
 def _limit_setting(text: str) -> tuple[str, int]:
@@ -873,7 +875,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument(
         "--executor",
-        choices=["local", "processes", "ray"],
+        choices=EXECUTORS,
         default=None,
         help="solve each key from the rest cage as a resumable task: in this process (local), a pool of one "
         "process per device (processes) or on Ray (ray); default: in this process, warm-started",
@@ -883,7 +885,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("batch", _cmd_batch, "solve every key of every shot of a JOBS.json on an executor, then write each shot")
     p.add_argument("jobs", help="jobs JSON: shots, each with scene, cage, keyframes and output stage (docs/FARM.md)")
-    p.add_argument("--executor", choices=["local", "processes", "ray"], default="local", help="where keys are solved")
+    p.add_argument("--executor", choices=EXECUTORS, default="local", help="where keys are solved")
     p.add_argument("--ray-address", metavar="A", help="--executor ray: ray://HOST:PORT (default: a local cluster)")
     p.add_argument("--retries", type=int, choices=range(0, 11), default=2, metavar="N", help="retries of a failed key")
     p.add_argument("--merge-only", action="store_true", help="only write the shots from solved keys (farm merge job)")

@@ -26,7 +26,7 @@ import hashlib
 import json
 import os
 import warnings
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, get_args
 
 import numpy as np
 
@@ -47,10 +47,10 @@ __all__ = ["SolveOptions", "SceneInputs", "KeySolve", "KeyResult", "KeyStore", "
 #: Version of the key files' layout (part of every digest).
 SOLVE_FORMAT = 1
 
-_CONTROLS = ("dnjf", "njf", "vertices")
-_KINDS = ("green", "mvc")
-_OUTSIDE = ("auto", "error", "rigid", "drop", "static")
-_COORDINATES = ("auto", "dense", "recompute")
+_CONTROLS = get_args(ControlMode)
+_KINDS = get_args(CoordinateKind)
+_OUTSIDE = get_args(OutsidePolicy)
+_COORDINATES = get_args(CoordinatesMode)
 
 
 def _version() -> str:

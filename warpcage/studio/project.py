@@ -22,12 +22,13 @@ import hashlib
 import json
 import math
 import os
-from typing import Any
+from typing import Any, get_args
 
 import numpy as np
 
 from ..atomic_file import atomic_output
 from ..cage import Cage
+from ..cage_control import ControlMode
 from ..camera import UP_AXES, Camera
 from ..confine import check_confined
 from ..errors import WarpcageError
@@ -50,7 +51,7 @@ DEFAULT_SETTINGS: dict[str, Any] = {
     "interpolation": "jacobian",
     "view": None,
 }
-_CONTROLS = ("dnjf", "njf", "vertices")
+_CONTROLS = get_args(ControlMode)
 
 
 def key_name(frame: float) -> str:
