@@ -15,7 +15,8 @@ Thread layout of the compositing kernels: one launch of tiles × ``PIXELS_PER_TI
 ``block_dim = PIXELS_PER_TILE``; thread ``tid`` shades pixel ``tid % PIXELS_PER_TILE`` (row-major in its tile)
 of tile ``tid / PIXELS_PER_TILE``. A tile's sorted splats are read in batches of ``PIXELS_PER_TILE``: on CUDA the
 block first stages a batch in shared memory, one splat per thread, so each record is read from global memory
-once per tile; on the CPU each thread reads the records itself. On CUDA the backward sums each warp's 32
+once per tile; on the CPU each thread reads the sorted copy of the records that ``gather_sorted_splats_kernel``
+lays out. On CUDA the backward sums each warp's 32
 per-pixel gradients with shuffles before one lane does the atomics; on the CPU every thread is its own lane 0.
 """
 
