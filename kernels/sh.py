@@ -126,8 +126,9 @@ def view_direction(mean: wp.vec3, camera_position: wp.vec3) -> wp.vec3:
 
 @wp.func
 def add_to_coefficient(adj_coeffs: wp.array2d(dtype=wp.vec3), i: int, k: int, value: wp.vec3):
-    """adj_coeffs[i, k] += value, non-atomically (the calling thread owns row i)."""
-    adj_coeffs[i, k] = adj_coeffs[i, k] + value
+    """adj_coeffs[i, k] += value, non-atomically (the calling thread owns row i); nothing for an empty array."""
+    if adj_coeffs.shape[0] > 0:
+        adj_coeffs[i, k] = adj_coeffs[i, k] + value
 
 
 @wp.func
@@ -187,7 +188,8 @@ def evaluate_sh_colors_backward_kernel(
 ):
     """Adjoint of :func:`evaluate_sh_colors_kernel`: adds ∂L/∂c_k = Y_k(d) g and ∂L/∂mean = (I − d dᵀ) ∇_d / |mean −
     camera| to the gradients, with g = ∂L/∂colour where the colour was not clamped at 0 and
-    ∇_d = Σ_k (c_k · g) ∇Y_k(d). The camera position gets no gradient."""
+    ∇_d = Σ_k (c_k · g) ∇Y_k(d). The camera position gets no gradient. An empty ``adj_means`` or ``adj_coeffs``
+    (an input that takes no gradient) is skipped."""
     i = wp.tid()
     offset = means[i] - camera_position
     distance = wp.length(offset)
@@ -220,5 +222,5 @@ def evaluate_sh_colors_backward_kernel(
                     add_to_coefficient(adj_coeffs, i, 9 + k, band3[k] * g)
                     w3[k] = wp.dot(coeffs[i, 9 + k], g)
                 grad_direction += sh_band3_gradient(direction, w3)
-    if distance > 1.0e-20:
+    if distance > 1.0e-20 and adj_means.shape[0] > 0:
         adj_means[i] = adj_means[i] + (grad_direction - direction * wp.dot(direction, grad_direction)) / distance

@@ -322,6 +322,29 @@ def test_gradients_match_finite_differences(device, outputs):
     _check_gradients(host, grads, cam, 3, weights, rng)
 
 
+def test_gradients_flow_to_the_inputs_that_take_them_only(device):
+    """The colours' backward adds to whichever of means and SH require grad; the other is left alone."""
+    rng = np.random.default_rng(12)
+    host = host_inputs(random_splats(rng, 40))
+    cam = camera(24, 20)
+    grads = {}
+    for name, wanted in (("both", (True, True)), ("sh", (False, True)), ("means", (True, False))):
+        arrays = list(device_inputs(host, device))
+        for index, wants in zip((0, 3), wanted):
+            arrays[index] = wp.array(
+                arrays[index].numpy(), dtype=arrays[index].dtype, device=device, requires_grad=wants
+            )
+        tape = wp.Tape()
+        with tape:
+            out = rasterize(*arrays, cam, sh_degree=3, background=BACKGROUND)
+        tape.backward(grads={out.rgb: wp.ones((cam.height, cam.width), dtype=wp.vec3, device=device)})
+        grads[name] = [None if a.grad is None else a.grad.numpy() for a in (arrays[0], arrays[3])]
+    assert grads["sh"][0] is None and grads["means"][1] is None
+    assert np.abs(grads["both"][1]).max() > 0 and np.abs(grads["both"][0]).max() > 0
+    np.testing.assert_array_equal(grads["sh"][1], grads["both"][1])
+    np.testing.assert_array_equal(grads["means"][0], grads["both"][0])
+
+
 @pytest.mark.parametrize("wall", [False, True])
 def test_tiles_of_several_batches_match_the_reference(device, wall):
     """Over 256 splats per tile, so compositing walks several batches (staged in shared memory on CUDA); with a

@@ -223,7 +223,6 @@ class Rasterizer:
         self._camera: Camera | None = None
         self._camera_kernel: Any = None  # the Warp struct of self._camera
         self._last_with_color = False
-        self._scratch_gradients: dict[tuple[Any, tuple[int, ...]], wp.array] = {}
 
     # ---------------------------------------------------------------- capacity
     @property
@@ -406,8 +405,6 @@ class Rasterizer:
         device = means.device
         camera_position = self._camera_kernel.position
         generation = self._generation
-        # where the colours' backward adds: allocated now, not in the backward (which a CUDA graph may capture)
-        adj_means, adj_sh = (self._gradient_of(means), self._gradient_of(sh)) if with_color else (None, None)
         width, height = cast(tuple[int, int], self._image_size)  # set by self._allocate()
         num_threads = self._tiles_x * self._tiles_y * _PIXELS_PER_TILE
 
@@ -450,7 +447,7 @@ class Rasterizer:
                     sh_kernels.evaluate_sh_colors_backward_kernel,
                     dim=means.shape[0],
                     inputs=[means, sh, int(sh_degree), camera_position, self._colors, self._colors.grad],
-                    outputs=[adj_means, adj_sh],
+                    outputs=[means.grad, sh.grad],  # None (an empty array) for an input without gradient
                     device=device,
                     record_tape=False,
                 )
@@ -459,16 +456,6 @@ class Rasterizer:
         projected = [self._means2d, self._conics, self._depths, self._opacities, self._colors]
         inputs = [a for a in (means, sh) if with_color and a.requires_grad]  # what the colours' backward adds to
         tape.record_func(backward, images + projected + inputs)
-
-    def _gradient_of(self, array: wp.array) -> wp.array:
-        """``array.grad``, or a scratch array of its shape when it takes no gradient (the colours' backward
-        writes both the means' and the SH gradients)."""
-        if array.requires_grad:
-            return array.grad
-        key = (array.dtype, tuple(array.shape))
-        if key not in self._scratch_gradients:
-            self._scratch_gradients[key] = wp.empty(array.shape, dtype=array.dtype, device=array.device)
-        return self._scratch_gradients[key]
 
     def blending_weights(self) -> wp.array:
         """Per splat, Σ_p α_i T_i over the pixels of the latest render: how much of the image each splat makes
