@@ -101,7 +101,7 @@ def _unpack_111011(bits: np.ndarray) -> np.ndarray:
 def read_compressed_ply(handle, header, path: str) -> dict[str, np.ndarray]:
     """Decode a compressed PLY whose header :func:`is_compressed_ply` accepted.
 
-    Returns the raw 3DGS arrays (``means``, ``quats`` wxyz, ``log_scales``, ``opacity_logits``, ``sh``), float32,
+    Returns the raw 3DGS arrays (``means``, ``quats`` wxyz, ``log_scales``, ``opacity_logits``, ``sh``), float64,
     for :mod:`warpcage.scene_io`'s reading rules (non-finite values, quaternion normalisation).
 
     Raises:
@@ -166,11 +166,5 @@ def read_compressed_ply(handle, header, path: str) -> dict[str, np.ndarray]:
         if rest:
             t = np.where(sh_bytes == 0, 0.0, np.where(sh_bytes == 255, 1.0, (sh_bytes + 0.5) / 256.0))
             sh[:, 1:] = ((t - 0.5) * 8.0).reshape(n, 3, k - 1).transpose(0, 2, 1)
-    with np.errstate(over="ignore"):  # beyond float32: ±inf, dropped by the reading rules
-        return {
-            "means": means.astype(np.float32),
-            "quats": quats.astype(np.float32),
-            "log_scales": log_scales.astype(np.float32),
-            "opacity_logits": opacity_logits.astype(np.float32),
-            "sh": sh.astype(np.float32),
-        }
+    # float64; the reading rules take them to float32 (values beyond it become ±inf and are dropped)
+    return {"means": means, "quats": quats, "log_scales": log_scales, "opacity_logits": opacity_logits, "sh": sh}

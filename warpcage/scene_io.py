@@ -529,7 +529,12 @@ def reading_notes() -> Iterator[list[str]]:
 
 
 def _clean_splats(path: str, *, means, quats, log_scales, opacity_logits, sh, extra) -> GaussianSplats:
-    """Apply the module's reading rules (drop non-finite, clamp ±inf logits, normalise quaternions)."""
+    """Apply the module's reading rules (drop non-finite, clamp ±inf logits, normalise quaternions) to a
+    reader's arrays, first taken to float32 (values beyond its range become ±inf, which the rules then drop)."""
+    with np.errstate(over="ignore"):
+        means, quats, log_scales, opacity_logits, sh = (
+            np.asarray(a, dtype=np.float32) for a in (means, quats, log_scales, opacity_logits, sh)
+        )
     n = means.shape[0]
     keep = (np.isfinite(means).all(axis=1) & np.isfinite(log_scales).all(axis=1)
             & np.isfinite(sh).all(axis=(1, 2)) & ~np.isnan(opacity_logits))  # fmt: skip

@@ -72,7 +72,7 @@ def _image(folder: str, name, count: int, path: str, confine: ConfineRoot, *, wi
 
 def read_sog_arrays(path: str | os.PathLike, *, confine: ConfineRoot = None) -> dict[str, np.ndarray]:
     """Decode an unbundled SOG v2 scene (its ``meta.json``) into raw 3DGS arrays (``means``, ``quats`` wxyz,
-    ``log_scales``, ``opacity_logits``, ``sh``; float32) for :mod:`warpcage.scene_io`'s reading rules.
+    ``log_scales``, ``opacity_logits``, ``sh``; float64) for :mod:`warpcage.scene_io`'s reading rules.
 
     Raises:
         SceneFormatError: not a SOG v2 meta.json, missing or malformed fields or images.
@@ -153,11 +153,5 @@ def read_sog_arrays(path: str | os.PathLike, *, confine: ConfineRoot = None) -> 
     sh[:, 0] = f_dc
     if rest_per_channel:
         sh[:, 1:] = rest
-    with np.errstate(over="ignore"):  # beyond float32: ±inf, dropped by the reading rules
-        return {
-            "means": means.astype(np.float32),
-            "quats": quats.astype(np.float32),
-            "log_scales": log_scales.astype(np.float32),
-            "opacity_logits": opacity_logits.astype(np.float32),
-            "sh": sh.astype(np.float32),
-        }
+    # float64; the reading rules take them to float32 (values beyond it become ±inf and are dropped)
+    return {"means": means, "quats": quats, "log_scales": log_scales, "opacity_logits": opacity_logits, "sh": sh}
