@@ -49,7 +49,7 @@ from .deformation import (
 )
 from .errors import WarpcageError, WarpcageWarning
 from .poisson import PoissonSolver, pinned_indices
-from .rendering import DeviceRender, Rasterizer
+from .rendering import DeviceRender, Rasterizer, rasterize
 from .splats import DeviceSplats, GaussianSplats
 from .types import CageLike, Devicelike, PointsLike
 
@@ -229,14 +229,15 @@ class CageRig:
             camera: OpenCV pinhole view (its size is the image size).
             splats: Deformed splats from :meth:`deform_on_device`; None renders ``rest``.
             background: Linear RGB behind the splats.
-            rasterizer: Buffers to render into (reuse one per view in a loop); None makes one.
+            rasterizer: Buffers to render into (reuse one per view in a loop); None uses :func:`rasterize`'s cache.
             alpha_only: Coverage only (see :func:`~warpcage.rendering.rasterize`).
 
         Returns:
             The :class:`~warpcage.rendering.DeviceRender` (recorded on an active tape).
         """
         s = self.rest if splats is None else splats
-        return (rasterizer or Rasterizer())(
+        render_with = rasterize if rasterizer is None else rasterizer  # rasterize() reuses cached buffers
+        return render_with(
             s.means,
             s.covariances,
             s.opacities,
