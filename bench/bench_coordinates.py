@@ -108,24 +108,36 @@ def main(argv=None) -> int:
             ]
         )
 
-    for coordinates, cage_map in maps.items():
+    start = time.perf_counter()
+    half = maps["dense"].half_tables()
+    wp.synchronize_device(device)
+    rows.append(
+        [
+            "float16 copies of the dense tables",
+            f"{(time.perf_counter() - start) * 1e3:.1f}",
+            f"{half.nbytes / 2**20:.0f} MiB",
+        ]
+    )
+    for label, cage_map, tables in (
+        ("dense", maps["dense"], "float32"),
+        ("dense, float16 copies", maps["dense"], "float16"),
+        ("recompute", maps["recompute"], "float32"),
+    ):
 
-        def forward(cage_map=cage_map):
-            return cage_map.apply(deformed_wp)
+        def forward(cage_map=cage_map, tables=tables):
+            return cage_map.apply(deformed_wp, tables=tables)
 
-        def forward_backward(cage_map=cage_map):
+        def forward_backward(cage_map=cage_map, tables=tables):
             deformed_wp.grad.zero_()
             tape = wp.Tape()
             with tape:
-                means, jacobians = cage_map.apply(deformed_wp)
+                means, jacobians = cage_map.apply(deformed_wp, tables=tables)
             tape.backward(grads={means: adj_means, jacobians: adj_jac})
 
-        rows.append(
-            [f"apply forward ({coordinates})", f"{time_call(forward, device, warmup=1, repeats=repeats):.2f}", ""]
-        )
+        rows.append([f"apply forward ({label})", f"{time_call(forward, device, warmup=1, repeats=repeats):.2f}", ""])
         rows.append(
             [
-                f"apply forward+backward ({coordinates})",
+                f"apply forward+backward ({label})",
                 f"{time_call(forward_backward, device, warmup=1, repeats=repeats):.2f}",
                 "",
             ]
@@ -135,10 +147,15 @@ def main(argv=None) -> int:
     means_re, jac_re = maps["recompute"].apply(deformed_wp)
     diff_f = float(np.abs(means_dense.numpy() - means_re.numpy()).max())
     diff_j = float(np.abs(jac_dense.numpy() - jac_re.numpy()).max())
+    means_half, jac_half = maps["dense"].apply(deformed_wp, tables="float16")
+    size = float(np.abs(cage.vertices).max())
+    half_f = float(np.abs(means_half.numpy() - means_dense.numpy()).max()) / size
+    half_j = float(np.abs(jac_half.numpy() - jac_dense.numpy()).max())
     notes = (
         f"{args.kind} coordinates, P = {count:,} points, V = {num_vertices}, F = {num_faces}; first call "
         f"(module compile, or kernel-cache load) {cold_ms:.0f} ms; dense tables {dense_bytes / 2**30:.2f} GiB; "
-        f"max |dense - recompute|: f {diff_f:.1e}, J {diff_j:.1e}; times are medians of {repeats} runs."
+        f"max |dense - recompute|: f {diff_f:.1e}, J {diff_j:.1e}; float16 copies: max |Δf| / max |cage vertex| "
+        f"{half_f:.1e}, max |ΔJ| {half_j:.1e}; times are medians of {repeats} runs."
     )
     report(
         f"Cage coordinates and cage map ({args.kind}, {count:,} points, {num_vertices}-vertex cage)",

@@ -27,6 +27,8 @@ from common import report, time_call  # noqa: E402
 
 from warpcage import CageRig, Camera, Deformer, build_cage, deform, render, splats_from_mesh  # noqa: E402
 
+#: ``--tables`` choice → the ``Deformer(half_tables=...)`` value.
+TABLE_SETTINGS = {"auto": None, "float32": False, "float16": True}
 #: ``--cuda-graph`` choice → the ``Deformer(cuda_graph=...)`` values timed.
 GRAPH_SETTINGS: dict[str, tuple[bool | None, ...]] = {
     "auto": (None,),
@@ -73,6 +75,12 @@ def main() -> None:
         help="silhouette proxy settings to time, comma separated: off (all splats), on (the proxy's splats; the "
         "final cage then deforms all of them once, timed apart)",
     )
+    parser.add_argument(
+        "--tables",
+        default="auto",
+        help="coordinate tables each iteration reads, comma separated: auto (the Deformer's choice: float16 "
+        "copies on CUDA), float32, float16 (dense cage maps only)",
+    )
     parser.add_argument("--no-record", action="store_true", help="print only, do not append to RESULTS.md")
     args = parser.parse_args()
     cuda = wp.get_device(args.device).is_cuda
@@ -91,11 +99,21 @@ def main() -> None:
         rig.poisson  # noqa: B018 - the factorisation is part of the binding every deformer shares
         wp.synchronize_device(args.device)
         rig_seconds = time.perf_counter() - start
-        for control, proxy, cuda_graph in itertools.product(
-            args.controls.split(","), args.proxy.split(","), GRAPH_SETTINGS[graph_choice]
+        for control, proxy, tables, cuda_graph in itertools.product(
+            args.controls.split(","), args.proxy.split(","), args.tables.split(","), GRAPH_SETTINGS[graph_choice]
         ):
+            if tables == "float16" and rig.coordinates != "dense":
+                continue
             start = time.perf_counter()
-            deformer = Deformer(rig, camera, target, control=control, cuda_graph=cuda_graph, proxy=proxy == "on")
+            deformer = Deformer(
+                rig,
+                camera,
+                target,
+                control=control,
+                cuda_graph=cuda_graph,
+                proxy=proxy == "on",
+                half_tables=TABLE_SETTINGS[tables],
+            )
             setup = time.perf_counter() - start
             start = time.perf_counter()
             deformer.step()
@@ -125,6 +143,7 @@ def main() -> None:
                     "off"
                     if deformer.proxy is None
                     else f"{deformer.proxy.num_splats:,} ({deformer.loop_rig.coordinates})",
+                    deformer.table_precision,
                     graph,
                     round(rig_seconds, 2),
                     round(setup, 2),
@@ -143,6 +162,7 @@ def main() -> None:
             "control",
             "cage map",
             "proxy splats (its cage map)",
+            "tables",
             "CUDA graph",
             "rig s",
             "setup s",
@@ -156,8 +176,9 @@ def main() -> None:
         "Poisson factorisation), once per cage map mode and shared by its rows; 'setup s': Deformer "
         "construction (with the proxy: its selection and binding); 'first iter s' includes the CUDA graph capture "
         "when the graph is on; with a proxy each iteration deforms and renders the proxy's splats only, and the "
-        "final cage deforms all splats once ('final deform'). "
-        "Target ≤ 10 ms/iter at 268k / 376 V / 512² on an H100.",
+        "final cage deforms all splats once ('final deform'); 'tables': the coordinate tables each iteration "
+        "reads (float16: the loop's copies, half the memory traffic; the final cage uses float32). "
+        "Target ≤ 4.0 ms/iter at 268k / 376 V / 512² on an H100.",
         append=not args.no_record,
     )
 

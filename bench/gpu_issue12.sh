@@ -14,7 +14,12 @@
 #   cp -r /tmp/base/base/kernels /tmp/basepkg/warpcage/kernels && cp -r /tmp/base/base/usd_io /tmp/basepkg/warpcage/usd_io &&
 #   STEPS="raster base" bash bench/gpu_issue12.sh
 # and at once a last call (no carry): STEPS="tests iteration memory" bash bench/gpu_issue12.sh
-# STEPS picks what runs (raster base tests iteration memory, and big: 1M splats / ~1000-vertex cage / 1024²,
+# Two calls instead (warp as one xz archive, ~99 MB, cut in two): here
+#   (cd <wheel's unzipped tree without warp/examples, warp/tests> && tar -cf - . | xz -9e) | split -b 61500000 -d -a 1 - warpxz.part.
+# into .wX1 (part 0) and .wX2 (part 1 + the .wE wheels); carry .wX1: `mkdir -p /tmp/parts && cp .wX1/* /tmp/parts/`;
+# then carry .wX2: `cat /tmp/parts/warpxz.part.0 .wX2/warpxz.part.1 | python3 -c "import lzma, sys, tarfile;
+#   tarfile.open(fileobj=lzma.open(sys.stdin.buffer), mode='r|').extractall('/tmp/site')"` and the two pip installs.
+# STEPS picks what runs (raster base tests iteration coords memory, and big: 1M splats / ~1000-vertex cage / 1024²,
 # breakdown: per-kernel times of one iteration); RECORD=1 appends the tables to bench/RESULTS.md (copied to $OUT). A short table is printed last.
 set -u
 export PYTHONUNBUFFERED=1 PYTHONPATH=/tmp/site TORCH_CUDA_ARCH_LIST=9.0 MAX_JOBS=16
@@ -40,6 +45,7 @@ for s in ${STEPS:-raster base tests iteration memory}; do
     breakdown) step breakdown 200 python3 bench_iteration.py --device cuda:0 --controls dnjf \
         --coordinates dense,recompute --cuda-graph off --breakdown --no-record ;;
     hostprof) (cd "$root" && timeout 120 python3 .wprof/host_profile.py) > "$out/hostprof.txt" 2>&1 ;;  # ad hoc, carried
+    coords) step coords 150 python3 bench_coordinates.py --device cuda:0 $rec ;;
     memory) step memory 250 python3 bench_memory.py --device cuda:0 --splats 1000000 --iterations 200 --no-usd $rec ;;
   esac
 done

@@ -4,6 +4,8 @@ outside the cage, deformed covariances Σ' = J Σ Jᵀ and the rotation part of 
 Letters: P bound points (rows of the coordinate tables), V cage vertices, F cage faces.
 """
 
+from typing import Any
+
 import warp as wp
 
 from warpcage.kernels.lanes import warp_sum
@@ -35,12 +37,16 @@ def polar_rotation(m: wp.mat33) -> wp.mat33:
 
 
 # ------------------------------------------------------------------------------------------------ kernels
+# The dense tables come in float32 (the map's own) or float16 (the loop's copies, each table divided by its largest
+# magnitude so that no entry overflows): the kernels are generic over the table type and multiply each sum by its
+# table's scale, ``scales`` = (s_φ, s_ψ, s_∇φ, s_∇ψ) — all 1 for float32 tables.
 @wp.kernel(enable_backward=False)
 def apply_dense_map_kernel(
-    phi: wp.array2d(dtype=float),
-    psi: wp.array2d(dtype=float),
-    grad_phi: wp.array2d(dtype=wp.vec3),
-    grad_psi: wp.array2d(dtype=wp.vec3),
+    phi: wp.array2d(dtype=Any),
+    psi: wp.array2d(dtype=Any),
+    grad_phi: wp.array2d(dtype=Any),
+    grad_psi: wp.array2d(dtype=Any),
+    scales: wp.vec4,
     target_index: wp.array(dtype=int),
     deformed_vertices: wp.array(dtype=wp.vec3),
     face_vectors: wp.array(dtype=wp.vec3),
@@ -48,7 +54,7 @@ def apply_dense_map_kernel(
     means: wp.array(dtype=wp.vec3),
     jacobians: wp.array(dtype=wp.mat33),
 ):
-    """Dense mode: f = Σ_i φ_i v'_i + Σ_j ψ_j b_j and J = Σ_i v'_i ∇φ_iᵀ + Σ_j b_j ∇ψ_jᵀ per point.
+    """Dense mode: f = s_φ Σ_i φ_i v'_i + s_ψ Σ_j ψ_j b_j and J = s_∇φ Σ_i v'_i ∇φ_iᵀ + s_∇ψ Σ_j b_j ∇ψ_jᵀ per point.
 
     ``phi`` (P, V), ``psi`` (P, F) (F = 0 for MVC), gradients alike; ``face_vectors`` b_j (F,) (Green: s_j n'_j).
     Point r is written to row ``target_index[r]``. Launched over (P, lanes): on CUDA lanes = 32, one warp per
@@ -56,16 +62,20 @@ def apply_dense_map_kernel(
     reduction; on the CPU lanes = 1 (the reductions are the identity there).
     """
     r, lane = wp.tid()
-    f_x = wp.vec3()
-    jac = wp.mat33()
+    f_phi = wp.vec3()
+    f_psi = wp.vec3()
+    jac_phi = wp.mat33()
+    jac_psi = wp.mat33()
     for i in range(lane, phi.shape[1], lanes):
         v = deformed_vertices[i]
-        f_x += phi[r, i] * v
-        jac += wp.outer(v, grad_phi[r, i])
+        f_phi += float(phi[r, i]) * v
+        jac_phi += wp.outer(v, wp.vec3(grad_phi[r, i]))
     for j in range(lane, psi.shape[1], lanes):
         b = face_vectors[j]
-        f_x += psi[r, j] * b
-        jac += wp.outer(b, grad_psi[r, j])
+        f_psi += float(psi[r, j]) * b
+        jac_psi += wp.outer(b, wp.vec3(grad_psi[r, j]))
+    f_x = scales[0] * f_phi + scales[1] * f_psi
+    jac = scales[2] * jac_phi + scales[3] * jac_psi
     f_x = wp.vec3(warp_sum(f_x[0]), warp_sum(f_x[1]), warp_sum(f_x[2]))
     jac = wp.mat33(
         warp_sum(jac[0, 0]),
@@ -85,10 +95,11 @@ def apply_dense_map_kernel(
 
 @wp.kernel(enable_backward=False)
 def apply_dense_map_backward_kernel(
-    phi: wp.array2d(dtype=float),
-    psi: wp.array2d(dtype=float),
-    grad_phi: wp.array2d(dtype=wp.vec3),
-    grad_psi: wp.array2d(dtype=wp.vec3),
+    phi: wp.array2d(dtype=Any),
+    psi: wp.array2d(dtype=Any),
+    grad_phi: wp.array2d(dtype=Any),
+    grad_psi: wp.array2d(dtype=Any),
+    scales: wp.vec4,
     target_index: wp.array(dtype=int),
     adj_means: wp.array(dtype=wp.vec3),
     adj_jacobians: wp.array(dtype=wp.mat33),
@@ -96,7 +107,7 @@ def apply_dense_map_backward_kernel(
     adj_deformed_vertices: wp.array(dtype=wp.vec3),
     adj_face_vectors: wp.array(dtype=wp.vec3),
 ):
-    """Adjoint of :func:`apply_dense_map_kernel`: adj v'_i += Σ_p φ_pi adj_f_p + adj_J_p ∇φ_pi, likewise b_j.
+    """Adjoint of :func:`apply_dense_map_kernel`: adj v'_i += Σ_p s_φ φ_pi adj_f_p + s_∇φ adj_J_p ∇φ_pi, likewise b_j.
 
     Launched over (point chunks, V + F): thread (c, k) sums column k over the points of chunk c (adjacent
     threads read adjacent columns) and adds the sum with one atomic.
@@ -105,26 +116,30 @@ def apply_dense_map_backward_kernel(
     num_vertices = phi.shape[1]
     start = c * chunk_size
     stop = wp.min(start + chunk_size, phi.shape[0])
-    acc = wp.vec3()
+    acc_value = wp.vec3()
+    acc_gradient = wp.vec3()
     if k < num_vertices:
         for r in range(start, stop):
             row = target_index[r]
-            acc += phi[r, k] * adj_means[row] + adj_jacobians[row] @ grad_phi[r, k]
-        wp.atomic_add(adj_deformed_vertices, k, acc)
+            acc_value += float(phi[r, k]) * adj_means[row]
+            acc_gradient += adj_jacobians[row] @ wp.vec3(grad_phi[r, k])
+        wp.atomic_add(adj_deformed_vertices, k, scales[0] * acc_value + scales[2] * acc_gradient)
     else:
         j = k - num_vertices
         for r in range(start, stop):
             row = target_index[r]
-            acc += psi[r, j] * adj_means[row] + adj_jacobians[row] @ grad_psi[r, j]
-        wp.atomic_add(adj_face_vectors, j, acc)
+            acc_value += float(psi[r, j]) * adj_means[row]
+            acc_gradient += adj_jacobians[row] @ wp.vec3(grad_psi[r, j])
+        wp.atomic_add(adj_face_vectors, j, scales[1] * acc_value + scales[3] * acc_gradient)
 
 
 @wp.kernel(enable_backward=False)
 def apply_dense_map_backward_rows_kernel(
-    phi: wp.array2d(dtype=float),
-    psi: wp.array2d(dtype=float),
-    grad_phi: wp.array2d(dtype=wp.vec3),
-    grad_psi: wp.array2d(dtype=wp.vec3),
+    phi: wp.array2d(dtype=Any),
+    psi: wp.array2d(dtype=Any),
+    grad_phi: wp.array2d(dtype=Any),
+    grad_psi: wp.array2d(dtype=Any),
+    scales: wp.vec4,
     target_index: wp.array(dtype=int),
     adj_means: wp.array(dtype=wp.vec3),
     adj_jacobians: wp.array(dtype=wp.mat33),
@@ -139,9 +154,75 @@ def apply_dense_map_backward_rows_kernel(
     adj_f = adj_means[row]
     adj_j = adj_jacobians[row]
     for i in range(phi.shape[1]):
-        wp.atomic_add(adj_deformed_vertices, i, phi[r, i] * adj_f + adj_j @ grad_phi[r, i])
+        adj_v = scales[0] * float(phi[r, i]) * adj_f + scales[2] * (adj_j @ wp.vec3(grad_phi[r, i]))
+        wp.atomic_add(adj_deformed_vertices, i, adj_v)
     for j in range(psi.shape[1]):
-        wp.atomic_add(adj_face_vectors, j, psi[r, j] * adj_f + adj_j @ grad_psi[r, j])
+        adj_b = scales[1] * float(psi[r, j]) * adj_f + scales[3] * (adj_j @ wp.vec3(grad_psi[r, j]))
+        wp.atomic_add(adj_face_vectors, j, adj_b)
+
+
+@wp.kernel(enable_backward=False)
+def largest_magnitudes_kernel(
+    phi: wp.array2d(dtype=float),
+    psi: wp.array2d(dtype=float),
+    grad_phi: wp.array2d(dtype=wp.vec3),
+    grad_psi: wp.array2d(dtype=wp.vec3),
+    largest: wp.array(dtype=float),
+):
+    """largest = (max |φ|, max |ψ|, max |∇φ| component, max |∇ψ| component) over row r's entries (atomic max;
+    ``largest`` starts at 0). Launched over the rows."""
+    r = wp.tid()
+    m = wp.vec4()
+    for i in range(phi.shape[1]):
+        g = grad_phi[r, i]
+        m[0] = wp.max(m[0], wp.abs(phi[r, i]))
+        m[2] = wp.max(m[2], wp.max(wp.abs(g[0]), wp.max(wp.abs(g[1]), wp.abs(g[2]))))
+    for j in range(psi.shape[1]):
+        g = grad_psi[r, j]
+        m[1] = wp.max(m[1], wp.abs(psi[r, j]))
+        m[3] = wp.max(m[3], wp.max(wp.abs(g[0]), wp.max(wp.abs(g[1]), wp.abs(g[2]))))
+    for t in range(4):
+        wp.atomic_max(largest, t, m[t])
+
+
+@wp.kernel(enable_backward=False)
+def half_tables_kernel(
+    phi: wp.array2d(dtype=float),
+    psi: wp.array2d(dtype=float),
+    grad_phi: wp.array2d(dtype=wp.vec3),
+    grad_psi: wp.array2d(dtype=wp.vec3),
+    inverse_scales: wp.vec4,
+    phi_half: wp.array2d(dtype=wp.float16),
+    psi_half: wp.array2d(dtype=wp.float16),
+    grad_phi_half: wp.array2d(dtype=wp.vec3h),
+    grad_psi_half: wp.array2d(dtype=wp.vec3h),
+):
+    """float16 copies of the tables, each divided by its scale (so every entry lies in [-1, 1]). Launched over
+    (P, max(V, F))."""
+    r, k = wp.tid()
+    if k < phi.shape[1]:
+        phi_half[r, k] = wp.float16(phi[r, k] * inverse_scales[0])
+        grad_phi_half[r, k] = wp.vec3h(grad_phi[r, k] * inverse_scales[2])
+    if k < psi.shape[1]:
+        psi_half[r, k] = wp.float16(psi[r, k] * inverse_scales[1])
+        grad_psi_half[r, k] = wp.vec3h(grad_psi[r, k] * inverse_scales[3])
+
+
+_FLOAT32_TABLES = {
+    "phi": wp.array2d(dtype=wp.float32),
+    "psi": wp.array2d(dtype=wp.float32),
+    "grad_phi": wp.array2d(dtype=wp.vec3),
+    "grad_psi": wp.array2d(dtype=wp.vec3),
+}
+_FLOAT16_TABLES = {
+    "phi": wp.array2d(dtype=wp.float16),
+    "psi": wp.array2d(dtype=wp.float16),
+    "grad_phi": wp.array2d(dtype=wp.vec3h),
+    "grad_psi": wp.array2d(dtype=wp.vec3h),
+}
+for _kernel in (apply_dense_map_kernel, apply_dense_map_backward_kernel, apply_dense_map_backward_rows_kernel):
+    for _tables in (_FLOAT32_TABLES, _FLOAT16_TABLES):
+        wp.overload(_kernel, _tables)
 
 
 @wp.kernel

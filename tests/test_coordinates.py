@@ -226,6 +226,45 @@ def test_dense_equals_recompute_and_reference(device, rng, kind):
 
 
 @pytest.mark.parametrize("kind", ["green", "mvc"])
+def test_float16_tables_track_the_float32_map_and_its_gradient(device, rng, kind):
+    """The loop's float16 copies: f and J within ~1e-4 of the cage's size, gradients within ~1e-3 of the float32
+    ones (a scale missing in the adjoint would be off by orders of magnitude); the copies are made once."""
+    cage = make_cage("bump")
+    x = interior_points("bump", 25, rng)
+    deformed = _deformed(cage, rng)
+    f_ref, j_ref = (green_map_ref if kind == "green" else mvc_map_ref)(x, cage.vertices, cage.faces, deformed)
+    cage_map = CageMap(x, cage, kind=kind, coordinates="dense", device=device)
+    means, jacobians = cage_map.apply(deformed, tables="float16")
+    size = np.abs(cage.vertices).max()
+    np.testing.assert_allclose(means.numpy(), f_ref, atol=5e-4 * size)
+    np.testing.assert_allclose(jacobians.numpy(), j_ref, atol=5e-3)
+    assert np.abs(means.numpy() - f_ref).max() > 1e-7  # float16 tables indeed (not the float32 ones)
+    half = cage_map.half_tables()
+    assert half is cage_map.half_tables() and half.nbytes == cage_map.half_table_bytes == cage_map.tables.nbytes // 2
+    assert max(np.abs(a.numpy()).max() for a in half[:4] if a.size) <= 1.0
+
+    weight_f, weight_j = rng.normal(size=(25, 3)), rng.normal(size=(25, 3, 3))
+    grads = {}
+    for precision in ("float32", "float16"):
+        dv = wp.array(deformed.astype(np.float32), dtype=wp.vec3, device=device, requires_grad=True)
+        tape = wp.Tape()
+        with tape:
+            f, j = cage_map.apply(dv, tables=precision)
+        tape.backward(
+            grads={
+                f: wp.array(weight_f.astype(np.float32), dtype=wp.vec3, device=device),
+                j: wp.array(weight_j.astype(np.float32), dtype=wp.mat33, device=device),
+            }
+        )
+        grads[precision] = dv.grad.numpy()
+    np.testing.assert_allclose(grads["float16"], grads["float32"], atol=2e-3 * np.abs(grads["float32"]).max())
+    with pytest.raises(CageError, match="'float32' or 'float16'"):
+        cage_map.apply(deformed, tables="bfloat16")
+    with pytest.raises(CageError, match="coordinates='dense'"):
+        CageMap(x, cage, kind=kind, coordinates="recompute", device=device).apply(deformed, tables="float16")
+
+
+@pytest.mark.parametrize("kind", ["green", "mvc"])
 @pytest.mark.parametrize("mode", ["dense", "recompute"])
 def test_identity_and_similarity_maps_are_exact(device, rng, kind, mode):
     cage = make_cage("sphere")

@@ -78,7 +78,7 @@ def test_stack_boundaries():
 def test_kernels_hold_warp_code_only():
     for path in (ROOT / "kernels").glob("*.py"):
         imported = _imports(path)
-        allowed = {"warp", "warpcage", "__future__"}
+        allowed = {"warp", "warpcage", "__future__", "typing"}  # typing: Any, for Warp's generic kernels
         assert imported <= allowed, f"{path} imports {imported - allowed}"
 
 

@@ -174,6 +174,31 @@ def test_write_deformation_outputs_renders_nothing(scene, monkeypatch, tmp_path)
         write_deformation_outputs(tmp_path / "out" / "after.png", result, camera, target, usd=False)
 
 
+def test_half_tables_loop_reaches_the_float32_result(scene):
+    """float16 copies of the dense tables in the loop (the CUDA default): the same optimisation to ~1e-3, and the
+    final cage applied with the float32 tables; the CPU default keeps float32; recompute maps have no copies."""
+    splats, cage, camera = scene
+    rig = CageRig(splats, cage, device="cpu", coordinates="dense")
+    target = render(deform(splats, cage, cage.vertices * [1.3, 0.8, 1.0])[0], camera).alpha
+    assert Deformer(rig, camera, target).table_precision == "float32"
+    runs = {}
+    for half in (False, True):
+        deformer = Deformer(rig, camera, target, proxy=False, half_tables=half)
+        assert deformer.table_precision == ("float16" if half else "float32")
+        runs[half] = deformer.run(30, progress=False)
+    full, half = runs[False], runs[True]
+    assert half.metrics["table_precision"] == "float16" and full.metrics["table_precision"] == "float32"
+    assert not np.array_equal(half.loss_history, full.loss_history)
+    np.testing.assert_allclose(half.loss_history, full.loss_history, rtol=2e-2)
+    np.testing.assert_allclose(half.cage_vertices, full.cage_vertices, atol=2e-3 * np.abs(cage.vertices).max())
+    assert abs(half.metrics["iou_after"] - full.metrics["iou_after"]) < 0.01
+    final, _, _ = rig.deform(half.cage_vertices)  # what run() returns: the float32 tables' deformation
+    np.testing.assert_array_equal(half.splats.means, final.means)
+    recompute = CageRig(splats, cage, device="cpu", coordinates="recompute")
+    with pytest.raises(WarpcageError, match="dense coordinates"):
+        Deformer(recompute, camera, target, proxy=False, half_tables=True)
+
+
 @pytest.mark.skipif(not wp.is_cuda_available(), reason="needs a CUDA device")
 def test_cuda_graph_step_matches_eager_launches(scene):
     splats, cage, camera = scene

@@ -46,9 +46,11 @@ __all__ = [
     "CageCoordinates",
     "CageMap",
     "CoordinateKind",
+    "HalfTables",
     "HostCageCoordinates",
     "CoordinatesMode",
     "OutsidePolicy",
+    "TablePrecision",
     "cage_coordinates",
     "classify_points",
     "dense_coordinate_bytes",
@@ -59,6 +61,9 @@ CoordinateKind = Literal["green", "mvc"]
 OutsidePolicy = Literal["auto", "error", "rigid", "drop", "static"]
 #: How the cage map evaluates coordinates: precomputed tables, recomputed per call, or chosen by memory.
 CoordinatesMode = Literal["auto", "dense", "recompute"]
+#: Which dense tables :meth:`CageMap.apply` reads: the float32 tables, or their float16 copies (half the memory
+#: traffic, about 1e-4 relative error; an optimisation loop's choice on CUDA).
+TablePrecision = Literal["float32", "float16"]
 
 #: Share of the memory available when a map is built that its dense tables may take in ``"auto"`` mode.
 MEMORY_BUDGET_FRACTION = 0.5
@@ -241,6 +246,55 @@ class CageCoordinates:
         return HostCageCoordinates(
             self.phi.numpy(), self.psi.numpy(), grads(self.grad_phi), grads(self.grad_psi), self.winding.numpy()
         )
+
+
+class HalfTables(NamedTuple):
+    """float16 copies of a dense map's tables, each divided by its largest magnitude (every entry in [-1, 1], so
+    none overflows; :meth:`CageMap.half_tables`).
+
+    Attributes:
+        phi, psi: (P, V) and (P, F) float16 (F = 0 for MVC).
+        grad_phi, grad_psi: (P, V) and (P, F) vec3h.
+        scales: (s_φ, s_ψ, s_∇φ, s_∇ψ): the factors that give back the float32 values (``phi * s_φ`` …).
+    """
+
+    phi: wp.array
+    psi: wp.array
+    grad_phi: wp.array
+    grad_psi: wp.array
+    scales: wp.vec4
+
+    @property
+    def nbytes(self) -> int:
+        """Device memory held by the copies, bytes."""
+        return sum(a.capacity for a in (self.phi, self.psi, self.grad_phi, self.grad_psi))
+
+
+def _half_tables(tables: CageCoordinates) -> HalfTables:
+    """The float16 copies of ``tables`` (with gradients), on their device; one small read-back (the 4 scales)."""
+    dev = tables.phi.device
+    full = [tables.phi, tables.psi, tables.grad_phi, tables.grad_psi]
+    rows, num_vertices = tables.phi.shape
+    num_faces = tables.psi.shape[1]
+    largest = wp.zeros(4, dtype=float, device=dev)
+    wp.launch(deform_kernels.largest_magnitudes_kernel, dim=rows, inputs=full, outputs=[largest], device=dev)
+    scales = [float(m) if m > 0.0 else 1.0 for m in largest.numpy()]
+    half = HalfTables(
+        wp.empty((rows, num_vertices), dtype=wp.float16, device=dev),
+        wp.empty((rows, num_faces), dtype=wp.float16, device=dev),
+        wp.empty((rows, num_vertices), dtype=wp.vec3h, device=dev),
+        wp.empty((rows, num_faces), dtype=wp.vec3h, device=dev),
+        wp.vec4(*scales),
+    )
+    if rows:
+        wp.launch(
+            deform_kernels.half_tables_kernel,
+            dim=(rows, max(num_vertices, num_faces)),
+            inputs=full + [wp.vec4(*(1.0 / x for x in scales))],
+            outputs=list(half[:4]),
+            device=dev,
+        )
+    return half
 
 
 def _green_faces(vertices: wp.array, faces: wp.array) -> wp.array:
@@ -619,12 +673,30 @@ class CageMap:
             if mode == "dense"
             else None
         )
+        self._half_tables: HalfTables | None = None
 
     def __repr__(self) -> str:
         return (
             f"CageMap(kind={self.kind!r}, coordinates={self.coordinates!r}, points={self.num_points}, "
             f"V={self.num_vertices}, F={self.num_faces}, device={self.device.alias!r})"
         )
+
+    @property
+    def half_table_bytes(self) -> int:
+        """Bytes the float16 copies of the dense tables take (half of ``tables.nbytes``; 0 in recompute mode)."""
+        return 0 if self.tables is None else self.tables.nbytes // 2
+
+    def half_tables(self) -> HalfTables:
+        """The float16 copies of the dense tables (:class:`HalfTables`), made on the first call and kept.
+
+        Raises:
+            CageError: in recompute mode (there are no tables to copy).
+        """
+        if self.tables is None:
+            raise CageError("float16 tables need coordinates='dense' (this map recomputes its coordinates)")
+        if self._half_tables is None:
+            self._half_tables = _half_tables(self.tables)
+        return self._half_tables
 
     # ------------------------------------------------------------------------------------------ apply
     def _vertex_array(self, deformed_vertices) -> wp.array:
@@ -645,7 +717,11 @@ class CageMap:
         return wp.array(array.astype(np.float32), dtype=wp.vec3, device=self.device)
 
     def apply(
-        self, deformed_vertices: PointsLike, *, out: tuple[wp.array, wp.array] | None = None
+        self,
+        deformed_vertices: PointsLike,
+        *,
+        out: tuple[wp.array, wp.array] | None = None,
+        tables: TablePrecision = "float32",
     ) -> tuple[wp.array, wp.array]:
         """Deformed points f(x) and Jacobians J(x) for a deformed cage.
 
@@ -660,11 +736,18 @@ class CageMap:
             out: Preallocated (means (P_out,) vec3, jacobians (P_out,) mat33) on this map's device to write
                 into (an optimisation loop reuses them every step; they need ``requires_grad`` when the
                 vertices have it); None allocates new ones.
+            tables: Dense mode: read the float32 tables (default) or their float16 copies
+                (:meth:`half_tables`, made on first use): half the memory traffic, relative error about 1e-4 of
+                the cage's size in f and of J — for an optimisation loop, not for the final result. Recompute
+                mode takes only ``"float32"``.
 
         Returns:
             means: Deformed points, shape (P_out,), vec3 (rows follow ``report.kept_index``).
             jacobians: ∂f/∂x at each rest point, shape (P_out,), mat33 (rows: output axes).
         """
+        if tables not in ("float32", "float16"):
+            raise CageError(f"tables must be 'float32' or 'float16', got {tables!r}")
+        half = self.half_tables() if tables == "float16" else None
         dv = self._vertex_array(deformed_vertices)
         requires_grad = dv.requires_grad
         dev = self.device
@@ -698,7 +781,7 @@ class CageMap:
         mapped = (means, jacobians)
         if self._band is not None:
             mapped = (wp.zeros_like(means), wp.zeros_like(jacobians))
-        backward = self._launch_forward(dv, face_vectors, *mapped)
+        backward = self._launch_forward(dv, face_vectors, *mapped, half)
         tape = active_tape()
         if tape is not None and requires_grad and len(self._bound_points):
             arrays = [dv, *mapped] + ([face_vectors] if self.kind == "green" else [])
@@ -732,13 +815,15 @@ class CageMap:
             )
         return means, jacobians
 
-    def _launch_forward(self, dv, face_vectors, means, jacobians):
-        """Launch the coordinate part of the map (not recorded); return its adjoint as a closure."""
+    def _launch_forward(self, dv, face_vectors, means, jacobians, half: HalfTables | None):
+        """Launch the coordinate part of the map (not recorded), from the ``half`` tables when given; return its
+        adjoint as a closure."""
         dev, count = self.device, len(self._bound_points)
         chunks = -(-count // BACKWARD_CHUNK)
         if self.coordinates == "dense":
-            c = cast(CageCoordinates, self.tables)  # computed in dense mode
-            tables = [c.phi, c.psi, c.grad_phi, c.grad_psi, self._bound_target]
+            c = cast(CageCoordinates, self.tables) if half is None else half  # computed in dense mode
+            scales = wp.vec4(1.0, 1.0, 1.0, 1.0) if half is None else half.scales
+            tables = [c.phi, c.psi, c.grad_phi, c.grad_psi, scales, self._bound_target]
             lanes = 32 if dev.is_cuda else 1  # one CUDA warp per point: coalesced reads of its table row
             wp.launch(
                 deform_kernels.apply_dense_map_kernel,

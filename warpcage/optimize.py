@@ -27,6 +27,7 @@ import warp as wp
 from .cage import Cage
 from .cage_control import CageControl, ControlMode, count_flipped_faces
 from .camera import Camera
+from .coordinates import TablePrecision, available_memory_bytes
 from .deformation import NEEDLE_GROWTH, check_max_anisotropy, needle_mask, tangle_summary
 from .errors import SketchError, WarpcageError, WarpcageWarning
 from .geometry import bbox_diagonal
@@ -40,6 +41,10 @@ from .sketch import silhouette_iou
 from .splats import DeviceSplats, GaussianSplats
 
 __all__ = ["Adam", "Deformer", "LossTerm", "LossWeights", "OptimizationResult", "count_needle_splats"]
+
+#: ``Deformer(half_tables=None)`` makes the float16 table copies when they take at most this share of the
+#: device's free memory.
+HALF_TABLE_MEMORY_FRACTION = 0.25
 
 
 # ---------------------------------------------------------------------------------------------- Adam
@@ -162,7 +167,8 @@ class OptimizationResult:
         after: Colour render of the deformed splats from the sketch camera (host, no depth).
         metrics: Scalar results (``iou_before``, ``iou_after``, ``sil_loss_before``, ``sil_loss_after``,
             ``iterations``, ``seconds``, ``seconds_per_iteration``, ``device``, ``control``, ``kind``,
-            ``coordinates``, ``cuda_graph``, ``n_gaussians``, ``cage_vertices``, ``cage_self_intersections``,
+            ``coordinates``, ``table_precision``, ``cuda_graph``, ``n_gaussians``, ``cage_vertices``,
+            ``cage_self_intersections``,
             ``flipped_cage_faces``, ``needle_splats`` (see :func:`count_needle_splats`), ``inverted_splats``
             (det J < 0), ``needle_guard_clamped``, ``splats_outside_cage``, ``outside_fraction``
             (opacity-weighted), ``splats_static`` / ``splats_in_band`` (``outside="static"``: held still /
@@ -229,6 +235,11 @@ class Deformer:
         pinned: Cage vertices (indices, or a (V,) bool mask) held exactly at rest — a hard constraint of the
             Poisson solve (``dnjf``/``njf``) or of the vertex offsets (``vertices``), e.g. where a statue meets
             its pedestal. With pins the global translation of ``dnjf``/``njf`` is off (it would move them).
+        half_tables: Iterate with float16 copies of the loop rig's dense coordinate tables
+            (:meth:`~warpcage.coordinates.CageMap.half_tables`: half the memory traffic of the cage map, the
+            largest cost of an iteration on a GPU; f and J within ~1e-4 of the cage's size); the final cage is
+            applied with the float32 tables. None (default): on CUDA when the map is dense and the copies fit
+            in a quarter of the free device memory; True (dense maps only); False never.
 
     The loop renders coverage only (``alpha_only``). Per iteration nothing is read back to the host on CUDA; on
     the CPU the rasterizer reads one pair count.
@@ -236,6 +247,7 @@ class Deformer:
     Attributes:
         proxy: The :class:`~warpcage.proxy.SilhouetteProxy` iterated on, or None (all splats).
         loop_rig: The rig each iteration deforms: ``proxy.rig``, or ``rig``.
+        table_precision: The coordinate tables each iteration reads, ``"float16"`` or ``"float32"``.
     :meth:`run` emits one :class:`~warpcage.errors.WarpcageWarning` when the optimised cage is tangled
     (self-intersecting, inside out, or inverting splats; :func:`warpcage.deformation.tangle_summary`).
     """
@@ -254,6 +266,7 @@ class Deformer:
         cuda_graph: bool | None = None,
         proxy: bool | SilhouetteProxy | None = None,
         pinned: np.ndarray | None = None,
+        half_tables: bool | None = None,
     ):
         if not isinstance(rig, CageRig):
             raise WarpcageError(f"Deformer needs a CageRig (warpcage.CageRig(splats, cage)), got {type(rig).__name__}")
@@ -291,6 +304,13 @@ class Deformer:
             wants_proxy = (not self.device.is_cuda and not self.loss_terms) if proxy is None else bool(proxy)
             self.proxy = silhouette_proxy(rig, camera) if wants_proxy else None
         self.loop_rig = rig if self.proxy is None else self.proxy.rig
+        loop_map = self.loop_rig.cage_map
+        if half_tables and loop_map.coordinates != "dense":
+            raise WarpcageError("half_tables=True needs a rig with dense coordinates (coordinates='dense')")
+        if half_tables is None:
+            fits = loop_map.half_table_bytes <= HALF_TABLE_MEMORY_FRACTION * available_memory_bytes(self.device)
+            half_tables = self.device.is_cuda and loop_map.coordinates == "dense" and fits
+        self.table_precision: TablePrecision = "float16" if half_tables else "float32"
 
         # dnjf/njf fix each component's centroid (the Poisson gauge); a global translation restores that freedom.
         self.translation = wp.zeros(1, dtype=wp.vec3, device=self.device, requires_grad=True)
@@ -380,7 +400,9 @@ class Deformer:
         self.silhouette_loss.zero_()
         cage_vertices = self.deformed_cage()
         splats, _ = self.loop_rig.deform_on_device(
-            cage_vertices, out=(self._step_means, self._step_jacobians, self._step_covariances)
+            cage_vertices,
+            out=(self._step_means, self._step_jacobians, self._step_covariances),
+            tables=self.table_precision,
         )
         out = self.loop_rig.render(self.camera, splats, rasterizer=self.rasterizer, alpha_only=True)
         self._alpha = out.alpha
@@ -573,6 +595,7 @@ class Deformer:
             "control": self.control,
             "kind": rig.kind,
             "coordinates": rig.coordinates,
+            "table_precision": self.table_precision,
             "cuda_graph": bool(self.cuda_graph),
             "n_gaussians": len(rig.splats),
             "n_gaussians_deformed": len(deformed),

@@ -37,6 +37,7 @@ from .coordinates import (
     CoordinateKind,
     CoordinatesMode,
     OutsidePolicy,
+    TablePrecision,
 )
 from .deformation import (
     DeformationReport,
@@ -190,6 +191,7 @@ class CageRig:
         *,
         out: tuple[wp.array, wp.array, wp.array] | None = None,
         rotate_colors: bool = False,
+        tables: TablePrecision = "float32",
     ) -> tuple[DeviceSplats, wp.array]:
         """The bound splats deformed by a cage, on the device: μ' = f(μ), Σ' = J Σ Jᵀ.
 
@@ -202,11 +204,16 @@ class CageRig:
                 (with ``requires_grad`` when the vertices have it); None allocates.
             rotate_colors: Also rotate SH bands 1–3 by each Jacobian's polar rotation (not differentiated);
                 False shares the rest SH array (the silhouette does not depend on colour).
+            tables: Which dense coordinate tables the cage map reads (:meth:`CageMap.apply
+                <warpcage.coordinates.CageMap.apply>`): ``"float32"``, or ``"float16"`` copies for an
+                optimisation loop (half the memory traffic, ~1e-4 relative error).
 
         Returns:
             (deformed :class:`DeviceSplats` — opacities are the rest array, shared —, Jacobians (N,) mat33).
         """
-        means, jacobians = self.cage_map.apply(cage_vertices, out=None if out is None else (out[0], out[1]))
+        means, jacobians = self.cage_map.apply(
+            cage_vertices, out=None if out is None else (out[0], out[1]), tables=tables
+        )
         covariances = deform_covariances(self.rest.covariances, jacobians, out=None if out is None else out[2])
         sh = self.rest.sh
         if rotate_colors and self.rest.sh_degree > 0 and len(self.rest):
