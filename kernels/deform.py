@@ -8,7 +8,7 @@ from typing import Any
 
 import warp as wp
 
-from warpcage.kernels.lanes import warp_sum
+from warpcage.kernels.lanes import warp_max_float, warp_sum
 
 
 @wp.func
@@ -167,22 +167,24 @@ def largest_magnitudes_kernel(
     psi: wp.array2d(dtype=float),
     grad_phi: wp.array2d(dtype=wp.vec3),
     grad_psi: wp.array2d(dtype=wp.vec3),
-    largest: wp.array(dtype=float),
+    lanes: int,
+    row_largest: wp.array(dtype=wp.vec4),
 ):
-    """largest = (max |φ|, max |ψ|, max |∇φ| component, max |∇ψ| component) over row r's entries (atomic max;
-    ``largest`` starts at 0). Launched over the rows."""
-    r = wp.tid()
+    """row_largest[r] = (max |φ|, max |ψ|, max |∇φ| component, max |∇ψ| component) over row r. Launched over
+    (P, lanes) like :func:`apply_dense_map_kernel` (a warp per row on CUDA, coalesced reads)."""
+    r, lane = wp.tid()
     m = wp.vec4()
-    for i in range(phi.shape[1]):
+    for i in range(lane, phi.shape[1], lanes):
         g = grad_phi[r, i]
         m[0] = wp.max(m[0], wp.abs(phi[r, i]))
         m[2] = wp.max(m[2], wp.max(wp.abs(g[0]), wp.max(wp.abs(g[1]), wp.abs(g[2]))))
-    for j in range(psi.shape[1]):
+    for j in range(lane, psi.shape[1], lanes):
         g = grad_psi[r, j]
         m[1] = wp.max(m[1], wp.abs(psi[r, j]))
         m[3] = wp.max(m[3], wp.max(wp.abs(g[0]), wp.max(wp.abs(g[1]), wp.abs(g[2]))))
-    for t in range(4):
-        wp.atomic_max(largest, t, m[t])
+    m = wp.vec4(warp_max_float(m[0]), warp_max_float(m[1]), warp_max_float(m[2]), warp_max_float(m[3]))
+    if lane == 0:
+        row_largest[r] = m
 
 
 @wp.kernel(enable_backward=False)

@@ -61,6 +61,22 @@ def warp_max(x: int) -> int:
 @wp.func_native(
     """
 #if defined(__CUDA_ARCH__)
+    float v = x;
+    for (int offset = 16; offset > 0; offset >>= 1)
+        v = fmaxf(v, __shfl_xor_sync(0xffffffffu, v, offset));
+    return v;
+#else
+    return x;
+#endif
+"""
+)
+def warp_max_float(x: float) -> float:
+    """Maximum of the float ``x`` over the warp, returned to every lane (identity on the CPU)."""
+
+
+@wp.func_native(
+    """
+#if defined(__CUDA_ARCH__)
     return __ballot_sync(0xffffffffu, flag ? 1 : 0) != 0u;
 #else
     return flag;

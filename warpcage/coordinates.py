@@ -271,14 +271,23 @@ class HalfTables(NamedTuple):
 
 
 def _half_tables(tables: CageCoordinates) -> HalfTables:
-    """The float16 copies of ``tables`` (with gradients), on their device; one small read-back (the 4 scales)."""
+    """The float16 copies of ``tables`` (with gradients), on their device; one read-back (each row's largest
+    magnitudes, 16 bytes a row)."""
     dev = tables.phi.device
     full = [tables.phi, tables.psi, tables.grad_phi, tables.grad_psi]
     rows, num_vertices = tables.phi.shape
     num_faces = tables.psi.shape[1]
-    largest = wp.zeros(4, dtype=float, device=dev)
-    wp.launch(deform_kernels.largest_magnitudes_kernel, dim=rows, inputs=full, outputs=[largest], device=dev)
-    scales = [float(m) if m > 0.0 else 1.0 for m in largest.numpy()]
+    lanes = 32 if dev.is_cuda else 1
+    row_largest = wp.zeros(rows, dtype=wp.vec4, device=dev)
+    wp.launch(
+        deform_kernels.largest_magnitudes_kernel,
+        dim=(rows, lanes),
+        inputs=full + [lanes],
+        outputs=[row_largest],
+        device=dev,
+    )
+    largest = row_largest.numpy().max(axis=0) if rows else np.zeros(4)
+    scales = [float(m) if m > 0.0 else 1.0 for m in largest]
     half = HalfTables(
         wp.empty((rows, num_vertices), dtype=wp.float16, device=dev),
         wp.empty((rows, num_faces), dtype=wp.float16, device=dev),
