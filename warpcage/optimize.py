@@ -228,10 +228,11 @@ class Deformer:
         cuda_graph: Capture :meth:`step` as a CUDA graph and replay it (None: on CUDA when every loss term is
             capturable and the device has a memory pool; False: launch kernel by kernel).
         proxy: Iterate on a :mod:`silhouette proxy <warpcage.proxy>` of the rig (the few splats that keep
-            the sketch view's silhouette) and apply the final cage once to every splat: None (default) on the
-            CPU when there are no ``loss_terms`` (the proxy keeps the sketch view only; guidance renders other
-            views), True on any device, False never, or a :class:`~warpcage.proxy.SilhouetteProxy` of this rig
-            and camera to use. No proxy is used when none is smaller than half the rig.
+            the sketch view's silhouette) and apply the final cage once to every splat: None (default) when
+            there are no ``loss_terms`` (the proxy keeps the sketch view only; guidance renders other views) and
+            the device is the CPU or the rig recomputes its coordinates (its tables did not fit: a large scene),
+            True on any device, False never, or a :class:`~warpcage.proxy.SilhouetteProxy` of this rig and
+            camera to use. No proxy is used when none is smaller than half the rig.
         pinned: Cage vertices (indices, or a (V,) bool mask) held exactly at rest — a hard constraint of the
             Poisson solve (``dnjf``/``njf``) or of the vertex offsets (``vertices``), e.g. where a statue meets
             its pedestal. With pins the global translation of ``dnjf``/``njf`` is off (it would move them).
@@ -300,8 +301,10 @@ class Deformer:
                 raise WarpcageError("the SilhouetteProxy was made for another rig or camera")
             self.proxy: SilhouetteProxy | None = proxy
         else:
-            # automatic: on the CPU, and only for the sketch view's loss (the proxy keeps that view alone)
-            wants_proxy = (not self.device.is_cuda and not self.loss_terms) if proxy is None else bool(proxy)
+            # automatic: on the CPU or for a rig too large for dense tables, and only for the sketch view's loss
+            # (the proxy keeps that view alone)
+            slow_map = not self.device.is_cuda or rig.coordinates == "recompute"
+            wants_proxy = (slow_map and not self.loss_terms) if proxy is None else bool(proxy)
             self.proxy = silhouette_proxy(rig, camera) if wants_proxy else None
         self.loop_rig = rig if self.proxy is None else self.proxy.rig
         loop_map = self.loop_rig.cage_map

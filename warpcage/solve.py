@@ -73,7 +73,8 @@ class SolveOptions:
         outside: Policy for splats outside the cage (see :class:`~warpcage.rig.CageRig`).
         coordinates: ``"auto"``, ``"dense"`` or ``"recompute"``.
         memory_budget_bytes: Budget of the dense tables for ``coordinates="auto"``, bytes, or None.
-        proxy: Iterate on a silhouette proxy: None (on the CPU), True or False.
+        proxy: Iterate on a silhouette proxy: None (the Deformer's choice: on the CPU, or for a rig that
+            recomputes its coordinates), True or False.
         pinned: Sorted indices of cage vertices held at rest, or None.
         max_anisotropy: Needle guard factor (≥ 1), or None.
 
