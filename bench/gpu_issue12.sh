@@ -39,7 +39,7 @@ for s in ${STEPS:-raster base tests iteration memory}; do
         test_proxy.py test_deform.py test_coordinates.py test_cage_control.py -k "cuda or graph") \
         > "$out/tests.txt" 2>&1; echo "rc=$?" >> "$out/tests.txt" ;;  # from tests/: the repo root's warpcage/ lacks kernels/
     iteration) step iteration 200 python3 bench_iteration.py --device cuda:0 --controls dnjf \
-        --coordinates dense,recompute --cuda-graph both $rec ;;
+        --coordinates dense,recompute --tables float32,float16 --cuda-graph both $rec ;;
     big) step big 300 python3 bench_iteration.py --device cuda:0 --splats 1000000 --faces 1996 --resolution 1024 \
         --controls dnjf --coordinates recompute --proxy off,on --cuda-graph both --repeats 10 $rec ;;
     breakdown) step breakdown 200 python3 bench_iteration.py --device cuda:0 --controls dnjf \

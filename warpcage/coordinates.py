@@ -273,7 +273,7 @@ class HalfTables(NamedTuple):
 def _half_tables(tables: CageCoordinates) -> HalfTables:
     """The float16 copies of ``tables`` (with gradients), on their device; one read-back (each row's largest
     magnitudes, 16 bytes a row)."""
-    dev = tables.phi.device
+    dev = wp.get_device(tables.phi.device)
     full = [tables.phi, tables.psi, tables.grad_phi, tables.grad_psi]
     rows, num_vertices = tables.phi.shape
     num_faces = tables.psi.shape[1]

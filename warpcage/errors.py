@@ -121,8 +121,11 @@ class WarpcageNotice(UserWarning):
     choose otherwise. The CLI prints these as one ``warpcage: note: ...`` line each."""
 
 
-def one_line(text: str) -> str:
-    """``text`` folded onto one line (control characters become spaces, runs of blanks one space)."""
+def one_line(text: str | BaseException) -> str:
+    """``text`` folded onto one line (control characters become spaces, runs of blanks one space); for an
+    exception its message, or its type's name when the message is empty."""
+    if isinstance(text, BaseException):
+        return one_line(str(text)) or type(text).__name__
     return " ".join("".join(c if c.isprintable() else " " for c in text).split())
 
 

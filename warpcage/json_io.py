@@ -22,7 +22,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from .errors import WarpcageError
+from .errors import WarpcageError, one_line
 from .limits import LIMITS, check_limit
 
 __all__ = ["read_json", "parse_json", "open_input_file"]
@@ -87,7 +87,7 @@ def open_input_file(path: str | os.PathLike, *, what: str, error: type[WarpcageE
     except IsADirectoryError:
         raise error(f"{what} is a folder, not a file", path=path) from None
     except (OSError, ValueError, TypeError) as exc:  # ValueError: an embedded NUL byte; TypeError: not a path
-        raise error(f"cannot open the {what}: {getattr(exc, 'strerror', None) or _one_line(exc)}", path=path) from None
+        raise error(f"cannot open the {what}: {getattr(exc, 'strerror', None) or one_line(exc)}", path=path) from None
     try:
         mode = os.fstat(fd).st_mode
         if not stat.S_ISREG(mode):
@@ -160,14 +160,10 @@ def parse_json(
     except json.JSONDecodeError as exc:
         raise error(f"{what} is not valid JSON: {exc.msg} (line {exc.lineno} column {exc.colno})", path=path) from None
     except (ValueError, RecursionError) as exc:  # NaN/Infinity refused, integers with too many digits
-        raise error(f"{what} is not valid JSON: {_one_line(exc)}", path=path) from None
+        raise error(f"{what} is not valid JSON: {one_line(exc)}", path=path) from None
     if not allow_nonfinite and _BIG_NUMBER.search(data) and not _all_finite(value):
         raise error(f"{what} has a number too large for a float (it overflows to infinity)", path=path)
     return value
-
-
-def _one_line(exc: BaseException) -> str:
-    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 def _line_column(data: bytes, position: int) -> tuple[int, int]:

@@ -17,7 +17,7 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from ..confine import ConfineRoot, check_confined
-from ..errors import LimitError, SketchError, WarpcageError, WarpcageWarning
+from ..errors import LimitError, SketchError, WarpcageError, WarpcageWarning, one_line
 from ..json_io import open_input_file, parse_json
 from ..limits import LIMITS, check_limit
 from .fill import (
@@ -202,8 +202,8 @@ def _load_image(handle, width: int, height: int, path, kind: str, invert: bool |
     except UnidentifiedImageError:
         raise SketchError(f"not a readable image (supported: {', '.join(_IMAGE_FORMATS)})", path=path) from None
     except Exception as exc:  # a third-party decoder on untrusted bytes: any failure is a bad file
-        raise SketchError(f"not a readable image: {_one_line(exc)}", path=path) from None
-    for message in dict.fromkeys(_one_line(w.message) for w in decoder_warnings):  # as warpcage warnings
+        raise SketchError(f"not a readable image: {one_line(exc)}", path=path) from None
+    for message in dict.fromkeys(one_line(w.message) for w in decoder_warnings):  # as warpcage warnings
         warnings.warn(WarpcageWarning(f"image decoder: {message}", path=path), stacklevel=3)
     if values.shape != (image_h, image_w):
         raise SketchError(
@@ -244,10 +244,6 @@ def _load_image(handle, width: int, height: int, path, kind: str, invert: bool |
         resized = Image.fromarray(values.astype(np.float32)).resize((width, height), method)
         values = np.clip(np.asarray(resized, dtype=np.float64), 0.0, 1.0)
     return values
-
-
-def _one_line(exc: BaseException | str) -> str:
-    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 def _image_values(image: Image.Image) -> tuple[np.ndarray, bool]:
