@@ -314,6 +314,8 @@ class Deformer:
             fits = loop_map.half_table_bytes <= HALF_TABLE_MEMORY_FRACTION * available_memory_bytes(self.device)
             half_tables = self.device.is_cuda and loop_map.coordinates == "dense" and fits
         self.table_precision: TablePrecision = "float16" if half_tables else "float32"
+        if half_tables:
+            loop_map.half_tables()  # made now: a step captured as a CUDA graph may not read anything back
 
         # dnjf/njf fix each component's centroid (the Poisson gauge); a global translation restores that freedom.
         self.translation = wp.zeros(1, dtype=wp.vec3, device=self.device, requires_grad=True)
