@@ -40,6 +40,48 @@ def polar_rotation(m: wp.mat33) -> wp.mat33:
 # The dense tables come in float32 (the map's own) or float16 (the loop's copies, each table divided by its largest
 # magnitude so that no entry overflows): the kernels are generic over the table type and multiply each sum by its
 # table's scale, ``scales`` = (s_φ, s_ψ, s_∇φ, s_∇ψ) — all 1 for float32 tables.
+#: Table entries each thread of the dense kernels reads per loop step (the loads of one step are independent, so a
+#: thread has this many in flight; past the end of a row or chunk the last entry is read with weight 0).
+DENSE_UNROLL = wp.constant(4)
+
+
+@wp.func
+def column_terms(
+    values: wp.array2d(dtype=Any),
+    gradients: wp.array2d(dtype=Any),
+    vectors: wp.array(dtype=wp.vec3),
+    r: int,
+    i: int,
+):
+    """(c_ri u_i, u_i ∇c_riᵀ) for table column i of row r (c = φ or ψ, u = v' or b), and 0 for i past the row's
+    end (column V − 1 or F − 1 is read in its place)."""
+    last = values.shape[1] - 1
+    column = wp.min(i, last)
+    weight = wp.where(i <= last, 1.0, 0.0)
+    u = vectors[column]
+    return (weight * float(values[r, column])) * u, wp.outer(u, weight * wp.vec3(gradients[r, column]))
+
+
+@wp.func
+def row_adjoints(
+    values: wp.array2d(dtype=Any),
+    gradients: wp.array2d(dtype=Any),
+    target_index: wp.array(dtype=int),
+    adj_means: wp.array(dtype=wp.vec3),
+    adj_jacobians: wp.array(dtype=wp.mat33),
+    r: int,
+    stop: int,
+    k: int,
+):
+    """(c_rk adj_f, adj_J ∇c_rk) of table row r, column k, and 0 for r at or past ``stop`` (row stop − 1 is read
+    in its place)."""
+    row_index = wp.min(r, stop - 1)
+    weight = wp.where(r < stop, 1.0, 0.0)
+    row = target_index[row_index]
+    value = weight * float(values[row_index, k])
+    return value * adj_means[row], adj_jacobians[row] @ (weight * wp.vec3(gradients[row_index, k]))
+
+
 @wp.kernel(enable_backward=False)
 def apply_dense_map_kernel(
     phi: wp.array2d(dtype=Any),
@@ -58,22 +100,24 @@ def apply_dense_map_kernel(
 
     ``phi`` (P, V), ``psi`` (P, F) (F = 0 for MVC), gradients alike; ``face_vectors`` b_j (F,) (Green: s_j n'_j).
     Point r is written to row ``target_index[r]``. Launched over (P, lanes): on CUDA lanes = 32, one warp per
-    point, lane l summing columns l, l + 32, … so the warp reads each table row coalesced, then a shuffle
-    reduction; on the CPU lanes = 1 (the reductions are the identity there).
+    point, lane l summing columns l, l + 32, … (``DENSE_UNROLL`` of them per step) so the warp reads each table
+    row coalesced, then a shuffle reduction; on the CPU lanes = 1 (the reductions are the identity there).
     """
     r, lane = wp.tid()
     f_phi = wp.vec3()
     f_psi = wp.vec3()
     jac_phi = wp.mat33()
     jac_psi = wp.mat33()
-    for i in range(lane, phi.shape[1], lanes):
-        v = deformed_vertices[i]
-        f_phi += float(phi[r, i]) * v
-        jac_phi += wp.outer(v, wp.vec3(grad_phi[r, i]))
-    for j in range(lane, psi.shape[1], lanes):
-        b = face_vectors[j]
-        f_psi += float(psi[r, j]) * b
-        jac_psi += wp.outer(b, wp.vec3(grad_psi[r, j]))
+    for first in range(lane, phi.shape[1], DENSE_UNROLL * lanes):
+        for u in range(DENSE_UNROLL):
+            value, outer = column_terms(phi, grad_phi, deformed_vertices, r, first + u * lanes)
+            f_phi += value
+            jac_phi += outer
+    for first in range(lane, psi.shape[1], DENSE_UNROLL * lanes):
+        for u in range(DENSE_UNROLL):
+            value, outer = column_terms(psi, grad_psi, face_vectors, r, first + u * lanes)
+            f_psi += value
+            jac_psi += outer
     f_x = scales[0] * f_phi + scales[1] * f_psi
     jac = scales[2] * jac_phi + scales[3] * jac_psi
     f_x = wp.vec3(warp_sum(f_x[0]), warp_sum(f_x[1]), warp_sum(f_x[2]))
@@ -109,8 +153,8 @@ def apply_dense_map_backward_kernel(
 ):
     """Adjoint of :func:`apply_dense_map_kernel`: adj v'_i += Σ_p s_φ φ_pi adj_f_p + s_∇φ adj_J_p ∇φ_pi, likewise b_j.
 
-    Launched over (point chunks, V + F): thread (c, k) sums column k over the points of chunk c (adjacent
-    threads read adjacent columns) and adds the sum with one atomic.
+    Launched over (point chunks, V + F): thread (c, k) sums column k over the points of chunk c
+    (``DENSE_UNROLL`` rows per step; adjacent threads read adjacent columns) and adds the sum with one atomic.
     """
     c, k = wp.tid()
     num_vertices = phi.shape[1]
@@ -119,17 +163,21 @@ def apply_dense_map_backward_kernel(
     acc_value = wp.vec3()
     acc_gradient = wp.vec3()
     if k < num_vertices:
-        for r in range(start, stop):
-            row = target_index[r]
-            acc_value += float(phi[r, k]) * adj_means[row]
-            acc_gradient += adj_jacobians[row] @ wp.vec3(grad_phi[r, k])
+        for first in range(start, stop, DENSE_UNROLL):
+            for u in range(DENSE_UNROLL):
+                r = first + u
+                value, gradient = row_adjoints(phi, grad_phi, target_index, adj_means, adj_jacobians, r, stop, k)
+                acc_value += value
+                acc_gradient += gradient
         wp.atomic_add(adj_deformed_vertices, k, scales[0] * acc_value + scales[2] * acc_gradient)
     else:
         j = k - num_vertices
-        for r in range(start, stop):
-            row = target_index[r]
-            acc_value += float(psi[r, j]) * adj_means[row]
-            acc_gradient += adj_jacobians[row] @ wp.vec3(grad_psi[r, j])
+        for first in range(start, stop, DENSE_UNROLL):
+            for u in range(DENSE_UNROLL):
+                r = first + u
+                value, gradient = row_adjoints(psi, grad_psi, target_index, adj_means, adj_jacobians, r, stop, j)
+                acc_value += value
+                acc_gradient += gradient
         wp.atomic_add(adj_face_vectors, j, scales[1] * acc_value + scales[3] * acc_gradient)
 
 
