@@ -63,6 +63,27 @@ def column_terms(
 
 
 @wp.func
+def row_sums(
+    values: wp.array2d(dtype=Any),
+    gradients: wp.array2d(dtype=Any),
+    vectors: wp.array(dtype=wp.vec3),
+    r: int,
+    lane: int,
+    lanes: int,
+):
+    """(Σ_i c_ri u_i, Σ_i u_i ∇c_riᵀ) over the columns i = lane, lane + lanes, … of table row r
+    (``DENSE_UNROLL`` of them per step)."""
+    f = wp.vec3()
+    jac = wp.mat33()
+    for first in range(lane, values.shape[1], DENSE_UNROLL * lanes):
+        for u in range(DENSE_UNROLL):
+            value, outer = column_terms(values, gradients, vectors, r, first + u * lanes)
+            f += value
+            jac += outer
+    return f, jac
+
+
+@wp.func
 def row_adjoints(
     values: wp.array2d(dtype=Any),
     gradients: wp.array2d(dtype=Any),
@@ -80,6 +101,30 @@ def row_adjoints(
     row = target_index[row_index]
     value = weight * float(values[row_index, k])
     return value * adj_means[row], adj_jacobians[row] @ (weight * wp.vec3(gradients[row_index, k]))
+
+
+@wp.func
+def column_adjoint_sums(
+    values: wp.array2d(dtype=Any),
+    gradients: wp.array2d(dtype=Any),
+    target_index: wp.array(dtype=int),
+    adj_means: wp.array(dtype=wp.vec3),
+    adj_jacobians: wp.array(dtype=wp.mat33),
+    start: int,
+    stop: int,
+    k: int,
+):
+    """(Σ_r c_rk adj_f, Σ_r adj_J ∇c_rk) over the table rows r in [start, stop), column k (``DENSE_UNROLL`` rows
+    per step)."""
+    acc_value = wp.vec3()
+    acc_gradient = wp.vec3()
+    for first in range(start, stop, DENSE_UNROLL):
+        for u in range(DENSE_UNROLL):
+            r = first + u
+            value, gradient = row_adjoints(values, gradients, target_index, adj_means, adj_jacobians, r, stop, k)
+            acc_value += value
+            acc_gradient += gradient
+    return acc_value, acc_gradient
 
 
 @wp.kernel(enable_backward=False)
@@ -104,20 +149,8 @@ def apply_dense_map_kernel(
     row coalesced, then a shuffle reduction; on the CPU lanes = 1 (the reductions are the identity there).
     """
     r, lane = wp.tid()
-    f_phi = wp.vec3()
-    f_psi = wp.vec3()
-    jac_phi = wp.mat33()
-    jac_psi = wp.mat33()
-    for first in range(lane, phi.shape[1], DENSE_UNROLL * lanes):
-        for u in range(DENSE_UNROLL):
-            value, outer = column_terms(phi, grad_phi, deformed_vertices, r, first + u * lanes)
-            f_phi += value
-            jac_phi += outer
-    for first in range(lane, psi.shape[1], DENSE_UNROLL * lanes):
-        for u in range(DENSE_UNROLL):
-            value, outer = column_terms(psi, grad_psi, face_vectors, r, first + u * lanes)
-            f_psi += value
-            jac_psi += outer
+    f_phi, jac_phi = row_sums(phi, grad_phi, deformed_vertices, r, lane, lanes)
+    f_psi, jac_psi = row_sums(psi, grad_psi, face_vectors, r, lane, lanes)
     f_x = scales[0] * f_phi + scales[1] * f_psi
     jac = scales[2] * jac_phi + scales[3] * jac_psi
     f_x = wp.vec3(warp_sum(f_x[0]), warp_sum(f_x[1]), warp_sum(f_x[2]))
@@ -160,25 +193,13 @@ def apply_dense_map_backward_kernel(
     num_vertices = phi.shape[1]
     start = c * chunk_size
     stop = wp.min(start + chunk_size, phi.shape[0])
-    acc_value = wp.vec3()
-    acc_gradient = wp.vec3()
     if k < num_vertices:
-        for first in range(start, stop, DENSE_UNROLL):
-            for u in range(DENSE_UNROLL):
-                r = first + u
-                value, gradient = row_adjoints(phi, grad_phi, target_index, adj_means, adj_jacobians, r, stop, k)
-                acc_value += value
-                acc_gradient += gradient
-        wp.atomic_add(adj_deformed_vertices, k, scales[0] * acc_value + scales[2] * acc_gradient)
+        value, gradient = column_adjoint_sums(phi, grad_phi, target_index, adj_means, adj_jacobians, start, stop, k)
+        wp.atomic_add(adj_deformed_vertices, k, scales[0] * value + scales[2] * gradient)
     else:
         j = k - num_vertices
-        for first in range(start, stop, DENSE_UNROLL):
-            for u in range(DENSE_UNROLL):
-                r = first + u
-                value, gradient = row_adjoints(psi, grad_psi, target_index, adj_means, adj_jacobians, r, stop, j)
-                acc_value += value
-                acc_gradient += gradient
-        wp.atomic_add(adj_face_vectors, j, scales[1] * acc_value + scales[3] * acc_gradient)
+        value, gradient = column_adjoint_sums(psi, grad_psi, target_index, adj_means, adj_jacobians, start, stop, j)
+        wp.atomic_add(adj_face_vectors, j, scales[1] * value + scales[3] * gradient)
 
 
 @wp.kernel(enable_backward=False)
