@@ -99,32 +99,31 @@ def _frames(folder) -> dict[str, bytes]:
     return {name: open(os.path.join(folder, name), "rb").read() for name in sorted(os.listdir(folder))}
 
 
+def _animate_args(workdir, name: str, *extra: str) -> list[str]:
+    """``warpcage animate`` of shot sh010's keys into ``name``.usda and ``name``_frames/."""
+    return [
+        "animate",
+        str(workdir / "scene.ply"),
+        "--keyframes",
+        str(workdir / "keys_a.json"),
+        "--cage",
+        str(workdir / "cage.obj"),
+        "--out",
+        str(workdir / f"{name}.usda"),
+        "--ply-sequence",
+        str(workdir / f"{name}_frames"),
+        "--iterations",
+        str(ITERATIONS),
+        *extra,
+    ]
+
+
 def test_batch_merge_equals_animate(workdir):
     from warpcage.usd_io import read_usd_time_codes
 
     assert main(["batch", str(workdir / "jobs.json"), "--quiet"]) == 0
     assert len(os.listdir(workdir / "keys")) == 8  # 4 keys × (cage OBJ + metrics JSON)
-    assert (
-        main(
-            [
-                "animate",
-                str(workdir / "scene.ply"),
-                "--keyframes",
-                str(workdir / "keys_a.json"),
-                "--cage",
-                str(workdir / "cage.obj"),
-                "--out",
-                str(workdir / "animate.usda"),
-                "--ply-sequence",
-                str(workdir / "animate_frames"),
-                "--from-rest",
-                "--iterations",
-                str(ITERATIONS),
-                "--quiet",
-            ]
-        )
-        == 0
-    )
+    assert main(_animate_args(workdir, "animate", "--from-rest", "--quiet")) == 0
     np.testing.assert_array_equal(read_usd_time_codes(workdir / "sh010.usda"), np.arange(7.0))
     batch_frames, animate_frames = _frames(workdir / "sh010_frames"), _frames(workdir / "animate_frames")
     assert list(batch_frames) == [f"frame_{i:04d}.ply" for i in range(7)]
@@ -134,24 +133,7 @@ def test_batch_merge_equals_animate(workdir):
 
 
 def test_animate_on_an_executor_equals_batch_and_resumes(workdir, capsys):
-    args = [
-        "animate",
-        str(workdir / "scene.ply"),
-        "--keyframes",
-        str(workdir / "keys_a.json"),
-        "--cage",
-        str(workdir / "cage.obj"),
-        "--out",
-        str(workdir / "exec.usda"),
-        "--ply-sequence",
-        str(workdir / "exec_frames"),
-        "--iterations",
-        str(ITERATIONS),
-        "--executor",
-        "local",
-        "--keys-dir",
-        str(workdir / "keys"),
-    ]
+    args = _animate_args(workdir, "exec", "--executor", "local", "--keys-dir", str(workdir / "keys"))
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "solved from the rest cage" in out and out.count("already solved") == 2  # batch's keys, found again

@@ -561,3 +561,19 @@ def test_load_cage_from_usd(tmp_path):
     np.testing.assert_allclose(loaded.vertices, cage.vertices, atol=1e-6)  # USD points are float32
     np.testing.assert_array_equal(loaded.faces, cage.faces)
     assert loaded.validate().ok
+
+
+def test_vertices_in_box_includes_the_bounds_and_refuses_bad_boxes():
+    """The one pin-box rule (CLI --pin-box, batch jobs, the studio): bounds included, indices ascending."""
+    box = trimesh.creation.box(extents=(2.0, 2.0, 2.0))
+    cage = Cage(np.asarray(box.vertices), np.asarray(box.faces))
+    lower_half = cage.vertices_in_box([-1, -1, -1, 1, 1, -1])  # the z = -1 face, its vertices on the bound
+    np.testing.assert_array_equal(lower_half, np.flatnonzero(cage.vertices[:, 2] == -1.0))
+    assert len(lower_half) == 4 and lower_half.dtype == np.int64
+    assert len(cage.vertices_in_box([5, 5, 5, 6, 6, 6])) == 0
+    with pytest.raises(CageError, match="6 numbers"):
+        cage.vertices_in_box([0, 0, 0])
+    with pytest.raises(CageError, match="finite"):
+        cage.vertices_in_box([0, 0, 0, 1, float("nan"), 1])
+    with pytest.raises(CageError, match="exceeds"):
+        cage.vertices_in_box([1, 0, 0, 0, 1, 1])

@@ -263,7 +263,9 @@ class Cage:
         except (TypeError, ValueError):
             raise CageError("a box is 6 numbers X0 Y0 Z0 X1 Y1 Z1") from None
         lower, upper = corners
-        if not np.isfinite(corners).all() or np.any(lower > upper):
+        if not np.isfinite(corners).all():
+            raise CageError(f"a box needs finite numbers, got {corners.ravel().tolist()}")
+        if np.any(lower > upper):
             raise CageError(f"the box's lower corner {lower.tolist()} exceeds its upper corner {upper.tolist()}")
         inside = np.all((self.vertices >= lower) & (self.vertices <= upper), axis=1)
         return np.flatnonzero(inside).astype(np.int64)
