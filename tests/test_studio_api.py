@@ -189,6 +189,13 @@ def test_sketch_selection_pins_deform_cancel_export_keyframes_reopen(studio):
         "/api/sketch", headers={**HEADERS, "Content-Type": "application/json"}, content=json.dumps(loops).encode()
     )
     assert response.status_code == 200 and (project / "sketch.json").is_file() and not (project / "sketch.png").exists()
+    # a sketch is stored only as `deform` reads its file: an SVG sent as polyline JSON is refused, nothing changes
+    svg = (
+        b'<svg xmlns="http://www.w3.org/2000/svg" width="64" height="64"><rect x="8" y="8" width="9" height="9"/></svg>'
+    )
+    response = client.put("/api/sketch", headers={**HEADERS, "Content-Type": "application/json"}, content=svg)
+    assert response.status_code == 400 and (project / "sketch.json").is_file()
+    assert sorted(p.name for p in project.iterdir() if "sketch" in p.name) == ["sketch.json"]  # no staging left
     client.put("/api/sketch", headers={**HEADERS, "Content-Type": "image/png"}, content=png_bytes(target))
 
     # selection by lasso: everything in the view; pins: a box around nothing → 0 pinned
@@ -248,9 +255,9 @@ def test_sketch_selection_pins_deform_cancel_export_keyframes_reopen(studio):
     np.testing.assert_allclose(exported.means, session.deformed.means, atol=1e-6)
     assert len(load_scene(project / "export" / "deformed.spz")) == len(exported)
     assert len(load_scene(project / "export" / "deformed.usda")) == len(exported)
-    np.testing.assert_allclose(
-        Cage.load(project / "export" / "cage_deformed.obj").vertices, session.deformed_cage, atol=1e-5
-    )
+    exported_cage = Cage.load(project / "export" / "cage_deformed.obj")
+    np.testing.assert_allclose(exported_cage.vertices, session.deformed_cage.vertices, atol=1e-5)
+    np.testing.assert_array_equal(exported_cage.faces, Cage.load(project / "deform" / "cage_deformed.obj").faces)
     assert client.post("/api/export", headers=HEADERS, json={"formats": ["anim"]}).status_code == 400
 
     # keyframes: the CLI's keyframes.json; solve, scrub, export the animation
@@ -276,12 +283,26 @@ def test_sketch_selection_pins_deform_cancel_export_keyframes_reopen(studio):
     assert state["deformed"]["metrics"]["iou_after"] == pytest.approx(done["result"]["iou_after"])
     assert state["animation"]["keys"] == [0.0, 6.0]
     np.testing.assert_allclose(reopened.deformed.means, session.deformed.means, atol=1e-6)
-    np.testing.assert_allclose(reopened.deformed_cage, session.deformed_cage, atol=1e-5)
+    np.testing.assert_allclose(reopened.deformed_cage.vertices, session.deformed_cage.vertices, atol=1e-5)
     # the keys changed since the solve (another key's camera): the old cages are not passed off as the animation
     keys_file = json.loads((project / "keyframes.json").read_text())
     keys_file["keys"][-1]["camera"] = keys_file["keys"][0]["camera"]
     (project / "keyframes.json").write_text(json.dumps(keys_file))
     assert StudioSession(Project(project), device="cpu").state()["animation"] is None
+    # the solved animation carries each key's camera, as `warpcage animate` writes it
+    assert reopened.animation is not None and reopened.animation.key_cameras[6.0][1].to_dict() == camera.to_dict()
+
+    # a cage rebuilt after the deformation: the overlay no longer pairs the old deformation with it, and the
+    # cage export stays the deformation's own cage (its faces)
+    assert wait_job(client)["status"] != "running"
+    assert client.post("/api/cage/rebuild", headers=HEADERS, json={"faces": 160}).status_code == 202
+    assert wait_job(client)["status"] == "done"
+    assert client.get("/api/cage", headers=HEADERS).json()["deformed"] is None
+    assert client.post("/api/export", headers=HEADERS, json={"formats": ["cage"]}).status_code == 200
+    np.testing.assert_array_equal(
+        Cage.load(project / "export" / "cage_deformed.obj").faces,
+        Cage.load(project / "deform" / "cage_deformed.obj").faces,
+    )
 
 
 def test_core_imports_no_studio_stack():

@@ -19,7 +19,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-from typing import Literal, Sequence
+from typing import Literal, Mapping, Sequence
 
 import numpy as np
 
@@ -280,6 +280,25 @@ class Animation:
             animation.add_key(key.frame, result.cage_vertices, camera=key.camera, name=key.name)
             animation.results[key.frame] = result
             previous = result.cage_vertices
+        return animation
+
+    @classmethod
+    def from_solved_keys(
+        cls,
+        rig: CageRig,
+        keyframes: Sequence[Keyframe],
+        key_cages: Mapping[float, np.ndarray],
+        *,
+        rest_frame: float | None = 0.0,
+    ) -> "Animation":
+        """The animation of keys solved elsewhere (an executor, a farm, the studio): ``key_cages[frame]`` is the
+        (V, 3) cage of each key. Keys are added in :meth:`from_keyframes`' order (the rest frame first, then by
+        frame), with their cameras and names, so its stage and frames are byte for byte those of ``animate``."""
+        animation = cls(rig)
+        if rest_frame is not None:
+            animation.add_key(rest_frame)
+        for key in sorted(keyframes, key=lambda k: k.frame):
+            animation.add_key(key.frame, key_cages[key.frame], camera=key.camera, name=key.name)
         return animation
 
     # ------------------------------------------------------------------------------------------ sampling

@@ -420,7 +420,7 @@ def merge_shot(
     Returns:
         The :class:`~warpcage.animation.Animation` (its keys in the order ``Animation.from_keyframes`` adds them).
     """
-    animation = _animation_of(rig, keys, key_cages, rest_frame)
+    animation = Animation.from_solved_keys(rig, keys, key_cages, rest_frame=rest_frame)
     animation.export_usd(out, fps=fps, interpolation=interpolation, ply_sequence=ply_sequence, up_axis=up_axis)  # type: ignore[arg-type]
     return animation
 
@@ -461,20 +461,7 @@ def solve_keyframes(
     solved = {
         key.frame: results[spec.digest].cage_vertices for key, spec in zip(sorted(keys, key=lambda k: k.frame), specs)
     }
-    return _animation_of(rig, keys, solved, rest_frame)
-
-
-def _animation_of(
-    rig: CageRig, keys: Sequence[Keyframe], key_cages: Mapping[float, np.ndarray], rest_frame: float | None
-) -> Animation:
-    """The animation of solved keys, with the keys added in ``Animation.from_keyframes``' order (the rest frame
-    first, then by frame), so that its stage and frames are byte for byte those of ``animate``."""
-    animation = Animation(rig)
-    if rest_frame is not None:
-        animation.add_key(rest_frame)
-    for key in sorted(keys, key=lambda k: k.frame):
-        animation.add_key(key.frame, key_cages[key.frame], camera=key.camera, name=key.name)
-    return animation
+    return Animation.from_solved_keys(rig, keys, solved, rest_frame=rest_frame)
 
 
 # ---------------------------------------------------------------------------------------------- batch

@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import sys
 import threading
 import time
+import traceback
 from typing import Any, Callable
 
 import numpy as np
@@ -139,6 +141,8 @@ class JobRunner:
         except Exception as exc:  # noqa: BLE001 - every failure is one line on the page
             job.error = failure_line(exc)
             job.status = "error"
+            if not isinstance(exc, (WarpcageError, MemoryError, RecursionError, OSError)):  # a bug: show the traceback
+                traceback.print_exception(exc, file=sys.stderr)
         finally:
             job.finished = time.time()
 

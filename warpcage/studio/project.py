@@ -32,7 +32,7 @@ from ..cage_control import ControlMode
 from ..camera import UP_AXES, Camera
 from ..confine import check_confined
 from ..errors import WarpcageError
-from ..json_io import read_json
+from ..json_io import open_input_file, read_json
 from ..selection import Selection
 
 __all__ = ["PROJECT_FORMAT", "Project", "DEFAULT_SETTINGS", "key_name"]
@@ -225,13 +225,17 @@ class Project:
         settings = {k: self.settings[k] for k in ("control", "iterations", "pin_box", "up")}
         digest.update(json.dumps([self.scene_path, settings], sort_keys=True).encode())
         files = ["cage.obj", "keyframes.json", "selection.json"]
-        files += [key[name] for key in self.keyframes() for name in ("camera", "sketch") if isinstance(key[name], str)]
+        key_files = (k.get(name) for k in self.keyframes() for name in ("camera", "sketch"))
+        files += [f for f in key_files if isinstance(f, str)]
         for relative in files:
             path = self.path(relative)
             digest.update(relative.encode() + b"\0")
             if os.path.isfile(path):
-                with open(path, "rb") as handle:
-                    digest.update(hashlib.sha256(handle.read()).digest())
+                file_digest = hashlib.sha256()
+                with open_input_file(path, what="project file") as handle:  # a regular file, read in chunks
+                    for chunk in iter(lambda: handle.read(1 << 20), b""):
+                        file_digest.update(chunk)
+                digest.update(file_digest.digest())
         return digest.hexdigest()
 
     def write_key_cages(self, cage: Cage, solved: dict[float, np.ndarray], inputs_digest: str) -> None:

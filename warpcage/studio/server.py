@@ -12,8 +12,11 @@ import asyncio
 import json
 import os
 import secrets
+import sys
+import traceback
 from typing import Any, Awaitable, Callable
 
+import numpy as np
 from starlette.applications import Starlette
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
@@ -115,6 +118,8 @@ def create_app(session: StudioSession, token: str) -> Starlette:
                 status = _status_of(exc)
                 if status == 400 and not isinstance(exc, (WarpcageError, _HTTPError, OSError, ValueError)):
                     status = 500
+                if status == 500:  # a bug: the page gets one line, the terminal the traceback
+                    traceback.print_exception(exc, file=sys.stderr)
                 return _error(status, one_line(str(exc)) if isinstance(exc, _HTTPError) else failure_line(exc))
 
         return endpoint
@@ -131,6 +136,7 @@ def create_app(session: StudioSession, token: str) -> Starlette:
 
     async def settings(request: Request) -> Response:
         body = await _json(request)
+        session.jobs.check_free()  # a running job reads the settings
         await work(session.project.update_settings, body)
         return JSONResponse(session.project.settings)
 
@@ -213,6 +219,7 @@ def create_app(session: StudioSession, token: str) -> Starlette:
 
     async def pins(request: Request) -> Response:
         body = await _json(request)
+        session.jobs.check_free()  # a running job reads the pins
         await work(session.project.update_settings, {"pin_box": body.get("box")})
         cage = await work(session.project.cage)
         pinned = None if cage is None else session.project.pinned_vertices(cage)
@@ -226,12 +233,14 @@ def create_app(session: StudioSession, token: str) -> Starlette:
             raise _HTTPError(404, "there is no cage yet: press Rebuild cage")
         pinned = session.project.pinned_vertices(rest)
         deformed = session.deformed_cage
+        # the deformation of this cage only (not of one built before it with as many vertices)
+        same = deformed is not None and np.array_equal(deformed.faces, rest.faces)
         return JSONResponse(
             {
                 "vertices": rest.vertices.tolist(),
                 "faces": rest.faces.tolist(),
                 "pinned": [] if pinned is None else pinned.tolist(),
-                "deformed": None if deformed is None or deformed.shape != rest.vertices.shape else deformed.tolist(),
+                "deformed": deformed.vertices.tolist() if same else None,  # type: ignore[union-attr]
             }
         )
 

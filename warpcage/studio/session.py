@@ -15,8 +15,8 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ..animation import Animation
-from ..atomic_file import atomic_output, check_outputs
+from ..animation import Animation, Keyframe, load_keyframes
+from ..atomic_file import atomic_output, atomic_output_path, check_outputs
 from ..cage import Cage
 from ..cage_build import build_cage
 from ..camera import UP_AXES, Camera
@@ -99,7 +99,8 @@ class StudioSession:
         self._rasterizers: dict[tuple[int, int], Rasterizer] = {}
         self._rig: tuple[Any, CageRig] | None = None
         self._deformed: GaussianSplats | None = None
-        self.deformed_cage: np.ndarray | None = None
+        self.deformed_cage: Cage | None = None  # the latest deformation's cage (its own faces: a rebuilt rest
+        # cage may have as many vertices)
         self.metrics: dict[str, Any] | None = None
         self._animation: Animation | None = None
         self._restore()
@@ -134,8 +135,7 @@ class StudioSession:
             self.deformed = deformed if len(deformed) == len(self.splats) else None
         if self.deformed is not None:
             if os.path.isfile(os.path.join(folder, "cage_deformed.obj")):
-                deformed_cage = Cage.load(os.path.join(folder, "cage_deformed.obj"), confine=self.project.root)
-                self.deformed_cage = deformed_cage.vertices
+                self.deformed_cage = Cage.load(os.path.join(folder, "cage_deformed.obj"), confine=self.project.root)
             if os.path.isfile(os.path.join(folder, "metrics.json")):
                 from ..json_io import read_json
 
@@ -145,14 +145,13 @@ class StudioSession:
         if cage is not None and self.project.keyframes():
             solved = self.project.key_cages(cage)
             if solved and len(solved) == len(self.project.keyframes()):
-                self.animation = self._animation_from(solved)
+                keys = self._keyframes()
+                if sorted(solved) == sorted(key.frame for key in keys):
+                    self.animation = Animation.from_solved_keys(self.rig(), keys, solved)
 
-    def _animation_from(self, solved: dict[float, np.ndarray]) -> Animation:
-        animation = Animation(self.rig())
-        animation.add_key(0.0)
-        for frame, vertices in solved.items():
-            animation.add_key(frame, vertices)
-        return animation
+    def _keyframes(self) -> list[Keyframe]:
+        """The project's keys as ``warpcage animate`` reads ``keyframes.json`` (cameras, sketches, names)."""
+        return load_keyframes(self.project.path("keyframes.json"), confine=self.project.root)[0]
 
     def state(self) -> dict[str, Any]:
         """Everything the page shows, JSON-ready (see docs/STUDIO.md, ``GET /api/state``)."""
@@ -263,6 +262,7 @@ class StudioSession:
     def set_sketch_camera(self, camera: Camera) -> None:
         """Fix the sketch view: write ``camera.json`` (a sketch of another size is kept; deform resamples it when
         its aspect matches)."""
+        self.jobs.check_free()  # a running job reads these inputs
         check_view_size(camera.width, camera.height, side=MAX_SKETCH_SIDE, pixels=MAX_SKETCH_SIDE**2)
         camera.to_json(self.project.path("camera.json"))
 
@@ -275,17 +275,14 @@ class StudioSession:
     def set_sketch(self, data: bytes, kind: Literal["png", "json"]) -> dict[str, Any]:
         """Store a sketch (mask PNG or polyline JSON bytes) after checking that ``warpcage deform`` reads it at
         the sketch view's size; returns its file name and covered fraction."""
+        self.jobs.check_free()  # a running job reads these inputs
         camera = self._require_camera()
         name = "sketch.png" if kind == "png" else "sketch.json"
-        staging = self.project.path(f".{name}.incoming")
-        with open(staging, "wb") as handle:
-            handle.write(data)
-        try:
+        # staged beside the target with its extension, so it is read exactly as `deform` will read the file
+        with atomic_output_path(self.project.path(name)) as staging:
+            with open(staging, "wb") as handle:
+                handle.write(data)
             coverage = load_sketch(staging, camera.width, camera.height, confine=self.project.root)
-            os.replace(staging, self.project.path(name))
-        finally:
-            if os.path.exists(staging):
-                os.unlink(staging)
         other = self.project.path("sketch.json" if kind == "png" else "sketch.png")
         if os.path.isfile(other):
             os.unlink(other)
@@ -311,6 +308,7 @@ class StudioSession:
     def select(self, request: dict[str, Any]) -> int:
         """Set (``{"box": [6]}``, ``{"lasso": {"camera": {...}, "loops": [...]}, "front": bool}``) or clear
         (``{"clear": true}``) the selection; returns the selected count (0 when cleared)."""
+        self.jobs.check_free()  # a running job reads these inputs
         path = self.project.path("selection.json")
         if request.get("clear"):
             if os.path.isfile(path):
@@ -441,7 +439,7 @@ class StudioSession:
             job.preview = encode_image(result.after.rgb)
             job.preview_version += 1
             with self.lock:
-                self.deformed, self.deformed_cage = result.splats, result.cage_vertices
+                self.deformed, self.deformed_cage = result.splats, Cage(result.cage_vertices, result.faces)
                 self.metrics = dict(result.metrics)
             return {
                 "iou_before": result.metrics["iou_before"],
@@ -455,6 +453,7 @@ class StudioSession:
     def add_keyframe(self, frame: float) -> list[dict[str, Any]]:
         """Add (or replace) the key at ``frame`` from the current sketch view and sketch: copies them to
         ``keys/<frame>_camera.json`` and ``keys/<frame>_sketch.*`` and lists them in ``keyframes.json``."""
+        self.jobs.check_free()  # a running job reads these inputs
         from ..animation import _frame_number
 
         frame = _frame_number(frame, "keyframe frame")
@@ -480,6 +479,7 @@ class StudioSession:
 
     def remove_keyframe(self, frame: float) -> list[dict[str, Any]]:
         """Remove the key at ``frame`` from ``keyframes.json`` (its files stay)."""
+        self.jobs.check_free()  # a running job reads these inputs
         keys = [k for k in self.project.keyframes() if float(k["frame"]) != float(frame)]
         self.project.write_keyframes(keys)
         self.animation = None
@@ -488,14 +488,12 @@ class StudioSession:
     def start_animate(self, iterations: int | None = None) -> Job:
         """Start a job that solves every key (warm-started from the previous key, as ``warpcage animate``) and
         writes the key cages to ``anim/``; the animation can then be scrubbed and exported."""
-        from ..animation import load_keyframes
-
         self.jobs.check_free()
         if iterations is not None:
             self.project.update_settings({"iterations": iterations})
         if not self.project.keyframes():
             raise WarpcageError("add a keyframe first")
-        keys, _ = load_keyframes(self.project.path("keyframes.json"), confine=self.project.root)
+        keys = self._keyframes()
         settings = dict(self.project.settings)
         inputs_digest = self.project.animation_inputs_digest()  # of what the keys are solved from, now
 
@@ -523,7 +521,7 @@ class StudioSession:
                 ious[f"{key.frame:g}"] = result.metrics["iou_after"]
             self.project.write_key_cages(rig.cage, solved, inputs_digest)
             with self.lock:
-                self.animation = self._animation_from(solved)
+                self.animation = Animation.from_solved_keys(rig, keys, solved)
             return {"keys": sorted(solved), "iou_after": ious}
 
         return self.jobs.start("animate", work)
@@ -554,7 +552,7 @@ class StudioSession:
                 elif fmt == "cage":
                     if self.deformed_cage is None:
                         raise OutputError("the deformed cage is missing (deform/cage_deformed.obj)", path=path)
-                    self.project.cage().with_vertices(self.deformed_cage).save(path)  # type: ignore[union-attr]
+                    self.deformed_cage.save(path)
                 else:
                     assert self.animation is not None
                     self.animation.export_usd(
