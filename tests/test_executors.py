@@ -141,6 +141,27 @@ def test_a_dead_worker_is_a_failed_attempt_and_the_pool_starts_again(case, tmp_p
     assert outcome.error.startswith("key k0: BrokenProcessPool")
 
 
+def crash_on_bad_task(marker_dir, spec, scene, device):
+    """Counts its attempts; the key named ``bad`` kills its worker, the others solve."""
+    with open(os.path.join(marker_dir, spec.name), "a") as handle:
+        handle.write("x")
+    if spec.name == "bad":
+        os._exit(3)
+    return solve_key(spec, scene, device)
+
+
+def test_a_dead_worker_fails_only_the_key_it_was_solving(case, tmp_path):
+    """Keys queued behind the one that took its worker down are not charged: they all solve, each once."""
+    scene, specs = case
+    bad = dataclasses.replace(specs[0], name="bad")
+    executor = ProcessExecutor(workers=1, retries=1, task=functools.partial(crash_on_bad_task, str(tmp_path)))
+    outcomes = _by_name(executor.run([bad, *specs], {scene.digest: scene}))
+    assert not outcomes["bad"].ok and outcomes["bad"].attempts == 2 and (tmp_path / "bad").read_text() == "xx"
+    for spec in specs:
+        assert outcomes[spec.name].ok and outcomes[spec.name].attempts == 1, outcomes[spec.name]
+        assert (tmp_path / spec.name).read_text() == "x"
+
+
 def test_an_input_error_is_reported_at_once_not_retried(case):
     scene, specs = case
     calls = []
@@ -231,5 +252,5 @@ def test_the_cli_offers_exactly_the_executors():
     commands = next(a for a in build_parser()._actions if a.dest == "command").choices
     for command in ("animate", "batch"):
         choices = {a.dest: a.choices for a in commands[command]._actions}
-        assert tuple(choices["executor"]) == EXECUTORS
+        assert tuple(choices["executor"]) == EXECUTORS == ("local", "processes", "ray")  # what docs/FARM.md names
     assert {"shot", "key"} <= {a.dest for a in commands["solve-key"]._actions}

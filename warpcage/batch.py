@@ -22,11 +22,11 @@ import math
 import os
 import sys
 import warnings
-from typing import Any, Callable, Iterator, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence, get_args
 
 import numpy as np
 
-from .animation import Animation, Keyframe, load_keyframes
+from .animation import Animation, Interpolation, Keyframe, load_keyframes
 from .atomic_file import check_outputs, check_writable_folder, recover_output_folder
 from .cage import Cage
 from .camera import UP_AXES
@@ -218,8 +218,9 @@ def read_jobs(path: str | os.PathLike, *, confine: str | os.PathLike | None = No
             raise WarpcageError(f"{where}.name {name!r} repeats shots[{names[name]}].name", path=path)
         names[name] = index
         interp = entry.get("interp", "jacobian")
-        if not isinstance(interp, str) or interp not in ("jacobian", "linear"):
-            raise WarpcageError(f"{where}.interp must be 'jacobian' or 'linear', got {_value(interp)}", path=path)
+        if not isinstance(interp, str) or interp not in get_args(Interpolation):
+            choices = " or ".join(repr(c) for c in get_args(Interpolation))
+            raise WarpcageError(f"{where}.interp must be {choices}, got {_value(interp)}", path=path)
         up = entry.get("up", "y")
         if not isinstance(up, str) or up not in UP_AXES:
             raise WarpcageError(f"{where}.up must be one of {', '.join(UP_AXES)}, got {_value(up)}", path=path)
@@ -327,9 +328,9 @@ class _Display:
 
 
 def _summary(result: KeyResult) -> str:
-    m = result.metrics
-    if "iou_before" in m and "iou_after" in m:
-        return f"IoU {m['iou_before']:.4f} -> {m['iou_after']:.4f}"
+    before, after = result.metrics.get("iou_before"), result.metrics.get("iou_after")
+    if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (before, after)):
+        return f"IoU {before:.4f} -> {after:.4f}"
     return "solved"
 
 

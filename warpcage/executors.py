@@ -27,6 +27,7 @@ import dataclasses
 import multiprocessing
 import os
 import sys
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable, Iterator, Literal, Mapping, Protocol, Sequence
 
 from .errors import WarpcageError
@@ -172,15 +173,32 @@ def _quiet_warp() -> None:
             os.close(saved)
 
 
-def _worker_start(devices, scenes: Mapping[str, SceneInputs], task: Task, limits: dict) -> None:
-    """Pool initializer: take a device, keep the scenes and the task, apply the driver's limits."""
+def _worker_start(devices, started, scenes: Mapping[str, SceneInputs], task: Task, limits: dict) -> None:
+    """Pool initializer: take a device, keep the scenes, the task and the queue that names the tasks begun,
+    apply the driver's limits."""
     set_limits(**limits)
     _quiet_warp()
-    _WORKER.update(device=devices.get(), scenes=scenes, task=task)
+    _WORKER.update(device=devices.get(), started=started, scenes=scenes, task=task)
 
 
-def _worker_solve(spec: KeySolve) -> KeyResult:
+def _worker_solve(index: int, spec: KeySolve) -> KeyResult:
+    _WORKER["started"].put(index)  # before any work: a worker that dies was on the tasks it named and never finished
     return _WORKER["task"](spec, _scene_of(spec, _WORKER["scenes"]), _WORKER["device"])
+
+
+def _failure(future: concurrent.futures.Future) -> BaseException | None:
+    """What a finished task raised (None on success); a task cancelled with its broken pool counts as broken."""
+    if future.cancelled():
+        return BrokenProcessPool("its pool broke before it ran")
+    return future.exception()
+
+
+def _drain(queue) -> set[int]:
+    """The task indices a queue of begun tasks holds now."""
+    indices = set()
+    while not queue.empty():
+        indices.add(queue.get())
+    return indices
 
 
 class ProcessExecutor:
@@ -190,8 +208,9 @@ class ProcessExecutor:
         devices: One worker per entry (``["cuda:0", "cuda:1"]``; ``"cpu"`` may repeat). None: every CUDA device
             when the specs are for CUDA, else ``workers`` CPU workers.
         workers: CPU workers when ``devices`` is None (default: the cores this process may use).
-        retries: Further attempts of a task that raised (not for input errors); a worker that died counts
-            as a failed attempt of every task it had not finished, and the pool is started again.
+        retries: Further attempts of a task that raised (not for input errors). A worker that died counts as
+            a failed attempt of the tasks that had begun and not finished (the workers name each task as they
+            begin it); tasks queued behind them are submitted again without counting, and the pool starts again.
         task: The task function, a module-level callable (it is pickled by reference into the workers).
     """
 
@@ -228,7 +247,7 @@ class ProcessExecutor:
         count = self.workers or cores
         return ["cpu"] * max(1, min(count, len(specs)))
 
-    def _pool(self, ctx, devices: list[str], scenes: Mapping[str, SceneInputs]):
+    def _pool(self, ctx, devices: list[str], started, scenes: Mapping[str, SceneInputs]):
         queue = ctx.Queue()
         for device in devices:
             queue.put(device)
@@ -236,7 +255,7 @@ class ProcessExecutor:
             max_workers=len(devices),
             mp_context=ctx,
             initializer=_worker_start,
-            initargs=(queue, dict(scenes), self.task, dataclasses.asdict(LIMITS)),
+            initargs=(queue, started, dict(scenes), self.task, dataclasses.asdict(LIMITS)),
         )
 
     def run(self, specs: Sequence[KeySolve], scenes: Mapping[str, SceneInputs]) -> Iterator[TaskOutcome]:
@@ -248,45 +267,46 @@ class ProcessExecutor:
         needed = {spec.scene: scenes[spec.scene] for spec in specs}
         ctx = multiprocessing.get_context("spawn")
         devices = self.worker_devices(specs)
-        pool = self._pool(ctx, devices, needed)
-        attempts: dict[int, int] = {}
-        pending: dict[concurrent.futures.Future, int] = {}
+        started = ctx.SimpleQueue()  # workers name each task as they begin it (a synchronous write)
+        pool = self._pool(ctx, devices, started, needed)
+        attempts = {index: 0 for index in range(len(specs))}  # attempts begun, as the workers name them
+        begun: set[int] = set()  # tasks begun since they were last submitted
+        index_of: dict[concurrent.futures.Future, int] = {}
         try:
             for index, spec in enumerate(specs):
-                attempts[index] = 1
-                pending[pool.submit(_worker_solve, spec)] = index
-            while pending:
-                done, _ = concurrent.futures.wait(pending, return_when=concurrent.futures.FIRST_COMPLETED)
+                index_of[pool.submit(_worker_solve, index, spec)] = index
+            while index_of:
+                done, _ = concurrent.futures.wait(index_of, return_when=concurrent.futures.FIRST_COMPLETED)
+                broken = any(isinstance(_failure(f), BrokenProcessPool) for f in done)
+                if broken:  # a worker died: the pool is unusable and every unfinished task fails with it
+                    concurrent.futures.wait(index_of)
+                    pool.shutdown(wait=True)
+                    done = set(index_of)
+                newly = _drain(started)
+                for index in newly:
+                    attempts[index] += 1
+                begun |= newly
                 again: list[int] = []
-                broken = False
-                for future in done:
-                    index = pending.pop(future)
-                    spec = specs[index]
-                    try:
-                        result = future.result()
-                    except Exception as exc:  # noqa: BLE001 - reported by key name, the others go on
-                        broken = broken or isinstance(exc, concurrent.futures.process.BrokenProcessPool)
-                        if _retryable(exc) and attempts[index] <= self.retries:
-                            attempts[index] += 1
+                for future in sorted(done, key=index_of.__getitem__):
+                    index = index_of.pop(future)
+                    spec, exc = specs[index], _failure(future)
+                    if exc is None:
+                        yield TaskOutcome(spec, future.result(), None, attempts[index])
+                        continue
+                    if isinstance(exc, BrokenProcessPool) and index not in begun:
+                        if newly:  # queued behind the task that took its worker down: not an attempt of its own
                             again.append(index)
                             continue
-                        yield TaskOutcome(spec, None, _describe(spec, exc), attempts[index])
+                        attempts[index] += 1  # the pool broke before any task began: count it against all
+                    if _retryable(exc) and attempts[index] <= self.retries:
+                        again.append(index)
                         continue
-                    yield TaskOutcome(spec, result, None, attempts[index])
-                if broken:  # a worker died: the pool is unusable, its unfinished tasks failed with it
-                    for index in list(pending.values()):
-                        if attempts[index] <= self.retries:
-                            attempts[index] += 1
-                            again.append(index)
-                        else:
-                            yield TaskOutcome(
-                                specs[index], None, _describe(specs[index], "a worker died"), attempts[index]
-                            )
-                    pending.clear()
-                    pool.shutdown(wait=False, cancel_futures=True)
-                    pool = self._pool(ctx, devices, needed)
+                    yield TaskOutcome(spec, None, _describe(spec, exc), attempts[index])
+                if broken:
+                    pool = self._pool(ctx, devices, started, needed)
                 for index in again:
-                    pending[pool.submit(_worker_solve, specs[index])] = index
+                    begun.discard(index)
+                    index_of[pool.submit(_worker_solve, index, specs[index])] = index
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
 
