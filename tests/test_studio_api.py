@@ -133,6 +133,13 @@ def test_oversized_and_bad_bodies_refused(studio):
     assert response.status_code == 413 and "limit" in response.json()["error"]
     response = client.post("/api/render", headers=HEADERS, json={"view": view, "width": 1024, "height": 1024})
     assert response.status_code == 413
+    # the sketch view has its own bound, 1024 px a side (it is stored, not rendered at once)
+    response = client.put("/api/sketch-camera", headers=HEADERS, json={"view": view, "width": 1025, "height": 64})
+    assert response.status_code == 413 and "limit" in response.json()["error"]
+    square = {"view": view, "width": 1024, "height": 1024}
+    assert client.put("/api/sketch-camera", headers=HEADERS, json=square).status_code == 200
+    small = {"view": view, "width": 64, "height": 64}
+    assert client.put("/api/sketch-camera", headers=HEADERS, json=small).status_code == 200  # the fixture's again
     huge = Camera.look_at([0.0, 0.0, -4.0], [0.0, 0.0, 0.0], [0.0, -1.0, 0.0], 8000, 8000, 45.0)
     response = client.post("/api/render", headers=HEADERS, json={"camera": huge.to_dict()})
     assert response.status_code == 413 and "limit" in response.json()["error"]  # a given camera is bounded too

@@ -28,7 +28,7 @@ from ..camera import Camera
 from ..errors import ConfinementError, LimitError, WarpcageError, failure_line, one_line
 from ..json_io import parse_json
 from .jobs import JobBusyError
-from .session import StudioSession, check_view_size, encode_image
+from .session import MAX_SKETCH_SIDE, StudioSession, check_view_size, encode_image
 
 __all__ = ["MAX_BODY_BYTES", "MAX_JSON_BYTES", "create_app", "new_token"]
 
@@ -140,13 +140,14 @@ def create_app(session: StudioSession, token: str) -> Starlette:
         await work(session.project.update_settings, body)
         return JSONResponse(session.project.settings)
 
-    def camera_of(body: dict[str, Any], default_size: tuple[int, int] = (256, 256)) -> Camera:
+    def camera_of(body: dict[str, Any], default_size: tuple[int, int] = (256, 256), **bounds: int) -> Camera:
+        """The camera a body names (a camera, or a view and a size), bounded by ``check_view_size(**bounds)``."""
         if "camera" in body:
             camera = Camera.from_dict(body["camera"])
-            check_view_size(camera.width, camera.height)  # a given camera is bounded like a named view
+            check_view_size(camera.width, camera.height, **bounds)  # a given camera is bounded like a named view
             return camera
         width, height = body.get("width", default_size[0]), body.get("height", default_size[1])
-        check_view_size(width, height)
+        check_view_size(width, height, **bounds)
         return session.view_camera(body.get("view"), width, height)
 
     async def render(request: Request) -> Response:
@@ -179,7 +180,7 @@ def create_app(session: StudioSession, token: str) -> Starlette:
             camera = await work(session.project.camera)
             return JSONResponse(None if camera is None else camera.to_dict())
         body = await _json(request)
-        camera = camera_of(body)
+        camera = camera_of(body, side=MAX_SKETCH_SIDE, pixels=MAX_SKETCH_SIDE**2)  # the sketch view's own bound
         await work(session.set_sketch_camera, camera)
         if "view" in body:
             await work(session.project.update_settings, {"view": body["view"]})
