@@ -19,6 +19,7 @@
 # into .wX1 (part 0) and .wX2 (part 1 + the .wE wheels); carry .wX1: `mkdir -p /tmp/parts && cp .wX1/* /tmp/parts/`;
 # then carry .wX2: `cat /tmp/parts/warpxz.part.0 .wX2/warpxz.part.1 | python3 -c "import lzma, sys, tarfile;
 #   tarfile.open(fileobj=lzma.open(sys.stdin.buffer), mode='r|').extractall('/tmp/site')"` and the two pip installs.
+# The baseline (step base: its rasterizer and cage map benches) comes as base.tar in .wX2, unpacked as below.
 # STEPS picks what runs (raster base tests iteration coords memory, and big: 1M splats / ~1000-vertex cage / 1024²,
 # breakdown: per-kernel times of one iteration); RECORD=1 appends the tables to bench/RESULTS.md (copied to $OUT). A short table is printed last.
 set -u
@@ -34,9 +35,10 @@ for s in ${STEPS:-raster base tests iteration memory}; do
   case $s in
     raster) step raster 300 python3 bench_rasterize.py --device cuda:0 --gsplat --breakdown $rec ;;
     base) (cd /tmp/base/base/bench && PYTHONPATH=/tmp/basepkg:/tmp/site timeout 150 python3 bench_rasterize.py \
-        --device cuda:0 --no-record) > "$out/base.txt" 2>&1; echo "rc=$?" >> "$out/base.txt" ;;
+        --device cuda:0 --breakdown --no-record && PYTHONPATH=/tmp/basepkg:/tmp/site timeout 100 python3 \
+        bench_coordinates.py --device cuda:0 --no-record) > "$out/base.txt" 2>&1; echo "rc=$?" >> "$out/base.txt" ;;
     tests) (cd "$root/tests" && timeout 120 python3 -m pytest -q -x -p no:cacheprovider test_rig.py test_rasterize.py \
-        test_proxy.py test_deform.py test_coordinates.py test_cage_control.py -k "cuda or graph") \
+        test_proxy.py test_deform.py test_coordinates.py test_cage_control.py test_lanes.py -k "cuda or graph") \
         > "$out/tests.txt" 2>&1; echo "rc=$?" >> "$out/tests.txt" ;;  # from tests/: the repo root's warpcage/ lacks kernels/
     iteration) step iteration 200 python3 bench_iteration.py --device cuda:0 --controls dnjf \
         --coordinates dense,recompute --tables float32,float16 --cuda-graph both $rec ;;

@@ -16,7 +16,8 @@ J = Σ v'_i ∇φ_iᵀ + Σ s_j n'_j ∇ψ_jᵀ.
 Robust forms: with q_k = |u_k + u_{k+1}|² = 2(1 + cos∠(R_k, R_{k+1})), the edge denominators are rewritten
 without cancellation: d_k + d_{k+1} - ℓ_k = d_k d_{k+1} q_k / (d_k + d_{k+1} + ℓ_k) and
 d_k d_{k+1} + R_k·R_{k+1} = d_k d_{k+1} q_k / 2, so the only small quantity is q_k itself (zero exactly on
-the edge segment; such points are rejected by the orchestration before these kernels run).
+the edge segment; such points are rejected by the orchestration before these kernels run). It is formed as
+d_k d_{k+1} q_k = |w_k|² / (d_k d_{k+1}) with w_k = d_{k+1} R_k + d_k R_{k+1}, without unit vectors.
 """
 
 import warp as wp
@@ -64,16 +65,20 @@ class GreenFace:
     """Constants of one rest face (p0, p1, p2), shared by every query point.
 
     Attributes:
+        vertices: Row k is P_k (world units).
         normal: Outward unit normal n.
         edge_normals: Row k is m_k = t̂_k × n, the outward in-plane normal of edge P_k → P_{k+1}.
         edge_lengths: ℓ_k = |P_{k+1} - P_k|.
         bary_grads: Row i is g_i = n × (P_{i+2} - P_{i+1}) / 2A, the gradient of barycentric coordinate i.
+        bary_edge: g_i·m_k at row i, column k (``bary_grads`` @ ``edge_normals``ᵀ).
     """
 
+    vertices: wp.mat33
     normal: wp.vec3
     edge_normals: wp.mat33
     edge_lengths: wp.vec3
     bary_grads: wp.mat33
+    bary_edge: wp.mat33
 
 
 @wp.func
@@ -86,6 +91,7 @@ def green_face_constants(p0: wp.vec3, p1: wp.vec3, p2: wp.vec3) -> GreenFace:
     e1 = p2 - p1
     e2 = p0 - p2
     face = GreenFace()
+    face.vertices = wp.matrix_from_rows(p0, p1, p2)
     face.normal = n
     face.edge_lengths = wp.vec3(wp.length(e0), wp.length(e1), wp.length(e2))
     face.edge_normals = wp.matrix_from_rows(
@@ -94,54 +100,86 @@ def green_face_constants(p0: wp.vec3, p1: wp.vec3, p2: wp.vec3) -> GreenFace:
         wp.cross(e2, n) / face.edge_lengths[2],
     )
     face.bary_grads = wp.matrix_from_rows(wp.cross(n, e1), wp.cross(n, e2), wp.cross(n, e0)) * inv_twice_area
+    face.bary_edge = face.bary_grads @ wp.transpose(face.edge_normals)
     return face
 
 
+# ---------------------------------------------------------------- fast intrinsics (CUDA; exact forms on the CPU)
+# The per point-and-face loop is bound by instruction issue on a GPU: IEEE division and logarithm expand to
+# many instructions there, their hardware approximations (relative error ~1e-7, float32's own rounding) to one
+# or two. Both are applied after the cancellation-prone differences, so they do not limit the accuracy.
+@wp.func_native(
+    """
+#if defined(__CUDA_ARCH__)
+    return __fdividef(1.0f, x);
+#else
+    return 1.0f / x;
+#endif
+"""
+)
+def reciprocal(x: float) -> float:
+    """1 / x for finite x != 0 below 2^126 in magnitude (the hardware approximation on CUDA)."""
+
+
+@wp.func_native(
+    """
+#if defined(__CUDA_ARCH__)
+    return __logf(x);
+#else
+    return logf(x);
+#endif
+"""
+)
+def natural_log(x: float) -> float:
+    """ln(x) for x > 0 (the hardware approximation on CUDA)."""
+
+
 @wp.func
-def green_edge_terms(u_a: wp.vec3, u_b: wp.vec3, d_a: float, d_b: float, length: float):
+def green_edge_terms(r_a: wp.vec3, r_b: wp.vec3, d_a: float, d_b: float, length: float):
     """Edge terms of Green coordinates for an edge P_a → P_b of length ℓ, seen from x.
 
     Args:
-        u_a, u_b: Unit directions from x to P_a and P_b; d_a, d_b: the distances.
+        r_a, r_b: P_a − x and P_b − x; d_a, d_b: their lengths.
 
     Returns:
         gamma: γ = ln((d_a + d_b + ℓ)/(d_a + d_b - ℓ)).
         grad_gamma: ∇_x γ.
         grad_omega_part: This edge's term of ∇_x Ω.
+
+    With w = d_b R_a + d_a R_b = d_a d_b (u_a + u_b), the robust denominator is d_a d_b q = |w|² / (d_a d_b), so
+    no unit vector is formed: ∇γ = 2ℓ w / |w|², ∇Ω part = 2 (d_a + d_b) R_a × R_b / |w|².
     """
-    unit_sum = u_a + u_b
-    inv_dd_q = 1.0 / (d_a * d_b * wp.max(wp.dot(unit_sum, unit_sum), EDGE_Q_FLOOR))
+    dd = d_a * d_b
+    w = d_b * r_a + d_a * r_b
+    inv_ww = reciprocal(wp.max(wp.dot(w, w), EDGE_Q_FLOOR * dd * dd))
     d_sum = d_a + d_b
     outer_sum = d_sum + length
-    gamma = wp.log(outer_sum * outer_sum * inv_dd_q)
-    grad_gamma = (2.0 * length * inv_dd_q) * unit_sum
-    grad_omega_part = (2.0 * d_sum * inv_dd_q) * wp.cross(u_a, u_b)
+    gamma = natural_log(outer_sum * outer_sum * dd * inv_ww)
+    grad_gamma = (2.0 * length * inv_ww) * w
+    grad_omega_part = (2.0 * d_sum * inv_ww) * wp.cross(r_a, r_b)
     return gamma, grad_gamma, grad_omega_part
 
 
 @wp.func
-def green_face_terms(x: wp.vec3, p0: wp.vec3, p1: wp.vec3, p2: wp.vec3, face: GreenFace) -> GreenFaceTerms:
-    """Green coordinate contributions of the face (p0, p1, p2) at x, with their gradients (see module doc).
-
-    ``face`` holds the face's constants (:func:`green_face_constants`).
-    """
+def green_face_terms(x: wp.vec3, face: GreenFace) -> GreenFaceTerms:
+    """Green coordinate contributions of the face ``face`` (:func:`green_face_constants`) at x, with their
+    gradients (see module doc)."""
     n = face.normal
-    r0 = p0 - x
-    r1 = p1 - x
-    r2 = p2 - x
+    r0 = face.vertices[0] - x
+    r1 = face.vertices[1] - x
+    r2 = face.vertices[2] - x
     d0 = wp.length(r0)
     d1 = wp.length(r1)
     d2 = wp.length(r2)
-    u0 = r0 / d0
-    u1 = r1 / d1
-    u2 = r2 / d2
     h = wp.dot(n, r0)
-    # Van Oosterom–Strackee in unit vectors (numerator and denominator divided by d0 d1 d2 > 0).
-    omega = 2.0 * wp.atan2(wp.dot(u0, wp.cross(u1, u2)), 1.0 + wp.dot(u0, u1) + wp.dot(u1, u2) + wp.dot(u2, u0))
+    # Van Oosterom–Strackee (atan2 needs no normalisation)
+    omega = 2.0 * wp.atan2(
+        wp.dot(r0, wp.cross(r1, r2)), d0 * d1 * d2 + wp.dot(r0, r1) * d2 + wp.dot(r1, r2) * d0 + wp.dot(r2, r0) * d1
+    )
 
-    gamma0, grad_gamma0, grad_omega0 = green_edge_terms(u0, u1, d0, d1, face.edge_lengths[0])
-    gamma1, grad_gamma1, grad_omega1 = green_edge_terms(u1, u2, d1, d2, face.edge_lengths[1])
-    gamma2, grad_gamma2, grad_omega2 = green_edge_terms(u2, u0, d2, d0, face.edge_lengths[2])
+    gamma0, grad_gamma0, grad_omega0 = green_edge_terms(r0, r1, d0, d1, face.edge_lengths[0])
+    gamma1, grad_gamma1, grad_omega1 = green_edge_terms(r1, r2, d1, d2, face.edge_lengths[1])
+    gamma2, grad_gamma2, grad_omega2 = green_edge_terms(r2, r0, d2, d0, face.edge_lengths[2])
     grad_omega = grad_omega0 + grad_omega1 + grad_omega2
     m = face.edge_normals
     gamma = wp.vec3(gamma0, gamma1, gamma2)
@@ -155,10 +193,10 @@ def green_face_terms(x: wp.vec3, p0: wp.vec3, p1: wp.vec3, p2: wp.vec3, face: Gr
     terms.grad_psi = (omega * n - sum_m_gamma) * INV_FOUR_PI
 
     g = face.bary_grads
+    gm = face.bary_edge  # gm[i, k] = g_i · m_k
     bary = wp.vec3(1.0 - wp.dot(g[0], r0), 1.0 - wp.dot(g[1], r1), 1.0 - wp.dot(g[2], r2))  # N_i(x)
-    gs = g @ sum_m_gamma  # g_i · Σ_k γ_k m_k
+    gs = gm @ gamma  # g_i · Σ_k γ_k m_k
     terms.phi = (omega * bary - h * gs) * INV_FOUR_PI
-    gm = g @ wp.transpose(m)  # gm[i, k] = g_i · m_k
     grad_gamma = wp.matrix_from_rows(grad_gamma0, grad_gamma1, grad_gamma2)
     # Row i: Ω g_i + N_i ∇Ω + (g_i·Σ m γ) n - h Σ_k (g_i·m_k) ∇γ_k.
     grad_phi = omega * g + wp.outer(bary, grad_omega) + wp.outer(gs, n) - h * (gm @ grad_gamma)
@@ -277,7 +315,7 @@ def compute_green_coordinates_kernel(
     x = points[p]
     for j in range(faces.shape[0]):
         f = faces[j]
-        t = green_face_terms(x, vertices[f[0]], vertices[f[1]], vertices[f[2]], green_faces[j])
+        t = green_face_terms(x, green_faces[j])
         psi[p, j] = t.psi
         phi[p, f[0]] = phi[p, f[0]] + t.phi[0]
         phi[p, f[1]] = phi[p, f[1]] + t.phi[1]
@@ -313,7 +351,6 @@ def compute_face_stretch_normals_kernel(
 def apply_green_map_kernel(
     points: wp.array(dtype=wp.vec3),
     target_index: wp.array(dtype=int),
-    rest_vertices: wp.array(dtype=wp.vec3),
     faces: wp.array(dtype=wp.vec3i),
     green_faces: wp.array(dtype=GreenFace),
     deformed_vertices: wp.array(dtype=wp.vec3),
@@ -331,7 +368,7 @@ def apply_green_map_kernel(
     jac = wp.mat33()
     for j in range(faces.shape[0]):
         f = faces[j]
-        t = green_face_terms(x, rest_vertices[f[0]], rest_vertices[f[1]], rest_vertices[f[2]], green_faces[j])
+        t = green_face_terms(x, green_faces[j])
         v0 = deformed_vertices[f[0]]
         v1 = deformed_vertices[f[1]]
         v2 = deformed_vertices[f[2]]
@@ -347,7 +384,6 @@ def apply_green_map_kernel(
 def apply_green_map_backward_kernel(
     points: wp.array(dtype=wp.vec3),
     target_index: wp.array(dtype=int),
-    rest_vertices: wp.array(dtype=wp.vec3),
     faces: wp.array(dtype=wp.vec3i),
     green_faces: wp.array(dtype=GreenFace),
     adj_means: wp.array(dtype=wp.vec3),
@@ -363,9 +399,6 @@ def apply_green_map_backward_kernel(
     """
     c, j = wp.tid()
     f = faces[j]
-    p0 = rest_vertices[f[0]]
-    p1 = rest_vertices[f[1]]
-    p2 = rest_vertices[f[2]]
     face = green_faces[j]
     acc0 = wp.vec3()
     acc1 = wp.vec3()
@@ -374,7 +407,7 @@ def apply_green_map_backward_kernel(
     start = c * chunk_size
     stop = wp.min(start + chunk_size, points.shape[0])
     for r in range(start, stop):
-        t = green_face_terms(points[r], p0, p1, p2, face)
+        t = green_face_terms(points[r], face)
         row = target_index[r]
         g_f = adj_means[row]
         g_j = adj_jacobians[row]

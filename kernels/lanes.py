@@ -1,5 +1,6 @@
-"""CUDA warp-lane and thread-block helpers: lane index, warp-wide sum / max / any through shuffles and ballots,
-block-wide barriers, ``and`` and ``max``, and loads and stores through a block's shared memory.
+"""CUDA warp-lane and thread-block helpers: lane index, warp-wide sum / max / any through shuffles and ballots, a
+warp reduce-scatter of ten sums, block-wide barriers, ``and`` and ``max``, and loads and stores through a block's
+shared memory.
 
 On the CPU every thread is a warp of one and a block of one: the lane index is 0, the reductions are the
 identity and the barriers do nothing, so a kernel written with them gives the same result on both devices
@@ -8,6 +9,9 @@ kernel which path to take.
 """
 
 import warp as wp
+
+#: Ten floats, the values that :func:`warp_scatter_sum10` sums over a warp.
+vec10 = wp.types.vector(length=10, dtype=wp.float32)
 
 
 @wp.func_native(
@@ -213,3 +217,66 @@ def shared_load_int(stage: wp.uint64, index: int) -> int:
 def warp_broadcast(x: int, lane: int) -> int:
     """The value of ``x`` held by lane ``lane`` of the warp, returned to every lane (identity on the CPU).
     Every lane of the warp must call it."""
+
+
+@wp.func_native(
+    """
+#if defined(__CUDA_ARCH__)
+    // Butterfly reduce-scatter: at each step a lane keeps one half of its partial sums and adds its partner's
+    // copy of that half (sending the other half), so 10 sums take 5 + 3 + 2 + 1 + 1 shuffles, not 50.
+    const unsigned lane = threadIdx.x & 31u;
+    const unsigned full = 0xffffffffu;
+    float h[5];
+    const bool b4 = (lane & 16u) != 0u;
+    for (int k = 0; k < 5; ++k) {
+        float keep = b4 ? values.c[5 + k] : values.c[k];
+        float send = b4 ? values.c[k] : values.c[5 + k];
+        h[k] = keep + __shfl_xor_sync(full, send, 16);
+    }
+    float q[3];
+    const bool b3 = (lane & 8u) != 0u;
+    for (int k = 0; k < 3; ++k) {
+        float low = h[k];
+        float high = k + 3 < 5 ? h[k + 3] : 0.0f;
+        float keep = b3 ? high : low;
+        float send = b3 ? low : high;
+        q[k] = keep + __shfl_xor_sync(full, send, 8);
+    }
+    float r[2];
+    const bool b2 = (lane & 4u) != 0u;
+    for (int k = 0; k < 2; ++k) {
+        float low = q[k];
+        float high = k + 2 < 3 ? q[k + 2] : 0.0f;
+        float keep = b2 ? high : low;
+        float send = b2 ? low : high;
+        r[k] = keep + __shfl_xor_sync(full, send, 4);
+    }
+    const bool b1 = (lane & 2u) != 0u;
+    float s = (b1 ? r[1] : r[0]) + __shfl_xor_sync(full, b1 ? r[0] : r[1], 2);
+    return s + __shfl_xor_sync(full, s, 1);
+#else
+    return values.c[0];
+#endif
+"""
+)
+def warp_scatter_sum10(values: vec10) -> float:
+    """Reduce-scatter of ten sums over the 32 lanes of a warp: returns the warp's sum of component
+    :func:`scatter_component` (lane) of ``values`` (meaningless where that is -1). Every lane must call it.
+    On the CPU (a warp of one) it returns ``values[0]``; sum every component there instead."""
+
+
+@wp.func
+def scatter_component(lane: int) -> int:
+    """Which component's warp sum :func:`warp_scatter_sum10` returns on ``lane``, -1 for none: the even lanes
+    of the 16 pairs, 10 of which hold a real component (component = 5·b4 + 3·b3 + 2·b2 + b1 of the lane's bits
+    b4…b0; the others hold padding), so that each sum is owned by exactly one lane."""
+    if lane % 2 != 0:
+        return -1
+    b1 = (lane / 2) % 2
+    b2 = (lane / 4) % 2
+    b3 = (lane / 8) % 2
+    b4 = (lane / 16) % 2
+    within = 3 * b3 + 2 * b2 + b1
+    if 2 * b2 + b1 >= 3 or within >= 5:
+        return -1
+    return 5 * b4 + within

@@ -16,8 +16,9 @@ Thread layout of the compositing kernels: one launch of tiles × ``PIXELS_PER_TI
 of tile ``tid / PIXELS_PER_TILE``. A tile's sorted splats are read in batches of ``PIXELS_PER_TILE``: on CUDA the
 block first stages a batch in shared memory, one splat per thread, so each record is read from global memory
 once per tile; on the CPU each thread reads the sorted copy of the records that ``gather_sorted_splats_kernel``
-lays out. On CUDA the backward sums each warp's 32
-per-pixel gradients with shuffles before one lane does the atomics; on the CPU every thread is its own lane 0.
+lays out. On CUDA the backward sums each warp's 32 per-pixel gradients of a splat with a reduce-scatter over the
+lanes (:func:`warp_scatter_sum10`), and ten lanes then add one field each to the splat's gradient record; on the
+CPU every thread is a warp of one and adds all ten.
 """
 
 import warp as wp
@@ -28,14 +29,16 @@ from warpcage.kernels.lanes import (
     block_sync,
     lane_index,
     on_cuda,
+    scatter_component,
     shared_load,
     shared_load_int,
     shared_store,
     shared_store_int,
+    vec10,
     warp_any,
     warp_broadcast,
     warp_max,
-    warp_sum,
+    warp_scatter_sum10,
 )
 from warpcage.kernels.projection import ALPHA_MIN, TILE_SIZE
 
@@ -371,6 +374,39 @@ def batch_splat_id(stage: wp.uint64, slot: int, j: int, splat_ids: wp.array(dtyp
     return splat_ids[j]
 
 
+# ---------------------------------------------------------------- per-splat gradient records
+#: Floats of one splat's gradient record: ∂L/∂μ2D (2), ∂L/∂conic (3), ∂L/∂o, ∂L/∂c (3), ∂L/∂z.
+SPLAT_GRADIENT_FIELDS = wp.constant(10)
+#: The leading fields that an alpha-only render has (mean, conic, opacity).
+SPLAT_GEOMETRY_FIELDS = wp.constant(6)
+
+
+@wp.func
+def splat_gradient(v_mean: wp.vec2, v_conic: wp.vec3, v_opacity: float, v_color: wp.vec3, v_depth: float) -> vec10:
+    """One splat's gradient record (mean x, y; conic xx, xy, yy; opacity; colour r, g, b; depth)."""
+    return vec10(
+        v_mean[0], v_mean[1], v_conic[0], v_conic[1], v_conic[2], v_opacity, v_color[0], v_color[1], v_color[2], v_depth
+    )
+
+
+@wp.kernel(enable_backward=False)
+def unpack_splat_gradients_kernel(
+    adj_splats: wp.array2d(dtype=float),
+    adj_means2d: wp.array(dtype=wp.vec2),
+    adj_conics: wp.array(dtype=wp.vec3),
+    adj_opacities: wp.array(dtype=float),
+    adj_colors: wp.array(dtype=wp.vec3),
+    adj_depths: wp.array(dtype=float),
+):
+    """Add splat i's gradient record (row i of ``adj_splats``) to the per-field gradient arrays."""
+    i = wp.tid()
+    adj_means2d[i] += wp.vec2(adj_splats[i, 0], adj_splats[i, 1])
+    adj_conics[i] += wp.vec3(adj_splats[i, 2], adj_splats[i, 3], adj_splats[i, 4])
+    adj_opacities[i] += adj_splats[i, 5]
+    adj_colors[i] += wp.vec3(adj_splats[i, 6], adj_splats[i, 7], adj_splats[i, 8])
+    adj_depths[i] += adj_splats[i, 9]
+
+
 # ---------------------------------------------------------------- compositing
 @wp.kernel(enable_backward=False)
 def composite_tiles_forward_kernel(
@@ -468,20 +504,18 @@ def composite_tiles_backward_kernel(
     adj_rgb: wp.array2d(dtype=wp.vec3),
     adj_alpha: wp.array2d(dtype=float),
     adj_depth: wp.array2d(dtype=float),
-    adj_means2d: wp.array(dtype=wp.vec2),
-    adj_conics: wp.array(dtype=wp.vec3),
-    adj_opacities: wp.array(dtype=float),
-    adj_colors: wp.array(dtype=wp.vec3),
-    adj_depths: wp.array(dtype=float),
+    adj_splats: wp.array2d(dtype=float),
 ):
-    """Accumulate ∂L/∂(μ2D, conic, o, c, z) per splat from ∂L/∂(rgb, alpha, depth) per pixel.
+    """Accumulate ∂L/∂(μ2D, conic, o, c, z) per splat from ∂L/∂(rgb, alpha, depth) per pixel, into row i of
+    ``adj_splats`` (N × ``SPLAT_GRADIENT_FIELDS``, the layout of :func:`splat_gradient`).
 
     With S_i the colour composited behind splat i (including T_final·background),
     ∂rgb/∂α_i = c_i T_i − S_i / (1 − α_i), ∂alpha/∂α_i = T_final / (1 − α_i), ∂depth/∂α_i likewise with z and
     no background; ∂α/∂o = G and ∂α/∂(exponent) = α unless α was clamped at 0.999. With ``with_color`` = 0
     (an alpha-only render) ``adj_rgb`` and ``adj_depth`` are not read and no colour or depth gradient is added.
     The splats are walked back to front in batches, from the last one any pixel of the block composited; every
-    lane of a warp runs the same iterations (no early exit) because of the warp reductions.
+    lane of a warp runs the same iterations (no early exit) because of the warp reductions. On CUDA a warp's
+    ten sums are reduce-scattered over its lanes and ten lanes add one each, in one atomic instruction.
     """
     tid = wp.tid()
     where = tile_pixel(tid, tiles_x)
@@ -507,7 +541,8 @@ def composite_tiles_backward_kernel(
             g_rgb = adj_rgb[py, px]
             g_depth = adj_depth[py, px]
 
-    lane = lane_index()
+    component = scatter_component(lane_index())  # the warp sum this lane adds (CUDA)
+    fields = SPLAT_GRADIENT_FIELDS if with_color != 0 else SPLAT_GEOMETRY_FIELDS
     warp_end = warp_max(end_used)
     transmittance = t_final
     behind_rgb = t_final * background
@@ -561,19 +596,14 @@ def composite_tiles_backward_kernel(
                     )
 
             if warp_any(valid):
-                v_mean = wp.vec2(warp_sum(v_mean[0]), warp_sum(v_mean[1]))
-                v_conic = wp.vec3(warp_sum(v_conic[0]), warp_sum(v_conic[1]), warp_sum(v_conic[2]))
-                v_opacity = warp_sum(v_opacity)
-                if with_color != 0:
-                    v_color = wp.vec3(warp_sum(v_color[0]), warp_sum(v_color[1]), warp_sum(v_color[2]))
-                    v_depth = warp_sum(v_depth)
-                if lane == 0:
-                    i = batch_splat_id(stage, k, j, splat_ids)
-                    wp.atomic_add(adj_means2d, i, v_mean)
-                    wp.atomic_add(adj_conics, i, v_conic)
-                    wp.atomic_add(adj_opacities, i, v_opacity)
-                    if with_color != 0:
-                        wp.atomic_add(adj_colors, i, v_color)
-                        wp.atomic_add(adj_depths, i, v_depth)
+                gradient = splat_gradient(v_mean, v_conic, v_opacity, v_color, v_depth)
+                i = batch_splat_id(stage, k, j, splat_ids)
+                if on_cuda():
+                    total = warp_scatter_sum10(gradient)
+                    if component >= 0 and component < fields:
+                        wp.atomic_add(adj_splats, i, component, total)
+                else:
+                    for c in range(fields):
+                        wp.atomic_add(adj_splats, i, c, gradient[c])
         block_sync()  # the batch is read before the next one overwrites it
         last = first

@@ -868,7 +868,7 @@ class CageMap:
             return backward
         cage = [self._bound_points, self._bound_target, self._rest_vertices, self._faces]
         if self.kind == "green":
-            cage.append(self._green_faces)
+            cage = [self._bound_points, self._bound_target, self._faces, self._green_faces]
             wp.launch(
                 green_kernels.apply_green_map_kernel,
                 dim=count,

@@ -12,8 +12,9 @@ Stages, each a kernel in ``warpcage.kernels``:
    a gather of the projected splats into sorted order.
 4. ``raster.composite_tiles_forward_kernel``: per-pixel front-to-back compositing, reading each tile's splats
    in batches (on CUDA staged through shared memory, one splat per thread of the tile's block).
-5. Backward: ``raster.composite_tiles_backward_kernel`` and ``sh.evaluate_sh_colors_backward_kernel`` are
-   inserted on the active ``wp.Tape`` with ``Tape.record_func``; the Tape then runs the adjoint of stage 1.
+5. Backward: ``raster.composite_tiles_backward_kernel`` (into one gradient record per splat, then
+   ``raster.unpack_splat_gradients_kernel``) and ``sh.evaluate_sh_colors_backward_kernel`` are inserted on the
+   active ``wp.Tape`` with ``Tape.record_func``; the Tape then runs the adjoint of stage 1.
 
 Inside ``with wp.Tape() as tape:``, ``tape.backward(grads={out.rgb: ..., out.alpha: ..., out.depth: ...})`` (or
 the backward of any further taped Warp kernels that read the outputs) accumulates into ``.grad`` of the means,
@@ -264,6 +265,8 @@ class Rasterizer:
             self._depths = wp.zeros(n, dtype=wp.float32, **grad)
             self._opacities = wp.zeros(n, dtype=wp.float32, **grad)
             self._colors = wp.zeros(n, dtype=wp.vec3, **grad)
+            # the compositing backward's per-splat gradient records, unpacked into the five .grad arrays above
+            self._splat_gradients = wp.zeros((n, raster_kernels.SPLAT_GRADIENT_FIELDS), dtype=wp.float32, device=device)
             self._tile_rects = wp.zeros(n, dtype=wp.vec4i, device=device)
             self._tile_counts = wp.zeros(n, dtype=wp.int32, device=device)
             self._depth_keys = wp.zeros(2 * n, dtype=wp.int32, device=device)  # radix sort needs 2× room
@@ -414,6 +417,7 @@ class Rasterizer:
                     "this render's Rasterizer was called again before tape.backward(); "
                     "use one Rasterizer (or rasterize() call) per image on a tape"
                 )
+            self._splat_gradients.zero_()
             wp.launch(
                 raster_kernels.composite_tiles_backward_kernel,
                 dim=num_threads,
@@ -431,6 +435,15 @@ class Rasterizer:
                     self._alpha.grad,
                     self._depth.grad,
                 ],
+                outputs=[self._splat_gradients],
+                device=device,
+                block_dim=_PIXELS_PER_TILE,
+                record_tape=False,
+            )
+            wp.launch(
+                raster_kernels.unpack_splat_gradients_kernel,
+                dim=means.shape[0],
+                inputs=[self._splat_gradients],
                 outputs=[
                     self._means2d.grad,
                     self._conics.grad,
@@ -439,7 +452,6 @@ class Rasterizer:
                     self._depths.grad,
                 ],
                 device=device,
-                block_dim=_PIXELS_PER_TILE,
                 record_tape=False,
             )
             if with_color:
@@ -468,7 +480,7 @@ class Rasterizer:
             raise WarpcageError("blending_weights() needs a previous colour (not alpha_only) render")
         width, height = self._image_size
         n, device = max(self._n, 0), self._device
-        weights = wp.zeros(n, dtype=wp.float32, device=device)
+        records = wp.zeros((n, raster_kernels.SPLAT_GRADIENT_FIELDS), dtype=wp.float32, device=device)
         image = (height, width)
         wp.launch(
             raster_kernels.composite_tiles_backward_kernel,
@@ -487,6 +499,16 @@ class Rasterizer:
                 wp.zeros(image, dtype=wp.float32, device=device),
                 wp.ones(image, dtype=wp.float32, device=device),  # ∂depth/∂z_i = Σ_p α_i T_i
             ],
+            outputs=[records],
+            device=device,
+            block_dim=_PIXELS_PER_TILE,
+            record_tape=False,
+        )
+        weights = wp.zeros(n, dtype=wp.float32, device=device)
+        wp.launch(
+            raster_kernels.unpack_splat_gradients_kernel,
+            dim=n,
+            inputs=[records],
             outputs=[
                 wp.zeros(n, dtype=wp.vec2, device=device),
                 wp.zeros(n, dtype=wp.vec3, device=device),
@@ -495,7 +517,6 @@ class Rasterizer:
                 weights,
             ],
             device=device,
-            block_dim=_PIXELS_PER_TILE,
             record_tape=False,
         )
         return weights
