@@ -4,8 +4,6 @@ outside the cage, deformed covariances Σ' = J Σ Jᵀ and the rotation part of 
 Letters: P bound points (rows of the coordinate tables), V cage vertices, F cage faces.
 """
 
-from typing import Any
-
 import warp as wp
 
 from warpcage.kernels.lanes import warp_max_float, warp_sum
@@ -37,9 +35,6 @@ def polar_rotation(m: wp.mat33) -> wp.mat33:
 
 
 # ------------------------------------------------------------------------------------------------ kernels
-# The dense tables come in float32 (the map's own) or float16 (the loop's copies, each table divided by its largest
-# magnitude so that no entry overflows): the kernels are generic over the table type and multiply each sum by its
-# table's scale, ``scales`` = (s_φ, s_ψ, s_∇φ, s_∇ψ) — all 1 for float32 tables.
 #: Table entries each thread of the dense kernels reads per loop step (the loads of one step are independent, so a
 #: thread has this many in flight; past the end of a row or chunk the last entry is read with weight 0).
 DENSE_UNROLL = wp.constant(4)
@@ -47,8 +42,8 @@ DENSE_UNROLL = wp.constant(4)
 
 @wp.func
 def column_terms(
-    values: wp.array2d(dtype=Any),
-    gradients: wp.array2d(dtype=Any),
+    values: wp.array2d(dtype=float),
+    gradients: wp.array2d(dtype=wp.vec3),
     vectors: wp.array(dtype=wp.vec3),
     r: int,
     i: int,
@@ -59,13 +54,13 @@ def column_terms(
     column = wp.min(i, last)
     weight = wp.where(i <= last, 1.0, 0.0)
     u = vectors[column]
-    return (weight * float(values[r, column])) * u, wp.outer(u, weight * wp.vec3(gradients[r, column]))
+    return (weight * values[r, column]) * u, wp.outer(u, weight * gradients[r, column])
 
 
 @wp.func
 def row_sums(
-    values: wp.array2d(dtype=Any),
-    gradients: wp.array2d(dtype=Any),
+    values: wp.array2d(dtype=float),
+    gradients: wp.array2d(dtype=wp.vec3),
     vectors: wp.array(dtype=wp.vec3),
     r: int,
     lane: int,
@@ -85,8 +80,8 @@ def row_sums(
 
 @wp.func
 def row_adjoints(
-    values: wp.array2d(dtype=Any),
-    gradients: wp.array2d(dtype=Any),
+    values: wp.array2d(dtype=float),
+    gradients: wp.array2d(dtype=wp.vec3),
     target_index: wp.array(dtype=int),
     adj_means: wp.array(dtype=wp.vec3),
     adj_jacobians: wp.array(dtype=wp.mat33),
@@ -99,14 +94,14 @@ def row_adjoints(
     row_index = wp.min(r, stop - 1)
     weight = wp.where(r < stop, 1.0, 0.0)
     row = target_index[row_index]
-    value = weight * float(values[row_index, k])
-    return value * adj_means[row], adj_jacobians[row] @ (weight * wp.vec3(gradients[row_index, k]))
+    value = weight * values[row_index, k]
+    return value * adj_means[row], adj_jacobians[row] @ (weight * gradients[row_index, k])
 
 
 @wp.func
 def column_adjoint_sums(
-    values: wp.array2d(dtype=Any),
-    gradients: wp.array2d(dtype=Any),
+    values: wp.array2d(dtype=float),
+    gradients: wp.array2d(dtype=wp.vec3),
     target_index: wp.array(dtype=int),
     adj_means: wp.array(dtype=wp.vec3),
     adj_jacobians: wp.array(dtype=wp.mat33),
@@ -129,11 +124,10 @@ def column_adjoint_sums(
 
 @wp.kernel(enable_backward=False)
 def apply_dense_map_kernel(
-    phi: wp.array2d(dtype=Any),
-    psi: wp.array2d(dtype=Any),
-    grad_phi: wp.array2d(dtype=Any),
-    grad_psi: wp.array2d(dtype=Any),
-    scales: wp.vec4,
+    phi: wp.array2d(dtype=float),
+    psi: wp.array2d(dtype=float),
+    grad_phi: wp.array2d(dtype=wp.vec3),
+    grad_psi: wp.array2d(dtype=wp.vec3),
     target_index: wp.array(dtype=int),
     deformed_vertices: wp.array(dtype=wp.vec3),
     face_vectors: wp.array(dtype=wp.vec3),
@@ -141,7 +135,7 @@ def apply_dense_map_kernel(
     means: wp.array(dtype=wp.vec3),
     jacobians: wp.array(dtype=wp.mat33),
 ):
-    """Dense mode: f = s_φ Σ_i φ_i v'_i + s_ψ Σ_j ψ_j b_j and J = s_∇φ Σ_i v'_i ∇φ_iᵀ + s_∇ψ Σ_j b_j ∇ψ_jᵀ per point.
+    """Dense mode: f = Σ_i φ_i v'_i + Σ_j ψ_j b_j and J = Σ_i v'_i ∇φ_iᵀ + Σ_j b_j ∇ψ_jᵀ per point.
 
     ``phi`` (P, V), ``psi`` (P, F) (F = 0 for MVC), gradients alike; ``face_vectors`` b_j (F,) (Green: s_j n'_j).
     Point r is written to row ``target_index[r]``. Launched over (P, lanes): on CUDA lanes = 32, one warp per
@@ -151,8 +145,8 @@ def apply_dense_map_kernel(
     r, lane = wp.tid()
     f_phi, jac_phi = row_sums(phi, grad_phi, deformed_vertices, r, lane, lanes)
     f_psi, jac_psi = row_sums(psi, grad_psi, face_vectors, r, lane, lanes)
-    f_x = scales[0] * f_phi + scales[1] * f_psi
-    jac = scales[2] * jac_phi + scales[3] * jac_psi
+    f_x = f_phi + f_psi
+    jac = jac_phi + jac_psi
     f_x = wp.vec3(warp_sum(f_x[0]), warp_sum(f_x[1]), warp_sum(f_x[2]))
     jac = wp.mat33(
         warp_sum(jac[0, 0]),
@@ -172,11 +166,10 @@ def apply_dense_map_kernel(
 
 @wp.kernel(enable_backward=False)
 def apply_dense_map_backward_kernel(
-    phi: wp.array2d(dtype=Any),
-    psi: wp.array2d(dtype=Any),
-    grad_phi: wp.array2d(dtype=Any),
-    grad_psi: wp.array2d(dtype=Any),
-    scales: wp.vec4,
+    phi: wp.array2d(dtype=float),
+    psi: wp.array2d(dtype=float),
+    grad_phi: wp.array2d(dtype=wp.vec3),
+    grad_psi: wp.array2d(dtype=wp.vec3),
     target_index: wp.array(dtype=int),
     adj_means: wp.array(dtype=wp.vec3),
     adj_jacobians: wp.array(dtype=wp.mat33),
@@ -184,7 +177,7 @@ def apply_dense_map_backward_kernel(
     adj_deformed_vertices: wp.array(dtype=wp.vec3),
     adj_face_vectors: wp.array(dtype=wp.vec3),
 ):
-    """Adjoint of :func:`apply_dense_map_kernel`: adj v'_i += Σ_p s_φ φ_pi adj_f_p + s_∇φ adj_J_p ∇φ_pi, likewise b_j.
+    """Adjoint of :func:`apply_dense_map_kernel`: adj v'_i += Σ_p φ_pi adj_f_p + adj_J_p ∇φ_pi, likewise b_j.
 
     Launched over (point chunks, V + F): thread (c, k) sums column k over the points of chunk c
     (``DENSE_UNROLL`` rows per step; adjacent threads read adjacent columns) and adds the sum with one atomic.
@@ -195,20 +188,19 @@ def apply_dense_map_backward_kernel(
     stop = wp.min(start + chunk_size, phi.shape[0])
     if k < num_vertices:
         value, gradient = column_adjoint_sums(phi, grad_phi, target_index, adj_means, adj_jacobians, start, stop, k)
-        wp.atomic_add(adj_deformed_vertices, k, scales[0] * value + scales[2] * gradient)
+        wp.atomic_add(adj_deformed_vertices, k, value + gradient)
     else:
         j = k - num_vertices
         value, gradient = column_adjoint_sums(psi, grad_psi, target_index, adj_means, adj_jacobians, start, stop, j)
-        wp.atomic_add(adj_face_vectors, j, scales[1] * value + scales[3] * gradient)
+        wp.atomic_add(adj_face_vectors, j, value + gradient)
 
 
 @wp.kernel(enable_backward=False)
 def apply_dense_map_backward_rows_kernel(
-    phi: wp.array2d(dtype=Any),
-    psi: wp.array2d(dtype=Any),
-    grad_phi: wp.array2d(dtype=Any),
-    grad_psi: wp.array2d(dtype=Any),
-    scales: wp.vec4,
+    phi: wp.array2d(dtype=float),
+    psi: wp.array2d(dtype=float),
+    grad_phi: wp.array2d(dtype=wp.vec3),
+    grad_psi: wp.array2d(dtype=wp.vec3),
     target_index: wp.array(dtype=int),
     adj_means: wp.array(dtype=wp.vec3),
     adj_jacobians: wp.array(dtype=wp.mat33),
@@ -223,10 +215,10 @@ def apply_dense_map_backward_rows_kernel(
     adj_f = adj_means[row]
     adj_j = adj_jacobians[row]
     for i in range(phi.shape[1]):
-        adj_v = scales[0] * float(phi[r, i]) * adj_f + scales[2] * (adj_j @ wp.vec3(grad_phi[r, i]))
+        adj_v = phi[r, i] * adj_f + adj_j @ grad_phi[r, i]
         wp.atomic_add(adj_deformed_vertices, i, adj_v)
     for j in range(psi.shape[1]):
-        adj_b = scales[1] * float(psi[r, j]) * adj_f + scales[3] * (adj_j @ wp.vec3(grad_psi[r, j]))
+        adj_b = psi[r, j] * adj_f + adj_j @ grad_psi[r, j]
         wp.atomic_add(adj_face_vectors, j, adj_b)
 
 
@@ -256,44 +248,168 @@ def largest_magnitudes_kernel(
         row_largest[r] = m
 
 
+# ---------------------------------------------------------------- float16 copies, packed
+# The loop's float16 copies hold one 8-byte record per table entry, (∇c / s_∇, c / s) with c = φ (vertex table,
+# P × V) or ψ (face table, P × F): a single load gives an entry's value and gradient. Each table is divided by its
+# largest magnitude (``scales`` = (s_φ, s_ψ, s_∇φ, s_∇ψ)), so that no entry overflows.
+#: Columns each thread of :func:`apply_packed_map_backward_kernel` sums: a row's adjoint (12 floats) is loaded once
+#: for all of them.
+PACKED_BACKWARD_COLUMNS = wp.constant(4)
+
+
 @wp.kernel(enable_backward=False)
-def half_tables_kernel(
+def pack_half_tables_kernel(
     phi: wp.array2d(dtype=float),
     psi: wp.array2d(dtype=float),
     grad_phi: wp.array2d(dtype=wp.vec3),
     grad_psi: wp.array2d(dtype=wp.vec3),
     inverse_scales: wp.vec4,
-    phi_half: wp.array2d(dtype=wp.float16),
-    psi_half: wp.array2d(dtype=wp.float16),
-    grad_phi_half: wp.array2d(dtype=wp.vec3h),
-    grad_psi_half: wp.array2d(dtype=wp.vec3h),
+    vertex_terms: wp.array2d(dtype=wp.vec4h),
+    face_terms: wp.array2d(dtype=wp.vec4h),
 ):
-    """float16 copies of the tables, each divided by its scale (so every entry lies in [-1, 1]). Launched over
-    (P, max(V, F))."""
+    """The packed float16 records (∇φ/s_∇φ, φ/s_φ) and (∇ψ/s_∇ψ, ψ/s_ψ). Launched over (P, max(V, F))."""
     r, k = wp.tid()
     if k < phi.shape[1]:
-        phi_half[r, k] = wp.float16(phi[r, k] * inverse_scales[0])
-        grad_phi_half[r, k] = wp.vec3h(grad_phi[r, k] * inverse_scales[2])
+        g = grad_phi[r, k] * inverse_scales[2]
+        vertex_terms[r, k] = wp.vec4h(wp.vec4(g[0], g[1], g[2], phi[r, k] * inverse_scales[0]))
     if k < psi.shape[1]:
-        psi_half[r, k] = wp.float16(psi[r, k] * inverse_scales[1])
-        grad_psi_half[r, k] = wp.vec3h(grad_psi[r, k] * inverse_scales[3])
+        g = grad_psi[r, k] * inverse_scales[3]
+        face_terms[r, k] = wp.vec4h(wp.vec4(g[0], g[1], g[2], psi[r, k] * inverse_scales[1]))
 
 
-_FLOAT32_TABLES = {
-    "phi": wp.array2d(dtype=wp.float32),
-    "psi": wp.array2d(dtype=wp.float32),
-    "grad_phi": wp.array2d(dtype=wp.vec3),
-    "grad_psi": wp.array2d(dtype=wp.vec3),
-}
-_FLOAT16_TABLES = {
-    "phi": wp.array2d(dtype=wp.float16),
-    "psi": wp.array2d(dtype=wp.float16),
-    "grad_phi": wp.array2d(dtype=wp.vec3h),
-    "grad_psi": wp.array2d(dtype=wp.vec3h),
-}
-for _kernel in (apply_dense_map_kernel, apply_dense_map_backward_kernel, apply_dense_map_backward_rows_kernel):
-    for _tables in (_FLOAT32_TABLES, _FLOAT16_TABLES):
-        wp.overload(_kernel, _tables)
+@wp.func_native(
+    """
+    const wp::vec_t<4, wp::half>* record = wp::address(terms, r, k);
+#if defined(__CUDA_ARCH__)
+    const uint2 bits = *reinterpret_cast<const uint2*>(record);  // one 8-byte load (records are 8-byte aligned)
+    wp::half h[4];
+    h[0].u = (unsigned short)(bits.x & 0xffffu);
+    h[1].u = (unsigned short)(bits.x >> 16);
+    h[2].u = (unsigned short)(bits.y & 0xffffu);
+    h[3].u = (unsigned short)(bits.y >> 16);
+    return wp::vec_t<4, wp::float32>(wp::half_to_float(h[0]), wp::half_to_float(h[1]), wp::half_to_float(h[2]),
+                                     wp::half_to_float(h[3]));
+#else
+    return wp::vec_t<4, wp::float32>(wp::half_to_float(record->c[0]), wp::half_to_float(record->c[1]),
+                                     wp::half_to_float(record->c[2]), wp::half_to_float(record->c[3]));
+#endif
+"""
+)
+def load_record(terms: wp.array2d(dtype=wp.vec4h), r: int, k: int) -> wp.vec4:
+    """Record (r, k) of a packed table as float32, read with one 8-byte load on CUDA (Warp's own vec4h read is
+    four 2-byte loads)."""
+
+
+@wp.func
+def packed_column_terms(terms: wp.array2d(dtype=wp.vec4h), vectors: wp.array(dtype=wp.vec3), r: int, i: int):
+    """(c_ri u_i, u_i ∇c_riᵀ) from the packed record of row r, column i, and 0 for i past the row's end."""
+    last = terms.shape[1] - 1
+    column = wp.min(i, last)
+    entry = wp.where(i <= last, 1.0, 0.0) * load_record(terms, r, column)
+    u = vectors[column]
+    return entry[3] * u, wp.outer(u, wp.vec3(entry[0], entry[1], entry[2]))
+
+
+@wp.func
+def packed_row_sums(terms: wp.array2d(dtype=wp.vec4h), vectors: wp.array(dtype=wp.vec3), r: int, lane: int, lanes: int):
+    """:func:`row_sums` over a packed table."""
+    f = wp.vec3()
+    jac = wp.mat33()
+    for first in range(lane, terms.shape[1], DENSE_UNROLL * lanes):
+        for u in range(DENSE_UNROLL):
+            value, outer = packed_column_terms(terms, vectors, r, first + u * lanes)
+            f += value
+            jac += outer
+    return f, jac
+
+
+@wp.kernel(enable_backward=False)
+def apply_packed_map_kernel(
+    vertex_terms: wp.array2d(dtype=wp.vec4h),
+    face_terms: wp.array2d(dtype=wp.vec4h),
+    scales: wp.vec4,
+    target_index: wp.array(dtype=int),
+    deformed_vertices: wp.array(dtype=wp.vec3),
+    face_vectors: wp.array(dtype=wp.vec3),
+    lanes: int,
+    means: wp.array(dtype=wp.vec3),
+    jacobians: wp.array(dtype=wp.mat33),
+):
+    """:func:`apply_dense_map_kernel` from the packed float16 tables (same launch: (P, lanes))."""
+    r, lane = wp.tid()
+    f_phi, jac_phi = packed_row_sums(vertex_terms, deformed_vertices, r, lane, lanes)
+    f_psi, jac_psi = packed_row_sums(face_terms, face_vectors, r, lane, lanes)
+    f_x = scales[0] * f_phi + scales[1] * f_psi
+    jac = scales[2] * jac_phi + scales[3] * jac_psi
+    f_x = wp.vec3(warp_sum(f_x[0]), warp_sum(f_x[1]), warp_sum(f_x[2]))
+    jac = wp.mat33(
+        warp_sum(jac[0, 0]),
+        warp_sum(jac[0, 1]),
+        warp_sum(jac[0, 2]),
+        warp_sum(jac[1, 0]),
+        warp_sum(jac[1, 1]),
+        warp_sum(jac[1, 2]),
+        warp_sum(jac[2, 0]),
+        warp_sum(jac[2, 1]),
+        warp_sum(jac[2, 2]),
+    )
+    if lane == 0:
+        means[target_index[r]] = f_x
+        jacobians[target_index[r]] = jac
+
+
+@wp.func
+def packed_entry(vertex_terms: wp.array2d(dtype=wp.vec4h), face_terms: wp.array2d(dtype=wp.vec4h), r: int, k: int):
+    """The record of column k of row r over both tables side by side (vertex columns, then face columns); 0 past
+    their end."""
+    num_vertices = vertex_terms.shape[1]
+    if k < num_vertices:
+        return load_record(vertex_terms, r, k)
+    if k < num_vertices + face_terms.shape[1]:
+        return load_record(face_terms, r, k - num_vertices)
+    return wp.vec4()
+
+
+@wp.kernel(enable_backward=False)
+def apply_packed_map_backward_kernel(
+    vertex_terms: wp.array2d(dtype=wp.vec4h),
+    face_terms: wp.array2d(dtype=wp.vec4h),
+    scales: wp.vec4,
+    target_index: wp.array(dtype=int),
+    adj_means: wp.array(dtype=wp.vec3),
+    adj_jacobians: wp.array(dtype=wp.mat33),
+    chunk_size: int,
+    groups: int,
+    adj_deformed_vertices: wp.array(dtype=wp.vec3),
+    adj_face_vectors: wp.array(dtype=wp.vec3),
+):
+    """Adjoint of :func:`apply_packed_map_kernel` (the sums of :func:`apply_dense_map_backward_kernel`).
+
+    Launched over (point chunks, ``groups``): thread (c, g) sums the columns g, g + groups, … (
+    ``PACKED_BACKWARD_COLUMNS`` of them, over both tables side by side) over the points of chunk c, loading each
+    row's adjoint once for all of them; adjacent threads read adjacent columns. One atomic per column.
+    """
+    c, g = wp.tid()
+    num_vertices = vertex_terms.shape[1]
+    start = c * chunk_size
+    stop = wp.min(start + chunk_size, vertex_terms.shape[0])
+    value_sums = wp.matrix(shape=(PACKED_BACKWARD_COLUMNS, 3), dtype=float)
+    gradient_sums = wp.matrix(shape=(PACKED_BACKWARD_COLUMNS, 3), dtype=float)
+    for r in range(start, stop):
+        row = target_index[r]
+        adj_f = adj_means[row]
+        adj_j = adj_jacobians[row]
+        for m in range(PACKED_BACKWARD_COLUMNS):
+            entry = packed_entry(vertex_terms, face_terms, r, g + m * groups)
+            value_sums[m] = value_sums[m] + entry[3] * adj_f
+            gradient_sums[m] = gradient_sums[m] + adj_j @ wp.vec3(entry[0], entry[1], entry[2])
+    for m in range(PACKED_BACKWARD_COLUMNS):
+        k = g + m * groups
+        if k < num_vertices:
+            wp.atomic_add(adj_deformed_vertices, k, scales[0] * value_sums[m] + scales[2] * gradient_sums[m])
+        elif k < num_vertices + face_terms.shape[1]:
+            j = k - num_vertices
+            wp.atomic_add(adj_face_vectors, j, scales[1] * value_sums[m] + scales[3] * gradient_sums[m])
 
 
 @wp.kernel

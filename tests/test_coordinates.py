@@ -241,7 +241,17 @@ def test_float16_tables_track_the_float32_map_and_its_gradient(device, rng, kind
     assert np.abs(means.numpy() - f_ref).max() > 1e-7  # float16 tables indeed (not the float32 ones)
     half = cage_map.half_tables()
     assert half is cage_map.half_tables() and half.nbytes == cage_map.half_table_bytes == cage_map.tables.nbytes // 2
-    assert max(np.abs(a.numpy()).max() for a in half[:4] if a.size) <= 1.0
+    assert max(np.abs(a.numpy()).max() for a in (half.vertex_terms, half.face_terms) if a.size) <= 1.0
+    # each record is (∇c / s_∇, c / s): scaled back, the float32 tables to float16's rounding
+    full = cage_map.tables.numpy()
+    s_phi, s_psi, s_grad_phi, s_grad_psi = half.scales
+    for terms, values, gradients, s_value, s_gradient in (
+        (half.vertex_terms, full.phi, full.grad_phi, s_phi, s_grad_phi),
+        (half.face_terms, full.psi, full.grad_psi, s_psi, s_grad_psi),
+    ):
+        records = terms.numpy().astype(np.float64)
+        np.testing.assert_allclose(records[..., 3] * s_value, values, atol=1e-3 * s_value)
+        np.testing.assert_allclose(records[..., :3] * s_gradient, gradients, atol=1e-3 * s_gradient)
 
     weight_f, weight_j = rng.normal(size=(25, 3)), rng.normal(size=(25, 3, 3))
     grads = {}

@@ -249,30 +249,28 @@ class CageCoordinates:
 
 
 class HalfTables(NamedTuple):
-    """float16 copies of a dense map's tables, each divided by its largest magnitude (every entry in [-1, 1], so
-    none overflows; :meth:`CageMap.half_tables`).
+    """float16 copies of a dense map's tables, packed one 8-byte record per entry and each table divided by its
+    largest magnitude (every entry in [-1, 1], so none overflows; :meth:`CageMap.half_tables`).
 
     Attributes:
-        phi, psi: (P, V) and (P, F) float16 (F = 0 for MVC).
-        grad_phi, grad_psi: (P, V) and (P, F) vec3h.
-        scales: (s_φ, s_ψ, s_∇φ, s_∇ψ): the factors that give back the float32 values (``phi * s_φ`` …).
+        vertex_terms: (P, V) vec4h, (∇φ / s_∇φ, φ / s_φ) per point and cage vertex.
+        face_terms: (P, F) vec4h, (∇ψ / s_∇ψ, ψ / s_ψ) per point and face (F = 0 for MVC).
+        scales: (s_φ, s_ψ, s_∇φ, s_∇ψ): the factors that give back the float32 values.
     """
 
-    phi: wp.array
-    psi: wp.array
-    grad_phi: wp.array
-    grad_psi: wp.array
+    vertex_terms: wp.array
+    face_terms: wp.array
     scales: wp.vec4
 
     @property
     def nbytes(self) -> int:
         """Device memory held by the copies, bytes."""
-        return sum(a.capacity for a in (self.phi, self.psi, self.grad_phi, self.grad_psi))
+        return self.vertex_terms.capacity + self.face_terms.capacity
 
 
 def _half_tables(tables: CageCoordinates) -> HalfTables:
-    """The float16 copies of ``tables`` (with gradients), on their device; one read-back (each row's largest
-    magnitudes, 16 bytes a row)."""
+    """The packed float16 copies of ``tables`` (with gradients), on their device; one read-back (each row's
+    largest magnitudes, 16 bytes a row)."""
     dev = wp.get_device(tables.phi.device)
     full = [tables.phi, tables.psi, tables.grad_phi, tables.grad_psi]
     rows, num_vertices = tables.phi.shape
@@ -289,18 +287,16 @@ def _half_tables(tables: CageCoordinates) -> HalfTables:
     largest = row_largest.numpy().max(axis=0) if rows else np.zeros(4)
     scales = [float(m) if m > 0.0 else 1.0 for m in largest]
     half = HalfTables(
-        wp.empty((rows, num_vertices), dtype=wp.float16, device=dev),
-        wp.empty((rows, num_faces), dtype=wp.float16, device=dev),
-        wp.empty((rows, num_vertices), dtype=wp.vec3h, device=dev),
-        wp.empty((rows, num_faces), dtype=wp.vec3h, device=dev),
+        wp.empty((rows, num_vertices), dtype=wp.vec4h, device=dev),
+        wp.empty((rows, num_faces), dtype=wp.vec4h, device=dev),
         wp.vec4(*scales),
     )
     if rows:
         wp.launch(
-            deform_kernels.half_tables_kernel,
+            deform_kernels.pack_half_tables_kernel,
             dim=(rows, max(num_vertices, num_faces)),
             inputs=full + [wp.vec4(*(1.0 / x for x in scales))],
-            outputs=list(half[:4]),
+            outputs=[half.vertex_terms, half.face_terms],
             device=dev,
         )
     return half
@@ -829,10 +825,35 @@ class CageMap:
         adjoint as a closure."""
         dev, count = self.device, len(self._bound_points)
         chunks = -(-count // BACKWARD_CHUNK)
+        if self.coordinates == "dense" and half is not None:
+            packed = [half.vertex_terms, half.face_terms, half.scales, self._bound_target]
+            lanes = 32 if dev.is_cuda else 1  # one CUDA warp per point: coalesced reads of its table rows
+            wp.launch(
+                deform_kernels.apply_packed_map_kernel,
+                dim=(count, lanes),
+                inputs=packed + [dv, face_vectors, lanes],
+                outputs=[means, jacobians],
+                device=dev,
+                record_tape=False,
+            )
+            columns = self.num_vertices + half.face_terms.shape[1]
+            groups = -(-columns // deform_kernels.PACKED_BACKWARD_COLUMNS)
+
+            def packed_backward():
+                adj_faces = face_vectors.grad if self.kind == "green" else face_vectors
+                wp.launch(
+                    deform_kernels.apply_packed_map_backward_kernel,
+                    dim=(chunks, groups),
+                    inputs=packed + [means.grad, jacobians.grad, BACKWARD_CHUNK, groups],
+                    outputs=[dv.grad, adj_faces],
+                    device=dev,
+                    record_tape=False,
+                )
+
+            return packed_backward
         if self.coordinates == "dense":
-            c = cast(CageCoordinates, self.tables) if half is None else half  # computed in dense mode
-            scales = wp.vec4(1.0, 1.0, 1.0, 1.0) if half is None else half.scales
-            tables = [c.phi, c.psi, c.grad_phi, c.grad_psi, scales, self._bound_target]
+            c = cast(CageCoordinates, self.tables)  # computed in dense mode
+            tables = [c.phi, c.psi, c.grad_phi, c.grad_psi, self._bound_target]
             lanes = 32 if dev.is_cuda else 1  # one CUDA warp per point: coalesced reads of its table row
             wp.launch(
                 deform_kernels.apply_dense_map_kernel,
