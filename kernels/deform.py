@@ -6,7 +6,7 @@ Letters: P bound points (rows of the coordinate tables), V cage vertices, F cage
 
 import warp as wp
 
-from warpcage.kernels.lanes import warp_max_float, warp_sum
+from warpcage.kernels.lanes import warp_max_float, warp_sum_mat33, warp_sum_vec3
 
 
 @wp.func
@@ -147,18 +147,8 @@ def apply_dense_map_kernel(
     f_psi, jac_psi = row_sums(psi, grad_psi, face_vectors, r, lane, lanes)
     f_x = f_phi + f_psi
     jac = jac_phi + jac_psi
-    f_x = wp.vec3(warp_sum(f_x[0]), warp_sum(f_x[1]), warp_sum(f_x[2]))
-    jac = wp.mat33(
-        warp_sum(jac[0, 0]),
-        warp_sum(jac[0, 1]),
-        warp_sum(jac[0, 2]),
-        warp_sum(jac[1, 0]),
-        warp_sum(jac[1, 1]),
-        warp_sum(jac[1, 2]),
-        warp_sum(jac[2, 0]),
-        warp_sum(jac[2, 1]),
-        warp_sum(jac[2, 2]),
-    )
+    f_x = warp_sum_vec3(f_x)
+    jac = warp_sum_mat33(jac)
     if lane == 0:
         means[target_index[r]] = f_x
         jacobians[target_index[r]] = jac
@@ -341,18 +331,8 @@ def apply_packed_map_kernel(
     f_psi, jac_psi = packed_row_sums(face_terms, face_vectors, r, lane, lanes)
     f_x = scales[0] * f_phi + scales[1] * f_psi
     jac = scales[2] * jac_phi + scales[3] * jac_psi
-    f_x = wp.vec3(warp_sum(f_x[0]), warp_sum(f_x[1]), warp_sum(f_x[2]))
-    jac = wp.mat33(
-        warp_sum(jac[0, 0]),
-        warp_sum(jac[0, 1]),
-        warp_sum(jac[0, 2]),
-        warp_sum(jac[1, 0]),
-        warp_sum(jac[1, 1]),
-        warp_sum(jac[1, 2]),
-        warp_sum(jac[2, 0]),
-        warp_sum(jac[2, 1]),
-        warp_sum(jac[2, 2]),
-    )
+    f_x = warp_sum_vec3(f_x)
+    jac = warp_sum_mat33(jac)
     if lane == 0:
         means[target_index[r]] = f_x
         jacobians[target_index[r]] = jac

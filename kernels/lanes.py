@@ -280,3 +280,15 @@ def scatter_component(lane: int) -> int:
     if 2 * b2 + b1 >= 3 or within >= 5:
         return -1
     return 5 * b4 + within
+
+
+@wp.func
+def warp_sum_vec3(v: wp.vec3) -> wp.vec3:
+    """:func:`warp_sum` of each component of ``v``."""
+    return wp.vec3(warp_sum(v[0]), warp_sum(v[1]), warp_sum(v[2]))
+
+
+@wp.func
+def warp_sum_mat33(m: wp.mat33) -> wp.mat33:
+    """:func:`warp_sum` of each entry of ``m``."""
+    return wp.matrix_from_rows(warp_sum_vec3(m[0]), warp_sum_vec3(m[1]), warp_sum_vec3(m[2]))
