@@ -290,18 +290,42 @@ def load_record(terms: wp.array2d(dtype=wp.vec4h), r: int, k: int) -> wp.vec4:
     four 2-byte loads)."""
 
 
+@wp.func_native(
+    """
+    const wp::vec_t<4, wp::float32>* v = wp::address(vectors, i);
+#if defined(__CUDA_ARCH__)
+    const float4 q = *reinterpret_cast<const float4*>(v);  // one 16-byte load (the array is 16-byte aligned)
+    return wp::vec_t<4, wp::float32>(q.x, q.y, q.z, q.w);
+#else
+    return *v;
+#endif
+"""
+)
+def load_vec4(vectors: wp.array(dtype=wp.vec4), i: int) -> wp.vec4:
+    """``vectors[i]`` read with one 16-byte load on CUDA (Warp's own vec4 read is four 4-byte loads)."""
+
+
+@wp.kernel(enable_backward=False)
+def pad_vectors_kernel(vectors: wp.array(dtype=wp.vec3), padded: wp.array(dtype=wp.vec4)):
+    """padded[i] = (vectors[i], 0): the cage vectors as the packed map's forward reads them."""
+    i = wp.tid()
+    v = vectors[i]
+    padded[i] = wp.vec4(v[0], v[1], v[2], 0.0)
+
+
 @wp.func
-def packed_column_terms(terms: wp.array2d(dtype=wp.vec4h), vectors: wp.array(dtype=wp.vec3), r: int, i: int):
+def packed_column_terms(terms: wp.array2d(dtype=wp.vec4h), vectors: wp.array(dtype=wp.vec4), r: int, i: int):
     """(c_ri u_i, u_i ∇c_riᵀ) from the packed record of row r, column i, and 0 for i past the row's end."""
     last = terms.shape[1] - 1
     column = wp.min(i, last)
     entry = wp.where(i <= last, 1.0, 0.0) * load_record(terms, r, column)
-    u = vectors[column]
+    padded = load_vec4(vectors, column)
+    u = wp.vec3(padded[0], padded[1], padded[2])
     return entry[3] * u, wp.outer(u, wp.vec3(entry[0], entry[1], entry[2]))
 
 
 @wp.func
-def packed_row_sums(terms: wp.array2d(dtype=wp.vec4h), vectors: wp.array(dtype=wp.vec3), r: int, lane: int, lanes: int):
+def packed_row_sums(terms: wp.array2d(dtype=wp.vec4h), vectors: wp.array(dtype=wp.vec4), r: int, lane: int, lanes: int):
     """:func:`row_sums` over a packed table."""
     f = wp.vec3()
     jac = wp.mat33()
@@ -319,13 +343,14 @@ def apply_packed_map_kernel(
     face_terms: wp.array2d(dtype=wp.vec4h),
     scales: wp.vec4,
     target_index: wp.array(dtype=int),
-    deformed_vertices: wp.array(dtype=wp.vec3),
-    face_vectors: wp.array(dtype=wp.vec3),
+    deformed_vertices: wp.array(dtype=wp.vec4),
+    face_vectors: wp.array(dtype=wp.vec4),
     lanes: int,
     means: wp.array(dtype=wp.vec3),
     jacobians: wp.array(dtype=wp.mat33),
 ):
-    """:func:`apply_dense_map_kernel` from the packed float16 tables (same launch: (P, lanes))."""
+    """:func:`apply_dense_map_kernel` from the packed float16 tables (same launch: (P, lanes)); the cage vectors
+    come padded to vec4 (:func:`pad_vectors_kernel`), one load each."""
     r, lane = wp.tid()
     f_phi, jac_phi = packed_row_sums(vertex_terms, deformed_vertices, r, lane, lanes)
     f_psi, jac_psi = packed_row_sums(face_terms, face_vectors, r, lane, lanes)

@@ -827,11 +827,22 @@ class CageMap:
         chunks = -(-count // BACKWARD_CHUNK)
         if self.coordinates == "dense" and half is not None:
             packed = [half.vertex_terms, half.face_terms, half.scales, self._bound_target]
+            padded = []
+            for vectors in (dv, face_vectors):
+                padded.append(wp.empty(vectors.shape[0], dtype=wp.vec4, device=dev))
+                wp.launch(
+                    deform_kernels.pad_vectors_kernel,
+                    dim=vectors.shape[0],
+                    inputs=[vectors],
+                    outputs=[padded[-1]],
+                    device=dev,
+                    record_tape=False,
+                )
             lanes = 32 if dev.is_cuda else 1  # one CUDA warp per point: coalesced reads of its table rows
             wp.launch(
                 deform_kernels.apply_packed_map_kernel,
                 dim=(count, lanes),
-                inputs=packed + [dv, face_vectors, lanes],
+                inputs=packed + padded + [lanes],
                 outputs=[means, jacobians],
                 device=dev,
                 record_tape=False,
