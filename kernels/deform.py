@@ -376,13 +376,39 @@ def packed_entry(vertex_terms: wp.array2d(dtype=wp.vec4h), face_terms: wp.array2
 
 
 @wp.kernel(enable_backward=False)
+def gather_row_adjoints_kernel(
+    target_index: wp.array(dtype=int),
+    adj_means: wp.array(dtype=wp.vec3),
+    adj_jacobians: wp.array(dtype=wp.mat33),
+    row_adjoints: wp.array(dtype=wp.vec4),
+):
+    """Row r's adjoint (∂L/∂f, ∂L/∂J of point target_index[r]) as three vec4 at 3r … 3r + 2: (f0, f1, f2, J00),
+    (J01, J02, J10, J11), (J12, J20, J21, J22) — in table-row order, so the backward reads it with three
+    independent 16-byte loads."""
+    r = wp.tid()
+    row = target_index[r]
+    f = adj_means[row]
+    j = adj_jacobians[row]
+    row_adjoints[3 * r] = wp.vec4(f[0], f[1], f[2], j[0, 0])
+    row_adjoints[3 * r + 1] = wp.vec4(j[0, 1], j[0, 2], j[1, 0], j[1, 1])
+    row_adjoints[3 * r + 2] = wp.vec4(j[1, 2], j[2, 0], j[2, 1], j[2, 2])
+
+
+@wp.func
+def row_adjoint(row_adjoints: wp.array(dtype=wp.vec4), r: int):
+    """(∂L/∂f, ∂L/∂J) of table row r from :func:`gather_row_adjoints_kernel`'s records."""
+    a = load_vec4(row_adjoints, 3 * r)
+    b = load_vec4(row_adjoints, 3 * r + 1)
+    c = load_vec4(row_adjoints, 3 * r + 2)
+    return wp.vec3(a[0], a[1], a[2]), wp.mat33(a[3], b[0], b[1], b[2], b[3], c[0], c[1], c[2], c[3])
+
+
+@wp.kernel(enable_backward=False)
 def apply_packed_map_backward_kernel(
     vertex_terms: wp.array2d(dtype=wp.vec4h),
     face_terms: wp.array2d(dtype=wp.vec4h),
     scales: wp.vec4,
-    target_index: wp.array(dtype=int),
-    adj_means: wp.array(dtype=wp.vec3),
-    adj_jacobians: wp.array(dtype=wp.mat33),
+    row_adjoints: wp.array(dtype=wp.vec4),
     chunk_size: int,
     groups: int,
     adj_deformed_vertices: wp.array(dtype=wp.vec3),
@@ -391,8 +417,9 @@ def apply_packed_map_backward_kernel(
     """Adjoint of :func:`apply_packed_map_kernel` (the sums of :func:`apply_dense_map_backward_kernel`).
 
     Launched over (point chunks, ``groups``): thread (c, g) sums the columns g, g + groups, … (
-    ``PACKED_BACKWARD_COLUMNS`` of them, over both tables side by side) over the points of chunk c, loading each
-    row's adjoint once for all of them; adjacent threads read adjacent columns. One atomic per column.
+    ``PACKED_BACKWARD_COLUMNS`` of them, over both tables side by side) over the points of chunk c, two rows a
+    step, reading each row's adjoint (:func:`gather_row_adjoints_kernel`) once for all its columns; adjacent
+    threads read adjacent columns. One atomic per column.
     """
     c, g = wp.tid()
     num_vertices = vertex_terms.shape[1]
@@ -400,14 +427,20 @@ def apply_packed_map_backward_kernel(
     stop = wp.min(start + chunk_size, vertex_terms.shape[0])
     value_sums = wp.matrix(shape=(PACKED_BACKWARD_COLUMNS, 3), dtype=float)
     gradient_sums = wp.matrix(shape=(PACKED_BACKWARD_COLUMNS, 3), dtype=float)
-    for r in range(start, stop):
-        row = target_index[r]
-        adj_f = adj_means[row]
-        adj_j = adj_jacobians[row]
+    for first in range(start, stop, 2):
+        second = wp.min(first + 1, stop - 1)
+        weight = wp.where(first + 1 < stop, 1.0, 0.0)  # an odd chunk's last row is read twice, once with weight 0
+        adj_f0, adj_j0 = row_adjoint(row_adjoints, first)
+        adj_f1, adj_j1 = row_adjoint(row_adjoints, second)
+        adj_f1 = weight * adj_f1
+        adj_j1 = weight * adj_j1
         for m in range(PACKED_BACKWARD_COLUMNS):
-            entry = packed_entry(vertex_terms, face_terms, r, g + m * groups)
-            value_sums[m] = value_sums[m] + entry[3] * adj_f
-            gradient_sums[m] = gradient_sums[m] + adj_j @ wp.vec3(entry[0], entry[1], entry[2])
+            e0 = packed_entry(vertex_terms, face_terms, first, g + m * groups)
+            e1 = packed_entry(vertex_terms, face_terms, second, g + m * groups)
+            value_sums[m] = value_sums[m] + e0[3] * adj_f0 + e1[3] * adj_f1
+            gradient_sums[m] = (
+                gradient_sums[m] + adj_j0 @ wp.vec3(e0[0], e0[1], e0[2]) + adj_j1 @ wp.vec3(e1[0], e1[1], e1[2])
+            )
     for m in range(PACKED_BACKWARD_COLUMNS):
         k = g + m * groups
         if k < num_vertices:

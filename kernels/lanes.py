@@ -10,8 +10,17 @@ kernel which path to take.
 
 import warp as wp
 
+#: Threads of a CUDA warp; kernels that reduce over warps are launched over whole warps (:func:`whole_warps`).
+WARP_SIZE = 32
+
 #: Ten floats, the values that :func:`warp_scatter_sum10` sums over a warp.
 vec10 = wp.types.vector(length=10, dtype=wp.float32)
+
+
+def whole_warps(count: int) -> int:
+    """``count`` rounded up to a multiple of :data:`WARP_SIZE`: the launch size of a kernel whose every warp must be
+    whole (its extra threads take part in the reductions with zeros)."""
+    return -(-count // WARP_SIZE) * WARP_SIZE
 
 
 @wp.func_native(
@@ -37,11 +46,22 @@ def lane_index() -> int:
 #else
     return x;
 #endif
-"""
+""",
+    adj_snippet="""
+#if defined(__CUDA_ARCH__)
+    float g = adj_ret;
+    for (int offset = 16; offset > 0; offset >>= 1)
+        g += __shfl_xor_sync(0xffffffffu, g, offset);
+    adj_x += g;
+#else
+    adj_x += adj_ret;
+#endif
+""",
 )
 def warp_sum(x: float) -> float:
     """Sum of ``x`` over the 32 lanes of the warp, returned to every lane (identity on the CPU).
-    Every lane of the warp must call it."""
+    Every lane of the warp must call it. Differentiable: each lane's adjoint is the warp's sum of the result's
+    adjoints (a Tape's backward needs whole warps too)."""
 
 
 @wp.func_native(
@@ -76,6 +96,20 @@ def warp_max(x: int) -> int:
 )
 def warp_max_float(x: float) -> float:
     """Maximum of the float ``x`` over the warp, returned to every lane (identity on the CPU)."""
+
+
+@wp.func_native(
+    """
+#if defined(__CUDA_ARCH__)
+    return __popc(__ballot_sync(0xffffffffu, flag ? 1 : 0));
+#else
+    return flag ? 1 : 0;
+#endif
+"""
+)
+def warp_count(flag: bool) -> int:
+    """Number of lanes of the warp whose ``flag`` is true, returned to every lane (0 or 1 on the CPU).
+    Every lane of the warp must call it."""
 
 
 @wp.func_native(

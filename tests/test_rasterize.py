@@ -10,6 +10,7 @@ from ref_raster import min_threshold_margin, project_ref, rasterize_ref
 
 from warpcage import Camera, GaussianSplats, SplatDataError, WarpcageError
 from warpcage.images import depth_to_unit, write_png
+from warpcage.kernels.lanes import whole_warps
 from warpcage.rendering import Rasterizer, rasterize, render
 from warpcage.rotation import quat_wxyz_to_matrix
 
@@ -594,7 +595,7 @@ def test_silhouette_gradient_of_one_splat_matches_forward_differences(device):
         out = rasterize(*arrays, cam, sh_degree=0)
         wp.launch(
             losses.silhouette_loss_kernel,
-            dim=out.alpha.shape,
+            dim=whole_warps(out.alpha.size),
             inputs=[out.alpha, target_wp, 1.0],
             outputs=[loss],
             device=device,

@@ -852,10 +852,19 @@ class CageMap:
 
             def packed_backward():
                 adj_faces = face_vectors.grad if self.kind == "green" else face_vectors
+                row_adjoints = wp.empty(3 * count, dtype=wp.vec4, device=dev)
+                wp.launch(
+                    deform_kernels.gather_row_adjoints_kernel,
+                    dim=count,
+                    inputs=[self._bound_target, means.grad, jacobians.grad],
+                    outputs=[row_adjoints],
+                    device=dev,
+                    record_tape=False,
+                )
                 wp.launch(
                     deform_kernels.apply_packed_map_backward_kernel,
                     dim=(chunks, groups),
-                    inputs=packed + [means.grad, jacobians.grad, BACKWARD_CHUNK, groups],
+                    inputs=packed[:3] + [row_adjoints, BACKWARD_CHUNK, groups],
                     outputs=[dv.grad, adj_faces],
                     device=dev,
                     record_tape=False,

@@ -34,6 +34,7 @@ from .geometry import bbox_diagonal
 from .kernels import adam as adam_kernels
 from .kernels import losses as loss_kernels
 from .kernels import njf as njf_kernels
+from .kernels.lanes import whole_warps
 from .proxy import SilhouetteProxy, silhouette_proxy
 from .rendering import DeviceRender, Rasterizer, RenderedImage
 from .rig import CageRig
@@ -413,7 +414,7 @@ class Deformer:
         self._alpha = out.alpha
         wp.launch(
             loss_kernels.silhouette_loss_kernel,
-            dim=out.alpha.shape,
+            dim=whole_warps(out.alpha.size),
             inputs=[out.alpha, self.target, self.weights.silhouette],
             outputs=[self.silhouette_loss],
             device=self.device,
@@ -451,7 +452,7 @@ class Deformer:
         alpha = cast(wp.array, self._alpha)  # set by self._forward()
         wp.launch(
             loss_kernels.silhouette_overlap_kernel,
-            dim=alpha.shape,
+            dim=whole_warps(alpha.size),
             inputs=[alpha, self.target, 0.5],
             outputs=[self._counts],
             device=self.device,

@@ -28,6 +28,7 @@ import numpy as np
 import warp as wp
 
 from warpcage.kernels import losses as loss_kernels
+from warpcage.kernels.lanes import whole_warps
 
 from ..camera import Camera
 from ..errors import CameraError, ModelError, WarpcageError
@@ -437,7 +438,7 @@ class SDSLoss:
                 self._target_arrays[k].assign(target)
             wp.launch(
                 loss_kernels.image_target_loss_kernel,
-                dim=rgb.shape,
+                dim=whole_warps(rgb.size),
                 inputs=[rgb, self._target_arrays[k], self.weight * w / self.views],
                 outputs=[loss],
                 device=device,
