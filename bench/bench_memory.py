@@ -33,6 +33,7 @@ from warpcage import (  # noqa: E402
     GaussianSplats,
     build_cage,
     demo_mesh,
+    load_mesh,
     load_scene,
     splats_from_mesh,
     write_deformation_outputs,
@@ -51,6 +52,9 @@ def main(argv=None) -> int:
     parser.add_argument("--iterations", type=int, default=20)
     parser.add_argument("--resolution", type=int, default=256)
     parser.add_argument("--no-usd", action="store_true", help="export without deformed.usda")
+    parser.add_argument(
+        "--mesh", help="sample the splats on this mesh file (its colours, if any) instead of the demo ant (pyvista's)"
+    )
     parser.add_argument("--no-record", action="store_true", help="print only, do not append to RESULTS.md")
     args = parser.parse_args(argv)
     wp.init()
@@ -65,8 +69,12 @@ def main(argv=None) -> int:
 
     with tempfile.TemporaryDirectory() as folder:
         start = time.perf_counter()
-        v, f, c = demo_mesh()
-        made = splats_from_mesh(v, f, n=args.splats, colors=c, seed=0)
+        if args.mesh:
+            v, f, appearance = load_mesh(args.mesh)
+            made = splats_from_mesh(v, f, n=args.splats, seed=0, **appearance)
+        else:
+            v, f, c = demo_mesh()
+            made = splats_from_mesh(v, f, n=args.splats, colors=c, seed=0)
         rng = np.random.default_rng(0)
         sh = np.concatenate([made.sh, rng.normal(0.0, 0.05, (len(made), 15, 3)).astype(np.float32)], axis=1)
         scene = GaussianSplats(made.means, made.quats, made.log_scales, made.opacity_logits, sh)

@@ -48,7 +48,8 @@ for s in ${STEPS:-raster base tests iteration memory}; do
         --coordinates dense,recompute --cuda-graph off --breakdown --no-record ;;
     hostprof) (cd "$root" && timeout 120 python3 .wprof/host_profile.py) > "$out/hostprof.txt" 2>&1 ;;  # ad hoc, carried
     coords) step coords 150 python3 bench_coordinates.py --device cuda:0 $rec ;;
-    memory) step memory 250 python3 bench_memory.py --device cuda:0 --splats 1000000 --iterations 200 --no-usd $rec ;;
+    memory) step memory 250 python3 bench_memory.py --device cuda:0 --splats 1000000 --iterations 200 --no-usd \
+        $([ -f "$root/.wX2/ant.ply" ] && echo --mesh "$root/.wX2/ant.ply") $rec ;;  # no pyvista on the device: carry its ant.ply
   esac
 done
 [ -n "${RECORD:-}" ] && cp "$root/bench/RESULTS.md" "$out/RESULTS.md"
