@@ -30,7 +30,7 @@ from .camera import Camera
 from .confine import check_confined, resolve_relative_entry
 from .errors import CameraError, SketchError, WarpcageError
 from .formats import format_for
-from .json_io import read_json
+from .json_io import read_json, short_value
 from .limits import check_limit
 from .optimize import Deformer, LossWeights, OptimizationResult
 from .rig import CageRig
@@ -86,7 +86,7 @@ def _frame_number(value, what: str, path: str | None = None) -> float:
     """A frame number (time code) as a float: a finite int or float with |value| ≤ ``LIMITS.max_frame_number``."""
 
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise SketchError(f"{what} must be a number, got {_json_value(value)}", path=path)
+        raise SketchError(f"{what} must be a number, got {short_value(value)}", path=path)
     if isinstance(value, (int, np.integer)):
         check_limit(abs(int(value)), "max_frame_number", f"{what} (absolute value)", path=path)
     value = float(value)
@@ -96,19 +96,11 @@ def _frame_number(value, what: str, path: str | None = None) -> float:
     return value
 
 
-def _json_value(value) -> str:
-    """A JSON value for a one-line message (long or nested values elided)."""
-    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 64:
-        return f"an integer of {value.bit_length()} bits"
-    text = repr(value) if isinstance(value, (str, int, float, bool, type(None))) else type(value).__name__
-    return text if len(text) <= 40 else text[:37] + "..."
-
-
 def _file_entry(entry: dict, key: str, where: str, path: str) -> str:
     """A file name written in a keyframe entry: a non-empty string usable as a path."""
     value = entry[key]
     if not isinstance(value, str) or not value:
-        raise SketchError(f"{where}.{key} must be a non-empty file name, got {_json_value(value)}", path=path)
+        raise SketchError(f"{where}.{key} must be a non-empty file name, got {short_value(value)}", path=path)
     try:
         os.fsencode(value)
     except UnicodeEncodeError:
@@ -151,14 +143,14 @@ def load_keyframes(path: str | os.PathLike, *, confine: str | os.PathLike | None
     check_confined(path, confine, what="keyframe file")
     data = read_json(path, what="keyframe file", error=SketchError)
     if not isinstance(data, dict):
-        raise SketchError(f'keyframe JSON must be an object with a "keys" list, got {_json_value(data)}', path=path)
+        raise SketchError(f'keyframe JSON must be an object with a "keys" list, got {short_value(data)}', path=path)
     entries = data.get("keys")
     if not isinstance(entries, list) or not entries:
-        raise SketchError(f'keyframe JSON needs a non-empty "keys" list, got {_json_value(entries)}', path=path)
+        raise SketchError(f'keyframe JSON needs a non-empty "keys" list, got {short_value(entries)}', path=path)
     check_limit(len(entries), "max_keyframes", "keyframes", path=path)
     fps = data.get("fps", 24.0)
     if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not 0 < fps <= _MAX_FPS:
-        raise SketchError(f"fps must be a positive number up to {_MAX_FPS:g}, got {_json_value(fps)}", path=path)
+        raise SketchError(f"fps must be a positive number up to {_MAX_FPS:g}, got {short_value(fps)}", path=path)
     rest_frame = data.get("rest_frame", 0)
     if rest_frame is not None:
         checked = _frame_number(rest_frame, "rest_frame", path)
@@ -168,7 +160,7 @@ def load_keyframes(path: str | os.PathLike, *, confine: str | os.PathLike | None
     for index, entry in enumerate(entries):
         where = f"keys[{index}]"
         if not isinstance(entry, dict):
-            raise SketchError(f"{where} must be an object, got {_json_value(entry)}", path=path)
+            raise SketchError(f"{where} must be an object, got {short_value(entry)}", path=path)
         missing = [key for key in ("frame", "camera", "sketch") if key not in entry]
         if missing:
             raise SketchError(f'{where} needs "frame", "camera" and "sketch" (missing {", ".join(missing)})', path=path)
@@ -182,7 +174,7 @@ def load_keyframes(path: str | os.PathLike, *, confine: str | os.PathLike | None
         first_at[frame] = index
         name = entry.get("name", f"key{index}")
         if not isinstance(name, str):
-            raise SketchError(f"{where}.name must be a string, got {_json_value(name)}", path=path)
+            raise SketchError(f"{where}.name must be a string, got {short_value(name)}", path=path)
         camera_file = resolve_relative_entry(
             _file_entry(entry, "camera", where, path), path, confine, what=f"{where}.camera"
         )

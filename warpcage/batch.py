@@ -34,7 +34,7 @@ from .confine import check_confined, resolve_relative_entry
 from .errors import OutputError, WarpcageError, WarpcageWarning
 from .executors import Executor, LocalExecutor, TaskOutcome
 from .formats import input_files
-from .json_io import read_json
+from .json_io import read_json, short_value
 from .limits import check_limit
 from .rig import CageRig
 from .solve import KeyResult, KeySolve, KeyStore, SceneInputs, SolveOptions, bind_rig, share_rig
@@ -108,18 +108,13 @@ class Jobs:
     confine: str | None
 
 
-def _value(value: Any) -> str:
-    text = repr(value) if isinstance(value, (str, int, float, bool, type(None))) else type(value).__name__
-    return text if len(text) <= 40 else text[:37] + "..."
-
-
 def _options(data: Any, where: str, path: str, base: dict | None = None) -> tuple[dict, tuple[float, ...] | None]:
     """Validate an ``options`` object; returns the merged SolveOptions fields and the pin box."""
     merged = dict(base or {})
     if data is None:
         data = {}
     if not isinstance(data, dict):
-        raise WarpcageError(f"{where} must be an object, got {_value(data)}", path=path)
+        raise WarpcageError(f"{where} must be an object, got {short_value(data)}", path=path)
     unknown = sorted(set(data) - set(OPTION_NAMES))
     if unknown:
         raise WarpcageError(f"{where}: unknown option {unknown[0]!r} (known: {', '.join(OPTION_NAMES)})", path=path)
@@ -132,7 +127,7 @@ def _options(data: Any, where: str, path: str, base: dict | None = None) -> tupl
             or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in box)
         ):
             raise WarpcageError(
-                f"{where}.pin_box must be 6 finite numbers x0 y0 z0 x1 y1 z1, got {_value(box)}", path=path
+                f"{where}.pin_box must be 6 finite numbers x0 y0 z0 x1 y1 z1, got {short_value(box)}", path=path
             )
         if any(box[i] > box[i + 3] for i in range(3)):
             raise WarpcageError(f"{where}.pin_box: the lower corner exceeds the upper corner", path=path)
@@ -151,7 +146,7 @@ def _entry(shot: dict, key: str, where: str, path: str, confine: str | None, *, 
     if value is None and not required:
         return None
     if not isinstance(value, str) or not value or "\x00" in value:
-        raise WarpcageError(f"{where}.{key} must be a non-empty file name, got {_value(value)}", path=path)
+        raise WarpcageError(f"{where}.{key} must be a non-empty file name, got {short_value(value)}", path=path)
     return resolve_relative_entry(value, path, confine, what=f"{where}.{key}")
 
 
@@ -180,13 +175,13 @@ def read_jobs(path: str | os.PathLike, *, confine: str | os.PathLike | None = No
     confine = None if confine is None else os.fspath(confine)
     data = read_json(path, what="jobs file")
     if not isinstance(data, dict):
-        raise WarpcageError(f'a jobs file must be an object with a "shots" list, got {_value(data)}', path=path)
+        raise WarpcageError(f'a jobs file must be an object with a "shots" list, got {short_value(data)}', path=path)
     unknown = sorted(set(data) - {"shots", "keys_dir", "options"})
     if unknown:
         raise WarpcageError(f"unknown field {unknown[0]!r} (want shots, keys_dir, options)", path=path)
     entries = data.get("shots")
     if not isinstance(entries, list) or not entries:
-        raise WarpcageError(f'a jobs file needs a non-empty "shots" list, got {_value(entries)}', path=path)
+        raise WarpcageError(f'a jobs file needs a non-empty "shots" list, got {short_value(entries)}', path=path)
     check_limit(len(entries), "max_keyframes", "shots", path=path)
     defaults, _ = _options(data.get("options"), "options", path)
     keys_dir_entry = data.get("keys_dir", os.path.splitext(os.path.basename(path))[0] + "_keys")
@@ -197,7 +192,7 @@ def read_jobs(path: str | os.PathLike, *, confine: str | os.PathLike | None = No
     for index, entry in enumerate(entries):
         where = f"shots[{index}]"
         if not isinstance(entry, dict):
-            raise WarpcageError(f"{where} must be an object, got {_value(entry)}", path=path)
+            raise WarpcageError(f"{where} must be an object, got {short_value(entry)}", path=path)
         unknown = sorted(set(entry) - set(_SHOT_FIELDS))
         if unknown:
             raise WarpcageError(f"{where}: unknown field {unknown[0]!r} (known: {', '.join(_SHOT_FIELDS)})", path=path)
@@ -213,17 +208,19 @@ def read_jobs(path: str | os.PathLike, *, confine: str | os.PathLike | None = No
             or len(name) > _MAX_NAME
             or not all(c.isascii() and (c.isalnum() or c in "_.-") for c in name)
         ):
-            raise WarpcageError(f"{where}.name must be letters, digits, '_', '.' or '-', got {_value(name)}", path=path)
+            raise WarpcageError(
+                f"{where}.name must be letters, digits, '_', '.' or '-', got {short_value(name)}", path=path
+            )
         if name in names:
             raise WarpcageError(f"{where}.name {name!r} repeats shots[{names[name]}].name", path=path)
         names[name] = index
         interp = entry.get("interp", "jacobian")
         if not isinstance(interp, str) or interp not in get_args(Interpolation):
             choices = " or ".join(repr(c) for c in get_args(Interpolation))
-            raise WarpcageError(f"{where}.interp must be {choices}, got {_value(interp)}", path=path)
+            raise WarpcageError(f"{where}.interp must be {choices}, got {short_value(interp)}", path=path)
         up = entry.get("up", "y")
         if not isinstance(up, str) or up not in UP_AXES:
-            raise WarpcageError(f"{where}.up must be one of {', '.join(UP_AXES)}, got {_value(up)}", path=path)
+            raise WarpcageError(f"{where}.up must be one of {', '.join(UP_AXES)}, got {short_value(up)}", path=path)
         fields, box = _options(entry.get("options"), f"{where}.options", path, defaults)
         fields.pop("pin_box", None)
         files = {k: _entry(entry, k, where, path, confine) for k in ("scene", "cage", "keyframes", "out")}

@@ -18,7 +18,7 @@ import numpy as np
 from .atomic_file import atomic_output
 from .confine import ConfineRoot, check_confined
 from .errors import CameraError, WarpcageError
-from .json_io import read_json
+from .json_io import read_json, short_value
 from .limits import check_limit
 
 __all__ = ["UP_AXES", "Camera", "UpAxis", "up_to_y_rotation"]
@@ -56,14 +56,6 @@ _JSON_KEYS = ("width", "height", "fx", "fy", "cx", "cy", "world_to_camera")
 _MAX_MAGNITUDE = 1e12  # largest intrinsic (pixels) or pose entry (scene units) accepted
 
 
-def _short(value) -> str:
-    """A value for a one-line message (long ones elided)."""
-    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 64:
-        return f"an integer of {value.bit_length()} bits"
-    text = repr(value) if isinstance(value, (str, int, float, bool, type(None), np.generic)) else type(value).__name__
-    return text if len(text) <= 40 else text[:37] + "..."
-
-
 @dataclasses.dataclass(frozen=True, eq=False)
 class Camera:
     """An OpenCV pinhole camera.
@@ -96,20 +88,20 @@ class Camera:
         for name in ("width", "height"):
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or isinstance(value, (bool, np.bool_)) or value <= 0:
-                raise CameraError(f"{name} must be a positive integer, got {_short(value)}")
+                raise CameraError(f"{name} must be a positive integer, got {short_value(value)}")
             check_limit(int(value), "max_image_side", f"camera {name} in pixels")
             object.__setattr__(self, name, int(value))
         check_limit(self.width * self.height, "max_image_pixels", "camera pixels (width x height)")
         for name in ("fx", "fy", "cx", "cy"):
             value = getattr(self, name)
             if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.floating, np.integer)):
-                raise CameraError(f"{name} must be a number, got {_short(value)}")
+                raise CameraError(f"{name} must be a number, got {short_value(value)}")
             try:
                 value = float(value)
             except OverflowError:  # an int beyond the float range
                 value = math.inf
             if not math.isfinite(value):
-                raise CameraError(f"{name} must be finite, got {_short(getattr(self, name))}")
+                raise CameraError(f"{name} must be finite, got {short_value(getattr(self, name))}")
             if abs(value) > _MAX_MAGNITUDE:
                 raise CameraError(f"{name} must be within ±{_MAX_MAGNITUDE:g}, got {value:g}")
             object.__setattr__(self, name, value)
@@ -358,10 +350,10 @@ class Camera:
             raise CameraError(f"camera JSON is missing key(s): {', '.join(missing)}", path=path)
         for key in ("width", "height"):
             if isinstance(data[key], bool) or not isinstance(data[key], int):
-                raise CameraError(f"{key} must be a positive integer, got {_short(data[key])}", path=path)
+                raise CameraError(f"{key} must be a positive integer, got {short_value(data[key])}", path=path)
         for key in ("fx", "fy", "cx", "cy"):
             if isinstance(data[key], bool) or not isinstance(data[key], (int, float)):
-                raise CameraError(f"{key} must be a number, got {_short(data[key])}", path=path)
+                raise CameraError(f"{key} must be a number, got {short_value(data[key])}", path=path)
         matrix = data["world_to_camera"]
         if not (
             isinstance(matrix, list)

@@ -35,6 +35,15 @@ _BIG_NUMBER = re.compile(rb"[eE][+-]?0*\d{3,}|\d{300,}")
 _MAX_INT_DIGITS = 300  # a JSON integer with more digits could overflow a float (10³⁰⁸)
 
 
+def short_value(value: Any) -> str:
+    """A (JSON) value for a one-line message: scalars as their repr, cut to 40 characters; a huge integer by its
+    size; anything else (lists, objects) by its type name."""
+    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 64:
+        return f"an integer of {value.bit_length()} bits"
+    text = repr(value) if isinstance(value, (str, int, float, bool, type(None), np.generic)) else type(value).__name__
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
 def read_json(
     path: str | os.PathLike, *, what: str, error: type[WarpcageError] = WarpcageError, allow_nonfinite: bool = False
 ) -> Any:

@@ -78,7 +78,7 @@ from typing import Any, Literal
 
 from ..confine import resolve_relative_entry
 from ..errors import ModelError, WarpcageError
-from ..json_io import read_json
+from ..json_io import read_json, short_value
 from ..limits import LIMITS, check_limit
 from .schedule import BETA_SCHEDULES, PREDICTION_TYPES, NoiseSchedule, PredictionType
 
@@ -248,14 +248,6 @@ _MAX_INT = 2**31 - 1  # largest integer a manifest field may hold (dims, token i
 _SCHEDULE_DEFAULTS = {field.name: field.default for field in dataclasses.fields(NoiseSchedule)}
 
 
-def _short(value: Any) -> str:
-    """A JSON value for a one-line message (long or nested values elided)."""
-    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 64:
-        return f"an integer of {value.bit_length()} bits"
-    text = repr(value) if isinstance(value, (str, int, float, bool, type(None))) else type(value).__name__
-    return text if len(text) <= 40 else text[:37] + "..."
-
-
 class _Reader:
     """Typed access to a JSON object with errors that name the manifest and the key path."""
 
@@ -279,31 +271,31 @@ class _Reader:
 
     def integer(self, value: Any, where: str, minimum: int | None = None, maximum: int = _MAX_INT) -> int:
         if isinstance(value, bool) or not isinstance(value, int):
-            self.fail(f"{where} must be an integer, got {_short(value)}")
+            self.fail(f"{where} must be an integer, got {short_value(value)}")
         if minimum is not None and value < minimum:
-            self.fail(f"{where} must be >= {minimum}, got {_short(value)}")
+            self.fail(f"{where} must be >= {minimum}, got {short_value(value)}")
         if value > maximum:
-            self.fail(f"{where} must be <= {maximum}, got {_short(value)}")
+            self.fail(f"{where} must be <= {maximum}, got {short_value(value)}")
         return value
 
     def number(self, value: Any, where: str) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            self.fail(f"{where} must be a finite number, got {_short(value)}")
+            self.fail(f"{where} must be a finite number, got {short_value(value)}")
         return float(value)
 
     def boolean(self, value: Any, where: str) -> bool:
         if not isinstance(value, bool):
-            self.fail(f"{where} must be true or false, got {_short(value)}")
+            self.fail(f"{where} must be true or false, got {short_value(value)}")
         return value
 
     def choice(self, value: Any, where: str, choices: tuple) -> Any:
         if not isinstance(value, (str, int, float)) or isinstance(value, bool) or value not in choices:
-            self.fail(f"{where} must be one of {list(choices)}, got {_short(value)}")
+            self.fail(f"{where} must be one of {list(choices)}, got {short_value(value)}")
         return value
 
     def string(self, value: Any, where: str) -> str:
         if not isinstance(value, str) or not value:
-            self.fail(f"{where} must be a non-empty string, got {_short(value)}")
+            self.fail(f"{where} must be a non-empty string, got {short_value(value)}")
         return value
 
     def file(self, value: Any, where: str, directory: pathlib.Path) -> pathlib.Path:
@@ -319,7 +311,7 @@ class _Reader:
 
     def triple(self, value: Any, where: str) -> tuple[float, float, float]:
         if not isinstance(value, list) or len(value) != 3:
-            self.fail(f"{where} must be a list of 3 numbers, got {_short(value)}")
+            self.fail(f"{where} must be a list of 3 numbers, got {short_value(value)}")
         return tuple(self.number(v, where) for v in value)  # type: ignore[return-value]
 
     def token_ids(self, value: Any, where: str) -> tuple[tuple[int, ...], ...]:
@@ -336,12 +328,14 @@ def _tensor_specs(reader: _Reader, value: Any, where: str) -> dict[str, TensorSp
         entry = reader.obj(entry, f"{where}.{name}")
         shape = reader.get(entry, "shape", f"{where}.{name}")
         if not isinstance(shape, list):
-            reader.fail(f"{where}.{name}.shape must be a list of ints and strings, got {_short(shape)}")
+            reader.fail(f"{where}.{name}.shape must be a list of ints and strings, got {short_value(shape)}")
         for dim in shape:
             if isinstance(dim, bool) or not (
                 (isinstance(dim, int) and 0 <= dim <= _MAX_INT) or (isinstance(dim, str) and dim)
             ):
-                reader.fail(f"{where}.{name}.shape has an invalid dim {_short(dim)} (use a non-negative int or a name)")
+                reader.fail(
+                    f"{where}.{name}.shape has an invalid dim {short_value(dim)} (use a non-negative int or a name)"
+                )
         dtype = reader.choice(reader.get(entry, "dtype", f"{where}.{name}"), f"{where}.{name}.dtype", DTYPES)
         specs[name] = TensorSpec(name, tuple(shape), dtype)
     return specs
@@ -413,7 +407,7 @@ def _controlnet_conditioning(reader: _Reader, directory: pathlib.Path, value: An
     encoders = []
     encoder_list = text.get("encoders", [])
     if not isinstance(encoder_list, list):
-        reader.fail(f"conditioning.text.encoders must be a list, got {_short(encoder_list)}")
+        reader.fail(f"conditioning.text.encoders must be a list, got {short_value(encoder_list)}")
     for k, entry in enumerate(encoder_list):
         where = f"conditioning.text.encoders[{k}]"
         entry = reader.obj(entry, where)

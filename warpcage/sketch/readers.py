@@ -18,7 +18,7 @@ from PIL import Image, UnidentifiedImageError
 
 from ..confine import ConfineRoot, check_confined
 from ..errors import LimitError, SketchError, WarpcageError, WarpcageWarning, one_line
-from ..json_io import open_input_file, parse_json
+from ..json_io import open_input_file, parse_json, short_value
 from ..limits import LIMITS, check_limit
 from .fill import (
     _MAX_COORDINATE,
@@ -269,16 +269,16 @@ def _load_polyline_json(data: bytes, width: int, height: int, path) -> np.ndarra
     for key, expected in (("width", width), ("height", height)):
         value = doc.get(key)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise SketchError(f"polyline JSON needs a numeric {key!r}, got {_short(value)}", path=path)
+            raise SketchError(f"polyline JSON needs a numeric {key!r}, got {short_value(value)}", path=path)
         if value != expected:
             raise SketchError(
-                f"polyline JSON is for a {_short(doc.get('width'))}x{_short(doc.get('height'))} "
+                f"polyline JSON is for a {short_value(doc.get('width'))}x{short_value(doc.get('height'))} "
                 f"image but the camera is {width}x{height}",
                 path=path,
             )
     rule = doc.get("fill_rule", "evenodd")
     if not isinstance(rule, str) or rule not in FILL_RULES:
-        raise SketchError(f"fill_rule must be one of {FILL_RULES}, got {_short(rule)}", path=path)
+        raise SketchError(f"fill_rule must be one of {FILL_RULES}, got {short_value(rule)}", path=path)
     raw_loops = doc.get("loops")
     if not isinstance(raw_loops, list) or not raw_loops:
         raise SketchError("polyline JSON needs a non-empty list 'loops' of [[x, y], ...] loops", path=path)
@@ -304,11 +304,3 @@ def _load_polyline_json(data: bytes, width: int, height: int, path) -> np.ndarra
             raise SketchError(f"loops[{index}] has {len(loop)} distinct points; a loop needs at least 3", path=path)
         loops.append(loop)
     return _coverage([(loops, rule)], width, height)
-
-
-def _short(value) -> str:
-    """A JSON value for a one-line message (long or nested values elided)."""
-    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 64:
-        return f"an integer of {value.bit_length()} bits"
-    text = repr(value) if isinstance(value, (str, int, float, bool, type(None))) else type(value).__name__
-    return text if len(text) <= 40 else text[:37] + "..."
