@@ -594,3 +594,66 @@ def test_bad_inputs_raise_clear_errors(rng):
         cage_map.apply(np.zeros((7, 3)))
     with pytest.raises(CageError, match="outside"):
         CageMap(x, cage, outside="clamp", device="cpu")
+
+
+def test_column_and_row_adjoint_kernels_agree(rng):
+    """The dense map's two adjoint layouts — columns per thread over gathered row adjoints (CUDA's) and rows per
+    thread with atomics (the CPU's) — give the same ∂L/∂v' and ∂L/∂b, run side by side on the CPU; so does the
+    packed float16 one against the rows kernel on the same float16-rounded tables."""
+    from warpcage.kernels import deform as deform_kernels
+
+    cage = make_cage("bump")
+    x = interior_points("bump", 70, rng)  # 70 rows: the last chunk step is partial
+    cage_map = CageMap(x, cage, kind="green", coordinates="dense", device="cpu")
+    tables = cage_map.tables
+    count, num_vertices, num_faces = x.shape[0], tables.phi.shape[1], tables.psi.shape[1]
+    target = wp.array(rng.permutation(count).astype(np.int32), device="cpu")  # rows scattered, as after binding
+    adj_f = wp.array(rng.normal(size=(count, 3)).astype(np.float32), dtype=wp.vec3, device="cpu")
+    adj_j = wp.array(rng.normal(size=(count, 3, 3)).astype(np.float32), dtype=wp.mat33, device="cpu")
+    row_adjoints = wp.empty(3 * count, dtype=wp.vec4, device="cpu")
+    wp.launch(
+        deform_kernels.gather_row_adjoints_kernel, dim=count, inputs=[target, adj_f, adj_j], outputs=[row_adjoints]
+    )
+
+    def rows(phi, psi, grad_phi, grad_psi):
+        out = (wp.zeros(num_vertices, dtype=wp.vec3, device="cpu"), wp.zeros(num_faces, dtype=wp.vec3, device="cpu"))
+        wp.launch(
+            deform_kernels.apply_dense_map_backward_rows_kernel,
+            dim=count,
+            inputs=[phi, psi, grad_phi, grad_psi, target, adj_f, adj_j],
+            outputs=list(out),
+            device="cpu",
+        )
+        return [a.numpy() for a in out]
+
+    columns = (wp.zeros(num_vertices, dtype=wp.vec3, device="cpu"), wp.zeros(num_faces, dtype=wp.vec3, device="cpu"))
+    wp.launch(
+        deform_kernels.apply_dense_map_backward_kernel,
+        dim=(-(-count // 32), num_vertices + num_faces),
+        inputs=[tables.phi, tables.psi, tables.grad_phi, tables.grad_psi, row_adjoints, 32],
+        outputs=list(columns),
+        device="cpu",
+    )
+    for got, want in zip(columns, rows(tables.phi, tables.psi, tables.grad_phi, tables.grad_psi)):
+        np.testing.assert_allclose(got.numpy(), want, rtol=1e-4, atol=1e-4 * np.abs(want).max())
+
+    half = cage_map.half_tables()
+    s_phi, s_psi, s_grad_phi, s_grad_psi = half.scales
+    vertex, face = half.vertex_terms.numpy().astype(np.float32), half.face_terms.numpy().astype(np.float32)
+    rounded = [
+        wp.array(vertex[..., 3] * s_phi, device="cpu"),
+        wp.array(face[..., 3] * s_psi, device="cpu"),
+        wp.array(vertex[..., :3] * s_grad_phi, dtype=wp.vec3, device="cpu"),
+        wp.array(face[..., :3] * s_grad_psi, dtype=wp.vec3, device="cpu"),
+    ]
+    groups = -(-(num_vertices + num_faces) // deform_kernels.PACKED_BACKWARD_COLUMNS)
+    packed = (wp.zeros(num_vertices, dtype=wp.vec3, device="cpu"), wp.zeros(num_faces, dtype=wp.vec3, device="cpu"))
+    wp.launch(
+        deform_kernels.apply_packed_map_backward_kernel,
+        dim=(-(-count // 33), groups),
+        inputs=[half.vertex_terms, half.face_terms, half.scales, row_adjoints, 33, groups],
+        outputs=list(packed),
+        device="cpu",
+    )
+    for got, want in zip(packed, rows(*rounded)):
+        np.testing.assert_allclose(got.numpy(), want, rtol=1e-4, atol=1e-4 * np.abs(want).max())

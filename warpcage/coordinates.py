@@ -820,6 +820,21 @@ class CageMap:
             )
         return means, jacobians
 
+    def _row_adjoints(self, adj_means: wp.array, adj_jacobians: wp.array) -> wp.array:
+        """The bound points' adjoints (∂L/∂f, ∂L/∂J) in table-row order, three vec4 a row, as the column-wise
+        backward kernels read them."""
+        count = len(self._bound_points)
+        row_adjoints = wp.empty(3 * count, dtype=wp.vec4, device=self.device)
+        wp.launch(
+            deform_kernels.gather_row_adjoints_kernel,
+            dim=count,
+            inputs=[self._bound_target, adj_means, adj_jacobians],
+            outputs=[row_adjoints],
+            device=self.device,
+            record_tape=False,
+        )
+        return row_adjoints
+
     def _launch_forward(self, dv, face_vectors, means, jacobians, half: HalfTables | None):
         """Launch the coordinate part of the map (not recorded), from the ``half`` tables when given; return its
         adjoint as a closure."""
@@ -852,19 +867,10 @@ class CageMap:
 
             def packed_backward():
                 adj_faces = face_vectors.grad if self.kind == "green" else face_vectors
-                row_adjoints = wp.empty(3 * count, dtype=wp.vec4, device=dev)
-                wp.launch(
-                    deform_kernels.gather_row_adjoints_kernel,
-                    dim=count,
-                    inputs=[self._bound_target, means.grad, jacobians.grad],
-                    outputs=[row_adjoints],
-                    device=dev,
-                    record_tape=False,
-                )
                 wp.launch(
                     deform_kernels.apply_packed_map_backward_kernel,
                     dim=(chunks, groups),
-                    inputs=packed[:3] + [row_adjoints, BACKWARD_CHUNK, groups],
+                    inputs=packed[:3] + [self._row_adjoints(means.grad, jacobians.grad), BACKWARD_CHUNK, groups],
                     outputs=[dv.grad, adj_faces],
                     device=dev,
                     record_tape=False,
@@ -891,7 +897,7 @@ class CageMap:
                     wp.launch(
                         deform_kernels.apply_dense_map_backward_kernel,
                         dim=(chunks, columns),
-                        inputs=tables + [means.grad, jacobians.grad, BACKWARD_CHUNK],
+                        inputs=tables[:4] + [self._row_adjoints(means.grad, jacobians.grad), BACKWARD_CHUNK],
                         outputs=[dv.grad, adj_faces],
                         device=dev,
                         record_tape=False,
