@@ -396,9 +396,9 @@ def apply_packed_map_backward_kernel(
     """Adjoint of :func:`apply_packed_map_kernel` (the sums of :func:`apply_dense_map_backward_kernel`).
 
     Launched over (point chunks, ``groups``): thread (c, g) sums the columns g, g + groups, … (
-    ``PACKED_BACKWARD_COLUMNS`` of them, over both tables side by side) over the points of chunk c, two rows a
-    step, reading each row's adjoint (:func:`gather_row_adjoints_kernel`) once for all its columns; adjacent
-    threads read adjacent columns. One atomic per column.
+    ``PACKED_BACKWARD_COLUMNS`` of them, over both tables side by side) over the points of chunk c, reading each
+    row's adjoint (:func:`gather_row_adjoints_kernel`) once for all its columns; adjacent threads read adjacent
+    columns. One atomic per column. (Two rows a step took 96 registers and ran 1.4× slower on an H200.)
     """
     c, g = wp.tid()
     num_vertices = vertex_terms.shape[1]
@@ -406,20 +406,12 @@ def apply_packed_map_backward_kernel(
     stop = wp.min(start + chunk_size, vertex_terms.shape[0])
     value_sums = wp.matrix(shape=(PACKED_BACKWARD_COLUMNS, 3), dtype=float)
     gradient_sums = wp.matrix(shape=(PACKED_BACKWARD_COLUMNS, 3), dtype=float)
-    for first in range(start, stop, 2):
-        second = wp.min(first + 1, stop - 1)
-        weight = wp.where(first + 1 < stop, 1.0, 0.0)  # an odd chunk's last row is read twice, once with weight 0
-        adj_f0, adj_j0 = row_adjoint(row_adjoints, first)
-        adj_f1, adj_j1 = row_adjoint(row_adjoints, second)
-        adj_f1 = weight * adj_f1
-        adj_j1 = weight * adj_j1
+    for r in range(start, stop):
+        adj_f, adj_j = row_adjoint(row_adjoints, r)
         for m in range(PACKED_BACKWARD_COLUMNS):
-            e0 = packed_entry(vertex_terms, face_terms, first, g + m * groups)
-            e1 = packed_entry(vertex_terms, face_terms, second, g + m * groups)
-            value_sums[m] = value_sums[m] + e0[3] * adj_f0 + e1[3] * adj_f1
-            gradient_sums[m] = (
-                gradient_sums[m] + adj_j0 @ wp.vec3(e0[0], e0[1], e0[2]) + adj_j1 @ wp.vec3(e1[0], e1[1], e1[2])
-            )
+            entry = packed_entry(vertex_terms, face_terms, r, g + m * groups)
+            value_sums[m] = value_sums[m] + entry[3] * adj_f
+            gradient_sums[m] = gradient_sums[m] + adj_j @ wp.vec3(entry[0], entry[1], entry[2])
     for m in range(PACKED_BACKWARD_COLUMNS):
         k = g + m * groups
         if k < num_vertices:
