@@ -78,70 +78,47 @@ def row_sums(
     return f, jac
 
 
-# ---------------------------------------------------------------- row adjoints, in table-row order
-@wp.func_native(
-    """
-    const wp::vec_t<4, wp::float32>* v = wp::address(vectors, i);
-#if defined(__CUDA_ARCH__)
-    const float4 q = *reinterpret_cast<const float4*>(v);  // one 16-byte load (the array is 16-byte aligned)
-    return wp::vec_t<4, wp::float32>(q.x, q.y, q.z, q.w);
-#else
-    return *v;
-#endif
-"""
-)
-def load_vec4(vectors: wp.array(dtype=wp.vec4), i: int) -> wp.vec4:
-    """``vectors[i]`` read with one 16-byte load on CUDA (Warp's own vec4 read is four 4-byte loads)."""
-
-
-@wp.kernel(enable_backward=False)
-def gather_row_adjoints_kernel(
+@wp.func
+def row_adjoints(
+    values: wp.array2d(dtype=float),
+    gradients: wp.array2d(dtype=wp.vec3),
     target_index: wp.array(dtype=int),
     adj_means: wp.array(dtype=wp.vec3),
     adj_jacobians: wp.array(dtype=wp.mat33),
-    row_adjoints: wp.array(dtype=wp.vec4),
+    r: int,
+    stop: int,
+    k: int,
 ):
-    """Row r's adjoint (∂L/∂f, ∂L/∂J of point target_index[r]) as three vec4 at 3r … 3r + 2: (f0, f1, f2, J00),
-    (J01, J02, J10, J11), (J12, J20, J21, J22) — in table-row order, so the backward reads it with three
-    independent 16-byte loads."""
-    r = wp.tid()
-    row = target_index[r]
-    f = adj_means[row]
-    j = adj_jacobians[row]
-    row_adjoints[3 * r] = wp.vec4(f[0], f[1], f[2], j[0, 0])
-    row_adjoints[3 * r + 1] = wp.vec4(j[0, 1], j[0, 2], j[1, 0], j[1, 1])
-    row_adjoints[3 * r + 2] = wp.vec4(j[1, 2], j[2, 0], j[2, 1], j[2, 2])
-
-
-@wp.func
-def row_adjoint(row_adjoints: wp.array(dtype=wp.vec4), r: int):
-    """(∂L/∂f, ∂L/∂J) of table row r from :func:`gather_row_adjoints_kernel`'s records."""
-    a = load_vec4(row_adjoints, 3 * r)
-    b = load_vec4(row_adjoints, 3 * r + 1)
-    c = load_vec4(row_adjoints, 3 * r + 2)
-    return wp.vec3(a[0], a[1], a[2]), wp.mat33(a[3], b[0], b[1], b[2], b[3], c[0], c[1], c[2], c[3])
+    """(c_rk adj_f, adj_J ∇c_rk) of table row r, column k, and 0 for r at or past ``stop`` (row stop − 1 is read
+    in its place)."""
+    row_index = wp.min(r, stop - 1)
+    weight = wp.where(r < stop, 1.0, 0.0)
+    row = target_index[row_index]
+    value = weight * values[row_index, k]
+    return value * adj_means[row], adj_jacobians[row] @ (weight * gradients[row_index, k])
 
 
 @wp.func
 def column_adjoint_sums(
     values: wp.array2d(dtype=float),
     gradients: wp.array2d(dtype=wp.vec3),
-    row_adjoints: wp.array(dtype=wp.vec4),
+    target_index: wp.array(dtype=int),
+    adj_means: wp.array(dtype=wp.vec3),
+    adj_jacobians: wp.array(dtype=wp.mat33),
     start: int,
     stop: int,
     k: int,
 ):
     """(Σ_r c_rk adj_f, Σ_r adj_J ∇c_rk) over the table rows r in [start, stop), column k (``DENSE_UNROLL`` rows
-    per step; past ``stop`` row stop − 1 is read with weight 0)."""
+    per step)."""
     acc_value = wp.vec3()
     acc_gradient = wp.vec3()
     for first in range(start, stop, DENSE_UNROLL):
         for u in range(DENSE_UNROLL):
-            r = wp.min(first + u, stop - 1)
-            weight = wp.where(first + u < stop, 1.0, 0.0)
-            adj_f, adj_j = row_adjoint(row_adjoints, r)
-            acc_value += (weight * values[r, k]) * adj_f
-            acc_gradient += adj_j @ (weight * gradients[r, k])
+            r = first + u
+            value, gradient = row_adjoints(values, gradients, target_index, adj_means, adj_jacobians, r, stop, k)
+            acc_value += value
+            acc_gradient += gradient
     return acc_value, acc_gradient
 
 
@@ -183,7 +160,9 @@ def apply_dense_map_backward_kernel(
     psi: wp.array2d(dtype=float),
     grad_phi: wp.array2d(dtype=wp.vec3),
     grad_psi: wp.array2d(dtype=wp.vec3),
-    row_adjoints: wp.array(dtype=wp.vec4),
+    target_index: wp.array(dtype=int),
+    adj_means: wp.array(dtype=wp.vec3),
+    adj_jacobians: wp.array(dtype=wp.mat33),
     chunk_size: int,
     adj_deformed_vertices: wp.array(dtype=wp.vec3),
     adj_face_vectors: wp.array(dtype=wp.vec3),
@@ -191,19 +170,18 @@ def apply_dense_map_backward_kernel(
     """Adjoint of :func:`apply_dense_map_kernel`: adj v'_i += Σ_p φ_pi adj_f_p + adj_J_p ∇φ_pi, likewise b_j.
 
     Launched over (point chunks, V + F): thread (c, k) sums column k over the points of chunk c
-    (``DENSE_UNROLL`` rows per step, their adjoints from :func:`gather_row_adjoints_kernel`; adjacent threads read
-    adjacent columns) and adds the sum with one atomic.
+    (``DENSE_UNROLL`` rows per step; adjacent threads read adjacent columns) and adds the sum with one atomic.
     """
     c, k = wp.tid()
     num_vertices = phi.shape[1]
     start = c * chunk_size
     stop = wp.min(start + chunk_size, phi.shape[0])
     if k < num_vertices:
-        value, gradient = column_adjoint_sums(phi, grad_phi, row_adjoints, start, stop, k)
+        value, gradient = column_adjoint_sums(phi, grad_phi, target_index, adj_means, adj_jacobians, start, stop, k)
         wp.atomic_add(adj_deformed_vertices, k, value + gradient)
     else:
         j = k - num_vertices
-        value, gradient = column_adjoint_sums(psi, grad_psi, row_adjoints, start, stop, j)
+        value, gradient = column_adjoint_sums(psi, grad_psi, target_index, adj_means, adj_jacobians, start, stop, j)
         wp.atomic_add(adj_face_vectors, j, value + gradient)
 
 
@@ -312,6 +290,21 @@ def load_record(terms: wp.array2d(dtype=wp.vec4h), r: int, k: int) -> wp.vec4:
     four 2-byte loads)."""
 
 
+@wp.func_native(
+    """
+    const wp::vec_t<4, wp::float32>* v = wp::address(vectors, i);
+#if defined(__CUDA_ARCH__)
+    const float4 q = *reinterpret_cast<const float4*>(v);  // one 16-byte load (the array is 16-byte aligned)
+    return wp::vec_t<4, wp::float32>(q.x, q.y, q.z, q.w);
+#else
+    return *v;
+#endif
+"""
+)
+def load_vec4(vectors: wp.array(dtype=wp.vec4), i: int) -> wp.vec4:
+    """``vectors[i]`` read with one 16-byte load on CUDA (Warp's own vec4 read is four 4-byte loads)."""
+
+
 @wp.kernel(enable_backward=False)
 def pad_vectors_kernel(vectors: wp.array(dtype=wp.vec3), padded: wp.array(dtype=wp.vec4)):
     """padded[i] = (vectors[i], 0): the cage vectors as the packed map's forward reads them."""
@@ -387,7 +380,9 @@ def apply_packed_map_backward_kernel(
     vertex_terms: wp.array2d(dtype=wp.vec4h),
     face_terms: wp.array2d(dtype=wp.vec4h),
     scales: wp.vec4,
-    row_adjoints: wp.array(dtype=wp.vec4),
+    target_index: wp.array(dtype=int),
+    adj_means: wp.array(dtype=wp.vec3),
+    adj_jacobians: wp.array(dtype=wp.mat33),
     chunk_size: int,
     groups: int,
     adj_deformed_vertices: wp.array(dtype=wp.vec3),
@@ -396,9 +391,8 @@ def apply_packed_map_backward_kernel(
     """Adjoint of :func:`apply_packed_map_kernel` (the sums of :func:`apply_dense_map_backward_kernel`).
 
     Launched over (point chunks, ``groups``): thread (c, g) sums the columns g, g + groups, … (
-    ``PACKED_BACKWARD_COLUMNS`` of them, over both tables side by side) over the points of chunk c, reading each
-    row's adjoint (:func:`gather_row_adjoints_kernel`) once for all its columns; adjacent threads read adjacent
-    columns. One atomic per column. (Two rows a step took 96 registers and ran 1.4× slower on an H200.)
+    ``PACKED_BACKWARD_COLUMNS`` of them, over both tables side by side) over the points of chunk c, loading each
+    row's adjoint once for all of them; adjacent threads read adjacent columns. One atomic per column.
     """
     c, g = wp.tid()
     num_vertices = vertex_terms.shape[1]
@@ -407,7 +401,9 @@ def apply_packed_map_backward_kernel(
     value_sums = wp.matrix(shape=(PACKED_BACKWARD_COLUMNS, 3), dtype=float)
     gradient_sums = wp.matrix(shape=(PACKED_BACKWARD_COLUMNS, 3), dtype=float)
     for r in range(start, stop):
-        adj_f, adj_j = row_adjoint(row_adjoints, r)
+        row = target_index[r]
+        adj_f = adj_means[row]
+        adj_j = adj_jacobians[row]
         for m in range(PACKED_BACKWARD_COLUMNS):
             entry = packed_entry(vertex_terms, face_terms, r, g + m * groups)
             value_sums[m] = value_sums[m] + entry[3] * adj_f

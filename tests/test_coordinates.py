@@ -597,9 +597,9 @@ def test_bad_inputs_raise_clear_errors(rng):
 
 
 def test_column_and_row_adjoint_kernels_agree(rng):
-    """The dense map's two adjoint layouts — columns per thread over gathered row adjoints (CUDA's) and rows per
-    thread with atomics (the CPU's) — give the same ∂L/∂v' and ∂L/∂b, run side by side on the CPU; so does the
-    packed float16 one against the rows kernel on the same float16-rounded tables."""
+    """The dense map's two adjoint layouts — columns per thread (CUDA's) and rows per thread with atomics (the
+    CPU's) — give the same ∂L/∂v' and ∂L/∂b, run side by side on the CPU; so does the packed float16 one against
+    the rows kernel on the same float16-rounded tables."""
     from warpcage.kernels import deform as deform_kernels
 
     cage = make_cage("bump")
@@ -610,10 +610,6 @@ def test_column_and_row_adjoint_kernels_agree(rng):
     target = wp.array(rng.permutation(count).astype(np.int32), device="cpu")  # rows scattered, as after binding
     adj_f = wp.array(rng.normal(size=(count, 3)).astype(np.float32), dtype=wp.vec3, device="cpu")
     adj_j = wp.array(rng.normal(size=(count, 3, 3)).astype(np.float32), dtype=wp.mat33, device="cpu")
-    row_adjoints = wp.empty(3 * count, dtype=wp.vec4, device="cpu")
-    wp.launch(
-        deform_kernels.gather_row_adjoints_kernel, dim=count, inputs=[target, adj_f, adj_j], outputs=[row_adjoints]
-    )
 
     def rows(phi, psi, grad_phi, grad_psi):
         out = (wp.zeros(num_vertices, dtype=wp.vec3, device="cpu"), wp.zeros(num_faces, dtype=wp.vec3, device="cpu"))
@@ -630,7 +626,7 @@ def test_column_and_row_adjoint_kernels_agree(rng):
     wp.launch(
         deform_kernels.apply_dense_map_backward_kernel,
         dim=(-(-count // 32), num_vertices + num_faces),
-        inputs=[tables.phi, tables.psi, tables.grad_phi, tables.grad_psi, row_adjoints, 32],
+        inputs=[tables.phi, tables.psi, tables.grad_phi, tables.grad_psi, target, adj_f, adj_j, 32],
         outputs=list(columns),
         device="cpu",
     )
@@ -651,7 +647,7 @@ def test_column_and_row_adjoint_kernels_agree(rng):
     wp.launch(
         deform_kernels.apply_packed_map_backward_kernel,
         dim=(-(-count // 33), groups),
-        inputs=[half.vertex_terms, half.face_terms, half.scales, row_adjoints, 33, groups],
+        inputs=[half.vertex_terms, half.face_terms, half.scales, target, adj_f, adj_j, 33, groups],
         outputs=list(packed),
         device="cpu",
     )

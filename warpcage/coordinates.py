@@ -820,21 +820,6 @@ class CageMap:
             )
         return means, jacobians
 
-    def _row_adjoints(self, adj_means: wp.array, adj_jacobians: wp.array) -> wp.array:
-        """The bound points' adjoints (∂L/∂f, ∂L/∂J) in table-row order, three vec4 a row, as the column-wise
-        backward kernels read them."""
-        count = len(self._bound_points)
-        row_adjoints = wp.empty(3 * count, dtype=wp.vec4, device=self.device)
-        wp.launch(
-            deform_kernels.gather_row_adjoints_kernel,
-            dim=count,
-            inputs=[self._bound_target, adj_means, adj_jacobians],
-            outputs=[row_adjoints],
-            device=self.device,
-            record_tape=False,
-        )
-        return row_adjoints
-
     def _launch_forward(self, dv, face_vectors, means, jacobians, half: HalfTables | None):
         """Launch the coordinate part of the map (not recorded), from the ``half`` tables when given; return its
         adjoint as a closure."""
@@ -870,7 +855,7 @@ class CageMap:
                 wp.launch(
                     deform_kernels.apply_packed_map_backward_kernel,
                     dim=(chunks, groups),
-                    inputs=packed[:3] + [self._row_adjoints(means.grad, jacobians.grad), BACKWARD_CHUNK, groups],
+                    inputs=packed + [means.grad, jacobians.grad, BACKWARD_CHUNK, groups],
                     outputs=[dv.grad, adj_faces],
                     device=dev,
                     record_tape=False,
@@ -897,7 +882,7 @@ class CageMap:
                     wp.launch(
                         deform_kernels.apply_dense_map_backward_kernel,
                         dim=(chunks, columns),
-                        inputs=tables[:4] + [self._row_adjoints(means.grad, jacobians.grad), BACKWARD_CHUNK],
+                        inputs=tables + [means.grad, jacobians.grad, BACKWARD_CHUNK],
                         outputs=[dv.grad, adj_faces],
                         device=dev,
                         record_tape=False,
