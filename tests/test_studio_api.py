@@ -332,3 +332,52 @@ def test_studio_command_refuses_bad_arguments(tmp_path):
         env=env,
     )
     assert proc.returncode == 1 and proc.stderr.count("\n") == 1 and "records none" in proc.stderr
+
+
+def test_a_job_cannot_start_while_an_edit_holds_the_reservation():
+    """JobRunner.reserved(): a start from another thread waits for the edit to end; an edit is refused while a job
+    runs; a start inside the reservation (a job's own set-up) goes through."""
+    import threading
+
+    from warpcage.studio.jobs import JobBusyError, JobRunner
+
+    runner = JobRunner()
+    release = threading.Event()
+    started: list[object] = []
+
+    def work(job):
+        release.wait(10)
+        return {}
+
+    with runner.reserved():
+        starter = threading.Thread(target=lambda: started.append(runner.start("deform", work)))
+        starter.start()
+        starter.join(0.3)
+        assert starter.is_alive() and runner.current is None  # held off by the edit
+    starter.join(5)
+    assert started and runner.current is started[0] and runner.current.status == "running"
+    with pytest.raises(JobBusyError, match="deform job is running"):
+        with runner.reserved():
+            pass
+    release.set()
+    runner.wait(5)
+    with runner.reserved():  # set-up and start of the next job, in one reservation
+        job = runner.start("cage", lambda job: {"ok": True})
+    runner.wait(5)
+    assert job.status == "done" and job.result == {"ok": True}
+
+
+def test_a_cancel_during_the_final_deformation_writes_nothing(monkeypatch):
+    """optimize_with_progress checks the cancel after Deformer.run returns: a cancel that arrives once the
+    iterations are over (while every splat is deformed) still ends the job as cancelled."""
+    from warpcage.studio import jobs as studio_jobs
+
+    class FinishingDeformer:
+        def run(self, iterations, **kwargs):
+            kwargs["on_step"](iterations, None)  # the last iteration's report passes the cancel check …
+            job.cancel()  # … and the cancel arrives during the final deformation
+            return object()
+
+    job = studio_jobs.Job("deform")
+    with pytest.raises(studio_jobs.JobCancelled):
+        studio_jobs.optimize_with_progress(FinishingDeformer(), 3, job, lock=studio_jobs.threading.RLock())

@@ -9,13 +9,14 @@ iteration at most, so the page's renders interleave with a running job.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import sys
 import threading
 import time
 import traceback
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
@@ -108,7 +109,7 @@ class JobRunner:
 
     def __init__(self) -> None:
         self.current: Job | None = None
-        self._guard = threading.Lock()
+        self._guard = threading.RLock()  # held by reserved() and start(): no job starts while an edit runs
         self._thread: threading.Thread | None = None
 
     def check_free(self) -> None:
@@ -116,6 +117,18 @@ class JobRunner:
         current = self.current
         if current is not None and current.status == "running":
             raise JobBusyError(f"a {current.kind} job is running; cancel it or wait for it to finish")
+
+    @contextlib.contextmanager
+    def reserved(self) -> Iterator[None]:
+        """Run the block while no job runs, and keep any from starting until it ends: an edit of a job's inputs
+        (or a job's own set-up before :meth:`start`, which may be called inside) cannot interleave with a job.
+
+        Raises:
+            JobBusyError: a job is running.
+        """
+        with self._guard:
+            self.check_free()
+            yield
 
     def start(self, kind: str, work: Callable[[Job], dict[str, Any]]) -> Job:
         """Start ``work(job)`` in a thread; its returned dict becomes ``job.result``.
@@ -192,6 +205,7 @@ def optimize_with_progress(
 
     job.check_cancel()
     result = deformer.run(iterations, patience=0, check_every=check_every, progress=False, on_step=on_step, lock=lock)
+    job.check_cancel()  # a cancel during the final deformation of every splat still writes nothing
     tangle = tangle_summary(
         result.rest_cage_vertices,
         result.faces,

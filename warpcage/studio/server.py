@@ -136,9 +136,7 @@ def create_app(session: StudioSession, token: str) -> Starlette:
 
     async def settings(request: Request) -> Response:
         body = await _json(request)
-        session.jobs.check_free()  # a running job reads the settings
-        await work(session.project.update_settings, body)
-        return JSONResponse(session.project.settings)
+        return JSONResponse(await work(session.update_settings, body))
 
     def camera_of(body: dict[str, Any], default_size: tuple[int, int] = (256, 256), **bounds: int) -> Camera:
         """The camera a body names (a camera, or a view and a size), bounded by ``check_view_size(**bounds)``."""
@@ -220,13 +218,8 @@ def create_app(session: StudioSession, token: str) -> Starlette:
 
     async def pins(request: Request) -> Response:
         body = await _json(request)
-        session.jobs.check_free()  # a running job reads the pins
-        await work(session.project.update_settings, {"pin_box": body.get("box")})
-        cage = await work(session.project.cage)
-        pinned = None if cage is None else session.project.pinned_vertices(cage)
-        return JSONResponse(
-            {"box": session.project.settings["pin_box"], "pinned": None if pinned is None else len(pinned)}
-        )
+        pinned = await work(session.set_pin_box, body.get("box"))
+        return JSONResponse({"box": session.project.settings["pin_box"], "pinned": pinned})
 
     async def cage(request: Request) -> Response:
         rest = await work(session.project.cage)

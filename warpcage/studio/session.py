@@ -7,11 +7,12 @@ the page asks for (bounded by :data:`MAX_VIEW_SIDE` and :data:`MAX_VIEW_PIXELS`)
 
 from __future__ import annotations
 
+import functools
 import io
 import os
 import shutil
 import threading
-from typing import Any, Literal
+from typing import Any, Callable, Literal, TypeVar
 
 import numpy as np
 
@@ -52,6 +53,21 @@ EXPORTS = {
     "cage": "cage_deformed.obj",
     "anim": "anim.usda",
 }
+
+
+_Method = TypeVar("_Method", bound=Callable[..., Any])
+
+
+def _while_no_job(method: _Method) -> _Method:
+    """Run a :class:`StudioSession` method under ``self.jobs.reserved()``: refused (JobBusyError) while a job runs,
+    and no job starts until it returns — edits of a job's inputs and a job's set-up do not interleave."""
+
+    @functools.wraps(method)
+    def reserved(self: StudioSession, *args: Any, **kwargs: Any) -> Any:
+        with self.jobs.reserved():
+            return method(self, *args, **kwargs)
+
+    return reserved  # type: ignore[return-value]
 
 
 def encode_image(rgb: np.ndarray, fmt: str = "png", quality: int = 85) -> bytes:
@@ -259,10 +275,25 @@ class StudioSession:
             return out.numpy(depth=False)
 
     # ------------------------------------------------------------------------------------------ edits
+    @_while_no_job
+    def update_settings(self, changes: dict[str, Any]) -> dict[str, Any]:
+        """Change project settings (``Project.update_settings``: validated, written atomically); returns them."""
+        self.project.update_settings(changes)
+        return self.project.settings
+
+    @_while_no_job
+    def set_pin_box(self, box: Any) -> int | None:
+        """Set (six numbers, world units) or clear (None) the pin box; returns how many cage vertices it pins
+        (None without a cage or a box)."""
+        self.project.update_settings({"pin_box": box})
+        cage = self.project.cage()
+        pinned = None if cage is None else self.project.pinned_vertices(cage)
+        return None if pinned is None else len(pinned)
+
+    @_while_no_job
     def set_sketch_camera(self, camera: Camera) -> None:
         """Fix the sketch view: write ``camera.json`` (a sketch of another size is kept; deform resamples it when
         its aspect matches)."""
-        self.jobs.check_free()  # a running job reads these inputs
         check_view_size(camera.width, camera.height, side=MAX_SKETCH_SIDE, pixels=MAX_SKETCH_SIDE**2)
         camera.to_json(self.project.path("camera.json"))
 
@@ -272,10 +303,10 @@ class StudioSession:
             raise WarpcageError("fix the sketch view first (no camera.json in the project)")
         return camera
 
+    @_while_no_job
     def set_sketch(self, data: bytes, kind: Literal["png", "json"]) -> dict[str, Any]:
         """Store a sketch (mask PNG or polyline JSON bytes) after checking that ``warpcage deform`` reads it at
         the sketch view's size; returns its file name and covered fraction."""
-        self.jobs.check_free()  # a running job reads these inputs
         camera = self._require_camera()
         name = "sketch.png" if kind == "png" else "sketch.json"
         # staged beside the target with its extension, so it is read exactly as `deform` will read the file
@@ -305,10 +336,10 @@ class StudioSession:
         loops = mask_outline_loops(mask, 0.5, tolerance=float(tolerance))
         return {"width": camera.width, "height": camera.height, "loops": [loop.tolist() for loop in loops]}
 
+    @_while_no_job
     def select(self, request: dict[str, Any]) -> int:
         """Set (``{"box": [6]}``, ``{"lasso": {"camera": {...}, "loops": [...]}, "front": bool}``) or clear
         (``{"clear": true}``) the selection; returns the selected count (0 when cleared)."""
-        self.jobs.check_free()  # a running job reads these inputs
         path = self.project.path("selection.json")
         if request.get("clear"):
             if os.path.isfile(path):
@@ -378,9 +409,9 @@ class StudioSession:
         """The files the session reads (the scene and what it composes): no output may be one of them."""
         return input_files([self.project.scene_path], confine=os.path.dirname(self.project.scene_path))
 
+    @_while_no_job
     def start_cage(self, faces: int | None = None) -> Job:
         """Start a job that builds the cage around the selection (or the scene) and writes ``cage.obj``."""
-        self.jobs.check_free()
         if faces is not None:
             self.project.update_settings({"faces": faces})
 
@@ -408,10 +439,10 @@ class StudioSession:
 
         return render
 
+    @_while_no_job
     def start_deform(self, iterations: int | None = None, control: str | None = None) -> Job:
         """Start a deformation job of the project's scene, sketch, cage, selection and pins; it writes
         ``deform/`` (the files of ``warpcage deform``) when it finishes."""
-        self.jobs.check_free()
         changes = {k: v for k, v in (("iterations", iterations), ("control", control)) if v is not None}
         if changes:
             self.project.update_settings(changes)
@@ -450,10 +481,10 @@ class StudioSession:
 
         return self.jobs.start("deform", work)
 
+    @_while_no_job
     def add_keyframe(self, frame: float) -> list[dict[str, Any]]:
         """Add (or replace) the key at ``frame`` from the current sketch view and sketch: copies them to
         ``keys/<frame>_camera.json`` and ``keys/<frame>_sketch.*`` and lists them in ``keyframes.json``."""
-        self.jobs.check_free()  # a running job reads these inputs
         from ..animation import _frame_number
 
         frame = _frame_number(frame, "keyframe frame")
@@ -477,18 +508,18 @@ class StudioSession:
         self.animation = None
         return self.project.keyframes()
 
+    @_while_no_job
     def remove_keyframe(self, frame: float) -> list[dict[str, Any]]:
         """Remove the key at ``frame`` from ``keyframes.json`` (its files stay)."""
-        self.jobs.check_free()  # a running job reads these inputs
         keys = [k for k in self.project.keyframes() if float(k["frame"]) != float(frame)]
         self.project.write_keyframes(keys)
         self.animation = None
         return self.project.keyframes()
 
+    @_while_no_job
     def start_animate(self, iterations: int | None = None) -> Job:
         """Start a job that solves every key (warm-started from the previous key, as ``warpcage animate``) and
         writes the key cages to ``anim/``; the animation can then be scrubbed and exported."""
-        self.jobs.check_free()
         if iterations is not None:
             self.project.update_settings({"iterations": iterations})
         if not self.project.keyframes():
