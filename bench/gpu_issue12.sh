@@ -38,7 +38,7 @@ for s in ${STEPS:-raster base tests iteration memory}; do
         --device cuda:0 --breakdown --no-record && PYTHONPATH=/tmp/basepkg:/tmp/site timeout 100 python3 \
         bench_coordinates.py --device cuda:0 --no-record) > "$out/base.txt" 2>&1; echo "rc=$?" >> "$out/base.txt" ;;
     tests) (cd "$root/tests" && timeout 120 python3 -m pytest -q -x -p no:cacheprovider test_rig.py test_rasterize.py \
-        test_proxy.py test_deform.py test_coordinates.py test_cage_control.py test_lanes.py -k "cuda or graph") \
+        test_proxy.py test_deform.py test_coordinates.py test_cage_control.py test_lanes.py test_losses.py -k "cuda or graph") \
         > "$out/tests.txt" 2>&1; echo "rc=$?" >> "$out/tests.txt" ;;  # from tests/: the repo root's warpcage/ lacks kernels/
     iteration) step iteration 200 python3 bench_iteration.py --device cuda:0 --controls dnjf \
         --coordinates dense,recompute --tables float32,float16 --cuda-graph both $rec ;;

@@ -287,7 +287,7 @@ def pack_half_tables_kernel(
 )
 def load_record(terms: wp.array2d(dtype=wp.vec4h), r: int, k: int) -> wp.vec4:
     """Record (r, k) of a packed table as float32, read with one 8-byte load on CUDA (Warp's own vec4h read is
-    four 2-byte loads)."""
+    four 2-byte loads). The records must be 8-byte aligned: a contiguous table from ``wp.empty``/``wp.zeros``."""
 
 
 @wp.func_native(
@@ -302,7 +302,8 @@ def load_record(terms: wp.array2d(dtype=wp.vec4h), r: int, k: int) -> wp.vec4:
 """
 )
 def load_vec4(vectors: wp.array(dtype=wp.vec4), i: int) -> wp.vec4:
-    """``vectors[i]`` read with one 16-byte load on CUDA (Warp's own vec4 read is four 4-byte loads)."""
+    """``vectors[i]`` read with one 16-byte load on CUDA (Warp's own vec4 read is four 4-byte loads); the array must
+    be 16-byte aligned (a contiguous one from ``wp.empty``/``wp.zeros``)."""
 
 
 @wp.kernel(enable_backward=False)
@@ -314,7 +315,9 @@ def pad_vectors_kernel(vectors: wp.array(dtype=wp.vec3), padded: wp.array(dtype=
 
 
 @wp.func
-def packed_column_terms(terms: wp.array2d(dtype=wp.vec4h), vectors: wp.array(dtype=wp.vec4), r: int, i: int):
+def packed_column_terms(
+    terms: wp.array2d(dtype=wp.vec4h), vectors: wp.array(dtype=wp.vec4), r: int, i: int
+) -> tuple[wp.vec3, wp.mat33]:
     """(c_ri u_i, u_i ∇c_riᵀ) from the packed record of row r, column i, and 0 for i past the row's end."""
     last = terms.shape[1] - 1
     column = wp.min(i, last)
@@ -364,7 +367,9 @@ def apply_packed_map_kernel(
 
 
 @wp.func
-def packed_entry(vertex_terms: wp.array2d(dtype=wp.vec4h), face_terms: wp.array2d(dtype=wp.vec4h), r: int, k: int):
+def packed_entry(
+    vertex_terms: wp.array2d(dtype=wp.vec4h), face_terms: wp.array2d(dtype=wp.vec4h), r: int, k: int
+) -> wp.vec4:
     """The record of column k of row r over both tables side by side (vertex columns, then face columns); 0 past
     their end."""
     num_vertices = vertex_terms.shape[1]

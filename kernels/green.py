@@ -47,17 +47,21 @@ class GreenFaceTerms:
 
 
 @wp.func
-def signed_solid_angle(r0: wp.vec3, r1: wp.vec3, r2: wp.vec3) -> float:
-    """Signed solid angle of the triangle (x + r0, x + r1, x + r2) seen from x (Van Oosterom–Strackee).
+def solid_angle(r0: wp.vec3, r1: wp.vec3, r2: wp.vec3, d0: float, d1: float, d2: float) -> float:
+    """Signed solid angle of the triangle (x + r0, x + r1, x + r2) seen from x (Van Oosterom–Strackee), with
+    d_k = |r_k| given.
 
     Positive when x lies on the side opposite to the counter-clockwise normal (inside a closed outward cage).
     """
-    d0 = wp.length(r0)
-    d1 = wp.length(r1)
-    d2 = wp.length(r2)
     numer = wp.dot(r0, wp.cross(r1, r2))
     denom = d0 * d1 * d2 + wp.dot(r0, r1) * d2 + wp.dot(r1, r2) * d0 + wp.dot(r2, r0) * d1
     return 2.0 * wp.atan2(numer, denom)
+
+
+@wp.func
+def signed_solid_angle(r0: wp.vec3, r1: wp.vec3, r2: wp.vec3) -> float:
+    """:func:`solid_angle` of (x + r0, x + r1, x + r2) seen from x."""
+    return solid_angle(r0, r1, r2, wp.length(r0), wp.length(r1), wp.length(r2))
 
 
 @wp.struct
@@ -104,10 +108,12 @@ def green_face_constants(p0: wp.vec3, p1: wp.vec3, p2: wp.vec3) -> GreenFace:
     return face
 
 
-# ---------------------------------------------------------------- fast intrinsics (CUDA; exact forms on the CPU)
-# The per point-and-face loop is bound by instruction issue on a GPU: IEEE division and logarithm expand to
-# many instructions there, their hardware approximations (relative error ~1e-7, float32's own rounding) to one
-# or two. Both are applied after the cancellation-prone differences, so they do not limit the accuracy.
+# ---------------------------------------------------------------- division and logarithm
+# The per point-and-face loop is bound by instruction issue on a GPU, where an IEEE division expands to many
+# instructions; its hardware approximation (2 ulp) is one or two, and it is applied after the cancellation-prone
+# differences, so it does not limit the accuracy. The logarithm is log1p of the ratio's excess over 1: exact to
+# float32 rounding near 1, where most point-and-face pairs lie (a fast ln has an absolute error of 3.6e-7 there,
+# ~1e-6 of the cage's size in f).
 @wp.func_native(
     """
 #if defined(__CUDA_ARCH__)
@@ -124,14 +130,15 @@ def reciprocal(x: float) -> float:
 @wp.func_native(
     """
 #if defined(__CUDA_ARCH__)
-    return __logf(x);
+    return log1pf(x);
 #else
-    return logf(x);
+    const float u = 1.0f + x;  // Goldberg's log1p: exact to rounding with a plain log (no log1pf on Warp's CPU)
+    return u == 1.0f ? x : logf(u) * (x / (u - 1.0f));
 #endif
 """
 )
-def natural_log(x: float) -> float:
-    """ln(x) for x > 0 (the hardware approximation on CUDA)."""
+def log1p(x: float) -> float:
+    """ln(1 + x) for x > −1, accurate to float32 rounding for small x too."""
 
 
 @wp.func
@@ -147,14 +154,16 @@ def green_edge_terms(r_a: wp.vec3, r_b: wp.vec3, d_a: float, d_b: float, length:
         grad_omega_part: This edge's term of ∇_x Ω.
 
     With w = d_b R_a + d_a R_b = d_a d_b (u_a + u_b), the robust denominator is d_a d_b q = |w|² / (d_a d_b), so
-    no unit vector is formed: ∇γ = 2ℓ w / |w|², ∇Ω part = 2 (d_a + d_b) R_a × R_b / |w|².
+    no unit vector is formed: ∇γ = 2ℓ w / |w|², ∇Ω part = 2 (d_a + d_b) R_a × R_b / |w|², and
+    γ = ln(1 + 2ℓ (d_a + d_b + ℓ) d_a d_b / |w|²). In float32 this holds for distances from about 1e-4 to 1e9
+    world units (|w|² grows as d⁴).
     """
     dd = d_a * d_b
     w = d_b * r_a + d_a * r_b
-    inv_ww = reciprocal(wp.max(wp.dot(w, w), EDGE_Q_FLOOR * dd * dd))
+    inv_ww = reciprocal(wp.max(wp.dot(w, w), EDGE_Q_FLOOR * dd * dd))  # |w|² = (d_a d_b)² q: the floor is on q
     d_sum = d_a + d_b
     outer_sum = d_sum + length
-    gamma = natural_log(outer_sum * outer_sum * dd * inv_ww)
+    gamma = log1p(2.0 * length * outer_sum * dd * inv_ww)
     grad_gamma = (2.0 * length * inv_ww) * w
     grad_omega_part = (2.0 * d_sum * inv_ww) * wp.cross(r_a, r_b)
     return gamma, grad_gamma, grad_omega_part
@@ -172,10 +181,7 @@ def green_face_terms(x: wp.vec3, face: GreenFace) -> GreenFaceTerms:
     d1 = wp.length(r1)
     d2 = wp.length(r2)
     h = wp.dot(n, r0)
-    # Van Oosterom–Strackee (atan2 needs no normalisation)
-    omega = 2.0 * wp.atan2(
-        wp.dot(r0, wp.cross(r1, r2)), d0 * d1 * d2 + wp.dot(r0, r1) * d2 + wp.dot(r1, r2) * d0 + wp.dot(r2, r0) * d1
-    )
+    omega = solid_angle(r0, r1, r2, d0, d1, d2)
 
     gamma0, grad_gamma0, grad_omega0 = green_edge_terms(r0, r1, d0, d1, face.edge_lengths[0])
     gamma1, grad_gamma1, grad_omega1 = green_edge_terms(r1, r2, d1, d2, face.edge_lengths[1])
@@ -298,7 +304,6 @@ def compute_green_faces_kernel(
 @wp.kernel(enable_backward=False)
 def compute_green_coordinates_kernel(
     points: wp.array(dtype=wp.vec3),
-    vertices: wp.array(dtype=wp.vec3),
     faces: wp.array(dtype=wp.vec3i),
     green_faces: wp.array(dtype=GreenFace),
     store_gradients: int,

@@ -3,24 +3,18 @@ warp reduce-scatter of ten sums, block-wide barriers, ``and`` and ``max``, and l
 shared memory.
 
 On the CPU every thread is a warp of one and a block of one: the lane index is 0, the reductions are the
-identity and the barriers do nothing, so a kernel written with them gives the same result on both devices
-(launch it with one lane per item on the CPU). Shared memory exists only on CUDA: :func:`on_cuda` tells a
+identity and the barriers do nothing, so a kernel written with them computes the same sums on both devices, in
+another order (launch it with one lane per item on the CPU). Shared memory exists only on CUDA: :func:`on_cuda` tells a
 kernel which path to take.
 """
 
 import warp as wp
 
-#: Threads of a CUDA warp; kernels that reduce over warps are launched over whole warps (:func:`whole_warps`).
-WARP_SIZE = 32
+#: Threads of a CUDA warp; a kernel that reduces over warps is launched over a multiple of it.
+WARP_SIZE = wp.constant(32)
 
 #: Ten floats, the values that :func:`warp_scatter_sum10` sums over a warp.
 vec10 = wp.types.vector(length=10, dtype=wp.float32)
-
-
-def whole_warps(count: int) -> int:
-    """``count`` rounded up to a multiple of :data:`WARP_SIZE`: the launch size of a kernel whose every warp must be
-    whole (its extra threads take part in the reductions with zeros)."""
-    return -(-count // WARP_SIZE) * WARP_SIZE
 
 
 @wp.func_native(
@@ -296,7 +290,8 @@ def warp_broadcast(x: int, lane: int) -> int:
 def warp_scatter_sum10(values: vec10) -> float:
     """Reduce-scatter of ten sums over the 32 lanes of a warp: returns the warp's sum of component
     :func:`scatter_component` (lane) of ``values`` (meaningless where that is -1). Every lane must call it.
-    On the CPU (a warp of one) it returns ``values[0]``; sum every component there instead."""
+    On the CPU (a warp of one) it returns ``values[0]``; sum every component there instead. Forward only: it
+    has no adjoint (use it in ``enable_backward=False`` kernels)."""
 
 
 @wp.func

@@ -2,10 +2,10 @@
 
 Every loss kernel adds ``weight · mean over pixels`` of its term into ``loss[0]`` so several terms can share one
 scalar on a ``wp.Tape`` (whose automatic adjoint of these loop-free kernels is exact). Images are (H, W) arrays
-indexed [row, column]. The kernels are launched over ``whole_warps(H · W)`` threads, one pixel each (row-major;
-the extra threads add zero): on CUDA each warp sums its pixels with shuffles and one lane adds the sum with one
-atomic (an atomic per pixel into one address serialises: 0.46 ms at 512² on an H200); on the CPU every thread
-is a warp of one.
+indexed [row, column]. The kernels are launched over H · W threads rounded up to whole warps, one pixel each
+(row-major; the extra threads add zero; ``warpcage.image_losses.launch_per_pixel``): on CUDA each warp sums its
+pixels with shuffles and one lane adds the sum with one atomic (an atomic per pixel into one address
+serialises: 0.46 ms at 512² on an H200); on the CPU every thread is a warp of one.
 """
 
 import warp as wp

@@ -17,8 +17,8 @@ of tile ``tid / PIXELS_PER_TILE``. A tile's sorted splats are read in batches of
 block first stages a batch in shared memory, one splat per thread, so each record is read from global memory
 once per tile; on the CPU each thread reads the sorted copy of the records that ``gather_sorted_splats_kernel``
 lays out. On CUDA the backward sums each warp's 32 per-pixel gradients of a splat with a reduce-scatter over the
-lanes (:func:`warp_scatter_sum10`), and ten lanes then add one field each to the splat's gradient record; on the
-CPU every thread is a warp of one and adds all ten.
+lanes (:func:`warp_scatter_sum10`), and ten lanes then add one field each to the splat's gradient record (six for
+an alpha-only render); on the CPU every thread is a warp of one and adds them all.
 """
 
 import warp as wp
@@ -376,7 +376,7 @@ def batch_splat_id(stage: wp.uint64, slot: int, j: int, splat_ids: wp.array(dtyp
 
 # ---------------------------------------------------------------- per-splat gradient records
 #: Floats of one splat's gradient record: ∂L/∂μ2D (2), ∂L/∂conic (3), ∂L/∂o, ∂L/∂c (3), ∂L/∂z.
-SPLAT_GRADIENT_FIELDS = wp.constant(10)
+SPLAT_GRADIENT_FIELDS = wp.constant(vec10._length_)
 #: The leading fields that an alpha-only render has (mean, conic, opacity).
 SPLAT_GEOMETRY_FIELDS = wp.constant(6)
 
@@ -515,7 +515,8 @@ def composite_tiles_backward_kernel(
     (an alpha-only render) ``adj_rgb`` and ``adj_depth`` are not read and no colour or depth gradient is added.
     The splats are walked back to front in batches, from the last one any pixel of the block composited; every
     lane of a warp runs the same iterations (no early exit) because of the warp reductions. On CUDA a warp's
-    ten sums are reduce-scattered over its lanes and ten lanes add one each, in one atomic instruction.
+    ten sums are reduce-scattered over its lanes and ten lanes (six alpha-only) add one each, in one atomic
+    instruction.
     """
     tid = wp.tid()
     where = tile_pixel(tid, tiles_x)

@@ -42,7 +42,7 @@ def test_each_component_has_exactly_one_owning_lane():
     wp.launch(_components_kernel, dim=32, outputs=[owners], device="cpu")
     owned = owners.numpy()
     assert sorted(owned[owned >= 0].tolist()) == list(range(10))
-    assert np.all(owned[owned < 0] == -1)
+    assert set(owned.tolist()) <= set(range(-1, 10))
     assert np.all(owned[1::2] == -1)  # the odd lane of each pair holds the same sum as its even partner
 
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import warp as wp
 
+from warpcage.image_losses import launch_per_pixel
 from warpcage.kernels import losses
-from warpcage.kernels.lanes import whole_warps
 
 SHAPES = [(7, 9), (32, 33), (64, 64)]  # 63, 1056 and 4096 pixels
 
@@ -23,9 +23,9 @@ def test_silhouette_loss_and_its_gradient(device, rng, shape):
     loss = wp.zeros(1, dtype=float, device=device, requires_grad=True)
     tape = wp.Tape()
     with tape:
-        wp.launch(
+        launch_per_pixel(
             losses.silhouette_loss_kernel,
-            dim=whole_warps(alpha.size),
+            alpha_wp,
             inputs=[alpha_wp, target_wp, weight],
             outputs=[loss],
             device=device,
@@ -45,9 +45,9 @@ def test_image_target_loss_and_its_gradient(device, rng, shape):
     loss = wp.zeros(1, dtype=float, device=device, requires_grad=True)
     tape = wp.Tape()
     with tape:
-        wp.launch(
+        launch_per_pixel(
             losses.image_target_loss_kernel,
-            dim=whole_warps(shape[0] * shape[1]),
+            rgb_wp,
             inputs=[rgb_wp, target_wp, weight],
             outputs=[loss],
             device=device,
@@ -65,14 +65,11 @@ def test_silhouette_overlap_counts(device, rng, shape):
     """counts = (|A ∩ B|, |A ∪ B|) of the thresholded images, exactly."""
     alpha, target = rng.random(shape), rng.random(shape)
     counts = wp.zeros(2, dtype=int, device=device)
-    wp.launch(
+    alpha_wp = wp.array(alpha.astype(np.float32), device=device)
+    launch_per_pixel(
         losses.silhouette_overlap_kernel,
-        dim=whole_warps(alpha.size),
-        inputs=[
-            wp.array(alpha.astype(np.float32), device=device),
-            wp.array(target.astype(np.float32), device=device),
-            0.5,
-        ],
+        alpha_wp,
+        inputs=[alpha_wp, wp.array(target.astype(np.float32), device=device), 0.5],
         outputs=[counts],
         device=device,
     )

@@ -9,8 +9,8 @@ from PIL import Image
 from ref_raster import min_threshold_margin, project_ref, rasterize_ref
 
 from warpcage import Camera, GaussianSplats, SplatDataError, WarpcageError
+from warpcage.image_losses import launch_per_pixel
 from warpcage.images import depth_to_unit, write_png
-from warpcage.kernels.lanes import whole_warps
 from warpcage.rendering import Rasterizer, rasterize, render
 from warpcage.rotation import quat_wxyz_to_matrix
 
@@ -593,13 +593,7 @@ def test_silhouette_gradient_of_one_splat_matches_forward_differences(device):
     tape = wp.Tape()
     with tape:
         out = rasterize(*arrays, cam, sh_degree=0)
-        wp.launch(
-            losses.silhouette_loss_kernel,
-            dim=whole_warps(out.alpha.size),
-            inputs=[out.alpha, target_wp, 1.0],
-            outputs=[loss],
-            device=device,
-        )
+        launch_per_pixel(losses.silhouette_loss_kernel, out.alpha, inputs=[out.alpha, target_wp, 1.0], outputs=[loss])
     tape.backward(loss)
     grad = arrays[0].grad.numpy()[0].astype(np.float64)
     _, decisions = reference(host, cam, 0)

@@ -29,6 +29,7 @@ import warp as wp
 from warpcage.kernels import deform as deform_kernels
 from warpcage.kernels import green as green_kernels
 from warpcage.kernels import mvc as mvc_kernels
+from warpcage.kernels.lanes import WARP_SIZE
 
 from .cage import cage_arrays
 from .errors import CageError, SplatDataError, WarpcageNotice
@@ -275,7 +276,7 @@ def _half_tables(tables: CageCoordinates) -> HalfTables:
     full = [tables.phi, tables.psi, tables.grad_phi, tables.grad_psi]
     rows, num_vertices = tables.phi.shape
     num_faces = tables.psi.shape[1]
-    lanes = 32 if dev.is_cuda else 1
+    lanes = WARP_SIZE if dev.is_cuda else 1
     row_largest = wp.zeros(rows, dtype=wp.vec4, device=dev)
     wp.launch(
         deform_kernels.largest_magnitudes_kernel,
@@ -335,7 +336,7 @@ def _compute_coordinates(
         wp.launch(
             green_kernels.compute_green_coordinates_kernel,
             dim=count,
-            inputs=[points_wp, *cage, _green_faces(*cage), int(gradients)],
+            inputs=[points_wp, cage[1], _green_faces(*cage), int(gradients)],
             outputs=[phi, psi, grad_phi, grad_psi],
             device=device,
             record_tape=False,
@@ -838,7 +839,7 @@ class CageMap:
                     device=dev,
                     record_tape=False,
                 )
-            lanes = 32 if dev.is_cuda else 1  # one CUDA warp per point: coalesced reads of its table rows
+            lanes = WARP_SIZE if dev.is_cuda else 1  # one CUDA warp per point: coalesced reads of its table rows
             wp.launch(
                 deform_kernels.apply_packed_map_kernel,
                 dim=(count, lanes),
@@ -865,7 +866,7 @@ class CageMap:
         if self.coordinates == "dense":
             c = cast(CageCoordinates, self.tables)  # computed in dense mode
             tables = [c.phi, c.psi, c.grad_phi, c.grad_psi, self._bound_target]
-            lanes = 32 if dev.is_cuda else 1  # one CUDA warp per point: coalesced reads of its table row
+            lanes = WARP_SIZE if dev.is_cuda else 1  # one CUDA warp per point: coalesced reads of its table row
             wp.launch(
                 deform_kernels.apply_dense_map_kernel,
                 dim=(count, lanes),
@@ -898,7 +899,6 @@ class CageMap:
                     )
 
             return backward
-        cage = [self._bound_points, self._bound_target, self._rest_vertices, self._faces]
         if self.kind == "green":
             cage = [self._bound_points, self._bound_target, self._faces, self._green_faces]
             wp.launch(
@@ -921,6 +921,7 @@ class CageMap:
                 )
 
             return backward
+        cage = [self._bound_points, self._bound_target, self._rest_vertices, self._faces]
         weight_sums = wp.empty(count, dtype=float, device=dev)
         weight_sum_grads = wp.empty(count, dtype=wp.vec3, device=dev)
         wp.launch(

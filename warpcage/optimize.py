@@ -31,10 +31,10 @@ from .coordinates import TablePrecision, available_memory_bytes
 from .deformation import NEEDLE_GROWTH, check_max_anisotropy, needle_mask, tangle_summary
 from .errors import SketchError, WarpcageError, WarpcageWarning
 from .geometry import bbox_diagonal
+from .image_losses import launch_per_pixel
 from .kernels import adam as adam_kernels
 from .kernels import losses as loss_kernels
 from .kernels import njf as njf_kernels
-from .kernels.lanes import whole_warps
 from .proxy import SilhouetteProxy, silhouette_proxy
 from .rendering import DeviceRender, Rasterizer, RenderedImage
 from .rig import CageRig
@@ -412,9 +412,9 @@ class Deformer:
         )
         out = self.loop_rig.render(self.camera, splats, rasterizer=self.rasterizer, alpha_only=True)
         self._alpha = out.alpha
-        wp.launch(
+        launch_per_pixel(
             loss_kernels.silhouette_loss_kernel,
-            dim=whole_warps(out.alpha.size),
+            out.alpha,
             inputs=[out.alpha, self.target, self.weights.silhouette],
             outputs=[self.silhouette_loss],
             device=self.device,
@@ -450,9 +450,9 @@ class Deformer:
             self.translation_optimizer.step()
         self._counts.zero_()
         alpha = cast(wp.array, self._alpha)  # set by self._forward()
-        wp.launch(
+        launch_per_pixel(
             loss_kernels.silhouette_overlap_kernel,
-            dim=whole_warps(alpha.size),
+            alpha,
             inputs=[alpha, self.target, 0.5],
             outputs=[self._counts],
             device=self.device,

@@ -28,10 +28,10 @@ import numpy as np
 import warp as wp
 
 from warpcage.kernels import losses as loss_kernels
-from warpcage.kernels.lanes import whole_warps
 
 from ..camera import Camera
 from ..errors import CameraError, ModelError, WarpcageError
+from ..image_losses import launch_per_pixel
 from ..rendering import Rasterizer
 from ..rig import CageRig
 from ..splats import DeviceSplats
@@ -436,9 +436,9 @@ class SDSLoss:
                     self._target_arrays.append(array)
             else:
                 self._target_arrays[k].assign(target)
-            wp.launch(
+            launch_per_pixel(
                 loss_kernels.image_target_loss_kernel,
-                dim=whole_warps(rgb.size),
+                rgb,
                 inputs=[rgb, self._target_arrays[k], self.weight * w / self.views],
                 outputs=[loss],
                 device=device,
