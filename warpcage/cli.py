@@ -386,17 +386,34 @@ def _cmd_silhouette(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------------------------- binding
+def _solve_options(args: argparse.Namespace, pinned=None):
+    """The :class:`~warpcage.solve.SolveOptions` of the binding options (``_add_binding_options``), ``--iterations``
+    and the ``--pin-box`` vertices ``pinned``: the one reading of those flags, for the rig and for key tasks."""
+    from .solve import SolveOptions
+
+    return SolveOptions(
+        control=args.control,
+        iterations=args.iterations,
+        kind=args.kind,
+        outside=args.outside,
+        coordinates=args.coordinates,
+        memory_budget_bytes=None if args.memory_budget is None else int(args.memory_budget * 2**30),
+        proxy=_PROXY_CHOICES[args.proxy],
+        pinned=None if pinned is None else tuple(int(i) for i in pinned),
+    )
+
+
 def _bind(args: argparse.Namespace, splats, cage, device):
     """The CageRig of ``--kind``, ``--outside``, ``--coordinates`` and ``--memory-budget``."""
     from .rig import CageRig
 
-    budget = None if args.memory_budget is None else int(args.memory_budget * 2**30)
+    kind, outside, coordinates, budget = _solve_options(args).binding()
     return CageRig(
         splats,
         cage,
-        kind=args.kind,
-        outside=args.outside,
-        coordinates=args.coordinates,
+        kind=kind,
+        outside=outside,
+        coordinates=coordinates,
         memory_budget_bytes=budget,
         device=device,
     )
@@ -576,21 +593,12 @@ def _solve_keys_on_executor(args: argparse.Namespace, rig, keys, rest_frame, pin
     """``animate --executor``: every key a task from the rest cage, kept in ``--keys-dir`` (warpcage.batch)."""
     from .batch import solve_keyframes
     from .executors import make_executor
-    from .solve import KeyStore, SolveOptions
+    from .solve import KeyStore
 
     keys_dir = _keys_dir(args)
     if not args.from_rest:
         _say(f"--executor {args.executor}: every key is solved from the rest cage (as with --from-rest)")
-    options = SolveOptions(
-        control=args.control,
-        iterations=args.iterations,
-        kind=args.kind,
-        outside=args.outside,
-        coordinates=args.coordinates,
-        memory_budget_bytes=None if args.memory_budget is None else int(args.memory_budget * 2**30),
-        proxy=_PROXY_CHOICES[args.proxy],
-        pinned=None if pinned is None else tuple(int(i) for i in pinned),
-    )
+    options = _solve_options(args, pinned)
     executor = make_executor(args.executor, address=args.ray_address)
     return solve_keyframes(
         rig, keys, options, executor, KeyStore(keys_dir), rest_frame=rest_frame, progress=not args.quiet, say=_say
