@@ -603,8 +603,11 @@ def composite_tiles_backward_kernel(
                     total = warp_scatter_sum10(gradient)
                     if component >= 0 and component < fields:
                         wp.atomic_add(adj_splats, i, component, total)
+                elif with_color != 0:  # constant trip counts: unrolled
+                    for c in range(SPLAT_GRADIENT_FIELDS):
+                        wp.atomic_add(adj_splats, i, c, gradient[c])
                 else:
-                    for c in range(fields):
+                    for c in range(SPLAT_GEOMETRY_FIELDS):
                         wp.atomic_add(adj_splats, i, c, gradient[c])
         block_sync()  # the batch is read before the next one overwrites it
         last = first
