@@ -19,7 +19,9 @@
 # into .wX1 (part 0) and .wX2 (part 1 + the .wE wheels); carry .wX1: `mkdir -p /tmp/parts && cp .wX1/* /tmp/parts/`;
 # then carry .wX2: `cat /tmp/parts/warpxz.part.0 .wX2/warpxz.part.1 | python3 -c "import lzma, sys, tarfile;
 #   tarfile.open(fileobj=lzma.open(sys.stdin.buffer), mode='r|').extractall('/tmp/site')"` and the two pip installs.
-# The baseline (step base: its rasterizer and cage map benches) comes as base.tar in .wX2, unpacked as below.
+# The baseline (step base: its rasterizer and cage map benches) comes as base.tar (~5 MB), unpacked as above; it does
+# not fit beside .wX2 (a call carries 64 MiB in all): send it in a call of its own, or trim .wX2's wheels.
+# .wX2 also holds pyvista's ant.ply (the device has no pyvista) for step memory.
 # STEPS picks what runs (raster base tests iteration coords memory, and big: 1M splats / ~1000-vertex cage / 1024²,
 # breakdown: per-kernel times of one iteration); RECORD=1 appends the tables to bench/RESULTS.md (copied to $OUT). A short table is printed last.
 set -u
