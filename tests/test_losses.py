@@ -25,7 +25,6 @@ def test_silhouette_loss_and_its_gradient(device, rng, shape):
     with tape:
         launch_per_pixel(
             losses.silhouette_loss_kernel,
-            alpha_wp,
             inputs=[alpha_wp, target_wp, weight],
             outputs=[loss],
             device=device,
@@ -47,7 +46,6 @@ def test_image_target_loss_and_its_gradient(device, rng, shape):
     with tape:
         launch_per_pixel(
             losses.image_target_loss_kernel,
-            rgb_wp,
             inputs=[rgb_wp, target_wp, weight],
             outputs=[loss],
             device=device,
@@ -68,7 +66,6 @@ def test_silhouette_overlap_counts(device, rng, shape):
     alpha_wp = wp.array(alpha.astype(np.float32), device=device)
     launch_per_pixel(
         losses.silhouette_overlap_kernel,
-        alpha_wp,
         inputs=[alpha_wp, wp.array(target.astype(np.float32), device=device), 0.5],
         outputs=[counts],
         device=device,

@@ -593,7 +593,7 @@ def test_silhouette_gradient_of_one_splat_matches_forward_differences(device):
     tape = wp.Tape()
     with tape:
         out = rasterize(*arrays, cam, sh_degree=0)
-        launch_per_pixel(losses.silhouette_loss_kernel, out.alpha, inputs=[out.alpha, target_wp, 1.0], outputs=[loss])
+        launch_per_pixel(losses.silhouette_loss_kernel, inputs=[out.alpha, target_wp, 1.0], outputs=[loss])
     tape.backward(loss)
     grad = arrays[0].grad.numpy()[0].astype(np.float64)
     _, decisions = reference(host, cam, 0)

@@ -17,15 +17,16 @@ from .kernels.lanes import WARP_SIZE
 __all__ = ["launch_per_pixel"]
 
 
-def launch_per_pixel(kernel: wp.Kernel, image: wp.array, inputs: Sequence, outputs: Sequence, device=None) -> None:
-    """Launch ``kernel`` (one of ``kernels.losses``' per-pixel kernels, whose first input is ``image``, an (H, W)
-    array) over the pixels of ``image`` in whole warps. It is recorded on an active ``wp.Tape`` like any launch.
+def launch_per_pixel(kernel: wp.Kernel, inputs: Sequence, outputs: Sequence, device=None) -> None:
+    """Launch ``kernel`` (one of ``kernels.losses``' per-pixel kernels) over the pixels of its first input, an (H, W)
+    image, in whole warps. It is recorded on an active ``wp.Tape`` like any launch.
 
     Args:
         kernel: The Warp kernel.
-        image: The (H, W) image it reads first (rendered alpha or rgb).
-        inputs, outputs: The kernel's arguments, ``image`` first among the inputs.
-        device: Warp device; None = ``image``'s.
+        inputs: Its inputs, the (H, W) image it reads first (rendered alpha or rgb) at the front.
+        outputs: Its outputs.
+        device: Warp device; None = the image's.
     """
+    image = inputs[0]
     threads = -(-image.shape[0] * image.shape[1] // WARP_SIZE) * WARP_SIZE
     wp.launch(kernel, dim=threads, inputs=list(inputs), outputs=list(outputs), device=device or image.device)

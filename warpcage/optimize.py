@@ -414,7 +414,6 @@ class Deformer:
         self._alpha = out.alpha
         launch_per_pixel(
             loss_kernels.silhouette_loss_kernel,
-            out.alpha,
             inputs=[out.alpha, self.target, self.weights.silhouette],
             outputs=[self.silhouette_loss],
             device=self.device,
@@ -452,7 +451,6 @@ class Deformer:
         alpha = cast(wp.array, self._alpha)  # set by self._forward()
         launch_per_pixel(
             loss_kernels.silhouette_overlap_kernel,
-            alpha,
             inputs=[alpha, self.target, 0.5],
             outputs=[self._counts],
             device=self.device,

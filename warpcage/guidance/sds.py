@@ -438,7 +438,6 @@ class SDSLoss:
                 self._target_arrays[k].assign(target)
             launch_per_pixel(
                 loss_kernels.image_target_loss_kernel,
-                rgb,
                 inputs=[rgb, self._target_arrays[k], self.weight * w / self.views],
                 outputs=[loss],
                 device=device,
