@@ -179,9 +179,7 @@ def create_app(session: StudioSession, token: str) -> Starlette:
             return JSONResponse(None if camera is None else camera.to_dict())
         body = await _json(request)
         camera = camera_of(body, side=MAX_SKETCH_SIDE, pixels=MAX_SKETCH_SIDE**2)  # the sketch view's own bound
-        await work(session.set_sketch_camera, camera)
-        if "view" in body:
-            await work(session.project.update_settings, {"view": body["view"]})
+        await work(session.set_sketch_camera, camera, body.get("view"))
         return JSONResponse(camera.to_dict())
 
     async def sketch(request: Request) -> Response:

@@ -291,11 +291,13 @@ class StudioSession:
         return None if pinned is None else len(pinned)
 
     @_while_no_job
-    def set_sketch_camera(self, camera: Camera) -> None:
+    def set_sketch_camera(self, camera: Camera, view: Any = None) -> None:
         """Fix the sketch view: write ``camera.json`` (a sketch of another size is kept; deform resamples it when
-        its aspect matches)."""
+        its aspect matches), and record the named ``view`` it came from in the settings when given."""
         check_view_size(camera.width, camera.height, side=MAX_SKETCH_SIDE, pixels=MAX_SKETCH_SIDE**2)
         camera.to_json(self.project.path("camera.json"))
+        if view is not None:
+            self.project.update_settings({"view": view})
 
     def _require_camera(self) -> Camera:
         camera = self.project.camera()
