@@ -232,22 +232,28 @@ def test_bad_arguments_raise_cage_error(sphere_cage):
 
 
 def test_density_field_matches_brute_force_twin(rng):
-    n = 5
-    means = rng.uniform(0.0, 1.0, size=(n, 3))
+    """The density kernel against a float64 brute-force sum over every node: round and flat splats, some with
+    boxes leaving the grid, with the default and a per-splat low-pass."""
+    n = 40
+    means = rng.uniform(-0.1, 1.1, size=(n, 3))  # some centres outside [lo, hi]: boxes cut by the grid
     a = rng.normal(size=(n, 3, 3)) * 0.06
-    covariances = a @ np.transpose(a, (0, 2, 1)) + 1e-4 * np.eye(3)
+    a[:10, :, 2] *= 0.01  # flat splats
+    covariances = a @ np.transpose(a, (0, 2, 1)) + 1e-6 * np.eye(3)
     opacities = rng.uniform(0.2, 1.0, size=n)
-    lo, hi, h = np.zeros(3), np.ones(3), 0.1
-    field, origin = _density_field(means, covariances, opacities, lo, hi, h)
-    axes = [origin[k] + h * np.arange(field.shape[k]) for k in range(3)]
-    nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
-    expected = np.zeros(field.shape)
-    for mean, cov, o in zip(means, covariances, opacities):
-        precision = np.linalg.inv(cov + (0.5 * h) ** 2 * np.eye(3))
-        d = nodes - mean
-        m2 = np.einsum("...i,ij,...j->...", d, precision, d)
-        expected += np.where(m2 < 9.0, o * np.exp(-0.5 * m2), 0.0)
-    np.testing.assert_allclose(field, expected, rtol=1e-12, atol=1e-12)
+    lo, hi, h = np.zeros(3), np.ones(3), 0.05
+    for lowpass in (None, rng.uniform(0.5, 1.0, size=n) * h):
+        field, origin = _density_field(means, covariances, opacities, lo, hi, h, lowpass)
+        axes = [origin[k] + h * np.arange(field.shape[k]) for k in range(3)]
+        nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+        expected = np.zeros(field.shape)
+        widths = np.full(n, 0.5 * h) if lowpass is None else lowpass
+        for mean, cov, o, width in zip(means, covariances, opacities, widths):
+            precision = np.linalg.inv(cov + width**2 * np.eye(3))
+            d = nodes - mean
+            m2 = np.einsum("...i,ij,...j->...", d, precision, d)
+            expected += np.where(m2 < 9.0, o * np.exp(-0.5 * m2), 0.0)
+        assert field.shape == tuple(np.ceil((hi - lo) / h).astype(int) + 5) and expected.max() > 1.0
+        np.testing.assert_allclose(field, expected, rtol=1e-12, atol=1e-12)
 
 
 def test_robust_envelope_path_still_valid():

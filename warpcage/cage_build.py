@@ -10,9 +10,10 @@ SuGaR mesh replaced by a surface of the splats' own density:
 
 1. **Density field.** On a grid whose cell h is the longest side of the centres' quantile box over
    ``resolution``, every Gaussian with opacity ≥ ``opacity_threshold`` adds ``o·exp(-½ dᵀ Σ'⁻¹ d)``
-   truncated at 3σ (Mahalanobis distance 3), where Σ' = Σ + (h/2)² I is the covariance low-passed by half
-   a cell so that splats thinner than a cell still register (the peak ``o`` is kept, so the field can
-   only grow). Splats with σ above 8 cells (haze, background) are left out.
+   truncated at 3σ (Mahalanobis distance 3; a Warp kernel on the CPU device, in float64), where
+   Σ' = Σ + (h/2)² I is the covariance low-passed by half a cell so that splats thinner than a cell still
+   register (the peak ``o`` is kept, so the field can only grow). Splats with σ above 8 cells (haze,
+   background) are left out.
 2. **Core surface.** ``igl.marching_cubes`` at ``density_threshold`` (the field is negated so faces come
    out outward). Floaters are removed: connected components with non-positive volume (cavities, which
    are filled, as are shells nested in others) or a volume below ``min_component_fraction`` of the largest
@@ -50,6 +51,9 @@ from typing import Iterator, Literal
 import igl
 import igl.predicates
 import numpy as np
+import warp as wp
+
+from warpcage.kernels import density as density_kernels
 
 from .cage import Cage
 from .errors import CageError, LimitError, SplatDataError
@@ -82,8 +86,7 @@ DEFAULT_OPACITY_THRESHOLD = 0.05
 DEFAULT_MIN_COMPONENT_FRACTION = 0.02
 
 _LOWPASS_CELLS = 0.5  # Σ' = Σ + (0.5 h)² I
-_STENCIL_RADII = (1, 2, 3, 4, 6, 8, 12, 16, 24)  # cube stencil half-widths in cells; larger Gaussians are cut
-_CHUNK_ENTRIES = 2_000_000  # splat × stencil entries evaluated per numpy batch
+_MAX_REACH_CELLS = 24  # a Gaussian's box reaches at most this many cells from its centre (larger ones are cut)
 _OVERSIZED_CELLS = 8.0  # splats with σ above this many cells (1/8 of the scene at 64) are ignored
 _QUANTILE = 1e-3  # grid box: quantile box of the centres …
 _BOX_WIDEN = 0.25  # … widened by this fraction of its size on each side
@@ -121,53 +124,41 @@ def _density_field(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Σ_i o_i exp(-½ dᵀ Σ_i'⁻¹ d) truncated at 3σ on the nodes of a grid of cell ``h`` covering [lo, hi].
 
-    Σ_i' = Σ_i + (lowpass_i)² I, with ``lowpass`` (N,) in world units defaulting to half a cell.
+    Σ_i' = Σ_i + (lowpass_i)² I, with ``lowpass`` (N,) in world units defaulting to half a cell; a Gaussian
+    reaching more than ``_MAX_REACH_CELLS`` cells from its centre is cut there. Evaluated by
+    :func:`warpcage.kernels.density.splat_density_kernel` on Warp's CPU device in float64 (deterministic).
     Returns (field of shape (nx, ny, nz) indexed [i, j, k], origin (3,) of node [0, 0, 0]).
     """
     if lowpass is None:
         lowpass = np.full(len(means), _LOWPASS_CELLS * h)
     low_passed = covariances + (lowpass**2)[:, None, None] * np.eye(3)
     precision = np.linalg.inv(low_passed)
-    reach = np.ceil(3.0 * np.sqrt(np.diagonal(low_passed, axis1=1, axis2=2)).max(axis=1) / h + 0.5)
-    bucket = np.searchsorted(_STENCIL_RADII, np.minimum(reach, _STENCIL_RADII[-1]))
+    # the 3σ ellipsoid spans ±3√Σ'_aa along axis a; the nearest node is at most half a cell from the centre
+    reach = np.ceil(3.0 * np.sqrt(np.diagonal(low_passed, axis1=1, axis2=2)) / h + 0.5)
+    reach = np.minimum(reach, _MAX_REACH_CELLS).astype(np.int32)
     pad = 2  # empty cells around [lo, hi]: closed surface
     origin = lo - pad * h
     shape = np.ceil((hi - lo) / h).astype(np.int64) + 2 * pad + 1
     _check_grid(shape)
-    centre_cell = np.rint((means - origin) / h).astype(np.int64)
-    centre_offset = origin + centre_cell * h - means  # node minus centre, shape (N, 3)
-    centre_flat = centre_cell[:, 0] + shape[0] * (centre_cell[:, 1] + shape[1] * centre_cell[:, 2])
-    field = np.zeros(int(shape.prod()))
-    for b, radius in enumerate(_STENCIL_RADII):
-        members = np.nonzero(bucket == b)[0]
-        if members.size == 0:
-            continue
-        steps = np.arange(-radius, radius + 1)
-        ox, oy, oz = (g.reshape(-1) for g in np.meshgrid(steps, steps, steps, indexing="ij"))
-        stencil_flat = ox + shape[0] * (oy + shape[1] * oz)
-        chunk = max(1, _CHUNK_ENTRIES // ox.size)
-        for start in range(0, members.size, chunk):
-            ids = members[start : start + chunk]
-            dx = centre_offset[ids, 0:1] + h * ox
-            dy = centre_offset[ids, 1:2] + h * oy
-            dz = centre_offset[ids, 2:3] + h * oz
-            p = precision[ids]
-            mahalanobis2 = (
-                p[:, 0, 0:1] * dx * dx
-                + p[:, 1, 1:2] * dy * dy
-                + p[:, 2, 2:3] * dz * dz
-                + 2.0 * (p[:, 0, 1:2] * dx * dy + p[:, 0, 2:3] * dx * dz + p[:, 1, 2:3] * dy * dz)
-            )
-            within = mahalanobis2 < 9.0
-            cells = centre_cell[ids]
-            if np.any(cells - radius < 0) or np.any(cells + radius >= shape):  # stencils leaving the grid
-                for axis, offsets in enumerate((ox, oy, oz)):
-                    index = cells[:, axis : axis + 1] + offsets
-                    within &= (index >= 0) & (index < shape[axis])
-            weight = opacities[ids, None] * np.exp(-0.5 * mahalanobis2)
-            nodes = centre_flat[ids, None] + stencil_flat
-            field += np.bincount(nodes[within], weights=weight[within], minlength=field.size)
-    return field.reshape(shape[::-1]).transpose(2, 1, 0), origin
+    centre_node = np.rint((means - origin) / h).astype(np.int32)
+    centre_offset = origin + centre_node * h - means  # node minus centre, shape (N, 3)
+    field = wp.zeros(tuple(int(k) for k in shape), dtype=wp.float64, device="cpu")
+    if len(means):
+        wp.launch(
+            density_kernels.splat_density_kernel,
+            dim=len(means),
+            inputs=[
+                wp.array(centre_node, dtype=wp.vec3i, device="cpu"),
+                wp.array(centre_offset, dtype=wp.vec3d, device="cpu"),
+                wp.array(precision, dtype=wp.mat33d, device="cpu"),
+                wp.array(np.asarray(opacities, dtype=np.float64), dtype=wp.float64, device="cpu"),
+                wp.array(reach, dtype=wp.vec3i, device="cpu"),
+                float(h),
+            ],
+            outputs=[field],
+            device="cpu",
+        )
+    return field.numpy(), origin
 
 
 def _real(value) -> float:
