@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from warpcage import read_ply
+from warpcage.cli import build_parser
 from warpcage.mesh_splats import demo_mesh
 
 COMMANDS = [
@@ -80,11 +81,14 @@ def workdir(tmp_path_factory):
     return folder
 
 
-def test_help_for_every_command():
-    out = run_cli("--help").stdout
-    for command in COMMANDS:
+def test_help_for_every_command(capsys):
+    out = run_cli("--help").stdout  # the installed entry point, once
+    for command in COMMANDS:  # each command's help from the parser itself: a process each took 25 s
         assert command in out
-        assert "usage: warpcage " + command in run_cli(command, "--help").stdout
+        with pytest.raises(SystemExit) as stop:
+            build_parser().parse_args([command, "--help"])
+        assert stop.value.code == 0
+        assert "usage: warpcage " + command in capsys.readouterr().out
 
 
 def test_info_and_convert_round_trip(workdir):
