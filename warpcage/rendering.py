@@ -303,13 +303,10 @@ class Rasterizer:
         # two references are this object's attribute and getrefcount's own argument
         return any(sys.getrefcount(getattr(self, name)) > 2 for name in names)
 
-    def _bin(self, n: int, width: int, height: int, device) -> int:
-        """Sort the splats by depth, prefix-sum their tile counts in that order, emit one (tile, splat) pair per
-        touched tile, sort the pairs by tile (stable: depth order within each tile), find each tile's range and,
-        on the CPU, gather the projected splats in sorted order. Returns the number of sorted entries."""
-        num_tiles = self._tiles_x * self._tiles_y
-        self._tile_starts.zero_()
-        self._tile_ends.zero_()
+    def _count_pairs(self, n: int, width: int, height: int, device) -> int:
+        """Sort the splats by depth and prefix-sum their tile counts in that order; return the number of entries
+        :meth:`_sort_pairs` will sort (the pair count, read back to the host — the one sync —, or the capacity
+        when sync-free), growing the pair buffers when needed."""
         if n > 0:
             wp.launch(
                 raster_kernels.depth_sort_keys_kernel,
@@ -331,7 +328,6 @@ class Rasterizer:
             wp.utils.array_scan(self._ordered_counts, self._ordered_offsets, inclusive=True)
         if self._sync_free:
             count = self._capacity
-            self._keys[:count].fill_(num_tiles)  # padding keys sort last and are skipped
         else:
             count = int(self._ordered_offsets[n - 1 : n].numpy()[0]) if n > 0 else 0  # the one host sync
             if count < 0:
@@ -339,6 +335,17 @@ class Rasterizer:
             if count > self._capacity:
                 self._capacity = int(math.ceil(count * self._growth))
                 self._allocate(n, width, height, device)
+        return count
+
+    def _sort_pairs(self, n: int, count: int, device) -> None:
+        """Emit one (tile, splat) pair per touched tile, sort the ``count`` entries by tile (stable: depth order
+        within each tile), find each tile's range and, on the CPU, gather the projected splats (colours
+        included) in sorted order."""
+        num_tiles = self._tiles_x * self._tiles_y
+        self._tile_starts.zero_()
+        self._tile_ends.zero_()
+        if self._sync_free:
+            self._keys[:count].fill_(num_tiles)  # padding keys sort last and are skipped
         if n > 0:
             wp.launch(
                 raster_kernels.emit_tile_keys_kernel,
@@ -385,7 +392,6 @@ class Rasterizer:
                     device=device,
                     record_tape=False,
                 )
-        return count
 
     def _projected_splats(self) -> list[wp.array]:
         """The compositing kernels' view of the splats: the sorted pairs' splat indices, the projected means,
@@ -549,12 +555,8 @@ class Rasterizer:
 
         with_color = not alpha_only
         self._last_with_color = with_color
-        if wants_grad:
-            images = (self._rgb, self._alpha, self._depth) if with_color else (self._alpha,)
-            for array in (self._means2d, self._conics, self._depths, self._opacities, self._colors) + images:
-                array.grad.zero_()
 
-        # 1–2: projection and colour (recorded on the tape, differentiated by Warp)
+        # 1: projection (recorded on the tape, differentiated by Warp)
         wp.launch(
             projection_kernels.project_gaussians_kernel,
             dim=n,
@@ -562,6 +564,10 @@ class Rasterizer:
             outputs=[self._means2d, self._conics, self._depths, self._opacities, self._tile_rects, self._tile_counts],
             device=device,
         )
+        # 2: binning. The pair count is read back as soon as it is known; the colours and the zeroed gradients
+        # are launched after that sync, so the device runs them while the host queues the rest.
+        count = self._count_pairs(n, width, height, device)
+        num_intersections = None if self._sync_free else count
         if with_color:
             wp.launch(
                 sh_kernels.evaluate_sh_colors_kernel,
@@ -571,12 +577,13 @@ class Rasterizer:
                 device=device,
                 record_tape=False,  # its backward runs in the compositing backward
             )
+        if wants_grad:
+            images = (self._rgb, self._alpha, self._depth) if with_color else (self._alpha,)
+            for array in (self._means2d, self._conics, self._depths, self._opacities, self._colors) + images:
+                array.grad.zero_()
+        self._sort_pairs(n, count, device)
 
-        # 3: binning
-        count = self._bin(n, width, height, device)
-        num_intersections = None if self._sync_free else count
-
-        # 4: compositing
+        # 3: compositing
         wp.launch(
             raster_kernels.composite_tiles_forward_kernel,
             dim=num_tiles * _PIXELS_PER_TILE,
@@ -596,7 +603,7 @@ class Rasterizer:
             record_tape=False,
         )
 
-        # 5: hand-written compositing backward on the tape
+        # 4: hand-written compositing backward on the tape
         if wants_grad and tape is not None:  # wants_grad implies a tape
             self._record_backward(tape, bg, with_color, means, sh, sh_degree)
 
