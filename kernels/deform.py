@@ -239,9 +239,10 @@ def largest_magnitudes_kernel(
 
 
 # ---------------------------------------------------------------- float16 copies, packed
-# The loop's float16 copies hold one 8-byte record per table entry, (∇c / s_∇, c / s) with c = φ (vertex table,
-# P × V) or ψ (face table, P × F): a single load gives an entry's value and gradient. Each table is divided by its
-# largest magnitude (``scales`` = (s_φ, s_ψ, s_∇φ, s_∇ψ)), so that no entry overflows.
+# The loop's float16 copies hold one 8-byte record per table entry, (∇c / s_∇, c / s), in one (P, V + F) table: the
+# vertex columns (c = φ) then the face columns (c = ψ), so that a single load gives an entry's value and gradient
+# and every column is read the same way. Each half is divided by its largest magnitude (``scales`` =
+# (s_φ, s_ψ, s_∇φ, s_∇ψ)), so that no entry overflows.
 #: Columns each thread of :func:`apply_packed_map_backward_kernel` sums: a row's adjoint (12 floats) is loaded once
 #: for all of them.
 PACKED_BACKWARD_COLUMNS = wp.constant(4)
@@ -254,17 +255,18 @@ def pack_half_tables_kernel(
     grad_phi: wp.array2d(dtype=wp.vec3),
     grad_psi: wp.array2d(dtype=wp.vec3),
     inverse_scales: wp.vec4,
-    vertex_terms: wp.array2d(dtype=wp.vec4h),
-    face_terms: wp.array2d(dtype=wp.vec4h),
+    terms: wp.array2d(dtype=wp.vec4h),
 ):
-    """The packed float16 records (∇φ/s_∇φ, φ/s_φ) and (∇ψ/s_∇ψ, ψ/s_ψ). Launched over (P, max(V, F))."""
+    """The packed float16 records (∇φ/s_∇φ, φ/s_φ) in columns [0, V) and (∇ψ/s_∇ψ, ψ/s_ψ) in [V, V + F).
+    Launched over (P, V + F)."""
     r, k = wp.tid()
-    if k < phi.shape[1]:
+    num_vertices = phi.shape[1]
+    if k < num_vertices:
         g = grad_phi[r, k] * inverse_scales[2]
-        vertex_terms[r, k] = wp.vec4h(wp.vec4(g[0], g[1], g[2], phi[r, k] * inverse_scales[0]))
-    if k < psi.shape[1]:
-        g = grad_psi[r, k] * inverse_scales[3]
-        face_terms[r, k] = wp.vec4h(wp.vec4(g[0], g[1], g[2], psi[r, k] * inverse_scales[1]))
+        terms[r, k] = wp.vec4h(wp.vec4(g[0], g[1], g[2], phi[r, k] * inverse_scales[0]))
+    else:
+        g = grad_psi[r, k - num_vertices] * inverse_scales[3]
+        terms[r, k] = wp.vec4h(wp.vec4(g[0], g[1], g[2], psi[r, k - num_vertices] * inverse_scales[1]))
 
 
 @wp.func_native(
@@ -307,58 +309,59 @@ def load_vec4(vectors: wp.array(dtype=wp.vec4), i: int) -> wp.vec4:
 
 
 @wp.kernel(enable_backward=False)
-def pad_vectors_kernel(vectors: wp.array(dtype=wp.vec3), padded: wp.array(dtype=wp.vec4)):
-    """padded[i] = (vectors[i], 0): the cage vectors as the packed map's forward reads them."""
-    i = wp.tid()
-    v = vectors[i]
-    padded[i] = wp.vec4(v[0], v[1], v[2], 0.0)
+def pad_cage_vectors_kernel(
+    deformed_vertices: wp.array(dtype=wp.vec3),
+    face_vectors: wp.array(dtype=wp.vec3),
+    padded: wp.array(dtype=wp.vec4),
+):
+    """padded[k] = (u_k, 0) with u the deformed vertices, then the face vectors: the packed table's columns, as
+    its forward reads them. Launched over V + F."""
+    k = wp.tid()
+    num_vertices = deformed_vertices.shape[0]
+    u = wp.vec3()
+    if k < num_vertices:
+        u = deformed_vertices[k]
+    else:
+        u = face_vectors[k - num_vertices]
+    padded[k] = wp.vec4(u[0], u[1], u[2], 0.0)
 
 
 @wp.func
-def packed_column_terms(
-    terms: wp.array2d(dtype=wp.vec4h), vectors: wp.array(dtype=wp.vec4), r: int, i: int
-) -> tuple[wp.vec3, wp.mat33]:
-    """(c_ri u_i, u_i ∇c_riᵀ) from the packed record of row r, column i, and 0 for i past the row's end."""
-    last = terms.shape[1] - 1
-    column = wp.min(i, last)
-    entry = wp.where(i <= last, 1.0, 0.0) * load_record(terms, r, column)
-    padded = load_vec4(vectors, column)
-    u = wp.vec3(padded[0], padded[1], padded[2])
-    return entry[3] * u, wp.outer(u, wp.vec3(entry[0], entry[1], entry[2]))
-
-
-@wp.func
-def packed_row_sums(terms: wp.array2d(dtype=wp.vec4h), vectors: wp.array(dtype=wp.vec4), r: int, lane: int, lanes: int):
-    """:func:`row_sums` over a packed table."""
-    f = wp.vec3()
-    jac = wp.mat33()
-    for first in range(lane, terms.shape[1], DENSE_UNROLL * lanes):
-        for u in range(DENSE_UNROLL):
-            value, outer = packed_column_terms(terms, vectors, r, first + u * lanes)
-            f += value
-            jac += outer
-    return f, jac
+def column_scales(scales: wp.vec4, num_vertices: int, k: int) -> wp.vec2:
+    """(value scale, gradient scale) of packed column k: (s_φ, s_∇φ) for a vertex column, (s_ψ, s_∇ψ) for a face."""
+    if k < num_vertices:
+        return wp.vec2(scales[0], scales[2])
+    return wp.vec2(scales[1], scales[3])
 
 
 @wp.kernel(enable_backward=False)
 def apply_packed_map_kernel(
-    vertex_terms: wp.array2d(dtype=wp.vec4h),
-    face_terms: wp.array2d(dtype=wp.vec4h),
+    terms: wp.array2d(dtype=wp.vec4h),
+    num_vertices: int,
     scales: wp.vec4,
     target_index: wp.array(dtype=int),
-    deformed_vertices: wp.array(dtype=wp.vec4),
-    face_vectors: wp.array(dtype=wp.vec4),
+    vectors: wp.array(dtype=wp.vec4),
     lanes: int,
     means: wp.array(dtype=wp.vec3),
     jacobians: wp.array(dtype=wp.mat33),
 ):
-    """:func:`apply_dense_map_kernel` from the packed float16 tables (same launch: (P, lanes)); the cage vectors
-    come padded to vec4 (:func:`pad_vectors_kernel`), one load each."""
+    """:func:`apply_dense_map_kernel` from the packed float16 table (same launch: (P, lanes)): f = Σ_k s_k c_k u_k,
+    J = Σ_k s∇_k u_k ∇c_kᵀ over its columns k, with the cage vectors u padded to vec4
+    (:func:`pad_cage_vectors_kernel`), one load each, and the column's scales (:func:`column_scales`)."""
     r, lane = wp.tid()
-    f_phi, jac_phi = packed_row_sums(vertex_terms, deformed_vertices, r, lane, lanes)
-    f_psi, jac_psi = packed_row_sums(face_terms, face_vectors, r, lane, lanes)
-    f_x = scales[0] * f_phi + scales[1] * f_psi
-    jac = scales[2] * jac_phi + scales[3] * jac_psi
+    last = terms.shape[1] - 1
+    f_x = wp.vec3()
+    jac = wp.mat33()
+    for first in range(lane, terms.shape[1], DENSE_UNROLL * lanes):
+        for u in range(DENSE_UNROLL):
+            k = first + u * lanes
+            column = wp.min(k, last)
+            scale = wp.where(k <= last, 1.0, 0.0) * column_scales(scales, num_vertices, column)
+            entry = load_record(terms, r, column)
+            padded = load_vec4(vectors, column)
+            vector = wp.vec3(padded[0], padded[1], padded[2])
+            f_x += (scale[0] * entry[3]) * vector
+            jac += wp.outer(vector, scale[1] * wp.vec3(entry[0], entry[1], entry[2]))
     f_x = warp_sum_vec3(f_x)
     jac = warp_sum_mat33(jac)
     if lane == 0:
@@ -366,28 +369,40 @@ def apply_packed_map_kernel(
         jacobians[target_index[r]] = jac
 
 
+@wp.kernel(enable_backward=False)
+def gather_row_adjoints_kernel(
+    target_index: wp.array(dtype=int),
+    adj_means: wp.array(dtype=wp.vec3),
+    adj_jacobians: wp.array(dtype=wp.mat33),
+    adjoint_rows: wp.array(dtype=wp.vec4),
+):
+    """Row r's adjoint (∂L/∂f, ∂L/∂J of point target_index[r]) as three vec4 at 3r … 3r + 2: (f0, f1, f2, J00),
+    (J01, J02, J10, J11), (J12, J20, J21, J22) — in table-row order, so the backward reads it with three
+    independent 16-byte loads."""
+    r = wp.tid()
+    row = target_index[r]
+    f = adj_means[row]
+    j = adj_jacobians[row]
+    adjoint_rows[3 * r] = wp.vec4(f[0], f[1], f[2], j[0, 0])
+    adjoint_rows[3 * r + 1] = wp.vec4(j[0, 1], j[0, 2], j[1, 0], j[1, 1])
+    adjoint_rows[3 * r + 2] = wp.vec4(j[1, 2], j[2, 0], j[2, 1], j[2, 2])
+
+
 @wp.func
-def packed_entry(
-    vertex_terms: wp.array2d(dtype=wp.vec4h), face_terms: wp.array2d(dtype=wp.vec4h), r: int, k: int
-) -> wp.vec4:
-    """The record of column k of row r over both tables side by side (vertex columns, then face columns); 0 past
-    their end."""
-    num_vertices = vertex_terms.shape[1]
-    if k < num_vertices:
-        return load_record(vertex_terms, r, k)
-    if k < num_vertices + face_terms.shape[1]:
-        return load_record(face_terms, r, k - num_vertices)
-    return wp.vec4()
+def row_adjoint(adjoint_rows: wp.array(dtype=wp.vec4), r: int):
+    """(∂L/∂f, ∂L/∂J) of table row r from :func:`gather_row_adjoints_kernel`'s records."""
+    a = load_vec4(adjoint_rows, 3 * r)
+    b = load_vec4(adjoint_rows, 3 * r + 1)
+    c = load_vec4(adjoint_rows, 3 * r + 2)
+    return wp.vec3(a[0], a[1], a[2]), wp.mat33(a[3], b[0], b[1], b[2], b[3], c[0], c[1], c[2], c[3])
 
 
 @wp.kernel(enable_backward=False)
 def apply_packed_map_backward_kernel(
-    vertex_terms: wp.array2d(dtype=wp.vec4h),
-    face_terms: wp.array2d(dtype=wp.vec4h),
+    terms: wp.array2d(dtype=wp.vec4h),
+    num_vertices: int,
     scales: wp.vec4,
-    target_index: wp.array(dtype=int),
-    adj_means: wp.array(dtype=wp.vec3),
-    adj_jacobians: wp.array(dtype=wp.mat33),
+    adjoint_rows: wp.array(dtype=wp.vec4),
     chunk_size: int,
     groups: int,
     adj_deformed_vertices: wp.array(dtype=wp.vec3),
@@ -395,31 +410,32 @@ def apply_packed_map_backward_kernel(
 ):
     """Adjoint of :func:`apply_packed_map_kernel` (the sums of :func:`apply_dense_map_backward_kernel`).
 
-    Launched over (point chunks, ``groups``): thread (c, g) sums the columns g, g + groups, … (
-    ``PACKED_BACKWARD_COLUMNS`` of them, over both tables side by side) over the points of chunk c, loading each
-    row's adjoint once for all of them; adjacent threads read adjacent columns. One atomic per column.
+    Launched over (point chunks, ``groups``): thread (c, g) sums the columns g, g + groups, …
+    (``PACKED_BACKWARD_COLUMNS`` of them) over the rows of chunk c, reading each row's adjoint
+    (:func:`gather_row_adjoints_kernel`) once for all of them; adjacent threads read adjacent columns, and every
+    column is read the same way (one table: no branch in the loop). One atomic per column.
     """
     c, g = wp.tid()
-    num_vertices = vertex_terms.shape[1]
+    last = terms.shape[1] - 1
     start = c * chunk_size
-    stop = wp.min(start + chunk_size, vertex_terms.shape[0])
+    stop = wp.min(start + chunk_size, terms.shape[0])
     value_sums = wp.matrix(shape=(PACKED_BACKWARD_COLUMNS, 3), dtype=float)
     gradient_sums = wp.matrix(shape=(PACKED_BACKWARD_COLUMNS, 3), dtype=float)
     for r in range(start, stop):
-        row = target_index[r]
-        adj_f = adj_means[row]
-        adj_j = adj_jacobians[row]
+        adj_f, adj_j = row_adjoint(adjoint_rows, r)
         for m in range(PACKED_BACKWARD_COLUMNS):
-            entry = packed_entry(vertex_terms, face_terms, r, g + m * groups)
+            entry = load_record(terms, r, wp.min(g + m * groups, last))
             value_sums[m] = value_sums[m] + entry[3] * adj_f
             gradient_sums[m] = gradient_sums[m] + adj_j @ wp.vec3(entry[0], entry[1], entry[2])
     for m in range(PACKED_BACKWARD_COLUMNS):
         k = g + m * groups
-        if k < num_vertices:
-            wp.atomic_add(adj_deformed_vertices, k, scales[0] * value_sums[m] + scales[2] * gradient_sums[m])
-        elif k < num_vertices + face_terms.shape[1]:
-            j = k - num_vertices
-            wp.atomic_add(adj_face_vectors, j, scales[1] * value_sums[m] + scales[3] * gradient_sums[m])
+        if k <= last:
+            scale = column_scales(scales, num_vertices, k)
+            total = scale[0] * value_sums[m] + scale[1] * gradient_sums[m]
+            if k < num_vertices:
+                wp.atomic_add(adj_deformed_vertices, k, total)
+            else:
+                wp.atomic_add(adj_face_vectors, k - num_vertices, total)
 
 
 @wp.kernel

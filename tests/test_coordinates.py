@@ -241,15 +241,18 @@ def test_float16_tables_track_the_float32_map_and_its_gradient(device, rng, kind
     assert np.abs(means.numpy() - f_ref).max() > 1e-7  # float16 tables indeed (not the float32 ones)
     half = cage_map.half_tables()
     assert half is cage_map.half_tables() and half.nbytes == cage_map.half_table_bytes == cage_map.tables.nbytes // 2
-    assert max(np.abs(a.numpy()).max() for a in (half.vertex_terms, half.face_terms) if a.size) <= 1.0
-    # each record is (∇c / s_∇, c / s): scaled back, the float32 tables to float16's rounding
+    num_vertices = cage.vertices.shape[0]
+    assert half.num_vertices == num_vertices and np.abs(half.terms.numpy()).max() <= 1.0
+    # each record is (∇c / s_∇, c / s), vertex columns then face columns: scaled back, the float32 tables to
+    # float16's rounding
     full = cage_map.tables.numpy()
     s_phi, s_psi, s_grad_phi, s_grad_psi = half.scales
-    for terms, values, gradients, s_value, s_gradient in (
-        (half.vertex_terms, full.phi, full.grad_phi, s_phi, s_grad_phi),
-        (half.face_terms, full.psi, full.grad_psi, s_psi, s_grad_psi),
+    table = half.terms.numpy().astype(np.float64)
+    assert table.shape == (25, num_vertices + full.psi.shape[1], 4)
+    for records, values, gradients, s_value, s_gradient in (
+        (table[:, :num_vertices], full.phi, full.grad_phi, s_phi, s_grad_phi),
+        (table[:, num_vertices:], full.psi, full.grad_psi, s_psi, s_grad_psi),
     ):
-        records = terms.numpy().astype(np.float64)
         np.testing.assert_allclose(records[..., 3] * s_value, values, atol=1e-3 * s_value)
         np.testing.assert_allclose(records[..., :3] * s_gradient, gradients, atol=1e-3 * s_gradient)
 
@@ -635,19 +638,28 @@ def test_column_and_row_adjoint_kernels_agree(rng):
 
     half = cage_map.half_tables()
     s_phi, s_psi, s_grad_phi, s_grad_psi = half.scales
-    vertex, face = half.vertex_terms.numpy().astype(np.float32), half.face_terms.numpy().astype(np.float32)
+    table = half.terms.numpy().astype(np.float32)
+    vertex, face = table[:, :num_vertices], table[:, num_vertices:]
     rounded = [
-        wp.array(vertex[..., 3] * s_phi, device="cpu"),
-        wp.array(face[..., 3] * s_psi, device="cpu"),
-        wp.array(vertex[..., :3] * s_grad_phi, dtype=wp.vec3, device="cpu"),
-        wp.array(face[..., :3] * s_grad_psi, dtype=wp.vec3, device="cpu"),
+        wp.array(np.ascontiguousarray(vertex[..., 3] * s_phi), device="cpu"),
+        wp.array(np.ascontiguousarray(face[..., 3] * s_psi), device="cpu"),
+        wp.array(np.ascontiguousarray(vertex[..., :3] * s_grad_phi), dtype=wp.vec3, device="cpu"),
+        wp.array(np.ascontiguousarray(face[..., :3] * s_grad_psi), dtype=wp.vec3, device="cpu"),
     ]
+    adjoint_rows = wp.empty(3 * count, dtype=wp.vec4, device="cpu")
+    wp.launch(
+        deform_kernels.gather_row_adjoints_kernel,
+        dim=count,
+        inputs=[target, adj_f, adj_j],
+        outputs=[adjoint_rows],
+        device="cpu",
+    )
     groups = -(-(num_vertices + num_faces) // deform_kernels.PACKED_BACKWARD_COLUMNS)
     packed = (wp.zeros(num_vertices, dtype=wp.vec3, device="cpu"), wp.zeros(num_faces, dtype=wp.vec3, device="cpu"))
     wp.launch(
         deform_kernels.apply_packed_map_backward_kernel,
         dim=(-(-count // 33), groups),
-        inputs=[half.vertex_terms, half.face_terms, half.scales, target, adj_f, adj_j, 33, groups],
+        inputs=[half.terms, half.num_vertices, half.scales, adjoint_rows, 33, groups],
         outputs=list(packed),
         device="cpu",
     )

@@ -250,23 +250,25 @@ class CageCoordinates:
 
 
 class HalfTables(NamedTuple):
-    """float16 copies of a dense map's tables, packed one 8-byte record per entry and each table divided by its
-    largest magnitude (every entry in [-1, 1], so none overflows; :meth:`CageMap.half_tables`).
+    """float16 copies of a dense map's tables, packed one 8-byte record per entry in one table (vertex columns,
+    then face columns), each half divided by its largest magnitudes (every entry in [-1, 1], so none overflows;
+    :meth:`CageMap.half_tables`).
 
     Attributes:
-        vertex_terms: (P, V) vec4h, (∇φ / s_∇φ, φ / s_φ) per point and cage vertex.
-        face_terms: (P, F) vec4h, (∇ψ / s_∇ψ, ψ / s_ψ) per point and face (F = 0 for MVC).
+        terms: (P, V + F) vec4h: (∇φ / s_∇φ, φ / s_φ) per point and cage vertex in columns [0, V), then
+            (∇ψ / s_∇ψ, ψ / s_ψ) per point and face (F = 0 for MVC).
+        num_vertices: V, where the face columns begin.
         scales: (s_φ, s_ψ, s_∇φ, s_∇ψ): the factors that give back the float32 values.
     """
 
-    vertex_terms: wp.array
-    face_terms: wp.array
+    terms: wp.array
+    num_vertices: int
     scales: wp.vec4
 
     @property
     def nbytes(self) -> int:
         """Device memory held by the copies, bytes."""
-        return self.vertex_terms.capacity + self.face_terms.capacity
+        return self.terms.capacity
 
 
 def _half_tables(tables: CageCoordinates) -> HalfTables:
@@ -275,7 +277,7 @@ def _half_tables(tables: CageCoordinates) -> HalfTables:
     dev = wp.get_device(tables.phi.device)
     full = [tables.phi, tables.psi, tables.grad_phi, tables.grad_psi]
     rows, num_vertices = tables.phi.shape
-    num_faces = tables.psi.shape[1]
+    columns = num_vertices + tables.psi.shape[1]
     lanes = WARP_SIZE if dev.is_cuda else 1
     row_largest = wp.zeros(rows, dtype=wp.vec4, device=dev)
     wp.launch(
@@ -287,17 +289,13 @@ def _half_tables(tables: CageCoordinates) -> HalfTables:
     )
     largest = row_largest.numpy().max(axis=0) if rows else np.zeros(4)
     scales = [float(m) if m > 0.0 else 1.0 for m in largest]
-    half = HalfTables(
-        wp.empty((rows, num_vertices), dtype=wp.vec4h, device=dev),
-        wp.empty((rows, num_faces), dtype=wp.vec4h, device=dev),
-        wp.vec4(*scales),
-    )
+    half = HalfTables(wp.empty((rows, columns), dtype=wp.vec4h, device=dev), num_vertices, wp.vec4(*scales))
     if rows:
         wp.launch(
             deform_kernels.pack_half_tables_kernel,
-            dim=(rows, max(num_vertices, num_faces)),
+            dim=(rows, columns),
             inputs=full + [wp.vec4(*(1.0 / x for x in scales))],
-            outputs=[half.vertex_terms, half.face_terms],
+            outputs=[half.terms],
             device=dev,
         )
     return half
@@ -827,36 +825,43 @@ class CageMap:
         dev, count = self.device, len(self._bound_points)
         chunks = -(-count // BACKWARD_CHUNK)
         if self.coordinates == "dense" and half is not None:
-            packed = [half.vertex_terms, half.face_terms, half.scales, self._bound_target]
-            padded = []
-            for vectors in (dv, face_vectors):
-                padded.append(wp.empty(vectors.shape[0], dtype=wp.vec4, device=dev))
-                wp.launch(
-                    deform_kernels.pad_vectors_kernel,
-                    dim=vectors.shape[0],
-                    inputs=[vectors],
-                    outputs=[padded[-1]],
-                    device=dev,
-                    record_tape=False,
-                )
-            lanes = WARP_SIZE if dev.is_cuda else 1  # one CUDA warp per point: coalesced reads of its table rows
+            columns = half.terms.shape[1]
+            padded = wp.empty(columns, dtype=wp.vec4, device=dev)
+            wp.launch(
+                deform_kernels.pad_cage_vectors_kernel,
+                dim=columns,
+                inputs=[dv, face_vectors],
+                outputs=[padded],
+                device=dev,
+                record_tape=False,
+            )
+            packed = [half.terms, half.num_vertices, half.scales]
+            lanes = WARP_SIZE if dev.is_cuda else 1  # one CUDA warp per point: coalesced reads of its table row
             wp.launch(
                 deform_kernels.apply_packed_map_kernel,
                 dim=(count, lanes),
-                inputs=packed + padded + [lanes],
+                inputs=packed + [self._bound_target, padded, lanes],
                 outputs=[means, jacobians],
                 device=dev,
                 record_tape=False,
             )
-            columns = self.num_vertices + half.face_terms.shape[1]
             groups = -(-columns // deform_kernels.PACKED_BACKWARD_COLUMNS)
 
             def packed_backward():
                 adj_faces = face_vectors.grad if self.kind == "green" else face_vectors
+                adjoint_rows = wp.empty(3 * count, dtype=wp.vec4, device=dev)
+                wp.launch(
+                    deform_kernels.gather_row_adjoints_kernel,
+                    dim=count,
+                    inputs=[self._bound_target, means.grad, jacobians.grad],
+                    outputs=[adjoint_rows],
+                    device=dev,
+                    record_tape=False,
+                )
                 wp.launch(
                     deform_kernels.apply_packed_map_backward_kernel,
                     dim=(chunks, groups),
-                    inputs=packed + [means.grad, jacobians.grad, BACKWARD_CHUNK, groups],
+                    inputs=packed + [adjoint_rows, BACKWARD_CHUNK, groups],
                     outputs=[dv.grad, adj_faces],
                     device=dev,
                     record_tape=False,
