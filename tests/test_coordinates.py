@@ -599,6 +599,59 @@ def test_bad_inputs_raise_clear_errors(rng):
         CageMap(x, cage, outside="clamp", device="cpu")
 
 
+@pytest.mark.parametrize("kind", ["green", "mvc"])
+def test_packed_forward_equals_the_dense_forward_on_the_rounded_tables(device, rng, kind):
+    """The packed float16 forward (one table, per-column scales, 32 lanes a point on CUDA) gives what the float32
+    dense forward gives on float32 tables holding the float16-rounded values, to float32 summation order: a scale on
+    the wrong columns or a dropped or doubled tail column would be far outside it."""
+    from warpcage.kernels import deform as deform_kernels
+
+    cage = make_cage("bump")
+    x = interior_points("bump", 37, rng)
+    cage_map = CageMap(x, cage, kind=kind, coordinates="dense", device=device)
+    half = cage_map.half_tables()
+    num_vertices, count = half.num_vertices, x.shape[0]
+    num_faces = half.terms.shape[1] - num_vertices
+    s_phi, s_psi, s_grad_phi, s_grad_psi = half.scales
+    table = half.terms.numpy().astype(np.float32)
+    vertex, face = table[:, :num_vertices], table[:, num_vertices:]
+    rounded = [
+        wp.array(np.ascontiguousarray(vertex[..., 3] * s_phi), device=device),
+        wp.array(np.ascontiguousarray(face[..., 3] * s_psi).reshape(count, num_faces), device=device),
+        wp.array(np.ascontiguousarray(vertex[..., :3] * s_grad_phi), dtype=wp.vec3, device=device),
+        wp.array(
+            np.ascontiguousarray(face[..., :3] * s_grad_psi).reshape(count, num_faces, 3), dtype=wp.vec3, device=device
+        ),
+    ]
+    target = wp.array(rng.permutation(count).astype(np.int32), device=device)
+    vertices = wp.array(_deformed(cage, rng).astype(np.float32), dtype=wp.vec3, device=device)
+    face_vectors = wp.array(rng.normal(size=(num_faces, 3)).astype(np.float32), dtype=wp.vec3, device=device)
+    lanes = 32 if wp.get_device(device).is_cuda else 1
+    results = []
+    for packed in (False, True):
+        out = (wp.zeros(count, dtype=wp.vec3, device=device), wp.zeros(count, dtype=wp.mat33, device=device))
+        if packed:
+            padded = wp.empty(num_vertices + num_faces, dtype=wp.vec4, device=device)
+            wp.launch(
+                deform_kernels.pad_cage_vectors_kernel,
+                dim=padded.shape[0],
+                inputs=[vertices, face_vectors],
+                outputs=[padded],
+                device=device,
+            )
+            kernel, inputs = (
+                deform_kernels.apply_packed_map_kernel,
+                [half.terms, num_vertices, half.scales, target, padded, lanes],
+            )
+        else:
+            kernel, inputs = deform_kernels.apply_dense_map_kernel, rounded + [target, vertices, face_vectors, lanes]
+        wp.launch(kernel, dim=(count, lanes), inputs=inputs, outputs=list(out), device=device)
+        results.append([a.numpy() for a in out])
+    for got, want in zip(results[1], results[0]):
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
+    assert np.abs(results[1][0]).max() > 0.1  # the points moved: the sums are not trivially zero
+
+
 def test_column_and_row_adjoint_kernels_agree(rng):
     """The dense map's two adjoint layouts — columns per thread (CUDA's) and rows per thread with atomics (the
     CPU's) — give the same ∂L/∂v' and ∂L/∂b, run side by side on the CPU; so does the packed float16 one against
