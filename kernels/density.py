@@ -1,7 +1,8 @@
 """The splat density field that the automatic cage is built from (``warpcage.cage_build``).
 
 ρ(x) = Σ_i o_i exp(-½ (x - μ_i)ᵀ Σ_i'⁻¹ (x - μ_i)), truncated at 3σ (Mahalanobis distance² < 9), on the nodes of a
-regular grid; float64 throughout, so the field matches a float64 reference and does not depend on the device.
+regular grid; float64 throughout, so the field matches a float64 reference. Launched on Warp's CPU device, whose
+threads run one after another, so the sums are deterministic.
 """
 
 import warp as wp

@@ -133,6 +133,7 @@ def _density_field(
         lowpass = np.full(len(means), _LOWPASS_CELLS * h)
     low_passed = covariances + (lowpass**2)[:, None, None] * np.eye(3)
     precision = np.linalg.inv(low_passed)
+    precision = 0.5 * (precision + np.transpose(precision, (0, 2, 1)))  # exactly symmetric quadratic form
     # the 3σ ellipsoid spans ±3√Σ'_aa along axis a; the nearest node is at most half a cell from the centre
     reach = np.ceil(3.0 * np.sqrt(np.diagonal(low_passed, axis1=1, axis2=2)) / h + 0.5)
     reach = np.minimum(reach, _MAX_REACH_CELLS).astype(np.int32)
