@@ -34,6 +34,7 @@ from warpcage.kernels.lanes import WARP_SIZE
 from .cage import cage_arrays
 from .errors import CageError, SplatDataError, WarpcageNotice
 from .geometry import bbox_diagonal
+from .parallel import Rows, launch_rows
 from .tape import active_tape
 from .types import CageLike, Devicelike, PointsLike
 
@@ -180,17 +181,16 @@ def _classify(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, devic
     winding = wp.empty(count, dtype=float, device=device)
     distance = wp.empty(count, dtype=float, device=device)
     nearest = wp.empty(count, dtype=wp.int32, device=device)
-    wp.launch(
+    launch_rows(
         green_kernels.classify_points_kernel,
-        dim=count,
+        count,
         inputs=[
-            wp.array(points, dtype=wp.vec3, device=device),
+            Rows(wp.array(points, dtype=wp.vec3, device=device)),
             wp.array(vertices.astype(np.float32), dtype=wp.vec3, device=device),
             wp.array(faces, dtype=wp.vec3i, device=device),
         ],
-        outputs=[winding, distance, nearest],
-        device=device,
-        record_tape=False,
+        outputs=[Rows(winding), Rows(distance), Rows(nearest)],
+        device=wp.get_device(device),
     )
     return winding.numpy(), distance.numpy(), nearest.numpy()
 
@@ -329,24 +329,24 @@ def _compute_coordinates(
         wp.array(vertices.astype(np.float32), dtype=wp.vec3, device=device),
         wp.array(faces, dtype=wp.vec3i, device=device),
     ]
-    points_wp = wp.array(points, dtype=wp.vec3, device=device)
+    points_wp = Rows(wp.array(points, dtype=wp.vec3, device=device))
+    grad_outputs = [Rows(grad_phi), Rows(grad_psi)] if gradients else [grad_phi, grad_psi]  # (0, 0) without
+    dev = wp.get_device(device)
     if kind == "green":
-        wp.launch(
+        launch_rows(
             green_kernels.compute_green_coordinates_kernel,
-            dim=count,
+            count,
             inputs=[points_wp, cage[1], _green_faces(*cage), int(gradients)],
-            outputs=[phi, psi, grad_phi, grad_psi],
-            device=device,
-            record_tape=False,
+            outputs=[Rows(phi), Rows(psi), *grad_outputs],
+            device=dev,
         )
     else:
-        wp.launch(
+        launch_rows(
             mvc_kernels.compute_mvc_coordinates_kernel,
-            dim=count,
+            count,
             inputs=[points_wp, *cage, int(gradients)],
-            outputs=[phi, grad_phi],
-            device=device,
-            record_tape=False,
+            outputs=[Rows(phi), grad_outputs[0]],
+            device=dev,
         )
     return CageCoordinates(
         kind,
@@ -872,13 +872,13 @@ class CageMap:
             c = cast(CageCoordinates, self.tables)  # computed in dense mode
             tables = [c.phi, c.psi, c.grad_phi, c.grad_psi, self._bound_target]
             lanes = WARP_SIZE if dev.is_cuda else 1  # one CUDA warp per point: coalesced reads of its table row
-            wp.launch(
+            launch_rows(
                 deform_kernels.apply_dense_map_kernel,
-                dim=(count, lanes),
-                inputs=tables + [dv, face_vectors, lanes],
-                outputs=[means, jacobians],
+                count,
+                inputs=[Rows(a) for a in tables] + [dv, face_vectors, lanes],
+                outputs=[means, jacobians],  # rows target_index[r]
                 device=dev,
-                record_tape=False,
+                lanes=lanes,
             )
             columns = self.num_vertices + c.psi.shape[1]
 
@@ -906,13 +906,12 @@ class CageMap:
             return backward
         if self.kind == "green":
             cage = [self._bound_points, self._bound_target, self._faces, self._green_faces]
-            wp.launch(
+            launch_rows(
                 green_kernels.apply_green_map_kernel,
-                dim=count,
-                inputs=cage + [dv, face_vectors],
-                outputs=[means, jacobians],
+                count,
+                inputs=[Rows(cage[0]), Rows(cage[1]), *cage[2:], dv, face_vectors],
+                outputs=[means, jacobians],  # rows target_index[r]
                 device=dev,
-                record_tape=False,
             )
 
             def backward():
@@ -929,13 +928,12 @@ class CageMap:
         cage = [self._bound_points, self._bound_target, self._rest_vertices, self._faces]
         weight_sums = wp.empty(count, dtype=float, device=dev)
         weight_sum_grads = wp.empty(count, dtype=wp.vec3, device=dev)
-        wp.launch(
+        launch_rows(
             mvc_kernels.apply_mvc_map_kernel,
-            dim=count,
-            inputs=cage + [dv],
-            outputs=[means, jacobians, weight_sums, weight_sum_grads],
+            count,
+            inputs=[Rows(cage[0]), Rows(cage[1]), *cage[2:], dv],
+            outputs=[means, jacobians, Rows(weight_sums), Rows(weight_sum_grads)],  # f, J at rows target_index[r]
             device=dev,
-            record_tape=False,
         )
 
         def mvc_backward():
