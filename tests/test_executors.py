@@ -77,6 +77,13 @@ def crashing_task(marker_dir, spec, scene, device):
     os._exit(3)
 
 
+def threads_reporting_task(marker_dir, spec, scene, device):
+    """Writes the worker's WARPCAGE_CPU_THREADS next to its key, then solves."""
+    with open(os.path.join(marker_dir, spec.name), "w") as handle:
+        handle.write(os.environ.get("WARPCAGE_CPU_THREADS", "unset"))
+    return solve_key(spec, scene, device)
+
+
 def _by_name(outcomes):
     return {o.spec.name: o for o in outcomes}
 
@@ -103,6 +110,19 @@ def test_ray_equals_local_bit_for_bit_and_puts_the_scene_once(case, local_cages,
         assert outcomes[name].ok, outcomes[name].error
         np.testing.assert_array_equal(outcomes[name].result.cage_vertices, cage)
     assert ray_cluster.is_initialized()  # a cluster the executor did not start is left running
+
+
+def test_cpu_workers_share_the_cores(case, tmp_path, monkeypatch):
+    """Two CPU workers launch their kernels from half the driver's host threads each (no oversubscription)."""
+    from warpcage.parallel import cpu_threads
+
+    scene, specs = case
+    monkeypatch.delenv("WARPCAGE_CPU_THREADS", raising=False)
+    executor = ProcessExecutor(workers=2, task=functools.partial(threads_reporting_task, str(tmp_path)))
+    outcomes = _by_name(executor.run(specs[:2], {scene.digest: scene}))
+    assert all(o.ok for o in outcomes.values())
+    share = str(max(1, cpu_threads() // 2))
+    assert [(tmp_path / s.name).read_text() for s in specs[:2]] == [share, share]
 
 
 def test_a_key_is_solved_only_on_its_device_kind(case):

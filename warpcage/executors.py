@@ -32,6 +32,7 @@ from typing import Any, Callable, Iterator, Literal, Mapping, Protocol, Sequence
 
 from .errors import WarpcageError
 from .limits import LIMITS, set_limits
+from .parallel import cpu_threads
 from .solve import KeyResult, KeySolve, SceneInputs, solve_key
 
 __all__ = [
@@ -173,10 +174,14 @@ def _quiet_warp() -> None:
             os.close(saved)
 
 
-def _worker_start(devices, started, scenes: Mapping[str, SceneInputs], task: Task, limits: dict) -> None:
+def _worker_start(
+    devices, started, scenes: Mapping[str, SceneInputs], task: Task, limits: dict, cpu_threads: int
+) -> None:
     """Pool initializer: take a device, keep the scenes, the task and the queue that names the tasks begun,
-    apply the driver's limits."""
+    apply the driver's limits; a CPU worker launches its kernels from ``cpu_threads`` host threads (its share of
+    the cores, unless ``WARPCAGE_CPU_THREADS`` was set for the driver)."""
     set_limits(**limits)
+    os.environ.setdefault("WARPCAGE_CPU_THREADS", str(cpu_threads))
     _quiet_warp()
     _WORKER.update(device=devices.get(), started=started, scenes=scenes, task=task)
 
@@ -251,11 +256,12 @@ class ProcessExecutor:
         queue = ctx.Queue()
         for device in devices:
             queue.put(device)
+        share = max(1, cpu_threads() // max(1, sum(d == "cpu" for d in devices)))  # host threads per CPU worker
         return concurrent.futures.ProcessPoolExecutor(
             max_workers=len(devices),
             mp_context=ctx,
             initializer=_worker_start,
-            initargs=(queue, started, dict(scenes), self.task, dataclasses.asdict(LIMITS)),
+            initargs=(queue, started, dict(scenes), self.task, dataclasses.asdict(LIMITS), share),
         )
 
     def run(self, specs: Sequence[KeySolve], scenes: Mapping[str, SceneInputs]) -> Iterator[TaskOutcome]:
