@@ -319,10 +319,13 @@ class ProcessExecutor:
 
 # ---------------------------------------------------------------------------------------------- ray
 def _ray_solve(task: Task, spec: KeySolve, scene: SceneInputs, limits: dict) -> KeyResult:
-    """The Ray task: the scene arrives from the object store (Ray resolves the reference)."""
+    """The Ray task: the scene arrives from the object store (Ray resolves the reference). A CPU task holds one
+    of the cluster's CPUs, so it launches its kernels from one host thread."""
     set_limits(**limits)
     _quiet_warp()
     device = "cuda:0" if spec.device_kind == "cuda" else "cpu"  # Ray gives the task its GPU as CUDA device 0
+    if device == "cpu":
+        os.environ["WARPCAGE_CPU_THREADS"] = "1"
     return task(spec, scene, device)
 
 
