@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import warp as wp
 from ref_cage import interior_points, make_cage
 
 from warpcage.coordinates import CageMap, cage_coordinates, classify_points
@@ -26,8 +25,8 @@ def test_cpu_threads_reads_the_environment(monkeypatch):
 
 @pytest.mark.parametrize("kind", ["green", "mvc"])
 def test_split_launches_equal_one_launch(monkeypatch, rng, kind):
-    """Classification, the dense tables, and the dense and recomputed maps, on 3 host threads (rows cut into 3
-    uneven slices) against 1: equal bit for bit, with the points' rows scattered by the binding."""
+    """Classification, the dense tables, and the dense (float32 and float16) and recomputed maps, on 3 host
+    threads (rows cut into 3 uneven slices) against 1: equal bit for bit."""
     cage = make_cage("bump")
     count = 3 * MIN_ROWS_PER_THREAD + 7
     x = interior_points("bump", count, rng)
@@ -41,8 +40,9 @@ def test_split_launches_equal_one_launch(monkeypatch, rng, kind):
         for mode in ("dense", "recompute"):
             cage_map = CageMap(x, cage, kind=kind, coordinates=mode, device="cpu")
             maps += [a.numpy() for a in cage_map.apply(deformed)]
+            if mode == "dense":  # and the packed float16 copies
+                maps += [a.numpy() for a in cage_map.apply(deformed, tables="float16")]
         results[threads] = [winding, distance, nearest, tables.phi, tables.psi, tables.grad_phi, tables.grad_psi, *maps]
     for one, split in zip(results["1"], results["3"]):
         assert one.shape == split.shape and np.array_equal(one, split)
     assert np.abs(results["3"][-1]).max() > 0.5  # the Jacobians are there, not zeros
-    assert wp.get_device("cpu").is_cpu

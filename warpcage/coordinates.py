@@ -837,13 +837,13 @@ class CageMap:
             )
             packed = [half.terms, half.num_vertices, half.scales]
             lanes = WARP_SIZE if dev.is_cuda else 1  # one CUDA warp per point: coalesced reads of its table row
-            wp.launch(
+            launch_rows(
                 deform_kernels.apply_packed_map_kernel,
-                dim=(count, lanes),
-                inputs=packed + [self._bound_target, padded, lanes],
-                outputs=[means, jacobians],
+                count,
+                inputs=[Rows(half.terms), *packed[1:], Rows(self._bound_target), padded, lanes],
+                outputs=[means, jacobians],  # rows target_index[r]
                 device=dev,
-                record_tape=False,
+                lanes=lanes,
             )
             groups = -(-columns // deform_kernels.PACKED_BACKWARD_COLUMNS)
 

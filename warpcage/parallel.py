@@ -63,12 +63,11 @@ def cpu_threads() -> int:
 
 
 def _thread_pool(size: int) -> concurrent.futures.ThreadPoolExecutor:
-    """The process's pool of host threads for CPU launches, made (again) when ``size`` grows."""
+    """The process's pool of host threads for CPU launches, at least ``size`` threads. A larger one replaces it
+    when ``WARPCAGE_CPU_THREADS`` grows; the old one is not shut down (a launch in another thread may hold it)."""
     global _pool, _pool_size
     with _pool_lock:
         if _pool is None or _pool_size < size:
-            if _pool is not None:
-                _pool.shutdown(wait=True)
             _pool, _pool_size = concurrent.futures.ThreadPoolExecutor(size, thread_name_prefix="warpcage-cpu"), size
         return _pool
 
@@ -129,4 +128,4 @@ def launch_rows(
             record_tape=False,
         )
 
-    list(_thread_pool(threads).map(launch_piece, bounds[:-1], bounds[1:]))  # re-raises a piece's exception
+    list(_thread_pool(cpu_threads()).map(launch_piece, bounds[:-1], bounds[1:]))  # re-raises a piece's exception
