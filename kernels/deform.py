@@ -242,10 +242,13 @@ def largest_magnitudes_kernel(
 # The loop's float16 copies hold one 8-byte record per table entry, (∇c / s_∇, c / s), in one (P, V + F) table: the
 # vertex columns (c = φ) then the face columns (c = ψ), so that a single load gives an entry's value and gradient
 # and every column is read the same way. Each half is divided by its largest magnitude (``scales`` =
-# (s_φ, s_ψ, s_∇φ, s_∇ψ)), so that no entry overflows.
+# (s_φ, s_ψ, s_∇φ, s_∇ψ)), so that no entry overflows. The table has an even number of columns (a zero record
+# pads an odd V + F), so that its forward reads two records with one 16-byte load.
 #: Columns each thread of :func:`apply_packed_map_backward_kernel` sums: a row's adjoint (12 floats) is loaded once
 #: for all of them.
 PACKED_BACKWARD_COLUMNS = wp.constant(4)
+#: Record pairs each lane of :func:`apply_packed_map_kernel` loads per row and step.
+PACKED_FORWARD_UNROLL = wp.constant(2)
 
 
 @wp.kernel(enable_backward=False)
@@ -257,16 +260,18 @@ def pack_half_tables_kernel(
     inverse_scales: wp.vec4,
     terms: wp.array2d(dtype=wp.vec4h),
 ):
-    """The packed float16 records (∇φ/s_∇φ, φ/s_φ) in columns [0, V) and (∇ψ/s_∇ψ, ψ/s_ψ) in [V, V + F).
-    Launched over (P, V + F)."""
+    """The packed float16 records (∇φ/s_∇φ, φ/s_φ) in columns [0, V) and (∇ψ/s_∇ψ, ψ/s_ψ) in [V, V + F), zeros in
+    the padding column (if any). Launched over the table's shape."""
     r, k = wp.tid()
     num_vertices = phi.shape[1]
     if k < num_vertices:
         g = grad_phi[r, k] * inverse_scales[2]
         terms[r, k] = wp.vec4h(wp.vec4(g[0], g[1], g[2], phi[r, k] * inverse_scales[0]))
-    else:
+    elif k < num_vertices + psi.shape[1]:
         g = grad_psi[r, k - num_vertices] * inverse_scales[3]
         terms[r, k] = wp.vec4h(wp.vec4(g[0], g[1], g[2], psi[r, k - num_vertices] * inverse_scales[1]))
+    else:
+        terms[r, k] = wp.vec4h()
 
 
 @wp.func_native(
@@ -292,6 +297,40 @@ def load_record(terms: wp.array2d(dtype=wp.vec4h), r: int, k: int) -> wp.vec4:
     four 2-byte loads). The records must be 8-byte aligned: a contiguous table from ``wp.empty``/``wp.zeros``."""
 
 
+#: Two records of a packed table as float32, one a row.
+record_pair = wp.types.matrix(shape=(2, 4), dtype=wp.float32)
+
+
+@wp.func_native(
+    """
+    const wp::vec_t<4, wp::half>* record = wp::address(terms, r, k);
+    wp::half h[8];
+#if defined(__CUDA_ARCH__)
+    const uint4 bits = *reinterpret_cast<const uint4*>(record);  // one 16-byte load
+    const unsigned int words[4] = {bits.x, bits.y, bits.z, bits.w};
+    for (int i = 0; i < 4; ++i) {
+        h[2 * i].u = (unsigned short)(words[i] & 0xffffu);
+        h[2 * i + 1].u = (unsigned short)(words[i] >> 16);
+    }
+#else
+    for (int i = 0; i < 4; ++i) {
+        h[i] = record[0].c[i];
+        h[4 + i] = record[1].c[i];
+    }
+#endif
+    wp::mat_t<2, 4, wp::float32> pair;
+    for (int i = 0; i < 4; ++i) {
+        pair.data[0][i] = wp::half_to_float(h[i]);
+        pair.data[1][i] = wp::half_to_float(h[4 + i]);
+    }
+    return pair;
+"""
+)
+def load_record_pair(terms: wp.array2d(dtype=wp.vec4h), r: int, k: int) -> record_pair:
+    """Records (r, k) and (r, k + 1) of a packed table as the rows of a 2 × 4 float32 matrix, read with one 16-byte
+    load on CUDA. k must be even and the table contiguous with an even number of columns (16-byte aligned pairs)."""
+
+
 @wp.func_native(
     """
     const wp::vec_t<4, wp::float32>* v = wp::address(vectors, i);
@@ -309,21 +348,25 @@ def load_vec4(vectors: wp.array(dtype=wp.vec4), i: int) -> wp.vec4:
 
 
 @wp.kernel(enable_backward=False)
-def pad_cage_vectors_kernel(
+def scale_cage_vectors_kernel(
     deformed_vertices: wp.array(dtype=wp.vec3),
     face_vectors: wp.array(dtype=wp.vec3),
-    padded: wp.array(dtype=wp.vec4),
+    scales: wp.vec4,
+    scaled: wp.array(dtype=wp.vec4),
 ):
-    """padded[k] = (u_k, 0) with u the deformed vertices, then the face vectors: the packed table's columns, as
-    its forward reads them. Launched over V + F."""
+    """scaled[k] = (s_∇ u_k, s / s_∇) for the packed table's column k, u the deformed vertices then the face
+    vectors and (s, s_∇) the column's scales (:func:`column_scales`); zeros past the V + F columns, so that
+    :func:`apply_packed_map_kernel` needs no scale and no tail test. Launched over ``scaled``."""
     k = wp.tid()
     num_vertices = deformed_vertices.shape[0]
-    u = wp.vec3()
     if k < num_vertices:
-        u = deformed_vertices[k]
+        u = deformed_vertices[k] * scales[2]
+        scaled[k] = wp.vec4(u[0], u[1], u[2], scales[0] / scales[2])
+    elif k < num_vertices + face_vectors.shape[0]:
+        u = face_vectors[k - num_vertices] * scales[3]
+        scaled[k] = wp.vec4(u[0], u[1], u[2], scales[1] / scales[3])
     else:
-        u = face_vectors[k - num_vertices]
-    padded[k] = wp.vec4(u[0], u[1], u[2], 0.0)
+        scaled[k] = wp.vec4()
 
 
 @wp.func
@@ -334,39 +377,73 @@ def column_scales(scales: wp.vec4, num_vertices: int, k: int) -> wp.vec2:
     return wp.vec2(scales[1], scales[3])
 
 
+@wp.func
+def add_record(f_x: wp.vec3, jac: wp.mat33, scaled: wp.vec4, record: wp.vec4):
+    """(f, J) plus one column's terms: f += (s/s_∇ · c) (s_∇ u), J += (s_∇ u) ∇cᵀ for ``scaled`` = (s_∇ u, s/s_∇)
+    (:func:`scale_cage_vectors_kernel`) and ``record`` = (∇c, c) as stored."""
+    vector = wp.vec3(scaled[0], scaled[1], scaled[2])
+    return f_x + (scaled[3] * record[3]) * vector, jac + wp.outer(vector, wp.vec3(record[0], record[1], record[2]))
+
+
+@wp.func
+def add_record_pair(f_x: wp.vec3, jac: wp.mat33, even: wp.vec4, odd: wp.vec4, pair: record_pair):
+    """(f, J) plus the terms of two adjacent columns: f += (s/s_∇ · c) (s_∇ u), J += (s_∇ u) ∇cᵀ for each, with
+    ``even``/``odd`` = (s_∇ u, s/s_∇) (:func:`scale_cage_vectors_kernel`) and the rows of ``pair`` = (∇c, c) as
+    stored."""
+    u = wp.vec3(even[0], even[1], even[2])
+    v = wp.vec3(odd[0], odd[1], odd[2])
+    # one term at a time, so that every product is fused into its sum (FMA)
+    f_x += (even[3] * pair[0, 3]) * u
+    f_x += (odd[3] * pair[1, 3]) * v
+    jac += wp.outer(u, wp.vec3(pair[0, 0], pair[0, 1], pair[0, 2]))
+    jac += wp.outer(v, wp.vec3(pair[1, 0], pair[1, 1], pair[1, 2]))
+    return f_x, jac
+
+
 @wp.kernel(enable_backward=False)
 def apply_packed_map_kernel(
     terms: wp.array2d(dtype=wp.vec4h),
-    num_vertices: int,
-    scales: wp.vec4,
     target_index: wp.array(dtype=int),
-    vectors: wp.array(dtype=wp.vec4),
+    scaled: wp.array(dtype=wp.vec4),
     lanes: int,
     means: wp.array(dtype=wp.vec3),
     jacobians: wp.array(dtype=wp.mat33),
 ):
-    """:func:`apply_dense_map_kernel` from the packed float16 table (same launch: (P, lanes)): f = Σ_k s_k c_k u_k,
-    J = Σ_k s∇_k u_k ∇c_kᵀ over its columns k, with the cage vectors u padded to vec4
-    (:func:`pad_cage_vectors_kernel`), one load each, and the column's scales (:func:`column_scales`)."""
-    r, lane = wp.tid()
-    last = terms.shape[1] - 1
-    f_x = wp.vec3()
-    jac = wp.mat33()
-    for first in range(lane, terms.shape[1], DENSE_UNROLL * lanes):
-        for u in range(DENSE_UNROLL):
-            k = first + u * lanes
-            column = wp.min(k, last)
-            scale = wp.where(k <= last, 1.0, 0.0) * column_scales(scales, num_vertices, column)
-            entry = load_record(terms, r, column)
-            padded = load_vec4(vectors, column)
-            vector = wp.vec3(padded[0], padded[1], padded[2])
-            f_x += (scale[0] * entry[3]) * vector
-            jac += wp.outer(vector, scale[1] * wp.vec3(entry[0], entry[1], entry[2]))
-    f_x = warp_sum_vec3(f_x)
-    jac = warp_sum_mat33(jac)
+    """:func:`apply_dense_map_kernel` from the packed float16 table: f = Σ_k s_k c_k u_k, J = Σ_k s∇_k u_k ∇c_kᵀ over
+    its columns k, with the cage vectors scaled by their column's scales (:func:`scale_cage_vectors_kernel`;
+    ``scaled`` holds at least the table's columns + 2 · ``PACKED_FORWARD_UNROLL`` · ``lanes`` entries).
+
+    Launched over (⌈P / 2⌉, lanes): the ``lanes`` threads w sum table rows 2w and 2w + 1 together, lane l reading
+    the column pairs (2l, 2l + 1), (2l + 2·lanes, …), … of both, two records with one load, so that each scaled
+    vector it loads serves two rows; then a shuffle reduction per row (CUDA: lanes = 32; the CPU: lanes = 1).
+    """
+    w, lane = wp.tid()
+    last_row = terms.shape[0] - 1
+    row_a = wp.min(2 * w, last_row)
+    row_b = wp.min(2 * w + 1, last_row)  # an odd P's last warp sums its last row twice and writes it once
+    last = terms.shape[1] - 2
+    f_a = wp.vec3()
+    f_b = wp.vec3()
+    jac_a = wp.mat33()
+    jac_b = wp.mat33()
+    for first in range(2 * lane, terms.shape[1], 2 * PACKED_FORWARD_UNROLL * lanes):
+        for u in range(PACKED_FORWARD_UNROLL):
+            k = first + 2 * u * lanes
+            column = wp.min(k, last)  # past the table: the last pair again, times zero vectors
+            even = load_vec4(scaled, k)
+            odd = load_vec4(scaled, k + 1)
+            f_a, jac_a = add_record_pair(f_a, jac_a, even, odd, load_record_pair(terms, row_a, column))
+            f_b, jac_b = add_record_pair(f_b, jac_b, even, odd, load_record_pair(terms, row_b, column))
+    f_a = warp_sum_vec3(f_a)
+    jac_a = warp_sum_mat33(jac_a)
+    f_b = warp_sum_vec3(f_b)
+    jac_b = warp_sum_mat33(jac_b)
     if lane == 0:
-        means[target_index[r]] = f_x
-        jacobians[target_index[r]] = jac
+        means[target_index[row_a]] = f_a
+        jacobians[target_index[row_a]] = jac_a
+        if row_b != row_a:
+            means[target_index[row_b]] = f_b
+            jacobians[target_index[row_b]] = jac_b
 
 
 @wp.kernel(enable_backward=False)
@@ -401,6 +478,7 @@ def row_adjoint(adjoint_rows: wp.array(dtype=wp.vec4), r: int):
 def apply_packed_map_backward_kernel(
     terms: wp.array2d(dtype=wp.vec4h),
     num_vertices: int,
+    num_columns: int,
     scales: wp.vec4,
     adjoint_rows: wp.array(dtype=wp.vec4),
     chunk_size: int,
@@ -416,7 +494,7 @@ def apply_packed_map_backward_kernel(
     column is read the same way (one table: no branch in the loop). One atomic per column.
     """
     c, g = wp.tid()
-    last = terms.shape[1] - 1
+    last = num_columns - 1  # V + F - 1: the padding column, if any, is not read
     start = c * chunk_size
     stop = wp.min(start + chunk_size, terms.shape[0])
     value_sums = wp.matrix(shape=(PACKED_BACKWARD_COLUMNS, 3), dtype=float)

@@ -368,17 +368,30 @@ def bump_box_cage() -> SimpleCage:
     return SimpleCage(v, mesh.faces)
 
 
+def tent_cube_cage() -> SimpleCage:
+    """Unit cube whose first triangle is split at its centroid, raised 0.1 outwards (9 vertices / 14 faces): an odd
+    V and V + F (the Green and MVC tables' column counts)."""
+    cube = cube_cage()
+    a, b, c = cube.faces[0]
+    corners = cube.vertices[[a, b, c]]
+    normal = np.cross(corners[1] - corners[0], corners[2] - corners[0])
+    apex = corners.mean(axis=0) + 0.1 * normal / np.linalg.norm(normal)
+    m = len(cube.vertices)
+    faces = np.vstack([cube.faces[1:], [[a, b, m], [b, c, m], [c, a, m]]])
+    return SimpleCage(np.vstack([cube.vertices, apex]), faces)
+
+
 def interior_points(cage_name: str, count: int, rng: np.random.Generator) -> np.ndarray:
-    """Random points safely inside the named test cage ("sphere", "cube", "bump"), shape (count, 3)."""
+    """Random points safely inside the named test cage ("sphere", "cube", "tent", "bump"), shape (count, 3)."""
     if cage_name == "sphere":
         d = rng.normal(size=(count, 3))
         return d * (rng.uniform(0.0, 0.75, size=count) ** (1 / 3) * 0.75 / np.linalg.norm(d, axis=1))[:, None]
-    half = 0.42 if cage_name == "cube" else 0.4
+    half = 0.42 if cage_name in ("cube", "tent") else 0.4
     return rng.uniform(-half, half, size=(count, 3))
 
 
 def make_cage(cage_name: str) -> SimpleCage:
-    return {"sphere": icosphere_cage, "cube": cube_cage, "bump": bump_box_cage}[cage_name]()
+    return {"sphere": icosphere_cage, "cube": cube_cage, "tent": tent_cube_cage, "bump": bump_box_cage}[cage_name]()
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:

@@ -225,12 +225,14 @@ def test_dense_equals_recompute_and_reference(device, rng, kind):
     np.testing.assert_allclose(out["dense"][1], out["recompute"][1], atol=1e-5)
 
 
+@pytest.mark.parametrize("cage_name", ["bump", "tent"])
 @pytest.mark.parametrize("kind", ["green", "mvc"])
-def test_float16_tables_track_the_float32_map_and_its_gradient(device, rng, kind):
+def test_float16_tables_track_the_float32_map_and_its_gradient(device, rng, kind, cage_name):
     """The loop's float16 copies: f and J within ~1e-4 of the cage's size, gradients within ~1e-3 of the float32
-    ones (a scale missing in the adjoint would be off by orders of magnitude); the copies are made once."""
-    cage = make_cage("bump")
-    x = interior_points("bump", 25, rng)
+    ones (a scale missing in the adjoint would be off by orders of magnitude); the copies are made once. The tent
+    cage's V + F (and V) is odd: its table has a zero padding column."""
+    cage = make_cage(cage_name)
+    x = interior_points(cage_name, 25, rng)
     deformed = _deformed(cage, rng)
     f_ref, j_ref = (green_map_ref if kind == "green" else mvc_map_ref)(x, cage.vertices, cage.faces, deformed)
     cage_map = CageMap(x, cage, kind=kind, coordinates="dense", device=device)
@@ -240,7 +242,8 @@ def test_float16_tables_track_the_float32_map_and_its_gradient(device, rng, kind
     np.testing.assert_allclose(jacobians.numpy(), j_ref, atol=5e-3)
     assert np.abs(means.numpy() - f_ref).max() > 1e-7  # float16 tables indeed (not the float32 ones)
     half = cage_map.half_tables()
-    assert half is cage_map.half_tables() and half.nbytes == cage_map.half_table_bytes == cage_map.tables.nbytes // 2
+    assert half is cage_map.half_tables() and half.nbytes == cage_map.half_table_bytes
+    assert half.nbytes == cage_map.tables.nbytes // 2 + (25 * 8 if cage_name == "tent" else 0)  # + padding column
     num_vertices = cage.vertices.shape[0]
     assert half.num_vertices == num_vertices and np.abs(half.terms.numpy()).max() <= 1.0
     # each record is (∇c / s_∇, c / s), vertex columns then face columns: scaled back, the float32 tables to
@@ -248,10 +251,13 @@ def test_float16_tables_track_the_float32_map_and_its_gradient(device, rng, kind
     full = cage_map.tables.numpy()
     s_phi, s_psi, s_grad_phi, s_grad_psi = half.scales
     table = half.terms.numpy().astype(np.float64)
-    assert table.shape == (25, num_vertices + full.psi.shape[1], 4)
+    columns = num_vertices + full.psi.shape[1]
+    assert half.num_columns == columns and table.shape == (25, columns + columns % 2, 4)
+    assert (cage_name == "tent") == (columns % 2 == 1)
+    assert np.all(table[:, columns:] == 0.0)  # the padding column, if any
     for records, values, gradients, s_value, s_gradient in (
         (table[:, :num_vertices], full.phi, full.grad_phi, s_phi, s_grad_phi),
-        (table[:, num_vertices:], full.psi, full.grad_psi, s_psi, s_grad_psi),
+        (table[:, num_vertices:columns], full.psi, full.grad_psi, s_psi, s_grad_psi),
     ):
         np.testing.assert_allclose(records[..., 3] * s_value, values, atol=1e-3 * s_value)
         np.testing.assert_allclose(records[..., :3] * s_gradient, gradients, atol=1e-3 * s_gradient)
@@ -599,22 +605,24 @@ def test_bad_inputs_raise_clear_errors(rng):
         CageMap(x, cage, outside="clamp", device="cpu")
 
 
+@pytest.mark.parametrize("cage_name", ["bump", "tent"])
 @pytest.mark.parametrize("kind", ["green", "mvc"])
-def test_packed_forward_equals_the_dense_forward_on_the_rounded_tables(device, rng, kind):
-    """The packed float16 forward (one table, per-column scales, 32 lanes a point on CUDA) gives what the float32
-    dense forward gives on float32 tables holding the float16-rounded values, to float32 summation order: a scale on
-    the wrong columns or a dropped or doubled tail column would be far outside it."""
+def test_packed_forward_equals_the_dense_forward_on_the_rounded_tables(device, rng, kind, cage_name):
+    """The packed float16 forward (one table, scaled cage vectors, two rows a warp and 32 lanes on CUDA, an odd
+    number of rows) gives what the float32 dense forward gives on float32 tables holding the float16-rounded
+    values, to float32 summation order: a scale on the wrong columns, a dropped or doubled tail column or row would
+    be far outside it. The tent cage's table has a padding column."""
     from warpcage.kernels import deform as deform_kernels
 
-    cage = make_cage("bump")
-    x = interior_points("bump", 37, rng)
+    cage = make_cage(cage_name)
+    x = interior_points(cage_name, 37, rng)
     cage_map = CageMap(x, cage, kind=kind, coordinates="dense", device=device)
     half = cage_map.half_tables()
     num_vertices, count = half.num_vertices, x.shape[0]
-    num_faces = half.terms.shape[1] - num_vertices
+    num_faces = half.num_columns - num_vertices
     s_phi, s_psi, s_grad_phi, s_grad_psi = half.scales
     table = half.terms.numpy().astype(np.float32)
-    vertex, face = table[:, :num_vertices], table[:, num_vertices:]
+    vertex, face = table[:, :num_vertices], table[:, num_vertices : half.num_columns]
     rounded = [
         wp.array(np.ascontiguousarray(vertex[..., 3] * s_phi), device=device),
         wp.array(np.ascontiguousarray(face[..., 3] * s_psi).reshape(count, num_faces), device=device),
@@ -631,21 +639,21 @@ def test_packed_forward_equals_the_dense_forward_on_the_rounded_tables(device, r
     for packed in (False, True):
         out = (wp.zeros(count, dtype=wp.vec3, device=device), wp.zeros(count, dtype=wp.mat33, device=device))
         if packed:
-            padded = wp.empty(num_vertices + num_faces, dtype=wp.vec4, device=device)
+            length = half.terms.shape[1] + 2 * deform_kernels.PACKED_FORWARD_UNROLL * lanes
+            scaled = wp.empty(length, dtype=wp.vec4, device=device)
             wp.launch(
-                deform_kernels.pad_cage_vectors_kernel,
-                dim=padded.shape[0],
-                inputs=[vertices, face_vectors],
-                outputs=[padded],
+                deform_kernels.scale_cage_vectors_kernel,
+                dim=scaled.shape[0],
+                inputs=[vertices, face_vectors, half.scales],
+                outputs=[scaled],
                 device=device,
             )
-            kernel, inputs = (
-                deform_kernels.apply_packed_map_kernel,
-                [half.terms, num_vertices, half.scales, target, padded, lanes],
-            )
+            kernel, inputs = deform_kernels.apply_packed_map_kernel, [half.terms, target, scaled, lanes]
+            dim = (-(-count // 2), lanes)  # two rows a thread (warp on CUDA)
         else:
             kernel, inputs = deform_kernels.apply_dense_map_kernel, rounded + [target, vertices, face_vectors, lanes]
-        wp.launch(kernel, dim=(count, lanes), inputs=inputs, outputs=list(out), device=device)
+            dim = (count, lanes)
+        wp.launch(kernel, dim=dim, inputs=inputs, outputs=list(out), device=device)
         results.append([a.numpy() for a in out])
     for got, want in zip(results[1], results[0]):
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
@@ -692,7 +700,7 @@ def test_column_and_row_adjoint_kernels_agree(rng):
     half = cage_map.half_tables()
     s_phi, s_psi, s_grad_phi, s_grad_psi = half.scales
     table = half.terms.numpy().astype(np.float32)
-    vertex, face = table[:, :num_vertices], table[:, num_vertices:]
+    vertex, face = table[:, :num_vertices], table[:, num_vertices : half.num_columns]
     rounded = [
         wp.array(np.ascontiguousarray(vertex[..., 3] * s_phi), device="cpu"),
         wp.array(np.ascontiguousarray(face[..., 3] * s_psi), device="cpu"),
@@ -712,7 +720,7 @@ def test_column_and_row_adjoint_kernels_agree(rng):
     wp.launch(
         deform_kernels.apply_packed_map_backward_kernel,
         dim=(-(-count // 33), groups),
-        inputs=[half.terms, half.num_vertices, half.scales, adjoint_rows, 33, groups],
+        inputs=[half.terms, half.num_vertices, half.num_columns, half.scales, adjoint_rows, 33, groups],
         outputs=list(packed),
         device="cpu",
     )

@@ -26,9 +26,10 @@ def test_cpu_threads_reads_the_environment(monkeypatch):
 @pytest.mark.parametrize("kind", ["green", "mvc"])
 def test_split_launches_equal_one_launch(monkeypatch, rng, kind):
     """Classification, the dense tables, and the dense (float32 and float16) and recomputed maps, on 3 host
-    threads (rows cut into 3 uneven slices) against 1: equal bit for bit."""
+    threads (rows cut into 3 uneven slices; the float16 map's threads have two rows each, the last one) against 1:
+    equal bit for bit."""
     cage = make_cage("bump")
-    count = 3 * MIN_ROWS_PER_THREAD + 7
+    count = 6 * MIN_ROWS_PER_THREAD + 7
     x = interior_points("bump", count, rng)
     deformed = cage.vertices * np.array([1.2, 0.9, 1.0]) + 0.05 * rng.normal(size=cage.vertices.shape)
     results = {}

@@ -255,14 +255,17 @@ class HalfTables(NamedTuple):
     :meth:`CageMap.half_tables`).
 
     Attributes:
-        terms: (P, V + F) vec4h: (∇φ / s_∇φ, φ / s_φ) per point and cage vertex in columns [0, V), then
-            (∇ψ / s_∇ψ, ψ / s_ψ) per point and face (F = 0 for MVC).
+        terms: (P, V + F rounded up to even) vec4h: (∇φ / s_∇φ, φ / s_φ) per point and cage vertex in columns
+            [0, V), then (∇ψ / s_∇ψ, ψ / s_ψ) per point and face (F = 0 for MVC), then a zero record where V + F
+            is odd (so that record pairs are 16-byte aligned).
         num_vertices: V, where the face columns begin.
+        num_columns: V + F, the columns that hold terms.
         scales: (s_φ, s_ψ, s_∇φ, s_∇ψ): the factors that give back the float32 values.
     """
 
     terms: wp.array
     num_vertices: int
+    num_columns: int
     scales: wp.vec4
 
     @property
@@ -289,11 +292,12 @@ def _half_tables(tables: CageCoordinates) -> HalfTables:
     )
     largest = row_largest.numpy().max(axis=0) if rows else np.zeros(4)
     scales = [float(m) if m > 0.0 else 1.0 for m in largest]
-    half = HalfTables(wp.empty((rows, columns), dtype=wp.vec4h, device=dev), num_vertices, wp.vec4(*scales))
+    terms = wp.empty((rows, columns + columns % 2), dtype=wp.vec4h, device=dev)
+    half = HalfTables(terms, num_vertices, columns, wp.vec4(*scales))
     if rows:
         wp.launch(
             deform_kernels.pack_half_tables_kernel,
-            dim=(rows, columns),
+            dim=terms.shape,
             inputs=full + [wp.vec4(*(1.0 / x for x in scales))],
             outputs=[half.terms],
             device=dev,
@@ -687,8 +691,12 @@ class CageMap:
 
     @property
     def half_table_bytes(self) -> int:
-        """Bytes the float16 copies of the dense tables take (half of ``tables.nbytes``; 0 in recompute mode)."""
-        return 0 if self.tables is None else self.tables.nbytes // 2
+        """Bytes the float16 copies of the dense tables take (8 bytes a record, V + F rounded up to even records a
+        point: about half of ``tables.nbytes``; 0 in recompute mode)."""
+        if self.tables is None:
+            return 0
+        rows, columns = self.tables.phi.shape[0], self.tables.phi.shape[1] + self.tables.psi.shape[1]
+        return rows * (columns + columns % 2) * 8
 
     def half_tables(self) -> HalfTables:
         """The float16 copies of the dense tables (:class:`HalfTables`), made on the first call and kept.
@@ -825,27 +833,28 @@ class CageMap:
         dev, count = self.device, len(self._bound_points)
         chunks = -(-count // BACKWARD_CHUNK)
         if self.coordinates == "dense" and half is not None:
-            columns = half.terms.shape[1]
-            padded = wp.empty(columns, dtype=wp.vec4, device=dev)
+            lanes = WARP_SIZE if dev.is_cuda else 1  # one CUDA warp per two points: coalesced reads of their rows
+            scaled = wp.empty(
+                half.terms.shape[1] + 2 * deform_kernels.PACKED_FORWARD_UNROLL * lanes, dtype=wp.vec4, device=dev
+            )
             wp.launch(
-                deform_kernels.pad_cage_vectors_kernel,
-                dim=columns,
-                inputs=[dv, face_vectors],
-                outputs=[padded],
+                deform_kernels.scale_cage_vectors_kernel,
+                dim=scaled.shape[0],
+                inputs=[dv, face_vectors, half.scales],
+                outputs=[scaled],
                 device=dev,
                 record_tape=False,
             )
-            packed = [half.terms, half.num_vertices, half.scales]
-            lanes = WARP_SIZE if dev.is_cuda else 1  # one CUDA warp per point: coalesced reads of its table row
             launch_rows(
                 deform_kernels.apply_packed_map_kernel,
-                count,
-                inputs=[Rows(half.terms), *packed[1:], Rows(self._bound_target), padded, lanes],
+                -(-count // 2),
+                inputs=[Rows(half.terms, 2), Rows(self._bound_target, 2), scaled, lanes],
                 outputs=[means, jacobians],  # rows target_index[r]
                 device=dev,
                 lanes=lanes,
             )
-            groups = -(-columns // deform_kernels.PACKED_BACKWARD_COLUMNS)
+            packed = [half.terms, half.num_vertices, half.num_columns, half.scales]
+            groups = -(-half.num_columns // deform_kernels.PACKED_BACKWARD_COLUMNS)
 
             def packed_backward():
                 adj_faces = face_vectors.grad if self.kind == "green" else face_vectors

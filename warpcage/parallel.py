@@ -33,10 +33,12 @@ _pool_lock = threading.Lock()
 
 
 class Rows(NamedTuple):
-    """Marks a launch argument whose row r (first index) belongs to thread r: :func:`launch_rows` hands each
-    piece of the launch its own slice of it."""
+    """Marks a launch argument whose rows ``per_thread`` · r … ``per_thread`` · (r + 1) − 1 (first index) belong to
+    thread r (the last thread's may be fewer): :func:`launch_rows` hands each piece of the launch its own slice of
+    it."""
 
     array: wp.array
+    per_thread: int = 1
 
 
 def cpu_threads() -> int:
@@ -73,13 +75,15 @@ def _thread_pool(size: int) -> concurrent.futures.ThreadPoolExecutor:
 
 
 def _piece(argument: Any, start: int, stop: int) -> Any:
-    """Rows ``start`` … ``stop`` - 1 of a :class:`Rows` argument (a view), any other argument as it is."""
+    """The rows of threads ``start`` … ``stop`` - 1 of a :class:`Rows` argument (a view), any other argument as it
+    is."""
     if not isinstance(argument, Rows):
         return argument
-    array = argument.array
+    array, per = argument.array, argument.per_thread
+    first, last = start * per, min(stop * per, array.shape[0])
     if array.size == 0:  # e.g. the (P, 0) face table of MVC: Warp slices no empty array
-        return wp.empty((stop - start, *array.shape[1:]), dtype=array.dtype, device=array.device)
-    return array[start:stop]
+        return wp.empty((last - first, *array.shape[1:]), dtype=array.dtype, device=array.device)
+    return array[first:last]
 
 
 def launch_rows(
@@ -113,8 +117,11 @@ def launch_rows(
         )
         return
     for argument in list(inputs) + list(outputs):
-        if isinstance(argument, Rows) and argument.array.shape[0] != rows:
-            raise WarpcageError(f"a Rows argument has {argument.array.shape[0]} rows, the launch {rows}")
+        if isinstance(argument, Rows) and -(-argument.array.shape[0] // argument.per_thread) != rows:
+            raise WarpcageError(
+                f"a Rows argument has {argument.array.shape[0]} rows, {argument.per_thread} a thread, "
+                f"the launch {rows} threads"
+            )
     wp.load_module(kernel.module, device=device)  # compiled (or loaded) once, before the threads launch it
     bounds = [rows * k // threads for k in range(threads + 1)]
 
