@@ -424,6 +424,7 @@ def composite_tiles_forward_kernel(
     height: int,
     tiles_x: int,
     with_color: int,
+    first_tile: int,
     rgb: wp.array2d(dtype=wp.vec3),
     alpha: wp.array2d(dtype=float),
     depth: wp.array2d(dtype=float),
@@ -433,9 +434,10 @@ def composite_tiles_forward_kernel(
     """Composite one pixel front to back. Besides the images, stores T_final and ``contributor_end`` (one
     past the sorted index of the last splat composited) for the backward pass. With ``with_color`` = 0 only
     coverage is composited: ``rgb`` and ``depth`` are neither read nor written (the colours need not exist).
-    A block stops when all its pixels are done."""
+    A block stops when all its pixels are done. The launch covers the tiles from ``first_tile`` on (0 on CUDA; a
+    slice of them per host thread on the CPU)."""
     tid = wp.tid()
-    where = tile_pixel(tid, tiles_x)
+    where = tile_pixel(tid + first_tile * PIXELS_PER_TILE, tiles_x)
     tile = where[0]
     px = where[1]
     py = where[2]
@@ -499,6 +501,7 @@ def composite_tiles_backward_kernel(
     height: int,
     tiles_x: int,
     with_color: int,
+    first_tile: int,
     final_transmittance: wp.array2d(dtype=float),
     contributor_end: wp.array2d(dtype=int),
     adj_rgb: wp.array2d(dtype=wp.vec3),
@@ -516,10 +519,11 @@ def composite_tiles_backward_kernel(
     The splats are walked back to front in batches, from the last one any pixel of the block composited; every
     lane of a warp runs the same iterations (no early exit) because of the warp reductions. On CUDA a warp's
     ten sums are reduce-scattered over its lanes and ten lanes (six alpha-only) add one each, in one atomic
-    instruction.
+    instruction. The launch covers the tiles from ``first_tile`` on (0 on CUDA; a chunk of them per host thread on
+    the CPU, each into its own ``adj_splats``).
     """
     tid = wp.tid()
-    where = tile_pixel(tid, tiles_x)
+    where = tile_pixel(tid + first_tile * PIXELS_PER_TILE, tiles_x)
     tile = where[0]
     px = where[1]
     py = where[2]

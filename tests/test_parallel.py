@@ -47,3 +47,86 @@ def test_split_launches_equal_one_launch(monkeypatch, rng, kind):
     for one, split in zip(results["1"], results["3"]):
         assert one.shape == split.shape and np.array_equal(one, split)
     assert np.abs(results["3"][-1]).max() > 0.5  # the Jacobians are there, not zeros
+
+
+def _cage_map_gradients(cage_map, deformed, weights, tables="float32"):
+    """∂(Σ w_f·f + Σ w_J·J)/∂(deformed cage vertices) through the map's taped apply."""
+    import warp as wp
+
+    dv = wp.array(deformed.astype(np.float32), dtype=wp.vec3, device="cpu", requires_grad=True)
+    tape = wp.Tape()
+    with tape:
+        means, jacobians = cage_map.apply(dv, tables=tables)
+    tape.backward(
+        grads={
+            means: wp.array(weights[0], dtype=wp.vec3, device="cpu"),
+            jacobians: wp.array(weights[1], dtype=wp.mat33, device="cpu"),
+        }
+    )
+    return dv.grad.numpy().copy()
+
+
+@pytest.mark.parametrize("kind", ["green", "mvc"])
+def test_split_sums_are_the_same_on_any_number_of_threads(monkeypatch, rng, kind):
+    """The CPU adjoints that accumulate (the dense map's row kernel, the recomputed map's chunk kernels, the
+    compositing backward) run in chunks set by the problem's size alone, each into its own sums: 1, 2 and 3 host
+    threads give the same gradients bit for bit, and they match one unchunked launch to float32 summation order."""
+    import warp as wp
+
+    from warpcage import Camera, GaussianSplats
+    from warpcage.parallel import MAX_SUM_CHUNKS, sum_chunks
+    from warpcage.rendering import Rasterizer
+
+    cage = make_cage("bump")
+    count = 4 * MIN_ROWS_PER_THREAD + 3
+    x = interior_points("bump", count, rng)
+    deformed = cage.vertices * np.array([1.2, 0.9, 1.0]) + 0.05 * rng.normal(size=cage.vertices.shape)
+    weights = (rng.normal(size=(count, 3)).astype(np.float32), rng.normal(size=(count, 3, 3)).astype(np.float32))
+    n = 300
+    splats = GaussianSplats(
+        rng.uniform(-1, 1, (n, 3)),
+        rng.normal(size=(n, 4)),
+        np.log(rng.uniform(0.05, 0.2, (n, 3))),
+        rng.uniform(-1, 1, n),
+        0.3 * rng.normal(size=(n, 16, 3)),
+    )
+    cam = Camera.look_at([0.3, 0.2, -4.0], [0.0, 0.0, 0.0], [0.0, -1.0, 0.0], 128, 96, 50.0)  # 8 × 6 tiles
+    assert sum_chunks(48, 8, 1) == 6 and sum_chunks(10**6, 1, 1) == MAX_SUM_CHUNKS
+    results = {}
+    for threads in ("1", "2", "3"):
+        monkeypatch.setenv("WARPCAGE_CPU_THREADS", threads)
+        grads = []
+        for mode in ("dense", "recompute"):
+            cage_map = CageMap(x, cage, kind=kind, coordinates=mode, device="cpu")
+            grads.append(_cage_map_gradients(cage_map, deformed, weights))
+        arrays = [
+            wp.array(a.astype(np.float32), dtype=t, device="cpu", requires_grad=True)
+            for a, t in (
+                (splats.means, wp.vec3),
+                (splats.covariances(), wp.mat33),
+                (splats.opacities, wp.float32),
+                (splats.sh, wp.vec3),
+            )
+        ]
+        tape = wp.Tape()
+        with tape:
+            out = Rasterizer()(*arrays, cam, sh_degree=3)
+        tape.backward(
+            grads={
+                out.rgb: wp.ones((96, 128), dtype=wp.vec3, device="cpu"),
+                out.alpha: wp.ones((96, 128), dtype=float, device="cpu"),
+                out.depth: wp.ones((96, 128), dtype=float, device="cpu"),
+            }
+        )
+        images = [out.rgb.numpy().copy(), out.alpha.numpy().copy(), out.depth.numpy().copy()]
+        results[threads] = grads + images + [a.grad.numpy().copy() for a in arrays]
+    for threads in ("2", "3"):
+        for one, split in zip(results["1"], results[threads]):
+            assert one.shape == split.shape and np.array_equal(one, split)
+    assert np.abs(results["1"][-4]).max() > 0.0  # the means' gradients are there
+
+    # and the chunked sums are those of one launch, to rounding
+    monkeypatch.setattr("warpcage.parallel.MAX_SUM_CHUNKS", 1)
+    for mode, chunked in zip(("dense", "recompute"), results["3"][:2]):
+        whole = _cage_map_gradients(CageMap(x, cage, kind=kind, coordinates=mode, device="cpu"), deformed, weights)
+        np.testing.assert_allclose(chunked, whole, rtol=1e-4, atol=1e-4 * np.abs(whole).max())

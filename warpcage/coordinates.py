@@ -34,7 +34,7 @@ from warpcage.kernels.lanes import WARP_SIZE
 from .cage import cage_arrays
 from .errors import CageError, SplatDataError, WarpcageNotice
 from .geometry import bbox_diagonal
-from .parallel import Rows, launch_rows
+from .parallel import MIN_ROWS_PER_THREAD, Rows, launch_row_sums, launch_rows, sum_chunks
 from .tape import active_tape
 from .types import CageLike, Devicelike, PointsLike
 
@@ -902,14 +902,14 @@ class CageMap:
                         device=dev,
                         record_tape=False,
                     )
-                else:  # rows per thread: contiguous reads on the CPU
-                    wp.launch(
+                else:  # rows per thread: contiguous reads on the CPU, in row chunks over the host threads
+                    launch_row_sums(
                         deform_kernels.apply_dense_map_backward_rows_kernel,
-                        dim=count,
-                        inputs=tables + [means.grad, jacobians.grad],
-                        outputs=[dv.grad, adj_faces],
+                        count,
+                        inputs=[Rows(a) for a in tables] + [means.grad, jacobians.grad],
+                        sums=[dv.grad, adj_faces],
                         device=dev,
-                        record_tape=False,
+                        chunks=sum_chunks(count, MIN_ROWS_PER_THREAD, 12 * columns),
                     )
 
             return backward
@@ -924,13 +924,15 @@ class CageMap:
             )
 
             def backward():
-                wp.launch(
+                launch_row_sums(
                     green_kernels.apply_green_map_backward_kernel,
-                    dim=(chunks, self.num_faces),
-                    inputs=cage + [means.grad, jacobians.grad, BACKWARD_CHUNK],
-                    outputs=[dv.grad, face_vectors.grad],
+                    chunks,
+                    inputs=[Rows(cage[0], BACKWARD_CHUNK), Rows(cage[1], BACKWARD_CHUNK), *cage[2:]]
+                    + [means.grad, jacobians.grad, BACKWARD_CHUNK],
+                    sums=[dv.grad, face_vectors.grad],
                     device=dev,
-                    record_tape=False,
+                    chunks=sum_chunks(chunks, 2, 12 * (self.num_vertices + self.num_faces)),
+                    columns=self.num_faces,
                 )
 
             return backward
@@ -956,13 +958,21 @@ class CageMap:
                 device=dev,
                 record_tape=False,
             )
-            wp.launch(
+            launch_row_sums(
                 mvc_kernels.apply_mvc_map_backward_kernel,
-                dim=(chunks, self.num_faces),
-                inputs=[self._bound_points, self._rest_vertices, self._faces, adj_vector, adj_matrix, BACKWARD_CHUNK],
-                outputs=[dv.grad],
+                chunks,
+                inputs=[
+                    Rows(self._bound_points, BACKWARD_CHUNK),
+                    self._rest_vertices,
+                    self._faces,
+                    Rows(adj_vector, BACKWARD_CHUNK),
+                    Rows(adj_matrix, BACKWARD_CHUNK),
+                    BACKWARD_CHUNK,
+                ],
+                sums=[dv.grad],
                 device=dev,
-                record_tape=False,
+                chunks=sum_chunks(chunks, 2, 12 * self.num_vertices),
+                columns=self.num_faces,
             )
 
         return mvc_backward

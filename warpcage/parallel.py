@@ -3,7 +3,13 @@
 Warp runs a CPU launch on one core. A kernel whose thread r reads and writes only row r of some arrays (and reads
 the others whole, with no atomics) can instead be launched on contiguous slices of its rows from several host
 threads at once: the native launch releases the GIL. :func:`launch_rows` does that on the CPU and is one plain
-launch on CUDA; each row is computed exactly as in one launch, so the results are the same bit for bit.
+launch on CUDA; each row is computed exactly as in one launch, so the results are the same bit for bit
+(:func:`split_launch` is the same for a launch that takes its slice as arguments).
+
+A kernel that accumulates (atomic adds, which Warp's CPU launch does one thread after another) goes through
+:func:`split_sums`: its rows are cut into chunks whose number depends on the problem's size alone
+(:func:`sum_chunks`), each chunk adds into zeroed arrays of its own, the chunks run on the host threads at once,
+and their sums are added up in chunk order. So the result is the same bit for bit on any number of threads.
 
 The number of host threads is :func:`cpu_threads`: the cores this process may run on, or the environment variable
 ``WARPCAGE_CPU_THREADS`` (1 … ``MAX_CPU_THREADS``).
@@ -14,18 +20,34 @@ from __future__ import annotations
 import concurrent.futures
 import os
 import threading
-from typing import Any, NamedTuple, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import warp as wp
 
 from .errors import WarpcageError
 
-__all__ = ["MAX_CPU_THREADS", "MIN_ROWS_PER_THREAD", "Rows", "cpu_threads", "launch_rows"]
+__all__ = [
+    "MAX_CPU_THREADS",
+    "MAX_SUM_CHUNKS",
+    "MIN_ROWS_PER_THREAD",
+    "SUM_CHUNK_MEMORY",
+    "Rows",
+    "cpu_threads",
+    "launch_row_sums",
+    "launch_rows",
+    "split_launch",
+    "split_sums",
+    "sum_chunks",
+]
 
 #: Most host threads a CPU launch is split over.
 MAX_CPU_THREADS = 64
 #: Fewest rows a host thread is given: a smaller launch runs in fewer pieces (one below twice this).
 MIN_ROWS_PER_THREAD = 512
+#: Most chunks :func:`split_sums` cuts a CPU reduction into.
+MAX_SUM_CHUNKS = 16
+#: Most memory the chunks' own sums of one CPU reduction take together, bytes.
+SUM_CHUNK_MEMORY = 256 * 2**20
 
 _pool: concurrent.futures.ThreadPoolExecutor | None = None
 _pool_size = 0
@@ -86,6 +108,29 @@ def _piece(argument: Any, start: int, stop: int) -> Any:
     return array[first:last]
 
 
+def split_launch(
+    rows: int,
+    launch_piece: Callable[[int, int], None],
+    device: wp.Device,
+    kernel: wp.Kernel,
+    *,
+    min_rows: int = MIN_ROWS_PER_THREAD,
+    pieces_per_thread: int = 1,
+) -> None:
+    """Call ``launch_piece(start, stop)`` on contiguous slices that cover rows [0, ``rows``): once on CUDA; on the
+    CPU in ``pieces_per_thread`` pieces per host thread (:func:`cpu_threads`; more pieces balance rows of uneven
+    cost), at least ``min_rows`` rows each, run on the host threads at once. The pieces must write disjoint parts
+    of their outputs (no accumulation). ``kernel`` (the one the pieces launch) is compiled or loaded first, once."""
+    threads = 1 if device.is_cuda else min(cpu_threads(), rows // max(min_rows, 1))
+    if threads <= 1:
+        launch_piece(0, rows)
+        return
+    pieces = min(threads * max(pieces_per_thread, 1), rows // max(min_rows, 1))
+    wp.load_module(kernel.module, device=device)
+    bounds = [rows * k // pieces for k in range(pieces + 1)]
+    list(_thread_pool(cpu_threads()).map(launch_piece, bounds[:-1], bounds[1:]))  # re-raises a piece's exception
+
+
 def launch_rows(
     kernel: wp.Kernel,
     rows: int,
@@ -98,32 +143,18 @@ def launch_rows(
     """Launch ``kernel`` over ``rows`` threads (``dim=(rows, lanes)`` when ``lanes`` is given), not recorded on a
     tape.
 
-    Arguments wrapped in :class:`Rows` have one row per thread (row r of the array belongs to thread r); all
-    others are passed whole. On the CPU the rows are cut into contiguous slices, one per host thread
-    (:func:`cpu_threads`, at least ``MIN_ROWS_PER_THREAD`` rows each), launched at once, each with its slices of
-    the :class:`Rows` arguments; so the kernel must write nothing but its own rows of those and whole-array
-    outputs at rows no other thread writes (no atomics, no accumulation). On CUDA it is one launch.
+    Arguments wrapped in :class:`Rows` have one row (or ``per_thread`` rows) per thread; all others are passed
+    whole. On the CPU the threads are cut into contiguous slices, one per host thread (:func:`split_launch`),
+    launched at once, each with its slices of the :class:`Rows` arguments; so the kernel must write nothing but its
+    own rows of those and whole-array outputs at rows no other thread writes (no atomics, no accumulation). On CUDA
+    it is one launch.
     """
-    threads = 1 if device.is_cuda else min(cpu_threads(), rows // MIN_ROWS_PER_THREAD)
-    if threads <= 1:
-        dim = rows if lanes is None else (rows, lanes)
-        wp.launch(
-            kernel,
-            dim=dim,
-            inputs=[a.array if isinstance(a, Rows) else a for a in inputs],
-            outputs=[a.array if isinstance(a, Rows) else a for a in outputs],
-            device=device,
-            record_tape=False,
-        )
-        return
     for argument in list(inputs) + list(outputs):
         if isinstance(argument, Rows) and -(-argument.array.shape[0] // argument.per_thread) != rows:
             raise WarpcageError(
                 f"a Rows argument has {argument.array.shape[0]} rows, {argument.per_thread} a thread, "
                 f"the launch {rows} threads"
             )
-    wp.load_module(kernel.module, device=device)  # compiled (or loaded) once, before the threads launch it
-    bounds = [rows * k // threads for k in range(threads + 1)]
 
     def launch_piece(start: int, stop: int) -> None:
         wp.launch(
@@ -135,4 +166,73 @@ def launch_rows(
             record_tape=False,
         )
 
-    list(_thread_pool(cpu_threads()).map(launch_piece, bounds[:-1], bounds[1:]))  # re-raises a piece's exception
+    split_launch(rows, launch_piece, device, kernel)
+
+
+def sum_chunks(rows: int, min_rows: int, chunk_bytes: int) -> int:
+    """How many chunks :func:`split_sums` cuts a CPU reduction over ``rows`` rows into: at least ``min_rows`` rows
+    each, at most ``MAX_SUM_CHUNKS``, and their own sums (``chunk_bytes`` each) within ``SUM_CHUNK_MEMORY``; at
+    least 1. It depends on the problem's size alone, never on the thread count."""
+    return max(1, min(MAX_SUM_CHUNKS, rows // max(min_rows, 1), SUM_CHUNK_MEMORY // max(chunk_bytes, 1)))
+
+
+def split_sums(
+    rows: int,
+    chunks: int,
+    sums: Sequence[wp.array],
+    launch_piece: Callable[[int, int, Sequence[wp.array]], None],
+    device: wp.Device,
+    kernel: wp.Kernel,
+) -> None:
+    """Add to ``sums`` what ``launch_piece(start, stop, outputs)`` adds to ``outputs`` for rows [start, stop) (a
+    launch that accumulates, with atomics).
+
+    On CUDA, or with one chunk: one call with ``sums`` themselves. On the CPU: the rows are cut into ``chunks``
+    contiguous chunks (:func:`sum_chunks`); each chunk's call adds into zeroed arrays of its own, the chunks run on
+    the host threads at once, and then their arrays are added to ``sums`` in chunk order (in place: CPU arrays
+    are host memory). The result depends on ``chunks``, not on the number of threads. ``kernel`` (the one the
+    pieces launch) is compiled or loaded first, once.
+    """
+    chunks = min(chunks, rows)
+    if device.is_cuda or chunks <= 1:
+        launch_piece(0, rows, sums)
+        return
+    wp.load_module(kernel.module, device=device)
+    bounds = [rows * k // chunks for k in range(chunks + 1)]
+    own = [[wp.zeros(s.shape, dtype=s.dtype, device=device) for s in sums] for _ in range(chunks)]
+
+    def run(k: int) -> None:
+        launch_piece(bounds[k], bounds[k + 1], own[k])
+
+    list(_thread_pool(cpu_threads()).map(run, range(chunks)))  # re-raises a chunk's exception
+    for index, total in enumerate(sums):
+        view = total.numpy()  # the array's own memory on the CPU
+        for arrays in own:
+            view += arrays[index].numpy()
+
+
+def launch_row_sums(
+    kernel: wp.Kernel,
+    rows: int,
+    inputs: Sequence[Any],
+    sums: Sequence[wp.array],
+    device: wp.Device,
+    *,
+    chunks: int,
+    columns: int | None = None,
+) -> None:
+    """Launch ``kernel`` over ``rows`` threads (``dim=(rows, columns)`` when ``columns`` is given), not recorded on
+    a tape, for a kernel that adds into ``sums`` (its outputs, with atomics): on the CPU through :func:`split_sums`
+    in ``chunks`` chunks (:func:`sum_chunks`), each launch with its slices of the :class:`Rows` inputs."""
+
+    def launch_piece(start: int, stop: int, outputs: Sequence[wp.array]) -> None:
+        wp.launch(
+            kernel,
+            dim=stop - start if columns is None else (stop - start, columns),
+            inputs=[_piece(a, start, stop) for a in inputs],
+            outputs=list(outputs),
+            device=device,
+            record_tape=False,
+        )
+
+    split_sums(rows, chunks, sums, launch_piece, device, kernel)

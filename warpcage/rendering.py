@@ -50,6 +50,7 @@ from warpcage.kernels import sh as sh_kernels
 
 from .camera import Camera
 from .errors import CameraError, SplatDataError, WarpcageError
+from .parallel import split_launch, split_sums, sum_chunks
 from .splats import GaussianSplats
 from .tape import active_tape
 from .types import Devicelike
@@ -70,6 +71,8 @@ FAR_PLANE = 1.0e10
 #: Image tiles are TILE_SIZE × TILE_SIZE pixels (the kernels' constant).
 TILE_SIZE = int(projection_kernels.TILE_SIZE)
 _PIXELS_PER_TILE = TILE_SIZE * TILE_SIZE
+#: Fewest tiles a CPU compositing launch is cut into pieces of; pieces per host thread (tiles differ in cost).
+_MIN_TILES_PER_PIECE, _PIECES_PER_THREAD = 8, 4
 
 
 @dataclasses.dataclass(frozen=True)
@@ -415,7 +418,6 @@ class Rasterizer:
         camera_position = self._camera_kernel.position
         generation = self._generation
         width, height = cast(tuple[int, int], self._image_size)  # set by self._allocate()
-        num_threads = self._tiles_x * self._tiles_y * _PIXELS_PER_TILE
 
         def backward() -> None:
             if generation != self._generation:
@@ -424,27 +426,8 @@ class Rasterizer:
                     "use one Rasterizer (or rasterize() call) per image on a tape"
                 )
             self._splat_gradients.zero_()
-            wp.launch(
-                raster_kernels.composite_tiles_backward_kernel,
-                dim=num_threads,
-                inputs=[
-                    self._tile_starts,
-                    *self._projected_splats(),
-                    background,
-                    width,
-                    height,
-                    self._tiles_x,
-                    int(with_color),
-                    self._final_transmittance,
-                    self._contributor_end,
-                    self._rgb.grad,
-                    self._alpha.grad,
-                    self._depth.grad,
-                ],
-                outputs=[self._splat_gradients],
-                device=device,
-                block_dim=_PIXELS_PER_TILE,
-                record_tape=False,
+            self._composite_backward(
+                background, with_color, (self._rgb.grad, self._alpha.grad, self._depth.grad), self._splat_gradients
             )
             wp.launch(
                 raster_kernels.unpack_splat_gradients_kernel,
@@ -475,6 +458,44 @@ class Rasterizer:
         inputs = [a for a in (means, sh) if with_color and a.requires_grad]  # what the colours' backward adds to
         tape.record_func(backward, images + projected + inputs)
 
+    def _composite_backward(
+        self, background: wp.vec3, with_color: bool, adjoints: tuple[wp.array, wp.array, wp.array], records: wp.array
+    ) -> None:
+        """Add the compositing backward of the latest render for the pixel adjoints (∂L/∂rgb, ∂L/∂alpha,
+        ∂L/∂depth) to ``records`` (N × ``SPLAT_GRADIENT_FIELDS``): one launch on CUDA; on the CPU chunks of the
+        tiles on the host threads, each into records of its own, summed in chunk order (``split_sums``: the same
+        bits on any number of threads)."""
+        width, height = cast(tuple[int, int], self._image_size)
+        num_tiles = self._tiles_x * self._tiles_y
+        kernel = raster_kernels.composite_tiles_backward_kernel
+        device = wp.get_device(records.device)
+
+        def composite_tiles(first: int, stop: int, outputs: Sequence[wp.array]) -> None:
+            wp.launch(
+                kernel,
+                dim=(stop - first) * _PIXELS_PER_TILE,
+                inputs=[
+                    self._tile_starts,
+                    *self._projected_splats(),
+                    background,
+                    width,
+                    height,
+                    self._tiles_x,
+                    int(with_color),
+                    first,
+                    self._final_transmittance,
+                    self._contributor_end,
+                    *adjoints,
+                ],
+                outputs=list(outputs),
+                device=device,
+                block_dim=_PIXELS_PER_TILE,
+                record_tape=False,
+            )
+
+        chunks = sum_chunks(num_tiles, _MIN_TILES_PER_PIECE, records.capacity)
+        split_sums(num_tiles, chunks, [records], composite_tiles, device, kernel)
+
     def blending_weights(self) -> wp.array:
         """Per splat, Σ_p α_i T_i over the pixels of the latest render: how much of the image each splat makes
         (0 for culled, occluded or off-screen splats). Shape [N] float32, a new array; no tape involved.
@@ -488,28 +509,12 @@ class Rasterizer:
         n, device = max(self._n, 0), self._device
         records = wp.zeros((n, raster_kernels.SPLAT_GRADIENT_FIELDS), dtype=wp.float32, device=device)
         image = (height, width)
-        wp.launch(
-            raster_kernels.composite_tiles_backward_kernel,
-            dim=self._tiles_x * self._tiles_y * _PIXELS_PER_TILE,
-            inputs=[
-                self._tile_starts,
-                *self._projected_splats(),
-                wp.vec3(0.0, 0.0, 0.0),
-                width,
-                height,
-                self._tiles_x,
-                1,
-                self._final_transmittance,
-                self._contributor_end,
-                wp.zeros(image, dtype=wp.vec3, device=device),
-                wp.zeros(image, dtype=wp.float32, device=device),
-                wp.ones(image, dtype=wp.float32, device=device),  # ∂depth/∂z_i = Σ_p α_i T_i
-            ],
-            outputs=[records],
-            device=device,
-            block_dim=_PIXELS_PER_TILE,
-            record_tape=False,
+        adjoints = (
+            wp.zeros(image, dtype=wp.vec3, device=device),
+            wp.zeros(image, dtype=wp.float32, device=device),
+            wp.ones(image, dtype=wp.float32, device=device),  # ∂depth/∂z_i = Σ_p α_i T_i
         )
+        self._composite_backward(wp.vec3(0.0, 0.0, 0.0), True, adjoints, records)
         weights = wp.zeros(n, dtype=wp.float32, device=device)
         wp.launch(
             raster_kernels.unpack_splat_gradients_kernel,
@@ -584,23 +589,35 @@ class Rasterizer:
         self._sort_pairs(n, count, device)
 
         # 3: compositing
-        wp.launch(
+        def composite_tiles(first: int, stop: int) -> None:
+            wp.launch(
+                raster_kernels.composite_tiles_forward_kernel,
+                dim=(stop - first) * _PIXELS_PER_TILE,
+                inputs=[
+                    self._tile_starts,
+                    self._tile_ends,
+                    *self._projected_splats(),
+                    bg,
+                    width,
+                    height,
+                    self._tiles_x,
+                    int(with_color),
+                    first,
+                ],
+                outputs=[self._rgb, self._alpha, self._depth, self._final_transmittance, self._contributor_end],
+                device=device,
+                block_dim=_PIXELS_PER_TILE,
+                record_tape=False,
+            )
+
+        # every pixel is its own: on the CPU, slices of the tiles on the host threads
+        split_launch(
+            num_tiles,
+            composite_tiles,
+            wp.get_device(device),
             raster_kernels.composite_tiles_forward_kernel,
-            dim=num_tiles * _PIXELS_PER_TILE,
-            inputs=[
-                self._tile_starts,
-                self._tile_ends,
-                *self._projected_splats(),
-                bg,
-                width,
-                height,
-                self._tiles_x,
-                int(with_color),
-            ],
-            outputs=[self._rgb, self._alpha, self._depth, self._final_transmittance, self._contributor_end],
-            device=device,
-            block_dim=_PIXELS_PER_TILE,
-            record_tape=False,
+            min_rows=_MIN_TILES_PER_PIECE,
+            pieces_per_thread=_PIECES_PER_THREAD,
         )
 
         # 4: hand-written compositing backward on the tape
