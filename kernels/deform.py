@@ -239,8 +239,8 @@ def largest_magnitudes_kernel(
 
 
 # ---------------------------------------------------------------- float16 copies, packed
-# The loop's float16 copies hold one 8-byte record per table entry, (∇c / s_∇, c / s), in one (P, V + F) table: the
-# vertex columns (c = φ) then the face columns (c = ψ), so that a single load gives an entry's value and gradient
+# The loop's float16 copies hold one 8-byte record per table entry, (∇c / s_∇, c / s), in one table of P rows: the
+# V vertex columns (c = φ) then the F face columns (c = ψ), so that a single load gives an entry's value and gradient
 # and every column is read the same way. Each half is divided by its largest magnitude (``scales`` =
 # (s_φ, s_ψ, s_∇φ, s_∇ψ)), so that no entry overflows. The table has an even number of columns (a zero record
 # pads an odd V + F), so that its forward reads two records with one 16-byte load.

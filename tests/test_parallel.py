@@ -92,13 +92,9 @@ def test_split_sums_are_the_same_on_any_number_of_threads(monkeypatch, rng, kind
     )
     cam = Camera.look_at([0.3, 0.2, -4.0], [0.0, 0.0, 0.0], [0.0, -1.0, 0.0], 128, 96, 50.0)  # 8 × 6 tiles
     assert sum_chunks(48, 8, 1) == 6 and sum_chunks(10**6, 1, 1) == MAX_SUM_CHUNKS
-    results = {}
-    for threads in ("1", "2", "3"):
-        monkeypatch.setenv("WARPCAGE_CPU_THREADS", threads)
-        grads = []
-        for mode in ("dense", "recompute"):
-            cage_map = CageMap(x, cage, kind=kind, coordinates=mode, device="cpu")
-            grads.append(_cage_map_gradients(cage_map, deformed, weights))
+
+    def render_with_gradients() -> list[np.ndarray]:
+        """rgb, alpha, depth, the four inputs' gradients for unit image adjoints, and the blending weights."""
         arrays = [
             wp.array(a.astype(np.float32), dtype=t, device="cpu", requires_grad=True)
             for a, t in (
@@ -108,9 +104,10 @@ def test_split_sums_are_the_same_on_any_number_of_threads(monkeypatch, rng, kind
                 (splats.sh, wp.vec3),
             )
         ]
+        rasterizer = Rasterizer()
         tape = wp.Tape()
         with tape:
-            out = Rasterizer()(*arrays, cam, sh_degree=3)
+            out = rasterizer(*arrays, cam, sh_degree=3)
         tape.backward(
             grads={
                 out.rgb: wp.ones((96, 128), dtype=wp.vec3, device="cpu"),
@@ -119,14 +116,29 @@ def test_split_sums_are_the_same_on_any_number_of_threads(monkeypatch, rng, kind
             }
         )
         images = [out.rgb.numpy().copy(), out.alpha.numpy().copy(), out.depth.numpy().copy()]
-        results[threads] = grads + images + [a.grad.numpy().copy() for a in arrays]
+        return images + [a.grad.numpy().copy() for a in arrays] + [rasterizer.blending_weights().numpy()]
+
+    results = {}
+    for threads in ("1", "2", "3"):
+        monkeypatch.setenv("WARPCAGE_CPU_THREADS", threads)
+        grads = []
+        for mode in ("dense", "recompute"):
+            cage_map = CageMap(x, cage, kind=kind, coordinates=mode, device="cpu")
+            grads.append(_cage_map_gradients(cage_map, deformed, weights))
+        results[threads] = grads + render_with_gradients()
     for threads in ("2", "3"):
         for one, split in zip(results["1"], results[threads]):
             assert one.shape == split.shape and np.array_equal(one, split)
-    assert np.abs(results["1"][-4]).max() > 0.0  # the means' gradients are there
+    assert np.abs(results["1"][-5]).max() > 0.0  # the means' gradients are there
 
-    # and the chunked sums are those of one launch, to rounding
+    # and the chunked sums are those of one launch, to rounding (the images exactly)
     monkeypatch.setattr("warpcage.parallel.MAX_SUM_CHUNKS", 1)
     for mode, chunked in zip(("dense", "recompute"), results["3"][:2]):
         whole = _cage_map_gradients(CageMap(x, cage, kind=kind, coordinates=mode, device="cpu"), deformed, weights)
         np.testing.assert_allclose(chunked, whole, rtol=1e-4, atol=1e-4 * np.abs(whole).max())
+    whole = render_with_gradients()
+    for index, (chunked, one) in enumerate(zip(results["3"][2:], whole)):
+        if index < 3:
+            assert np.array_equal(chunked, one)
+        else:
+            np.testing.assert_allclose(chunked, one, rtol=1e-4, atol=1e-5 * np.abs(one).max())

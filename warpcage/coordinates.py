@@ -259,14 +259,14 @@ class HalfTables(NamedTuple):
             [0, V), then (∇ψ / s_∇ψ, ψ / s_ψ) per point and face (F = 0 for MVC), then a zero record where V + F
             is odd (so that record pairs are 16-byte aligned).
         num_vertices: V, where the face columns begin.
-        num_columns: V + F, the columns that hold terms.
         scales: (s_φ, s_ψ, s_∇φ, s_∇ψ): the factors that give back the float32 values.
+        num_columns: V + F, the columns that hold terms.
     """
 
     terms: wp.array
     num_vertices: int
-    num_columns: int
     scales: wp.vec4
+    num_columns: int
 
     @property
     def nbytes(self) -> int:
@@ -289,11 +289,12 @@ def _half_tables(tables: CageCoordinates) -> HalfTables:
         inputs=full + [lanes],
         outputs=[row_largest],
         device=dev,
+        record_tape=False,  # a copy of constant tables: nothing to differentiate
     )
     largest = row_largest.numpy().max(axis=0) if rows else np.zeros(4)
     scales = [float(m) if m > 0.0 else 1.0 for m in largest]
     terms = wp.empty((rows, columns + columns % 2), dtype=wp.vec4h, device=dev)
-    half = HalfTables(terms, num_vertices, columns, wp.vec4(*scales))
+    half = HalfTables(terms, num_vertices, wp.vec4(*scales), columns)
     if rows:
         wp.launch(
             deform_kernels.pack_half_tables_kernel,
@@ -301,6 +302,7 @@ def _half_tables(tables: CageCoordinates) -> HalfTables:
             inputs=full + [wp.vec4(*(1.0 / x for x in scales))],
             outputs=[half.terms],
             device=dev,
+            record_tape=False,
         )
     return half
 

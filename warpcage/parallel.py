@@ -103,9 +103,21 @@ def _piece(argument: Any, start: int, stop: int) -> Any:
         return argument
     array, per = argument.array, argument.per_thread
     first, last = start * per, min(stop * per, array.shape[0])
+    if first == 0 and last == array.shape[0]:  # the whole array (CUDA's one launch): no view
+        return array
     if array.size == 0:  # e.g. the (P, 0) face table of MVC: Warp slices no empty array
         return wp.empty((last - first, *array.shape[1:]), dtype=array.dtype, device=array.device)
     return array[first:last]
+
+
+def _check_rows(rows: int, arguments: Sequence[Any]) -> None:
+    """Every :class:`Rows` argument has rows for exactly ``rows`` threads."""
+    for argument in arguments:
+        if isinstance(argument, Rows) and -(-argument.array.shape[0] // argument.per_thread) != rows:
+            raise WarpcageError(
+                f"a Rows argument has {argument.array.shape[0]} rows, {argument.per_thread} a thread, "
+                f"the launch {rows} threads"
+            )
 
 
 def split_launch(
@@ -149,12 +161,7 @@ def launch_rows(
     own rows of those and whole-array outputs at rows no other thread writes (no atomics, no accumulation). On CUDA
     it is one launch.
     """
-    for argument in list(inputs) + list(outputs):
-        if isinstance(argument, Rows) and -(-argument.array.shape[0] // argument.per_thread) != rows:
-            raise WarpcageError(
-                f"a Rows argument has {argument.array.shape[0]} rows, {argument.per_thread} a thread, "
-                f"the launch {rows} threads"
-            )
+    _check_rows(rows, list(inputs) + list(outputs))
 
     def launch_piece(start: int, stop: int) -> None:
         wp.launch(
@@ -224,6 +231,7 @@ def launch_row_sums(
     """Launch ``kernel`` over ``rows`` threads (``dim=(rows, columns)`` when ``columns`` is given), not recorded on
     a tape, for a kernel that adds into ``sums`` (its outputs, with atomics): on the CPU through :func:`split_sums`
     in ``chunks`` chunks (:func:`sum_chunks`), each launch with its slices of the :class:`Rows` inputs."""
+    _check_rows(rows, inputs)
 
     def launch_piece(start: int, stop: int, outputs: Sequence[wp.array]) -> None:
         wp.launch(
