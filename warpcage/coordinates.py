@@ -326,11 +326,12 @@ def _compute_coordinates(
 ) -> CageCoordinates:
     count, num_vertices = len(points), len(vertices)
     num_faces = len(faces) if kind == "green" else 0
+    # the kernels accumulate φ and ∇φ (a face adds to each of its corners) and write ψ and ∇ψ once per face
     phi = wp.zeros((count, num_vertices), dtype=float, device=device)
-    psi = wp.zeros((count, num_faces), dtype=float, device=device)
+    psi = wp.empty((count, num_faces), dtype=float, device=device)
     grad_shape = (count, num_vertices) if gradients else (0, 0)
     grad_phi = wp.zeros(grad_shape, dtype=wp.vec3, device=device)
-    grad_psi = wp.zeros((count, num_faces) if gradients else (0, 0), dtype=wp.vec3, device=device)
+    grad_psi = wp.empty((count, num_faces) if gradients else (0, 0), dtype=wp.vec3, device=device)
     cage = [
         wp.array(vertices.astype(np.float32), dtype=wp.vec3, device=device),
         wp.array(faces, dtype=wp.vec3i, device=device),
