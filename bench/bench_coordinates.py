@@ -126,30 +126,26 @@ def main(argv=None) -> int:
             f"{half.nbytes / 2**20:.0f} MiB",
         ]
     )
-    for label, cage_map, tables in (
-        ("dense", maps["dense"], "float32"),
-        ("dense, float16 copies", maps["dense"], "float16"),
-        ("recompute", maps["recompute"], "float32"),
-    ):
 
-        def forward(cage_map=cage_map, tables=tables):
+    def time_apply(label: str, cage_map: CageMap, tables: str) -> None:
+        """Rows for the median forward and forward+backward (on a tape) of ``cage_map.apply``."""
+
+        def forward():
             return cage_map.apply(deformed_wp, tables=tables)
 
-        def forward_backward(cage_map=cage_map, tables=tables):
+        def forward_backward():
             deformed_wp.grad.zero_()
             tape = wp.Tape()
             with tape:
                 means, jacobians = cage_map.apply(deformed_wp, tables=tables)
             tape.backward(grads={means: adj_means, jacobians: adj_jac})
 
-        rows.append([f"apply forward ({label})", f"{time_call(forward, device, warmup=1, repeats=repeats):.2f}", ""])
-        rows.append(
-            [
-                f"apply forward+backward ({label})",
-                f"{time_call(forward_backward, device, warmup=1, repeats=repeats):.2f}",
-                "",
-            ]
-        )
+        for name, call in (("forward", forward), ("forward+backward", forward_backward)):
+            rows.append([f"apply {name} ({label})", f"{time_call(call, device, warmup=1, repeats=repeats):.2f}", ""])
+
+    time_apply("dense", maps["dense"], "float32")
+    time_apply("dense, float16 copies", maps["dense"], "float16")
+    time_apply("recompute", maps["recompute"], "float32")
 
     means_dense, jac_dense = maps["dense"].apply(deformed_wp)
     means_re, jac_re = maps["recompute"].apply(deformed_wp)
@@ -160,22 +156,8 @@ def main(argv=None) -> int:
         module = green_kernels if args.kind == "green" else mvc_kernels
         wp.set_module_options({"fast_math": True}, module)
         try:
-            recompute = maps["recompute"]
-
-            def fast_forward():
-                return recompute.apply(deformed_wp)
-
-            def fast_forward_backward():
-                deformed_wp.grad.zero_()
-                tape = wp.Tape()
-                with tape:
-                    means, jacobians = recompute.apply(deformed_wp)
-                tape.backward(grads={means: adj_means, jacobians: adj_jac})
-
-            for label, call in (("forward", fast_forward), ("forward+backward", fast_forward_backward)):
-                elapsed = time_call(call, device, warmup=1, repeats=repeats)
-                rows.append([f"apply {label} (recompute, fast_math)", f"{elapsed:.2f}", ""])
-            means_fast, jac_fast = recompute.apply(deformed_wp)
+            time_apply("recompute, fast_math", maps["recompute"], "float32")
+            means_fast, jac_fast = maps["recompute"].apply(deformed_wp)
             fast_f = float(np.abs(means_fast.numpy() - means_dense.numpy()).max())
             fast_j = float(np.abs(jac_fast.numpy() - jac_dense.numpy()).max())
             fast_note = f" max |dense - recompute with fast_math|: f {fast_f:.1e}, J {fast_j:.1e};"

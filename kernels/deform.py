@@ -378,14 +378,6 @@ def column_scales(scales: wp.vec4, num_vertices: int, k: int) -> wp.vec2:
 
 
 @wp.func
-def add_record(f_x: wp.vec3, jac: wp.mat33, scaled: wp.vec4, record: wp.vec4):
-    """(f, J) plus one column's terms: f += (s/s_∇ · c) (s_∇ u), J += (s_∇ u) ∇cᵀ for ``scaled`` = (s_∇ u, s/s_∇)
-    (:func:`scale_cage_vectors_kernel`) and ``record`` = (∇c, c) as stored."""
-    vector = wp.vec3(scaled[0], scaled[1], scaled[2])
-    return f_x + (scaled[3] * record[3]) * vector, jac + wp.outer(vector, wp.vec3(record[0], record[1], record[2]))
-
-
-@wp.func
 def add_record_pair(f_x: wp.vec3, jac: wp.mat33, even: wp.vec4, odd: wp.vec4, pair: record_pair):
     """(f, J) plus the terms of two adjacent columns: f += (s/s_∇ · c) (s_∇ u), J += (s_∇ u) ∇cᵀ for each, with
     ``even``/``odd`` = (s_∇ u, s/s_∇) (:func:`scale_cage_vectors_kernel`) and the rows of ``pair`` = (∇c, c) as

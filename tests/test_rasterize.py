@@ -342,9 +342,8 @@ def test_gradients_flow_to_the_inputs_that_take_them_only(device):
         grads[name] = [None if a.grad is None else a.grad.numpy() for a in (arrays[0], arrays[3])]
     assert grads["sh"][0] is None and grads["means"][1] is None
     assert np.abs(grads["both"][1]).max() > 0 and np.abs(grads["both"][0]).max() > 0
-    # equal bit for bit on the CPU; on CUDA the compositing atomics add in any order: a few ulp of the largest terms
-    # (a compositing backward with another order of adds missed 1e-6 / 1e-7 by 2.5e-6 relative on an H200)
-    tolerance = {"rtol": 1e-5, "atol": 1e-6} if wp.get_device(device).is_cuda else {"rtol": 0.0, "atol": 0.0}
+    # equal bit for bit on the CPU; on CUDA the compositing atomics add in any order (a few ulp)
+    tolerance = {"rtol": 1e-6, "atol": 1e-7} if wp.get_device(device).is_cuda else {"rtol": 0.0, "atol": 0.0}
     np.testing.assert_allclose(grads["sh"][1], grads["both"][1], **tolerance)
     np.testing.assert_allclose(grads["means"][0], grads["both"][0], **tolerance)
 

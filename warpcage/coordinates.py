@@ -274,6 +274,11 @@ class HalfTables(NamedTuple):
         return self.terms.capacity
 
 
+def _packed_width(columns: int) -> int:
+    """Records a row of the packed float16 table holds for V + F = ``columns``: rounded up to even (16-byte pairs)."""
+    return columns + columns % 2
+
+
 def _half_tables(tables: CageCoordinates) -> HalfTables:
     """The packed float16 copies of ``tables`` (with gradients), on their device; one read-back (each row's
     largest magnitudes, 16 bytes a row)."""
@@ -293,7 +298,7 @@ def _half_tables(tables: CageCoordinates) -> HalfTables:
     )
     largest = row_largest.numpy().max(axis=0) if rows else np.zeros(4)
     scales = [float(m) if m > 0.0 else 1.0 for m in largest]
-    terms = wp.empty((rows, columns + columns % 2), dtype=wp.vec4h, device=dev)
+    terms = wp.empty((rows, _packed_width(columns)), dtype=wp.vec4h, device=dev)
     half = HalfTables(terms, num_vertices, wp.vec4(*scales), columns)
     if rows:
         wp.launch(
@@ -699,7 +704,7 @@ class CageMap:
         if self.tables is None:
             return 0
         rows, columns = self.tables.phi.shape[0], self.tables.phi.shape[1] + self.tables.psi.shape[1]
-        return rows * (columns + columns % 2) * 8
+        return rows * _packed_width(columns) * 8
 
     def half_tables(self) -> HalfTables:
         """The float16 copies of the dense tables (:class:`HalfTables`), made on the first call and kept.
