@@ -2,6 +2,11 @@
 outside the cage, deformed covariances Σ' = J Σ Jᵀ and the rotation part of J by polar decomposition.
 
 Letters: P bound points (rows of the coordinate tables), V cage vertices, F cage faces.
+
+Every cage map (dense, float16, recomputed; Green and MVC) is evaluated on the deformed vertices relative to their
+centroid o, with o added to f at the end: f = o + Σ_i φ_i (v'_i - o) + Σ_j ψ_j b_j is the same map (Σ_i φ_i = 1
+inside the cage, and Σ_i ∇φ_i = 0 leaves J unchanged), but its sums hold vectors of the cage's size rather than of
+its distance from the world origin, so f and J keep their float32 precision wherever the cage is moved.
 """
 
 import warp as wp
@@ -35,6 +40,29 @@ def polar_rotation(m: wp.mat33) -> wp.mat33:
 
 
 # ------------------------------------------------------------------------------------------------ kernels
+@wp.kernel(enable_backward=False)
+def cage_centroid_kernel(vertices: wp.array(dtype=wp.vec3), lanes: int, centroid: wp.array(dtype=wp.vec3)):
+    """``centroid[0]`` = the mean of ``vertices``, summed in a fixed order (launched over (1, lanes): one CUDA warp
+    with lanes = 32, one thread on the CPU with lanes = 1)."""
+    _, lane = wp.tid()
+    total = wp.vec3()
+    for i in range(lane, vertices.shape[0], lanes):
+        total += vertices[i]
+    total = warp_sum_vec3(total)
+    if lane == 0:
+        centroid[0] = total / float(vertices.shape[0])
+
+
+@wp.kernel
+def centre_vertices_kernel(
+    vertices: wp.array(dtype=wp.vec3), origin: wp.array(dtype=wp.vec3), centred: wp.array(dtype=wp.vec3)
+):
+    """centred[i] = vertices[i] - origin[0] (differentiated by the Tape w.r.t. ``vertices``; the origin is a
+    constant there: the maps do not depend on it)."""
+    i = wp.tid()
+    centred[i] = vertices[i] - origin[0]
+
+
 #: Table entries each thread of the dense kernels reads per loop step (the loads of one step are independent, so a
 #: thread has this many in flight; past the end of a row or chunk the last entry is read with weight 0).
 DENSE_UNROLL = wp.constant(4)
@@ -131,11 +159,13 @@ def apply_dense_map_kernel(
     target_index: wp.array(dtype=int),
     deformed_vertices: wp.array(dtype=wp.vec3),
     face_vectors: wp.array(dtype=wp.vec3),
+    origin: wp.array(dtype=wp.vec3),
     lanes: int,
     means: wp.array(dtype=wp.vec3),
     jacobians: wp.array(dtype=wp.mat33),
 ):
-    """Dense mode: f = Σ_i φ_i v'_i + Σ_j ψ_j b_j and J = Σ_i v'_i ∇φ_iᵀ + Σ_j b_j ∇ψ_jᵀ per point.
+    """Dense mode: f = o + Σ_i φ_i v'_i + Σ_j ψ_j b_j and J = Σ_i v'_i ∇φ_iᵀ + Σ_j b_j ∇ψ_jᵀ per point, with the
+    deformed vertices v'_i relative to their centroid o = ``origin[0]`` (module doc).
 
     ``phi`` (P, V), ``psi`` (P, F) (F = 0 for MVC), gradients alike; ``face_vectors`` b_j (F,) (Green: s_j n'_j).
     Point r is written to row ``target_index[r]``. Launched over (P, lanes): on CUDA lanes = 32, one warp per
@@ -150,7 +180,7 @@ def apply_dense_map_kernel(
     f_x = warp_sum_vec3(f_x)
     jac = warp_sum_mat33(jac)
     if lane == 0:
-        means[target_index[r]] = f_x
+        means[target_index[r]] = origin[0] + f_x
         jacobians[target_index[r]] = jac
 
 
@@ -397,12 +427,13 @@ def apply_packed_map_kernel(
     terms: wp.array2d(dtype=wp.vec4h),
     target_index: wp.array(dtype=int),
     scaled: wp.array(dtype=wp.vec4),
+    origin: wp.array(dtype=wp.vec3),
     lanes: int,
     means: wp.array(dtype=wp.vec3),
     jacobians: wp.array(dtype=wp.mat33),
 ):
-    """:func:`apply_dense_map_kernel` from the packed float16 table: f = Σ_k s_k c_k u_k, J = Σ_k s∇_k u_k ∇c_kᵀ over
-    its columns k, with the cage vectors scaled by their column's scales (:func:`scale_cage_vectors_kernel`;
+    """:func:`apply_dense_map_kernel` from the packed float16 table: f = o + Σ_k s_k c_k u_k, J = Σ_k s∇_k u_k ∇c_kᵀ
+    over its columns k, with the cage vectors scaled by their column's scales (:func:`scale_cage_vectors_kernel`;
     ``scaled`` holds at least the table's columns + 2 · ``PACKED_FORWARD_UNROLL`` · ``lanes`` entries).
 
     Launched over (⌈P / 2⌉, lanes): the ``lanes`` threads w sum table rows 2w and 2w + 1 together, lane l reading
@@ -431,10 +462,10 @@ def apply_packed_map_kernel(
     f_b = warp_sum_vec3(f_b)
     jac_b = warp_sum_mat33(jac_b)
     if lane == 0:
-        means[target_index[row_a]] = f_a
+        means[target_index[row_a]] = origin[0] + f_a
         jacobians[target_index[row_a]] = jac_a
         if row_b != row_a:
-            means[target_index[row_b]] = f_b
+            means[target_index[row_b]] = origin[0] + f_b
             jacobians[target_index[row_b]] = jac_b
 
 

@@ -18,6 +18,24 @@ without cancellation: d_k + d_{k+1} - ℓ_k = d_k d_{k+1} q_k / (d_k + d_{k+1} +
 d_k d_{k+1} + R_k·R_{k+1} = d_k d_{k+1} q_k / 2, so the only small quantity is q_k itself (zero exactly on
 the edge segment; such points are rejected by the orchestration before these kernels run). It is formed as
 d_k d_{k+1} q_k = |w_k|² / (d_k d_{k+1}) with w_k = d_{k+1} R_k + d_k R_{k+1}, without unit vectors.
+
+Recompute form (the map without tables, per point: a solid angle per face and a γ per edge). Collecting the
+terms of f by Ω_j and by γ, each face and each edge contributes a known affine function of x:
+
+    4π f(x) = Σ_faces Ω_j A_j(x) + Σ_edges γ_e B_e(x)
+    A_j(x)  = v'_0 + Q_j (x - P_0),   Q_j = Σ_i (v'_i - v'_0) g_iᵀ + b_j nᵀ
+    B_e(x)  = D_e (x - P_a),          D_e = Σ_(faces j of e) c_j nᵀ - b_j m_kᵀ,  c_j = Σ_i (g_i·m_k) v'_i
+
+A_j is the face's own affine map (vertices to deformed vertices, normal to b_j = s_j n'_j); γ_e is the same for
+both faces of edge e = P_a → P_b (k its slot in face j), and so is ∇γ_e; its term of ∇Ω is ∇Ω_e in the face
+that runs it a → b and -∇Ω_e in the other, j', so
+
+    4π J(x) = Σ_j Ω_j Q_j + Σ_e γ_e D_e + B_e(x) ∇γ_eᵀ + T_e (x - P_a) ∇Ω_eᵀ,   T_e = Q_j - Q_j'
+
+(the two faces' maps agree on the edge, so their difference is T_e (x - P_a)). Q, D and T are computed once per
+deformed cage; a point then costs one solid angle per face and one γ per edge (E = 3F/2), with nothing per
+vertex. Like every cage map here it is evaluated on deformed vertices relative to
+their centroid o, with o added to f at the end (module :mod:`warpcage.kernels.deform`).
 """
 
 import warp as wp
@@ -106,6 +124,21 @@ def green_face_constants(p0: wp.vec3, p1: wp.vec3, p2: wp.vec3) -> GreenFace:
     face.bary_grads = wp.matrix_from_rows(wp.cross(n, e1), wp.cross(n, e2), wp.cross(n, e0)) * inv_twice_area
     face.bary_edge = face.bary_grads @ wp.transpose(face.edge_normals)
     return face
+
+
+@wp.struct
+class GreenEdge:
+    """Constants of one rest edge P_a → P_b, oriented from its lower vertex index to its higher.
+
+    Attributes:
+        start: P_a (world units).
+        end: P_b.
+        length: ℓ = |P_b - P_a|.
+    """
+
+    start: wp.vec3
+    end: wp.vec3
+    length: float
 
 
 # ---------------------------------------------------------------- division and logarithm
@@ -223,6 +256,23 @@ def face_stretch_normal(p0: wp.vec3, p1: wp.vec3, p2: wp.vec3, q0: wp.vec3, q1: 
     s2 = wp.dot(du, du) * wp.dot(v, v) - 2.0 * wp.dot(du, dv) * wp.dot(u, v) + wp.dot(dv, dv) * wp.dot(u, u)
     s = wp.sqrt(wp.max(s2, 0.0)) / (2.8284271247461903 * area)
     return s * wp.normalize(wp.cross(du, dv))
+
+
+@wp.func
+def face_linear_map(face: GreenFace, v0: wp.vec3, v1: wp.vec3, v2: wp.vec3, b: wp.vec3) -> wp.mat33:
+    """Q_j = Σ_i (v'_i - v'_0) g_iᵀ + b nᵀ: the linear part of the face's affine map A_j(x) = v'_0 + Q_j (x - P_0)
+    (deformed vertices v'_i, face vector b = s_j n'_j; see module doc)."""
+    g = face.bary_grads
+    return wp.outer(v1 - v0, g[1]) + wp.outer(v2 - v0, g[2]) + wp.outer(b, face.normal)
+
+
+@wp.func
+def edge_linear_map(face: GreenFace, k: int, v0: wp.vec3, v1: wp.vec3, v2: wp.vec3, b: wp.vec3) -> wp.mat33:
+    """One face's part c nᵀ - b m_kᵀ of D_e for its edge k, with c = Σ_i (g_i·m_k) v'_i (the g_i sum to zero, so
+    c is formed from differences v'_i - v'_0)."""
+    gm = face.bary_edge
+    c = gm[1, k] * (v1 - v0) + gm[2, k] * (v2 - v0)
+    return wp.outer(c, face.normal) - wp.outer(b, face.edge_normals[k])
 
 
 @wp.func
@@ -353,74 +403,181 @@ def compute_face_stretch_normals_kernel(
 
 
 @wp.kernel(enable_backward=False)
-def apply_green_map_kernel(
-    points: wp.array(dtype=wp.vec3),
-    target_index: wp.array(dtype=int),
+def compute_green_edges_kernel(
+    vertices: wp.array(dtype=wp.vec3),
+    faces: wp.array(dtype=wp.vec3i),
+    edge_faces: wp.array(dtype=wp.vec4i),
+    green_edges: wp.array(dtype=GreenEdge),
+):
+    """Per-edge constants (:class:`GreenEdge`); edge e is edge ``edge_faces[e][1]`` of face ``edge_faces[e][0]``."""
+    e = wp.tid()
+    f = faces[edge_faces[e][0]]
+    k = edge_faces[e][1]
+    edge = GreenEdge()
+    edge.start = vertices[f[k]]
+    edge.end = vertices[f[(k + 1) % 3]]
+    edge.length = wp.length(edge.end - edge.start)
+    green_edges[e] = edge
+
+
+@wp.kernel
+def compute_green_face_maps_kernel(
     faces: wp.array(dtype=wp.vec3i),
     green_faces: wp.array(dtype=GreenFace),
     deformed_vertices: wp.array(dtype=wp.vec3),
     stretch_normals: wp.array(dtype=wp.vec3),
+    face_anchors: wp.array(dtype=wp.vec3),
+    face_linear: wp.array(dtype=wp.mat33),
+):
+    """Per face: its anchor v'_0 and the linear part Q_j of its affine map (loop-free: differentiated by the
+    Tape)."""
+    j = wp.tid()
+    f = faces[j]
+    v0 = deformed_vertices[f[0]]
+    face_anchors[j] = v0
+    face_linear[j] = face_linear_map(
+        green_faces[j], v0, deformed_vertices[f[1]], deformed_vertices[f[2]], stretch_normals[j]
+    )
+
+
+@wp.kernel
+def compute_green_edge_maps_kernel(
+    edge_faces: wp.array(dtype=wp.vec4i),
+    faces: wp.array(dtype=wp.vec3i),
+    green_faces: wp.array(dtype=GreenFace),
+    deformed_vertices: wp.array(dtype=wp.vec3),
+    stretch_normals: wp.array(dtype=wp.vec3),
+    face_linear: wp.array(dtype=wp.mat33),
+    edge_linear: wp.array(dtype=wp.mat33),
+    edge_jumps: wp.array(dtype=wp.mat33),
+):
+    """Per edge (faces j, j' of ``edge_faces``): D_e, summed over its two faces, and T_e = Q_j - Q_j' (loop-free:
+    differentiated by the Tape)."""
+    e = wp.tid()
+    slots = edge_faces[e]
+    j = slots[0]
+    other = slots[2]
+    f = faces[j]
+    g = faces[other]
+    edge_linear[e] = edge_linear_map(
+        green_faces[j],
+        slots[1],
+        deformed_vertices[f[0]],
+        deformed_vertices[f[1]],
+        deformed_vertices[f[2]],
+        stretch_normals[j],
+    ) + edge_linear_map(
+        green_faces[other],
+        slots[3],
+        deformed_vertices[g[0]],
+        deformed_vertices[g[1]],
+        deformed_vertices[g[2]],
+        stretch_normals[other],
+    )
+    edge_jumps[e] = face_linear[j] - face_linear[other]
+
+
+@wp.kernel(enable_backward=False)
+def apply_green_map_kernel(
+    points: wp.array(dtype=wp.vec3),
+    target_index: wp.array(dtype=int),
+    green_faces: wp.array(dtype=GreenFace),
+    origin: wp.array(dtype=wp.vec3),
+    face_anchors: wp.array(dtype=wp.vec3),
+    face_linear: wp.array(dtype=wp.mat33),
+    green_edges: wp.array(dtype=GreenEdge),
+    edge_linear: wp.array(dtype=wp.mat33),
+    edge_jumps: wp.array(dtype=wp.mat33),
     means: wp.array(dtype=wp.vec3),
     jacobians: wp.array(dtype=wp.mat33),
 ):
-    """Recompute mode: f(x) and J(x) straight from the rest cage, per point, without stored coordinates.
-
-    Point r is written to row ``target_index[r]`` of ``means`` / ``jacobians``.
-    """
+    """Recompute mode: f(x) and J(x) per point (inside the cage) from the face and edge maps of the deformed cage
+    (:func:`compute_green_face_maps_kernel`, :func:`compute_green_edge_maps_kernel`; module doc) relative to the
+    centroid ``origin[0]``, without stored coordinates. Point r is written to row ``target_index[r]`` of
+    ``means`` / ``jacobians``."""
     r = wp.tid()
     x = points[r]
     f_x = wp.vec3()
     jac = wp.mat33()
-    for j in range(faces.shape[0]):
-        f = faces[j]
-        t = green_face_terms(x, green_faces[j])
-        v0 = deformed_vertices[f[0]]
-        v1 = deformed_vertices[f[1]]
-        v2 = deformed_vertices[f[2]]
-        b = stretch_normals[j]
-        f_x += t.phi[0] * v0 + t.phi[1] * v1 + t.phi[2] * v2 + t.psi * b
-        jac += wp.outer(v0, t.grad_phi[0]) + wp.outer(v1, t.grad_phi[1]) + wp.outer(v2, t.grad_phi[2])
-        jac += wp.outer(b, t.grad_psi)
-    means[target_index[r]] = f_x
-    jacobians[target_index[r]] = jac
+    for j in range(green_faces.shape[0]):
+        p = green_faces[j].vertices
+        r0 = p[0] - x
+        r1 = p[1] - x
+        r2 = p[2] - x
+        omega = solid_angle(r0, r1, r2, wp.length(r0), wp.length(r1), wp.length(r2))
+        q = face_linear[j]
+        f_x += omega * (face_anchors[j] - q @ r0)  # Ω_j A_j(x)
+        jac += omega * q
+    for e in range(green_edges.shape[0]):
+        edge = green_edges[e]
+        r_a = edge.start - x
+        r_b = edge.end - x
+        gamma, grad_gamma, grad_omega = green_edge_terms(r_a, r_b, wp.length(r_a), wp.length(r_b), edge.length)
+        d = edge_linear[e]
+        along = -(d @ r_a)  # B_e(x)
+        jump = -(edge_jumps[e] @ r_a)  # T_e (x - P_a)
+        f_x += gamma * along
+        jac += gamma * d + wp.outer(along, grad_gamma) + wp.outer(jump, grad_omega)
+    means[target_index[r]] = origin[0] + f_x * INV_FOUR_PI
+    jacobians[target_index[r]] = jac * INV_FOUR_PI
 
 
 @wp.kernel(enable_backward=False)
 def apply_green_map_backward_kernel(
     points: wp.array(dtype=wp.vec3),
     target_index: wp.array(dtype=int),
-    faces: wp.array(dtype=wp.vec3i),
     green_faces: wp.array(dtype=GreenFace),
+    green_edges: wp.array(dtype=GreenEdge),
     adj_means: wp.array(dtype=wp.vec3),
     adj_jacobians: wp.array(dtype=wp.mat33),
     chunk_size: int,
-    adj_deformed_vertices: wp.array(dtype=wp.vec3),
-    adj_stretch_normals: wp.array(dtype=wp.vec3),
+    adj_face_anchors: wp.array(dtype=wp.vec3),
+    adj_face_linear: wp.array(dtype=wp.mat33),
+    adj_edge_linear: wp.array(dtype=wp.mat33),
+    adj_edge_jumps: wp.array(dtype=wp.mat33),
 ):
-    """Hand-written adjoint of :func:`apply_green_map_kernel` (f and J are linear in v' and b).
+    """Hand-written adjoint of :func:`apply_green_map_kernel` (f and J are linear in the face and edge maps).
 
-    Launched over (point chunks, F): thread (c, j) sums face j's terms over the points of chunk c, then adds
-    them with four atomics: adj v'_i += Σ_p φ_i adj_f + adj_J ∇φ_i, adj b_j += Σ_p ψ_j adj_f + adj_J ∇ψ_j.
+    Launched over (point chunks, F + E): thread (c, t) sums over the points of chunk c the adjoint of face t's
+    maps (t < F) or of edge t - F's, then adds it with atomics. With g = adj f, G = adj J (each over 4π): face j:
+    adj v'_0 += Ω g, adj Q += Ω (G - g r_0ᵀ); edge e, with a = γ g + G ∇γ: adj D += γ G - a r_aᵀ,
+    adj T += -(G ∇Ω_e) r_aᵀ.
     """
-    c, j = wp.tid()
-    f = faces[j]
-    face = green_faces[j]
-    acc0 = wp.vec3()
-    acc1 = wp.vec3()
-    acc2 = wp.vec3()
-    acc_b = wp.vec3()
+    c, t = wp.tid()
     start = c * chunk_size
     stop = wp.min(start + chunk_size, points.shape[0])
-    for r in range(start, stop):
-        t = green_face_terms(points[r], face)
-        row = target_index[r]
-        g_f = adj_means[row]
-        g_j = adj_jacobians[row]
-        acc0 += t.phi[0] * g_f + g_j @ t.grad_phi[0]
-        acc1 += t.phi[1] * g_f + g_j @ t.grad_phi[1]
-        acc2 += t.phi[2] * g_f + g_j @ t.grad_phi[2]
-        acc_b += t.psi * g_f + g_j @ t.grad_psi
-    wp.atomic_add(adj_deformed_vertices, f[0], acc0)
-    wp.atomic_add(adj_deformed_vertices, f[1], acc1)
-    wp.atomic_add(adj_deformed_vertices, f[2], acc2)
-    wp.atomic_add(adj_stretch_normals, j, acc_b)
+    num_faces = green_faces.shape[0]
+    if t < num_faces:
+        p = green_faces[t].vertices
+        acc_anchor = wp.vec3()
+        acc_linear = wp.mat33()
+        for r in range(start, stop):
+            x = points[r]
+            row = target_index[r]
+            g_f = adj_means[row]
+            r0 = p[0] - x
+            r1 = p[1] - x
+            r2 = p[2] - x
+            omega = solid_angle(r0, r1, r2, wp.length(r0), wp.length(r1), wp.length(r2))
+            acc_anchor += omega * g_f
+            acc_linear += omega * (adj_jacobians[row] - wp.outer(g_f, r0))
+        wp.atomic_add(adj_face_anchors, t, acc_anchor * INV_FOUR_PI)
+        wp.atomic_add(adj_face_linear, t, acc_linear * INV_FOUR_PI)
+    else:
+        e = t - num_faces
+        edge = green_edges[e]
+        acc_linear = wp.mat33()
+        acc_jump = wp.mat33()
+        for r in range(start, stop):
+            x = points[r]
+            row = target_index[r]
+            g_f = adj_means[row]
+            g_j = adj_jacobians[row]
+            r_a = edge.start - x
+            r_b = edge.end - x
+            gamma, grad_gamma, grad_omega = green_edge_terms(r_a, r_b, wp.length(r_a), wp.length(r_b), edge.length)
+            adj_along = gamma * g_f + g_j @ grad_gamma
+            acc_linear += gamma * g_j - wp.outer(adj_along, r_a)
+            acc_jump -= wp.outer(g_j @ grad_omega, r_a)
+        wp.atomic_add(adj_edge_linear, e, acc_linear * INV_FOUR_PI)
+        wp.atomic_add(adj_edge_jumps, e, acc_jump * INV_FOUR_PI)

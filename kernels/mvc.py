@@ -175,12 +175,14 @@ def apply_mvc_map_kernel(
     rest_vertices: wp.array(dtype=wp.vec3),
     faces: wp.array(dtype=wp.vec3i),
     deformed_vertices: wp.array(dtype=wp.vec3),
+    origin: wp.array(dtype=wp.vec3),
     means: wp.array(dtype=wp.vec3),
     jacobians: wp.array(dtype=wp.mat33),
     weight_sums: wp.array(dtype=float),
     weight_sum_grads: wp.array(dtype=wp.vec3),
 ):
-    """Recompute mode: f = A/W and J = (B - f ∇Wᵀ)/W with A = Σ ŵ_i v'_i, B = Σ v'_i ∇ŵ_iᵀ, W = Σ ŵ_i.
+    """Recompute mode: f = o + A/W and J = (B - (A/W) ∇Wᵀ)/W with A = Σ ŵ_i v'_i, B = Σ v'_i ∇ŵ_iᵀ, W = Σ ŵ_i,
+    the deformed vertices v'_i relative to their centroid o = ``origin[0]``.
 
     Point r is written to row ``target_index[r]``; W and ∇W are kept per point r for the backward pass.
     """
@@ -200,7 +202,7 @@ def apply_mvc_map_kernel(
             acc_f += t.weights[c] * v
             acc_j += wp.outer(v, t.grad_weights[c])
     f_x = acc_f / total
-    means[target_index[r]] = wp.vec3(f_x)
+    means[target_index[r]] = origin[0] + wp.vec3(f_x)
     jacobians[target_index[r]] = wp.mat33((acc_j - wp.outer(f_x, grad_total)) / total)
     weight_sums[r] = float(total)
     weight_sum_grads[r] = wp.vec3(grad_total)

@@ -225,6 +225,23 @@ def test_dense_equals_recompute_and_reference(device, rng, kind):
     np.testing.assert_allclose(out["dense"][1], out["recompute"][1], atol=1e-5)
 
 
+@pytest.mark.parametrize("kind", ["green", "mvc"])
+@pytest.mark.parametrize("mode", ["dense", "recompute", "float16"])
+def test_maps_keep_their_precision_far_from_the_origin(device, rng, kind, mode):
+    """Every map sums the deformed vertices relative to their centroid: moved 60 units away (40× its size), f keeps
+    float32's relative precision and J its absolute one, and the float16 tables' error stays ~1e-4 of the cage's
+    size (summing world positions lost ~8× in float32 and ~50× with float16 tables here)."""
+    cage = make_cage("sphere")
+    x = interior_points("sphere", 30, rng)
+    deformed = _deformed(cage, rng) + np.array([50.0, -30.0, 20.0])
+    f_ref, j_ref = (green_map_ref if kind == "green" else mvc_map_ref)(x, cage.vertices, cage.faces, deformed)
+    cage_map = CageMap(x, cage, kind=kind, coordinates="dense" if mode == "float16" else mode, device=device)
+    means, jacobians = cage_map.apply(deformed, tables="float16" if mode == "float16" else "float32")
+    f_tol, j_tol = (3e-4, 1e-3) if mode == "float16" else (6e-6, 5e-6)  # float32's spacing at |f| ≈ 62: 3.8e-6
+    np.testing.assert_allclose(means.numpy(), f_ref, atol=f_tol)
+    np.testing.assert_allclose(jacobians.numpy(), j_ref, atol=j_tol)
+
+
 @pytest.mark.parametrize("cage_name", ["bump", "tent"])
 @pytest.mark.parametrize("kind", ["green", "mvc"])
 def test_float16_tables_track_the_float32_map_and_its_gradient(device, rng, kind, cage_name):
@@ -635,6 +652,7 @@ def test_packed_forward_equals_the_dense_forward_on_the_rounded_tables(device, r
     vertices = wp.array(_deformed(cage, rng).astype(np.float32), dtype=wp.vec3, device=device)
     face_vectors = wp.array(rng.normal(size=(num_faces, 3)).astype(np.float32), dtype=wp.vec3, device=device)
     lanes = 32 if wp.get_device(device).is_cuda else 1
+    origin = wp.array([[0.3, -0.2, 0.5]], dtype=wp.vec3, device=device)  # added to f by both
     results = []
     for packed in (False, True):
         out = (wp.zeros(count, dtype=wp.vec3, device=device), wp.zeros(count, dtype=wp.mat33, device=device))
@@ -648,10 +666,11 @@ def test_packed_forward_equals_the_dense_forward_on_the_rounded_tables(device, r
                 outputs=[scaled],
                 device=device,
             )
-            kernel, inputs = deform_kernels.apply_packed_map_kernel, [half.terms, target, scaled, lanes]
+            kernel, inputs = deform_kernels.apply_packed_map_kernel, [half.terms, target, scaled, origin, lanes]
             dim = (-(-count // 2), lanes)  # two rows a thread (warp on CUDA)
         else:
-            kernel, inputs = deform_kernels.apply_dense_map_kernel, rounded + [target, vertices, face_vectors, lanes]
+            kernel = deform_kernels.apply_dense_map_kernel
+            inputs = rounded + [target, vertices, face_vectors, origin, lanes]
             dim = (count, lanes)
         wp.launch(kernel, dim=dim, inputs=inputs, outputs=list(out), device=device)
         results.append([a.numpy() for a in out])

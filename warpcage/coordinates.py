@@ -20,7 +20,7 @@ import dataclasses
 import math
 import os
 import warnings
-from typing import Literal, NamedTuple, cast
+from typing import Callable, Literal, NamedTuple, cast
 
 import numpy as np
 import scipy.spatial
@@ -33,7 +33,7 @@ from warpcage.kernels.lanes import WARP_SIZE
 
 from .cage import cage_arrays
 from .errors import CageError, SplatDataError, WarpcageNotice
-from .geometry import bbox_diagonal
+from .geometry import bbox_diagonal, edge_face_slots
 from .parallel import MIN_ROWS_PER_THREAD, Rows, launch_row_sums, launch_rows, sum_chunks
 from .tape import active_tape
 from .types import CageLike, Devicelike, PointsLike
@@ -684,6 +684,16 @@ class CageMap:
                     stacklevel=3,
                 )
         self.coordinates: str = mode
+        if kind == "green" and mode == "recompute":  # the recompute kernels' edges (closed cage: E = 3F/2)
+            self._edge_faces = wp.array(edge_face_slots(faces), dtype=wp.vec4i, device=dev)
+            self._green_edges = wp.empty(self._edge_faces.shape[0], dtype=green_kernels.GreenEdge, device=dev)
+            wp.launch(
+                green_kernels.compute_green_edges_kernel,
+                dim=self._green_edges.shape[0],
+                inputs=[self._rest_vertices, self._faces, self._edge_faces],
+                outputs=[self._green_edges],
+                device=dev,
+            )
         self.tables = (
             _compute_coordinates(host[bound], vertices, faces, kind, True, dev, winding[bound])
             if mode == "dense"
@@ -797,14 +807,33 @@ class CageMap:
                 device=dev,
                 record_tape=requires_grad,
             )
+        # the coordinate part runs on the vertices relative to their centroid (kernels.deform's module doc)
+        origin = wp.empty(1, dtype=wp.vec3, device=dev)
+        centred = wp.empty_like(dv, requires_grad=requires_grad)
+        wp.launch(
+            deform_kernels.cage_centroid_kernel,
+            dim=(1, WARP_SIZE if dev.is_cuda else 1),
+            inputs=[dv, WARP_SIZE if dev.is_cuda else 1],
+            outputs=[origin],
+            device=dev,
+            record_tape=False,
+        )
+        wp.launch(
+            deform_kernels.centre_vertices_kernel,
+            dim=self.num_vertices,
+            inputs=[dv, origin],
+            outputs=[centred],
+            device=dev,
+            record_tape=requires_grad,
+        )
         # with a transition band the coordinate part writes into its own rows, blended into the outputs below
         mapped = (means, jacobians)
         if self._band is not None:
             mapped = (wp.zeros_like(means), wp.zeros_like(jacobians))
-        backward = self._launch_forward(dv, face_vectors, *mapped, half)
+        backward, maps = self._launch_forward(centred, face_vectors, origin, *mapped, half)
         tape = active_tape()
         if tape is not None and requires_grad and len(self._bound_points):
-            arrays = [dv, *mapped] + ([face_vectors] if self.kind == "green" else [])
+            arrays = [centred, *mapped, *maps] + ([face_vectors] if self.kind == "green" else [])
             tape.record_func(backward=backward, arrays=arrays)
         if self._band is not None:
             wp.launch(
@@ -835,9 +864,42 @@ class CageMap:
             )
         return means, jacobians
 
-    def _launch_forward(self, dv, face_vectors, means, jacobians, half: HalfTables | None):
-        """Launch the coordinate part of the map (not recorded), from the ``half`` tables when given; return its
-        adjoint as a closure."""
+    def _green_maps(self, dv: wp.array, face_vectors: wp.array) -> list[wp.array]:
+        """The face and edge maps of the deformed cage ``dv`` for the recompute kernels
+        (:mod:`warpcage.kernels.green`): face anchors (F,) vec3, face linear maps Q (F,) mat33, edge linear maps D
+        (E,) and jumps T (E,) mat33; their launches are recorded on the active tape when ``dv`` requires grad."""
+        dev, requires_grad = self.device, dv.requires_grad
+        num_edges = self._green_edges.shape[0]
+        maps = [
+            wp.empty(self.num_faces, dtype=wp.vec3, device=dev, requires_grad=requires_grad),
+            wp.empty(self.num_faces, dtype=wp.mat33, device=dev, requires_grad=requires_grad),
+            wp.empty(num_edges, dtype=wp.mat33, device=dev, requires_grad=requires_grad),
+            wp.empty(num_edges, dtype=wp.mat33, device=dev, requires_grad=requires_grad),
+        ]
+        wp.launch(
+            green_kernels.compute_green_face_maps_kernel,
+            dim=self.num_faces,
+            inputs=[self._faces, self._green_faces, dv, face_vectors],
+            outputs=maps[:2],
+            device=dev,
+            record_tape=requires_grad,
+        )
+        wp.launch(
+            green_kernels.compute_green_edge_maps_kernel,
+            dim=num_edges,
+            inputs=[self._edge_faces, self._faces, self._green_faces, dv, face_vectors, maps[1]],
+            outputs=maps[2:],
+            device=dev,
+            record_tape=requires_grad,
+        )
+        return maps
+
+    def _launch_forward(
+        self, dv, face_vectors, origin, means, jacobians, half: HalfTables | None
+    ) -> tuple[Callable[[], None], list[wp.array]]:
+        """Launch the coordinate part of the map (not recorded) for the deformed vertices ``dv`` relative to
+        ``origin[0]``, from the ``half`` tables when given; return its adjoint as a closure, and the arrays (beside
+        the vertices, face vectors and outputs) whose gradients it writes."""
         dev, count = self.device, len(self._bound_points)
         chunks = -(-count // BACKWARD_CHUNK)
         if self.coordinates == "dense" and half is not None:
@@ -856,7 +918,7 @@ class CageMap:
             launch_rows(
                 deform_kernels.apply_packed_map_kernel,
                 -(-count // 2),
-                inputs=[Rows(half.terms, 2), Rows(self._bound_target, 2), scaled, lanes],
+                inputs=[Rows(half.terms, 2), Rows(self._bound_target, 2), scaled, origin, lanes],
                 outputs=[means, jacobians],  # rows target_index[r]
                 device=dev,
                 lanes=lanes,
@@ -884,7 +946,7 @@ class CageMap:
                     record_tape=False,
                 )
 
-            return packed_backward
+            return packed_backward, []
         if self.coordinates == "dense":
             c = cast(CageCoordinates, self.tables)  # computed in dense mode
             tables = [c.phi, c.psi, c.grad_phi, c.grad_psi, self._bound_target]
@@ -892,7 +954,7 @@ class CageMap:
             launch_rows(
                 deform_kernels.apply_dense_map_kernel,
                 count,
-                inputs=[Rows(a) for a in tables] + [dv, face_vectors, lanes],
+                inputs=[Rows(a) for a in tables] + [dv, face_vectors, origin, lanes],
                 outputs=[means, jacobians],  # rows target_index[r]
                 device=dev,
                 lanes=lanes,
@@ -920,37 +982,39 @@ class CageMap:
                         chunks=sum_chunks(count, MIN_ROWS_PER_THREAD, 12 * columns),
                     )
 
-            return backward
+            return backward, []
         if self.kind == "green":
-            cage = [self._bound_points, self._bound_target, self._faces, self._green_faces]
+            maps = self._green_maps(dv, face_vectors)
+            points, target = self._bound_points, self._bound_target
             launch_rows(
                 green_kernels.apply_green_map_kernel,
                 count,
-                inputs=[Rows(cage[0]), Rows(cage[1]), *cage[2:], dv, face_vectors],
+                inputs=[Rows(points), Rows(target), self._green_faces, origin, *maps[:2], self._green_edges, *maps[2:]],
                 outputs=[means, jacobians],  # rows target_index[r]
                 device=dev,
             )
+            num_edges = self._green_edges.shape[0]
 
             def backward():
                 launch_row_sums(
                     green_kernels.apply_green_map_backward_kernel,
                     chunks,
-                    inputs=[Rows(cage[0], BACKWARD_CHUNK), Rows(cage[1], BACKWARD_CHUNK), *cage[2:]]
-                    + [means.grad, jacobians.grad, BACKWARD_CHUNK],
-                    sums=[dv.grad, face_vectors.grad],
+                    inputs=[Rows(points, BACKWARD_CHUNK), Rows(target, BACKWARD_CHUNK), self._green_faces]
+                    + [self._green_edges, means.grad, jacobians.grad, BACKWARD_CHUNK],
+                    sums=[m.grad for m in maps],
                     device=dev,
-                    chunks=sum_chunks(chunks, 2, 12 * (self.num_vertices + self.num_faces)),
-                    columns=self.num_faces,
+                    chunks=sum_chunks(chunks, 2, 48 * self.num_faces + 72 * num_edges),
+                    columns=self.num_faces + num_edges,
                 )
 
-            return backward
+            return backward, maps
         cage = [self._bound_points, self._bound_target, self._rest_vertices, self._faces]
         weight_sums = wp.empty(count, dtype=float, device=dev)
         weight_sum_grads = wp.empty(count, dtype=wp.vec3, device=dev)
         launch_rows(
             mvc_kernels.apply_mvc_map_kernel,
             count,
-            inputs=[Rows(cage[0]), Rows(cage[1]), *cage[2:], dv],
+            inputs=[Rows(cage[0]), Rows(cage[1]), *cage[2:], dv, origin],
             outputs=[means, jacobians, Rows(weight_sums), Rows(weight_sum_grads)],  # f, J at rows target_index[r]
             device=dev,
         )
@@ -983,4 +1047,4 @@ class CageMap:
                 columns=self.num_faces,
             )
 
-        return mvc_backward
+        return mvc_backward, []

@@ -21,6 +21,7 @@ __all__ = [
     "degenerate_faces",
     "double_areas",
     "edge_adjacent_faces",
+    "edge_face_slots",
     "face_normals",
     "signed_volumes",
     "triangle_quality",
@@ -99,6 +100,33 @@ def edge_adjacent_faces(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if not pairs:
         return np.zeros((0, 2), np.int32), np.zeros((0, 2), np.int64)
     return np.asarray(pairs, np.int32), np.asarray(pair_edges, np.int64)
+
+
+def edge_face_slots(faces: np.ndarray) -> np.ndarray:
+    """Each edge of a closed, consistently oriented, edge-manifold mesh with the two faces that share it.
+
+    Edge k of face j runs from ``faces[j, k]`` to ``faces[j, (k + 1) % 3]``. Row e is (j, k, j', k'): edge k of
+    face j runs from the lower vertex index to the higher, edge k' of face j' back. Rows sorted by (low, high).
+
+    Returns:
+        Shape (3F / 2, 4) int32.
+
+    Raises:
+        ValueError: some directed edge does not have its reverse exactly once (the mesh is not closed and
+            consistently oriented; :func:`warpcage.cage.cage_arrays` with ``require="closed"`` rules that out).
+    """
+    faces = np.asarray(faces, dtype=np.int64)
+    starts, ends = faces.reshape(-1), faces[:, [1, 2, 0]].reshape(-1)
+    rising = np.flatnonzero(starts < ends)
+    falling = np.flatnonzero(starts > ends)
+    rising = rising[np.lexsort((ends[rising], starts[rising]))]
+    falling = falling[np.lexsort((starts[falling], ends[falling]))]
+    matched = len(rising) == len(falling) and np.array_equal(starts[rising], ends[falling])
+    if not (matched and np.array_equal(ends[rising], starts[falling])):
+        raise ValueError("the mesh is not closed and consistently oriented: an edge lacks its reverse")
+    if np.any((np.diff(starts[rising]) == 0) & (np.diff(ends[rising]) == 0)):
+        raise ValueError("the mesh is not edge-manifold: a directed edge is used twice")
+    return np.stack([rising // 3, rising % 3, falling // 3, falling % 3], axis=1).astype(np.int32)
 
 
 def triangle_quality(vertices: np.ndarray, faces: np.ndarray) -> tuple[float, float]:
