@@ -7,7 +7,6 @@ sphere cage (the paper's 268k-Gaussian scene has a 376-vertex cage).
     python bench/bench_coordinates.py                          # CPU, 50k points
     python bench/bench_coordinates.py --device cuda:0          # GPU, 268k points (target: precompute ≤ 1 s)
     python bench/bench_coordinates.py --kind mvc --points 20000 --no-record
-    python bench/bench_coordinates.py --device cuda:0 --fast-math   # + the recomputed map built with fast_math
 
 Cold (first-call) times include Warp's module compilation and are reported apart from warm times.
 """
@@ -27,8 +26,6 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from common import report, time_call  # noqa: E402
 
 from warpcage.coordinates import CageMap, cage_coordinates, dense_coordinate_bytes  # noqa: E402
-from warpcage.kernels import green as green_kernels  # noqa: E402
-from warpcage.kernels import mvc as mvc_kernels  # noqa: E402
 
 
 class SphereCage:
@@ -58,11 +55,6 @@ def main(argv=None) -> int:
     parser.add_argument("--cage-vertices", type=int, default=376)
     parser.add_argument("--kind", choices=["green", "mvc"], default="green")
     parser.add_argument("--repeats", type=int, default=None, help="timed repeats (default 3 on CPU, 20 on GPU)")
-    parser.add_argument(
-        "--fast-math",
-        action="store_true",
-        help="also time the recomputed map with its kernels built with Warp's fast_math option (and its error)",
-    )
     parser.add_argument("--no-record", action="store_true", help="print only, do not append to RESULTS.md")
     args = parser.parse_args(argv)
 
@@ -151,18 +143,6 @@ def main(argv=None) -> int:
     means_re, jac_re = maps["recompute"].apply(deformed_wp)
     diff_f = float(np.abs(means_dense.numpy() - means_re.numpy()).max())
     diff_j = float(np.abs(jac_dense.numpy() - jac_re.numpy()).max())
-    fast_note = ""
-    if args.fast_math:  # the same kernels built with fast_math (approximate log, atan2, sqrt, division), then back
-        module = green_kernels if args.kind == "green" else mvc_kernels
-        wp.set_module_options({"fast_math": True}, module)
-        try:
-            time_apply("recompute, fast_math", maps["recompute"], "float32")
-            means_fast, jac_fast = maps["recompute"].apply(deformed_wp)
-            fast_f = float(np.abs(means_fast.numpy() - means_dense.numpy()).max())
-            fast_j = float(np.abs(jac_fast.numpy() - jac_dense.numpy()).max())
-            fast_note = f" max |dense - recompute with fast_math|: f {fast_f:.1e}, J {fast_j:.1e};"
-        finally:
-            wp.set_module_options({"fast_math": False}, module)
     means_half, jac_half = maps["dense"].apply(deformed_wp, tables="float16")
     size = float(np.abs(cage.vertices).max())
     half_f = float(np.abs(means_half.numpy() - means_dense.numpy()).max()) / size
@@ -171,7 +151,7 @@ def main(argv=None) -> int:
         f"{args.kind} coordinates, P = {count:,} points, V = {num_vertices}, F = {num_faces}; first call "
         f"(module compile, or kernel-cache load) {cold_ms:.0f} ms; dense tables {dense_bytes / 2**30:.2f} GiB; "
         f"max |dense - recompute|: f {diff_f:.1e}, J {diff_j:.1e}; float16 copies: max |Δf| / max |cage vertex| "
-        f"{half_f:.1e}, max |ΔJ| {half_j:.1e};{fast_note} times are medians of {repeats} runs."
+        f"{half_f:.1e}, max |ΔJ| {half_j:.1e}; times are medians of {repeats} runs."
     )
     report(
         f"Cage coordinates and cage map ({args.kind}, {count:,} points, {num_vertices}-vertex cage)",

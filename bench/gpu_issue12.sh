@@ -49,7 +49,7 @@ for s in ${STEPS:-raster base tests iteration memory}; do
     breakdown) step breakdown 200 python3 bench_iteration.py --device cuda:0 --controls dnjf \
         --coordinates dense,recompute --cuda-graph off --breakdown --no-record ;;
     hostprof) (cd "$root" && timeout 120 python3 .wprof/host_profile.py) > "$out/hostprof.txt" 2>&1 ;;  # ad hoc, carried
-    coords) step coords 150 python3 bench_coordinates.py --device cuda:0 --fast-math $rec ;;
+    coords) step coords 150 python3 bench_coordinates.py --device cuda:0 $rec ;;
     memory) step memory 250 python3 bench_memory.py --device cuda:0 --splats 1000000 --iterations 200 --no-usd \
         $([ -f "$root/.wX2/ant.ply" ] && echo --mesh "$root/.wX2/ant.ply") $rec ;;  # no pyvista on the device: carry its ant.ply
   esac

@@ -477,7 +477,33 @@ def compute_green_edge_maps_kernel(
     edge_jumps[e] = face_linear[j] - face_linear[other]
 
 
-@wp.kernel(enable_backward=False)
+@wp.func
+def add_face_term(x: wp.vec3, p: wp.mat33, q: wp.mat33, anchor: wp.vec3, f_x: wp.vec3, jac: wp.mat33):
+    """(f_x + Ω_j A_j(x), jac + Ω_j Q_j) for the face with corners ``p`` (rows P_0, P_1, P_2), linear map ``q`` and
+    anchor v'_0 (module doc). Returning the sums (not the terms) lets each product be one FMA."""
+    r0 = p[0] - x
+    r1 = p[1] - x
+    r2 = p[2] - x
+    omega = solid_angle(r0, r1, r2, wp.length(r0), wp.length(r1), wp.length(r2))
+    return f_x + omega * (anchor - q @ r0), jac + omega * q
+
+
+@wp.func
+def add_edge_term(x: wp.vec3, edge: GreenEdge, d: wp.mat33, t: wp.mat33, f_x: wp.vec3, jac: wp.mat33):
+    """(f_x + γ_e B_e(x), jac + γ_e D_e + B_e(x) ∇γ_eᵀ + T_e (x − P_a) ∇Ω_eᵀ) for the edge ``edge`` with linear
+    map ``d`` and jump ``t`` (module doc)."""
+    r_a = edge.start - x
+    r_b = edge.end - x
+    gamma, grad_gamma, grad_omega = green_edge_terms(r_a, r_b, wp.length(r_a), wp.length(r_b), edge.length)
+    along = -(d @ r_a)  # B_e(x)
+    jump = -(t @ r_a)  # T_e (x - P_a)
+    return f_x + gamma * along, jac + gamma * d + wp.outer(along, grad_gamma) + wp.outer(jump, grad_omega)
+
+
+# The recompute kernels are built with fast_math (CUDA: approximate square roots and divisions, denormals flushed;
+# the CPU ignores it): in one H100 call their forward took 3.0 ms instead of 3.4 at 268k points / 748 faces, and
+# moved f and J by 4e-7, below their float32 rounding. fast_math is a module option: each gets a module of its own.
+@wp.kernel(enable_backward=False, module="unique", module_options={"fast_math": True})
 def apply_green_map_kernel(
     points: wp.array(dtype=wp.vec3),
     target_index: wp.array(dtype=int),
@@ -500,29 +526,14 @@ def apply_green_map_kernel(
     f_x = wp.vec3()
     jac = wp.mat33()
     for j in range(green_faces.shape[0]):
-        p = green_faces[j].vertices
-        r0 = p[0] - x
-        r1 = p[1] - x
-        r2 = p[2] - x
-        omega = solid_angle(r0, r1, r2, wp.length(r0), wp.length(r1), wp.length(r2))
-        q = face_linear[j]
-        f_x += omega * (face_anchors[j] - q @ r0)  # Ω_j A_j(x)
-        jac += omega * q
+        f_x, jac = add_face_term(x, green_faces[j].vertices, face_linear[j], face_anchors[j], f_x, jac)
     for e in range(green_edges.shape[0]):
-        edge = green_edges[e]
-        r_a = edge.start - x
-        r_b = edge.end - x
-        gamma, grad_gamma, grad_omega = green_edge_terms(r_a, r_b, wp.length(r_a), wp.length(r_b), edge.length)
-        d = edge_linear[e]
-        along = -(d @ r_a)  # B_e(x)
-        jump = -(edge_jumps[e] @ r_a)  # T_e (x - P_a)
-        f_x += gamma * along
-        jac += gamma * d + wp.outer(along, grad_gamma) + wp.outer(jump, grad_omega)
+        f_x, jac = add_edge_term(x, green_edges[e], edge_linear[e], edge_jumps[e], f_x, jac)
     means[target_index[r]] = origin[0] + f_x * INV_FOUR_PI
     jacobians[target_index[r]] = jac * INV_FOUR_PI
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel(enable_backward=False, module="unique", module_options={"fast_math": True})
 def apply_green_map_backward_kernel(
     points: wp.array(dtype=wp.vec3),
     target_index: wp.array(dtype=int),
