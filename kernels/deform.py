@@ -4,14 +4,15 @@ outside the cage, deformed covariances Σ' = J Σ Jᵀ and the rotation part of 
 Letters: P bound points (rows of the coordinate tables), V cage vertices, F cage faces.
 
 Every cage map (dense, float16, recomputed; Green and MVC) is evaluated on the deformed vertices relative to their
-centroid o, with o added to f at the end: f = o + Σ_i φ_i (v'_i - o) + Σ_j ψ_j b_j is the same map (Σ_i φ_i = 1
-inside the cage, and Σ_i ∇φ_i = 0 leaves J unchanged), but its sums hold vectors of the cage's size rather than of
-its distance from the world origin, so f and J keep their float32 precision wherever the cage is moved.
+centroid o (``origin[0]``, a constant to the adjoints), with o added to f at the end:
+f = o + Σ_i φ_i (v'_i - o) + Σ_j ψ_j b_j is the same map (Σ_i φ_i = 1 inside the cage, and Σ_i ∇φ_i = 0 leaves J
+unchanged), but its sums hold vectors of the cage's size rather than of its distance from the world origin, so f
+and J keep their float32 precision wherever the cage is moved.
 """
 
 import warp as wp
 
-from warpcage.kernels.lanes import warp_max_float, warp_sum_mat33, warp_sum_vec3
+from warpcage.kernels.lanes import load_vec4, warp_max_float, warp_sum_mat33, warp_sum_vec3
 
 
 @wp.func
@@ -53,16 +54,6 @@ def cage_centroid_kernel(vertices: wp.array(dtype=wp.vec3), lanes: int, centroid
         centroid[0] = total / float(vertices.shape[0])
 
 
-@wp.kernel
-def centre_vertices_kernel(
-    vertices: wp.array(dtype=wp.vec3), origin: wp.array(dtype=wp.vec3), centred: wp.array(dtype=wp.vec3)
-):
-    """centred[i] = vertices[i] - origin[0] (differentiated by the Tape w.r.t. ``vertices``; the origin is a
-    constant there: the maps do not depend on it)."""
-    i = wp.tid()
-    centred[i] = vertices[i] - origin[0]
-
-
 #: Table entries each thread of the dense kernels reads per loop step (the loads of one step are independent, so a
 #: thread has this many in flight; past the end of a row or chunk the last entry is read with weight 0).
 DENSE_UNROLL = wp.constant(4)
@@ -73,15 +64,16 @@ def column_terms(
     values: wp.array2d(dtype=float),
     gradients: wp.array2d(dtype=wp.vec3),
     vectors: wp.array(dtype=wp.vec3),
+    offset: wp.vec3,
     r: int,
     i: int,
 ):
-    """(c_ri u_i, u_i ∇c_riᵀ) for table column i of row r (c = φ or ψ, u = v' or b), and 0 for i past the row's
-    end (column V − 1 or F − 1 is read in its place)."""
+    """(c_ri u_i, u_i ∇c_riᵀ) for table column i of row r (c = φ or ψ, u = v' − offset or b), and 0 for i past the
+    row's end (column V − 1 or F − 1 is read in its place)."""
     last = values.shape[1] - 1
     column = wp.min(i, last)
     weight = wp.where(i <= last, 1.0, 0.0)
-    u = vectors[column]
+    u = vectors[column] - offset
     return (weight * values[r, column]) * u, wp.outer(u, weight * gradients[r, column])
 
 
@@ -90,17 +82,18 @@ def row_sums(
     values: wp.array2d(dtype=float),
     gradients: wp.array2d(dtype=wp.vec3),
     vectors: wp.array(dtype=wp.vec3),
+    offset: wp.vec3,
     r: int,
     lane: int,
     lanes: int,
 ):
-    """(Σ_i c_ri u_i, Σ_i u_i ∇c_riᵀ) over the columns i = lane, lane + lanes, … of table row r
-    (``DENSE_UNROLL`` of them per step)."""
+    """(Σ_i c_ri u_i, Σ_i u_i ∇c_riᵀ) with u_i = ``vectors[i]`` − ``offset`` over the columns i = lane,
+    lane + lanes, … of table row r (``DENSE_UNROLL`` of them per step)."""
     f = wp.vec3()
     jac = wp.mat33()
     for first in range(lane, values.shape[1], DENSE_UNROLL * lanes):
         for u in range(DENSE_UNROLL):
-            value, outer = column_terms(values, gradients, vectors, r, first + u * lanes)
+            value, outer = column_terms(values, gradients, vectors, offset, r, first + u * lanes)
             f += value
             jac += outer
     return f, jac
@@ -173,8 +166,8 @@ def apply_dense_map_kernel(
     row coalesced, then a shuffle reduction; on the CPU lanes = 1 (the reductions are the identity there).
     """
     r, lane = wp.tid()
-    f_phi, jac_phi = row_sums(phi, grad_phi, deformed_vertices, r, lane, lanes)
-    f_psi, jac_psi = row_sums(psi, grad_psi, face_vectors, r, lane, lanes)
+    f_phi, jac_phi = row_sums(phi, grad_phi, deformed_vertices, origin[0], r, lane, lanes)
+    f_psi, jac_psi = row_sums(psi, grad_psi, face_vectors, wp.vec3(), r, lane, lanes)
     f_x = f_phi + f_psi
     jac = jac_phi + jac_psi
     f_x = warp_sum_vec3(f_x)
@@ -361,36 +354,22 @@ def load_record_pair(terms: wp.array2d(dtype=wp.vec4h), r: int, k: int) -> recor
     load on CUDA. k must be even and the table contiguous with an even number of columns (16-byte aligned pairs)."""
 
 
-@wp.func_native(
-    """
-    const wp::vec_t<4, wp::float32>* v = wp::address(vectors, i);
-#if defined(__CUDA_ARCH__)
-    const float4 q = *reinterpret_cast<const float4*>(v);  // one 16-byte load (the array is 16-byte aligned)
-    return wp::vec_t<4, wp::float32>(q.x, q.y, q.z, q.w);
-#else
-    return *v;
-#endif
-"""
-)
-def load_vec4(vectors: wp.array(dtype=wp.vec4), i: int) -> wp.vec4:
-    """``vectors[i]`` read with one 16-byte load on CUDA (Warp's own vec4 read is four 4-byte loads); the array must
-    be 16-byte aligned (a contiguous one from ``wp.empty``/``wp.zeros``)."""
-
-
 @wp.kernel(enable_backward=False)
 def scale_cage_vectors_kernel(
     deformed_vertices: wp.array(dtype=wp.vec3),
     face_vectors: wp.array(dtype=wp.vec3),
     scales: wp.vec4,
+    origin: wp.array(dtype=wp.vec3),
     scaled: wp.array(dtype=wp.vec4),
 ):
-    """scaled[k] = (s_∇ u_k, s / s_∇) for the packed table's column k, u the deformed vertices then the face
-    vectors and (s, s_∇) the column's scales (:func:`column_scales`); zeros past the V + F columns, so that
-    :func:`apply_packed_map_kernel` needs no scale and no tail test. Launched over ``scaled``."""
+    """scaled[k] = (s_∇ u_k, s / s_∇) for the packed table's column k, u the deformed vertices (relative to
+    ``origin[0]``) then the face vectors and (s, s_∇) the column's scales (:func:`column_scales`); zeros past the
+    V + F columns, so that :func:`apply_packed_map_kernel` needs no scale and no tail test. Launched over
+    ``scaled``."""
     k = wp.tid()
     num_vertices = deformed_vertices.shape[0]
     if k < num_vertices:
-        u = deformed_vertices[k] * scales[2]
+        u = (deformed_vertices[k] - origin[0]) * scales[2]
         scaled[k] = wp.vec4(u[0], u[1], u[2], scales[0] / scales[2])
     elif k < num_vertices + face_vectors.shape[0]:
         u = face_vectors[k - num_vertices] * scales[3]

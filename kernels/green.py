@@ -40,6 +40,8 @@ their centroid o, with o added to f at the end (module :mod:`warpcage.kernels.de
 
 import warp as wp
 
+from warpcage.kernels.lanes import load_vec4
+
 INV_FOUR_PI = wp.constant(0.07957747154594767)
 #: Floor of q_k = |u_k + u_{k+1}|² (zero only on an edge segment) so that no log/division produces inf.
 EDGE_Q_FLOOR = wp.constant(1.0e-24)
@@ -124,21 +126,6 @@ def green_face_constants(p0: wp.vec3, p1: wp.vec3, p2: wp.vec3) -> GreenFace:
     face.bary_grads = wp.matrix_from_rows(wp.cross(n, e1), wp.cross(n, e2), wp.cross(n, e0)) * inv_twice_area
     face.bary_edge = face.bary_grads @ wp.transpose(face.edge_normals)
     return face
-
-
-@wp.struct
-class GreenEdge:
-    """Constants of one rest edge P_a → P_b, oriented from its lower vertex index to its higher.
-
-    Attributes:
-        start: P_a (world units).
-        end: P_b.
-        length: ℓ = |P_b - P_a|.
-    """
-
-    start: wp.vec3
-    end: wp.vec3
-    length: float
 
 
 # ---------------------------------------------------------------- division and logarithm
@@ -402,99 +389,136 @@ def compute_face_stretch_normals_kernel(
     )
 
 
-@wp.kernel(enable_backward=False)
-def compute_green_edges_kernel(
-    vertices: wp.array(dtype=wp.vec3),
-    faces: wp.array(dtype=wp.vec3i),
-    edge_faces: wp.array(dtype=wp.vec4i),
-    green_edges: wp.array(dtype=GreenEdge),
-):
-    """Per-edge constants (:class:`GreenEdge`); edge e is edge ``edge_faces[e][1]`` of face ``edge_faces[e][0]``."""
-    e = wp.tid()
-    f = faces[edge_faces[e][0]]
-    k = edge_faces[e][1]
-    edge = GreenEdge()
-    edge.start = vertices[f[k]]
-    edge.end = vertices[f[(k + 1) % 3]]
-    edge.length = wp.length(edge.end - edge.start)
-    green_edges[e] = edge
-
-
-@wp.kernel
-def compute_green_face_maps_kernel(
-    faces: wp.array(dtype=wp.vec3i),
-    green_faces: wp.array(dtype=GreenFace),
-    deformed_vertices: wp.array(dtype=wp.vec3),
-    stretch_normals: wp.array(dtype=wp.vec3),
-    face_anchors: wp.array(dtype=wp.vec3),
-    face_linear: wp.array(dtype=wp.mat33),
-):
-    """Per face: its anchor v'_0 and the linear part Q_j of its affine map (loop-free: differentiated by the
-    Tape)."""
-    j = wp.tid()
-    f = faces[j]
-    v0 = deformed_vertices[f[0]]
-    face_anchors[j] = v0
-    face_linear[j] = face_linear_map(
-        green_faces[j], v0, deformed_vertices[f[1]], deformed_vertices[f[2]], stretch_normals[j]
+# ------------------------------------------------------------------------------- recompute mode (module doc)
+# The recompute kernels read their per-face and per-edge data as 16-byte vec4 records (one load each on CUDA):
+#   corners   (3F,) rest face j:  rows 3j + k = (P_k, 0)
+#   edges     (2E,) rest edge e:  row 2e = (P_a, ℓ), row 2e + 1 = (P_b, 0)
+#   face_maps (3F,) per deformed cage: (v'_0 - o, Q) row-major, 12 floats (face_map_rows)
+#   edge_maps (5E,) per deformed cage: (D, T) row-major and two zeros, 20 floats (edge_map_rows)
+@wp.func
+def face_map_rows(anchor: wp.vec3, q: wp.mat33):
+    """The three vec4 rows of a face map record holding ``anchor`` then ``q`` row-major (also the layout of its
+    adjoint)."""
+    return (
+        wp.vec4(anchor[0], anchor[1], anchor[2], q[0, 0]),
+        wp.vec4(q[0, 1], q[0, 2], q[1, 0], q[1, 1]),
+        wp.vec4(q[1, 2], q[2, 0], q[2, 1], q[2, 2]),
     )
-
-
-@wp.kernel
-def compute_green_edge_maps_kernel(
-    edge_faces: wp.array(dtype=wp.vec4i),
-    faces: wp.array(dtype=wp.vec3i),
-    green_faces: wp.array(dtype=GreenFace),
-    deformed_vertices: wp.array(dtype=wp.vec3),
-    stretch_normals: wp.array(dtype=wp.vec3),
-    face_linear: wp.array(dtype=wp.mat33),
-    edge_linear: wp.array(dtype=wp.mat33),
-    edge_jumps: wp.array(dtype=wp.mat33),
-):
-    """Per edge (faces j, j' of ``edge_faces``): D_e, summed over its two faces, and T_e = Q_j - Q_j' (loop-free:
-    differentiated by the Tape)."""
-    e = wp.tid()
-    slots = edge_faces[e]
-    j = slots[0]
-    other = slots[2]
-    f = faces[j]
-    g = faces[other]
-    edge_linear[e] = edge_linear_map(
-        green_faces[j],
-        slots[1],
-        deformed_vertices[f[0]],
-        deformed_vertices[f[1]],
-        deformed_vertices[f[2]],
-        stretch_normals[j],
-    ) + edge_linear_map(
-        green_faces[other],
-        slots[3],
-        deformed_vertices[g[0]],
-        deformed_vertices[g[1]],
-        deformed_vertices[g[2]],
-        stretch_normals[other],
-    )
-    edge_jumps[e] = face_linear[j] - face_linear[other]
 
 
 @wp.func
-def add_face_term(x: wp.vec3, p: wp.mat33, q: wp.mat33, anchor: wp.vec3, f_x: wp.vec3, jac: wp.mat33):
-    """(f_x + Ω_j A_j(x), jac + Ω_j Q_j) for the face with corners ``p`` (rows P_0, P_1, P_2), linear map ``q`` and
-    anchor v'_0 (module doc). Returning the sums (not the terms) lets each product be one FMA."""
-    r0 = p[0] - x
-    r1 = p[1] - x
-    r2 = p[2] - x
+def edge_map_rows(d: wp.mat33, t: wp.mat33):
+    """The five vec4 rows of an edge map record holding ``d`` then ``t`` row-major, then two zeros."""
+    return (
+        wp.vec4(d[0, 0], d[0, 1], d[0, 2], d[1, 0]),
+        wp.vec4(d[1, 1], d[1, 2], d[2, 0], d[2, 1]),
+        wp.vec4(d[2, 2], t[0, 0], t[0, 1], t[0, 2]),
+        wp.vec4(t[1, 0], t[1, 1], t[1, 2], t[2, 0]),
+        wp.vec4(t[2, 1], t[2, 2], 0.0, 0.0),
+    )
+
+
+@wp.func
+def xyz(v: wp.vec4) -> wp.vec3:
+    """The first three components of ``v``."""
+    return wp.vec3(v[0], v[1], v[2])
+
+
+@wp.kernel
+def compute_green_maps_kernel(
+    faces: wp.array(dtype=wp.vec3i),
+    edge_faces: wp.array(dtype=wp.vec4i),
+    green_faces: wp.array(dtype=GreenFace),
+    deformed_vertices: wp.array(dtype=wp.vec3),
+    stretch_normals: wp.array(dtype=wp.vec3),
+    origin: wp.array(dtype=wp.vec3),
+    face_maps: wp.array(dtype=wp.vec4),
+    edge_maps: wp.array(dtype=wp.vec4),
+):
+    """The face and edge map records of a deformed cage (layout above), launched over F + E: thread j < F writes
+    face j's anchor v'_0 - o (o = ``origin[0]``, a constant) and Q_j; thread F + e writes edge e's D_e (summed over
+    its two faces j, j' of ``edge_faces``) and T_e = Q_j - Q_j'. Differentiated by the Tape (w.r.t. the vertices
+    and face vectors)."""
+    t = wp.tid()
+    num_faces = faces.shape[0]
+    if t < num_faces:
+        f = faces[t]
+        v0 = deformed_vertices[f[0]]
+        q = face_linear_map(green_faces[t], v0, deformed_vertices[f[1]], deformed_vertices[f[2]], stretch_normals[t])
+        row0, row1, row2 = face_map_rows(v0 - origin[0], q)
+        face_maps[3 * t] = row0
+        face_maps[3 * t + 1] = row1
+        face_maps[3 * t + 2] = row2
+    else:
+        e = t - num_faces
+        slots = edge_faces[e]
+        j = slots[0]
+        other = slots[2]
+        f = faces[j]
+        g = faces[other]
+        u0 = deformed_vertices[f[0]]
+        u1 = deformed_vertices[f[1]]
+        u2 = deformed_vertices[f[2]]
+        w0 = deformed_vertices[g[0]]
+        w1 = deformed_vertices[g[1]]
+        w2 = deformed_vertices[g[2]]
+        d = edge_linear_map(green_faces[j], slots[1], u0, u1, u2, stretch_normals[j]) + edge_linear_map(
+            green_faces[other], slots[3], w0, w1, w2, stretch_normals[other]
+        )
+        jump = face_linear_map(green_faces[j], u0, u1, u2, stretch_normals[j]) - face_linear_map(
+            green_faces[other], w0, w1, w2, stretch_normals[other]
+        )
+        row0, row1, row2, row3, row4 = edge_map_rows(d, jump)
+        edge_maps[5 * e] = row0
+        edge_maps[5 * e + 1] = row1
+        edge_maps[5 * e + 2] = row2
+        edge_maps[5 * e + 3] = row3
+        edge_maps[5 * e + 4] = row4
+
+
+@wp.func
+def add_face_term(
+    x: wp.vec3,
+    corners: wp.array(dtype=wp.vec4),
+    face_maps: wp.array(dtype=wp.vec4),
+    j: int,
+    f_x: wp.vec3,
+    jac: wp.mat33,
+):
+    """(f_x + Ω_j A_j(x), jac + Ω_j Q_j) for face j (module doc). Returning the sums, not the terms, makes each
+    product one FMA."""
+    r0 = xyz(load_vec4(corners, 3 * j)) - x
+    r1 = xyz(load_vec4(corners, 3 * j + 1)) - x
+    r2 = xyz(load_vec4(corners, 3 * j + 2)) - x
+    a = load_vec4(face_maps, 3 * j)
+    b = load_vec4(face_maps, 3 * j + 1)
+    c = load_vec4(face_maps, 3 * j + 2)
+    q = wp.mat33(a[3], b[0], b[1], b[2], b[3], c[0], c[1], c[2], c[3])
     omega = solid_angle(r0, r1, r2, wp.length(r0), wp.length(r1), wp.length(r2))
-    return f_x + omega * (anchor - q @ r0), jac + omega * q
+    return f_x + omega * (xyz(a) - q @ r0), jac + omega * q
 
 
 @wp.func
-def add_edge_term(x: wp.vec3, edge: GreenEdge, d: wp.mat33, t: wp.mat33, f_x: wp.vec3, jac: wp.mat33):
-    """(f_x + γ_e B_e(x), jac + γ_e D_e + B_e(x) ∇γ_eᵀ + T_e (x − P_a) ∇Ω_eᵀ) for the edge ``edge`` with linear
-    map ``d`` and jump ``t`` (module doc)."""
-    r_a = edge.start - x
-    r_b = edge.end - x
-    gamma, grad_gamma, grad_omega = green_edge_terms(r_a, r_b, wp.length(r_a), wp.length(r_b), edge.length)
+def add_edge_term(
+    x: wp.vec3,
+    edges: wp.array(dtype=wp.vec4),
+    edge_maps: wp.array(dtype=wp.vec4),
+    e: int,
+    f_x: wp.vec3,
+    jac: wp.mat33,
+):
+    """(f_x + γ_e B_e(x), jac + γ_e D_e + B_e(x) ∇γ_eᵀ + T_e (x − P_a) ∇Ω_eᵀ) for edge e (module doc)."""
+    start = load_vec4(edges, 2 * e)
+    r_a = xyz(start) - x
+    r_b = xyz(load_vec4(edges, 2 * e + 1)) - x
+    m0 = load_vec4(edge_maps, 5 * e)
+    m1 = load_vec4(edge_maps, 5 * e + 1)
+    m2 = load_vec4(edge_maps, 5 * e + 2)
+    m3 = load_vec4(edge_maps, 5 * e + 3)
+    m4 = load_vec4(edge_maps, 5 * e + 4)
+    d = wp.mat33(m0[0], m0[1], m0[2], m0[3], m1[0], m1[1], m1[2], m1[3], m2[0])
+    t = wp.mat33(m2[1], m2[2], m2[3], m3[0], m3[1], m3[2], m3[3], m4[0], m4[1])
+    gamma, grad_gamma, grad_omega = green_edge_terms(r_a, r_b, wp.length(r_a), wp.length(r_b), start[3])
     along = -(d @ r_a)  # B_e(x)
     jump = -(t @ r_a)  # T_e (x - P_a)
     return f_x + gamma * along, jac + gamma * d + wp.outer(along, grad_gamma) + wp.outer(jump, grad_omega)
@@ -507,28 +531,25 @@ def add_edge_term(x: wp.vec3, edge: GreenEdge, d: wp.mat33, t: wp.mat33, f_x: wp
 def apply_green_map_kernel(
     points: wp.array(dtype=wp.vec3),
     target_index: wp.array(dtype=int),
-    green_faces: wp.array(dtype=GreenFace),
+    corners: wp.array(dtype=wp.vec4),
+    face_maps: wp.array(dtype=wp.vec4),
+    edges: wp.array(dtype=wp.vec4),
+    edge_maps: wp.array(dtype=wp.vec4),
     origin: wp.array(dtype=wp.vec3),
-    face_anchors: wp.array(dtype=wp.vec3),
-    face_linear: wp.array(dtype=wp.mat33),
-    green_edges: wp.array(dtype=GreenEdge),
-    edge_linear: wp.array(dtype=wp.mat33),
-    edge_jumps: wp.array(dtype=wp.mat33),
     means: wp.array(dtype=wp.vec3),
     jacobians: wp.array(dtype=wp.mat33),
 ):
-    """Recompute mode: f(x) and J(x) per point (inside the cage) from the face and edge maps of the deformed cage
-    (:func:`compute_green_face_maps_kernel`, :func:`compute_green_edge_maps_kernel`; module doc) relative to the
-    centroid ``origin[0]``, without stored coordinates. Point r is written to row ``target_index[r]`` of
-    ``means`` / ``jacobians``."""
+    """Recompute mode: f(x) and J(x) per point (inside the cage) from the face and edge records (layout above;
+    :func:`compute_green_maps_kernel`) relative to the centroid ``origin[0]``, without stored coordinates. Point r
+    is written to row ``target_index[r]`` of ``means`` / ``jacobians``."""
     r = wp.tid()
     x = points[r]
     f_x = wp.vec3()
     jac = wp.mat33()
-    for j in range(green_faces.shape[0]):
-        f_x, jac = add_face_term(x, green_faces[j].vertices, face_linear[j], face_anchors[j], f_x, jac)
-    for e in range(green_edges.shape[0]):
-        f_x, jac = add_edge_term(x, green_edges[e], edge_linear[e], edge_jumps[e], f_x, jac)
+    for j in range(corners.shape[0] / 3):
+        f_x, jac = add_face_term(x, corners, face_maps, j, f_x, jac)
+    for e in range(edges.shape[0] / 2):
+        f_x, jac = add_edge_term(x, edges, edge_maps, e, f_x, jac)
     means[target_index[r]] = origin[0] + f_x * INV_FOUR_PI
     jacobians[target_index[r]] = jac * INV_FOUR_PI
 
@@ -537,46 +558,50 @@ def apply_green_map_kernel(
 def apply_green_map_backward_kernel(
     points: wp.array(dtype=wp.vec3),
     target_index: wp.array(dtype=int),
-    green_faces: wp.array(dtype=GreenFace),
-    green_edges: wp.array(dtype=GreenEdge),
+    corners: wp.array(dtype=wp.vec4),
+    edges: wp.array(dtype=wp.vec4),
     adj_means: wp.array(dtype=wp.vec3),
     adj_jacobians: wp.array(dtype=wp.mat33),
     chunk_size: int,
-    adj_face_anchors: wp.array(dtype=wp.vec3),
-    adj_face_linear: wp.array(dtype=wp.mat33),
-    adj_edge_linear: wp.array(dtype=wp.mat33),
-    adj_edge_jumps: wp.array(dtype=wp.mat33),
+    adj_face_maps: wp.array(dtype=wp.vec4),
+    adj_edge_maps: wp.array(dtype=wp.vec4),
 ):
     """Hand-written adjoint of :func:`apply_green_map_kernel` (f and J are linear in the face and edge maps).
 
     Launched over (point chunks, F + E): thread (c, t) sums over the points of chunk c the adjoint of face t's
-    maps (t < F) or of edge t - F's, then adds it with atomics. With g = adj f, G = adj J (each over 4π): face j:
-    adj v'_0 += Ω g, adj Q += Ω (G - g r_0ᵀ); edge e, with a = γ g + G ∇γ: adj D += γ G - a r_aᵀ,
-    adj T += -(G ∇Ω_e) r_aᵀ.
+    map (t < F) or of edge t - F's, then adds it with atomics, in the records' layout. With g = adj f, G = adj J
+    (each over 4π): face j: adj v'_0 += Ω g, adj Q += Ω (G - g r_0ᵀ); edge e, with a = γ g + G ∇γ:
+    adj D += γ G - a r_aᵀ, adj T += -(G ∇Ω_e) r_aᵀ.
     """
     c, t = wp.tid()
     start = c * chunk_size
     stop = wp.min(start + chunk_size, points.shape[0])
-    num_faces = green_faces.shape[0]
+    num_faces = corners.shape[0] / 3
     if t < num_faces:
-        p = green_faces[t].vertices
+        p0 = xyz(load_vec4(corners, 3 * t))
+        p1 = xyz(load_vec4(corners, 3 * t + 1))
+        p2 = xyz(load_vec4(corners, 3 * t + 2))
         acc_anchor = wp.vec3()
         acc_linear = wp.mat33()
         for r in range(start, stop):
             x = points[r]
             row = target_index[r]
             g_f = adj_means[row]
-            r0 = p[0] - x
-            r1 = p[1] - x
-            r2 = p[2] - x
+            r0 = p0 - x
+            r1 = p1 - x
+            r2 = p2 - x
             omega = solid_angle(r0, r1, r2, wp.length(r0), wp.length(r1), wp.length(r2))
             acc_anchor += omega * g_f
             acc_linear += omega * (adj_jacobians[row] - wp.outer(g_f, r0))
-        wp.atomic_add(adj_face_anchors, t, acc_anchor * INV_FOUR_PI)
-        wp.atomic_add(adj_face_linear, t, acc_linear * INV_FOUR_PI)
+        row0, row1, row2 = face_map_rows(acc_anchor * INV_FOUR_PI, acc_linear * INV_FOUR_PI)
+        wp.atomic_add(adj_face_maps, 3 * t, row0)
+        wp.atomic_add(adj_face_maps, 3 * t + 1, row1)
+        wp.atomic_add(adj_face_maps, 3 * t + 2, row2)
     else:
         e = t - num_faces
-        edge = green_edges[e]
+        first = load_vec4(edges, 2 * e)
+        p_a = xyz(first)
+        p_b = xyz(load_vec4(edges, 2 * e + 1))
         acc_linear = wp.mat33()
         acc_jump = wp.mat33()
         for r in range(start, stop):
@@ -584,11 +609,15 @@ def apply_green_map_backward_kernel(
             row = target_index[r]
             g_f = adj_means[row]
             g_j = adj_jacobians[row]
-            r_a = edge.start - x
-            r_b = edge.end - x
-            gamma, grad_gamma, grad_omega = green_edge_terms(r_a, r_b, wp.length(r_a), wp.length(r_b), edge.length)
+            r_a = p_a - x
+            r_b = p_b - x
+            gamma, grad_gamma, grad_omega = green_edge_terms(r_a, r_b, wp.length(r_a), wp.length(r_b), first[3])
             adj_along = gamma * g_f + g_j @ grad_gamma
             acc_linear += gamma * g_j - wp.outer(adj_along, r_a)
             acc_jump -= wp.outer(g_j @ grad_omega, r_a)
-        wp.atomic_add(adj_edge_linear, e, acc_linear * INV_FOUR_PI)
-        wp.atomic_add(adj_edge_jumps, e, acc_jump * INV_FOUR_PI)
+        row0, row1, row2, row3, row4 = edge_map_rows(acc_linear * INV_FOUR_PI, acc_jump * INV_FOUR_PI)
+        wp.atomic_add(adj_edge_maps, 5 * e, row0)
+        wp.atomic_add(adj_edge_maps, 5 * e + 1, row1)
+        wp.atomic_add(adj_edge_maps, 5 * e + 2, row2)
+        wp.atomic_add(adj_edge_maps, 5 * e + 3, row3)
+        wp.atomic_add(adj_edge_maps, 5 * e + 4, row4)

@@ -1,6 +1,6 @@
 """CUDA warp-lane and thread-block helpers: lane index, warp-wide sum / max / any through shuffles and ballots, a
-warp reduce-scatter of ten sums, block-wide barriers, ``and`` and ``max``, and loads and stores through a block's
-shared memory.
+warp reduce-scatter of ten sums, block-wide barriers, ``and`` and ``max``, loads and stores through a block's
+shared memory, and 16-byte vector loads.
 
 On the CPU every thread is a warp of one and a block of one: the lane index is 0, the reductions are the
 identity and the barriers do nothing, so a kernel written with them computes the same sums on both devices, in
@@ -321,3 +321,19 @@ def warp_sum_vec3(v: wp.vec3) -> wp.vec3:
 def warp_sum_mat33(m: wp.mat33) -> wp.mat33:
     """:func:`warp_sum` of each entry of ``m``."""
     return wp.matrix_from_rows(warp_sum_vec3(m[0]), warp_sum_vec3(m[1]), warp_sum_vec3(m[2]))
+
+
+@wp.func_native(
+    """
+    const wp::vec_t<4, wp::float32>* v = wp::address(vectors, i);
+#if defined(__CUDA_ARCH__)
+    const float4 q = *reinterpret_cast<const float4*>(v);  // one 16-byte load (the array is 16-byte aligned)
+    return wp::vec_t<4, wp::float32>(q.x, q.y, q.z, q.w);
+#else
+    return *v;
+#endif
+"""
+)
+def load_vec4(vectors: wp.array(dtype=wp.vec4), i: int) -> wp.vec4:
+    """``vectors[i]`` read with one 16-byte load on CUDA (Warp's own vec4 read is four 4-byte loads); the array must
+    be 16-byte aligned (a contiguous one from ``wp.empty``/``wp.zeros``)."""

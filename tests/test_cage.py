@@ -484,6 +484,19 @@ def test_geometry_of_a_cube():
     for (a, b), edge in zip(pairs, edges):
         assert set(edge) <= set(f[a]) & set(f[b])
     assert geometry.triangle_quality(v, f) == pytest.approx((45.0, 1.2071), abs=1e-4)
+    # the recompute map's edges: each once, from its low vertex in face j and back in face j'
+    slots = geometry.edge_face_slots(f)
+    assert slots.shape == (18, 4)
+    start, end = f[slots[:, 0], slots[:, 1]], f[slots[:, 0], (slots[:, 1] + 1) % 3]
+    assert np.all(start < end) and len({(a, b) for a, b in zip(start, end)}) == 18
+    np.testing.assert_array_equal(f[slots[:, 2], slots[:, 3]], end)
+    np.testing.assert_array_equal(f[slots[:, 2], (slots[:, 3] + 1) % 3], start)
+    with pytest.raises(ValueError, match="lacks its reverse"):
+        geometry.edge_face_slots(f[:-1])  # a hole
+    with pytest.raises(ValueError, match="lacks its reverse"):
+        geometry.edge_face_slots(np.vstack([f[:-1], f[-1, ::-1]]))  # one face flipped
+    with pytest.raises(ValueError, match="edge-manifold"):
+        geometry.edge_face_slots(np.vstack([f, f]))  # every edge of four faces
     # the one degeneracy threshold: 2·area ≤ DEGENERATE_AREA_FRACTION · diagonal²
     limit = geometry.DEGENERATE_AREA_FRACTION * geometry.bbox_diagonal(v) ** 2
     thin = np.vstack([v, [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.5, 0.0, 0.0]]])

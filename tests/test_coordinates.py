@@ -662,7 +662,7 @@ def test_packed_forward_equals_the_dense_forward_on_the_rounded_tables(device, r
             wp.launch(
                 deform_kernels.scale_cage_vectors_kernel,
                 dim=scaled.shape[0],
-                inputs=[vertices, face_vectors, half.scales],
+                inputs=[vertices, face_vectors, half.scales, origin],
                 outputs=[scaled],
                 device=device,
             )

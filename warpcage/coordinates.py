@@ -326,6 +326,25 @@ def _green_faces(vertices: wp.array, faces: wp.array) -> wp.array:
     return green_faces
 
 
+def _green_rest_records(
+    vertices: np.ndarray, faces: np.ndarray, edge_faces: np.ndarray, device
+) -> tuple[wp.array, wp.array]:
+    """The recompute kernels' rest records (:mod:`warpcage.kernels.green`): face corners (3F,) vec4 (P_k, 0) and
+    edges (2E,) vec4 (P_a, ℓ), (P_b, 0), edge e running along edge ``edge_faces[e, 1]`` of face ``edge_faces[e, 0]``."""
+    points = vertices.astype(np.float32)
+    corners = np.zeros((len(faces), 3, 4), dtype=np.float32)
+    corners[:, :, :3] = points[faces]
+    face, slot = edge_faces[:, 0], edge_faces[:, 1]
+    start, end = points[faces[face, slot]], points[faces[face, (slot + 1) % 3]]
+    edges = np.zeros((len(edge_faces), 2, 4), dtype=np.float32)
+    edges[:, 0, :3], edges[:, 1, :3] = start, end
+    edges[:, 0, 3] = np.linalg.norm(end - start, axis=1)
+    return (
+        wp.array(corners.reshape(-1, 4), dtype=wp.vec4, device=device),
+        wp.array(edges.reshape(-1, 4), dtype=wp.vec4, device=device),
+    )
+
+
 def _compute_coordinates(
     points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, kind: str, gradients: bool, device, winding: np.ndarray
 ) -> CageCoordinates:
@@ -684,16 +703,10 @@ class CageMap:
                     stacklevel=3,
                 )
         self.coordinates: str = mode
-        if kind == "green" and mode == "recompute":  # the recompute kernels' edges (closed cage: E = 3F/2)
-            self._edge_faces = wp.array(edge_face_slots(faces), dtype=wp.vec4i, device=dev)
-            self._green_edges = wp.empty(self._edge_faces.shape[0], dtype=green_kernels.GreenEdge, device=dev)
-            wp.launch(
-                green_kernels.compute_green_edges_kernel,
-                dim=self._green_edges.shape[0],
-                inputs=[self._rest_vertices, self._faces, self._edge_faces],
-                outputs=[self._green_edges],
-                device=dev,
-            )
+        if kind == "green" and mode == "recompute":  # the recompute kernels' rest records (kernels.green)
+            edge_faces = edge_face_slots(faces)  # a closed cage: E = 3F/2 edges, two faces each
+            self._edge_faces = wp.array(edge_faces, dtype=wp.vec4i, device=dev)
+            self._green_corners, self._green_edges = _green_rest_records(vertices, faces, edge_faces, dev)
         self.tables = (
             _compute_coordinates(host[bound], vertices, faces, kind, True, dev, winding[bound])
             if mode == "dense"
@@ -809,7 +822,6 @@ class CageMap:
             )
         # the coordinate part runs on the vertices relative to their centroid (kernels.deform's module doc)
         origin = wp.empty(1, dtype=wp.vec3, device=dev)
-        centred = wp.empty_like(dv, requires_grad=requires_grad)
         wp.launch(
             deform_kernels.cage_centroid_kernel,
             dim=(1, WARP_SIZE if dev.is_cuda else 1),
@@ -818,22 +830,14 @@ class CageMap:
             device=dev,
             record_tape=False,
         )
-        wp.launch(
-            deform_kernels.centre_vertices_kernel,
-            dim=self.num_vertices,
-            inputs=[dv, origin],
-            outputs=[centred],
-            device=dev,
-            record_tape=requires_grad,
-        )
         # with a transition band the coordinate part writes into its own rows, blended into the outputs below
         mapped = (means, jacobians)
         if self._band is not None:
             mapped = (wp.zeros_like(means), wp.zeros_like(jacobians))
-        backward, maps = self._launch_forward(centred, face_vectors, origin, *mapped, half)
+        backward, maps = self._launch_forward(dv, face_vectors, origin, *mapped, half)
         tape = active_tape()
         if tape is not None and requires_grad and len(self._bound_points):
-            arrays = [centred, *mapped, *maps] + ([face_vectors] if self.kind == "green" else [])
+            arrays = [dv, *mapped, *maps] + ([face_vectors] if self.kind == "green" else [])
             tape.record_func(backward=backward, arrays=arrays)
         if self._band is not None:
             wp.launch(
@@ -864,31 +868,21 @@ class CageMap:
             )
         return means, jacobians
 
-    def _green_maps(self, dv: wp.array, face_vectors: wp.array) -> list[wp.array]:
-        """The face and edge maps of the deformed cage ``dv`` for the recompute kernels
-        (:mod:`warpcage.kernels.green`): face anchors (F,) vec3, face linear maps Q (F,) mat33, edge linear maps D
-        (E,) and jumps T (E,) mat33; their launches are recorded on the active tape when ``dv`` requires grad."""
+    def _green_maps(self, dv: wp.array, face_vectors: wp.array, origin: wp.array) -> list[wp.array]:
+        """The face and edge map records of the deformed cage ``dv`` relative to ``origin[0]`` for the recompute
+        kernels (:mod:`warpcage.kernels.green`): face maps (3F,) and edge maps (5E,) vec4, from one launch that is
+        recorded on the active tape when ``dv`` requires grad."""
         dev, requires_grad = self.device, dv.requires_grad
-        num_edges = self._green_edges.shape[0]
+        num_edges = self._edge_faces.shape[0]
         maps = [
-            wp.empty(self.num_faces, dtype=wp.vec3, device=dev, requires_grad=requires_grad),
-            wp.empty(self.num_faces, dtype=wp.mat33, device=dev, requires_grad=requires_grad),
-            wp.empty(num_edges, dtype=wp.mat33, device=dev, requires_grad=requires_grad),
-            wp.empty(num_edges, dtype=wp.mat33, device=dev, requires_grad=requires_grad),
+            wp.empty(3 * self.num_faces, dtype=wp.vec4, device=dev, requires_grad=requires_grad),
+            wp.empty(5 * num_edges, dtype=wp.vec4, device=dev, requires_grad=requires_grad),
         ]
         wp.launch(
-            green_kernels.compute_green_face_maps_kernel,
-            dim=self.num_faces,
-            inputs=[self._faces, self._green_faces, dv, face_vectors],
-            outputs=maps[:2],
-            device=dev,
-            record_tape=requires_grad,
-        )
-        wp.launch(
-            green_kernels.compute_green_edge_maps_kernel,
-            dim=num_edges,
-            inputs=[self._edge_faces, self._faces, self._green_faces, dv, face_vectors, maps[1]],
-            outputs=maps[2:],
+            green_kernels.compute_green_maps_kernel,
+            dim=self.num_faces + num_edges,
+            inputs=[self._faces, self._edge_faces, self._green_faces, dv, face_vectors, origin],
+            outputs=maps,
             device=dev,
             record_tape=requires_grad,
         )
@@ -910,7 +904,7 @@ class CageMap:
             wp.launch(
                 deform_kernels.scale_cage_vectors_kernel,
                 dim=scaled.shape[0],
-                inputs=[dv, face_vectors, half.scales],
+                inputs=[dv, face_vectors, half.scales, origin],
                 outputs=[scaled],
                 device=dev,
                 record_tape=False,
@@ -984,27 +978,28 @@ class CageMap:
 
             return backward, []
         if self.kind == "green":
-            maps = self._green_maps(dv, face_vectors)
+            maps = self._green_maps(dv, face_vectors, origin)
             points, target = self._bound_points, self._bound_target
+            rest = [self._green_corners, self._green_edges]
             launch_rows(
                 green_kernels.apply_green_map_kernel,
                 count,
-                inputs=[Rows(points), Rows(target), self._green_faces, origin, *maps[:2], self._green_edges, *maps[2:]],
+                inputs=[Rows(points), Rows(target), rest[0], maps[0], rest[1], maps[1], origin],
                 outputs=[means, jacobians],  # rows target_index[r]
                 device=dev,
             )
-            num_edges = self._green_edges.shape[0]
+            columns = self.num_faces + self._edge_faces.shape[0]
 
             def backward():
                 launch_row_sums(
                     green_kernels.apply_green_map_backward_kernel,
                     chunks,
-                    inputs=[Rows(points, BACKWARD_CHUNK), Rows(target, BACKWARD_CHUNK), self._green_faces]
-                    + [self._green_edges, means.grad, jacobians.grad, BACKWARD_CHUNK],
+                    inputs=[Rows(points, BACKWARD_CHUNK), Rows(target, BACKWARD_CHUNK), *rest]
+                    + [means.grad, jacobians.grad, BACKWARD_CHUNK],
                     sums=[m.grad for m in maps],
                     device=dev,
-                    chunks=sum_chunks(chunks, 2, 48 * self.num_faces + 72 * num_edges),
-                    columns=self.num_faces + num_edges,
+                    chunks=sum_chunks(chunks, 2, 16 * (maps[0].shape[0] + maps[1].shape[0])),
+                    columns=columns,
                 )
 
             return backward, maps
