@@ -5,9 +5,11 @@ Letters: P bound points (rows of the coordinate tables), V cage vertices, F cage
 
 Every cage map (dense, float16, recomputed; Green and MVC) is evaluated on the deformed vertices relative to their
 centroid o (``origin[0]``, a constant to the adjoints), with o added to f at the end:
-f = o + Σ_i φ_i (v'_i - o) + Σ_j ψ_j b_j is the same map (Σ_i φ_i = 1 inside the cage, and Σ_i ∇φ_i = 0 leaves J
-unchanged), but its sums hold vectors of the cage's size rather than of its distance from the world origin, so f
-and J keep their float32 precision wherever the cage is moved.
+f = o + Σ_i φ_i (v'_i - o) + Σ_j ψ_j b_j is the same map (Σ_i φ_i is the winding number, 1 inside a cage that does
+not overlap itself, and then Σ_i ∇φ_i = 0 leaves J unchanged), but its sums hold vectors of the cage's size rather
+than of its distance from the world origin, so f and J keep their float32 precision wherever the cage is moved.
+(Green coordinates of a self-overlapping cage, where a bound point can have winding number 2, are no cage map to
+rely on anyway; MVC normalises by Σ_i w_i and is exact everywhere.)
 """
 
 import warp as wp

@@ -544,14 +544,16 @@ def apply_green_map_kernel(
     is written to row ``target_index[r]`` of ``means`` / ``jacobians``."""
     r = wp.tid()
     x = points[r]
-    f_x = wp.vec3()
-    jac = wp.mat33()
-    for j in range(corners.shape[0] / 3):
-        f_x, jac = add_face_term(x, corners, face_maps, j, f_x, jac)
-    for e in range(edges.shape[0] / 2):
-        f_x, jac = add_edge_term(x, edges, edge_maps, e, f_x, jac)
-    means[target_index[r]] = origin[0] + f_x * INV_FOUR_PI
-    jacobians[target_index[r]] = jac * INV_FOUR_PI
+    f_faces = wp.vec3()
+    jac_faces = wp.mat33()
+    for j in range(corners.shape[0] // 3):
+        f_faces, jac_faces = add_face_term(x, corners, face_maps, j, f_faces, jac_faces)
+    f_edges = wp.vec3()  # summed apart: the edge terms are small beside the faces' sum (≈ 4π f), so not rounded to it
+    jac_edges = wp.mat33()
+    for e in range(edges.shape[0] // 2):
+        f_edges, jac_edges = add_edge_term(x, edges, edge_maps, e, f_edges, jac_edges)
+    means[target_index[r]] = origin[0] + (f_faces + f_edges) * INV_FOUR_PI
+    jacobians[target_index[r]] = (jac_faces + jac_edges) * INV_FOUR_PI
 
 
 @wp.kernel(enable_backward=False, module="unique", module_options={"fast_math": True})
@@ -576,7 +578,7 @@ def apply_green_map_backward_kernel(
     c, t = wp.tid()
     start = c * chunk_size
     stop = wp.min(start + chunk_size, points.shape[0])
-    num_faces = corners.shape[0] / 3
+    num_faces = corners.shape[0] // 3
     if t < num_faces:
         p0 = xyz(load_vec4(corners, 3 * t))
         p1 = xyz(load_vec4(corners, 3 * t + 1))

@@ -196,7 +196,7 @@ def apply_mvc_map_kernel(
         f = faces[j]
         t = mvc_face_terms(x, rest_vertices[f[0]], rest_vertices[f[1]], rest_vertices[f[2]])
         for c in range(3):
-            v = wp.vec3d(deformed_vertices[f[c]] - origin[0])
+            v = wp.vec3d(deformed_vertices[f[c]]) - wp.vec3d(origin[0])  # in double, like the sums
             total += t.weights[c]
             grad_total += t.grad_weights[c]
             acc_f += t.weights[c] * v

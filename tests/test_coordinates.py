@@ -225,6 +225,28 @@ def test_dense_equals_recompute_and_reference(device, rng, kind):
     np.testing.assert_allclose(out["dense"][1], out["recompute"][1], atol=1e-5)
 
 
+def test_recompute_map_of_a_paper_sized_cage_matches_the_reference(device, rng):
+    """At the paper's cage size (376 vertices, 748 faces: the convex hull of a Fibonacci sphere) the recomputed
+    Green map is within ~1e-6 of the float64 reference, like the dense one: with 1,870 face and edge terms a point, a
+    sum that rounds the small edge terms against the faces' large one loses about half that (f 2e-6, J 5e-6)."""
+    import trimesh
+
+    i = np.arange(376) + 0.5
+    polar, azimuth = np.arccos(1.0 - 2.0 * i / 376), np.pi * (1.0 + 5.0**0.5) * i
+    hull = trimesh.convex.convex_hull(
+        np.stack([np.cos(azimuth) * np.sin(polar), np.sin(azimuth) * np.sin(polar), np.cos(polar)], axis=1)
+    )
+    cage = SimpleCage(np.asarray(hull.vertices, dtype=np.float64), np.asarray(hull.faces, dtype=np.int32))
+    assert cage.faces.shape == (748, 3)
+    direction = rng.normal(size=(60, 3))
+    x = direction * (0.8 * rng.uniform(size=60) ** (1 / 3) / np.linalg.norm(direction, axis=1))[:, None]
+    deformed = _deformed(cage, rng)
+    f_ref, j_ref = green_map_ref(x, cage.vertices, cage.faces, deformed)
+    means, jacobians = CageMap(x, cage, coordinates="recompute", device=device).apply(deformed)
+    np.testing.assert_allclose(means.numpy(), f_ref, atol=1.6e-6)
+    np.testing.assert_allclose(jacobians.numpy(), j_ref, atol=2.5e-6)
+
+
 @pytest.mark.parametrize("kind", ["green", "mvc"])
 @pytest.mark.parametrize("mode", ["dense", "recompute", "float16"])
 def test_maps_keep_their_precision_far_from_the_origin(device, rng, kind, mode):

@@ -891,9 +891,11 @@ class CageMap:
     def _launch_forward(
         self, dv, face_vectors, origin, means, jacobians, half: HalfTables | None
     ) -> tuple[Callable[[], None], list[wp.array]]:
-        """Launch the coordinate part of the map (not recorded) for the deformed vertices ``dv`` relative to
-        ``origin[0]``, from the ``half`` tables when given; return its adjoint as a closure, and the arrays (beside
-        the vertices, face vectors and outputs) whose gradients it writes."""
+        """Launch the coordinate part of the map for the deformed vertices ``dv`` relative to ``origin[0]``, from the
+        ``half`` tables when given; return its adjoint as a closure (for ``Tape.record_func``), and the arrays
+        (beside the vertices, face vectors and outputs) whose gradients it writes. Its sums are not recorded on the
+        tape; the Green recompute path's face and edge maps are (``_green_maps``), so the closure's gradients flow
+        back to the vertices through them."""
         dev, count = self.device, len(self._bound_points)
         chunks = -(-count // BACKWARD_CHUNK)
         if self.coordinates == "dense" and half is not None:
