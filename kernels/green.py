@@ -34,8 +34,9 @@ that runs it a → b and -∇Ω_e in the other, j', so
 
 (the two faces' maps agree on the edge, so their difference is T_e (x - P_a)). Q, D and T are computed once per
 deformed cage; a point then costs one solid angle per face and one γ per edge (E = 3F/2), with nothing per
-vertex. Like every cage map here it is evaluated on deformed vertices relative to
-their centroid o, with o added to f at the end (module :mod:`warpcage.kernels.deform`).
+vertex. Like every cage map here it is evaluated on deformed vertices relative to their centroid o, with o added
+to f at the end (:mod:`warpcage.kernels.deform`); the faces' and the edges' sums are kept apart until then (the
+edge terms are small beside the faces' sum, ≈ 4π f).
 """
 
 import warp as wp
