@@ -363,12 +363,14 @@ def _tape_gradient(cage_map: CageMap, deformed: np.ndarray, weight_f: np.ndarray
     return dv.grad.numpy()
 
 
+@pytest.mark.parametrize("shift", [0.0, 40.0])
 @pytest.mark.parametrize("mode", ["dense", "recompute"])
-def test_green_tape_gradient_matches_finite_differences(device, rng, mode):
-    """Through means and J, including the deformed face normals and stretch factors s_j n'_j."""
+def test_green_tape_gradient_matches_finite_differences(device, rng, mode, shift):
+    """Through means and J, including the deformed face normals and stretch factors s_j n'_j; also with the
+    deformed cage far from the origin (the adjoints hold the vertices' centroid constant: f does not depend on it)."""
     cage = make_cage("sphere")
     x = interior_points("sphere", 12, rng)
-    deformed = _deformed(cage, rng)
+    deformed = _deformed(cage, rng) + shift * np.array([1.0, -0.5, 0.25])
     weight_f, weight_j = rng.normal(size=(12, 3)), rng.normal(size=(12, 3, 3))
 
     def loss(vd):
