@@ -672,7 +672,6 @@ class CageMap:
         dev = self.device
         self._rest_vertices = wp.array(vertices.astype(np.float32), dtype=wp.vec3, device=dev)
         self._faces = wp.array(faces, dtype=wp.vec3i, device=dev)
-        self._green_faces = _green_faces(self._rest_vertices, self._faces) if kind == "green" else None
         self._bound_points = wp.array(host[bound], dtype=wp.vec3, device=dev)
         self._bound_target = wp.array(bound_target.astype(np.int32), dtype=wp.int32, device=dev)
         self._rigid_points = wp.array(host[others], dtype=wp.vec3, device=dev)
@@ -703,7 +702,8 @@ class CageMap:
                     stacklevel=3,
                 )
         self.coordinates: str = mode
-        if kind == "green" and mode == "recompute":  # the recompute kernels' rest records (kernels.green)
+        if kind == "green" and mode == "recompute":  # the recompute kernels' rest data (kernels.green)
+            self._green_faces = _green_faces(self._rest_vertices, self._faces)
             edge_faces = edge_face_slots(faces)  # a closed cage: E = 3F/2 edges, two faces each
             self._edge_faces = wp.array(edge_faces, dtype=wp.vec4i, device=dev)
             self._green_corners, self._green_edges = _green_rest_records(vertices, faces, edge_faces, dev)
@@ -822,10 +822,11 @@ class CageMap:
             )
         # the coordinate part runs on the vertices relative to their centroid (kernels.deform's module doc)
         origin = wp.empty(1, dtype=wp.vec3, device=dev)
+        lanes = WARP_SIZE if dev.is_cuda else 1  # one warp sums the vertices in a fixed order
         wp.launch(
             deform_kernels.cage_centroid_kernel,
-            dim=(1, WARP_SIZE if dev.is_cuda else 1),
-            inputs=[dv, WARP_SIZE if dev.is_cuda else 1],
+            dim=(1, lanes),
+            inputs=[dv, lanes],
             outputs=[origin],
             device=dev,
             record_tape=False,
