@@ -1,6 +1,6 @@
 """CUDA warp-lane and thread-block helpers: lane index, warp-wide sum / max / any through shuffles and ballots, a
-warp reduce-scatter of ten sums, block-wide barriers, ``and`` and ``max``, loads and stores through a block's
-shared memory, and 16-byte vector loads.
+warp reduce-scatter of ten sums, block barriers, block-wide ``and`` and ``max``, loads and stores through a
+block's shared memory, a warp's coalesced copy of array rows to and from shared memory, and 16-byte vector loads.
 
 On the CPU every thread is a warp of one and a block of one: the lane index is 0, the reductions are the
 identity and the barriers do nothing, so a kernel written with them computes the same sums on both devices, in
@@ -231,6 +231,61 @@ def shared_store_int(stage: wp.uint64, index: int, value: int):
 )
 def shared_load_int(stage: wp.uint64, index: int) -> int:
     """The int at slot ``index`` of a shared-memory buffer at ``stage`` (CUDA only; 0 on the CPU)."""
+
+
+@wp.func_native(
+    """
+#if defined(__CUDA_ARCH__)
+    __syncwarp();  // every lane is done with what the stage held
+    // lane l copies floats l, l + 32, ... of the rows laid end to end: consecutive lanes read consecutive floats
+    const char* data = (const char*)rows.data;
+    float* s = (float*)stage;
+    int row = 0;
+    int column = (int)(threadIdx.x & 31u);
+    while (column >= floats) { column -= floats; ++row; }
+    for (; row < count; ) {
+        const int k = column / 3;
+        const char* entry = data + (size_t)(first + row) * rows.strides[0] + (size_t)k * rows.strides[1];
+        s[row * pitch + column] = ((const float*)entry)[column - 3 * k];
+        column += 32;
+        while (column >= floats) { column -= floats; ++row; }
+    }
+    __syncwarp();
+#endif
+"""
+)
+def stage_warp_rows(rows: wp.array2d(dtype=wp.vec3), first: int, count: int, floats: int, pitch: int, stage: wp.uint64):
+    """After a warp barrier (the lanes are done with what the stage held), the warp copies the leading ``floats``
+    floats (``floats`` / 3 vec3 entries) of rows ``first`` … ``first + count − 1`` of ``rows`` into shared memory at
+    ``stage``, row r at float r · ``pitch`` (an odd pitch puts the 32 lanes' reads of one column in 32 banks), then
+    waits for the warp again. Every lane must call it; reads and writes are coalesced for a contiguous array.
+    Nothing on the CPU."""
+
+
+@wp.func_native(
+    """
+#if defined(__CUDA_ARCH__)
+    __syncwarp();
+    char* data = (char*)rows.data;
+    const float* s = (const float*)stage;
+    int row = 0;
+    int column = (int)(threadIdx.x & 31u);
+    while (column >= floats) { column -= floats; ++row; }
+    for (; row < count; ) {
+        const int k = column / 3;
+        char* entry = data + (size_t)(first + row) * rows.strides[0] + (size_t)k * rows.strides[1];
+        ((float*)entry)[column - 3 * k] = s[row * pitch + column];
+        column += 32;
+        while (column >= floats) { column -= floats; ++row; }
+    }
+#endif
+"""
+)
+def unstage_warp_rows(
+    rows: wp.array2d(dtype=wp.vec3), first: int, count: int, floats: int, pitch: int, stage: wp.uint64
+):
+    """The inverse of :func:`stage_warp_rows`: after a warp barrier, the warp writes its staged rows back to
+    ``rows``. Every lane must call it. Nothing on the CPU."""
 
 
 @wp.func_native(

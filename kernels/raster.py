@@ -155,7 +155,7 @@ def emit_splat_pairs(
         count = columns * rows
     for local in range(first, count, stride):
         slot = end - count + local
-        if slot < capacity:
+        if slot >= 0 and slot < capacity:  # negative where the int32 prefix sums wrapped (> 2^31 pairs)
             row = local / columns
             keys[slot] = (rect[1] + row) * tiles_x + rect[0] + local - row * columns
             splat_ids[slot] = i

@@ -7,10 +7,21 @@ same real-SH convention. Coefficients are raw: colour = max(Σ_k c_k Y_k(dir) + 
 The colour kernel has a hand-written adjoint, ``evaluate_sh_colors_backward_kernel`` (gradients flow to the
 coefficients and, through the view direction, to the splat centres): each thread owns its splat's row of
 coefficients, so it accumulates their gradients with plain loads and stores instead of the atomics of Warp's
-generated adjoint.
+generated adjoint. On CUDA both kernels read (and the adjoint writes) the rows through shared memory, a warp's 32
+rows at a time (see "coefficient rows" below).
 """
 
 import warp as wp
+
+from warpcage.kernels.lanes import (
+    WARP_SIZE,
+    lane_index,
+    on_cuda,
+    shared_load,
+    shared_store,
+    stage_warp_rows,
+    unstage_warp_rows,
+)
 
 SH_C0 = wp.constant(0.28209479177387814)
 SH_C1 = wp.constant(0.4886025119029199)
@@ -124,15 +135,63 @@ def view_direction(mean: wp.vec3, camera_position: wp.vec3) -> wp.vec3:
     return wp.vec3(0.0, 0.0, 1.0)
 
 
+# ---------------------------------------------------------------- coefficient rows, staged per warp on CUDA
+# A splat's degree-3 row is 16 vec3 = 192 bytes, so a warp whose lanes read their own rows k by k touches 32 cache
+# lines per load. On CUDA each warp therefore first copies its 32 splats' rows (the (degree + 1)² coefficients in
+# use) into shared memory, coalesced, and every lane reads its row from there; the backward accumulates the
+# coefficients' gradients in the same staged rows and writes them back coalesced. On the CPU each thread reads and
+# writes its row in place. Launch the colour kernels over N rounded up to a multiple of 32 threads (whole warps) with
+# block_dim ``SH_BLOCK_THREADS`` (their launch bounds refuse larger blocks).
+#: Threads of a block of the colour kernels on CUDA (four warps).
+SH_BLOCK_THREADS = wp.constant(128)
+#: Floats between two staged rows: the 48 of a degree-3 row, plus one so that the pitch is odd (lane l's float c
+#: then sits in bank (17 l + c) mod 32: the 32 lanes reading one column hit 32 banks).
+SH_ROW_PITCH = wp.constant(49)
+
+
+@wp.func_native(
+    f"""
+#if defined(__CUDA_ARCH__)
+    __shared__ float rows[{SH_BLOCK_THREADS} * {SH_ROW_PITCH}];
+    return (uint64_t)(rows + (threadIdx.x / 32u) * {32 * SH_ROW_PITCH}u);
+#else
+    return 0;
+#endif
+"""
+)
+def warp_coefficient_stage() -> wp.uint64:
+    """This warp's 32 rows of ``SH_ROW_PITCH`` floats in its block's shared buffer (CUDA, blocks of at most
+    ``SH_BLOCK_THREADS`` threads); 0 on the CPU."""
+
+
 @wp.func
-def add_to_coefficient(adj_coeffs: wp.array2d(dtype=wp.vec3), i: int, k: int, value: wp.vec3):
-    """adj_coeffs[i, k] += value, non-atomically (the calling thread owns row i); nothing for an empty array."""
-    if adj_coeffs.shape[0] > 0:
+def coefficient(coeffs: wp.array2d(dtype=wp.vec3), i: int, k: int, stage: wp.uint64, lane: int) -> wp.vec3:
+    """Coefficient k of splat i: from row ``lane`` of the warp's stage on CUDA, from ``coeffs`` on the CPU."""
+    if on_cuda():
+        b = lane * SH_ROW_PITCH + 3 * k
+        return wp.vec3(shared_load(stage, b), shared_load(stage, b + 1), shared_load(stage, b + 2))
+    return coeffs[i, k]
+
+
+@wp.func
+def add_to_coefficient(
+    adj_coeffs: wp.array2d(dtype=wp.vec3), i: int, k: int, stage: wp.uint64, lane: int, value: wp.vec3
+):
+    """Gradient k of splat i += value, non-atomically (the calling thread owns row i): in the warp's stage on CUDA,
+    in ``adj_coeffs`` on the CPU."""
+    if on_cuda():
+        b = lane * SH_ROW_PITCH + 3 * k
+        shared_store(stage, b, shared_load(stage, b) + value[0])
+        shared_store(stage, b + 1, shared_load(stage, b + 1) + value[1])
+        shared_store(stage, b + 2, shared_load(stage, b + 2) + value[2])
+    else:
         adj_coeffs[i, k] = adj_coeffs[i, k] + value
 
 
 @wp.func
-def sh_radiance(coeffs: wp.array2d(dtype=wp.vec3), i: int, degree: int, d: wp.vec3) -> wp.vec3:
+def sh_radiance(
+    coeffs: wp.array2d(dtype=wp.vec3), i: int, degree: int, d: wp.vec3, stage: wp.uint64, lane: int
+) -> wp.vec3:
     """Σ_k c_k Y_k(d) for splat ``i`` (without the +0.5 offset and clamp).
 
     Args:
@@ -140,24 +199,26 @@ def sh_radiance(coeffs: wp.array2d(dtype=wp.vec3), i: int, degree: int, d: wp.ve
         i: Splat index.
         degree: SH degree in 0..3.
         d: Unit view direction (splat centre minus camera centre, normalised), world space.
+        stage: The warp's staged rows (CUDA; see :func:`coefficient`).
+        lane: The thread's lane, the row of splat ``i`` in the stage.
     """
-    result = SH_C0 * coeffs[i, 0]
+    result = SH_C0 * coefficient(coeffs, i, 0, stage, lane)
     if degree > 0:
         band1 = sh_band1(d)
         for k in range(3):
-            result = result + band1[k] * coeffs[i, 1 + k]
+            result = result + band1[k] * coefficient(coeffs, i, 1 + k, stage, lane)
         if degree > 1:
             band2 = sh_band2(d)
             for k in range(5):
-                result = result + band2[k] * coeffs[i, 4 + k]
+                result = result + band2[k] * coefficient(coeffs, i, 4 + k, stage, lane)
             if degree > 2:
                 band3 = sh_band3(d)
                 for k in range(7):
-                    result = result + band3[k] * coeffs[i, 9 + k]
+                    result = result + band3[k] * coefficient(coeffs, i, 9 + k, stage, lane)
     return result
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel(enable_backward=False, launch_bounds=SH_BLOCK_THREADS)
 def evaluate_sh_colors_kernel(
     means: wp.array(dtype=wp.vec3),
     coeffs: wp.array2d(dtype=wp.vec3),
@@ -167,15 +228,22 @@ def evaluate_sh_colors_kernel(
 ):
     """colors[i] = max(Σ_k c_k Y_k(normalise(means[i] − camera_position)) + 0.5, 0), shape [N], vec3.
 
-    A splat exactly at the camera centre uses the direction +z (its colour is never seen: it is culled).
+    A splat exactly at the camera centre uses the direction +z (its colour is never seen: it is culled). Launch
+    over N rounded up to a multiple of 32 threads (whole warps stage their rows).
     """
-    i = wp.tid()
-    direction = view_direction(means[i], camera_position)
-    rgb = sh_radiance(coeffs, i, degree, direction) + wp.vec3(0.5, 0.5, 0.5)
-    colors[i] = wp.vec3(wp.max(rgb[0], 0.0), wp.max(rgb[1], 0.0), wp.max(rgb[2], 0.0))
+    t = wp.tid()
+    n = means.shape[0]
+    lane = lane_index()
+    stage = warp_coefficient_stage()
+    first = t - lane
+    stage_warp_rows(coeffs, first, wp.min(WARP_SIZE, n - first), 3 * (degree + 1) * (degree + 1), SH_ROW_PITCH, stage)
+    if t < n:
+        direction = view_direction(means[t], camera_position)
+        rgb = sh_radiance(coeffs, t, degree, direction, stage, lane) + wp.vec3(0.5, 0.5, 0.5)
+        colors[t] = wp.vec3(wp.max(rgb[0], 0.0), wp.max(rgb[1], 0.0), wp.max(rgb[2], 0.0))
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel(enable_backward=False, launch_bounds=SH_BLOCK_THREADS)
 def evaluate_sh_colors_backward_kernel(
     means: wp.array(dtype=wp.vec3),
     coeffs: wp.array2d(dtype=wp.vec3),
@@ -189,8 +257,16 @@ def evaluate_sh_colors_backward_kernel(
     """Adjoint of :func:`evaluate_sh_colors_kernel`: adds ∂L/∂c_k = Y_k(d) g and ∂L/∂mean = (I − d dᵀ) ∇_d / |mean −
     camera| to the gradients, with g = ∂L/∂colour where the colour was not clamped at 0 and
     ∇_d = Σ_k (c_k · g) ∇Y_k(d). The camera position gets no gradient. An empty ``adj_means`` or ``adj_coeffs``
-    (an input that takes no gradient) is skipped."""
-    i = wp.tid()
+    (an input that takes no gradient) is skipped. Launch like the forward (whole warps)."""
+    t = wp.tid()
+    n = means.shape[0]
+    lane = lane_index()
+    first = t - lane
+    rows = wp.min(WARP_SIZE, n - first)
+    floats = 3 * (degree + 1) * (degree + 1)
+    stage = warp_coefficient_stage()
+    stage_warp_rows(coeffs, first, rows, floats, SH_ROW_PITCH, stage)
+    i = wp.min(t, n - 1)  # the lanes past the end keep the warp whole for its barriers; they write nothing
     offset = means[i] - camera_position
     distance = wp.length(offset)
     direction = view_direction(means[i], camera_position)
@@ -199,28 +275,38 @@ def evaluate_sh_colors_backward_kernel(
     g = wp.vec3(
         wp.where(color[0] > 0.0, g[0], 0.0), wp.where(color[1] > 0.0, g[1], 0.0), wp.where(color[2] > 0.0, g[2], 0.0)
     )
-    add_to_coefficient(adj_coeffs, i, 0, SH_C0 * g)
     grad_direction = wp.vec3(0.0, 0.0, 0.0)
     if degree > 0:
-        band1 = sh_band1(direction)
         w1 = wp.vec3(0.0)
         for k in range(3):
-            add_to_coefficient(adj_coeffs, i, 1 + k, band1[k] * g)
-            w1[k] = wp.dot(coeffs[i, 1 + k], g)
+            w1[k] = wp.dot(coefficient(coeffs, i, 1 + k, stage, lane), g)
         grad_direction += sh_band1_gradient(direction, w1)
         if degree > 1:
-            band2 = sh_band2(direction)
             w2 = vec5(0.0)
             for k in range(5):
-                add_to_coefficient(adj_coeffs, i, 4 + k, band2[k] * g)
-                w2[k] = wp.dot(coeffs[i, 4 + k], g)
+                w2[k] = wp.dot(coefficient(coeffs, i, 4 + k, stage, lane), g)
             grad_direction += sh_band2_gradient(direction, w2)
             if degree > 2:
-                band3 = sh_band3(direction)
                 w3 = vec7(0.0)
                 for k in range(7):
-                    add_to_coefficient(adj_coeffs, i, 9 + k, band3[k] * g)
-                    w3[k] = wp.dot(coeffs[i, 9 + k], g)
+                    w3[k] = wp.dot(coefficient(coeffs, i, 9 + k, stage, lane), g)
                 grad_direction += sh_band3_gradient(direction, w3)
-    if distance > 1.0e-20 and adj_means.shape[0] > 0:
+    if t < n and distance > 1.0e-20 and adj_means.shape[0] > 0:
         adj_means[i] = adj_means[i] + (grad_direction - direction * wp.dot(direction, grad_direction)) / distance
+    if adj_coeffs.shape[0] > 0:  # the stage now takes the coefficients' gradients
+        stage_warp_rows(adj_coeffs, first, rows, floats, SH_ROW_PITCH, stage)
+        if t < n:
+            add_to_coefficient(adj_coeffs, i, 0, stage, lane, SH_C0 * g)
+            if degree > 0:
+                band1 = sh_band1(direction)
+                for k in range(3):
+                    add_to_coefficient(adj_coeffs, i, 1 + k, stage, lane, band1[k] * g)
+                if degree > 1:
+                    band2 = sh_band2(direction)
+                    for k in range(5):
+                        add_to_coefficient(adj_coeffs, i, 4 + k, stage, lane, band2[k] * g)
+                    if degree > 2:
+                        band3 = sh_band3(direction)
+                        for k in range(7):
+                            add_to_coefficient(adj_coeffs, i, 9 + k, stage, lane, band3[k] * g)
+        unstage_warp_rows(adj_coeffs, first, rows, floats, SH_ROW_PITCH, stage)

@@ -101,6 +101,80 @@ def test_sh_degrees(device, degree, k):
     np.testing.assert_allclose(out.colors.numpy(), np.maximum(raw, 0.0), atol=2e-6)
 
 
+@pytest.mark.parametrize("degree", [0, 1, 2, 3])
+@pytest.mark.parametrize("layout", ["contiguous", "strided view"])
+def test_sh_colour_kernels_and_adjoint_match_the_float64_reference(device, degree, layout):
+    """The colour kernels on their own, over 300 splats (three blocks of four warps, the last warp part full: on
+    CUDA each warp stages its rows in shared memory), 16 coefficients a row whatever the degree, the coefficients
+    and their gradients also as strided views: colours, and the adjoint added to non-zero gradients, against
+    float64 (coefficients: Y_k g; centres: central differences of the reference)."""
+    from ref_raster import sh_basis_ref, sh_colors_ref
+
+    from warpcage.kernels import sh as sh_kernels
+
+    rng = np.random.default_rng(40 + degree)
+    n, k_total = 300, 16
+    means = rng.uniform(-1.0, 1.0, (n, 3)).astype(np.float32).astype(np.float64)
+    sh = rng.normal(size=(n, k_total, 3)).astype(np.float32).astype(np.float64)
+    eye = np.array([0.3, -0.2, -3.0])
+    adj_colors = rng.normal(size=(n, 3)).astype(np.float32).astype(np.float64)
+    start_means = rng.normal(size=(n, 3)).astype(np.float32)
+    start_sh = rng.normal(size=(n, k_total, 3)).astype(np.float32)
+
+    def coefficient_array(values: np.ndarray) -> wp.array:
+        if layout == "contiguous":
+            return wp.array(values.astype(np.float32), dtype=wp.vec3, device=device)
+        wide = rng.normal(size=(n, k_total + 4, 3)).astype(np.float32)  # columns 2 … 17 of wider rows
+        wide[:, 2:18] = values
+        return wp.array(wide, dtype=wp.vec3, device=device)[:, 2:18]
+
+    sh_device = coefficient_array(sh)
+    means_device = wp.array(means.astype(np.float32), dtype=wp.vec3, device=device)
+    colors = wp.zeros(n, dtype=wp.vec3, device=device)
+    launch = {"dim": (n + 31) // 32 * 32, "block_dim": sh_kernels.SH_BLOCK_THREADS, "device": device}
+    camera_position = wp.vec3(*eye)
+    wp.launch(
+        sh_kernels.evaluate_sh_colors_kernel,
+        inputs=[means_device, sh_device, degree, camera_position],
+        outputs=[colors],
+        **launch,
+    )
+    raw = sh_colors_ref(means, sh, degree, eye)
+    np.testing.assert_allclose(colors.numpy(), np.maximum(raw, 0.0), atol=2e-6, rtol=0)
+    assert (raw < 0).any() and (raw > 0).any()  # the clamp is exercised
+
+    g = adj_colors * (raw > 0)
+    dirs = (means - eye) / np.linalg.norm(means - eye, axis=1, keepdims=True)
+    basis = sh_basis_ref(dirs, degree)
+    expected_sh = start_sh.astype(np.float64).copy()
+    expected_sh[:, : basis.shape[1]] += basis[:, :, None] * g[:, None, :]
+    step, fd = 1e-6, np.zeros((n, 3))
+    for axis in range(3):
+        shift = np.zeros(3)
+        shift[axis] = step
+        change = sh_colors_ref(means + shift, sh, degree, eye) - sh_colors_ref(means - shift, sh, degree, eye)
+        fd[:, axis] = (change * g).sum(axis=1) / (2 * step)
+    for with_means in (True, False):
+        adj_means = wp.array(start_means, dtype=wp.vec3, device=device) if with_means else None
+        adj_sh = coefficient_array(start_sh)
+        wp.launch(
+            sh_kernels.evaluate_sh_colors_backward_kernel,
+            inputs=[
+                means_device,
+                sh_device,
+                degree,
+                camera_position,
+                colors,
+                wp.array(adj_colors.astype(np.float32), dtype=wp.vec3, device=device),
+            ],
+            outputs=[adj_means, adj_sh],
+            **launch,
+        )
+        np.testing.assert_allclose(adj_sh.numpy(), expected_sh, atol=2e-6, rtol=0)
+        if with_means:
+            np.testing.assert_allclose(adj_means.numpy(), start_means + fd, atol=1e-5, rtol=0)
+
+
 def test_empty_scene_gives_background(device):
     cam = camera(20, 18)
     empty = {

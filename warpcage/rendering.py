@@ -75,6 +75,12 @@ _PIXELS_PER_TILE = TILE_SIZE * TILE_SIZE
 _MIN_TILES_PER_PIECE, _PIECES_PER_THREAD = 8, 4
 
 
+def _whole_warps(n: int) -> int:
+    """``n`` rounded up to a multiple of 32: the launch size of kernels whose warps share work (their lanes past
+    ``n`` take part in the warp's barriers and write nothing)."""
+    return (n + 31) // 32 * 32
+
+
 @dataclasses.dataclass(frozen=True)
 class RenderedImage:
     """A rendered image on the host.
@@ -306,53 +312,42 @@ class Rasterizer:
         # two references are this object's attribute and getrefcount's own argument
         return any(sys.getrefcount(getattr(self, name)) > 2 for name in names)
 
-    def _count_pairs(self, n: int, width: int, height: int, device) -> int:
-        """Sort the splats by depth and prefix-sum their tile counts in that order; return the number of entries
-        :meth:`_sort_pairs` will sort (the pair count, read back to the host — the one sync —, or the capacity
-        when sync-free), growing the pair buffers when needed."""
-        if n > 0:
-            wp.launch(
-                raster_kernels.depth_sort_keys_kernel,
-                dim=n,
-                inputs=[self._depths, self._tile_counts],
-                outputs=[self._depth_keys, self._depth_order],
-                device=device,
-                record_tape=False,
-            )
-            wp.utils.radix_sort_pairs(self._depth_keys, self._depth_order, n, 0, 31)  # positive float bits
-            wp.launch(
-                raster_kernels.gather_tile_counts_kernel,
-                dim=n,
-                inputs=[self._depth_order, self._tile_counts],
-                outputs=[self._ordered_counts],
-                device=device,
-                record_tape=False,
-            )
-            wp.utils.array_scan(self._ordered_counts, self._ordered_offsets, inclusive=True)
-        if self._sync_free:
-            count = self._capacity
-        else:
-            count = int(self._ordered_offsets[n - 1 : n].numpy()[0]) if n > 0 else 0  # the one host sync
-            if count < 0:
-                raise WarpcageError("more than 2^31 tile intersections: render at a lower resolution or fewer splats")
-            if count > self._capacity:
-                self._capacity = int(math.ceil(count * self._growth))
-                self._allocate(n, width, height, device)
-        return count
+    def _order_by_depth(self, n: int, device) -> None:
+        """Sort the splats by depth and prefix-sum their tile counts in that order (``_ordered_offsets``)."""
+        if n == 0:
+            return
+        wp.launch(
+            raster_kernels.depth_sort_keys_kernel,
+            dim=n,
+            inputs=[self._depths, self._tile_counts],
+            outputs=[self._depth_keys, self._depth_order],
+            device=device,
+            record_tape=False,
+        )
+        wp.utils.radix_sort_pairs(self._depth_keys, self._depth_order, n, 0, 31)  # positive float bits
+        wp.launch(
+            raster_kernels.gather_tile_counts_kernel,
+            dim=n,
+            inputs=[self._depth_order, self._tile_counts],
+            outputs=[self._ordered_counts],
+            device=device,
+            record_tape=False,
+        )
+        wp.utils.array_scan(self._ordered_counts, self._ordered_offsets, inclusive=True)
 
-    def _sort_pairs(self, n: int, count: int, device) -> None:
-        """Emit one (tile, splat) pair per touched tile, sort the ``count`` entries by tile (stable: depth order
-        within each tile), find each tile's range and, on the CPU, gather the projected splats (colours
-        included) in sorted order."""
+    def _emit_pairs(self, n: int, device) -> None:
+        """Clear the tile ranges and write one (tile, splat) pair per touched tile, in depth order, into the first
+        ``capacity`` slots (the rest dropped, raising the overflow flag); sync-free, padding keys fill the slots
+        first."""
         num_tiles = self._tiles_x * self._tiles_y
         self._tile_starts.zero_()
         self._tile_ends.zero_()
         if self._sync_free:
-            self._keys[:count].fill_(num_tiles)  # padding keys sort last and are skipped
+            self._keys[: self._capacity].fill_(num_tiles)  # padding keys sort last and are skipped
         if n > 0:
             wp.launch(
                 raster_kernels.emit_tile_keys_kernel,
-                dim=(n + 31) // 32 * 32,  # whole warps: their lanes share the work of each splat
+                dim=_whole_warps(n),  # their lanes share the work of each splat
                 inputs=[
                     self._depth_order,
                     self._tile_rects,
@@ -365,36 +360,57 @@ class Rasterizer:
                 device=device,
                 record_tape=False,
             )
-        if count > 0:
-            # tile indices (and the padding key num_tiles) fit in tile_bits bits: sort only those
-            tile_bits = max(1, int(num_tiles).bit_length())
-            wp.utils.radix_sort_pairs(self._keys, self._splat_ids, count, 0, tile_bits)
+
+    def _pair_count(self, n: int, width: int, height: int, device) -> int:
+        """The number of entries :meth:`_sort_pairs` sorts: the pair count, read back to the host — the one sync —,
+        or the capacity when sync-free. When the count outgrows the pair buffers, they grow and the pairs are
+        emitted again."""
+        if self._sync_free:
+            return self._capacity
+        count = int(self._ordered_offsets[n - 1 : n].numpy()[0]) if n > 0 else 0  # the one host sync
+        if count < 0:
+            raise WarpcageError("more than 2^31 tile intersections: render at a lower resolution or fewer splats")
+        if count > self._capacity:
+            self._capacity = int(math.ceil(count * self._growth))
+            self._allocate(n, width, height, device)
+            self._emit_pairs(n, device)
+        return count
+
+    def _sort_pairs(self, n: int, count: int, device) -> None:
+        """Sort the first ``count`` pairs by tile (stable: depth order within each tile), find each tile's range
+        and, on the CPU, gather the projected splats (colours included) in sorted order."""
+        if count == 0:
+            return
+        num_tiles = self._tiles_x * self._tiles_y
+        # tile indices (and the padding key num_tiles) fit in tile_bits bits: sort only those
+        tile_bits = max(1, int(num_tiles).bit_length())
+        wp.utils.radix_sort_pairs(self._keys, self._splat_ids, count, 0, tile_bits)
+        wp.launch(
+            raster_kernels.find_tile_ranges_kernel,
+            dim=count,
+            inputs=[self._keys, count, num_tiles],
+            outputs=[self._tile_starts, self._tile_ends],
+            device=device,
+            record_tape=False,
+        )
+        if not device.is_cuda:
             wp.launch(
-                raster_kernels.find_tile_ranges_kernel,
+                raster_kernels.gather_sorted_splats_kernel,
                 dim=count,
-                inputs=[self._keys, count, num_tiles],
-                outputs=[self._tile_starts, self._tile_ends],
+                inputs=[
+                    self._keys,
+                    self._splat_ids,
+                    num_tiles,
+                    self._means2d,
+                    self._conics,
+                    self._opacities,
+                    self._colors,
+                    self._depths,
+                ],
+                outputs=[self._sorted_splats],
                 device=device,
                 record_tape=False,
             )
-            if not device.is_cuda:
-                wp.launch(
-                    raster_kernels.gather_sorted_splats_kernel,
-                    dim=count,
-                    inputs=[
-                        self._keys,
-                        self._splat_ids,
-                        num_tiles,
-                        self._means2d,
-                        self._conics,
-                        self._opacities,
-                        self._colors,
-                        self._depths,
-                    ],
-                    outputs=[self._sorted_splats],
-                    device=device,
-                    record_tape=False,
-                )
 
     def _projected_splats(self) -> list[wp.array]:
         """The compositing kernels' view of the splats: the sorted pairs' splat indices, the projected means,
@@ -446,10 +462,11 @@ class Rasterizer:
             if with_color:
                 wp.launch(
                     sh_kernels.evaluate_sh_colors_backward_kernel,
-                    dim=means.shape[0],
+                    dim=_whole_warps(means.shape[0]),
                     inputs=[means, sh, int(sh_degree), camera_position, self._colors, self._colors.grad],
                     outputs=[means.grad, sh.grad],  # None (an empty array) for an input without gradient
                     device=device,
+                    block_dim=sh_kernels.SH_BLOCK_THREADS,
                     record_tape=False,
                 )
 
@@ -569,23 +586,27 @@ class Rasterizer:
             outputs=[self._means2d, self._conics, self._depths, self._opacities, self._tile_rects, self._tile_counts],
             device=device,
         )
-        # 2: binning. The pair count is read back as soon as it is known; the colours and the zeroed gradients
-        # are launched after that sync, so the device runs them while the host queues the rest.
-        count = self._count_pairs(n, width, height, device)
-        num_intersections = None if self._sync_free else count
+        # 2: binning. Everything that does not need the pair count (the colours, the zeroed gradients, the pairs
+        # themselves) is queued before the count is read back, so that after that sync the host queues only the
+        # pair sort and the compositing.
+        self._order_by_depth(n, device)
         if with_color:
             wp.launch(
                 sh_kernels.evaluate_sh_colors_kernel,
-                dim=n,
+                dim=_whole_warps(n),
                 inputs=[means, sh, int(sh_degree), cam.position],
                 outputs=[self._colors],
                 device=device,
+                block_dim=sh_kernels.SH_BLOCK_THREADS,
                 record_tape=False,  # its backward runs in the compositing backward
             )
         if wants_grad:
             images = (self._rgb, self._alpha, self._depth) if with_color else (self._alpha,)
             for array in (self._means2d, self._conics, self._depths, self._opacities, self._colors) + images:
                 array.grad.zero_()
+        self._emit_pairs(n, device)
+        count = self._pair_count(n, width, height, device)
+        num_intersections = None if self._sync_free else count
         self._sort_pairs(n, count, device)
 
         # 3: compositing
