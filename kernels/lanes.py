@@ -212,6 +212,33 @@ def shared_load(stage: wp.uint64, index: int) -> float:
 @wp.func_native(
     """
 #if defined(__CUDA_ARCH__)
+    reinterpret_cast<float4*>(stage)[index] = make_float4(value.c[0], value.c[1], value.c[2], value.c[3]);
+#endif
+"""
+)
+def shared_store_vec4(stage: wp.uint64, index: int, value: wp.vec4):
+    """Write ``value`` at 16-byte slot ``index`` of a 16-byte aligned shared-memory buffer at ``stage``, in one
+    store (CUDA only)."""
+
+
+@wp.func_native(
+    """
+#if defined(__CUDA_ARCH__)
+    const float4 q = reinterpret_cast<const float4*>(stage)[index];
+    return wp::vec_t<4, wp::float32>(q.x, q.y, q.z, q.w);
+#else
+    return wp::vec_t<4, wp::float32>();
+#endif
+"""
+)
+def shared_load_vec4(stage: wp.uint64, index: int) -> wp.vec4:
+    """The vec4 at 16-byte slot ``index`` of a 16-byte aligned shared-memory buffer at ``stage``, in one load (CUDA
+    only; zeros on the CPU)."""
+
+
+@wp.func_native(
+    """
+#if defined(__CUDA_ARCH__)
     ((int*)stage)[index] = value;
 #endif
 """

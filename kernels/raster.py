@@ -30,10 +30,10 @@ from warpcage.kernels.lanes import (
     lane_index,
     on_cuda,
     scatter_component,
-    shared_load,
     shared_load_int,
-    shared_store,
+    shared_load_vec4,
     shared_store_int,
+    shared_store_vec4,
     vec10,
     warp_any,
     warp_broadcast,
@@ -267,17 +267,18 @@ def gather_sorted_splats_kernel(
 
 # ---------------------------------------------------------------- batches of a tile's splats
 # A tile's sorted splats are composited in batches of PIXELS_PER_TILE. On CUDA each thread of the tile's block
-# gathers one splat of the batch into shared memory (field-major: field f of slot k at f·PIXELS_PER_TILE + k),
-# then every thread reads the whole batch from there; on the CPU each thread reads the records that
-# gather_sorted_splats_kernel laid out in sorted order.
-#: Float fields of one staged splat: mean (2), conic (3), opacity, colour (3), depth, splat index (an int).
-STAGE_FIELDS = 11
+# gathers one splat of the batch into shared memory as a record of three 16-byte vectors, then every thread reads
+# the whole batch from there, a record in two or three 16-byte loads (all lanes read the same record: a
+# broadcast); on the CPU each thread reads the records that gather_sorted_splats_kernel laid out in sorted order.
+#: 16-byte vectors of one staged splat: (mean u, v, conic xx, xy), (conic yy, opacity, colour r, g),
+#: (colour b, depth, splat index as int bits, unused).
+STAGE_VECTORS = 3
 
 
 @wp.func_native(
     f"""
 #if defined(__CUDA_ARCH__)
-    __shared__ float stage[{STAGE_FIELDS * TILE_SIZE * TILE_SIZE}];
+    __shared__ float4 stage[{STAGE_VECTORS * TILE_SIZE * TILE_SIZE}];
     return (uint64_t)stage;
 #else
     return 0;
@@ -285,7 +286,7 @@ STAGE_FIELDS = 11
 """
 )
 def splat_stage() -> wp.uint64:
-    """Address of this block's shared buffer for one batch of splats (CUDA; 0 on the CPU)."""
+    """Address of this block's shared buffer for one batch of splats, 16-byte aligned (CUDA; 0 on the CPU)."""
 
 
 @wp.func
@@ -303,19 +304,16 @@ def stage_splat(
     """Copy splat ``i`` into batch slot ``slot`` of the shared buffer (colour and depth only ``with_color``)."""
     mean = means2d[i]
     conic = conics[i]
-    shared_store(stage, 0 * PIXELS_PER_TILE + slot, mean[0])
-    shared_store(stage, 1 * PIXELS_PER_TILE + slot, mean[1])
-    shared_store(stage, 2 * PIXELS_PER_TILE + slot, conic[0])
-    shared_store(stage, 3 * PIXELS_PER_TILE + slot, conic[1])
-    shared_store(stage, 4 * PIXELS_PER_TILE + slot, conic[2])
-    shared_store(stage, 5 * PIXELS_PER_TILE + slot, opacities[i])
+    color = wp.vec3(0.0, 0.0, 0.0)
+    depth = float(0.0)
     if with_color != 0:
         color = colors[i]
-        shared_store(stage, 6 * PIXELS_PER_TILE + slot, color[0])
-        shared_store(stage, 7 * PIXELS_PER_TILE + slot, color[1])
-        shared_store(stage, 8 * PIXELS_PER_TILE + slot, color[2])
-        shared_store(stage, 9 * PIXELS_PER_TILE + slot, depths[i])
-    shared_store_int(stage, 10 * PIXELS_PER_TILE + slot, i)
+        depth = depths[i]
+    record = STAGE_VECTORS * slot
+    shared_store_vec4(stage, record, wp.vec4(mean[0], mean[1], conic[0], conic[1]))
+    shared_store_vec4(stage, record + 1, wp.vec4(conic[2], opacities[i], color[0], color[1]))
+    shared_store_vec4(stage, record + 2, wp.vec4(color[2], depth, 0.0, 0.0))
+    shared_store_int(stage, 4 * record + 10, i)
 
 
 @wp.func
@@ -348,20 +346,16 @@ def batch_splat(
     on the CPU."""
     s = Splat2D()
     if on_cuda():
-        s.mean = wp.vec2(shared_load(stage, 0 * PIXELS_PER_TILE + slot), shared_load(stage, 1 * PIXELS_PER_TILE + slot))
-        s.conic = wp.vec3(
-            shared_load(stage, 2 * PIXELS_PER_TILE + slot),
-            shared_load(stage, 3 * PIXELS_PER_TILE + slot),
-            shared_load(stage, 4 * PIXELS_PER_TILE + slot),
-        )
-        s.opacity = shared_load(stage, 5 * PIXELS_PER_TILE + slot)
+        record = STAGE_VECTORS * slot
+        q0 = shared_load_vec4(stage, record)
+        q1 = shared_load_vec4(stage, record + 1)
+        s.mean = wp.vec2(q0[0], q0[1])
+        s.conic = wp.vec3(q0[2], q0[3], q1[0])
+        s.opacity = q1[1]
         if with_color != 0:
-            s.color = wp.vec3(
-                shared_load(stage, 6 * PIXELS_PER_TILE + slot),
-                shared_load(stage, 7 * PIXELS_PER_TILE + slot),
-                shared_load(stage, 8 * PIXELS_PER_TILE + slot),
-            )
-            s.depth = shared_load(stage, 9 * PIXELS_PER_TILE + slot)
+            q2 = shared_load_vec4(stage, record + 2)
+            s.color = wp.vec3(q1[2], q1[3], q2[0])
+            s.depth = q2[1]
         return s
     return sorted_splats[j]
 
@@ -370,7 +364,7 @@ def batch_splat(
 def batch_splat_id(stage: wp.uint64, slot: int, j: int, splat_ids: wp.array(dtype=int)) -> int:
     """The splat index of sorted entry ``j``, batch slot ``slot`` (from shared memory on CUDA)."""
     if on_cuda():
-        return shared_load_int(stage, 10 * PIXELS_PER_TILE + slot)
+        return shared_load_int(stage, 4 * STAGE_VECTORS * slot + 10)
     return splat_ids[j]
 
 
