@@ -261,22 +261,34 @@ def shared_load_int(stage: wp.uint64, index: int) -> int:
 
 
 @wp.func_native(
-    """
+    r"""
 #if defined(__CUDA_ARCH__)
     __syncwarp();  // every lane is done with what the stage held
-    // lane l copies floats l, l + 32, ... of the rows laid end to end: consecutive lanes read consecutive floats
     const char* data = (const char*)rows.data;
     float* s = (float*)stage;
-    int row = 0;
-    int column = (int)(threadIdx.x & 31u);
-    while (column >= floats) { column -= floats; ++row; }
-    for (; row < count; ) {
-        const int k = column / 3;
-        const char* entry = data + (size_t)(first + row) * rows.strides[0] + (size_t)k * rows.strides[1];
-        s[row * pitch + column] = ((const float*)entry)[column - 3 * k];
-        column += 32;
-        while (column >= floats) { column -= floats; ++row; }
+    const int lane = (int)(threadIdx.x & 31u);
+    // lane l copies floats l, l + 32, ... of the rows laid end to end: consecutive lanes read consecutive floats. A
+    // constant row length (one per SH degree) unrolls the loop, so that all of a lane's loads are in flight at once.
+#define WARPCAGE_STAGE_ROWS(F)                                                                                   \
+    _Pragma("unroll") for (int m = 0; m < (F); ++m) {                                                           \
+        const int q = lane + 32 * m, row = q / (F), column = q - row * (F), k = column / 3;                     \
+        const char* entry = data + (size_t)(first + row) * rows.strides[0] + (size_t)k * rows.strides[1];        \
+        if (row < count)                                                                                         \
+            s[row * pitch + column] = ((const float*)entry)[column - 3 * k];                                     \
     }
+    switch (floats) {
+        case 48: WARPCAGE_STAGE_ROWS(48) break;
+        case 27: WARPCAGE_STAGE_ROWS(27) break;
+        case 12: WARPCAGE_STAGE_ROWS(12) break;
+        case 3: WARPCAGE_STAGE_ROWS(3) break;
+        default:
+            for (int q = lane; q < count * floats; q += 32) {
+                const int row = q / floats, column = q - row * floats, k = column / 3;
+                const char* entry = data + (size_t)(first + row) * rows.strides[0] + (size_t)k * rows.strides[1];
+                s[row * pitch + column] = ((const float*)entry)[column - 3 * k];
+            }
+    }
+#undef WARPCAGE_STAGE_ROWS
     __syncwarp();
 #endif
 """
@@ -290,21 +302,32 @@ def stage_warp_rows(rows: wp.array2d(dtype=wp.vec3), first: int, count: int, flo
 
 
 @wp.func_native(
-    """
+    r"""
 #if defined(__CUDA_ARCH__)
     __syncwarp();
     char* data = (char*)rows.data;
     const float* s = (const float*)stage;
-    int row = 0;
-    int column = (int)(threadIdx.x & 31u);
-    while (column >= floats) { column -= floats; ++row; }
-    for (; row < count; ) {
-        const int k = column / 3;
-        char* entry = data + (size_t)(first + row) * rows.strides[0] + (size_t)k * rows.strides[1];
-        ((float*)entry)[column - 3 * k] = s[row * pitch + column];
-        column += 32;
-        while (column >= floats) { column -= floats; ++row; }
+    const int lane = (int)(threadIdx.x & 31u);
+#define WARPCAGE_UNSTAGE_ROWS(F)                                                                                 \
+    _Pragma("unroll") for (int m = 0; m < (F); ++m) {                                                           \
+        const int q = lane + 32 * m, row = q / (F), column = q - row * (F), k = column / 3;                     \
+        char* entry = data + (size_t)(first + row) * rows.strides[0] + (size_t)k * rows.strides[1];              \
+        if (row < count)                                                                                         \
+            ((float*)entry)[column - 3 * k] = s[row * pitch + column];                                           \
     }
+    switch (floats) {
+        case 48: WARPCAGE_UNSTAGE_ROWS(48) break;
+        case 27: WARPCAGE_UNSTAGE_ROWS(27) break;
+        case 12: WARPCAGE_UNSTAGE_ROWS(12) break;
+        case 3: WARPCAGE_UNSTAGE_ROWS(3) break;
+        default:
+            for (int q = lane; q < count * floats; q += 32) {
+                const int row = q / floats, column = q - row * floats, k = column / 3;
+                char* entry = data + (size_t)(first + row) * rows.strides[0] + (size_t)k * rows.strides[1];
+                ((float*)entry)[column - 3 * k] = s[row * pitch + column];
+            }
+    }
+#undef WARPCAGE_UNSTAGE_ROWS
 #endif
 """
 )
