@@ -416,10 +416,12 @@ def test_gradients_flow_to_the_inputs_that_take_them_only(device):
         grads[name] = [None if a.grad is None else a.grad.numpy() for a in (arrays[0], arrays[3])]
     assert grads["sh"][0] is None and grads["means"][1] is None
     assert np.abs(grads["both"][1]).max() > 0 and np.abs(grads["both"][0]).max() > 0
-    # equal bit for bit on the CPU; on CUDA the compositing atomics add in any order (a few ulp)
-    tolerance = {"rtol": 1e-6, "atol": 1e-7} if wp.get_device(device).is_cuda else {"rtol": 0.0, "atol": 0.0}
-    np.testing.assert_allclose(grads["sh"][1], grads["both"][1], **tolerance)
-    np.testing.assert_allclose(grads["means"][0], grads["both"][0], **tolerance)
+    # equal bit for bit on the CPU; on CUDA the compositing atomics add in any order: a few float32 ulp of the
+    # largest terms, which is more than 1e-6 relative for an entry whose terms nearly cancel
+    for index, name in ((1, "sh"), (0, "means")):
+        both = grads["both"][index]
+        tolerance = 1e-6 * np.abs(both).max() if wp.get_device(device).is_cuda else 0.0
+        np.testing.assert_allclose(grads[name][index], both, rtol=0.0, atol=tolerance)
 
 
 @pytest.mark.parametrize("wall", [False, True])
@@ -722,6 +724,43 @@ def test_rasterizer_grows_and_reuses_buffers(device):
     np.testing.assert_array_equal(again.numpy().rgb, first.rgb)
     ref, _ = reference(host, cam, 3, (0.0, 0.0, 0.0))
     np.testing.assert_allclose(first.rgb, ref["rgb"], atol=2e-5)
+
+
+def test_a_reused_rasterizer_renders_like_a_fresh_one(device):
+    """One Rasterizer (whose launches are recorded once and replayed with the arguments that changed) renders and
+    differentiates a sequence of scenes, splat counts, image sizes, backgrounds and modes exactly as a new
+    Rasterizer renders each of them."""
+    rng = np.random.default_rng(21)
+    scenes = [host_inputs(random_splats(rng, n)) for n in (40, 40, 65)]
+    cases = [  # (scene, camera, background, alpha_only)
+        (0, camera(40, 32), BACKGROUND, False),
+        (1, camera(40, 32, eye=(0.5, -0.3, -3.5)), (0.0, 0.0, 0.0), False),  # same N, other pair count
+        (1, camera(40, 32, eye=(0.5, -0.3, -3.5)), (0.0, 0.0, 0.0), True),
+        (2, camera(24, 40), BACKGROUND, False),  # other N and image size: buffers reallocated
+        (0, camera(40, 32), BACKGROUND, False),
+    ]
+    reused = Rasterizer()
+
+    def render_and_differentiate(plan, index, cam, background, alpha_only):
+        arrays = device_inputs(scenes[index], device, requires_grad=True)
+        tape = wp.Tape()
+        with tape:
+            out = plan(*arrays, cam, sh_degree=3, background=background, alpha_only=alpha_only)
+        alpha = out.alpha.numpy().copy()
+        rgb = None if alpha_only else out.rgb.numpy().copy()
+        tape.backward(grads={out.alpha: wp.ones((cam.height, cam.width), dtype=float, device=device)})
+        return alpha, rgb, [a.grad.numpy().copy() for a in arrays[:3]]
+
+    for index, cam, background, alpha_only in cases:
+        got = render_and_differentiate(reused, index, cam, background, alpha_only)
+        expected = render_and_differentiate(Rasterizer(), index, cam, background, alpha_only)
+        np.testing.assert_array_equal(got[0], expected[0])
+        if not alpha_only:
+            np.testing.assert_array_equal(got[1], expected[1])
+        # the CPU adds in a fixed order; CUDA's compositing atomics in any order
+        tolerance = 1e-6 if wp.get_device(device).is_cuda else 0.0
+        for mine, theirs in zip(got[2], expected[2]):
+            np.testing.assert_allclose(mine, theirs, rtol=0.0, atol=tolerance * max(np.abs(theirs).max(), 1e-30))
 
 
 def test_sync_free_mode_reports_overflow_and_recovers(device):
