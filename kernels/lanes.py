@@ -268,9 +268,10 @@ def shared_load_int(stage: wp.uint64, index: int) -> int:
     float* s = (float*)stage;
     const int lane = (int)(threadIdx.x & 31u);
     // lane l copies floats l, l + 32, ... of the rows laid end to end: consecutive lanes read consecutive floats. A
-    // constant row length (one per SH degree) unrolls the loop, so that all of a lane's loads are in flight at once.
+    // constant row length (one per SH degree) lets the loop unroll, so that eight loads of a lane are in flight at
+    // once (a full unroll of the 48 made the SH adjoint take 244 registers, a quarter of the occupancy; eight, 64).
 #define WARPCAGE_STAGE_ROWS(F)                                                                                   \
-    _Pragma("unroll") for (int m = 0; m < (F); ++m) {                                                           \
+    _Pragma("unroll 8") for (int m = 0; m < (F); ++m) {                                                         \
         const int q = lane + 32 * m, row = q / (F), column = q - row * (F), k = column / 3;                     \
         const char* entry = data + (size_t)(first + row) * rows.strides[0] + (size_t)k * rows.strides[1];        \
         if (row < count)                                                                                         \
@@ -309,7 +310,7 @@ def stage_warp_rows(rows: wp.array2d(dtype=wp.vec3), first: int, count: int, flo
     const float* s = (const float*)stage;
     const int lane = (int)(threadIdx.x & 31u);
 #define WARPCAGE_UNSTAGE_ROWS(F)                                                                                 \
-    _Pragma("unroll") for (int m = 0; m < (F); ++m) {                                                           \
+    _Pragma("unroll 8") for (int m = 0; m < (F); ++m) {                                                         \
         const int q = lane + 32 * m, row = q / (F), column = q - row * (F), k = column / 3;                     \
         char* entry = data + (size_t)(first + row) * rows.strides[0] + (size_t)k * rows.strides[1];              \
         if (row < count)                                                                                         \

@@ -7,8 +7,8 @@ same real-SH convention. Coefficients are raw: colour = max(Σ_k c_k Y_k(dir) + 
 The colour kernel has a hand-written adjoint, ``evaluate_sh_colors_backward_kernel`` (gradients flow to the
 coefficients and, through the view direction, to the splat centres): each thread owns its splat's row of
 coefficients, so it accumulates their gradients with plain loads and stores instead of the atomics of Warp's
-generated adjoint. On CUDA both kernels read (and the adjoint writes) the rows through shared memory, a warp's 32
-rows at a time (see "coefficient rows" below).
+generated adjoint. On CUDA the adjoint reads and writes the rows through shared memory, a warp's 32 rows at a
+time (see "coefficient rows" below).
 """
 
 import warp as wp
@@ -136,12 +136,15 @@ def view_direction(mean: wp.vec3, camera_position: wp.vec3) -> wp.vec3:
 
 
 # ---------------------------------------------------------------- coefficient rows, staged per warp on CUDA
-# A splat's degree-3 row is 16 vec3 = 192 bytes, so a warp whose lanes read their own rows k by k touches 32 cache
-# lines per load. On CUDA each warp therefore first copies its 32 splats' rows (the (degree + 1)² coefficients in
-# use) into shared memory, coalesced, and every lane reads its row from there; the backward accumulates the
-# coefficients' gradients in the same staged rows and writes them back coalesced. On the CPU each thread reads and
-# writes its row in place. Launch the colour kernels over N rounded up to a multiple of 32 threads (whole warps) with
-# block_dim ``SH_BLOCK_THREADS`` (their launch bounds refuse larger blocks).
+# A splat's degree-3 row is 16 vec3 = 192 bytes, so a warp whose lanes read or write their own rows k by k touches 32
+# cache lines an access. Reading is cheap that way (the L1 cache keeps the lines for the next k: staging made the
+# forward slower, 0.130 → 0.211 ms at 1M splats on an H200), but the adjoint's read-modify-write of the gradient rows
+# is not. On CUDA each warp of the adjoint therefore first copies its 32 splats' rows (the (degree + 1)²
+# coefficients in use) into shared memory, coalesced, reads its coefficients from there, then does the same with
+# the gradient rows, adds to them in shared memory and writes them back coalesced (0.767 → 0.484 ms at 1M splats, H200,
+# with a copy loop of run-time length; the copy is now unrolled for each degree's row length). On the CPU
+# each thread reads and writes its row in place. Launch both colour kernels over N rounded up to a multiple of 32
+# threads (whole warps) with block_dim ``SH_BLOCK_THREADS`` (their launch bounds refuse larger blocks).
 #: Threads of a block of the colour kernels on CUDA (four warps).
 SH_BLOCK_THREADS = wp.constant(128)
 #: Floats between two staged rows: the 48 of a degree-3 row, plus one so that the pitch is odd (lane l's float c
@@ -189,9 +192,7 @@ def add_to_coefficient(
 
 
 @wp.func
-def sh_radiance(
-    coeffs: wp.array2d(dtype=wp.vec3), i: int, degree: int, d: wp.vec3, stage: wp.uint64, lane: int
-) -> wp.vec3:
+def sh_radiance(coeffs: wp.array2d(dtype=wp.vec3), i: int, degree: int, d: wp.vec3) -> wp.vec3:
     """Σ_k c_k Y_k(d) for splat ``i`` (without the +0.5 offset and clamp).
 
     Args:
@@ -199,22 +200,20 @@ def sh_radiance(
         i: Splat index.
         degree: SH degree in 0..3.
         d: Unit view direction (splat centre minus camera centre, normalised), world space.
-        stage: The warp's staged rows (CUDA; see :func:`coefficient`).
-        lane: The thread's lane, the row of splat ``i`` in the stage.
     """
-    result = SH_C0 * coefficient(coeffs, i, 0, stage, lane)
+    result = SH_C0 * coeffs[i, 0]
     if degree > 0:
         band1 = sh_band1(d)
         for k in range(3):
-            result = result + band1[k] * coefficient(coeffs, i, 1 + k, stage, lane)
+            result = result + band1[k] * coeffs[i, 1 + k]
         if degree > 1:
             band2 = sh_band2(d)
             for k in range(5):
-                result = result + band2[k] * coefficient(coeffs, i, 4 + k, stage, lane)
+                result = result + band2[k] * coeffs[i, 4 + k]
             if degree > 2:
                 band3 = sh_band3(d)
                 for k in range(7):
-                    result = result + band3[k] * coefficient(coeffs, i, 9 + k, stage, lane)
+                    result = result + band3[k] * coeffs[i, 9 + k]
     return result
 
 
@@ -228,18 +227,13 @@ def evaluate_sh_colors_kernel(
 ):
     """colors[i] = max(Σ_k c_k Y_k(normalise(means[i] − camera_position)) + 0.5, 0), shape [N], vec3.
 
-    A splat exactly at the camera centre uses the direction +z (its colour is never seen: it is culled). Launch
-    over N rounded up to a multiple of 32 threads (whole warps stage their rows).
+    A splat exactly at the camera centre uses the direction +z (its colour is never seen: it is culled). Launched
+    like its adjoint (threads past N do nothing); it reads each row in place.
     """
     t = wp.tid()
-    n = means.shape[0]
-    lane = lane_index()
-    stage = warp_coefficient_stage()
-    first = t - lane
-    stage_warp_rows(coeffs, first, wp.min(WARP_SIZE, n - first), 3 * (degree + 1) * (degree + 1), SH_ROW_PITCH, stage)
-    if t < n:
+    if t < means.shape[0]:
         direction = view_direction(means[t], camera_position)
-        rgb = sh_radiance(coeffs, t, degree, direction, stage, lane) + wp.vec3(0.5, 0.5, 0.5)
+        rgb = sh_radiance(coeffs, t, degree, direction) + wp.vec3(0.5, 0.5, 0.5)
         colors[t] = wp.vec3(wp.max(rgb[0], 0.0), wp.max(rgb[1], 0.0), wp.max(rgb[2], 0.0))
 
 

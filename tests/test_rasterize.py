@@ -105,9 +105,9 @@ def test_sh_degrees(device, degree, k):
 @pytest.mark.parametrize("layout", ["contiguous", "strided view"])
 def test_sh_colour_kernels_and_adjoint_match_the_float64_reference(device, degree, layout):
     """The colour kernels on their own, over 300 splats (three blocks of four warps, the last warp part full: on
-    CUDA each warp stages its rows in shared memory), 16 coefficients a row whatever the degree, the coefficients
-    and their gradients also as strided views: colours, and the adjoint added to non-zero gradients, against
-    float64 (coefficients: Y_k g; centres: central differences of the reference)."""
+    CUDA each warp of the adjoint stages its rows in shared memory), 16 coefficients a row whatever the degree, the
+    coefficients and their gradients also as strided views: colours, and the adjoint added to non-zero gradients,
+    against float64 (coefficients: Y_k g; centres: central differences of the reference)."""
     from ref_raster import sh_basis_ref, sh_colors_ref
 
     from warpcage.kernels import sh as sh_kernels
@@ -727,9 +727,8 @@ def test_rasterizer_grows_and_reuses_buffers(device):
 
 
 def test_a_reused_rasterizer_renders_like_a_fresh_one(device):
-    """One Rasterizer (whose launches are recorded once and replayed with the arguments that changed) renders and
-    differentiates a sequence of scenes, splat counts, image sizes, backgrounds and modes exactly as a new
-    Rasterizer renders each of them."""
+    """One Rasterizer renders and differentiates a sequence of scenes, pair counts, splat counts, image sizes,
+    backgrounds and modes (reusing and reallocating its buffers) exactly as a new Rasterizer renders each of them."""
     rng = np.random.default_rng(21)
     scenes = [host_inputs(random_splats(rng, n)) for n in (40, 40, 65)]
     cases = [  # (scene, camera, background, alpha_only)

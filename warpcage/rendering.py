@@ -198,52 +198,6 @@ def _check_inputs(means, covariances, opacities, sh, camera, sh_degree, backgrou
     return n, wp.vec3(*bg.astype(np.float32))
 
 
-class _LaunchRecords:
-    """Launches recorded once (``wp.launch(record_cmd=True)``) and replayed by later calls of a Rasterizer, for the
-    kernels whose arrays are all the Rasterizer's own buffers. ``wp.launch`` packs every argument each time (tens of
-    µs of host time for a kernel of ~20 arguments, the host's share of an iteration on a fast GPU); a replay packs
-    only the arguments that changed: an array that is not the recorded object, or a scalar that is not equal. The
-    records hold references to the buffers (:meth:`references` counts them) and are dropped whenever the buffers
-    are reallocated."""
-
-    def __init__(self) -> None:
-        self._records: dict[Any, Any] = {}
-
-    def clear(self) -> None:
-        """Forget every record (the buffers they refer to are being replaced)."""
-        self._records.clear()
-
-    def references(self, array: wp.array) -> int:
-        """How many references to ``array`` the records hold."""
-        return sum(1 for record in self._records.values() for value in record.fwd_args if value is array)
-
-    def launch(self, kernel, dim: int, args: list, device: wp.Device, block_dim: int = 256) -> None:
-        """``wp.launch(kernel, dim, inputs=args, device, block_dim, record_tape=False)``, from its record when there
-        is one."""
-        if dim <= 0:
-            return
-        record = self._records.get(kernel)
-        if record is None:
-            record = wp.launch(
-                kernel, dim=dim, inputs=args, device=device, block_dim=block_dim, record_tape=False, record_cmd=True
-            )
-            if getattr(record, "fwd_args", None) is None:  # e.g. Warp's deterministic mode: launch it as it is
-                record.launch()
-                return
-            self._records[kernel] = record
-        else:
-            if record.bounds.size != dim:
-                record.set_dim(dim)
-            recorded = record.fwd_args
-            for index, value in enumerate(args):
-                old = recorded[index]
-                if old is not value and not (
-                    type(old) is type(value) and not isinstance(value, wp.array) and old == value
-                ):
-                    record.set_param_at_index(index, value)
-        record.launch()
-
-
 class Rasterizer:
     """Owns the buffers of one differentiable render and reuses them across calls.
 
@@ -279,7 +233,6 @@ class Rasterizer:
         self._camera: Camera | None = None
         self._camera_kernel: Any = None  # the Warp struct of self._camera
         self._last_with_color = False
-        self._launches = _LaunchRecords()
 
     # ---------------------------------------------------------------- capacity
     @property
@@ -307,10 +260,6 @@ class Rasterizer:
     # ---------------------------------------------------------------- buffers
     def _allocate(self, n: int, width: int, height: int, device) -> None:
         device = wp.get_device(device)
-        if (device, n, (width, height)) != (self._device, self._n, self._image_size) or (
-            self._pair_buffers_size < self._capacity
-        ):
-            self._launches.clear()  # they refer to the buffers about to be replaced
         if device != self._device:
             self._device = device
             self._n = -1
@@ -360,30 +309,29 @@ class Rasterizer:
         if self._image_size is None:
             return False
         names = ("_rgb", "_alpha", "_depth", "_means2d", "_conics", "_depths", "_colors", "_tile_counts")
-        for name in names:
-            # this object's attribute and getrefcount's argument are two references; the launch records hold more
-            held = 2 + self._launches.references(getattr(self, name))
-            if sys.getrefcount(getattr(self, name)) > held:
-                return True
-        return False
+        # two references are this object's attribute and getrefcount's own argument
+        return any(sys.getrefcount(getattr(self, name)) > 2 for name in names)
 
     def _order_by_depth(self, n: int, device) -> None:
         """Sort the splats by depth and prefix-sum their tile counts in that order (``_ordered_offsets``)."""
         if n == 0:
             return
-        launch = self._launches.launch
-        launch(
+        wp.launch(
             raster_kernels.depth_sort_keys_kernel,
-            n,
-            [self._depths, self._tile_counts, self._depth_keys, self._depth_order],
-            device,
+            dim=n,
+            inputs=[self._depths, self._tile_counts],
+            outputs=[self._depth_keys, self._depth_order],
+            device=device,
+            record_tape=False,
         )
         wp.utils.radix_sort_pairs(self._depth_keys, self._depth_order, n, 0, 31)  # positive float bits
-        launch(
+        wp.launch(
             raster_kernels.gather_tile_counts_kernel,
-            n,
-            [self._depth_order, self._tile_counts, self._ordered_counts],
-            device,
+            dim=n,
+            inputs=[self._depth_order, self._tile_counts],
+            outputs=[self._ordered_counts],
+            device=device,
+            record_tape=False,
         )
         wp.utils.array_scan(self._ordered_counts, self._ordered_offsets, inclusive=True)
 
@@ -397,21 +345,20 @@ class Rasterizer:
         if self._sync_free:
             self._keys[: self._capacity].fill_(num_tiles)  # padding keys sort last and are skipped
         if n > 0:
-            self._launches.launch(
+            wp.launch(
                 raster_kernels.emit_tile_keys_kernel,
-                _whole_warps(n),  # their lanes share the work of each splat
-                [
+                dim=_whole_warps(n),  # their lanes share the work of each splat
+                inputs=[
                     self._depth_order,
                     self._tile_rects,
                     self._ordered_offsets,
                     n,
                     self._tiles_x,
                     self._capacity,
-                    self._keys,
-                    self._splat_ids,
-                    self._overflow,
                 ],
-                device,
+                outputs=[self._keys, self._splat_ids, self._overflow],
+                device=device,
+                record_tape=False,
             )
 
     def _pair_count(self, n: int, width: int, height: int, device) -> int:
@@ -438,11 +385,13 @@ class Rasterizer:
         # tile indices (and the padding key num_tiles) fit in tile_bits bits: sort only those
         tile_bits = max(1, int(num_tiles).bit_length())
         wp.utils.radix_sort_pairs(self._keys, self._splat_ids, count, 0, tile_bits)
-        self._launches.launch(
+        wp.launch(
             raster_kernels.find_tile_ranges_kernel,
-            count,
-            [self._keys, count, num_tiles, self._tile_starts, self._tile_ends],
-            device,
+            dim=count,
+            inputs=[self._keys, count, num_tiles],
+            outputs=[self._tile_starts, self._tile_ends],
+            device=device,
+            record_tape=False,
         )
         if not device.is_cuda:
             wp.launch(
@@ -481,7 +430,7 @@ class Rasterizer:
     ) -> None:
         """Put the compositing backward, then the colours' (SH) backward, on ``tape``; it refuses to run once this
         Rasterizer rendered again."""
-        device = wp.get_device(means.device)
+        device = means.device
         camera_position = self._camera_kernel.position
         generation = self._generation
         width, height = cast(tuple[int, int], self._image_size)  # set by self._allocate()
@@ -494,24 +443,21 @@ class Rasterizer:
                 )
             self._splat_gradients.zero_()
             self._composite_backward(
-                background,
-                with_color,
-                (self._rgb.grad, self._alpha.grad, self._depth.grad),
-                self._splat_gradients,
-                replay=True,
+                background, with_color, (self._rgb.grad, self._alpha.grad, self._depth.grad), self._splat_gradients
             )
-            self._launches.launch(
+            wp.launch(
                 raster_kernels.unpack_splat_gradients_kernel,
-                means.shape[0],
-                [
-                    self._splat_gradients,
+                dim=means.shape[0],
+                inputs=[self._splat_gradients],
+                outputs=[
                     self._means2d.grad,
                     self._conics.grad,
                     self._opacities.grad,
                     self._colors.grad,
                     self._depths.grad,
                 ],
-                device,
+                device=device,
+                record_tape=False,
             )
             if with_color:
                 wp.launch(
@@ -530,44 +476,39 @@ class Rasterizer:
         tape.record_func(backward, images + projected + inputs)
 
     def _composite_backward(
-        self,
-        background: wp.vec3,
-        with_color: bool,
-        adjoints: tuple[wp.array, wp.array, wp.array],
-        records: wp.array,
-        *,
-        replay: bool,
+        self, background: wp.vec3, with_color: bool, adjoints: tuple[wp.array, wp.array, wp.array], records: wp.array
     ) -> None:
         """Add the compositing backward of the latest render for the pixel adjoints (∂L/∂rgb, ∂L/∂alpha,
-        ∂L/∂depth) to ``records`` (N × ``SPLAT_GRADIENT_FIELDS``): one launch on CUDA (from its record when
-        ``replay``: the arrays are this Rasterizer's buffers); on the CPU chunks of the tiles on the host threads,
-        each into records of its own, summed in chunk order (``split_sums``: the same bits on any number of
-        threads)."""
+        ∂L/∂depth) to ``records`` (N × ``SPLAT_GRADIENT_FIELDS``): one launch on CUDA; on the CPU chunks of the
+        tiles on the host threads, each into records of its own, summed in chunk order (``split_sums``: the same
+        bits on any number of threads)."""
         width, height = cast(tuple[int, int], self._image_size)
         num_tiles = self._tiles_x * self._tiles_y
         kernel = raster_kernels.composite_tiles_backward_kernel
         device = wp.get_device(records.device)
 
         def composite_tiles(first: int, stop: int, outputs: Sequence[wp.array]) -> None:
-            args = [
-                self._tile_starts,
-                *self._projected_splats(),
-                background,
-                width,
-                height,
-                self._tiles_x,
-                int(with_color),
-                first,
-                self._final_transmittance,
-                self._contributor_end,
-                *adjoints,
-                *outputs,
-            ]
-            dim = (stop - first) * _PIXELS_PER_TILE
-            if replay and device.is_cuda:  # the CPU's launches run on several host threads at once
-                self._launches.launch(kernel, dim, args, device, _PIXELS_PER_TILE)
-            else:
-                wp.launch(kernel, dim=dim, inputs=args, device=device, block_dim=_PIXELS_PER_TILE, record_tape=False)
+            wp.launch(
+                kernel,
+                dim=(stop - first) * _PIXELS_PER_TILE,
+                inputs=[
+                    self._tile_starts,
+                    *self._projected_splats(),
+                    background,
+                    width,
+                    height,
+                    self._tiles_x,
+                    int(with_color),
+                    first,
+                    self._final_transmittance,
+                    self._contributor_end,
+                    *adjoints,
+                ],
+                outputs=list(outputs),
+                device=device,
+                block_dim=_PIXELS_PER_TILE,
+                record_tape=False,
+            )
 
         chunks = sum_chunks(num_tiles, _MIN_TILES_PER_PIECE, records.capacity)
         split_sums(num_tiles, chunks, [records], composite_tiles, device, kernel)
@@ -590,7 +531,7 @@ class Rasterizer:
             wp.zeros(image, dtype=wp.float32, device=device),
             wp.ones(image, dtype=wp.float32, device=device),  # ∂depth/∂z_i = Σ_p α_i T_i
         )
-        self._composite_backward(wp.vec3(0.0, 0.0, 0.0), True, adjoints, records, replay=False)
+        self._composite_backward(wp.vec3(0.0, 0.0, 0.0), True, adjoints, records)
         weights = wp.zeros(n, dtype=wp.float32, device=device)
         wp.launch(
             raster_kernels.unpack_splat_gradients_kernel,
@@ -623,7 +564,7 @@ class Rasterizer:
     ) -> DeviceRender:
         """Render; same arguments and result as :func:`rasterize`."""
         n, bg = _check_inputs(means, covariances, opacities, sh, camera, sh_degree, background)
-        device = wp.get_device(means.device)
+        device = means.device
         width, height = camera.width, camera.height
         self._allocate(n, width, height, device)
         self._generation += 1
@@ -670,28 +611,25 @@ class Rasterizer:
 
         # 3: compositing
         def composite_tiles(first: int, stop: int) -> None:
-            kernel = raster_kernels.composite_tiles_forward_kernel
-            args = [
-                self._tile_starts,
-                self._tile_ends,
-                *self._projected_splats(),
-                bg,
-                width,
-                height,
-                self._tiles_x,
-                int(with_color),
-                first,
-                self._rgb,
-                self._alpha,
-                self._depth,
-                self._final_transmittance,
-                self._contributor_end,
-            ]
-            dim = (stop - first) * _PIXELS_PER_TILE
-            if device.is_cuda:  # the CPU's launches run on several host threads at once
-                self._launches.launch(kernel, dim, args, device, _PIXELS_PER_TILE)
-            else:
-                wp.launch(kernel, dim=dim, inputs=args, device=device, block_dim=_PIXELS_PER_TILE, record_tape=False)
+            wp.launch(
+                raster_kernels.composite_tiles_forward_kernel,
+                dim=(stop - first) * _PIXELS_PER_TILE,
+                inputs=[
+                    self._tile_starts,
+                    self._tile_ends,
+                    *self._projected_splats(),
+                    bg,
+                    width,
+                    height,
+                    self._tiles_x,
+                    int(with_color),
+                    first,
+                ],
+                outputs=[self._rgb, self._alpha, self._depth, self._final_transmittance, self._contributor_end],
+                device=device,
+                block_dim=_PIXELS_PER_TILE,
+                record_tape=False,
+            )
 
         # every pixel is its own: on the CPU, slices of the tiles on the host threads
         split_launch(
