@@ -267,12 +267,14 @@ def gather_sorted_splats_kernel(
 
 # ---------------------------------------------------------------- batches of a tile's splats
 # A tile's sorted splats are composited in batches of PIXELS_PER_TILE. On CUDA each thread of the tile's block
-# gathers one splat of the batch into shared memory as a record of three 16-byte vectors, then every thread reads
-# the whole batch from there, a record in two or three 16-byte loads (all lanes read the same record: a
-# broadcast); on the CPU each thread reads the records that gather_sorted_splats_kernel laid out in sorted order.
+# gathers one splat of the batch into shared memory as three 16-byte vectors, then every thread reads the whole
+# batch from there, a splat in two or three 16-byte loads (all lanes read the same splat: a broadcast); on the
+# CPU each thread reads the records that gather_sorted_splats_kernel laid out in sorted order.
 #: 16-byte vectors of one staged splat: (mean u, v, conic xx, xy), (conic yy, opacity, colour r, g),
 #: (colour b, depth, splat index as int bits, unused).
-STAGE_VECTORS = 3
+STAGE_VECTORS = wp.constant(3)
+#: Float slot of the splat index in a staged splat (the third vector's third float).
+STAGE_ID_FLOAT = wp.constant(10)
 
 
 @wp.func_native(
@@ -313,7 +315,7 @@ def stage_splat(
     shared_store_vec4(stage, record, wp.vec4(mean[0], mean[1], conic[0], conic[1]))
     shared_store_vec4(stage, record + 1, wp.vec4(conic[2], opacities[i], color[0], color[1]))
     shared_store_vec4(stage, record + 2, wp.vec4(color[2], depth, 0.0, 0.0))
-    shared_store_int(stage, 4 * record + 10, i)
+    shared_store_int(stage, 4 * record + STAGE_ID_FLOAT, i)
 
 
 @wp.func
@@ -364,7 +366,7 @@ def batch_splat(
 def batch_splat_id(stage: wp.uint64, slot: int, j: int, splat_ids: wp.array(dtype=int)) -> int:
     """The splat index of sorted entry ``j``, batch slot ``slot`` (from shared memory on CUDA)."""
     if on_cuda():
-        return shared_load_int(stage, 4 * STAGE_VECTORS * slot + 10)
+        return shared_load_int(stage, 4 * STAGE_VECTORS * slot + STAGE_ID_FLOAT)
     return splat_ids[j]
 
 

@@ -147,6 +147,8 @@ def view_direction(mean: wp.vec3, camera_position: wp.vec3) -> wp.vec3:
 # threads (whole warps) with block_dim ``SH_BLOCK_THREADS`` (their launch bounds refuse larger blocks).
 #: Threads of a block of the colour kernels on CUDA (four warps).
 SH_BLOCK_THREADS = wp.constant(128)
+# also the module's default block size, the one Warp loads before a CUDA graph capture
+wp.set_module_options({"block_dim": SH_BLOCK_THREADS})
 #: Floats between two staged rows: the 48 of a degree-3 row, plus one so that the pitch is odd (lane l's float c
 #: then sits in bank (17 l + c) mod 32: the 32 lanes reading one column hit 32 banks).
 SH_ROW_PITCH = wp.constant(49)
@@ -227,8 +229,9 @@ def evaluate_sh_colors_kernel(
 ):
     """colors[i] = max(Σ_k c_k Y_k(normalise(means[i] − camera_position)) + 0.5, 0), shape [N], vec3.
 
-    A splat exactly at the camera centre uses the direction +z (its colour is never seen: it is culled). Launched
-    like its adjoint (threads past N do nothing); it reads each row in place.
+    A splat exactly at the camera centre uses the direction +z (its colour is never seen: it is culled). It reads
+    each row in place. Launch over N rounded up to a multiple of 32 threads, block_dim ``SH_BLOCK_THREADS`` (as
+    the adjoint; the threads past N do nothing).
     """
     t = wp.tid()
     if t < means.shape[0]:
@@ -251,13 +254,14 @@ def evaluate_sh_colors_backward_kernel(
     """Adjoint of :func:`evaluate_sh_colors_kernel`: adds ∂L/∂c_k = Y_k(d) g and ∂L/∂mean = (I − d dᵀ) ∇_d / |mean −
     camera| to the gradients, with g = ∂L/∂colour where the colour was not clamped at 0 and
     ∇_d = Σ_k (c_k · g) ∇Y_k(d). The camera position gets no gradient. An empty ``adj_means`` or ``adj_coeffs``
-    (an input that takes no gradient) is skipped. Launch like the forward (whole warps)."""
+    (an input that takes no gradient) is skipped. Launch over N rounded up to a multiple of 32 threads (whole warps
+    stage their rows), block_dim ``SH_BLOCK_THREADS``; degrees above 3 are read as 3."""
     t = wp.tid()
     n = means.shape[0]
     lane = lane_index()
     first = t - lane
     rows = wp.min(WARP_SIZE, n - first)
-    floats = 3 * (degree + 1) * (degree + 1)
+    floats = 3 * (wp.min(degree, 3) + 1) * (wp.min(degree, 3) + 1)  # at most 48: the stage's rows hold 49
     stage = warp_coefficient_stage()
     stage_warp_rows(coeffs, first, rows, floats, SH_ROW_PITCH, stage)
     i = wp.min(t, n - 1)  # the lanes past the end keep the warp whole for its barriers; they write nothing

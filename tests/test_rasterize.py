@@ -104,10 +104,11 @@ def test_sh_degrees(device, degree, k):
 @pytest.mark.parametrize("degree", [0, 1, 2, 3])
 @pytest.mark.parametrize("layout", ["contiguous", "strided view"])
 def test_sh_colour_kernels_and_adjoint_match_the_float64_reference(device, degree, layout):
-    """The colour kernels on their own, over 300 splats (three blocks of four warps, the last warp part full: on
+    """The colour kernels on their own, over 300 splats (blocks of 4, 4 and 2 warps, the last warp part full: on
     CUDA each warp of the adjoint stages its rows in shared memory), 16 coefficients a row whatever the degree, the
-    coefficients and their gradients also as strided views: colours, and the adjoint added to non-zero gradients,
-    against float64 (coefficients: Y_k g; centres: central differences of the reference)."""
+    coefficients and their gradients also as strided views of wider rows (whose other columns stay untouched):
+    colours, and the adjoint added to non-zero gradients, against float64 (coefficients: Y_k g; centres: central
+    differences of the reference)."""
     from ref_raster import sh_basis_ref, sh_colors_ref
 
     from warpcage.kernels import sh as sh_kernels
@@ -121,12 +122,19 @@ def test_sh_colour_kernels_and_adjoint_match_the_float64_reference(device, degre
     start_means = rng.normal(size=(n, 3)).astype(np.float32)
     start_sh = rng.normal(size=(n, k_total, 3)).astype(np.float32)
 
+    padding = rng.normal(size=(n, 4, 3)).astype(np.float32)
+
     def coefficient_array(values: np.ndarray) -> wp.array:
         if layout == "contiguous":
             return wp.array(values.astype(np.float32), dtype=wp.vec3, device=device)
-        wide = rng.normal(size=(n, k_total + 4, 3)).astype(np.float32)  # columns 2 … 17 of wider rows
-        wide[:, 2:18] = values
+        wide = np.concatenate([padding[:, :2], values.astype(np.float32), padding[:, 2:]], axis=1)  # columns 2 … 17
         return wp.array(wide, dtype=wp.vec3, device=device)[:, 2:18]
+
+    def assert_padding_untouched(view: wp.array) -> None:
+        if layout != "contiguous":
+            whole = wp.array(ptr=view.ptr - 2 * 12, shape=(n, k_total + 4), dtype=wp.vec3, device=device).numpy()
+            np.testing.assert_array_equal(whole[:, :2], padding[:, :2])
+            np.testing.assert_array_equal(whole[:, 18:], padding[:, 2:])
 
     sh_device = coefficient_array(sh)
     means_device = wp.array(means.astype(np.float32), dtype=wp.vec3, device=device)
@@ -171,6 +179,7 @@ def test_sh_colour_kernels_and_adjoint_match_the_float64_reference(device, degre
             **launch,
         )
         np.testing.assert_allclose(adj_sh.numpy(), expected_sh, atol=2e-6, rtol=0)
+        assert_padding_untouched(adj_sh)
         if with_means:
             np.testing.assert_allclose(adj_means.numpy(), start_means + fd, atol=1e-5, rtol=0)
 
@@ -738,7 +747,7 @@ def test_a_reused_rasterizer_renders_like_a_fresh_one(device):
         (2, camera(24, 40), BACKGROUND, False),  # other N and image size: buffers reallocated
         (0, camera(40, 32), BACKGROUND, False),
     ]
-    reused = Rasterizer()
+    reused = Rasterizer(capacity=8)  # the pair buffers grow, and the pairs are emitted again
 
     def render_and_differentiate(plan, index, cam, background, alpha_only):
         arrays = device_inputs(scenes[index], device, requires_grad=True)
@@ -747,8 +756,13 @@ def test_a_reused_rasterizer_renders_like_a_fresh_one(device):
             out = plan(*arrays, cam, sh_degree=3, background=background, alpha_only=alpha_only)
         alpha = out.alpha.numpy().copy()
         rgb = None if alpha_only else out.rgb.numpy().copy()
-        tape.backward(grads={out.alpha: wp.ones((cam.height, cam.width), dtype=float, device=device)})
-        return alpha, rgb, [a.grad.numpy().copy() for a in arrays[:3]]
+        image = (cam.height, cam.width)
+        seeds = {out.alpha: wp.ones(image, dtype=float, device=device)}
+        if not alpha_only:
+            seeds[out.rgb] = wp.full(image, wp.vec3(0.5, -1.0, 2.0), dtype=wp.vec3, device=device)
+            seeds[out.depth] = wp.full(image, 0.25, dtype=float, device=device)
+        tape.backward(grads=seeds)
+        return alpha, rgb, [a.grad.numpy().copy() for a in arrays]
 
     for index, cam, background, alpha_only in cases:
         got = render_and_differentiate(reused, index, cam, background, alpha_only)

@@ -2,8 +2,8 @@
 silhouette overlap counts).
 
 Each warp of such a launch sums its pixels with shuffles before one atomic, so every warp must be whole: the
-launch is sized here, the one place that does it, to the image's pixel count rounded up to a multiple of
-``WARP_SIZE`` (the extra threads add nothing).
+launch is sized here to the image's pixel count in :func:`~warpcage.parallel.whole_warps` (the extra threads add
+nothing).
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from typing import Sequence
 
 import warp as wp
 
-from .kernels.lanes import WARP_SIZE
+from .parallel import whole_warps
 
 __all__ = ["launch_per_pixel"]
 
@@ -28,5 +28,5 @@ def launch_per_pixel(kernel: wp.Kernel, inputs: Sequence, outputs: Sequence, dev
         device: Warp device; None = the image's.
     """
     image = inputs[0]
-    threads = -(-image.shape[0] * image.shape[1] // WARP_SIZE) * WARP_SIZE
+    threads = whole_warps(image.shape[0] * image.shape[1])
     wp.launch(kernel, dim=threads, inputs=list(inputs), outputs=list(outputs), device=device or image.device)

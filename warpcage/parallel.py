@@ -1,4 +1,4 @@
-"""Row-parallel kernel launches on the CPU.
+"""Row-parallel kernel launches on the CPU, and the size of launches made of whole CUDA warps.
 
 Warp runs a CPU launch on one core. A kernel whose thread r reads and writes only row r of some arrays (and reads
 the others whole, with no atomics) can instead be launched on contiguous slices of its rows from several host
@@ -13,6 +13,8 @@ and their sums are added up in chunk order. So the result is the same bit for bi
 
 The number of host threads is :func:`cpu_threads`: the cores this process may run on, or the environment variable
 ``WARPCAGE_CPU_THREADS`` (1 … ``MAX_CPU_THREADS``).
+
+Kernels whose warps share work (shuffle sums, staged rows) are launched over :func:`whole_warps` threads.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from typing import Any, Callable, NamedTuple, Sequence
 import warp as wp
 
 from .errors import WarpcageError
+from .kernels.lanes import WARP_SIZE
 
 __all__ = [
     "MAX_CPU_THREADS",
@@ -38,6 +41,7 @@ __all__ = [
     "split_launch",
     "split_sums",
     "sum_chunks",
+    "whole_warps",
 ]
 
 #: Most host threads a CPU launch is split over.
@@ -61,6 +65,13 @@ class Rows(NamedTuple):
 
     array: wp.array
     per_thread: int = 1
+
+
+def whole_warps(count: int) -> int:
+    """``count`` rounded up to a multiple of ``WARP_SIZE`` (32): the launch size of a kernel whose warps share work,
+    so that every warp is whole; the lanes past ``count`` take part in the warp's shuffles and barriers and write
+    nothing."""
+    return -(-count // WARP_SIZE) * WARP_SIZE
 
 
 def cpu_threads() -> int:

@@ -4,15 +4,15 @@ Stages, each a kernel in ``warpcage.kernels``:
 
 1. ``projection.project_gaussians_kernel``: EWA projection, culling and tile footprint (taped: Warp's
    autodiff differentiates it).
-2. ``sh.evaluate_sh_colors_kernel``: view-dependent colour from SH (its hand-written adjoint runs after the
-   compositing backward).
-3. Binning: a radix sort of the splats by depth, the prefix sum of their tile counts in that order, one
-   (tile, splat) pair per touched tile, a radix sort of the pairs by tile index only (stable, so each tile's
+2. Binning: a radix sort of the splats by depth and the prefix sum of their tile counts in that order; then
+   ``sh.evaluate_sh_colors_kernel`` (view-dependent colour from SH; its hand-written adjoint runs after the
+   compositing backward) and one (tile, splat) pair per touched tile are queued before the pair count is read
+   back (the one sync of a call); then a radix sort of the pairs by tile index only (stable, so each tile's
    pairs stay in depth order; a few bits a pair instead of tile + 32 depth bits), tile ranges and, on the CPU,
    a gather of the projected splats into sorted order.
-4. ``raster.composite_tiles_forward_kernel``: per-pixel front-to-back compositing, reading each tile's splats
+3. ``raster.composite_tiles_forward_kernel``: per-pixel front-to-back compositing, reading each tile's splats
    in batches (on CUDA staged through shared memory, one splat per thread of the tile's block).
-5. Backward: ``raster.composite_tiles_backward_kernel`` (into one gradient record per splat, then
+4. Backward: ``raster.composite_tiles_backward_kernel`` (into one gradient record per splat, then
    ``raster.unpack_splat_gradients_kernel``) and ``sh.evaluate_sh_colors_backward_kernel`` are inserted on the
    active ``wp.Tape`` with ``Tape.record_func``; the Tape then runs the adjoint of stage 1.
 
@@ -50,7 +50,7 @@ from warpcage.kernels import sh as sh_kernels
 
 from .camera import Camera
 from .errors import CameraError, SplatDataError, WarpcageError
-from .parallel import split_launch, split_sums, sum_chunks
+from .parallel import split_launch, split_sums, sum_chunks, whole_warps
 from .splats import GaussianSplats
 from .tape import active_tape
 from .types import Devicelike
@@ -73,12 +73,6 @@ TILE_SIZE = int(projection_kernels.TILE_SIZE)
 _PIXELS_PER_TILE = TILE_SIZE * TILE_SIZE
 #: Fewest tiles a CPU compositing launch is cut into pieces of; pieces per host thread (tiles differ in cost).
 _MIN_TILES_PER_PIECE, _PIECES_PER_THREAD = 8, 4
-
-
-def _whole_warps(n: int) -> int:
-    """``n`` rounded up to a multiple of 32: the launch size of kernels whose warps share work (their lanes past
-    ``n`` take part in the warp's barriers and write nothing)."""
-    return (n + 31) // 32 * 32
 
 
 @dataclasses.dataclass(frozen=True)
@@ -248,7 +242,7 @@ class Rasterizer:
         """True if a sync-free call since the last check dropped pairs (synchronises). When it did, the
         capacity is grown to ``growth`` × the last call's pair count, so one re-render gives the correct
         image."""
-        if self._overflow is None or not self._sync_free:  # a counted call never drops pairs
+        if self._overflow is None or not self._sync_free:  # a counted call emits again what it dropped
             return False
         flag = bool(self._overflow.numpy()[0])
         if flag:
@@ -347,7 +341,7 @@ class Rasterizer:
         if n > 0:
             wp.launch(
                 raster_kernels.emit_tile_keys_kernel,
-                dim=_whole_warps(n),  # their lanes share the work of each splat
+                dim=whole_warps(n),  # their lanes share the work of each splat
                 inputs=[
                     self._depth_order,
                     self._tile_rects,
@@ -462,7 +456,7 @@ class Rasterizer:
             if with_color:
                 wp.launch(
                     sh_kernels.evaluate_sh_colors_backward_kernel,
-                    dim=_whole_warps(means.shape[0]),
+                    dim=whole_warps(means.shape[0]),
                     inputs=[means, sh, int(sh_degree), camera_position, self._colors, self._colors.grad],
                     outputs=[means.grad, sh.grad],  # None (an empty array) for an input without gradient
                     device=device,
@@ -593,7 +587,7 @@ class Rasterizer:
         if with_color:
             wp.launch(
                 sh_kernels.evaluate_sh_colors_kernel,
-                dim=_whole_warps(n),
+                dim=whole_warps(n),
                 inputs=[means, sh, int(sh_degree), cam.position],
                 outputs=[self._colors],
                 device=device,
