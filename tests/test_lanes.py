@@ -1,5 +1,6 @@
 """The warp-lane helpers: the reduce-scatter of ten sums against numpy (CUDA), the ownership map of its sums
-(a bijection onto the ten components), and the CPU's warp-of-one semantics."""
+(a bijection onto the ten components), the CPU's warp-of-one semantics, and a warp's copy of array rows through
+shared memory and back (CUDA)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,34 @@ import numpy as np
 import pytest
 import warp as wp
 
-from warpcage.kernels.lanes import lane_index, scatter_component, vec10, warp_scatter_sum10
+from warpcage.kernels.lanes import (
+    block_sync,
+    lane_index,
+    scatter_component,
+    shared_load_vec4,
+    shared_store_vec4,
+    stage_warp_rows,
+    unstage_warp_rows,
+    vec10,
+    warp_scatter_sum10,
+)
+
+#: Floats between two staged rows in the tests' shared buffer (odd, as the SH kernels').
+_PITCH = 49
+
+
+@wp.func_native(
+    f"""
+#if defined(__CUDA_ARCH__)
+    __shared__ float4 rows[32 * {_PITCH} / 4 + 1];
+    return (uint64_t)rows;
+#else
+    return 0;
+#endif
+"""
+)
+def _test_stage() -> wp.uint64:
+    """A block's shared buffer of 32 rows of ``_PITCH`` floats, 16-byte aligned (CUDA; 0 on the CPU)."""
 
 
 @wp.kernel(enable_backward=False)
@@ -28,6 +56,27 @@ def _scatter_sums_kernel(values: wp.array2d(dtype=float), sums: wp.array(dtype=f
     )
     sums[t] = warp_scatter_sum10(row)
     owners[t] = scatter_component(lane_index())
+
+
+@wp.kernel(enable_backward=False)
+def _copy_rows_through_the_stage_kernel(
+    rows: wp.array2d(dtype=wp.vec3), count: int, floats: int, copies: wp.array2d(dtype=wp.vec3)
+):
+    """One warp stages the leading ``floats`` floats of rows 2 … 2 + count − 1 of ``rows`` and writes them back
+    into the same rows of ``copies``."""
+    stage = _test_stage()
+    stage_warp_rows(rows, 2, count, floats, _PITCH, stage)
+    unstage_warp_rows(copies, 2, count, floats, _PITCH, stage)
+
+
+@wp.kernel(enable_backward=False)
+def _vec4_round_trip_kernel(values: wp.array(dtype=wp.vec4), out: wp.array(dtype=wp.vec4)):
+    """Thread t stores its vec4 in 16-byte slot t of the shared buffer; after a barrier it reads slot 31 − t."""
+    t = wp.tid()
+    stage = _test_stage()
+    shared_store_vec4(stage, t, values[t])
+    block_sync()
+    out[t] = shared_load_vec4(stage, 31 - t)
 
 
 @wp.kernel(enable_backward=False)
@@ -80,3 +129,45 @@ def test_warp_scatter_sums_equal_the_column_sums_on_cuda(rng):
         assert sorted(owned[w, lanes].tolist()) == list(range(10))
         np.testing.assert_allclose(got[w, lanes], expected[w, owned[w, lanes]], rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(got[w, lanes + 1], got[w, lanes])  # the odd partner holds the same sum
+
+
+@pytest.mark.skipif(not wp.is_cuda_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("floats", [3, 12, 27, 48, 6])  # the SH degrees' row lengths, and one of the generic loop
+@pytest.mark.parametrize("count", [1, 13, 32])
+def test_a_warp_copies_rows_through_shared_memory_and_back_on_cuda(rng, floats, count):
+    """stage_warp_rows then unstage_warp_rows copy exactly the leading ``floats`` floats of ``count`` rows (of a
+    strided view) and nothing else."""
+    wide = rng.normal(size=(40, 20, 3)).astype(np.float32)
+    rows = wp.array(wide, dtype=wp.vec3, device="cuda:0")[:, 2:18]  # 16 vec3 a row, row stride 20
+    start = rng.normal(size=(40, 20, 3)).astype(np.float32)
+    copies_whole = wp.array(start, dtype=wp.vec3, device="cuda:0")
+    copies = copies_whole[:, 2:18]
+    wp.launch(
+        _copy_rows_through_the_stage_kernel,
+        dim=32,
+        inputs=[rows, count, floats],
+        outputs=[copies],
+        device="cuda:0",
+        block_dim=32,
+    )
+    expected = start.copy()
+    flat = expected[:, 2:18].reshape(40, 48)
+    flat[2 : 2 + count, :floats] = wide[2 : 2 + count, 2:18].reshape(count, 48)[:, :floats]
+    expected[:, 2:18] = flat.reshape(40, 16, 3)
+    np.testing.assert_array_equal(copies_whole.numpy(), expected)
+
+
+@pytest.mark.skipif(not wp.is_cuda_available(), reason="needs a CUDA device")
+def test_shared_vec4_stores_and_loads_round_trip_on_cuda(rng):
+    """Each thread's 16-byte store is read back whole by another thread after a barrier."""
+    values = rng.normal(size=(32, 4)).astype(np.float32)
+    out = wp.zeros(32, dtype=wp.vec4, device="cuda:0")
+    wp.launch(
+        _vec4_round_trip_kernel,
+        dim=32,
+        inputs=[wp.array(values, dtype=wp.vec4, device="cuda:0")],
+        outputs=[out],
+        device="cuda:0",
+        block_dim=32,
+    )
+    np.testing.assert_array_equal(out.numpy(), values[::-1])
