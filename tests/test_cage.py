@@ -491,11 +491,11 @@ def test_geometry_of_a_cube():
     assert np.all(start < end) and len({(a, b) for a, b in zip(start, end)}) == 18
     np.testing.assert_array_equal(f[slots[:, 2], slots[:, 3]], end)
     np.testing.assert_array_equal(f[slots[:, 2], (slots[:, 3] + 1) % 3], start)
-    with pytest.raises(ValueError, match="lacks its reverse"):
+    with pytest.raises(CageError, match="lacks its reverse"):
         geometry.edge_face_slots(f[:-1])  # a hole
-    with pytest.raises(ValueError, match="lacks its reverse"):
+    with pytest.raises(CageError, match="lacks its reverse"):
         geometry.edge_face_slots(np.vstack([f[:-1], f[-1, ::-1]]))  # one face flipped
-    with pytest.raises(ValueError, match="edge-manifold"):
+    with pytest.raises(CageError, match="edge-manifold"):
         geometry.edge_face_slots(np.vstack([f, f]))  # every edge of four faces
     # the one degeneracy threshold: 2·area ≤ DEGENERATE_AREA_FRACTION · diagonal²
     limit = geometry.DEGENERATE_AREA_FRACTION * geometry.bbox_diagonal(v) ** 2

@@ -15,6 +15,8 @@ import math
 import igl
 import numpy as np
 
+from .errors import CageError
+
 __all__ = [
     "DEGENERATE_AREA_FRACTION",
     "bbox_diagonal",
@@ -112,7 +114,7 @@ def edge_face_slots(faces: np.ndarray) -> np.ndarray:
         Shape (3F / 2, 4) int32.
 
     Raises:
-        ValueError: some directed edge does not have its reverse exactly once (the mesh is not closed and
+        CageError: some directed edge does not have its reverse exactly once (the mesh is not closed and
             consistently oriented; :func:`warpcage.cage.cage_arrays` with ``require="closed"`` rules that out).
     """
     faces = np.asarray(faces, dtype=np.int64)
@@ -123,9 +125,9 @@ def edge_face_slots(faces: np.ndarray) -> np.ndarray:
     falling = falling[np.lexsort((starts[falling], ends[falling]))]
     matched = len(rising) == len(falling) and np.array_equal(starts[rising], ends[falling])
     if not (matched and np.array_equal(ends[rising], starts[falling])):
-        raise ValueError("the mesh is not closed and consistently oriented: an edge lacks its reverse")
+        raise CageError("the mesh is not closed and consistently oriented: an edge lacks its reverse")
     if np.any((np.diff(starts[rising]) == 0) & (np.diff(ends[rising]) == 0)):
-        raise ValueError("the mesh is not edge-manifold: a directed edge is used twice")
+        raise CageError("the mesh is not edge-manifold: a directed edge is used twice")
     return np.stack([rising // 3, rising % 3, falling // 3, falling % 3], axis=1).astype(np.int32)
 
 
