@@ -11,7 +11,9 @@ sync-free Rasterizer from a CUDA graph.
 
 ``--gsplat`` (GPU machine only; needs torch and gsplat 1.5.3) times ``gsplat.rasterization`` on the same scenes
 in the same process (quats/scales input, ``render_mode="RGB"`` unless ``--gsplat-mode``; forward+backward =
-``(rgb.sum() + alpha.sum()).backward()``) and reports the largest pixel difference between the two renders.
+``(rgb.sum() + alpha.sum()).backward()``) and reports the largest pixel difference between the two renders, and
+gsplat's GPU time (its kernels summed from torch's profiler) against warpcage's graph replay: the comparison that a
+slow host does not skew.
 ``--breakdown`` prints per-kernel CUDA times of one forward+backward.
 
 Run:  python bench/bench_rasterize.py --device cuda:0 [--gsplat]      (or --device cpu; --no-record to skip RESULTS.md)
@@ -128,10 +130,45 @@ def graph_time(case: WarpCase, device: str, repeats: int) -> str:
     return f"{time_call(lambda: wp.capture_launch(capture.graph), device, repeats=repeats):.3f}"
 
 
+def torch_device_ms(fn, repeats: int) -> float:
+    """GPU time per call of ``fn`` (a torch CUDA workload): the summed durations of its kernels, memsets and copies
+    in torch's profiler trace, i.e. what it takes on a host fast enough to keep the GPU busy; nan when the
+    profiler is unavailable."""
+    import json
+    import os
+    import tempfile
+
+    import torch
+    from torch.profiler import ProfilerActivity, profile
+
+    try:
+        fn()
+        torch.cuda.synchronize()
+        with profile(activities=[ProfilerActivity.CUDA]) as prof:
+            for _ in range(repeats):
+                fn()
+            torch.cuda.synchronize()
+        with tempfile.TemporaryDirectory() as folder:
+            path = os.path.join(folder, "trace.json")
+            prof.export_chrome_trace(path)
+            with open(path) as trace:
+                events = json.load(trace)["traceEvents"]
+    except Exception as error:  # noqa: BLE001 — a profiler problem must not end the benchmark
+        print(f"torch profiler unavailable: {type(error).__name__}: {error}")
+        return float("nan")
+    busy_us = sum(
+        float(e.get("dur", 0.0))
+        for e in events
+        if e.get("ph") == "X" and e.get("cat") in ("kernel", "gpu_memset", "gpu_memcpy")
+    )
+    return busy_us / 1e3 / repeats
+
+
 def gsplat_times(
     scene: dict, cam: Camera, warp_rgb: np.ndarray, repeats: int, mode: str, packed: bool
-) -> tuple[float, float, float]:
-    """(forward ms, forward+backward ms, max |rgb_gsplat − rgb_warp|) for gsplat on the same scene."""
+) -> tuple[float, float, float, float]:
+    """(forward ms, forward+backward ms, max |rgb_gsplat − rgb_warp|, forward+backward GPU ms) for gsplat on the
+    same scene."""
     import gsplat
     import torch
 
@@ -182,7 +219,12 @@ def gsplat_times(
         rgb = forward()[0][0, ..., :3].cpu().numpy()
     with torch.no_grad():  # gsplat's fastest forward (warpcage's forward runs without a tape too)
         forward_ms = timed(forward)
-    return forward_ms, timed(forward_backward), float(np.abs(rgb - warp_rgb).max())
+    return (
+        forward_ms,
+        timed(forward_backward),
+        float(np.abs(rgb - warp_rgb).max()),
+        torch_device_ms(forward_backward, repeats),
+    )
 
 
 def main(argv=None) -> int:
@@ -244,11 +286,13 @@ def main(argv=None) -> int:
         ]
         if args.gsplat:
             timings = [gsplat_times(scene, cam, warp_rgb, repeats, args.gsplat_mode, p) for p in (True, False)]
-            for g_fwd, g_fwd_bwd, _ in timings:
-                row += [g_fwd, g_fwd_bwd]
+            for g_fwd, g_fwd_bwd, _, g_gpu in timings:
+                row += [g_fwd, g_fwd_bwd, f"{g_gpu:.3f}"]
             best_fwd = min(t[0] for t in timings)  # each ratio against gsplat's faster setting for that pass
             best_fwd_bwd = min(t[1] for t in timings)
-            row += [f"{fwd / best_fwd:.2f}", f"{fwd_bwd / best_fwd_bwd:.2f}", f"{timings[0][2]:.1e}"]
+            best_gpu = min(t[3] for t in timings)
+            row += [f"{fwd / best_fwd:.2f}", f"{fwd_bwd / best_fwd_bwd:.2f}"]
+            row += [f"{float(graph) / best_gpu:.2f}" if graph[0].isdigit() else "n/a", f"{timings[0][2]:.1e}"]
         rows.append(row)
         print(" | ".join(str(v) for v in row), flush=True)
         if args.breakdown and is_cuda:
@@ -273,10 +317,13 @@ def main(argv=None) -> int:
         columns += [
             "gsplat packed fwd ms",
             "gsplat packed fwd+bwd ms",
+            "gsplat packed fwd+bwd GPU ms",
             "gsplat unpacked fwd ms",
             "gsplat unpacked fwd+bwd ms",
+            "gsplat unpacked fwd+bwd GPU ms",
             "fwd / gsplat best",
             "fwd+bwd / gsplat best",
+            "graph / gsplat best GPU",
             "max |Δrgb|",
         ]
     report(
@@ -290,7 +337,9 @@ def main(argv=None) -> int:
         "'one-shot' = warpcage.rasterize() per call. 'peak MiB' = Warp mempool high-water mark above the "
         "scene's own arrays (CUDA). gsplat 1.5.3 runs in the same process with packed=True and packed=False at "
         "the same SH degree (its forward under torch.no_grad); each ratio is against the faster of the two for that "
-        "pass.",
+        "pass. 'GPU ms' = gsplat's kernels, memsets and copies summed from torch's profiler (its time on a host that "
+        "keeps the GPU busy; gsplat's Python launches ~115 kernels a forward+backward, so a slow host slows its wall "
+        "time); 'graph / gsplat best GPU' sets warpcage's graph replay (gaps between kernels included) against it.",
         append=not args.no_record,
     )
     return 0

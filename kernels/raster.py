@@ -11,14 +11,16 @@ Warp's automatic adjoint does not differentiate the loop-carried compositing loo
 here is forward-only (``enable_backward=False``); ``composite_tiles_backward_kernel`` is the exact adjoint,
 walking each pixel's splats back to front and recovering T_i = T_{i+1} / (1 − α_i).
 
-Thread layout of the compositing kernels: one launch of tiles × ``PIXELS_PER_TILE`` threads with
-``block_dim = PIXELS_PER_TILE``; thread ``tid`` shades pixel ``tid % PIXELS_PER_TILE`` (row-major in its tile)
-of tile ``tid / PIXELS_PER_TILE``. A tile's sorted splats are read in batches of ``PIXELS_PER_TILE``: on CUDA the
-block first stages a batch in shared memory, one splat per thread, so each record is read from global memory
-once per tile; on the CPU each thread reads the sorted copy of the records that ``gather_sorted_splats_kernel``
-lays out. On CUDA the backward sums each warp's 32 per-pixel gradients of a splat with a reduce-scatter over the
-lanes (:func:`warp_scatter_sum10`), and ten lanes then add one field each to the splat's gradient record (six for
-an alpha-only render); on the CPU every thread is a warp of one and adds them all.
+Thread layout of the compositing kernels: the forward is one launch of tiles × ``PIXELS_PER_TILE`` threads with
+``block_dim = PIXELS_PER_TILE``, thread ``tid`` shading pixel ``tid % PIXELS_PER_TILE`` (row-major in its tile) of
+tile ``tid / PIXELS_PER_TILE``; the backward runs ``BACKWARD_THREADS_PER_TILE`` threads a tile, each shading two
+pixels, one above the other (:func:`tile_pixel_pair`), and adding their sum (half the reductions and atomics). A
+tile's sorted splats are read in batches of ``PIXELS_PER_TILE``: on CUDA the block first stages a batch in shared
+memory, so each record is read from global memory once per tile; on the CPU each thread reads the sorted copy of
+the records that ``gather_sorted_splats_kernel`` lays out. On CUDA the backward sums each warp's per-pixel
+gradients of a splat with a reduce-scatter over the lanes (:func:`warp_scatter_sum10`), and ten lanes then add one
+field each to the splat's gradient record (six for an alpha-only render); on the CPU every thread is a warp of one
+and adds them all.
 """
 
 import warp as wp
@@ -42,8 +44,16 @@ from warpcage.kernels.lanes import (
 )
 from warpcage.kernels.projection import ALPHA_MIN, TILE_SIZE
 
+# CUDA builds of this module use fast math (nvcc --use_fast_math: exp as __expf, approximate division, denormals
+# flushed to zero), as gsplat's compositing does: 6-8 % off a forward+backward at 1M splats (H100, session 12),
+# within the tests' tolerances against the float64 reference. Warp's CPU builds ignore the option (the CPU results
+# stay bit for bit the same on any number of threads).
+wp.set_module_options({"fast_math": True})
+
 #: Pixels per tile, also the threads per block of the compositing kernels.
 PIXELS_PER_TILE = wp.constant(TILE_SIZE * TILE_SIZE)
+#: Threads per tile (and block) of the compositing backward: each shades two pixels, one above the other.
+BACKWARD_THREADS_PER_TILE = wp.constant(TILE_SIZE * TILE_SIZE // 2)
 #: Compositing stops before T would fall below this.
 TRANSMITTANCE_MIN = wp.constant(1.0e-4)
 #: Largest α of one splat.
@@ -99,6 +109,17 @@ def tile_pixel(tid: int, tiles_x: int) -> wp.vec3i:
     local = tid - tile * PIXELS_PER_TILE
     px = (tile % tiles_x) * TILE_SIZE + local % TILE_SIZE
     py = (tile / tiles_x) * TILE_SIZE + local / TILE_SIZE
+    return wp.vec3i(tile, px, py)
+
+
+@wp.func
+def tile_pixel_pair(tid: int, tiles_x: int) -> wp.vec3i:
+    """(tile index, pixel x, pixel y) of the upper of the two pixels, (x, y) and (x, y + 1), that backward thread
+    ``tid`` shades (``BACKWARD_THREADS_PER_TILE`` threads a tile): a warp covers four rows of its tile."""
+    tile = tid / BACKWARD_THREADS_PER_TILE
+    local = tid - tile * BACKWARD_THREADS_PER_TILE
+    px = (tile % tiles_x) * TILE_SIZE + local % TILE_SIZE
+    py = (tile / tiles_x) * TILE_SIZE + 2 * (local / TILE_SIZE)
     return wp.vec3i(tile, px, py)
 
 
@@ -266,10 +287,11 @@ def gather_sorted_splats_kernel(
 
 
 # ---------------------------------------------------------------- batches of a tile's splats
-# A tile's sorted splats are composited in batches of PIXELS_PER_TILE. On CUDA each thread of the tile's block
-# gathers one splat of the batch into shared memory as three 16-byte vectors, then every thread reads the whole
-# batch from there, a splat in two or three 16-byte loads (all lanes read the same splat: a broadcast); on the
-# CPU each thread reads the records that gather_sorted_splats_kernel laid out in sorted order.
+# A tile's sorted splats are composited in batches of PIXELS_PER_TILE. On CUDA the threads of the tile's block
+# gather the batch's splats (one each in the forward, two in the backward) into shared memory as three 16-byte
+# vectors, then every thread reads the whole batch from there, a splat in two or three 16-byte loads (all lanes
+# read the same splat: a broadcast); on the CPU each thread reads the records that gather_sorted_splats_kernel laid
+# out in sorted order.
 #: 16-byte vectors of one staged splat: (mean u, v, conic xx, xy), (conic yy, opacity, colour r, g),
 #: (colour b, depth, splat index as int bits, unused).
 STAGE_VECTORS = wp.constant(3)
@@ -322,6 +344,7 @@ def stage_splat(
 def stage_batch(
     stage: wp.uint64,
     rank: int,
+    threads: int,
     first: int,
     count: int,
     splat_ids: wp.array(dtype=int),
@@ -332,11 +355,14 @@ def stage_batch(
     depths: wp.array(dtype=float),
     with_color: int,
 ):
-    """On CUDA, thread ``rank`` of the block stages sorted entry ``first + rank`` (if below ``count``) and the
-    block waits until the batch is in shared memory. Nothing on the CPU."""
+    """On CUDA, thread ``rank`` of a block of ``threads`` stages sorted entries ``first + rank``,
+    ``first + rank + threads``, … below ``first + count`` and the block waits until the batch is in shared memory.
+    Nothing on the CPU."""
     if on_cuda():
-        if rank < count:
-            stage_splat(stage, rank, splat_ids[first + rank], means2d, conics, opacities, colors, depths, with_color)
+        slot = rank
+        while slot < count:
+            stage_splat(stage, slot, splat_ids[first + slot], means2d, conics, opacities, colors, depths, with_color)
+            slot += threads
         block_sync()
 
 
@@ -452,7 +478,20 @@ def composite_tiles_forward_kernel(
         if block_all(done):
             break
         count = wp.min(PIXELS_PER_TILE, end - first)
-        stage_batch(stage, rank, first, count, splat_ids, means2d, conics, opacities, colors, depths, with_color)
+        stage_batch(
+            stage,
+            rank,
+            PIXELS_PER_TILE,
+            first,
+            count,
+            splat_ids,
+            means2d,
+            conics,
+            opacities,
+            colors,
+            depths,
+            with_color,
+        )
         if not done:
             for k in range(count):
                 s = batch_splat(stage, k, first + k, sorted_splats, with_color)
@@ -480,6 +519,60 @@ def composite_tiles_forward_kernel(
         alpha[py, px] = 1.0 - transmittance
         final_transmittance[py, px] = transmittance
         contributor_end[py, px] = end_used
+
+
+@wp.func
+def pixel_splat_adjoint(
+    s: Splat2D,
+    pixel: wp.vec2,
+    active: bool,
+    t_final: float,
+    g_rgb: wp.vec3,
+    g_alpha: float,
+    g_depth: float,
+    transmittance: float,
+    behind_rgb: wp.vec3,
+    behind_depth: float,
+):
+    """One step of a pixel's walk back to front over its splats: splat ``s``'s gradient record for pixel centre
+    ``pixel`` (zero unless ``active`` — the pixel is in the image and composited the splat — and the splat
+    counts there) and the pixel's state behind the next splat. ``transmittance`` is T after the splat,
+    ``behind_rgb`` / ``behind_depth`` the colour and depth composited behind it (T_final·background included).
+
+    Returns (gradient record, counts, T before the splat, colour behind it, depth behind it)."""
+    offset = s.mean - pixel
+    power = gaussian_exponent(s.conic, offset)
+    gauss = float(0.0)
+    if power >= LOG_ALPHA_MIN:
+        gauss = wp.exp(power)
+    a = wp.min(ALPHA_MAX, s.opacity * gauss)
+    valid = active and power <= 0.0 and a >= ALPHA_MIN
+    gradient = vec10()
+    if valid:
+        inv_one_minus = 1.0 / (1.0 - a)
+        t_before = transmittance * inv_one_minus
+        weight = a * t_before
+        v_alpha = (
+            wp.dot(g_rgb, t_before * s.color - inv_one_minus * behind_rgb)
+            + g_depth * (t_before * s.depth - inv_one_minus * behind_depth)
+            + g_alpha * t_final * inv_one_minus
+        )
+        v_mean = wp.vec2(0.0, 0.0)
+        v_conic = wp.vec3(0.0, 0.0, 0.0)
+        v_opacity = float(0.0)
+        if s.opacity * gauss <= ALPHA_MAX:
+            v_opacity = gauss * v_alpha
+            v_power = a * v_alpha
+            v_conic = v_power * wp.vec3(
+                -0.5 * offset[0] * offset[0], -offset[0] * offset[1], -0.5 * offset[1] * offset[1]
+            )
+            v_mean = -v_power * wp.vec2(
+                s.conic[0] * offset[0] + s.conic[1] * offset[1],
+                s.conic[1] * offset[0] + s.conic[2] * offset[1],
+            )
+        gradient = splat_gradient(v_mean, v_conic, v_opacity, weight * g_rgb, weight * g_depth)
+        return gradient, True, t_before, behind_rgb + weight * s.color, behind_depth + weight * s.depth
+    return gradient, False, transmittance, behind_rgb, behind_depth
 
 
 @wp.kernel(enable_backward=False)
@@ -512,92 +605,111 @@ def composite_tiles_backward_kernel(
     ∂rgb/∂α_i = c_i T_i − S_i / (1 − α_i), ∂alpha/∂α_i = T_final / (1 − α_i), ∂depth/∂α_i likewise with z and
     no background; ∂α/∂o = G and ∂α/∂(exponent) = α unless α was clamped at 0.999. With ``with_color`` = 0
     (an alpha-only render) ``adj_rgb`` and ``adj_depth`` are not read and no colour or depth gradient is added.
-    The splats are walked back to front in batches, from the last one any pixel of the block composited; every
-    lane of a warp runs the same iterations (no early exit) because of the warp reductions. On CUDA a warp's
-    ten sums are reduce-scattered over its lanes and ten lanes (six alpha-only) add one each, in one atomic
-    instruction. The launch covers the tiles from ``first_tile`` on (0 on CUDA; a chunk of them per host thread on
-    the CPU, each into its own ``adj_splats``).
+
+    Each thread shades two pixels of its tile, one above the other (:func:`tile_pixel_pair`;
+    ``BACKWARD_THREADS_PER_TILE`` threads a tile and a block), and adds their sum: half the reductions and
+    atomics of one pixel a thread. The splats are walked back to front in batches, from the last one any pixel of
+    the block composited; every lane of a warp runs the same iterations (no early exit) because of the warp
+    reductions. On CUDA a warp's ten sums are reduce-scattered over its lanes and ten lanes (six alpha-only) add
+    one each, in one atomic instruction. The launch covers the tiles from ``first_tile`` on (0 on CUDA; a chunk
+    of them per host thread on the CPU, each into its own ``adj_splats``).
     """
     tid = wp.tid()
-    where = tile_pixel(tid + first_tile * PIXELS_PER_TILE, tiles_x)
+    where = tile_pixel_pair(tid + first_tile * BACKWARD_THREADS_PER_TILE, tiles_x)
     tile = where[0]
     px = where[1]
-    py = where[2]
-    rank = tid % PIXELS_PER_TILE
-    inside = px < width and py < height
-    pixel = wp.vec2(float(px) + 0.5, float(py) + 0.5)
+    py = where[2]  # the upper pixel; the lower one is (px, py + 1)
+    rank = tid % BACKWARD_THREADS_PER_TILE
     start = tile_starts[tile]
     stage = splat_stage()
 
-    end_used = start
-    t_final = float(1.0)
-    g_rgb = wp.vec3(0.0, 0.0, 0.0)
-    g_alpha = float(0.0)
-    g_depth = float(0.0)
-    if inside:
-        end_used = contributor_end[py, px]
-        t_final = final_transmittance[py, px]
-        g_alpha = adj_alpha[py, px]
+    upper = px < width and py < height
+    lower = px < width and py + 1 < height
+    upper_pixel = wp.vec2(float(px) + 0.5, float(py) + 0.5)
+    lower_pixel = wp.vec2(float(px) + 0.5, float(py) + 1.5)
+    upper_end = start
+    lower_end = start
+    upper_t_final = float(1.0)
+    lower_t_final = float(1.0)
+    upper_g_rgb = wp.vec3(0.0, 0.0, 0.0)
+    lower_g_rgb = wp.vec3(0.0, 0.0, 0.0)
+    upper_g_alpha = float(0.0)
+    lower_g_alpha = float(0.0)
+    upper_g_depth = float(0.0)
+    lower_g_depth = float(0.0)
+    if upper:
+        upper_end = contributor_end[py, px]
+        upper_t_final = final_transmittance[py, px]
+        upper_g_alpha = adj_alpha[py, px]
         if with_color != 0:
-            g_rgb = adj_rgb[py, px]
-            g_depth = adj_depth[py, px]
+            upper_g_rgb = adj_rgb[py, px]
+            upper_g_depth = adj_depth[py, px]
+    if lower:
+        lower_end = contributor_end[py + 1, px]
+        lower_t_final = final_transmittance[py + 1, px]
+        lower_g_alpha = adj_alpha[py + 1, px]
+        if with_color != 0:
+            lower_g_rgb = adj_rgb[py + 1, px]
+            lower_g_depth = adj_depth[py + 1, px]
 
     component = scatter_component(lane_index())  # the warp sum this lane adds (CUDA)
     fields = SPLAT_GRADIENT_FIELDS if with_color != 0 else SPLAT_GEOMETRY_FIELDS
-    warp_end = warp_max(end_used)
-    transmittance = t_final
-    behind_rgb = t_final * background
-    behind_depth = float(0.0)
-    last = block_max(end_used)
+    warp_end = warp_max(wp.max(upper_end, lower_end))
+    upper_t = upper_t_final
+    lower_t = lower_t_final
+    upper_behind_rgb = upper_t_final * background
+    lower_behind_rgb = lower_t_final * background
+    upper_behind_depth = float(0.0)
+    lower_behind_depth = float(0.0)
+    last = block_max(wp.max(upper_end, lower_end))
     while last > start:
         first = wp.max(start, last - PIXELS_PER_TILE)
-        stage_batch(stage, rank, first, last - first, splat_ids, means2d, conics, opacities, colors, depths, with_color)
+        stage_batch(
+            stage,
+            rank,
+            BACKWARD_THREADS_PER_TILE,
+            first,
+            last - first,
+            splat_ids,
+            means2d,
+            conics,
+            opacities,
+            colors,
+            depths,
+            with_color,
+        )
         for step in range(last - first):
             k = last - first - 1 - step
             j = first + k
             if j >= warp_end:
                 continue
             s = batch_splat(stage, k, j, sorted_splats, with_color)
-            offset = s.mean - pixel
-            power = gaussian_exponent(s.conic, offset)
-            gauss = float(0.0)
-            if power >= LOG_ALPHA_MIN:
-                gauss = wp.exp(power)
-            a = wp.min(ALPHA_MAX, s.opacity * gauss)
-            valid = inside and j < end_used and power <= 0.0 and a >= ALPHA_MIN
-
-            v_mean = wp.vec2(0.0, 0.0)
-            v_conic = wp.vec3(0.0, 0.0, 0.0)
-            v_opacity = float(0.0)
-            v_color = wp.vec3(0.0, 0.0, 0.0)
-            v_depth = float(0.0)
-            if valid:
-                inv_one_minus = 1.0 / (1.0 - a)
-                t_before = transmittance * inv_one_minus
-                weight = a * t_before
-                v_color = weight * g_rgb
-                v_depth = weight * g_depth
-                v_alpha = (
-                    wp.dot(g_rgb, t_before * s.color - inv_one_minus * behind_rgb)
-                    + g_depth * (t_before * s.depth - inv_one_minus * behind_depth)
-                    + g_alpha * t_final * inv_one_minus
-                )
-                behind_rgb += weight * s.color
-                behind_depth += weight * s.depth
-                transmittance = t_before
-                if s.opacity * gauss <= ALPHA_MAX:
-                    v_opacity = gauss * v_alpha
-                    v_power = a * v_alpha
-                    v_conic = v_power * wp.vec3(
-                        -0.5 * offset[0] * offset[0], -offset[0] * offset[1], -0.5 * offset[1] * offset[1]
-                    )
-                    v_mean = -v_power * wp.vec2(
-                        s.conic[0] * offset[0] + s.conic[1] * offset[1],
-                        s.conic[1] * offset[0] + s.conic[2] * offset[1],
-                    )
-
-            if warp_any(valid):
-                gradient = splat_gradient(v_mean, v_conic, v_opacity, v_color, v_depth)
+            upper_gradient, upper_valid, upper_t, upper_behind_rgb, upper_behind_depth = pixel_splat_adjoint(
+                s,
+                upper_pixel,
+                upper and j < upper_end,
+                upper_t_final,
+                upper_g_rgb,
+                upper_g_alpha,
+                upper_g_depth,
+                upper_t,
+                upper_behind_rgb,
+                upper_behind_depth,
+            )
+            lower_gradient, lower_valid, lower_t, lower_behind_rgb, lower_behind_depth = pixel_splat_adjoint(
+                s,
+                lower_pixel,
+                lower and j < lower_end,
+                lower_t_final,
+                lower_g_rgb,
+                lower_g_alpha,
+                lower_g_depth,
+                lower_t,
+                lower_behind_rgb,
+                lower_behind_depth,
+            )
+            if warp_any(upper_valid or lower_valid):
+                gradient = upper_gradient + lower_gradient
                 i = batch_splat_id(stage, k, j, splat_ids)
                 if on_cuda():
                     total = warp_scatter_sum10(gradient)

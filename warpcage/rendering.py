@@ -484,7 +484,7 @@ class Rasterizer:
         def composite_tiles(first: int, stop: int, outputs: Sequence[wp.array]) -> None:
             wp.launch(
                 kernel,
-                dim=(stop - first) * _PIXELS_PER_TILE,
+                dim=(stop - first) * raster_kernels.BACKWARD_THREADS_PER_TILE,
                 inputs=[
                     self._tile_starts,
                     *self._projected_splats(),
@@ -500,7 +500,7 @@ class Rasterizer:
                 ],
                 outputs=list(outputs),
                 device=device,
-                block_dim=_PIXELS_PER_TILE,
+                block_dim=raster_kernels.BACKWARD_THREADS_PER_TILE,
                 record_tape=False,
             )
 
