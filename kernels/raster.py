@@ -355,14 +355,19 @@ def stage_batch(
     depths: wp.array(dtype=float),
     with_color: int,
 ):
-    """On CUDA, thread ``rank`` of a block of ``threads`` stages sorted entries ``first + rank``,
-    ``first + rank + threads``, … below ``first + count`` and the block waits until the batch is in shared memory.
-    Nothing on the CPU."""
+    """On CUDA, thread ``rank`` of a block of ``threads`` (``PIXELS_PER_TILE`` or half of it) stages sorted entry
+    ``first + rank`` and, in a half-size block, ``first + rank + threads``, those below ``first + count``
+    (``count`` <= ``PIXELS_PER_TILE``), and the block waits until the batch is in shared memory. Nothing on the
+    CPU."""
     if on_cuda():
-        slot = rank
-        while slot < count:
-            stage_splat(stage, slot, splat_ids[first + slot], means2d, conics, opacities, colors, depths, with_color)
-            slot += threads
+        if rank < count:
+            stage_splat(stage, rank, splat_ids[first + rank], means2d, conics, opacities, colors, depths, with_color)
+        if threads < PIXELS_PER_TILE:  # a constant where the kernel passes one: no loop, no test in the forward
+            second = rank + threads
+            if second < count:
+                stage_splat(
+                    stage, second, splat_ids[first + second], means2d, conics, opacities, colors, depths, with_color
+                )
         block_sync()
 
 
