@@ -72,6 +72,8 @@ class Splat2D:
         opacity: Activated opacity in [0, 1].
         color: View-dependent RGB.
         depth: Camera-space z of the centre.
+        reach_y: Pixels from the centre in y beyond which no pixel centre gets α >= 1/255
+            (:func:`alpha_reach_y`): a warp whose rows all lie farther skips the splat.
     """
 
     mean: wp.vec2
@@ -79,6 +81,7 @@ class Splat2D:
     opacity: float
     color: wp.vec3
     depth: float
+    reach_y: float
 
 
 # ---------------------------------------------------------------- native helpers (CUDA intrinsics / CPU no-ops)
@@ -100,6 +103,27 @@ def gaussian_exponent(conic: wp.vec3, offset: wp.vec2) -> float:
     return (
         -0.5 * (conic[0] * offset[0] * offset[0] + conic[2] * offset[1] * offset[1]) - conic[1] * offset[0] * offset[1]
     )
+
+
+@wp.func
+def alpha_reach_y(conic: wp.vec3, opacity: float) -> float:
+    """Half-height in pixels of the splat's α >= 1/255 ellipse, ½ dᵀ Σ⁻¹ d <= ln(255 o), which is
+    sqrt(2 ln(255 o) Σ_yy) with Σ_yy = conic xx / det(conic), widened by 0.1 % + 0.01 px so that rounding (fast
+    math included) never makes it too small: a pixel centre farther than this from the centre in y has
+    α < 1/255 and is skipped by the compositing anyway. Unbounded (1e30) for a conic that is not positive
+    definite."""
+    det = conic[0] * conic[2] - conic[1] * conic[1]
+    if det <= 0.0 or conic[0] <= 0.0:
+        return 1.0e30
+    k_sq = 2.0 * wp.log(wp.max(opacity, ALPHA_MIN) / ALPHA_MIN)
+    return wp.sqrt(k_sq * conic[0] / det) * 1.001 + 0.01
+
+
+@wp.func
+def rows_miss(s_mean_y: float, reach_y: float, first_row: int, last_row: int) -> bool:
+    """True when no pixel centre of rows ``first_row`` … ``last_row`` (y = row + 0.5) lies within ``reach_y`` of
+    a splat centre at height ``s_mean_y``: none of those pixels composites the splat."""
+    return s_mean_y + reach_y < float(first_row) + 0.5 or s_mean_y - reach_y > float(last_row) + 0.5
 
 
 @wp.func
@@ -283,6 +307,7 @@ def gather_sorted_splats_kernel(
     s.opacity = opacities[i]
     s.color = colors[i]
     s.depth = depths[i]
+    s.reach_y = alpha_reach_y(s.conic, s.opacity)
     sorted_splats[j] = s
 
 
@@ -293,7 +318,7 @@ def gather_sorted_splats_kernel(
 # read the same splat: a broadcast); on the CPU each thread reads the records that gather_sorted_splats_kernel laid
 # out in sorted order.
 #: 16-byte vectors of one staged splat: (mean u, v, conic xx, xy), (conic yy, opacity, colour r, g),
-#: (colour b, depth, splat index as int bits, unused).
+#: (colour b, depth, splat index as int bits, reach in y).
 STAGE_VECTORS = wp.constant(3)
 #: Float slot of the splat index in a staged splat (the third vector's third float).
 STAGE_ID_FLOAT = wp.constant(10)
@@ -333,10 +358,11 @@ def stage_splat(
     if with_color != 0:
         color = colors[i]
         depth = depths[i]
+    opacity = opacities[i]
     record = STAGE_VECTORS * slot
     shared_store_vec4(stage, record, wp.vec4(mean[0], mean[1], conic[0], conic[1]))
-    shared_store_vec4(stage, record + 1, wp.vec4(conic[2], opacities[i], color[0], color[1]))
-    shared_store_vec4(stage, record + 2, wp.vec4(color[2], depth, 0.0, 0.0))
+    shared_store_vec4(stage, record + 1, wp.vec4(conic[2], opacity, color[0], color[1]))
+    shared_store_vec4(stage, record + 2, wp.vec4(color[2], depth, 0.0, alpha_reach_y(conic, opacity)))
     shared_store_int(stage, 4 * record + STAGE_ID_FLOAT, i)
 
 
@@ -375,18 +401,19 @@ def stage_batch(
 def batch_splat(
     stage: wp.uint64, slot: int, j: int, sorted_splats: wp.array(dtype=Splat2D), with_color: int
 ) -> Splat2D:
-    """The splat of sorted entry ``j``, batch slot ``slot``: from shared memory on CUDA, from the sorted records
-    on the CPU."""
+    """The splat of sorted entry ``j``, batch slot ``slot``: from shared memory on CUDA (in three 16-byte loads),
+    from the sorted records on the CPU."""
     s = Splat2D()
     if on_cuda():
         record = STAGE_VECTORS * slot
         q0 = shared_load_vec4(stage, record)
         q1 = shared_load_vec4(stage, record + 1)
+        q2 = shared_load_vec4(stage, record + 2)
         s.mean = wp.vec2(q0[0], q0[1])
         s.conic = wp.vec3(q0[2], q0[3], q1[0])
         s.opacity = q1[1]
+        s.reach_y = q2[3]
         if with_color != 0:
-            q2 = shared_load_vec4(stage, record + 2)
             s.color = wp.vec3(q1[2], q1[3], q2[0])
             s.depth = q2[1]
         return s
@@ -461,7 +488,8 @@ def composite_tiles_forward_kernel(
     """Composite one pixel front to back. Besides the images, stores T_final and ``contributor_end`` (one
     past the sorted index of the last splat composited) for the backward pass. With ``with_color`` = 0 only
     coverage is composited: ``rgb`` and ``depth`` are neither read nor written (the colours need not exist).
-    A block stops when all its pixels are done. The launch covers the tiles from ``first_tile`` on (0 on CUDA; a
+    A warp skips the splats that neither of its two rows can take (:func:`rows_miss`); a block stops when all its
+    pixels are done. The launch covers the tiles from ``first_tile`` on (0 on CUDA; a
     slice of them per host thread on the CPU)."""
     tid = wp.tid()
     where = tile_pixel(tid + first_tile * PIXELS_PER_TILE, tiles_x)
@@ -478,6 +506,8 @@ def composite_tiles_forward_kernel(
     z = float(0.0)
     end_used = start
     done = px >= width or py >= height
+    first_row = -warp_max(-py)  # the rows of this thread's warp (of this thread on the CPU)
+    last_row = warp_max(py)
     first = start
     while first < end:
         if block_all(done):
@@ -500,6 +530,8 @@ def composite_tiles_forward_kernel(
         if not done:
             for k in range(count):
                 s = batch_splat(stage, k, first + k, sorted_splats, with_color)
+                if rows_miss(s.mean[1], s.reach_y, first_row, last_row):
+                    continue  # the same on every lane of the warp
                 power = gaussian_exponent(s.conic, s.mean - pixel)
                 if power > 0.0 or power < LOG_ALPHA_MIN:
                     continue
@@ -615,8 +647,9 @@ def composite_tiles_backward_kernel(
     ``BACKWARD_THREADS_PER_TILE`` threads a tile and a block), and adds their sum: half the reductions and
     atomics of one pixel a thread. The splats are walked back to front in batches, from the last one any pixel of
     the block composited; every lane of a warp runs the same iterations (no early exit) because of the warp
-    reductions. On CUDA a warp's ten sums are reduce-scattered over its lanes and ten lanes (six alpha-only) add
-    one each, in one atomic instruction. The launch covers the tiles from ``first_tile`` on (0 on CUDA; a chunk
+    reductions, and a warp skips the splats that none of its four rows can take (:func:`rows_miss`). On CUDA a
+    warp's ten sums are reduce-scattered over its lanes and ten lanes (six alpha-only) add one each, in one atomic
+    instruction. The launch covers the tiles from ``first_tile`` on (0 on CUDA; a chunk
     of them per host thread on the CPU, each into its own ``adj_splats``).
     """
     tid = wp.tid()
@@ -660,6 +693,8 @@ def composite_tiles_backward_kernel(
     component = scatter_component(lane_index())  # the warp sum this lane adds (CUDA)
     fields = SPLAT_GRADIENT_FIELDS if with_color != 0 else SPLAT_GEOMETRY_FIELDS
     warp_end = warp_max(wp.max(upper_end, lower_end))
+    first_row = -warp_max(-py)  # the rows of this thread's warp (of this thread's pair on the CPU)
+    last_row = warp_max(py + 1)
     upper_t = upper_t_final
     lower_t = lower_t_final
     upper_behind_rgb = upper_t_final * background
@@ -689,6 +724,8 @@ def composite_tiles_backward_kernel(
             if j >= warp_end:
                 continue
             s = batch_splat(stage, k, j, sorted_splats, with_color)
+            if rows_miss(s.mean[1], s.reach_y, first_row, last_row):
+                continue  # the same on every lane of the warp: no pixel of the warp takes the splat
             upper_gradient, upper_valid, upper_t, upper_behind_rgb, upper_behind_depth = pixel_splat_adjoint(
                 s,
                 upper_pixel,

@@ -11,6 +11,8 @@ from ref_raster import min_threshold_margin, project_ref, rasterize_ref
 from warpcage import Camera, GaussianSplats, SplatDataError, WarpcageError
 from warpcage.image_losses import launch_per_pixel
 from warpcage.images import depth_to_unit, write_png
+from warpcage.kernels import raster as raster_kernels
+from warpcage.kernels.projection import ALPHA_MIN
 from warpcage.rendering import Rasterizer, rasterize, render
 from warpcage.rotation import quat_wxyz_to_matrix
 
@@ -431,6 +433,65 @@ def test_gradients_flow_to_the_inputs_that_take_them_only(device):
         both = grads["both"][index]
         tolerance = 1e-6 * np.abs(both).max() if wp.get_device(device).is_cuda else 0.0
         np.testing.assert_allclose(grads[name][index], both, rtol=0.0, atol=tolerance)
+
+
+@wp.kernel
+def alpha_reach_kernel(
+    conics: wp.array[wp.vec3],
+    opacities: wp.array[float],
+    offsets: wp.array[wp.vec2],
+    taken: wp.array[int],
+    reach: wp.array[float],
+):
+    i = wp.tid()
+    power = raster_kernels.gaussian_exponent(conics[i], offsets[i])
+    a = wp.min(raster_kernels.ALPHA_MAX, opacities[i] * wp.exp(power))
+    taken[i] = int(power <= 0.0 and power >= raster_kernels.LOG_ALPHA_MIN and a >= ALPHA_MIN)
+    reach[i] = raster_kernels.alpha_reach_y(conics[i], opacities[i])
+
+
+def test_alpha_reach_bounds_every_composited_pixel_and_is_tight(device):
+    """A warp skips a splat when its rows lie farther than ``alpha_reach_y`` from the centre: every offset that the
+    compositing takes (α >= 1/255) must lie within it, on random and extremal offsets of anisotropic splats, and
+    the reach is within 0.2 % + 0.02 px of the exact half-height sqrt(2 ln(255 o) Σ_yy)."""
+    rng = np.random.default_rng(23)
+    n = 20_000
+    angle = rng.uniform(0.0, np.pi, n)
+    sigmas = np.exp(rng.uniform(np.log(0.3), np.log(40.0), (n, 2)))  # pixels, up to 100:1 anisotropy
+    rotation = np.stack([np.cos(angle), -np.sin(angle), np.sin(angle), np.cos(angle)], axis=1).reshape(n, 2, 2)
+    covariance = rotation @ (sigmas[:, :, None] ** 2 * np.eye(2)) @ rotation.transpose(0, 2, 1)
+    conic = np.linalg.inv(covariance)
+    opacity = np.exp(rng.uniform(np.log(1.0 / 255.0), 0.0, n))
+    exact = np.sqrt(2.0 * np.log(np.maximum(255.0 * opacity, 1.0)) * covariance[:, 1, 1])
+    # the ellipse's highest point (where |dy| is largest), a hair inside, and random offsets around the splat
+    top = (
+        covariance[:, :, 1]
+        / np.sqrt(covariance[:, 1, 1])[:, None]
+        * np.sqrt(2.0 * np.log(np.maximum(255.0 * opacity, 1.0)))[:, None]
+    )
+    offsets = np.concatenate(
+        [top * 0.99999, -top * 0.99999, rng.normal(size=(n, 2)) * sigmas.max(axis=1)[:, None] * 1.5]
+    )
+    conics = np.tile(np.stack([conic[:, 0, 0], conic[:, 0, 1], conic[:, 1, 1]], axis=1), (3, 1))
+    opacities = np.tile(opacity, 3)
+    taken = wp.zeros(3 * n, dtype=int, device=device)
+    reach = wp.zeros(3 * n, dtype=float, device=device)
+    wp.launch(
+        alpha_reach_kernel,
+        dim=3 * n,
+        inputs=[
+            wp.array(conics.astype(np.float32), dtype=wp.vec3, device=device),
+            wp.array(opacities.astype(np.float32), dtype=float, device=device),
+            wp.array(offsets.astype(np.float32), dtype=wp.vec2, device=device),
+            taken,
+            reach,
+        ],
+        device=device,
+    )
+    taken_np, reach_np = taken.numpy().astype(bool), reach.numpy()
+    assert taken_np[:n].mean() > 0.9 and taken_np[2 * n :].mean() > 0.1  # the extremal offsets are composited
+    assert np.all(np.abs(offsets[taken_np, 1]) <= reach_np[taken_np])
+    assert np.all(reach_np[:n] >= exact) and np.all(reach_np[:n] <= exact * 1.002 + 0.02)
 
 
 @pytest.mark.parametrize("wall", [False, True])
@@ -902,6 +963,28 @@ def test_host_images_do_not_change_when_the_rasterizer_renders_again(device):
 
 
 # ---------------------------------------------------------------- validation and host helpers
+def test_gradients_in_one_block_are_disjoint_stretches_of_it():
+    """The Rasterizer clears its projected splats' (and its images') gradients in one memset: each ``.grad`` is the
+    next stretch of one float32 block, in order, whatever its dtype and shape; an empty array gets its own."""
+    from warpcage.rendering import _gradients_in_one_block
+
+    arrays = [
+        wp.zeros(5, dtype=wp.vec2, device="cpu"),
+        wp.zeros(0, dtype=wp.vec3, device="cpu"),
+        wp.zeros((3, 2), dtype=wp.vec3, device="cpu"),
+        wp.zeros((2, 3), dtype=wp.float32, device="cpu"),
+    ]
+    block = _gradients_in_one_block(arrays, wp.get_device("cpu"))
+    assert block.shape == (10 + 18 + 6,)
+    block.assign(np.arange(34, dtype=np.float32))
+    np.testing.assert_array_equal(arrays[0].grad.numpy(), np.arange(10).reshape(5, 2))
+    assert arrays[1].grad.shape == (0,) and arrays[1].requires_grad
+    np.testing.assert_array_equal(arrays[2].grad.numpy(), np.arange(10, 28).reshape(3, 2, 3))
+    np.testing.assert_array_equal(arrays[3].grad.numpy(), np.arange(28, 34).reshape(2, 3))
+    block.zero_()
+    assert all(not a.grad.numpy().any() for a in arrays)
+
+
 def test_bad_inputs_raise_clear_errors():
     host = host_inputs(random_splats(np.random.default_rng(13), 4, degree=1))
     means, covs, opac, sh = device_inputs(host, "cpu")

@@ -192,6 +192,26 @@ def _check_inputs(means, covariances, opacities, sh, camera, sh_degree, backgrou
     return n, wp.vec3(*bg.astype(np.float32))
 
 
+def _gradients_in_one_block(arrays: Sequence[wp.array], device: wp.Device) -> wp.array:
+    """Give each of ``arrays`` (float32-based dtypes, contiguous) a ``.grad`` that is the next stretch of one zeroed
+    float32 block, and return the block: one memset clears every gradient, where each would take a launch of its
+    own. The views refer to the block, which lives as long as any of them."""
+    floats = [a.size * wp.types.type_size(a.dtype) for a in arrays]
+    block = wp.zeros(sum(floats), dtype=wp.float32, device=device)
+    offset = 0
+    for array, count in zip(arrays, floats):
+        if count == 0:  # Warp refuses empty slices
+            array.grad = wp.zeros(array.shape, dtype=array.dtype, device=device)
+            continue
+        view = block[offset : offset + count]
+        length = wp.types.type_size(array.dtype)
+        if length > 1:
+            view = view.reshape((array.size, length)).view(array.dtype)
+        array.grad = view.reshape(array.shape)
+        offset += count
+    return block
+
+
 class Rasterizer:
     """Owns the buffers of one differentiable render and reuses them across calls.
 
@@ -262,12 +282,13 @@ class Rasterizer:
             self._overflow = wp.zeros(1, dtype=wp.int32, device=device)
         if n != self._n:
             self._n = n
-            grad = {"device": device, "requires_grad": True}
-            self._means2d = wp.zeros(n, dtype=wp.vec2, **grad)
-            self._conics = wp.zeros(n, dtype=wp.vec3, **grad)
-            self._depths = wp.zeros(n, dtype=wp.float32, **grad)
-            self._opacities = wp.zeros(n, dtype=wp.float32, **grad)
-            self._colors = wp.zeros(n, dtype=wp.vec3, **grad)
+            self._means2d = wp.zeros(n, dtype=wp.vec2, device=device)
+            self._conics = wp.zeros(n, dtype=wp.vec3, device=device)
+            self._depths = wp.zeros(n, dtype=wp.float32, device=device)
+            self._opacities = wp.zeros(n, dtype=wp.float32, device=device)
+            self._colors = wp.zeros(n, dtype=wp.vec3, device=device)
+            projected = [self._means2d, self._conics, self._depths, self._opacities, self._colors]
+            self._projected_gradients = _gradients_in_one_block(projected, device)  # cleared in one memset
             # the compositing backward's per-splat gradient records, unpacked into the five .grad arrays above
             self._splat_gradients = wp.zeros((n, raster_kernels.SPLAT_GRADIENT_FIELDS), dtype=wp.float32, device=device)
             self._tile_rects = wp.zeros(n, dtype=wp.vec4i, device=device)
@@ -281,12 +302,15 @@ class Rasterizer:
             self._tiles_x = (width + TILE_SIZE - 1) // TILE_SIZE
             self._tiles_y = (height + TILE_SIZE - 1) // TILE_SIZE
             num_tiles = self._tiles_x * self._tiles_y
-            self._tile_starts = wp.zeros(num_tiles, dtype=wp.int32, device=device)
-            self._tile_ends = wp.zeros(num_tiles, dtype=wp.int32, device=device)
-            grad = {"device": device, "requires_grad": True}
-            self._rgb = wp.zeros((height, width), dtype=wp.vec3, **grad)
-            self._alpha = wp.zeros((height, width), dtype=wp.float32, **grad)
-            self._depth = wp.zeros((height, width), dtype=wp.float32, **grad)
+            self._tile_ranges = wp.zeros(2 * num_tiles, dtype=wp.int32, device=device)  # cleared in one memset
+            self._tile_starts = self._tile_ranges[:num_tiles]
+            self._tile_ends = self._tile_ranges[num_tiles:]
+            self._rgb = wp.zeros((height, width), dtype=wp.vec3, device=device)
+            self._alpha = wp.zeros((height, width), dtype=wp.float32, device=device)
+            self._depth = wp.zeros((height, width), dtype=wp.float32, device=device)
+            # alpha first: an alpha-only render clears its stretch only
+            self._image_gradients = _gradients_in_one_block([self._alpha, self._rgb, self._depth], device)
+            self._alpha_gradient = self._image_gradients[: width * height]
             self._final_transmittance = wp.zeros((height, width), dtype=wp.float32, device=device)
             self._contributor_end = wp.zeros((height, width), dtype=wp.int32, device=device)
         if self._pair_buffers_size < self._capacity:
@@ -334,8 +358,7 @@ class Rasterizer:
         ``capacity`` slots (the rest dropped, raising the overflow flag); sync-free, padding keys fill the slots
         first."""
         num_tiles = self._tiles_x * self._tiles_y
-        self._tile_starts.zero_()
-        self._tile_ends.zero_()
+        self._tile_ranges.zero_()
         if self._sync_free:
             self._keys[: self._capacity].fill_(num_tiles)  # padding keys sort last and are skipped
         if n > 0:
@@ -594,10 +617,9 @@ class Rasterizer:
                 block_dim=sh_kernels.SH_BLOCK_THREADS,
                 record_tape=False,  # its backward runs in the compositing backward
             )
-        if wants_grad:
-            images = (self._rgb, self._alpha, self._depth) if with_color else (self._alpha,)
-            for array in (self._means2d, self._conics, self._depths, self._opacities, self._colors) + images:
-                array.grad.zero_()
+        if wants_grad:  # the projected splats' and the images' gradients, in two memsets
+            self._projected_gradients.zero_()
+            (self._image_gradients if with_color else self._alpha_gradient).zero_()
         self._emit_pairs(n, device)
         count = self._pair_count(n, width, height, device)
         num_intersections = None if self._sync_free else count
