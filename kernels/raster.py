@@ -73,7 +73,7 @@ class Splat2D:
         color: View-dependent RGB.
         depth: Camera-space z of the centre.
         reach_y: Pixels from the centre in y beyond which no pixel centre gets α >= 1/255
-            (:func:`alpha_reach_y`): a warp whose rows all lie farther skips the splat.
+            (:func:`alpha_reach_y`): a backward warp whose rows all lie farther skips the splat.
     """
 
     mean: wp.vec2
@@ -399,23 +399,24 @@ def stage_batch(
 
 @wp.func
 def batch_splat(
-    stage: wp.uint64, slot: int, j: int, sorted_splats: wp.array(dtype=Splat2D), with_color: int
+    stage: wp.uint64, slot: int, j: int, sorted_splats: wp.array(dtype=Splat2D), with_color: int, with_reach: int
 ) -> Splat2D:
-    """The splat of sorted entry ``j``, batch slot ``slot``: from shared memory on CUDA (in three 16-byte loads),
-    from the sorted records on the CPU."""
+    """The splat of sorted entry ``j``, batch slot ``slot``: from shared memory on CUDA (in two 16-byte loads, three
+    for the colour, depth or reach), from the sorted records on the CPU."""
     s = Splat2D()
     if on_cuda():
         record = STAGE_VECTORS * slot
         q0 = shared_load_vec4(stage, record)
         q1 = shared_load_vec4(stage, record + 1)
-        q2 = shared_load_vec4(stage, record + 2)
         s.mean = wp.vec2(q0[0], q0[1])
         s.conic = wp.vec3(q0[2], q0[3], q1[0])
         s.opacity = q1[1]
-        s.reach_y = q2[3]
-        if with_color != 0:
-            s.color = wp.vec3(q1[2], q1[3], q2[0])
-            s.depth = q2[1]
+        if with_color != 0 or with_reach != 0:
+            q2 = shared_load_vec4(stage, record + 2)
+            s.reach_y = q2[3]
+            if with_color != 0:
+                s.color = wp.vec3(q1[2], q1[3], q2[0])
+                s.depth = q2[1]
         return s
     return sorted_splats[j]
 
@@ -488,9 +489,9 @@ def composite_tiles_forward_kernel(
     """Composite one pixel front to back. Besides the images, stores T_final and ``contributor_end`` (one
     past the sorted index of the last splat composited) for the backward pass. With ``with_color`` = 0 only
     coverage is composited: ``rgb`` and ``depth`` are neither read nor written (the colours need not exist).
-    A warp skips the splats that neither of its two rows can take (:func:`rows_miss`); a block stops when all its
-    pixels are done. The launch covers the tiles from ``first_tile`` on (0 on CUDA; a
-    slice of them per host thread on the CPU)."""
+    A block stops when all its pixels are done (a pixel's early exits make a warp-wide skip of splats, as in the
+    backward, a loss here: +6 % at 1M splats, H200). The launch covers the tiles from ``first_tile`` on (0 on CUDA;
+    a slice of them per host thread on the CPU)."""
     tid = wp.tid()
     where = tile_pixel(tid + first_tile * PIXELS_PER_TILE, tiles_x)
     tile = where[0]
@@ -506,8 +507,6 @@ def composite_tiles_forward_kernel(
     z = float(0.0)
     end_used = start
     done = px >= width or py >= height
-    first_row = -warp_max(-py)  # the rows of this thread's warp (of this thread on the CPU)
-    last_row = warp_max(py)
     first = start
     while first < end:
         if block_all(done):
@@ -529,9 +528,7 @@ def composite_tiles_forward_kernel(
         )
         if not done:
             for k in range(count):
-                s = batch_splat(stage, k, first + k, sorted_splats, with_color)
-                if rows_miss(s.mean[1], s.reach_y, first_row, last_row):
-                    continue  # the same on every lane of the warp
+                s = batch_splat(stage, k, first + k, sorted_splats, with_color, 0)
                 power = gaussian_exponent(s.conic, s.mean - pixel)
                 if power > 0.0 or power < LOG_ALPHA_MIN:
                     continue
@@ -723,7 +720,7 @@ def composite_tiles_backward_kernel(
             j = first + k
             if j >= warp_end:
                 continue
-            s = batch_splat(stage, k, j, sorted_splats, with_color)
+            s = batch_splat(stage, k, j, sorted_splats, with_color, 1)
             if rows_miss(s.mean[1], s.reach_y, first_row, last_row):
                 continue  # the same on every lane of the warp: no pixel of the warp takes the splat
             upper_gradient, upper_valid, upper_t, upper_behind_rgb, upper_behind_depth = pixel_splat_adjoint(
