@@ -161,6 +161,9 @@ def torch_device_ms(fn, repeats: int) -> float:
         for e in events
         if e.get("ph") == "X" and e.get("cat") in ("kernel", "gpu_memset", "gpu_memcpy")
     )
+    if busy_us <= 0.0:  # a trace without device events: no GPU time to report
+        print("torch profiler recorded no kernels")
+        return float("nan")
     return busy_us / 1e3 / repeats
 
 
@@ -290,9 +293,11 @@ def main(argv=None) -> int:
                 row += [g_fwd, g_fwd_bwd, f"{g_gpu:.3f}"]
             best_fwd = min(t[0] for t in timings)  # each ratio against gsplat's faster setting for that pass
             best_fwd_bwd = min(t[1] for t in timings)
-            best_gpu = min(t[3] for t in timings)
+            measured_gpu = [t[3] for t in timings if t[3] == t[3]]  # the settings whose GPU time was measured
+            best_gpu = min(measured_gpu) if measured_gpu else float("nan")
             row += [f"{fwd / best_fwd:.2f}", f"{fwd_bwd / best_fwd_bwd:.2f}"]
-            row += [f"{float(graph) / best_gpu:.2f}" if graph[0].isdigit() else "n/a", f"{timings[0][2]:.1e}"]
+            has_ratio = graph[0].isdigit() and measured_gpu
+            row += [f"{float(graph) / best_gpu:.2f}" if has_ratio else "n/a", f"{timings[0][2]:.1e}"]
         rows.append(row)
         print(" | ".join(str(v) for v in row), flush=True)
         if args.breakdown and is_cuda:

@@ -50,7 +50,7 @@ from warpcage.kernels.projection import ALPHA_MIN, TILE_SIZE
 # stay bit for bit the same on any number of threads).
 wp.set_module_options({"fast_math": True})
 
-#: Pixels per tile, also the threads per block of the compositing kernels.
+#: Pixels per tile, also the threads per block of the compositing forward (the backward runs half as many).
 PIXELS_PER_TILE = wp.constant(TILE_SIZE * TILE_SIZE)
 #: Threads per tile (and block) of the compositing backward: each shades two pixels, one above the other.
 BACKWARD_THREADS_PER_TILE = wp.constant(TILE_SIZE * TILE_SIZE // 2)
@@ -72,7 +72,7 @@ class Splat2D:
         opacity: Activated opacity in [0, 1].
         color: View-dependent RGB.
         depth: Camera-space z of the centre.
-        reach_y: Pixels from the centre in y beyond which no pixel centre gets α >= 1/255
+        reach_y: Pixels from the centre in y beyond which no pixel centre gets α >= 1/255 in float32
             (:func:`alpha_reach_y`): a backward warp whose rows all lie farther skips the splat.
     """
 
@@ -105,18 +105,27 @@ def gaussian_exponent(conic: wp.vec3, offset: wp.vec2) -> float:
     )
 
 
+#: float32's unit roundoff, 2⁻²⁴.
+FLOAT32_ROUNDOFF = wp.constant(5.9604645e-08)
+
+
 @wp.func
 def alpha_reach_y(conic: wp.vec3, opacity: float) -> float:
-    """Half-height in pixels of the splat's α >= 1/255 ellipse, ½ dᵀ Σ⁻¹ d <= ln(255 o), which is
-    sqrt(2 ln(255 o) Σ_yy) with Σ_yy = conic xx / det(conic), widened by 0.1 % + 0.01 px so that rounding (fast
-    math included) never makes it too small: a pixel centre farther than this from the centre in y has
-    α < 1/255 and is skipped by the compositing anyway. Unbounded (1e30) for a conic that is not positive
-    definite."""
+    """Half-height in pixels beyond which no pixel centre gets α >= 1/255 from the splat, as the compositing
+    computes α in float32: the exact half-height of the ellipse ½ dᵀ Σ⁻¹ d <= ln(255 o), sqrt(2 ln(255 o) Σ_yy)
+    with Σ_yy = conic xx / det(conic), widened for rounding. The widening grows with s = xx·yy / det, by how much
+    the conic's float32 terms cancel (a thin splat seen edge-on: s ~ its anisotropy²/4), because there the pixel
+    test takes offsets outside the exact ellipse: × (1.001 + 16 s ε) + 0.01 px, with 10⁻⁵ added to 2 ln(255 o) for
+    the fast-math logarithm and exponential. Unbounded (1e30) for a conic that is not positive definite or so thin
+    (s > 10⁶) that its float32 determinant means little."""
     det = conic[0] * conic[2] - conic[1] * conic[1]
     if det <= 0.0 or conic[0] <= 0.0:
         return 1.0e30
-    k_sq = 2.0 * wp.log(wp.max(opacity, ALPHA_MIN) / ALPHA_MIN)
-    return wp.sqrt(k_sq * conic[0] / det) * 1.001 + 0.01
+    spread = conic[0] * conic[2] / det
+    if spread > 1.0e6:
+        return 1.0e30
+    k_sq = 2.0 * wp.log(wp.max(opacity, ALPHA_MIN) / ALPHA_MIN) + 1.0e-5
+    return wp.sqrt(k_sq * conic[0] / det) * (1.001 + 16.0 * FLOAT32_ROUNDOFF * spread) + 0.01
 
 
 @wp.func
@@ -349,8 +358,10 @@ def stage_splat(
     colors: wp.array(dtype=wp.vec3),
     depths: wp.array(dtype=float),
     with_color: int,
+    with_reach: int,
 ):
-    """Copy splat ``i`` into batch slot ``slot`` of the shared buffer (colour and depth only ``with_color``)."""
+    """Copy splat ``i`` into batch slot ``slot`` of the shared buffer (colour and depth only ``with_color``, the
+    reach in y only ``with_reach``)."""
     mean = means2d[i]
     conic = conics[i]
     color = wp.vec3(0.0, 0.0, 0.0)
@@ -359,10 +370,13 @@ def stage_splat(
         color = colors[i]
         depth = depths[i]
     opacity = opacities[i]
+    reach = float(0.0)
+    if with_reach != 0:
+        reach = alpha_reach_y(conic, opacity)
     record = STAGE_VECTORS * slot
     shared_store_vec4(stage, record, wp.vec4(mean[0], mean[1], conic[0], conic[1]))
     shared_store_vec4(stage, record + 1, wp.vec4(conic[2], opacity, color[0], color[1]))
-    shared_store_vec4(stage, record + 2, wp.vec4(color[2], depth, 0.0, alpha_reach_y(conic, opacity)))
+    shared_store_vec4(stage, record + 2, wp.vec4(color[2], depth, 0.0, reach))
     shared_store_int(stage, 4 * record + STAGE_ID_FLOAT, i)
 
 
@@ -380,6 +394,7 @@ def stage_batch(
     colors: wp.array(dtype=wp.vec3),
     depths: wp.array(dtype=float),
     with_color: int,
+    with_reach: int,
 ):
     """On CUDA, thread ``rank`` of a block of ``threads`` (``PIXELS_PER_TILE`` or half of it) stages sorted entry
     ``first + rank`` and, in a half-size block, ``first + rank + threads``, those below ``first + count``
@@ -387,13 +402,13 @@ def stage_batch(
     CPU."""
     if on_cuda():
         if rank < count:
-            stage_splat(stage, rank, splat_ids[first + rank], means2d, conics, opacities, colors, depths, with_color)
+            i = splat_ids[first + rank]
+            stage_splat(stage, rank, i, means2d, conics, opacities, colors, depths, with_color, with_reach)
         if threads < PIXELS_PER_TILE:  # a constant where the kernel passes one: no loop, no test in the forward
             second = rank + threads
             if second < count:
-                stage_splat(
-                    stage, second, splat_ids[first + second], means2d, conics, opacities, colors, depths, with_color
-                )
+                i = splat_ids[first + second]
+                stage_splat(stage, second, i, means2d, conics, opacities, colors, depths, with_color, with_reach)
         block_sync()
 
 
@@ -525,6 +540,7 @@ def composite_tiles_forward_kernel(
             colors,
             depths,
             with_color,
+            0,
         )
         if not done:
             for k in range(count):
@@ -714,6 +730,7 @@ def composite_tiles_backward_kernel(
             colors,
             depths,
             with_color,
+            1,
         )
         for step in range(last - first):
             k = last - first - 1 - step

@@ -435,7 +435,7 @@ def test_gradients_flow_to_the_inputs_that_take_them_only(device):
         np.testing.assert_allclose(grads[name][index], both, rtol=0.0, atol=tolerance)
 
 
-@wp.kernel
+@wp.kernel(module="unique", module_options={"fast_math": True})  # built as the raster module is on CUDA
 def alpha_reach_kernel(
     conics: wp.array[wp.vec3],
     opacities: wp.array[float],
@@ -451,47 +451,61 @@ def alpha_reach_kernel(
 
 
 def test_alpha_reach_bounds_every_composited_pixel_and_is_tight(device):
-    """A warp skips a splat when its rows lie farther than ``alpha_reach_y`` from the centre: every offset that the
-    compositing takes (α >= 1/255) must lie within it, on random and extremal offsets of anisotropic splats, and
-    the reach is within 0.2 % + 0.02 px of the exact half-height sqrt(2 ln(255 o) Σ_yy)."""
+    """A backward warp skips a splat when its rows lie farther than ``alpha_reach_y`` from the centre, so every
+    offset that the float32 pixel test takes (α >= 1/255) must lie within it — also for thin splats seen edge-on
+    (up to ~1500:1, where the conic's float32 terms cancel and the test takes offsets outside the exact ellipse).
+    Conics are inverted in float32 as the projection does; the offsets lie around the ellipse's highest point, on
+    the line where the exponent peaks for each height (x = −xy·y / xx), and at random. The reach stays within
+    0.2 % + 0.02 px of the exact half-height sqrt(2 ln(255 o) Σ_yy) for splats of moderate anisotropy."""
     rng = np.random.default_rng(23)
-    n = 20_000
+    n = 30_000
     angle = rng.uniform(0.0, np.pi, n)
-    sigmas = np.exp(rng.uniform(np.log(0.3), np.log(40.0), (n, 2)))  # pixels, up to 100:1 anisotropy
+    major = np.exp(rng.uniform(np.log(0.3), np.log(800.0), n))  # σ in pixels
+    minor = np.minimum(major, np.exp(rng.uniform(np.log(0.3), np.log(40.0), n)))
     rotation = np.stack([np.cos(angle), -np.sin(angle), np.sin(angle), np.cos(angle)], axis=1).reshape(n, 2, 2)
-    covariance = rotation @ (sigmas[:, :, None] ** 2 * np.eye(2)) @ rotation.transpose(0, 2, 1)
-    conic = np.linalg.inv(covariance)
-    opacity = np.exp(rng.uniform(np.log(1.0 / 255.0), 0.0, n))
-    exact = np.sqrt(2.0 * np.log(np.maximum(255.0 * opacity, 1.0)) * covariance[:, 1, 1])
-    # the ellipse's highest point (where |dy| is largest), a hair inside, and random offsets around the splat
-    top = (
-        covariance[:, :, 1]
-        / np.sqrt(covariance[:, 1, 1])[:, None]
-        * np.sqrt(2.0 * np.log(np.maximum(255.0 * opacity, 1.0)))[:, None]
+    covariance = (
+        rotation @ (np.stack([major, minor], axis=1)[:, :, None] ** 2 * np.eye(2)) @ rotation.transpose(0, 2, 1)
     )
-    offsets = np.concatenate(
-        [top * 0.99999, -top * 0.99999, rng.normal(size=(n, 2)) * sigmas.max(axis=1)[:, None] * 1.5]
+    covariance = (covariance + 0.3 * np.eye(2)).astype(np.float32)  # the projection's low-pass, in float32
+    a, b, c = covariance[:, 0, 0], covariance[:, 0, 1], covariance[:, 1, 1]
+    det = a * c - b * b
+    conic = np.stack([c / det, -b / det, a / det], axis=1).astype(np.float32)  # as project_gaussians_kernel
+    opacity = np.exp(rng.uniform(np.log(1.0 / 255.0), 0.0, n)).astype(np.float32)
+    k = np.sqrt(2.0 * np.log(np.maximum(255.0 * opacity.astype(np.float64), 1.0)))
+    sigma_yy = conic[:, 0].astype(np.float64) / (
+        conic[:, 0].astype(np.float64) * conic[:, 2] - conic[:, 1].astype(np.float64) ** 2
     )
-    conics = np.tile(np.stack([conic[:, 0, 0], conic[:, 0, 1], conic[:, 1, 1]], axis=1), (3, 1))
-    opacities = np.tile(opacity, 3)
-    taken = wp.zeros(3 * n, dtype=int, device=device)
-    reach = wp.zeros(3 * n, dtype=float, device=device)
+    exact = k * np.sqrt(sigma_yy)
+    height = exact[:, None] * rng.uniform(0.98, 1.3, (n, 4)) * rng.choice([-1.0, 1.0], (n, 4))
+    along = -(conic[:, 1] / conic[:, 0])[:, None] * height  # where the exponent peaks at that height
+    ridge = np.stack([along, height], axis=2).reshape(-1, 2)
+    random = rng.normal(size=(n, 2)) * (1.5 * np.sqrt(np.stack([a, c], axis=1)))
+    offsets = np.concatenate([ridge, random]).astype(np.float32)
+    conics = np.concatenate([np.repeat(conic, 4, axis=0), conic])
+    opacities = np.concatenate([np.repeat(opacity, 4), opacity])
+    m = len(offsets)
+    taken = wp.zeros(m, dtype=int, device=device)
+    reach = wp.zeros(m, dtype=float, device=device)
     wp.launch(
         alpha_reach_kernel,
-        dim=3 * n,
+        dim=m,
         inputs=[
-            wp.array(conics.astype(np.float32), dtype=wp.vec3, device=device),
-            wp.array(opacities.astype(np.float32), dtype=float, device=device),
-            wp.array(offsets.astype(np.float32), dtype=wp.vec2, device=device),
+            wp.array(conics, dtype=wp.vec3, device=device),
+            wp.array(opacities, dtype=float, device=device),
+            wp.array(offsets, dtype=wp.vec2, device=device),
             taken,
             reach,
         ],
         device=device,
     )
     taken_np, reach_np = taken.numpy().astype(bool), reach.numpy()
-    assert taken_np[:n].mean() > 0.9 and taken_np[2 * n :].mean() > 0.1  # the extremal offsets are composited
-    assert np.all(np.abs(offsets[taken_np, 1]) <= reach_np[taken_np])
-    assert np.all(reach_np[:n] >= exact) and np.all(reach_np[:n] <= exact * 1.002 + 0.02)
+    assert taken_np[: 4 * n].mean() > 0.05 and taken_np[4 * n :].mean() > 0.1  # the probes reach the boundary
+    outside = taken_np & (np.abs(offsets[:, 1]) > reach_np)
+    assert not outside.any(), f"{outside.sum()} taken offsets beyond the reach, e.g. {offsets[outside][:3]}"
+    moderate = np.maximum(major, minor) / minor < 20.0
+    reach_of_splat = reach_np[4 * n :]
+    assert np.all(reach_of_splat >= exact)
+    assert np.all(reach_of_splat[moderate] <= exact[moderate] * 1.002 + 0.02)
 
 
 @pytest.mark.parametrize("wall", [False, True])
