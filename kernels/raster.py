@@ -16,11 +16,11 @@ Thread layout of the compositing kernels: the forward is one launch of tiles × 
 tile ``tid / PIXELS_PER_TILE``; the backward runs ``BACKWARD_THREADS_PER_TILE`` threads a tile, each shading two
 pixels, one above the other (:func:`tile_pixel_pair`), and adding their sum (half the reductions and atomics). A
 tile's sorted splats are read in batches of ``PIXELS_PER_TILE``: on CUDA the block first stages a batch in shared
-memory, so each record is read from global memory once per tile; on the CPU each thread reads the sorted copy of
-the records that ``gather_sorted_splats_kernel`` lays out. On CUDA the backward sums each warp's per-pixel
-gradients of a splat with a reduce-scatter over the lanes (:func:`warp_scatter_sum10`), and ten lanes then add one
-field each to the splat's gradient record (six for an alpha-only render); on the CPU every thread is a warp of one
-and adds them all.
+memory, so each splat's record (:data:`SPLAT_RECORD_FLOATS`) is read from global memory once per tile; on the CPU
+each thread reads the sorted copy of the splats that ``gather_sorted_splats_kernel`` lays out. On CUDA the backward
+sums each warp's per-pixel gradients of a splat with a reduce-scatter over the lanes (:func:`warp_scatter_sum10`),
+and ten lanes then add one field each to the splat's gradient record (six for an alpha-only render); on the CPU
+every thread is a warp of one and adds them all.
 """
 
 import warp as wp
@@ -60,6 +60,18 @@ TRANSMITTANCE_MIN = wp.constant(1.0e-4)
 ALPHA_MAX = wp.constant(0.999)
 #: ln(1/255): below this exponent α = o·exp(exponent) < 1/255 for every opacity o <= 1, so exp is skipped.
 LOG_ALPHA_MIN = wp.constant(-5.541263545158426)
+
+
+# ---------------------------------------------------------------- projected splat records
+# The projection and the colour kernels write each splat's projected values into one record of SPLAT_RECORD_FLOATS
+# floats, 16-byte aligned: mean u, v (0, 1), conic xx, xy, yy (2–4), opacity (5), colour r, g, b (6–8), depth (9),
+# two unused (10, 11). The gradient of a record has the same layout (fields 0–9 those of splat_gradient): the
+# compositing backward adds into it directly, and one memset clears it. The compositing kernels read a record as
+# three 16-byte vectors (records viewed as vec4, SPLAT_RECORD_VECTORS per splat).
+#: Floats of one projected splat's record, and of its gradient record.
+SPLAT_RECORD_FLOATS = wp.constant(12)
+#: 16-byte vectors of one record.
+SPLAT_RECORD_VECTORS = wp.constant(3)
 
 
 @wp.struct
@@ -297,35 +309,35 @@ def gather_sorted_splats_kernel(
     keys: wp.array(dtype=int),
     splat_ids: wp.array(dtype=int),
     num_tiles: int,
-    means2d: wp.array(dtype=wp.vec2),
-    conics: wp.array(dtype=wp.vec3),
-    opacities: wp.array(dtype=float),
-    colors: wp.array(dtype=wp.vec3),
-    depths: wp.array(dtype=float),
+    records: wp.array(dtype=wp.vec4),
     sorted_splats: wp.array(dtype=Splat2D),
 ):
-    """sorted_splats[j] = the projected splat of sorted pair j, so that CPU compositing reads the records of a tile
-    one after another (on CUDA, the tile's block stages them in shared memory instead)."""
+    """sorted_splats[j] = the projected splat of sorted pair j (from its record, :data:`SPLAT_RECORD_FLOATS`), so
+    that CPU compositing reads the splats of a tile one after another (on CUDA, the tile's block stages the records
+    in shared memory instead)."""
     j = wp.tid()
     if keys[j] >= num_tiles:
         return
     i = splat_ids[j]
+    q0 = records[SPLAT_RECORD_VECTORS * i]
+    q1 = records[SPLAT_RECORD_VECTORS * i + 1]
+    q2 = records[SPLAT_RECORD_VECTORS * i + 2]
     s = Splat2D()
-    s.mean = means2d[i]
-    s.conic = conics[i]
-    s.opacity = opacities[i]
-    s.color = colors[i]
-    s.depth = depths[i]
+    s.mean = wp.vec2(q0[0], q0[1])
+    s.conic = wp.vec3(q0[2], q0[3], q1[0])
+    s.opacity = q1[1]
+    s.color = wp.vec3(q1[2], q1[3], q2[0])
+    s.depth = q2[1]
     s.reach_y = alpha_reach_y(s.conic, s.opacity)
     sorted_splats[j] = s
 
 
 # ---------------------------------------------------------------- batches of a tile's splats
 # A tile's sorted splats are composited in batches of PIXELS_PER_TILE. On CUDA the threads of the tile's block
-# gather the batch's splats (one each in the forward, two in the backward) into shared memory as three 16-byte
-# vectors, then every thread reads the whole batch from there, a splat in two or three 16-byte loads (all lanes
-# read the same splat: a broadcast); on the CPU each thread reads the records that gather_sorted_splats_kernel laid
-# out in sorted order.
+# copy the batch's records (one each in the forward, two in the backward) into shared memory as three 16-byte
+# vectors, the record's unused floats taking the splat index and the reach in y, then every thread reads the whole
+# batch from there, a splat in two or three 16-byte loads (all lanes read the same splat: a broadcast); on the CPU
+# each thread reads the splats that gather_sorted_splats_kernel laid out in sorted order.
 #: 16-byte vectors of one staged splat: (mean u, v, conic xx, xy), (conic yy, opacity, colour r, g),
 #: (colour b, depth, splat index as int bits, reach in y).
 STAGE_VECTORS = wp.constant(3)
@@ -352,31 +364,25 @@ def stage_splat(
     stage: wp.uint64,
     slot: int,
     i: int,
-    means2d: wp.array(dtype=wp.vec2),
-    conics: wp.array(dtype=wp.vec3),
-    opacities: wp.array(dtype=float),
-    colors: wp.array(dtype=wp.vec3),
-    depths: wp.array(dtype=float),
+    records: wp.array(dtype=wp.vec4),
     with_color: int,
     with_reach: int,
 ):
-    """Copy splat ``i`` into batch slot ``slot`` of the shared buffer (colour and depth only ``with_color``, the
-    reach in y only ``with_reach``)."""
-    mean = means2d[i]
-    conic = conics[i]
-    color = wp.vec3(0.0, 0.0, 0.0)
-    depth = float(0.0)
+    """Copy splat ``i``'s record into batch slot ``slot`` of the shared buffer (its colour and depth only
+    ``with_color``), with the splat index and, only ``with_reach``, its reach in y in the record's two unused
+    floats."""
+    q0 = records[SPLAT_RECORD_VECTORS * i]
+    q1 = records[SPLAT_RECORD_VECTORS * i + 1]
+    q2 = wp.vec4(0.0, 0.0, 0.0, 0.0)
     if with_color != 0:
-        color = colors[i]
-        depth = depths[i]
-    opacity = opacities[i]
+        q2 = records[SPLAT_RECORD_VECTORS * i + 2]
     reach = float(0.0)
     if with_reach != 0:
-        reach = alpha_reach_y(conic, opacity)
+        reach = alpha_reach_y(wp.vec3(q0[2], q0[3], q1[0]), q1[1])
     record = STAGE_VECTORS * slot
-    shared_store_vec4(stage, record, wp.vec4(mean[0], mean[1], conic[0], conic[1]))
-    shared_store_vec4(stage, record + 1, wp.vec4(conic[2], opacity, color[0], color[1]))
-    shared_store_vec4(stage, record + 2, wp.vec4(color[2], depth, 0.0, reach))
+    shared_store_vec4(stage, record, q0)
+    shared_store_vec4(stage, record + 1, q1)
+    shared_store_vec4(stage, record + 2, wp.vec4(q2[0], q2[1], 0.0, reach))
     shared_store_int(stage, 4 * record + STAGE_ID_FLOAT, i)
 
 
@@ -388,11 +394,7 @@ def stage_batch(
     first: int,
     count: int,
     splat_ids: wp.array(dtype=int),
-    means2d: wp.array(dtype=wp.vec2),
-    conics: wp.array(dtype=wp.vec3),
-    opacities: wp.array(dtype=float),
-    colors: wp.array(dtype=wp.vec3),
-    depths: wp.array(dtype=float),
+    records: wp.array(dtype=wp.vec4),
     with_color: int,
     with_reach: int,
 ):
@@ -403,12 +405,12 @@ def stage_batch(
     if on_cuda():
         if rank < count:
             i = splat_ids[first + rank]
-            stage_splat(stage, rank, i, means2d, conics, opacities, colors, depths, with_color, with_reach)
+            stage_splat(stage, rank, i, records, with_color, with_reach)
         if threads < PIXELS_PER_TILE:  # a constant where the kernel passes one: no loop, no test in the forward
             second = rank + threads
             if second < count:
                 i = splat_ids[first + second]
-                stage_splat(stage, second, i, means2d, conics, opacities, colors, depths, with_color, with_reach)
+                stage_splat(stage, second, i, records, with_color, with_reach)
         block_sync()
 
 
@@ -445,7 +447,8 @@ def batch_splat_id(stage: wp.uint64, slot: int, j: int, splat_ids: wp.array(dtyp
 
 
 # ---------------------------------------------------------------- per-splat gradient records
-#: Floats of one splat's gradient record: ∂L/∂μ2D (2), ∂L/∂conic (3), ∂L/∂o, ∂L/∂c (3), ∂L/∂z.
+#: Fields of one splat's gradient record: ∂L/∂μ2D (2), ∂L/∂conic (3), ∂L/∂o, ∂L/∂c (3), ∂L/∂z (the leading floats
+#: of a record, :data:`SPLAT_RECORD_FLOATS`).
 SPLAT_GRADIENT_FIELDS = wp.constant(vec10._length_)
 #: The leading fields that an alpha-only render has (mean, conic, opacity).
 SPLAT_GEOMETRY_FIELDS = wp.constant(6)
@@ -459,35 +462,13 @@ def splat_gradient(v_mean: wp.vec2, v_conic: wp.vec3, v_opacity: float, v_color:
     )
 
 
-@wp.kernel(enable_backward=False)
-def unpack_splat_gradients_kernel(
-    adj_splats: wp.array2d(dtype=float),
-    adj_means2d: wp.array(dtype=wp.vec2),
-    adj_conics: wp.array(dtype=wp.vec3),
-    adj_opacities: wp.array(dtype=float),
-    adj_colors: wp.array(dtype=wp.vec3),
-    adj_depths: wp.array(dtype=float),
-):
-    """Add splat i's gradient record (row i of ``adj_splats``) to the per-field gradient arrays."""
-    i = wp.tid()
-    adj_means2d[i] += wp.vec2(adj_splats[i, 0], adj_splats[i, 1])
-    adj_conics[i] += wp.vec3(adj_splats[i, 2], adj_splats[i, 3], adj_splats[i, 4])
-    adj_opacities[i] += adj_splats[i, 5]
-    adj_colors[i] += wp.vec3(adj_splats[i, 6], adj_splats[i, 7], adj_splats[i, 8])
-    adj_depths[i] += adj_splats[i, 9]
-
-
 # ---------------------------------------------------------------- compositing
 @wp.kernel(enable_backward=False)
 def composite_tiles_forward_kernel(
     tile_starts: wp.array(dtype=int),
     tile_ends: wp.array(dtype=int),
     splat_ids: wp.array(dtype=int),
-    means2d: wp.array(dtype=wp.vec2),
-    conics: wp.array(dtype=wp.vec3),
-    opacities: wp.array(dtype=float),
-    colors: wp.array(dtype=wp.vec3),
-    depths: wp.array(dtype=float),
+    records: wp.array(dtype=wp.vec4),
     sorted_splats: wp.array(dtype=Splat2D),
     background: wp.vec3,
     width: int,
@@ -534,11 +515,7 @@ def composite_tiles_forward_kernel(
             first,
             count,
             splat_ids,
-            means2d,
-            conics,
-            opacities,
-            colors,
-            depths,
+            records,
             with_color,
             0,
         )
@@ -629,11 +606,7 @@ def pixel_splat_adjoint(
 def composite_tiles_backward_kernel(
     tile_starts: wp.array(dtype=int),
     splat_ids: wp.array(dtype=int),
-    means2d: wp.array(dtype=wp.vec2),
-    conics: wp.array(dtype=wp.vec3),
-    opacities: wp.array(dtype=float),
-    colors: wp.array(dtype=wp.vec3),
-    depths: wp.array(dtype=float),
+    records: wp.array(dtype=wp.vec4),
     sorted_splats: wp.array(dtype=Splat2D),
     background: wp.vec3,
     width: int,
@@ -648,8 +621,8 @@ def composite_tiles_backward_kernel(
     adj_depth: wp.array2d(dtype=float),
     adj_splats: wp.array2d(dtype=float),
 ):
-    """Accumulate ∂L/∂(μ2D, conic, o, c, z) per splat from ∂L/∂(rgb, alpha, depth) per pixel, into row i of
-    ``adj_splats`` (N × ``SPLAT_GRADIENT_FIELDS``, the layout of :func:`splat_gradient`).
+    """Add ∂L/∂(μ2D, conic, o, c, z) per splat from ∂L/∂(rgb, alpha, depth) per pixel to row i of ``adj_splats``,
+    the gradient records (N × ``SPLAT_RECORD_FLOATS``, fields 0–9 in the layout of :func:`splat_gradient`).
 
     With S_i the colour composited behind splat i (including T_final·background),
     ∂rgb/∂α_i = c_i T_i − S_i / (1 − α_i), ∂alpha/∂α_i = T_final / (1 − α_i), ∂depth/∂α_i likewise with z and
@@ -724,11 +697,7 @@ def composite_tiles_backward_kernel(
             first,
             last - first,
             splat_ids,
-            means2d,
-            conics,
-            opacities,
-            colors,
-            depths,
+            records,
             with_color,
             1,
         )

@@ -977,26 +977,87 @@ def test_host_images_do_not_change_when_the_rasterizer_renders_again(device):
 
 
 # ---------------------------------------------------------------- validation and host helpers
-def test_gradients_in_one_block_are_disjoint_stretches_of_it():
-    """The Rasterizer clears its projected splats' (and its images') gradients in one memset: each ``.grad`` is the
-    next stretch of one float32 block, in order, whatever its dtype and shape; an empty array gets its own."""
-    from warpcage.rendering import _gradients_in_one_block
+def test_projected_fields_are_columns_of_one_record_and_their_gradients_of_its_gradient():
+    """The Rasterizer keeps each projected splat in one record (the compositing kernels' layout) and clears all their
+    gradients in one memset: each field is a strided view of its columns, with ``.grad`` the same columns of the
+    gradient records; fields 0-9 in the order of the compositing backward's gradient record. The images are views
+    of one block likewise (alpha, rgb, depth)."""
+    from warpcage.kernels import raster
+    from warpcage.rendering import _RECORD_COLUMNS, _image_block, _projected_records
 
-    arrays = [
-        wp.zeros(5, dtype=wp.vec2, device="cpu"),
-        wp.zeros(0, dtype=wp.vec3, device="cpu"),
-        wp.zeros((3, 2), dtype=wp.vec3, device="cpu"),
-        wp.zeros((2, 3), dtype=wp.float32, device="cpu"),
-    ]
-    block = _gradients_in_one_block(arrays, wp.get_device("cpu"))
-    assert block.shape == (10 + 18 + 6,)
-    block.assign(np.arange(34, dtype=np.float32))
-    np.testing.assert_array_equal(arrays[0].grad.numpy(), np.arange(10).reshape(5, 2))
-    assert arrays[1].grad.shape == (0,) and arrays[1].requires_grad
-    np.testing.assert_array_equal(arrays[2].grad.numpy(), np.arange(10, 28).reshape(3, 2, 3))
-    np.testing.assert_array_equal(arrays[3].grad.numpy(), np.arange(28, 34).reshape(2, 3))
-    block.zero_()
-    assert all(not a.grad.numpy().any() for a in arrays)
+    cpu = wp.get_device("cpu")
+    floats = int(raster.SPLAT_RECORD_FLOATS)
+    records, views = _projected_records(4, cpu)
+    assert records.shape == (4, floats) and records.grad.shape == (4, floats)
+    values = np.arange(4 * floats, dtype=np.float32).reshape(4, floats)
+    records.assign(values)
+    records.grad.assign(-values)
+    columns = []
+    for name, (first, stop, dtype) in _RECORD_COLUMNS.items():
+        view = views[name]
+        assert view.dtype == dtype and view.shape == (4,)
+        np.testing.assert_array_equal(view.numpy().reshape(4, -1), values[:, first:stop])
+        np.testing.assert_array_equal(view.grad.numpy().reshape(4, -1), -values[:, first:stop])
+        columns += range(first, stop)
+    assert columns == list(range(int(raster.SPLAT_GRADIENT_FIELDS)))
+    records.grad.zero_()
+    assert all(not v.grad.numpy().any() for v in views.values())
+    empty_records, empty = _projected_records(0, cpu)
+    assert empty_records.shape == (0, floats)
+    assert all(v.shape == (0,) and v.requires_grad for v in empty.values())
+
+    block, alpha, rgb, depth = _image_block(3, 2, cpu)
+    block.grad.assign(np.arange(30, dtype=np.float32))
+    np.testing.assert_array_equal(alpha.grad.numpy(), np.arange(6).reshape(2, 3))
+    np.testing.assert_array_equal(rgb.grad.numpy(), np.arange(6, 24).reshape(2, 3, 3))
+    np.testing.assert_array_equal(depth.grad.numpy(), np.arange(24, 30).reshape(2, 3))
+
+
+def test_tape_zero_clears_every_gradient_and_a_second_backward_repeats_the_first(device):
+    """The backward is one function on the tape, which zeroes the inputs', the records' and the images' gradients
+    (one array each): after ``tape.zero()`` a second backward gives the same gradients, and the tape zeroes at most
+    six arrays (four inputs, records, images)."""
+    rng = np.random.default_rng(26)
+    arrays = device_inputs(host_inputs(random_splats(rng, 30)), device, requires_grad=True)
+    tape = wp.Tape()
+    with tape:
+        out = Rasterizer()(*arrays, camera(24, 20), sh_degree=3, background=BACKGROUND)
+    seeds = {out.rgb: wp.ones((20, 24), dtype=wp.vec3, device=device), out.depth: wp.ones((20, 24), device=device)}
+    tape.backward(grads=seeds)
+    first = [a.grad.numpy().copy() for a in arrays]
+    assert all(np.abs(g).max() > 0.0 for g in first)
+    assert len(tape.gradients) <= 6
+    tape.zero()
+    assert all(not g.numpy().any() for g in tape.gradients.values())
+    assert not out.rgb.grad.numpy().any() and not out.means2d.grad.numpy().any()
+    tape.backward(grads=seeds)
+    for g, again in zip(first, (a.grad.numpy() for a in arrays)):
+        np.testing.assert_allclose(again, g, rtol=1e-6, atol=1e-7 * np.abs(g).max())
+
+
+def test_a_live_tape_keeps_its_render_from_being_reused(device):
+    """rasterize() reuses cached buffers only when nothing holds their last call: a tape with that call's backward
+    counts, even with the DeviceRender gone, so its backward still runs after further one-shot renders."""
+    from warpcage import rendering
+
+    rendering.clear_rasterize_cache()
+    rng = np.random.default_rng(27)
+    host = host_inputs(random_splats(rng, 30))
+    arrays = device_inputs(host, device, requires_grad=True)
+    cam = camera(24, 20)
+    tape = wp.Tape()
+    with tape:
+        out = rasterize(*arrays, cam, sh_degree=3)
+    seed = wp.ones((20, 24), dtype=wp.vec3, device=device)
+    rgb_grad = out.rgb.grad
+    del out
+    rasterize(*device_inputs(host, device), camera(24, 20, eye=(1.0, 0.0, -4.0)), sh_degree=3)
+    assert len(rendering._rasterize_cache[(str(wp.get_device(device)), 24, 20)]) == 2
+    rgb_grad.assign(seed)
+    tape.backward()  # the one-shot render above used other buffers: no "called again"
+    assert np.abs(arrays[0].grad.numpy()).max() > 0.0
+    del tape
+    rendering.clear_rasterize_cache()
 
 
 def test_bad_inputs_raise_clear_errors():

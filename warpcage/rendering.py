@@ -2,19 +2,18 @@
 
 Stages, each a kernel in ``warpcage.kernels``:
 
-1. ``projection.project_gaussians_kernel``: EWA projection, culling and tile footprint (taped: Warp's
-   autodiff differentiates it).
+1. ``projection.project_gaussians_kernel``: EWA projection, culling and tile footprint, into one record per splat
+   (``raster.SPLAT_RECORD_FLOATS`` floats: mean, conic, opacity, colour, depth).
 2. Binning: a radix sort of the splats by depth and the prefix sum of their tile counts in that order; then
-   ``sh.evaluate_sh_colors_kernel`` (view-dependent colour from SH; its hand-written adjoint runs after the
-   compositing backward) and one (tile, splat) pair per touched tile are queued before the pair count is read
-   back (the one sync of a call); then a radix sort of the pairs by tile index only (stable, so each tile's
-   pairs stay in depth order; a few bits a pair instead of tile + 32 depth bits), tile ranges and, on the CPU,
-   a gather of the projected splats into sorted order.
+   ``sh.evaluate_sh_colors_kernel`` (view-dependent colour from SH, into the records) and one (tile, splat) pair
+   per touched tile are queued before the pair count is read back (the one sync of a call); then a radix sort of
+   the pairs by tile index only (stable, so each tile's pairs stay in depth order; a few bits a pair instead of
+   tile + 32 depth bits), tile ranges and, on the CPU, a gather of the projected splats into sorted order.
 3. ``raster.composite_tiles_forward_kernel``: per-pixel front-to-back compositing, reading each tile's splats
    in batches (on CUDA staged through shared memory, one splat per thread of the tile's block).
-4. Backward: ``raster.composite_tiles_backward_kernel`` (into one gradient record per splat, then
-   ``raster.unpack_splat_gradients_kernel``) and ``sh.evaluate_sh_colors_backward_kernel`` are inserted on the
-   active ``wp.Tape`` with ``Tape.record_func``; the Tape then runs the adjoint of stage 1.
+4. Backward, one function on the active ``wp.Tape`` (``Tape.record_func``): ``raster.composite_tiles_backward_kernel``
+   adds into the gradient records (the records' layout: one memset clears them), then
+   ``sh.evaluate_sh_colors_backward_kernel`` and Warp's generated adjoint of stage 1 take them to the inputs.
 
 Inside ``with wp.Tape() as tape:``, ``tape.backward(grads={out.rgb: ..., out.alpha: ..., out.depth: ...})`` (or
 the backward of any further taped Warp kernels that read the outputs) accumulates into ``.grad`` of the means,
@@ -192,24 +191,42 @@ def _check_inputs(means, covariances, opacities, sh, camera, sh_degree, backgrou
     return n, wp.vec3(*bg.astype(np.float32))
 
 
-def _gradients_in_one_block(arrays: Sequence[wp.array], device: wp.Device) -> wp.array:
-    """Give each of ``arrays`` (float32-based dtypes, contiguous) a ``.grad`` that is the next stretch of one zeroed
-    float32 block, and return the block: one memset clears every gradient, where each would take a launch of its
-    own. The views refer to the block, which lives as long as any of them."""
-    floats = [a.size * wp.types.type_size(a.dtype) for a in arrays]
-    block = wp.zeros(sum(floats), dtype=wp.float32, device=device)
-    offset = 0
-    for array, count in zip(arrays, floats):
-        if count == 0:  # Warp refuses empty slices
-            array.grad = wp.zeros(array.shape, dtype=array.dtype, device=device)
-            continue
-        view = block[offset : offset + count]
-        length = wp.types.type_size(array.dtype)
-        if length > 1:
-            view = view.reshape((array.size, length)).view(array.dtype)
-        array.grad = view.reshape(array.shape)
-        offset += count
-    return block
+#: Columns [first, stop) of each projected field in a splat's record (``kernels.raster``'s layout), and its type.
+_RECORD_COLUMNS: dict[str, tuple[int, int, Any]] = {
+    "means2d": (0, 2, wp.vec2),
+    "conics": (2, 5, wp.vec3),
+    "opacities": (5, 6, wp.float32),
+    "colors": (6, 9, wp.vec3),
+    "depths": (9, 10, wp.float32),
+}
+
+
+def _projected_records(n: int, device: wp.Device) -> tuple[wp.array, dict[str, wp.array]]:
+    """One zeroed record of ``SPLAT_RECORD_FLOATS`` floats per splat, with ``.grad`` (the gradient records, same
+    layout), and its fields (:data:`_RECORD_COLUMNS`) as strided views whose ``.grad`` are the matching columns of
+    the gradient records; zero-size arrays of those types when ``n`` = 0 (Warp has no empty slices)."""
+    records = wp.zeros((n, raster_kernels.SPLAT_RECORD_FLOATS), dtype=wp.float32, device=device, requires_grad=True)
+    views = {}
+    for name, (first, stop, dtype) in _RECORD_COLUMNS.items():
+        if n == 0:
+            views[name] = wp.zeros(0, dtype=dtype, device=device, requires_grad=True)
+        elif stop - first == 1:
+            views[name] = records[:, first]
+        else:
+            views[name] = records[:, first:stop].view(dtype)
+    return records, views
+
+
+def _image_block(width: int, height: int, device: wp.Device) -> tuple[wp.array, wp.array, wp.array, wp.array]:
+    """(block, alpha, rgb, depth): the three images as consecutive views of one zeroed float32 block with ``.grad``
+    (alpha first, then rgb, depth; the views' ``.grad`` are the matching stretches of the block's), so that one
+    memset clears all their gradients and a tape zeroes them as one array."""
+    pixels = width * height
+    block = wp.zeros(5 * pixels, dtype=wp.float32, device=device, requires_grad=True)
+    alpha = block[:pixels].reshape((height, width))
+    rgb = block[pixels : 4 * pixels].reshape((height, width, 3)).view(wp.vec3)
+    depth = block[4 * pixels :].reshape((height, width))
+    return block, alpha, rgb, depth
 
 
 class Rasterizer:
@@ -247,6 +264,7 @@ class Rasterizer:
         self._camera: Camera | None = None
         self._camera_kernel: Any = None  # the Warp struct of self._camera
         self._last_with_color = False
+        self._render_token = object()  # a new one each call; a tape's backward of the call refers to it
 
     # ---------------------------------------------------------------- capacity
     @property
@@ -282,15 +300,13 @@ class Rasterizer:
             self._overflow = wp.zeros(1, dtype=wp.int32, device=device)
         if n != self._n:
             self._n = n
-            self._means2d = wp.zeros(n, dtype=wp.vec2, device=device)
-            self._conics = wp.zeros(n, dtype=wp.vec3, device=device)
-            self._depths = wp.zeros(n, dtype=wp.float32, device=device)
-            self._opacities = wp.zeros(n, dtype=wp.float32, device=device)
-            self._colors = wp.zeros(n, dtype=wp.vec3, device=device)
-            projected = [self._means2d, self._conics, self._depths, self._opacities, self._colors]
-            self._projected_gradients = _gradients_in_one_block(projected, device)  # cleared in one memset
-            # the compositing backward's per-splat gradient records, unpacked into the five .grad arrays above
-            self._splat_gradients = wp.zeros((n, raster_kernels.SPLAT_GRADIENT_FIELDS), dtype=wp.float32, device=device)
+            # the projected splats, one record each (kernels.raster's layout), and their gradient records, which the
+            # compositing backward adds into: one memset clears them, a tape zeroes one array
+            self._records, views = _projected_records(n, device)
+            self._means2d, self._conics = views["means2d"], views["conics"]
+            self._opacities, self._colors, self._depths = views["opacities"], views["colors"], views["depths"]
+            # the records as the compositing kernels read them, SPLAT_RECORD_VECTORS 16-byte vectors a splat
+            self._record_vectors = self._records.reshape((n * raster_kernels.SPLAT_RECORD_VECTORS, 4)).view(wp.vec4)
             self._tile_rects = wp.zeros(n, dtype=wp.vec4i, device=device)
             self._tile_counts = wp.zeros(n, dtype=wp.int32, device=device)
             self._depth_keys = wp.zeros(2 * n, dtype=wp.int32, device=device)  # radix sort needs 2× room
@@ -305,12 +321,7 @@ class Rasterizer:
             self._tile_ranges = wp.zeros(2 * num_tiles, dtype=wp.int32, device=device)  # cleared in one memset
             self._tile_starts = self._tile_ranges[:num_tiles]
             self._tile_ends = self._tile_ranges[num_tiles:]
-            self._rgb = wp.zeros((height, width), dtype=wp.vec3, device=device)
-            self._alpha = wp.zeros((height, width), dtype=wp.float32, device=device)
-            self._depth = wp.zeros((height, width), dtype=wp.float32, device=device)
-            # alpha first: an alpha-only render clears its stretch only
-            self._image_gradients = _gradients_in_one_block([self._alpha, self._rgb, self._depth], device)
-            self._alpha_gradient = self._image_gradients[: width * height]
+            self._images, self._alpha, self._rgb, self._depth = _image_block(width, height, device)
             self._final_transmittance = wp.zeros((height, width), dtype=wp.float32, device=device)
             self._contributor_end = wp.zeros((height, width), dtype=wp.int32, device=device)
         if self._pair_buffers_size < self._capacity:
@@ -322,13 +333,14 @@ class Rasterizer:
             self._sorted_splats = wp.zeros(records, dtype=raster_kernels.Splat2D, device=device)
 
     def _outputs_in_use(self) -> bool:
-        """True while anything besides this Rasterizer (a DeviceRender, a tape, a variable) refers to an output
-        array of its latest call."""
+        """True while anything besides this Rasterizer (a DeviceRender, a variable, a tape holding the latest call's
+        backward) refers to an output array or the backward of its latest call."""
         if self._image_size is None:
             return False
         names = ("_rgb", "_alpha", "_depth", "_means2d", "_conics", "_depths", "_colors", "_tile_counts")
         # two references are this object's attribute and getrefcount's own argument
-        return any(sys.getrefcount(getattr(self, name)) > 2 for name in names)
+        held = ("_render_token", *names)
+        return any(sys.getrefcount(getattr(self, name)) > 2 for name in held)
 
     def _order_by_depth(self, n: int, device) -> None:
         """Sort the splats by depth and prefix-sum their tile counts in that order (``_ordered_offsets``)."""
@@ -414,91 +426,80 @@ class Rasterizer:
             wp.launch(
                 raster_kernels.gather_sorted_splats_kernel,
                 dim=count,
-                inputs=[
-                    self._keys,
-                    self._splat_ids,
-                    num_tiles,
-                    self._means2d,
-                    self._conics,
-                    self._opacities,
-                    self._colors,
-                    self._depths,
-                ],
+                inputs=[self._keys, self._splat_ids, num_tiles, self._record_vectors],
                 outputs=[self._sorted_splats],
                 device=device,
                 record_tape=False,
             )
 
     def _projected_splats(self) -> list[wp.array]:
-        """The compositing kernels' view of the splats: the sorted pairs' splat indices, the projected means,
-        conics, opacities, colours and depths they index (what CUDA stages), and the sorted records (CPU)."""
-        return [
-            self._splat_ids,
-            self._means2d,
-            self._conics,
-            self._opacities,
-            self._colors,
-            self._depths,
-            self._sorted_splats,
-        ]
+        """The compositing kernels' view of the splats: the sorted pairs' splat indices, the projected records they
+        index (what CUDA stages) and the sorted splats (CPU)."""
+        return [self._splat_ids, self._record_vectors, self._sorted_splats]
 
     def _record_backward(
-        self, tape: wp.Tape, background: wp.vec3, with_color: bool, means: wp.array, sh: wp.array, sh_degree: int
+        self,
+        tape: wp.Tape,
+        background: wp.vec3,
+        with_color: bool,
+        inputs: tuple[wp.array, wp.array, wp.array, wp.array],
+        sh_degree: int,
     ) -> None:
-        """Put the compositing backward, then the colours' (SH) backward, on ``tape``; it refuses to run once this
-        Rasterizer rendered again."""
+        """Put the backward of the latest render on ``tape`` as one function: the compositing backward into the
+        gradient records, the colours' (SH) backward, then the projection's (Warp's generated adjoint). It refuses to
+        run once this Rasterizer rendered again. ``inputs`` are (means, covariances, opacities, sh)."""
+        means, covariances, opacities, sh = inputs
         device = means.device
-        camera_position = self._camera_kernel.position
+        cam = self._camera_kernel
         generation = self._generation
-        width, height = cast(tuple[int, int], self._image_size)  # set by self._allocate()
+        token = self._render_token  # held by the tape while it holds this backward: see _outputs_in_use
+        projected = [self._means2d, self._conics, self._depths, self._opacities, self._tile_rects, self._tile_counts]
 
         def backward() -> None:
-            if generation != self._generation:
+            if generation != self._generation or token is not self._render_token:
                 raise WarpcageError(
                     "this render's Rasterizer was called again before tape.backward(); "
                     "use one Rasterizer (or rasterize() call) per image on a tape"
                 )
-            self._splat_gradients.zero_()
             self._composite_backward(
-                background, with_color, (self._rgb.grad, self._alpha.grad, self._depth.grad), self._splat_gradients
-            )
-            wp.launch(
-                raster_kernels.unpack_splat_gradients_kernel,
-                dim=means.shape[0],
-                inputs=[self._splat_gradients],
-                outputs=[
-                    self._means2d.grad,
-                    self._conics.grad,
-                    self._opacities.grad,
-                    self._colors.grad,
-                    self._depths.grad,
-                ],
-                device=device,
-                record_tape=False,
+                background, with_color, (self._rgb.grad, self._alpha.grad, self._depth.grad), self._records.grad
             )
             if with_color:
                 wp.launch(
                     sh_kernels.evaluate_sh_colors_backward_kernel,
                     dim=whole_warps(means.shape[0]),
-                    inputs=[means, sh, int(sh_degree), camera_position, self._colors, self._colors.grad],
+                    inputs=[means, sh, int(sh_degree), cam.position, self._colors, self._colors.grad],
                     outputs=[means.grad, sh.grad],  # None (an empty array) for an input without gradient
                     device=device,
                     block_dim=sh_kernels.SH_BLOCK_THREADS,
                     record_tape=False,
                 )
+            wp.launch(  # what the tape would launch for a recorded projection
+                projection_kernels.project_gaussians_kernel,
+                dim=means.shape[0],
+                inputs=[means, covariances, opacities, cam],
+                outputs=projected,
+                adj_inputs=[means.grad, covariances.grad, opacities.grad, projection_kernels.PinholeCamera()],
+                adj_outputs=[a.grad for a in projected[:4]] + [None, None],
+                adjoint=True,
+                device=device,
+                record_tape=False,
+            )
 
-        images = [self._rgb, self._alpha, self._depth] if with_color else [self._alpha]
-        projected = [self._means2d, self._conics, self._depths, self._opacities, self._colors]
-        inputs = [a for a in (means, sh) if with_color and a.requires_grad]  # what the colours' backward adds to
-        tape.record_func(backward, images + projected + inputs)
+        # the arrays whose gradients the tape zeroes (tape.zero()): the images' and the records' in one array each
+        images = self._images if with_color else self._alpha
+        takes_gradient = [a for a in (means, covariances, opacities) if a.requires_grad]
+        if with_color and sh.requires_grad:
+            takes_gradient.append(sh)
+        tape.record_func(backward, [images, self._records, *takes_gradient])
 
     def _composite_backward(
         self, background: wp.vec3, with_color: bool, adjoints: tuple[wp.array, wp.array, wp.array], records: wp.array
     ) -> None:
         """Add the compositing backward of the latest render for the pixel adjoints (∂L/∂rgb, ∂L/∂alpha,
-        ∂L/∂depth) to ``records`` (N × ``SPLAT_GRADIENT_FIELDS``): one launch on CUDA; on the CPU chunks of the
-        tiles on the host threads, each into records of its own, summed in chunk order (``split_sums``: the same
-        bits on any number of threads)."""
+        ∂L/∂depth) to the gradient records ``records`` (N × ``SPLAT_RECORD_FLOATS``): one launch on CUDA; on the
+        CPU chunks of the tiles on the host threads, each into records of its own, summed in chunk order
+        (``split_sums``: the same bits on any number of threads)."""
         width, height = cast(tuple[int, int], self._image_size)
         num_tiles = self._tiles_x * self._tiles_y
         kernel = raster_kernels.composite_tiles_backward_kernel
@@ -541,7 +542,7 @@ class Rasterizer:
             raise WarpcageError("blending_weights() needs a previous colour (not alpha_only) render")
         width, height = self._image_size
         n, device = max(self._n, 0), self._device
-        records = wp.zeros((n, raster_kernels.SPLAT_GRADIENT_FIELDS), dtype=wp.float32, device=device)
+        records = wp.zeros((n, raster_kernels.SPLAT_RECORD_FLOATS), dtype=wp.float32, device=device)
         image = (height, width)
         adjoints = (
             wp.zeros(image, dtype=wp.vec3, device=device),
@@ -549,21 +550,9 @@ class Rasterizer:
             wp.ones(image, dtype=wp.float32, device=device),  # ∂depth/∂z_i = Σ_p α_i T_i
         )
         self._composite_backward(wp.vec3(0.0, 0.0, 0.0), True, adjoints, records)
-        weights = wp.zeros(n, dtype=wp.float32, device=device)
-        wp.launch(
-            raster_kernels.unpack_splat_gradients_kernel,
-            dim=n,
-            inputs=[records],
-            outputs=[
-                wp.zeros(n, dtype=wp.vec2, device=device),
-                wp.zeros(n, dtype=wp.vec3, device=device),
-                wp.zeros(n, dtype=wp.float32, device=device),
-                wp.zeros(n, dtype=wp.vec3, device=device),
-                weights,
-            ],
-            device=device,
-            record_tape=False,
-        )
+        weights = wp.empty(n, dtype=wp.float32, device=device)
+        if n > 0:
+            wp.copy(weights, records[:, _RECORD_COLUMNS["depths"][0]])  # the depth gradients
         return weights
 
     # ---------------------------------------------------------------- render
@@ -585,6 +574,7 @@ class Rasterizer:
         width, height = camera.width, camera.height
         self._allocate(n, width, height, device)
         self._generation += 1
+        self._render_token = object()
         tape = active_tape()
         wants_grad = n > 0 and tape is not None and any(a.requires_grad for a in (means, covariances, opacities, sh))
         if camera is not self._camera:  # Camera is immutable: convert once per camera object
@@ -595,13 +585,14 @@ class Rasterizer:
         with_color = not alpha_only
         self._last_with_color = with_color
 
-        # 1: projection (recorded on the tape, differentiated by Warp)
+        # 1: projection (its adjoint, Warp's, runs in the backward this call puts on the tape)
         wp.launch(
             projection_kernels.project_gaussians_kernel,
             dim=n,
             inputs=[means, covariances, opacities, cam],
             outputs=[self._means2d, self._conics, self._depths, self._opacities, self._tile_rects, self._tile_counts],
             device=device,
+            record_tape=False,
         )
         # 2: binning. Everything that does not need the pair count (the colours, the zeroed gradients, the pairs
         # themselves) is queued before the count is read back, so that after that sync the host queues only the
@@ -617,9 +608,9 @@ class Rasterizer:
                 block_dim=sh_kernels.SH_BLOCK_THREADS,
                 record_tape=False,  # its backward runs in the compositing backward
             )
-        if wants_grad:  # the projected splats' and the images' gradients, in two memsets
-            self._projected_gradients.zero_()
-            (self._image_gradients if with_color else self._alpha_gradient).zero_()
+        if wants_grad:  # the gradient records and the images' gradients, in two memsets
+            self._records.grad.zero_()
+            (self._images if with_color else self._alpha).grad.zero_()
         self._emit_pairs(n, device)
         count = self._pair_count(n, width, height, device)
         num_intersections = None if self._sync_free else count
@@ -659,7 +650,7 @@ class Rasterizer:
 
         # 4: hand-written compositing backward on the tape
         if wants_grad and tape is not None:  # wants_grad implies a tape
-            self._record_backward(tape, bg, with_color, means, sh, sh_degree)
+            self._record_backward(tape, bg, with_color, (means, covariances, opacities, sh), sh_degree)
 
         return DeviceRender(
             rgb=self._rgb if with_color else None,
