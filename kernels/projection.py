@@ -26,6 +26,28 @@ TILE_SIZE = wp.constant(16)
 
 mat23 = wp.types.matrix(shape=(2, 3), dtype=float)
 
+# The projection writes each splat into one record of SPLAT_RECORD_FLOATS floats, 16-byte aligned, as three 16-byte
+# vectors: (mean u, v, conic xx, xy), (conic yy, opacity, colour r, g), (colour b, depth, two unused floats). The
+# colour kernel fills in the colour (the projection leaves it zero); the compositing kernels read whole records; their
+# gradients have the same layout (the compositing backward adds into them, one memset clears them).
+#: Floats of one projected splat's record, and of its gradient record.
+SPLAT_RECORD_FLOATS = wp.constant(12)
+#: 16-byte vectors of one record.
+SPLAT_RECORD_VECTORS = wp.constant(3)
+#: The sort key of a culled splat: the bits of +inf (after every depth).
+CULLED_DEPTH_KEY = wp.constant(0x7F800000)
+
+
+@wp.func_native(
+    """
+    union { float f; int i; } bits;
+    bits.f = x;
+    return bits.i;
+"""
+)
+def float_bits(x: float) -> int:
+    """The IEEE-754 bit pattern of ``x`` as an int32 (monotonic in x for x >= 0); no gradient."""
+
 
 @wp.struct
 class PinholeCamera:
@@ -109,20 +131,21 @@ def project_gaussians_kernel(
     covariances: wp.array(dtype=wp.mat33),
     opacities: wp.array(dtype=float),
     camera: PinholeCamera,
-    means2d: wp.array(dtype=wp.vec2),
-    conics: wp.array(dtype=wp.vec3),
-    depths: wp.array(dtype=float),
-    visible_opacities: wp.array(dtype=float),
+    records: wp.array(dtype=wp.vec4),
     tile_rects: wp.array(dtype=wp.vec4i),
     tile_counts: wp.array(dtype=int),
+    depth_keys: wp.array(dtype=int),
+    depth_order: wp.array(dtype=int),
 ):
     """Project splat ``i`` and find the tiles it touches.
 
-    Outputs (shape [N]): ``means2d`` pixel centre (u, v); ``conics`` the inverse 2D covariance as
-    (xx, xy, yy); ``depths`` camera-space z; ``visible_opacities`` the opacity, or 0 for a culled splat;
-    ``tile_rects`` the touched tiles as half-open (x0, y0, x1, y1); ``tile_counts`` (x1−x0)·(y1−y0), 0 when
-    culled. Culled: z outside [near, far], non-finite values, det Σ2D <= 0, opacity < 1/255, or no pixel
-    centre inside the α >= 1/255 box. Culled splats get zeros everywhere.
+    Outputs: ``records`` (``SPLAT_RECORD_VECTORS`` × N vec4) the splat's record: pixel centre (u, v), the inverse
+    2D covariance (xx, xy, yy), the opacity (0 for a culled splat), camera-space z, and a zero colour;
+    ``tile_rects`` (N) the touched tiles as half-open (x0, y0, x1, y1); ``tile_counts`` (N) (x1−x0)·(y1−y0), 0
+    when culled; ``depth_keys`` / ``depth_order`` (the first N entries) the float bits of z (``CULLED_DEPTH_KEY``
+    when culled: after every depth) and i, for the depth sort. Culled: z outside [near, far], non-finite values,
+    det Σ2D <= 0, opacity < 1/255, or no pixel centre inside the α >= 1/255 box. Culled splats get zeros
+    everywhere.
     """
     i = wp.tid()
     mean_cam = camera.rotation @ means[i] + camera.translation
@@ -165,9 +188,13 @@ def project_gaussians_kernel(
                 depth_out = z
                 opacity_out = opacity
 
-    means2d[i] = mean2d_out
-    conics[i] = conic_out
-    depths[i] = depth_out
-    visible_opacities[i] = opacity_out
+    records[SPLAT_RECORD_VECTORS * i] = wp.vec4(mean2d_out[0], mean2d_out[1], conic_out[0], conic_out[1])
+    records[SPLAT_RECORD_VECTORS * i + 1] = wp.vec4(conic_out[2], opacity_out, 0.0, 0.0)
+    records[SPLAT_RECORD_VECTORS * i + 2] = wp.vec4(0.0, depth_out, 0.0, 0.0)
     tile_rects[i] = rect
     tile_counts[i] = count
+    key = CULLED_DEPTH_KEY
+    if count > 0:
+        key = float_bits(depth_out)
+    depth_keys[i] = key
+    depth_order[i] = i

@@ -13,10 +13,11 @@ walking each pixel's splats back to front and recovering T_i = T_{i+1} / (1 − 
 
 Thread layout of the compositing kernels: the forward is one launch of tiles × ``PIXELS_PER_TILE`` threads with
 ``block_dim = PIXELS_PER_TILE``, thread ``tid`` shading pixel ``tid % PIXELS_PER_TILE`` (row-major in its tile) of
-tile ``tid / PIXELS_PER_TILE``; the backward runs ``BACKWARD_THREADS_PER_TILE`` threads a tile, each shading two
-pixels, one above the other (:func:`tile_pixel_pair`), and adding their sum (half the reductions and atomics). A
+tile ``tid / PIXELS_PER_TILE``; the backward runs ``BACKWARD_THREADS_PER_TILE`` threads a tile, each shading a
+column of ``PIXELS_PER_THREAD`` pixels (:func:`tile_pixel_column`) and adding their sum (fewer reductions and
+atomics). A
 tile's sorted splats are read in batches of ``PIXELS_PER_TILE``: on CUDA the block first stages a batch in shared
-memory, so each splat's record (:data:`SPLAT_RECORD_FLOATS`) is read from global memory once per tile; on the CPU
+memory, so each splat's record (``projection.SPLAT_RECORD_FLOATS``) is read from global memory once per tile; on the CPU
 each thread reads the sorted copy of the splats that ``gather_sorted_splats_kernel`` lays out. On CUDA the backward
 sums each warp's per-pixel gradients of a splat with a reduce-scatter over the lanes (:func:`warp_scatter_sum10`),
 and ten lanes then add one field each to the splat's gradient record (six for an alpha-only render); on the CPU
@@ -42,7 +43,7 @@ from warpcage.kernels.lanes import (
     warp_max,
     warp_scatter_sum10,
 )
-from warpcage.kernels.projection import ALPHA_MIN, TILE_SIZE
+from warpcage.kernels.projection import ALPHA_MIN, SPLAT_RECORD_VECTORS, TILE_SIZE
 
 # CUDA builds of this module use fast math (nvcc --use_fast_math: exp as __expf, approximate division, denormals
 # flushed to zero), as gsplat's compositing does: 6-8 % off a forward+backward at 1M splats (H100, session 12),
@@ -52,26 +53,20 @@ wp.set_module_options({"fast_math": True})
 
 #: Pixels per tile, also the threads per block of the compositing forward (the backward runs half as many).
 PIXELS_PER_TILE = wp.constant(TILE_SIZE * TILE_SIZE)
-#: Threads per tile (and block) of the compositing backward: each shades two pixels, one above the other.
-BACKWARD_THREADS_PER_TILE = wp.constant(TILE_SIZE * TILE_SIZE // 2)
+#: Pixels a thread of the compositing backward shades: a column of them, one above the other.
+PIXELS_PER_THREAD = wp.constant(2)
+#: Threads per tile (and block) of the compositing backward.
+BACKWARD_THREADS_PER_TILE = wp.constant(TILE_SIZE * TILE_SIZE // PIXELS_PER_THREAD)
+#: One float, int or RGB per pixel of a backward thread's column.
+column_float = wp.types.vector(length=PIXELS_PER_THREAD, dtype=float)
+column_int = wp.types.vector(length=PIXELS_PER_THREAD, dtype=int)
+column_rgb = wp.types.matrix(shape=(PIXELS_PER_THREAD, 3), dtype=float)
 #: Compositing stops before T would fall below this.
 TRANSMITTANCE_MIN = wp.constant(1.0e-4)
 #: Largest α of one splat.
 ALPHA_MAX = wp.constant(0.999)
 #: ln(1/255): below this exponent α = o·exp(exponent) < 1/255 for every opacity o <= 1, so exp is skipped.
 LOG_ALPHA_MIN = wp.constant(-5.541263545158426)
-
-
-# ---------------------------------------------------------------- projected splat records
-# The projection and the colour kernels write each splat's projected values into one record of SPLAT_RECORD_FLOATS
-# floats, 16-byte aligned: mean u, v (0, 1), conic xx, xy, yy (2–4), opacity (5), colour r, g, b (6–8), depth (9),
-# two unused (10, 11). The gradient of a record has the same layout (fields 0–9 those of splat_gradient): the
-# compositing backward adds into it directly, and one memset clears it. The compositing kernels read a record as
-# three 16-byte vectors (records viewed as vec4, SPLAT_RECORD_VECTORS per splat).
-#: Floats of one projected splat's record, and of its gradient record.
-SPLAT_RECORD_FLOATS = wp.constant(12)
-#: 16-byte vectors of one record.
-SPLAT_RECORD_VECTORS = wp.constant(3)
 
 
 @wp.struct
@@ -94,18 +89,6 @@ class Splat2D:
     color: wp.vec3
     depth: float
     reach_y: float
-
-
-# ---------------------------------------------------------------- native helpers (CUDA intrinsics / CPU no-ops)
-@wp.func_native(
-    """
-    union { float f; int i; } bits;
-    bits.f = x;
-    return bits.i;
-"""
-)
-def float_bits(x: float) -> int:
-    """The IEEE-754 bit pattern of ``x`` as an int32 (monotonic in x for x >= 0)."""
 
 
 # ---------------------------------------------------------------- math blocks
@@ -158,37 +141,21 @@ def tile_pixel(tid: int, tiles_x: int) -> wp.vec3i:
 
 
 @wp.func
-def tile_pixel_pair(tid: int, tiles_x: int) -> wp.vec3i:
-    """(tile index, pixel x, pixel y) of the upper of the two pixels, (x, y) and (x, y + 1), that backward thread
-    ``tid`` shades (``BACKWARD_THREADS_PER_TILE`` threads a tile): a warp covers four rows of its tile."""
+def tile_pixel_column(tid: int, tiles_x: int) -> wp.vec3i:
+    """(tile index, pixel x, pixel y) of the top of the column of ``PIXELS_PER_THREAD`` pixels, (x, y), (x, y + 1),
+    …, that backward thread ``tid`` shades (``BACKWARD_THREADS_PER_TILE`` threads a tile): a warp covers
+    2 · ``PIXELS_PER_THREAD`` rows of its tile."""
     tile = tid / BACKWARD_THREADS_PER_TILE
     local = tid - tile * BACKWARD_THREADS_PER_TILE
     px = (tile % tiles_x) * TILE_SIZE + local % TILE_SIZE
-    py = (tile / tiles_x) * TILE_SIZE + 2 * (local / TILE_SIZE)
+    py = (tile / tiles_x) * TILE_SIZE + PIXELS_PER_THREAD * (local / TILE_SIZE)
     return wp.vec3i(tile, px, py)
 
 
 # ---------------------------------------------------------------- binning
-# Pairs are ordered by (tile, depth) in two stable radix sorts: the splats by depth (N keys of 32 bits), then
-# the pairs, emitted in that depth order, by tile index alone (a few bits each), which keeps the depth order
-# inside every tile. Ties in depth keep the splats' index order.
-@wp.kernel(enable_backward=False)
-def depth_sort_keys_kernel(
-    depths: wp.array(dtype=float),
-    tile_counts: wp.array(dtype=int),
-    keys: wp.array(dtype=int),
-    order: wp.array(dtype=int),
-):
-    """keys[i] = the float bits of splat i's depth (> 0, so they sort like the depths; culled splats last),
-    order[i] = i."""
-    i = wp.tid()
-    key = int(0x7F800000)  # +inf
-    if tile_counts[i] > 0:
-        key = float_bits(depths[i])
-    keys[i] = key
-    order[i] = i
-
-
+# Pairs are ordered by (tile, depth) in two stable radix sorts: the splats by depth (N keys of 32 bits, which the
+# projection writes), then the pairs, emitted in that depth order, by tile index alone (a few bits each), which
+# keeps the depth order inside every tile. Ties in depth keep the splats' index order.
 @wp.kernel(enable_backward=False)
 def gather_tile_counts_kernel(
     order: wp.array(dtype=int),
@@ -201,30 +168,33 @@ def gather_tile_counts_kernel(
 
 
 @wp.func
-def emit_splat_pairs(
+def rect_tiles(rect: wp.vec4i) -> int:
+    """Number of tiles in the half-open tile rectangle ``rect`` (x0, y0, x1, y1); 0 when empty."""
+    columns = rect[2] - rect[0]
+    rows = rect[3] - rect[1]
+    if columns > 0 and rows > 0:
+        return columns * rows
+    return 0
+
+
+@wp.func
+def emit_pair(
+    slot: int,
     i: int,
-    end: int,
     rect: wp.vec4i,
-    first: int,
-    stride: int,
+    local: int,
     tiles_x: int,
     capacity: int,
     keys: wp.array(dtype=int),
     splat_ids: wp.array(dtype=int),
 ):
-    """Write pairs ``first``, ``first + stride``, … of splat ``i`` (row-major over its tile rectangle ``rect``,
-    ending at slot ``end``); slots past ``capacity`` are dropped."""
-    columns = rect[2] - rect[0]
-    rows = rect[3] - rect[1]
-    count = int(0)
-    if columns > 0 and rows > 0:
-        count = columns * rows
-    for local in range(first, count, stride):
-        slot = end - count + local
-        if slot >= 0 and slot < capacity:  # negative where the int32 prefix sums wrapped (> 2^31 pairs)
-            row = local / columns
-            keys[slot] = (rect[1] + row) * tiles_x + rect[0] + local - row * columns
-            splat_ids[slot] = i
+    """Write pair ``slot``: tile ``local`` (row-major) of splat ``i``'s rectangle ``rect``. Slots outside
+    [0, ``capacity``) are dropped (negative where the int32 prefix sums wrapped: more than 2^31 pairs)."""
+    if slot >= 0 and slot < capacity:
+        columns = rect[2] - rect[0]
+        row = local / columns
+        keys[slot] = (rect[1] + row) * tiles_x + rect[0] + local - row * columns
+        splat_ids[slot] = i
 
 
 @wp.kernel(enable_backward=False)
@@ -244,8 +214,9 @@ def emit_tile_keys_kernel(
 
     ``ordered_ends`` is the inclusive prefix sum of the tile counts in depth order. Pairs past ``capacity``
     are dropped and ``overflow[0]`` is set to 1. Launch with n rounded up to a multiple of 32 threads: on CUDA
-    the 32 lanes of a warp write the pairs of each of their 32 splats together (coalesced stores, no lane
-    waiting for the warp's largest splat); on the CPU each thread writes its own splat's pairs.
+    a warp's 32 splats own consecutive slots, and the warp writes them 32 at a time, lane l the slot l of each
+    round, from the splat that owns it (a binary search over the lanes' ends: no lane waits on the warp's largest
+    splat, the stores are coalesced); on the CPU each thread writes its own splat's pairs.
     """
     k = wp.tid()
     i = int(0)
@@ -257,27 +228,35 @@ def emit_tile_keys_kernel(
         rect = tile_rects[i]
         if end > capacity:
             overflow[0] = 1
+    count = rect_tiles(rect)
     if on_cuda():
         lane = lane_index()
-        for source in range(32):
-            emit_splat_pairs(
-                warp_broadcast(i, source),
-                warp_broadcast(end, source),
-                wp.vec4i(
-                    warp_broadcast(rect[0], source),
-                    warp_broadcast(rect[1], source),
-                    warp_broadcast(rect[2], source),
-                    warp_broadcast(rect[3], source),
-                ),
-                lane,
-                32,
-                tiles_x,
-                capacity,
-                keys,
-                splat_ids,
+        stop = warp_max(end)  # lane 0 holds a splat (whole warps of n): the warp's slots are [its begin, stop)
+        if k >= n:
+            end = stop  # past n: no pairs, and the ends stay sorted for the search
+        base = warp_broadcast(end - count, 0)
+        while base < stop:  # the same rounds on every lane
+            slot = base + lane
+            owner = int(0)  # the first lane whose end is past the slot (31 at most)
+            for step in range(5):
+                width = 16 >> step
+                if warp_broadcast(end, owner + width - 1) <= slot:
+                    owner += width
+            owner_end = warp_broadcast(end, owner)
+            owner_rect = wp.vec4i(
+                warp_broadcast(rect[0], owner),
+                warp_broadcast(rect[1], owner),
+                warp_broadcast(rect[2], owner),
+                warp_broadcast(rect[3], owner),
             )
+            owner_i = warp_broadcast(i, owner)
+            if slot < stop:
+                local = slot - (owner_end - rect_tiles(owner_rect))
+                emit_pair(slot, owner_i, owner_rect, local, tiles_x, capacity, keys, splat_ids)
+            base += 32
     elif k < n:
-        emit_splat_pairs(i, end, rect, 0, 1, tiles_x, capacity, keys, splat_ids)
+        for local in range(count):
+            emit_pair(end - count + local, i, rect, local, tiles_x, capacity, keys, splat_ids)
 
 
 @wp.kernel(enable_backward=False)
@@ -312,7 +291,7 @@ def gather_sorted_splats_kernel(
     records: wp.array(dtype=wp.vec4),
     sorted_splats: wp.array(dtype=Splat2D),
 ):
-    """sorted_splats[j] = the projected splat of sorted pair j (from its record, :data:`SPLAT_RECORD_FLOATS`), so
+    """sorted_splats[j] = the projected splat of sorted pair j (from its record, ``projection.SPLAT_RECORD_FLOATS``), so
     that CPU compositing reads the splats of a tile one after another (on CUDA, the tile's block stages the records
     in shared memory instead)."""
     j = wp.tid()
@@ -398,19 +377,19 @@ def stage_batch(
     with_color: int,
     with_reach: int,
 ):
-    """On CUDA, thread ``rank`` of a block of ``threads`` (``PIXELS_PER_TILE`` or half of it) stages sorted entry
-    ``first + rank`` and, in a half-size block, ``first + rank + threads``, those below ``first + count``
-    (``count`` <= ``PIXELS_PER_TILE``), and the block waits until the batch is in shared memory. Nothing on the
-    CPU."""
+    """On CUDA, thread ``rank`` of a block of ``threads`` (``PIXELS_PER_TILE`` or a fraction of it) stages sorted
+    entries ``first + rank``, ``first + rank + threads``, … below ``first + count`` (``count`` <=
+    ``PIXELS_PER_TILE``), and the block waits until the batch is in shared memory. Nothing on the CPU."""
     if on_cuda():
         if rank < count:
             i = splat_ids[first + rank]
             stage_splat(stage, rank, i, records, with_color, with_reach)
-        if threads < PIXELS_PER_TILE:  # a constant where the kernel passes one: no loop, no test in the forward
+        if threads < PIXELS_PER_TILE:  # a constant where the kernel passes one: no loop in the forward
             second = rank + threads
-            if second < count:
+            while second < count:
                 i = splat_ids[first + second]
                 stage_splat(stage, second, i, records, with_color, with_reach)
+                second += threads
         block_sync()
 
 
@@ -448,7 +427,7 @@ def batch_splat_id(stage: wp.uint64, slot: int, j: int, splat_ids: wp.array(dtyp
 
 # ---------------------------------------------------------------- per-splat gradient records
 #: Fields of one splat's gradient record: ∂L/∂μ2D (2), ∂L/∂conic (3), ∂L/∂o, ∂L/∂c (3), ∂L/∂z (the leading floats
-#: of a record, :data:`SPLAT_RECORD_FLOATS`).
+#: of a record, ``projection.SPLAT_RECORD_FLOATS``).
 SPLAT_GRADIENT_FIELDS = wp.constant(vec10._length_)
 #: The leading fields that an alpha-only render has (mean, conic, opacity).
 SPLAT_GEOMETRY_FIELDS = wp.constant(6)
@@ -602,7 +581,12 @@ def pixel_splat_adjoint(
     return gradient, False, transmittance, behind_rgb, behind_depth
 
 
-@wp.kernel(enable_backward=False)
+#: Blocks of the compositing backward that its register budget lets share a multiprocessor: at 6, 80 registers a
+#: thread (82 unbounded): 0.460 → 0.434 ms at 268k splats 512², 1.116 → 1.086 at 1M 1080p (H100, session 13).
+BACKWARD_BLOCKS_PER_SM = 6
+
+
+@wp.kernel(enable_backward=False, launch_bounds=(int(BACKWARD_THREADS_PER_TILE), BACKWARD_BLOCKS_PER_SM))
 def composite_tiles_backward_kernel(
     tile_starts: wp.array(dtype=int),
     splat_ids: wp.array(dtype=int),
@@ -622,72 +606,60 @@ def composite_tiles_backward_kernel(
     adj_splats: wp.array2d(dtype=float),
 ):
     """Add ∂L/∂(μ2D, conic, o, c, z) per splat from ∂L/∂(rgb, alpha, depth) per pixel to row i of ``adj_splats``,
-    the gradient records (N × ``SPLAT_RECORD_FLOATS``, fields 0–9 in the layout of :func:`splat_gradient`).
+    the gradient records (N × ``projection.SPLAT_RECORD_FLOATS``, fields 0–9 in the layout of :func:`splat_gradient`).
 
     With S_i the colour composited behind splat i (including T_final·background),
     ∂rgb/∂α_i = c_i T_i − S_i / (1 − α_i), ∂alpha/∂α_i = T_final / (1 − α_i), ∂depth/∂α_i likewise with z and
     no background; ∂α/∂o = G and ∂α/∂(exponent) = α unless α was clamped at 0.999. With ``with_color`` = 0
     (an alpha-only render) ``adj_rgb`` and ``adj_depth`` are not read and no colour or depth gradient is added.
 
-    Each thread shades two pixels of its tile, one above the other (:func:`tile_pixel_pair`;
-    ``BACKWARD_THREADS_PER_TILE`` threads a tile and a block), and adds their sum: half the reductions and
-    atomics of one pixel a thread. The splats are walked back to front in batches, from the last one any pixel of
-    the block composited; every lane of a warp runs the same iterations (no early exit) because of the warp
-    reductions, and a warp skips the splats that none of its four rows can take (:func:`rows_miss`). On CUDA a
+    Each thread shades a column of ``PIXELS_PER_THREAD`` pixels of its tile (:func:`tile_pixel_column`;
+    ``BACKWARD_THREADS_PER_TILE`` threads a tile and a block; its per-pixel state is one vector or matrix row per
+    pixel) and adds their sum: 1 / ``PIXELS_PER_THREAD`` of the reductions and atomics of one pixel a thread. The
+    splats are walked back to front in batches, from the last one any pixel of the block composited; every lane of
+    a warp runs the same iterations (no early exit) because of the warp reductions, and a warp skips the splats that
+    none of its rows can take (:func:`rows_miss`). On CUDA a
     warp's ten sums are reduce-scattered over its lanes and ten lanes (six alpha-only) add one each, in one atomic
     instruction. The launch covers the tiles from ``first_tile`` on (0 on CUDA; a chunk
     of them per host thread on the CPU, each into its own ``adj_splats``).
     """
     tid = wp.tid()
-    where = tile_pixel_pair(tid + first_tile * BACKWARD_THREADS_PER_TILE, tiles_x)
+    where = tile_pixel_column(tid + first_tile * BACKWARD_THREADS_PER_TILE, tiles_x)
     tile = where[0]
     px = where[1]
-    py = where[2]  # the upper pixel; the lower one is (px, py + 1)
+    py = where[2]  # the top pixel of the thread's column
     rank = tid % BACKWARD_THREADS_PER_TILE
     start = tile_starts[tile]
     stage = splat_stage()
 
-    upper = px < width and py < height
-    lower = px < width and py + 1 < height
-    upper_pixel = wp.vec2(float(px) + 0.5, float(py) + 0.5)
-    lower_pixel = wp.vec2(float(px) + 0.5, float(py) + 1.5)
-    upper_end = start
-    lower_end = start
-    upper_t_final = float(1.0)
-    lower_t_final = float(1.0)
-    upper_g_rgb = wp.vec3(0.0, 0.0, 0.0)
-    lower_g_rgb = wp.vec3(0.0, 0.0, 0.0)
-    upper_g_alpha = float(0.0)
-    lower_g_alpha = float(0.0)
-    upper_g_depth = float(0.0)
-    lower_g_depth = float(0.0)
-    if upper:
-        upper_end = contributor_end[py, px]
-        upper_t_final = final_transmittance[py, px]
-        upper_g_alpha = adj_alpha[py, px]
-        if with_color != 0:
-            upper_g_rgb = adj_rgb[py, px]
-            upper_g_depth = adj_depth[py, px]
-    if lower:
-        lower_end = contributor_end[py + 1, px]
-        lower_t_final = final_transmittance[py + 1, px]
-        lower_g_alpha = adj_alpha[py + 1, px]
-        if with_color != 0:
-            lower_g_rgb = adj_rgb[py + 1, px]
-            lower_g_depth = adj_depth[py + 1, px]
+    ends = column_int()
+    t_final = column_float()
+    g_rgb = column_rgb()
+    g_alpha = column_float()
+    g_depth = column_float()
+    behind_rgb = column_rgb()
+    thread_end = start
+    for p in range(PIXELS_PER_THREAD):
+        ends[p] = start  # no splat for a pixel outside the image
+        t_final[p] = 1.0
+        if px < width and py + p < height:
+            ends[p] = contributor_end[py + p, px]
+            t_final[p] = final_transmittance[py + p, px]
+            g_alpha[p] = adj_alpha[py + p, px]
+            if with_color != 0:
+                g_rgb[p] = adj_rgb[py + p, px]
+                g_depth[p] = adj_depth[py + p, px]
+        behind_rgb[p] = t_final[p] * background
+        thread_end = wp.max(thread_end, ends[p])
+    transmittance = t_final
+    behind_depth = column_float()
 
     component = scatter_component(lane_index())  # the warp sum this lane adds (CUDA)
     fields = SPLAT_GRADIENT_FIELDS if with_color != 0 else SPLAT_GEOMETRY_FIELDS
-    warp_end = warp_max(wp.max(upper_end, lower_end))
-    first_row = -warp_max(-py)  # the rows of this thread's warp (of this thread's pair on the CPU)
-    last_row = warp_max(py + 1)
-    upper_t = upper_t_final
-    lower_t = lower_t_final
-    upper_behind_rgb = upper_t_final * background
-    lower_behind_rgb = lower_t_final * background
-    upper_behind_depth = float(0.0)
-    lower_behind_depth = float(0.0)
-    last = block_max(wp.max(upper_end, lower_end))
+    warp_end = warp_max(thread_end)
+    first_row = -warp_max(-py)  # the rows of this thread's warp (of this thread's column on the CPU)
+    last_row = warp_max(py + PIXELS_PER_THREAD - 1)
+    last = block_max(thread_end)
     while last > start:
         first = wp.max(start, last - PIXELS_PER_TILE)
         stage_batch(
@@ -709,32 +681,27 @@ def composite_tiles_backward_kernel(
             s = batch_splat(stage, k, j, sorted_splats, with_color, 1)
             if rows_miss(s.mean[1], s.reach_y, first_row, last_row):
                 continue  # the same on every lane of the warp: no pixel of the warp takes the splat
-            upper_gradient, upper_valid, upper_t, upper_behind_rgb, upper_behind_depth = pixel_splat_adjoint(
-                s,
-                upper_pixel,
-                upper and j < upper_end,
-                upper_t_final,
-                upper_g_rgb,
-                upper_g_alpha,
-                upper_g_depth,
-                upper_t,
-                upper_behind_rgb,
-                upper_behind_depth,
-            )
-            lower_gradient, lower_valid, lower_t, lower_behind_rgb, lower_behind_depth = pixel_splat_adjoint(
-                s,
-                lower_pixel,
-                lower and j < lower_end,
-                lower_t_final,
-                lower_g_rgb,
-                lower_g_alpha,
-                lower_g_depth,
-                lower_t,
-                lower_behind_rgb,
-                lower_behind_depth,
-            )
-            if warp_any(upper_valid or lower_valid):
-                gradient = upper_gradient + lower_gradient
+            gradient = vec10()
+            any_valid = False
+            for p in range(PIXELS_PER_THREAD):
+                pixel_gradient, valid, t, rgb_behind, depth_behind = pixel_splat_adjoint(
+                    s,
+                    wp.vec2(float(px) + 0.5, float(py + p) + 0.5),
+                    j < ends[p],
+                    t_final[p],
+                    g_rgb[p],
+                    g_alpha[p],
+                    g_depth[p],
+                    transmittance[p],
+                    behind_rgb[p],
+                    behind_depth[p],
+                )
+                gradient += pixel_gradient
+                any_valid = any_valid or valid
+                transmittance[p] = t
+                behind_rgb[p] = rgb_behind
+                behind_depth[p] = depth_behind
+            if warp_any(any_valid):
                 i = batch_splat_id(stage, k, j, splat_ids)
                 if on_cuda():
                     total = warp_scatter_sum10(gradient)

@@ -851,6 +851,54 @@ def test_a_reused_rasterizer_renders_like_a_fresh_one(device):
             np.testing.assert_allclose(mine, theirs, rtol=0.0, atol=tolerance * max(np.abs(theirs).max(), 1e-30))
 
 
+@pytest.mark.parametrize("capacity", [10_000, 300])
+def test_emitted_pairs_are_each_splats_tiles_in_depth_order(device, capacity):
+    """emit_tile_keys_kernel writes, for the k-th splat in depth order, its tiles row-major at [end(k−1), end(k)):
+    splats with no tile, one, and more than a warp's 32; n not a multiple of 32 (the CUDA warps share the slots
+    of their 32 splats); slots past ``capacity`` dropped with the overflow flag raised."""
+    rng = np.random.default_rng(28)
+    n, tiles_x = 75, 20
+    x0 = rng.integers(0, 15, n)
+    y0 = rng.integers(0, 15, n)
+    width = rng.choice([0, 1, 1, 2, 3, 8], n)
+    height = rng.choice([1, 1, 2, 5, 6], n)
+    rects = np.stack([x0, y0, x0 + width, y0 + height], axis=1).astype(np.int32)
+    order = rng.permutation(n).astype(np.int32)
+    counts = (width * height)[order]
+    ends = np.cumsum(counts).astype(np.int32)
+    assert counts.max() > 32 and (counts == 0).any()
+    slots = 2 * capacity
+    keys = wp.full(slots, -1, dtype=wp.int32, device=device)
+    ids = wp.full(slots, -1, dtype=wp.int32, device=device)
+    overflow = wp.zeros(1, dtype=wp.int32, device=device)
+    wp.launch(
+        raster_kernels.emit_tile_keys_kernel,
+        dim=-(-n // 32) * 32,
+        inputs=[
+            wp.array(order, dtype=wp.int32, device=device),
+            wp.array(rects, dtype=wp.vec4i, device=device),
+            wp.array(ends, dtype=wp.int32, device=device),
+            n,
+            tiles_x,
+            capacity,
+        ],
+        outputs=[keys, ids, overflow],
+        device=device,
+    )
+    expected_keys, expected_ids = [], []
+    for i in order:
+        x_0, y_0, x_1, y_1 = rects[i]
+        for y in range(y_0, y_1):
+            for x in range(x_0, x_1):
+                expected_keys.append(y * tiles_x + x)
+                expected_ids.append(i)
+    written = min(capacity, len(expected_keys))
+    np.testing.assert_array_equal(keys.numpy()[:written], expected_keys[:written])
+    np.testing.assert_array_equal(ids.numpy()[:written], expected_ids[:written])
+    assert (keys.numpy()[written:] == -1).all() and (ids.numpy()[written:] == -1).all()
+    assert overflow.numpy()[0] == int(len(expected_keys) > capacity)
+
+
 def test_sync_free_mode_reports_overflow_and_recovers(device):
     rng = np.random.default_rng(11)
     host = host_inputs(random_splats(rng, 50))
@@ -982,11 +1030,11 @@ def test_projected_fields_are_columns_of_one_record_and_their_gradients_of_its_g
     gradients in one memset: each field is a strided view of its columns, with ``.grad`` the same columns of the
     gradient records; fields 0-9 in the order of the compositing backward's gradient record. The images are views
     of one block likewise (alpha, rgb, depth)."""
-    from warpcage.kernels import raster
+    from warpcage.kernels import projection, raster
     from warpcage.rendering import _RECORD_COLUMNS, _image_block, _projected_records
 
     cpu = wp.get_device("cpu")
-    floats = int(raster.SPLAT_RECORD_FLOATS)
+    floats = int(projection.SPLAT_RECORD_FLOATS)
     records, views = _projected_records(4, cpu)
     assert records.shape == (4, floats) and records.grad.shape == (4, floats)
     values = np.arange(4 * floats, dtype=np.float32).reshape(4, floats)

@@ -205,7 +205,7 @@ def _projected_records(n: int, device: wp.Device) -> tuple[wp.array, dict[str, w
     """One zeroed record of ``SPLAT_RECORD_FLOATS`` floats per splat, with ``.grad`` (the gradient records, same
     layout), and its fields (:data:`_RECORD_COLUMNS`) as strided views whose ``.grad`` are the matching columns of
     the gradient records; zero-size arrays of those types when ``n`` = 0 (Warp has no empty slices)."""
-    records = wp.zeros((n, raster_kernels.SPLAT_RECORD_FLOATS), dtype=wp.float32, device=device, requires_grad=True)
+    records = wp.zeros((n, projection_kernels.SPLAT_RECORD_FLOATS), dtype=wp.float32, device=device, requires_grad=True)
     views = {}
     for name, (first, stop, dtype) in _RECORD_COLUMNS.items():
         if n == 0:
@@ -306,7 +306,7 @@ class Rasterizer:
             self._means2d, self._conics = views["means2d"], views["conics"]
             self._opacities, self._colors, self._depths = views["opacities"], views["colors"], views["depths"]
             # the records as the compositing kernels read them, SPLAT_RECORD_VECTORS 16-byte vectors a splat
-            self._record_vectors = self._records.reshape((n * raster_kernels.SPLAT_RECORD_VECTORS, 4)).view(wp.vec4)
+            self._record_vectors = self._records.reshape((n * projection_kernels.SPLAT_RECORD_VECTORS, 4)).view(wp.vec4)
             self._tile_rects = wp.zeros(n, dtype=wp.vec4i, device=device)
             self._tile_counts = wp.zeros(n, dtype=wp.int32, device=device)
             self._depth_keys = wp.zeros(2 * n, dtype=wp.int32, device=device)  # radix sort needs 2× room
@@ -346,14 +346,7 @@ class Rasterizer:
         """Sort the splats by depth and prefix-sum their tile counts in that order (``_ordered_offsets``)."""
         if n == 0:
             return
-        wp.launch(
-            raster_kernels.depth_sort_keys_kernel,
-            dim=n,
-            inputs=[self._depths, self._tile_counts],
-            outputs=[self._depth_keys, self._depth_order],
-            device=device,
-            record_tape=False,
-        )
+        # the projection wrote the keys (the depths' float bits, culled splats last) and the identity order
         wp.utils.radix_sort_pairs(self._depth_keys, self._depth_order, n, 0, 31)  # positive float bits
         wp.launch(
             raster_kernels.gather_tile_counts_kernel,
@@ -432,6 +425,11 @@ class Rasterizer:
                 record_tape=False,
             )
 
+    def _projection_outputs(self) -> list[wp.array]:
+        """The projection kernel's outputs: the records (as vec4), tile rectangles and counts, depth sort keys and
+        order (the first N entries of the sort's buffers)."""
+        return [self._record_vectors, self._tile_rects, self._tile_counts, self._depth_keys, self._depth_order]
+
     def _projected_splats(self) -> list[wp.array]:
         """The compositing kernels' view of the splats: the sorted pairs' splat indices, the projected records they
         index (what CUDA stages) and the sorted splats (CPU)."""
@@ -453,7 +451,7 @@ class Rasterizer:
         cam = self._camera_kernel
         generation = self._generation
         token = self._render_token  # held by the tape while it holds this backward: see _outputs_in_use
-        projected = [self._means2d, self._conics, self._depths, self._opacities, self._tile_rects, self._tile_counts]
+        projected = self._projection_outputs()
 
         def backward() -> None:
             if generation != self._generation or token is not self._render_token:
@@ -480,7 +478,7 @@ class Rasterizer:
                 inputs=[means, covariances, opacities, cam],
                 outputs=projected,
                 adj_inputs=[means.grad, covariances.grad, opacities.grad, projection_kernels.PinholeCamera()],
-                adj_outputs=[a.grad for a in projected[:4]] + [None, None],
+                adj_outputs=[self._record_vectors.grad, None, None, None, None],
                 adjoint=True,
                 device=device,
                 record_tape=False,
@@ -542,7 +540,7 @@ class Rasterizer:
             raise WarpcageError("blending_weights() needs a previous colour (not alpha_only) render")
         width, height = self._image_size
         n, device = max(self._n, 0), self._device
-        records = wp.zeros((n, raster_kernels.SPLAT_RECORD_FLOATS), dtype=wp.float32, device=device)
+        records = wp.zeros((n, projection_kernels.SPLAT_RECORD_FLOATS), dtype=wp.float32, device=device)
         image = (height, width)
         adjoints = (
             wp.zeros(image, dtype=wp.vec3, device=device),
@@ -590,7 +588,7 @@ class Rasterizer:
             projection_kernels.project_gaussians_kernel,
             dim=n,
             inputs=[means, covariances, opacities, cam],
-            outputs=[self._means2d, self._conics, self._depths, self._opacities, self._tile_rects, self._tile_counts],
+            outputs=self._projection_outputs(),
             device=device,
             record_tape=False,
         )
