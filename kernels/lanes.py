@@ -267,29 +267,32 @@ def shared_load_int(stage: wp.uint64, index: int) -> int:
     const char* data = (const char*)rows.data;
     float* s = (float*)stage;
     const int lane = (int)(threadIdx.x & 31u);
-    // lane l copies floats l, l + 32, ... of the rows laid end to end: consecutive lanes read consecutive floats. A
-    // constant row length (one per SH degree) lets the loop unroll, so that eight loads of a lane are in flight at
-    // once (a full unroll of the 48 made the SH adjoint take 244 registers, a quarter of the occupancy; eight, 64).
-#define WARPCAGE_STAGE_ROWS(F)                                                                                   \
-    _Pragma("unroll 8") for (int m = 0; m < (F); ++m) {                                                         \
-        const int q = lane + 32 * m, row = q / (F), column = q - row * (F), k = column / 3;                     \
-        const char* entry = data + (size_t)(first + row) * rows.strides[0] + (size_t)k * rows.strides[1];        \
-        if (row < count)                                                                                         \
-            s[row * pitch + column] = ((const float*)entry)[column - 3 * k];                                     \
+    // Rows that lie end to end, 16-byte aligned (a contiguous array of degree-3 or degree-1 rows, all 32 of the warp):
+    // lane l loads 16-byte vectors l, l + 32, ... of the warp's span, all at once (F / 4 loads in flight a lane),
+    // then spreads them over the stage's rows (a vector never straddles two rows: F is a multiple of 4).
+    const char* span = data + (size_t)first * rows.strides[0];
+    const bool packed = count == 32 && rows.strides[1] == 12 && rows.strides[0] == 4 * floats &&
+                        (((unsigned long long)span) & 15ull) == 0;
+#define WARPCAGE_STAGE_VECTORS(F)                                                                                \
+    {                                                                                                            \
+        float4 v[(F) / 4];                                                                                       \
+        _Pragma("unroll") for (int m = 0; m < (F) / 4; ++m) v[m] = ((const float4*)span)[lane + 32 * m];          \
+        _Pragma("unroll") for (int m = 0; m < (F) / 4; ++m) {                                                     \
+            const int q = 4 * (lane + 32 * m), row = q / (F);                                                    \
+            float* d = s + row * pitch + (q - row * (F));                                                        \
+            d[0] = v[m].x; d[1] = v[m].y; d[2] = v[m].z; d[3] = v[m].w;                                          \
+        }                                                                                                        \
     }
-    switch (floats) {
-        case 48: WARPCAGE_STAGE_ROWS(48) break;
-        case 27: WARPCAGE_STAGE_ROWS(27) break;
-        case 12: WARPCAGE_STAGE_ROWS(12) break;
-        case 3: WARPCAGE_STAGE_ROWS(3) break;
-        default:
-            for (int q = lane; q < count * floats; q += 32) {
-                const int row = q / floats, column = q - row * floats, k = column / 3;
-                const char* entry = data + (size_t)(first + row) * rows.strides[0] + (size_t)k * rows.strides[1];
-                s[row * pitch + column] = ((const float*)entry)[column - 3 * k];
-            }
-    }
-#undef WARPCAGE_STAGE_ROWS
+    if (packed && floats == 48) WARPCAGE_STAGE_VECTORS(48)
+    else if (packed && floats == 12) WARPCAGE_STAGE_VECTORS(12)
+    else  // lane l copies floats l, l + 32, ... of the rows laid end to end (a loop unrolled by eight for each
+          // row length was slower: 0.131 against 0.096 ms at 268k splats, H100, session 13)
+        for (int q = lane; q < count * floats; q += 32) {
+            const int row = q / floats, column = q - row * floats, k = column / 3;
+            const char* entry = data + (size_t)(first + row) * rows.strides[0] + (size_t)k * rows.strides[1];
+            s[row * pitch + column] = ((const float*)entry)[column - 3 * k];
+        }
+#undef WARPCAGE_STAGE_VECTORS
     __syncwarp();
 #endif
 """
@@ -309,26 +312,28 @@ def stage_warp_rows(rows: wp.array2d(dtype=wp.vec3), first: int, count: int, flo
     char* data = (char*)rows.data;
     const float* s = (const float*)stage;
     const int lane = (int)(threadIdx.x & 31u);
-#define WARPCAGE_UNSTAGE_ROWS(F)                                                                                 \
-    _Pragma("unroll 8") for (int m = 0; m < (F); ++m) {                                                         \
-        const int q = lane + 32 * m, row = q / (F), column = q - row * (F), k = column / 3;                     \
-        char* entry = data + (size_t)(first + row) * rows.strides[0] + (size_t)k * rows.strides[1];              \
-        if (row < count)                                                                                         \
-            ((float*)entry)[column - 3 * k] = s[row * pitch + column];                                           \
+    char* span = data + (size_t)first * rows.strides[0];  // the rows laid end to end: as stage_warp_rows does
+    const bool packed = count == 32 && rows.strides[1] == 12 && rows.strides[0] == 4 * floats &&
+                        (((unsigned long long)span) & 15ull) == 0;
+#define WARPCAGE_UNSTAGE_VECTORS(F)                                                                              \
+    {                                                                                                            \
+        float4 v[(F) / 4];                                                                                       \
+        _Pragma("unroll") for (int m = 0; m < (F) / 4; ++m) {                                                     \
+            const int q = 4 * (lane + 32 * m), row = q / (F);                                                    \
+            const float* d = s + row * pitch + (q - row * (F));                                                  \
+            v[m] = make_float4(d[0], d[1], d[2], d[3]);                                                          \
+        }                                                                                                        \
+        _Pragma("unroll") for (int m = 0; m < (F) / 4; ++m) ((float4*)span)[lane + 32 * m] = v[m];                \
     }
-    switch (floats) {
-        case 48: WARPCAGE_UNSTAGE_ROWS(48) break;
-        case 27: WARPCAGE_UNSTAGE_ROWS(27) break;
-        case 12: WARPCAGE_UNSTAGE_ROWS(12) break;
-        case 3: WARPCAGE_UNSTAGE_ROWS(3) break;
-        default:
-            for (int q = lane; q < count * floats; q += 32) {
-                const int row = q / floats, column = q - row * floats, k = column / 3;
-                char* entry = data + (size_t)(first + row) * rows.strides[0] + (size_t)k * rows.strides[1];
-                ((float*)entry)[column - 3 * k] = s[row * pitch + column];
-            }
-    }
-#undef WARPCAGE_UNSTAGE_ROWS
+    if (packed && floats == 48) WARPCAGE_UNSTAGE_VECTORS(48)
+    else if (packed && floats == 12) WARPCAGE_UNSTAGE_VECTORS(12)
+    else
+        for (int q = lane; q < count * floats; q += 32) {
+            const int row = q / floats, column = q - row * floats, k = column / 3;
+            char* entry = data + (size_t)(first + row) * rows.strides[0] + (size_t)k * rows.strides[1];
+            ((float*)entry)[column - 3 * k] = s[row * pitch + column];
+        }
+#undef WARPCAGE_UNSTAGE_VECTORS
 #endif
 """
 )

@@ -7,8 +7,8 @@ same real-SH convention. Coefficients are raw: colour = max(Σ_k c_k Y_k(dir) + 
 The colour kernel has a hand-written adjoint, ``evaluate_sh_colors_backward_kernel`` (gradients flow to the
 coefficients and, through the view direction, to the splat centres): each thread owns its splat's row of
 coefficients, so it accumulates their gradients with plain loads and stores instead of the atomics of Warp's
-generated adjoint. On CUDA the adjoint reads and writes the rows through shared memory, a warp's 32 rows at a
-time (see "coefficient rows" below).
+generated adjoint. On CUDA both kernels read (and the adjoint writes) the rows through shared memory, a warp's 32
+rows at a time (see "coefficient rows" below).
 """
 
 import warp as wp
@@ -137,14 +137,15 @@ def view_direction(mean: wp.vec3, camera_position: wp.vec3) -> wp.vec3:
 
 # ---------------------------------------------------------------- coefficient rows, staged per warp on CUDA
 # A splat's degree-3 row is 16 vec3 = 192 bytes, so a warp whose lanes read or write their own rows k by k touches 32
-# cache lines an access. Reading is cheap that way (the L1 cache keeps the lines for the next k: staging made the
-# forward slower, 0.130 → 0.211 ms at 1M splats on an H200), but the adjoint's read-modify-write of the gradient rows
-# is not. On CUDA each warp of the adjoint therefore first copies its 32 splats' rows (the (degree + 1)²
-# coefficients in use) into shared memory, coalesced, reads its coefficients from there, then does the same with
-# the gradient rows, adds to them in shared memory and writes them back coalesced (0.767 → 0.484 ms at 1M splats, H200,
-# with a copy loop of run-time length; the copy is now unrolled for each degree's row length). On the CPU
-# each thread reads and writes its row in place. Launch both colour kernels over N rounded up to a multiple of 32
-# threads (whole warps) with block_dim ``SH_BLOCK_THREADS`` (their launch bounds refuse larger blocks).
+# cache lines an access. On CUDA each warp of both colour kernels therefore first copies its 32 splats' rows (the
+# (degree + 1)² coefficients in use) into shared memory, coalesced, and reads its coefficients from there; the
+# adjoint then does the same with the gradient rows, adds to them in shared memory and writes them back coalesced.
+# Where a warp's rows lie end to end, 16-byte aligned (a contiguous degree-3 or degree-1 array), the copies move
+# 16-byte vectors, all of a lane's at once: the adjoint took 0.484 ms at 1M splats with copies of one float a lane
+# and eight in flight, 0.237 with them (H100, session 13), and the forward 0.142 → 0.123 ms reading rows in place
+# before. On the CPU each thread reads and writes its row in place. Launch both colour kernels over N rounded up
+# to a multiple of 32 threads (whole warps) with block_dim ``SH_BLOCK_THREADS`` (their launch bounds refuse larger
+# blocks).
 #: Threads of a block of the colour kernels on CUDA (four warps).
 SH_BLOCK_THREADS = wp.constant(128)
 # also the module's default block size, the one Warp loads before a CUDA graph capture
@@ -194,28 +195,33 @@ def add_to_coefficient(
 
 
 @wp.func
-def sh_radiance(coeffs: wp.array2d(dtype=wp.vec3), i: int, degree: int, d: wp.vec3) -> wp.vec3:
-    """Σ_k c_k Y_k(d) for splat ``i`` (without the +0.5 offset and clamp).
+def sh_radiance(
+    coeffs: wp.array2d(dtype=wp.vec3), i: int, degree: int, d: wp.vec3, stage: wp.uint64, lane: int
+) -> wp.vec3:
+    """Σ_k c_k Y_k(d) for splat ``i`` (without the +0.5 offset and clamp), its coefficients read from row ``lane`` of
+    the warp's stage on CUDA (:func:`coefficient`).
 
     Args:
         coeffs: Raw SH coefficients, shape [N, K], vec3 (RGB), K >= (degree + 1)².
         i: Splat index.
         degree: SH degree in 0..3.
         d: Unit view direction (splat centre minus camera centre, normalised), world space.
+        stage: The warp's staged rows (:func:`warp_coefficient_stage`; 0 on the CPU).
+        lane: The calling lane.
     """
-    result = SH_C0 * coeffs[i, 0]
+    result = SH_C0 * coefficient(coeffs, i, 0, stage, lane)
     if degree > 0:
         band1 = sh_band1(d)
         for k in range(3):
-            result = result + band1[k] * coeffs[i, 1 + k]
+            result = result + band1[k] * coefficient(coeffs, i, 1 + k, stage, lane)
         if degree > 1:
             band2 = sh_band2(d)
             for k in range(5):
-                result = result + band2[k] * coeffs[i, 4 + k]
+                result = result + band2[k] * coefficient(coeffs, i, 4 + k, stage, lane)
             if degree > 2:
                 band3 = sh_band3(d)
                 for k in range(7):
-                    result = result + band3[k] * coeffs[i, 9 + k]
+                    result = result + band3[k] * coefficient(coeffs, i, 9 + k, stage, lane)
     return result
 
 
@@ -229,14 +235,20 @@ def evaluate_sh_colors_kernel(
 ):
     """colors[i] = max(Σ_k c_k Y_k(normalise(means[i] − camera_position)) + 0.5, 0), shape [N], vec3.
 
-    A splat exactly at the camera centre uses the direction +z (its colour is never seen: it is culled). It reads
-    each row in place. Launch over N rounded up to a multiple of 32 threads, block_dim ``SH_BLOCK_THREADS`` (as
-    the adjoint; the threads past N do nothing).
+    A splat exactly at the camera centre uses the direction +z (its colour is never seen: it is culled). On CUDA
+    each warp first stages its 32 rows of coefficients (:func:`stage_warp_rows`). Launch over N rounded up to a
+    multiple of 32 threads, block_dim ``SH_BLOCK_THREADS`` (as the adjoint; the threads past N do nothing).
     """
     t = wp.tid()
-    if t < means.shape[0]:
+    n = means.shape[0]
+    lane = lane_index()
+    first = t - lane
+    floats = 3 * (wp.min(degree, 3) + 1) * (wp.min(degree, 3) + 1)  # at most 48: the stage's rows hold 49
+    stage = warp_coefficient_stage()
+    stage_warp_rows(coeffs, first, wp.min(WARP_SIZE, n - first), floats, SH_ROW_PITCH, stage)
+    if t < n:
         direction = view_direction(means[t], camera_position)
-        rgb = sh_radiance(coeffs, t, degree, direction) + wp.vec3(0.5, 0.5, 0.5)
+        rgb = sh_radiance(coeffs, t, degree, direction, stage, lane) + wp.vec3(0.5, 0.5, 0.5)
         colors[t] = wp.vec3(wp.max(rgb[0], 0.0), wp.max(rgb[1], 0.0), wp.max(rgb[2], 0.0))
 
 

@@ -69,6 +69,18 @@ def _copy_rows_through_the_stage_kernel(
     unstage_warp_rows(copies, 2, count, floats, _PITCH, stage)
 
 
+def _copy_rows_through_the_stage(rows: wp.array, count: int, floats: int, copies: wp.array) -> None:
+    """Launch one warp of :func:`_copy_rows_through_the_stage_kernel` (CUDA)."""
+    wp.launch(
+        _copy_rows_through_the_stage_kernel,
+        dim=32,
+        inputs=[rows, count, floats],
+        outputs=[copies],
+        device="cuda:0",
+        block_dim=32,
+    )
+
+
 @wp.kernel(enable_backward=False)
 def _vec4_round_trip_kernel(values: wp.array(dtype=wp.vec4), out: wp.array(dtype=wp.vec4)):
     """Thread t stores its vec4 in 16-byte slot t of the shared buffer; after a barrier it reads slot 31 − t."""
@@ -142,19 +154,28 @@ def test_a_warp_copies_rows_through_shared_memory_and_back_on_cuda(rng, floats, 
     start = rng.normal(size=(40, 20, 3)).astype(np.float32)
     copies_whole = wp.array(start, dtype=wp.vec3, device="cuda:0")
     copies = copies_whole[:, 2:18]
-    wp.launch(
-        _copy_rows_through_the_stage_kernel,
-        dim=32,
-        inputs=[rows, count, floats],
-        outputs=[copies],
-        device="cuda:0",
-        block_dim=32,
-    )
+    _copy_rows_through_the_stage(rows, count, floats, copies)
     expected = start.copy()
     flat = expected[:, 2:18].reshape(40, 48)
     flat[2 : 2 + count, :floats] = wide[2 : 2 + count, 2:18].reshape(count, 48)[:, :floats]
     expected[:, 2:18] = flat.reshape(40, 16, 3)
     np.testing.assert_array_equal(copies_whole.numpy(), expected)
+
+
+@pytest.mark.skipif(not wp.is_cuda_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("floats", [12, 48])  # the row lengths whose rows, end to end, are copied as 16-byte vectors
+@pytest.mark.parametrize("count", [13, 32])  # a partial warp takes the float-by-float loop
+def test_a_warp_copies_contiguous_rows_in_vectors_and_back_on_cuda(rng, floats, count):
+    """For a contiguous array whose rows are exactly ``floats`` floats (degree 3 or 1), the stage holds the same rows
+    as the float-by-float copy does, and the copy back writes exactly those rows."""
+    wide = rng.normal(size=(40, floats // 3, 3)).astype(np.float32)
+    rows = wp.array(wide, dtype=wp.vec3, device="cuda:0")
+    start = rng.normal(size=(40, floats // 3, 3)).astype(np.float32)
+    copies = wp.array(start, dtype=wp.vec3, device="cuda:0")
+    _copy_rows_through_the_stage(rows, count, floats, copies)
+    expected = start.copy()
+    expected[2 : 2 + count] = wide[2 : 2 + count]
+    np.testing.assert_array_equal(copies.numpy(), expected)
 
 
 @pytest.mark.skipif(not wp.is_cuda_available(), reason="needs a CUDA device")
