@@ -582,7 +582,7 @@ def pixel_splat_adjoint(
 
 
 #: Blocks of the compositing backward that its register budget lets share a multiprocessor: at 6, 80 registers a
-#: thread (82 unbounded): 0.460 → 0.434 ms at 268k splats 512², 1.116 → 1.086 at 1M 1080p (H100, session 13).
+#: thread (82 unbounded): 0.480 → 0.434 ms at 268k splats 512², 1.114 → 1.086 at 1M 1080p (H100, session 13).
 BACKWARD_BLOCKS_PER_SM = 6
 
 

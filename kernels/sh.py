@@ -141,11 +141,11 @@ def view_direction(mean: wp.vec3, camera_position: wp.vec3) -> wp.vec3:
 # (degree + 1)² coefficients in use) into shared memory, coalesced, and reads its coefficients from there; the
 # adjoint then does the same with the gradient rows, adds to them in shared memory and writes them back coalesced.
 # Where a warp's rows lie end to end, 16-byte aligned (a contiguous degree-3 or degree-1 array), the copies move
-# 16-byte vectors, all of a lane's at once: the adjoint took 0.484 ms at 1M splats with copies of one float a lane
-# and eight in flight, 0.237 with them (H100, session 13), and the forward 0.142 → 0.123 ms reading rows in place
-# before. On the CPU each thread reads and writes its row in place. Launch both colour kernels over N rounded up
-# to a multiple of 32 threads (whole warps) with block_dim ``SH_BLOCK_THREADS`` (their launch bounds refuse larger
-# blocks).
+# 16-byte vectors, all of a lane's at once: the adjoint took 0.483 ms at 1M splats with copies of one float a lane
+# and eight in flight, 0.237 with them (H100, session 13), and the forward 0.123 ms staged against 0.156 reading its
+# rows in place. On the CPU each thread reads and writes its row in place. Launch both colour kernels over N rounded
+# up to a multiple of 32 threads (whole warps) with block_dim ``SH_BLOCK_THREADS`` (their launch bounds refuse
+# larger blocks).
 #: Threads of a block of the colour kernels on CUDA (four warps).
 SH_BLOCK_THREADS = wp.constant(128)
 # also the module's default block size, the one Warp loads before a CUDA graph capture
