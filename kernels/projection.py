@@ -144,8 +144,8 @@ def project_gaussians_kernel(
     ``tile_rects`` (N) the touched tiles as half-open (x0, y0, x1, y1); ``tile_counts`` (N) (x1−x0)·(y1−y0), 0
     when culled; ``depth_keys`` / ``depth_order`` (the first N entries) the float bits of z (``CULLED_DEPTH_KEY``
     when culled: after every depth) and i, for the depth sort. Culled: z outside [near, far], non-finite values,
-    det Σ2D <= 0, opacity < 1/255, or no pixel centre inside the α >= 1/255 box. Culled splats get zeros
-    everywhere.
+    det Σ2D <= 0, opacity < 1/255, or no pixel centre inside the α >= 1/255 box. Culled splats get a zero record,
+    rectangle and count.
     """
     i = wp.tid()
     mean_cam = camera.rotation @ means[i] + camera.translation

@@ -51,7 +51,8 @@ from warpcage.kernels.projection import ALPHA_MIN, SPLAT_RECORD_VECTORS, TILE_SI
 # stay bit for bit the same on any number of threads).
 wp.set_module_options({"fast_math": True})
 
-#: Pixels per tile, also the threads per block of the compositing forward (the backward runs half as many).
+#: Pixels per tile, also the threads per block of the compositing forward (the backward runs 1 / PIXELS_PER_THREAD
+#: as many).
 PIXELS_PER_TILE = wp.constant(TILE_SIZE * TILE_SIZE)
 #: Pixels a thread of the compositing backward shades: a column of them, one above the other.
 PIXELS_PER_THREAD = wp.constant(2)
@@ -235,7 +236,10 @@ def emit_tile_keys_kernel(
         if k >= n:
             end = stop  # past n: no pairs, and the ends stay sorted for the search
         base = warp_broadcast(end - count, 0)
-        while base < stop:  # the same rounds on every lane
+        # slots at or past the capacity are dropped: stop there (and short of int32's end, where more than 2^31
+        # pairs wrapped the prefix sums: those slots are negative, dropped too)
+        limit = wp.min(stop, capacity)
+        while base < limit:  # the same rounds on every lane
             slot = base + lane
             owner = int(0)  # the first lane whose end is past the slot (31 at most)
             for step in range(5):
@@ -250,7 +254,7 @@ def emit_tile_keys_kernel(
                 warp_broadcast(rect[3], owner),
             )
             owner_i = warp_broadcast(i, owner)
-            if slot < stop:
+            if slot < limit:
                 local = slot - (owner_end - rect_tiles(owner_rect))
                 emit_pair(slot, owner_i, owner_rect, local, tiles_x, capacity, keys, splat_ids)
             base += 32
@@ -313,8 +317,8 @@ def gather_sorted_splats_kernel(
 
 # ---------------------------------------------------------------- batches of a tile's splats
 # A tile's sorted splats are composited in batches of PIXELS_PER_TILE. On CUDA the threads of the tile's block
-# copy the batch's records (one each in the forward, two in the backward) into shared memory as three 16-byte
-# vectors, the record's unused floats taking the splat index and the reach in y, then every thread reads the whole
+# copy the batch's records (one each in the forward, PIXELS_PER_THREAD in the backward) into shared memory as 16-byte
+# vectors, the record's two unused floats taking the splat index and the reach in y, then every thread reads the whole
 # batch from there, a splat in two or three 16-byte loads (all lanes read the same splat: a broadcast); on the CPU
 # each thread reads the splats that gather_sorted_splats_kernel laid out in sorted order.
 #: 16-byte vectors of one staged splat: (mean u, v, conic xx, xy), (conic yy, opacity, colour r, g),

@@ -3,7 +3,7 @@
 Stages, each a kernel in ``warpcage.kernels``:
 
 1. ``projection.project_gaussians_kernel``: EWA projection, culling and tile footprint, into one record per splat
-   (``raster.SPLAT_RECORD_FLOATS`` floats: mean, conic, opacity, colour, depth).
+   (``projection.SPLAT_RECORD_FLOATS`` floats: mean, conic, opacity, colour, depth).
 2. Binning: a radix sort of the splats by depth and the prefix sum of their tile counts in that order; then
    ``sh.evaluate_sh_colors_kernel`` (view-dependent colour from SH, into the records) and one (tile, splat) pair
    per touched tile are queued before the pair count is read back (the one sync of a call); then a radix sort of
@@ -94,6 +94,10 @@ class RenderedImage:
 class DeviceRender:
     """Device outputs of :func:`rasterize` (views of the owning :class:`Rasterizer`'s buffers).
 
+    ``means2d``, ``conics``, ``depths`` and ``colors`` are strided views of one record per splat. A loss may read them
+    on the tape; after ``tape.backward`` their ``.grad`` are zero (the projection's adjoint consumes them, as Warp's
+    adjoint of any output it wrote does): read the gradients of the inputs.
+
     Attributes:
         rgb: Colour, shape (H, W), vec3; None for an ``alpha_only`` render.
         alpha: 1 − T_final, shape (H, W), float32.
@@ -102,7 +106,7 @@ class DeviceRender:
         means2d: Projected centres (u, v) in pixels, shape [N], vec2 (zero for culled splats).
         conics: Inverse 2D covariances (xx, xy, yy), shape [N], vec3 (zero for culled splats).
         depths: Camera-space z of the centres, shape [N], float32 (zero for culled splats).
-        colors: View-dependent RGB from SH, shape [N], vec3 (not evaluated by an ``alpha_only`` render).
+        colors: View-dependent RGB from SH, shape [N], vec3 (zero after an ``alpha_only`` render).
         tile_counts: Number of 16×16 tiles each splat touches, shape [N], int32 (0 = culled).
         num_intersections: Total (tile, splat) pairs, or None in sync-free mode (not read back).
     """
@@ -300,7 +304,7 @@ class Rasterizer:
             self._overflow = wp.zeros(1, dtype=wp.int32, device=device)
         if n != self._n:
             self._n = n
-            # the projected splats, one record each (kernels.raster's layout), and their gradient records, which the
+            # the projected splats, one record each (kernels.projection's layout), and their gradient records, which the
             # compositing backward adds into: one memset clears them, a tape zeroes one array
             self._records, views = _projected_records(n, device)
             self._means2d, self._conics = views["means2d"], views["conics"]
