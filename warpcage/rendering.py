@@ -195,7 +195,7 @@ def _check_inputs(means, covariances, opacities, sh, camera, sh_degree, backgrou
     return n, wp.vec3(*bg.astype(np.float32))
 
 
-#: Columns [first, stop) of each projected field in a splat's record (``kernels.raster``'s layout), and its type.
+#: Columns [first, stop) of each projected field in a splat's record (``kernels.projection``'s layout), and its type.
 _RECORD_COLUMNS: dict[str, tuple[int, int, Any]] = {
     "means2d": (0, 2, wp.vec2),
     "conics": (2, 5, wp.vec3),
@@ -263,7 +263,6 @@ class Rasterizer:
         self._n = -1
         self._image_size: tuple[int, int] | None = None
         self._pair_buffers_size = 0
-        self._generation = 0
         self._overflow: wp.array | None = None
         self._camera: Camera | None = None
         self._camera_kernel: Any = None  # the Warp struct of self._camera
@@ -453,12 +452,11 @@ class Rasterizer:
         means, covariances, opacities, sh = inputs
         device = means.device
         cam = self._camera_kernel
-        generation = self._generation
         token = self._render_token  # held by the tape while it holds this backward: see _outputs_in_use
         projected = self._projection_outputs()
 
         def backward() -> None:
-            if generation != self._generation or token is not self._render_token:
+            if token is not self._render_token:
                 raise WarpcageError(
                     "this render's Rasterizer was called again before tape.backward(); "
                     "use one Rasterizer (or rasterize() call) per image on a tape"
@@ -575,8 +573,7 @@ class Rasterizer:
         device = means.device
         width, height = camera.width, camera.height
         self._allocate(n, width, height, device)
-        self._generation += 1
-        self._render_token = object()
+        self._render_token = object()  # this call's: a later call makes its backward refuse to run
         tape = active_tape()
         wants_grad = n > 0 and tape is not None and any(a.requires_grad for a in (means, covariances, opacities, sh))
         if camera is not self._camera:  # Camera is immutable: convert once per camera object
