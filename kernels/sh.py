@@ -171,6 +171,14 @@ def warp_coefficient_stage() -> wp.uint64:
 
 
 @wp.func
+def staged_floats(degree: int) -> int:
+    """Floats of a splat's row that the colour kernels stage: 3 (degree + 1)², degrees above 3 read as 3 (at most 48:
+    the stage's rows hold ``SH_ROW_PITCH`` = 49)."""
+    used = wp.min(degree, 3) + 1
+    return 3 * used * used
+
+
+@wp.func
 def coefficient(coeffs: wp.array2d(dtype=wp.vec3), i: int, k: int, stage: wp.uint64, lane: int) -> wp.vec3:
     """Coefficient k of splat i: from row ``lane`` of the warp's stage on CUDA, from ``coeffs`` on the CPU."""
     if on_cuda():
@@ -243,7 +251,7 @@ def evaluate_sh_colors_kernel(
     n = means.shape[0]
     lane = lane_index()
     first = t - lane
-    floats = 3 * (wp.min(degree, 3) + 1) * (wp.min(degree, 3) + 1)  # at most 48: the stage's rows hold 49
+    floats = staged_floats(degree)
     stage = warp_coefficient_stage()
     stage_warp_rows(coeffs, first, wp.min(WARP_SIZE, n - first), floats, SH_ROW_PITCH, stage)
     if t < n:
@@ -273,7 +281,7 @@ def evaluate_sh_colors_backward_kernel(
     lane = lane_index()
     first = t - lane
     rows = wp.min(WARP_SIZE, n - first)
-    floats = 3 * (wp.min(degree, 3) + 1) * (wp.min(degree, 3) + 1)  # at most 48: the stage's rows hold 49
+    floats = staged_floats(degree)
     stage = warp_coefficient_stage()
     stage_warp_rows(coeffs, first, rows, floats, SH_ROW_PITCH, stage)
     i = wp.min(t, n - 1)  # the lanes past the end keep the warp whole for its barriers; they write nothing

@@ -13,6 +13,7 @@ from warpcage.image_losses import launch_per_pixel
 from warpcage.images import depth_to_unit, write_png
 from warpcage.kernels import raster as raster_kernels
 from warpcage.kernels.projection import ALPHA_MIN
+from warpcage.parallel import whole_warps
 from warpcage.rendering import Rasterizer, rasterize, render
 from warpcage.rotation import quat_wxyz_to_matrix
 
@@ -873,7 +874,7 @@ def test_emitted_pairs_are_each_splats_tiles_in_depth_order(device, capacity):
     overflow = wp.zeros(1, dtype=wp.int32, device=device)
     wp.launch(
         raster_kernels.emit_tile_keys_kernel,
-        dim=-(-n // 32) * 32,
+        dim=whole_warps(n),
         inputs=[
             wp.array(order, dtype=wp.int32, device=device),
             wp.array(rects, dtype=wp.vec4i, device=device),

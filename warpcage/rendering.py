@@ -605,7 +605,7 @@ class Rasterizer:
                 outputs=[self._colors],
                 device=device,
                 block_dim=sh_kernels.SH_BLOCK_THREADS,
-                record_tape=False,  # its backward runs in the compositing backward
+                record_tape=False,  # its backward runs in the render's backward
             )
         if wants_grad:  # the gradient records and the images' gradients, in two memsets
             self._records.grad.zero_()
@@ -647,7 +647,7 @@ class Rasterizer:
             pieces_per_thread=_PIECES_PER_THREAD,
         )
 
-        # 4: hand-written compositing backward on the tape
+        # 4: the render's backward on the tape (compositing, colours, projection)
         if wants_grad and tape is not None:  # wants_grad implies a tape
             self._record_backward(tape, bg, with_color, (means, covariances, opacities, sh), sh_degree)
 
